@@ -1,0 +1,3 @@
+from laptnet_cli.cli import main
+
+main()

@@ -1,0 +1,96 @@
+"""The conventions shared by every stage: grid, camera order, classes (spec §2, §3, §4).
+
+This is the one place these live; stages import them, none keeps its own copy of a default.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from laptnet_cli.errors import LaptnetError
+
+#: The six cameras of the nuScenes rig, in the order rows and tensors use (spec §4).
+CAMERA_CHANNELS = (
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_RIGHT",
+)
+LIDAR_CHANNEL = "LIDAR_TOP"
+
+#: Box classes: name -> nuScenes category prefix (spec §3).
+BOX_CLASSES = {
+    "vehicle": "vehicle.",
+    "human": "human.",
+    "movable_object": "movable_object.",
+}
+#: Map polygon layers of the map expansion (any of them is a valid map class).
+MAP_POLYGON_LAYERS = (
+    "drivable_area",
+    "road_segment",
+    "road_block",
+    "lane",
+    "ped_crossing",
+    "walkway",
+    "stop_line",
+    "carpark_area",
+)
+DEFAULT_CLASSES = ("vehicle", "human", "movable_object", "drivable_area", "walkway")
+
+
+def validate_classes(classes) -> tuple[str, ...]:
+    """Check class names (box classes or map polygon layers); duplicates are an error."""
+    classes = tuple(classes)
+    if not classes:
+        raise LaptnetError("--classes: at least one class is needed")
+    for name in classes:
+        if name not in BOX_CLASSES and name not in MAP_POLYGON_LAYERS:
+            known = ", ".join(list(BOX_CLASSES) + list(MAP_POLYGON_LAYERS))
+            raise LaptnetError(f"--classes: unknown class or map layer '{name}' (known: {known})")
+    if len(set(classes)) != len(classes):
+        raise LaptnetError(f"--classes: duplicate class in {', '.join(classes)}")
+    return classes
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """The BEV grid (spec §2): cell (i, j) covers x in [xmin+i*dx, xmin+(i+1)*dx), y likewise.
+
+    i (first array axis) grows forward along the ego heading, j grows to the left.
+    """
+
+    xbound: tuple[float, float, float] = (-50.0, 50.0, 0.5)
+    ybound: tuple[float, float, float] = (-50.0, 50.0, 0.5)
+
+    def __post_init__(self):
+        for name in ("xbound", "ybound"):
+            bound = tuple(float(v) for v in getattr(self, name))
+            if len(bound) != 3:
+                raise LaptnetError(f"--{name}: expected three numbers MIN MAX STEP, got {bound}")
+            lo, hi, step = bound
+            if not (math.isfinite(lo) and math.isfinite(hi) and math.isfinite(step)):
+                raise LaptnetError(f"--{name}: values must be finite, got {bound}")
+            if step <= 0 or hi <= lo:
+                raise LaptnetError(f"--{name}: need MIN < MAX and STEP > 0, got {bound}")
+            cells = (hi - lo) / step
+            if abs(cells - round(cells)) > 1e-6:
+                raise LaptnetError(f"--{name}: (MAX - MIN) / STEP must be a whole number, got {cells:g}")
+            object.__setattr__(self, name, bound)
+
+    @property
+    def H(self) -> int:  # noqa: N802 - the spec's name
+        return int(round((self.xbound[1] - self.xbound[0]) / self.xbound[2]))
+
+    @property
+    def W(self) -> int:  # noqa: N802 - the spec's name
+        return int(round((self.ybound[1] - self.ybound[0]) / self.ybound[2]))
+
+    def to_dict(self) -> dict:
+        return {"xbound": list(self.xbound), "ybound": list(self.ybound), "H": self.H, "W": self.W}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "GridConfig":
+        return cls(tuple(data["xbound"]), tuple(data["ybound"]))
