@@ -1,0 +1,58 @@
+"""LiDAR sweeps: validated ``.pcd.bin`` reading and the sweep chain used by depth maps (spec §4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.geometry import compose
+
+POINT_FIELDS = ("x", "y", "z", "intensity", "ring")
+RECORD_BYTES = 4 * len(POINT_FIELDS)
+
+
+def load_lidar_points(path) -> np.ndarray:
+    """(N, 5) float32 x, y, z, intensity, ring in the sensor frame; LaptnetError if the file is bad."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise LaptnetError(f"{path}: LiDAR file missing") from None
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
+    if len(raw) % RECORD_BYTES:
+        raise LaptnetError(
+            f"{path}: truncated or not a .pcd.bin ({len(raw)} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 per point)"
+        )
+    points = np.frombuffer(raw, dtype="<f4").reshape(-1, 5)
+    if not np.isfinite(points).all():
+        bad = int((~np.isfinite(points)).any(axis=1).sum())
+        raise LaptnetError(f"{path}: {bad} points with non-finite values")
+    return points.astype(np.float32)  # native-endian, writable copy
+
+
+def lidar_sweeps(dataset, lidar_sd_token: str, nsweeps: int = 1, min_distance: float = 0.0) -> list:
+    """The key-frame sweep and the ``nsweeps - 1`` before it on the ``prev`` chain (the devkit's meaning).
+
+    Returns ``[(points, global_from_lidar, sample_data), ...]``, key frame first: points (N, 5)
+    float32 in that sweep's own LiDAR frame with points closer than ``min_distance`` (Euclidean, in
+    that frame) dropped, and the float64 4x4 that moves them to the global frame at their own time.
+    Fewer than ``nsweeps`` entries when the chain ends (start of a scene).
+    """
+    if nsweeps < 1:
+        raise LaptnetError(f"--nsweeps: must be at least 1, got {nsweeps}")
+    out = []
+    token = lidar_sd_token
+    while token and len(out) < nsweeps:
+        if not dataset.has_sample_data(token):
+            break
+        sd = dataset.sample_data(token)
+        points = load_lidar_points(dataset.dataroot / sd.filename)
+        if min_distance > 0:
+            keep = np.linalg.norm(points[:, :3].astype(np.float64), axis=1) >= min_distance
+            points = points[keep]
+        out.append((points, compose(sd.global_from_ego(), sd.ego_from_sensor()), sd))
+        token = sd.prev
+    return out

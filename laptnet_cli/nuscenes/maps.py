@@ -1,0 +1,118 @@
+"""The nuScenes map expansion (``maps/expansion/<location>.json``): polygon layers as shapely
+geometries with holes, and a spatial index per layer.
+
+Why: the devkit intersects every record of a layer with the patch for every query (no spatial
+index); a 100 m patch here touches only the polygons whose bounding boxes meet it (STRtree).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from laptnet_cli.conventions import MAP_POLYGON_LAYERS
+from laptnet_cli.errors import LaptnetError
+
+
+def _polygons_of(geometry) -> list:
+    """The polygons inside a geometry returned by ``make_valid`` (lines and points dropped)."""
+    if isinstance(geometry, shapely.Polygon):
+        return [] if geometry.is_empty else [geometry]
+    if hasattr(geometry, "geoms"):
+        return [p for g in geometry.geoms for p in _polygons_of(g)]
+    return []
+
+
+class MapExpansion:
+    """Polygon layers of one location, in global metres, each with an STRtree."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.location = self.path.stem
+        if not self.path.exists():
+            raise LaptnetError(f"{self.path}: map expansion file missing")
+        try:
+            data = json.loads(self.path.read_bytes())
+        except json.JSONDecodeError as exc:
+            raise LaptnetError(f"{self.path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+        if not isinstance(data, dict):
+            raise LaptnetError(f"{self.path}: expected a JSON object")
+        for key in ("node", "polygon"):
+            if not isinstance(data.get(key), list):
+                raise LaptnetError(f"{self.path}: missing or invalid top-level key '{key}'")
+        self.version = data.get("version", "")
+        self.canvas_edge = data.get("canvas_edge")
+        try:
+            node_index = {n["token"]: i for i, n in enumerate(data["node"])}
+            node_xy = np.array([(n["x"], n["y"]) for n in data["node"]], dtype=np.float64).reshape(-1, 2)
+        except (KeyError, TypeError, ValueError):
+            raise LaptnetError(f"{self.path}: every node needs 'token', 'x' and 'y'") from None
+        self._polygon_records = {}
+        for rec in data["polygon"]:
+            if not isinstance(rec, dict) or "token" not in rec or "exterior_node_tokens" not in rec:
+                raise LaptnetError(f"{self.path}: a polygon record lacks 'token' or 'exterior_node_tokens'")
+            self._polygon_records[rec["token"]] = rec
+        self._node_index, self._node_xy = node_index, node_xy
+        self._cache: dict[str, tuple] = {}
+        self.repaired: dict[str, int] = {}
+        self._layer_records = {name: data[name] for name in MAP_POLYGON_LAYERS if isinstance(data.get(name), list)}
+        self.layer_names = [name for name, recs in self._layer_records.items() if recs]
+
+    def _coords(self, tokens, polygon_token: str) -> np.ndarray:
+        try:
+            return self._node_xy[[self._node_index[t] for t in tokens]]
+        except KeyError as exc:
+            raise LaptnetError(f"{self.path}: polygon {polygon_token} references unknown node {exc.args[0]}") from None
+
+    def _build_polygon(self, token: str) -> shapely.Polygon:
+        rec = self._polygon_records.get(token)
+        if rec is None:
+            raise LaptnetError(f"{self.path}: layer record references unknown polygon {token}")
+        exterior = self._coords(rec["exterior_node_tokens"], token)
+        holes = [self._coords(h["node_tokens"], token) for h in rec.get("holes", []) or []]
+        if len(exterior) < 3:
+            raise LaptnetError(f"{self.path}: polygon {token} has fewer than 3 exterior nodes")
+        return shapely.Polygon(exterior, [h for h in holes if len(h) >= 3])
+
+    def _layer(self, layer: str) -> tuple:
+        if layer in self._cache:
+            return self._cache[layer]
+        if layer not in self._layer_records:
+            raise LaptnetError(f"{self.path}: map has no polygon layer '{layer}'")
+        polygons, repaired = [], 0
+        for rec in self._layer_records[layer]:
+            tokens = rec.get("polygon_tokens") if layer == "drivable_area" else [rec.get("polygon_token")]
+            if not tokens or any(t is None for t in tokens):
+                raise LaptnetError(f"{self.path}: {layer} record {rec.get('token', '?')} has no polygon token")
+            for token in tokens:
+                poly = self._build_polygon(token)
+                if not poly.is_valid:
+                    repaired += 1
+                    polygons.extend(_polygons_of(shapely.make_valid(poly)))
+                else:
+                    polygons.append(poly)
+        tree = shapely.STRtree(polygons)
+        self.repaired[layer] = repaired
+        self._cache[layer] = (polygons, tree)
+        return self._cache[layer]
+
+    def polygons(self, layer: str) -> list:
+        """Every polygon of a layer (drivable_area records expand to all their polygons)."""
+        return list(self._layer(layer)[0])
+
+    def query(self, layer: str, geometry) -> list:
+        """The polygons of ``layer`` that intersect ``geometry`` (global metres), via the STRtree."""
+        polygons, tree = self._layer(layer)
+        index = tree.query(geometry, predicate="intersects")
+        return [polygons[i] for i in np.sort(index)]
+
+    @property
+    def bounds(self) -> tuple:
+        """(xmin, ymin, xmax, ymax) of all nodes."""
+        if len(self._node_xy) == 0:
+            return (0.0, 0.0, 0.0, 0.0)
+        lo, hi = self._node_xy.min(axis=0), self._node_xy.max(axis=0)
+        return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))

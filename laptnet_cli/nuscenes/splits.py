@@ -1,0 +1,55 @@
+"""Scene splits (spec §1): the official nuScenes lists built in, ``splits.json`` for other datasets."""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+from laptnet_cli.errors import LaptnetError
+
+
+@lru_cache(maxsize=1)
+def official_splits() -> dict[str, tuple[str, ...]]:
+    """The official nuScenes scene lists: train, val, test, mini_train, mini_val (scene names)."""
+    text = resources.files("laptnet_cli.nuscenes").joinpath("official_splits.json").read_text()
+    return {name: tuple(scenes) for name, scenes in json.loads(text).items()}
+
+
+def load_splits_file(path: Path) -> dict[str, list[str]]:
+    """Read ``splits.json``: an object mapping split names to lists of scene names."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise LaptnetError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
+    if not isinstance(data, dict) or not all(
+        isinstance(k, str) and isinstance(v, list) and all(isinstance(s, str) for s in v) for k, v in data.items()
+    ):
+        raise LaptnetError(f"{path}: expected an object mapping split names to lists of scene names")
+    return data
+
+
+def split_lists(version_dir: Path, version: str) -> dict[str, tuple[str, ...]]:
+    """The split lists that apply to a version folder, in the order that decides ties.
+
+    ``splits.json`` when the folder has one; otherwise mini_train/mini_val for a version whose name
+    ends in ``mini``, and train/val/test for any other version.
+    """
+    custom = Path(version_dir) / "splits.json"
+    if custom.exists():
+        return {name: tuple(scenes) for name, scenes in load_splits_file(custom).items()}
+    official = official_splits()
+    names = ("mini_train", "mini_val") if version.endswith("mini") else ("train", "val", "test")
+    return {name: official[name] for name in names}
+
+
+def assign_splits(scene_names, lists: dict[str, tuple[str, ...]]) -> dict[str, str]:
+    """Split of each scene: the first list that names it, ``""`` when none does."""
+    first: dict[str, str] = {}
+    for split, scenes in lists.items():
+        for scene in scenes:
+            first.setdefault(scene, split)
+    return {name: first.get(name, "") for name in scene_names}

@@ -1,0 +1,410 @@
+"""Reading the tables of a nuScenes-format folder into a compact, indexed dataset (spec §1).
+
+Why not the devkit: it keeps every record of every table as a Python dict (v1.0-trainval has about
+2.6 M sample_data and ego_pose records) and validates almost nothing. Here each table is read
+once, only what the pipeline uses is kept (key frames of every channel and the LIDAR_TOP sweep
+chain; camera and radar sweeps are dropped), annotations become numpy columns, and bad input
+stops with a one-line message that names the file, the record and the field.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+
+from laptnet_cli.conventions import LIDAR_CHANNEL
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.geometry import heading_only, rigid_transform
+from laptnet_cli.nuscenes.splits import assign_splits, split_lists
+
+REQUIRED_TABLES = (
+    "category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+    "log", "scene", "sample", "sample_data", "sample_annotation", "map",
+)
+
+
+@dataclass(frozen=True)
+class Scene:
+    token: str
+    name: str
+    description: str
+    log_token: str
+    location: str
+    split: str
+    nbr_samples: int
+    first_sample_token: str
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A key frame. ``data`` maps channel -> key-frame sample_data token (as the devkit builds it)."""
+
+    token: str
+    timestamp: int
+    scene_token: str
+    scene_name: str
+    scene_description: str
+    location: str
+    split: str
+    data: dict
+    prev: str
+    next: str
+
+
+@dataclass(frozen=True)
+class SampleData:
+    """One sensor reading with its calibration (sensor -> ego) and ego pose (ego -> global)."""
+
+    token: str
+    sample_token: str
+    channel: str
+    modality: str
+    filename: str
+    timestamp: int
+    is_key_frame: bool
+    width: int
+    height: int
+    prev: str
+    next: str
+    ego_translation: np.ndarray
+    ego_rotation: np.ndarray
+    sensor_translation: np.ndarray
+    sensor_rotation: np.ndarray
+    camera_intrinsic: Optional[np.ndarray]
+
+    def global_from_ego(self) -> np.ndarray:
+        """4x4 ego -> global at this reading's timestamp."""
+        return rigid_transform(self.ego_rotation, self.ego_translation)
+
+    def ego_from_sensor(self) -> np.ndarray:
+        """4x4 sensor -> ego (the calibrated_sensor record)."""
+        return rigid_transform(self.sensor_rotation, self.sensor_translation)
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """The 3D boxes of one sample in the global frame, as numpy columns."""
+
+    translation: np.ndarray  # (N, 3) box centre, global metres
+    size: np.ndarray  # (N, 3) [width, length, height]; length runs along the heading
+    rotation: np.ndarray  # (N, 4) wxyz, global
+    visibility: np.ndarray  # (N,) int, 0 for an empty token
+    category: list = field(default_factory=list)
+    token: list = field(default_factory=list)
+    instance_token: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.token)
+
+
+def _read_table(path: Path) -> list:
+    if not path.exists():
+        raise LaptnetError(f"{path}: table missing")
+    try:
+        with open(path, "rb") as f:
+            data = json.load(f)
+    except json.JSONDecodeError as exc:
+        raise LaptnetError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except UnicodeDecodeError:
+        raise LaptnetError(f"{path}: not UTF-8 JSON") from None
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
+    if not isinstance(data, list):
+        raise LaptnetError(f"{path}: expected a JSON list of records, got {type(data).__name__}")
+    return data
+
+
+def _check_fields(path: Path, records: list, fields: tuple) -> None:
+    """One pass over a table: every record is an object holding every needed field."""
+    for i, rec in enumerate(records):
+        if not isinstance(rec, dict):
+            raise LaptnetError(f"{path}: record {i} is not a JSON object")
+        for name in fields:
+            if name not in rec:
+                token = rec.get("token", "?")
+                raise LaptnetError(f"{path}: record {i} (token {token}) has no field '{name}'")
+
+
+def _vector(path: Path, rec: dict, name: str, length: int) -> np.ndarray:
+    value = rec[name]
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (length,) or not np.all(np.isfinite(arr)):
+        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field '{name}' must be {length} finite numbers")
+    return arr
+
+
+class NuScenesDataset:
+    """An indexed nuScenes-format dataset: ``NuScenesDataset(dataroot, version)``.
+
+    Loads the 13 tables of ``DATAROOT/<version>/`` once; ``load_seconds`` says how long it took.
+    """
+
+    def __init__(self, dataroot, version: str):
+        start = time.perf_counter()
+        self.dataroot = Path(dataroot).expanduser().resolve()
+        self.version = version
+        if not self.dataroot.is_dir():
+            raise LaptnetError(f"{dataroot}: no such dataset folder")
+        self.version_dir = self.dataroot / version
+        if not self.version_dir.is_dir():
+            found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and (p / "scene.json").exists())
+            hint = f" (found: {', '.join(found)})" if found else " (no folder with scene.json found)"
+            raise LaptnetError(f"{self.version_dir}: no such version folder{hint}")
+        for name in REQUIRED_TABLES:
+            if not (self.version_dir / f"{name}.json").exists():
+                raise LaptnetError(f"{self.version_dir / (name + '.json')}: table missing")
+        self._maps: dict = {}
+        self._index_small_tables()
+        self._index_sample_data()
+        self._index_annotations()
+        self._index_scenes_and_samples()
+        gc.collect()
+        self.load_seconds = time.perf_counter() - start
+
+    # -- loading ---------------------------------------------------------------------------
+    def _table(self, name: str, fields: tuple) -> tuple[Path, list]:
+        path = self.version_dir / f"{name}.json"
+        records = _read_table(path)
+        _check_fields(path, records, fields)
+        return path, records
+
+    def _index_small_tables(self) -> None:
+        _, sensors = self._table("sensor", ("token", "channel", "modality"))
+        sensor_by_token = {s["token"]: s for s in sensors}
+        path, calibs = self._table("calibrated_sensor", ("token", "sensor_token", "translation", "rotation"))
+        self._calib = {}
+        for rec in calibs:
+            sensor = sensor_by_token.get(rec["sensor_token"])
+            if sensor is None:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown sensor_token {rec['sensor_token']}")
+            intrinsic = rec.get("camera_intrinsic") or None
+            if intrinsic is not None:
+                intrinsic = np.asarray(intrinsic, dtype=np.float64)
+                if intrinsic.shape != (3, 3):
+                    raise LaptnetError(f"{path}: record {rec['token']} camera_intrinsic must be a 3x3 matrix")
+            self._calib[rec["token"]] = (
+                sensor["channel"],
+                sensor["modality"],
+                _vector(path, rec, "translation", 3),
+                _vector(path, rec, "rotation", 4),
+                intrinsic,
+            )
+        _, categories = self._table("category", ("token", "name"))
+        category_name = {c["token"]: c["name"] for c in categories}
+        path, instances = self._table("instance", ("token", "category_token"))
+        self._instance_category = {}
+        for rec in instances:
+            if rec["category_token"] not in category_name:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown category_token")
+            self._instance_category[rec["token"]] = category_name[rec["category_token"]]
+        _, logs = self._table("log", ("token",))
+        self._log_location = {rec["token"]: rec.get("location", "") for rec in logs}
+        self._table("map", ("token", "log_tokens"))
+        self._table("attribute", ("token",))
+        self._table("visibility", ("token",))
+
+    def _index_sample_data(self) -> None:
+        path, records = self._table(
+            "sample_data",
+            ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame", "filename"),
+        )
+        kept = {}
+        for rec in records:
+            calib = self._calib.get(rec["calibrated_sensor_token"])
+            if calib is None:
+                raise LaptnetError(
+                    f"{path}: record {rec['token']} references unknown calibrated_sensor_token {rec['calibrated_sensor_token']}"
+                )
+            if rec["is_key_frame"] or calib[0] == LIDAR_CHANNEL:
+                kept[rec["token"]] = rec
+        del records
+        gc.collect()
+        needed_poses = {rec["ego_pose_token"] for rec in kept.values()}
+        pose_path, poses = self._table("ego_pose", ("token", "translation", "rotation"))
+        self._ego_pose = {}
+        for rec in poses:
+            if rec["token"] in needed_poses:
+                self._ego_pose[rec["token"]] = (
+                    _vector(pose_path, rec, "translation", 3),
+                    _vector(pose_path, rec, "rotation", 4),
+                )
+        del poses
+        for rec in kept.values():
+            if rec["ego_pose_token"] not in self._ego_pose:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown ego_pose_token {rec['ego_pose_token']}")
+        self._sample_data = kept
+        self._key_frames: dict[str, dict] = {}
+        for rec in kept.values():
+            if rec["is_key_frame"]:
+                channel = self._calib[rec["calibrated_sensor_token"]][0]
+                self._key_frames.setdefault(rec["sample_token"], {})[channel] = rec["token"]
+
+    def _index_annotations(self) -> None:
+        path, records = self._table(
+            "sample_annotation", ("token", "sample_token", "instance_token", "translation", "size", "rotation")
+        )
+        n = len(records)
+        self._ann_translation = np.empty((n, 3))
+        self._ann_size = np.empty((n, 3))
+        self._ann_rotation = np.empty((n, 4))
+        self._ann_visibility = np.zeros(n, dtype=np.int64)
+        self._ann_token, self._ann_instance, self._ann_category = [], [], []
+        by_sample: dict[str, list] = {}
+        for i, rec in enumerate(records):
+            self._ann_translation[i] = _vector(path, rec, "translation", 3)
+            self._ann_size[i] = _vector(path, rec, "size", 3)
+            self._ann_rotation[i] = _vector(path, rec, "rotation", 4)
+            vis = rec.get("visibility_token", "") or ""
+            if vis:
+                if not str(vis).isdigit():
+                    raise LaptnetError(f"{path}: record {rec['token']} visibility_token '{vis}' is not '' or an integer")
+                self._ann_visibility[i] = int(vis)
+            category = self._instance_category.get(rec["instance_token"])
+            if category is None:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown instance_token {rec['instance_token']}")
+            self._ann_token.append(rec["token"])
+            self._ann_instance.append(rec["instance_token"])
+            self._ann_category.append(category)
+            by_sample.setdefault(rec["sample_token"], []).append(i)
+        self._ann_by_sample = {k: np.asarray(v, dtype=np.int64) for k, v in by_sample.items()}
+
+    def _index_scenes_and_samples(self) -> None:
+        path, scenes = self._table("scene", ("token", "name", "log_token"))
+        splits = assign_splits([s["name"] for s in scenes], split_lists(self.version_dir, self.version))
+        self._scenes = {}
+        for rec in scenes:
+            if rec["log_token"] not in self._log_location:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown log_token {rec['log_token']}")
+            self._scenes[rec["token"]] = Scene(
+                token=rec["token"],
+                name=rec["name"],
+                description=rec.get("description", "") or "",
+                log_token=rec["log_token"],
+                location=self._log_location[rec["log_token"]],
+                split=splits[rec["name"]],
+                nbr_samples=int(rec.get("nbr_samples", 0) or 0),
+                first_sample_token=rec.get("first_sample_token", ""),
+            )
+        path, samples = self._table("sample", ("token", "timestamp", "scene_token"))
+        self._samples = {}
+        for rec in samples:
+            scene = self._scenes.get(rec["scene_token"])
+            if scene is None:
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown scene_token {rec['scene_token']}")
+            self._samples[rec["token"]] = Sample(
+                token=rec["token"],
+                timestamp=int(rec["timestamp"]),
+                scene_token=scene.token,
+                scene_name=scene.name,
+                scene_description=scene.description,
+                location=scene.location,
+                split=scene.split,
+                data=self._key_frames.get(rec["token"], {}),
+                prev=rec.get("prev", ""),
+                next=rec.get("next", ""),
+            )
+        self._ordered = sorted(self._samples.values(), key=lambda s: (s.scene_name, s.timestamp, s.token))
+
+    # -- queries ---------------------------------------------------------------------------
+    @property
+    def scenes(self) -> list[Scene]:
+        """Scenes sorted by name."""
+        return sorted(self._scenes.values(), key=lambda s: s.name)
+
+    @property
+    def split_names(self) -> list[str]:
+        """Split names that apply to this version (from splits.json or the official lists)."""
+        return list(split_lists(self.version_dir, self.version))
+
+    def samples(self, splits: Optional[Iterable[str]] = None) -> list[Sample]:
+        """Key frames ordered by scene name, then timestamp; only the given splits when set."""
+        if splits is None:
+            return list(self._ordered)
+        wanted = list(splits)
+        known = set(self.split_names)
+        for name in wanted:
+            if name not in known:
+                raise LaptnetError(f"--split: unknown split '{name}' for {self.version} (known: {', '.join(sorted(known))})")
+        wanted_set = set(wanted)
+        return [s for s in self._ordered if s.split in wanted_set]
+
+    def sample(self, token: str) -> Sample:
+        try:
+            return self._samples[token]
+        except KeyError:
+            raise LaptnetError(f"unknown sample token {token}") from None
+
+    def sample_data(self, token: str) -> SampleData:
+        rec = self._sample_data.get(token)
+        if rec is None:
+            raise LaptnetError(f"unknown or unindexed sample_data token {token} (camera/radar sweeps are not kept)")
+        channel, modality, s_t, s_q, intrinsic = self._calib[rec["calibrated_sensor_token"]]
+        e_t, e_q = self._ego_pose[rec["ego_pose_token"]]
+        return SampleData(
+            token=rec["token"],
+            sample_token=rec["sample_token"],
+            channel=channel,
+            modality=modality,
+            filename=rec["filename"],
+            timestamp=int(rec["timestamp"]),
+            is_key_frame=bool(rec["is_key_frame"]),
+            width=int(rec.get("width", 0) or 0),
+            height=int(rec.get("height", 0) or 0),
+            prev=rec.get("prev", ""),
+            next=rec.get("next", ""),
+            ego_translation=e_t,
+            ego_rotation=e_q,
+            sensor_translation=s_t,
+            sensor_rotation=s_q,
+            camera_intrinsic=intrinsic,
+        )
+
+    def has_sample_data(self, token: str) -> bool:
+        return token in self._sample_data
+
+    def channel_data(self, sample_token: str, channel: str) -> SampleData:
+        """The key-frame reading of ``channel`` for a sample (LaptnetError when the sample has none)."""
+        sample = self.sample(sample_token)
+        token = sample.data.get(channel)
+        if token is None:
+            raise LaptnetError(f"sample {sample_token} (scene {sample.scene_name}) has no {channel} key frame")
+        return self.sample_data(token)
+
+    def annotations(self, sample_token: str) -> Boxes:
+        idx = self._ann_by_sample.get(sample_token, np.zeros(0, dtype=np.int64))
+        return Boxes(
+            translation=self._ann_translation[idx],
+            size=self._ann_size[idx],
+            rotation=self._ann_rotation[idx],
+            visibility=self._ann_visibility[idx],
+            category=[self._ann_category[i] for i in idx],
+            token=[self._ann_token[i] for i in idx],
+            instance_token=[self._ann_instance[i] for i in idx],
+        )
+
+    def global_from_bev(self, sample_token: str) -> np.ndarray:
+        """4x4 grid (BEV) frame -> global: the LIDAR_TOP ego pose with its rotation reduced to the heading."""
+        lidar = self.channel_data(sample_token, LIDAR_CHANNEL)
+        return rigid_transform(heading_only(lidar.ego_rotation), lidar.ego_translation)
+
+    @property
+    def locations(self) -> list[str]:
+        """Locations of the scenes, sorted."""
+        return sorted({s.location for s in self._scenes.values()})
+
+    def map(self, location: str):
+        """The map expansion of a location (``maps/expansion/<location>.json``), loaded once."""
+        from laptnet_cli.nuscenes.maps import MapExpansion
+
+        if location not in self._maps:
+            self._maps[location] = MapExpansion(self.dataroot / "maps" / "expansion" / f"{location}.json")
+        return self._maps[location]
