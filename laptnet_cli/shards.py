@@ -1,0 +1,308 @@
+"""Sharded output folders (spec §3, §4): atomic shards, progress records, resume, manifest last.
+
+Layout of an output folder::
+
+    OUT/part-00000.parquet ...    finished shards (always written to a temporary name, then renamed)
+    OUT/.laptnet/header.json      the settings of the run that owns the folder
+    OUT/.laptnet/part-00000.json  one progress record per finished shard: rows, sha256, hash of its keys
+    OUT/manifest.json             written last and atomically, once every shard of the plan is done
+
+Why this shape: a folder without a valid manifest is unfinished, whatever else it holds; a re-run
+keeps every shard whose record, settings and checksum still match and redoes the rest; jobs of a
+cluster array (``--shard-index i --num-shards n``) share the folder with no coordination, and
+whichever finishes last writes the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import uuid
+import zipfile
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+
+MANIFEST = "manifest.json"
+STATE_DIR = ".laptnet"
+
+
+def sha256_file(path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _sha256_json(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _temp_name(final: Path) -> Path:
+    return final.with_name(f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file under a temporary name, fsync it, then rename it into place."""
+    tmp = _temp_name(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(path.parent)
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """An ``.npz`` archive (readable by ``numpy.load``) whose bytes depend only on the arrays.
+
+    ``numpy.savez`` stamps each member with the current time; fixed timestamps make a resumed
+    run byte-identical to an uninterrupted one.
+    """
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, value in arrays.items():
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue())
+    return buf.getvalue()
+
+
+def plan_shards(keys, shard_size: int) -> list:
+    """Split the ordered unit keys (e.g. sample tokens) into consecutive shards of ``shard_size``."""
+    if shard_size < 1:
+        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    keys = list(keys)
+    return [keys[i : i + shard_size] for i in range(0, len(keys), shard_size)]
+
+
+def check_job_split(shard_index: int, num_shards: int) -> None:
+    if num_shards < 1:
+        raise LaptnetError(f"--num-shards: must be at least 1, got {num_shards}")
+    if not 0 <= shard_index < num_shards:
+        raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
+
+
+class ShardWriter:
+    """Writes the shards of one planned run into ``out_dir``; picklable, so workers can use it."""
+
+    def __init__(self, out_dir, header: dict, extension: str, plan: list, overwrite: bool = False):
+        if extension not in (".parquet", ".npz"):
+            raise ValueError(f"unsupported shard extension {extension}")
+        self.out_dir = Path(out_dir).expanduser().resolve()
+        self.header = json.loads(json.dumps(header))  # plain JSON types, as it will be read back
+        self.extension = extension
+        self.plan = [list(keys) for keys in plan]
+        self.header_sha256 = _sha256_json(self.header)
+        self._keys_sha256 = [_sha256_json(keys) for keys in self.plan]
+        self._prepare(overwrite)
+
+    # -- folder state ----------------------------------------------------------------------
+    @property
+    def state_dir(self) -> Path:
+        return self.out_dir / STATE_DIR
+
+    def shard_name(self, i: int) -> str:
+        return f"part-{i:05d}{self.extension}"
+
+    def _owned(self, path: Path) -> bool:
+        name = path.name
+        return name in (MANIFEST, STATE_DIR) or name.startswith("part-") or (name.startswith(".") and ".tmp-" in name)
+
+    def _clear(self) -> None:
+        for path in self.out_dir.iterdir():
+            if self._owned(path):
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+    def _prepare(self, overwrite: bool) -> None:
+        out = self.out_dir
+        if out.exists() and not out.is_dir():
+            raise LaptnetError(f"{out}: exists and is not a folder")
+        if out.is_dir():
+            foreign = sorted(p.name for p in out.iterdir() if not self._owned(p))
+            if foreign:
+                raise LaptnetError(
+                    f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose another --out"
+                )
+            header_path = self.state_dir / "header.json"
+            old = None
+            if header_path.exists():
+                try:
+                    old = json.loads(header_path.read_text())
+                except (json.JSONDecodeError, OSError):
+                    old = None
+            elif (out / MANIFEST).exists() or any(out.glob("part-*")):
+                old = {}
+            if old is not None and old != self.header:
+                if not overwrite:
+                    differ = sorted(k for k in set(old) | set(self.header) if old.get(k) != self.header.get(k))
+                    raise LaptnetError(
+                        f"{out}: holds a run with other settings (differs in: {', '.join(differ) or 'unknown'}); "
+                        "pass --overwrite to replace it or choose another --out"
+                    )
+                self._clear()
+            elif overwrite and (out / MANIFEST).exists():
+                self._clear()
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        header_path = self.state_dir / "header.json"
+        if not header_path.exists():
+            atomic_write_bytes(header_path, json.dumps(self.header, indent=1, sort_keys=True).encode())
+        self._pending_all = [i for i in range(len(self.plan)) if not self._is_done(i, verify=True)]
+        if self._pending_all and (out / MANIFEST).exists():
+            (out / MANIFEST).unlink()  # about to change shards: the folder is unfinished again
+            _fsync_dir(out)
+
+    def _record_path(self, i: int) -> Path:
+        return self.state_dir / f"part-{i:05d}.json"
+
+    def _record(self, i: int) -> Optional[dict]:
+        try:
+            return json.loads(self._record_path(i).read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+
+    def _is_done(self, i: int, verify: bool) -> bool:
+        rec = self._record(i)
+        shard = self.out_dir / self.shard_name(i)
+        if rec is None or not shard.exists():
+            return False
+        if rec.get("header_sha256") != self.header_sha256 or rec.get("keys_sha256") != self._keys_sha256[i]:
+            return False
+        if shard.stat().st_size != rec.get("bytes"):
+            return False
+        return not verify or sha256_file(shard) == rec.get("sha256")
+
+    @property
+    def is_complete(self) -> bool:
+        """True when the folder already held this finished run: nothing to do."""
+        return not self._pending_all and (self.out_dir / MANIFEST).exists()
+
+    def pending(self, shard_index: int = 0, num_shards: int = 1) -> list:
+        """The shard ids of this job (``i % num_shards == shard_index``) that are not finished."""
+        check_job_split(shard_index, num_shards)
+        return [i for i in self._pending_all if i % num_shards == shard_index]
+
+    # -- writing -----------------------------------------------------------------------------
+    def _commit(self, i: int, tmp: Path, rows: int) -> dict:
+        final = self.out_dir / self.shard_name(i)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        record = {
+            "file": final.name,
+            "rows": int(rows),
+            "sha256": sha256_file(tmp),
+            "bytes": tmp.stat().st_size,
+            "keys_sha256": self._keys_sha256[i],
+            "header_sha256": self.header_sha256,
+        }
+        os.replace(tmp, final)
+        _fsync_dir(self.out_dir)
+        atomic_write_bytes(self._record_path(i), json.dumps(record).encode())
+        return record
+
+    def _check_rows(self, i: int, rows: int) -> None:
+        if not 0 <= i < len(self.plan):
+            raise ValueError(f"shard {i} is not in the plan")
+        if rows < 0:
+            raise ValueError("negative row count")
+
+    def write_table(self, i: int, table) -> dict:
+        """Write shard ``i`` from a pyarrow Table (zstd-compressed Parquet)."""
+        import pyarrow.parquet as pq
+
+        self._check_rows(i, table.num_rows)
+        tmp = _temp_name(self.out_dir / self.shard_name(i))
+        try:
+            pq.write_table(table, tmp, compression="zstd")
+            return self._commit(i, tmp, table.num_rows)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+    def write_npz(self, i: int, arrays: dict) -> dict:
+        """Write shard ``i`` from a dict of equal-length arrays (deterministic .npz)."""
+        rows = len(next(iter(arrays.values()))) if arrays else 0
+        self._check_rows(i, rows)
+        tmp = _temp_name(self.out_dir / self.shard_name(i))
+        try:
+            tmp.write_bytes(npz_bytes(arrays))
+            return self._commit(i, tmp, rows)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+
+    def finalize(self) -> Optional[Path]:
+        """Write ``manifest.json`` atomically if every shard of the plan is done; else return None."""
+        records = []
+        for i in range(len(self.plan)):
+            if not self._is_done(i, verify=False):
+                return None
+            records.append(self._record(i))
+        manifest = dict(self.header)
+        manifest["rows"] = sum(r["rows"] for r in records)
+        manifest["shards"] = [{"file": r["file"], "rows": r["rows"], "sha256": r["sha256"]} for r in records]
+        path = self.out_dir / MANIFEST
+        atomic_write_bytes(path, (json.dumps(manifest, indent=2) + "\n").encode())
+        for stale in self.out_dir.glob(".part-*.tmp-*"):
+            stale.unlink(missing_ok=True)
+        self._pending_all = []
+        return path
+
+
+def read_manifest(out_dir, expected_format: str) -> dict:
+    """The manifest of a finished output folder; LaptnetError when missing, malformed or of another kind."""
+    path = Path(out_dir) / MANIFEST
+    if not Path(out_dir).is_dir():
+        raise LaptnetError(f"{out_dir}: no such output folder")
+    if not path.exists():
+        raise LaptnetError(f"{path}: missing; {out_dir} is not a finished output folder (interrupted run?)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise LaptnetError(f"{path}: malformed JSON ({exc.msg})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != expected_format:
+        found = manifest.get("format") if isinstance(manifest, dict) else None
+        raise LaptnetError(f"{path}: expected format '{expected_format}', found '{found}'")
+    if manifest.get("format_version") != 1:
+        raise LaptnetError(f"{path}: unsupported format_version {manifest.get('format_version')} (this tool reads 1)")
+    shards = manifest.get("shards")
+    if not isinstance(shards, list) or not all(isinstance(s, dict) and {"file", "rows", "sha256"} <= set(s) for s in shards):
+        raise LaptnetError(f"{path}: 'shards' must list objects with file, rows and sha256")
+    return manifest
+
+
+def verify_shards(out_dir, manifest: dict) -> None:
+    """Check that every shard of the manifest exists and has its recorded sha256."""
+    for shard in manifest["shards"]:
+        path = Path(out_dir) / shard["file"]
+        if not path.exists():
+            raise LaptnetError(f"{path}: shard listed in the manifest is missing")
+        if sha256_file(path) != shard["sha256"]:
+            raise LaptnetError(f"{path}: checksum does not match the manifest (corrupt or changed shard)")
