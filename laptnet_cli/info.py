@@ -1,0 +1,102 @@
+"""``laptnet info``: the summary a new user runs first on a dataset."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from rich.console import Console
+from rich.table import Table
+
+from laptnet_cli.conditions import matches_condition
+from laptnet_cli.conventions import BOX_CLASSES
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.nuscenes import NuScenesDataset
+
+SUMMARY_CONDITIONS = ("night", "rain", "day", "dry")
+
+
+def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
+    """Counts of scenes, samples, splits, conditions, boxes, map layers and missing key-frame files."""
+    samples = ds.samples()
+    per_scene = Counter(s.scene_token for s in samples)
+    scenes = ds.scenes
+    splits = {}
+    for scene in scenes:
+        entry = splits.setdefault(scene.split or "(none)", {"scenes": 0, "samples": 0})
+        entry["scenes"] += 1
+        entry["samples"] += per_scene[scene.token]
+    conditions = {}
+    for cond in SUMMARY_CONDITIONS:
+        hit = [s for s in scenes if matches_condition(s.description, cond)]
+        conditions[cond] = {"scenes": len(hit), "samples": sum(per_scene[s.token] for s in hit)}
+    boxes = Counter()
+    for s in samples:
+        for name in ds.annotations(s.token).category:
+            cls = next((c for c, prefix in BOX_CLASSES.items() if name.startswith(prefix)), "other")
+            boxes[cls] += 1
+    maps = {}
+    for location in ds.locations:
+        try:
+            m = ds.map(location)
+            maps[location] = {layer: len(m.polygons(layer)) for layer in m.layer_names}
+        except LaptnetError as exc:
+            maps[location] = {"error": str(exc)}
+    missing, checked = [], 0
+    if check_files:
+        for s in samples:
+            for token in s.data.values():
+                sd = ds.sample_data(token)
+                checked += 1
+                if not (ds.dataroot / sd.filename).exists():
+                    missing.append(sd.filename)
+    return {
+        "dataroot": str(ds.dataroot),
+        "version": ds.version,
+        "load_seconds": ds.load_seconds,
+        "scenes": len(scenes),
+        "samples": len(samples),
+        "locations": dict(Counter(s.location for s in scenes)),
+        "splits": splits,
+        "conditions": conditions,
+        "boxes": dict(boxes),
+        "maps": maps,
+        "files_checked": checked,
+        "missing_files": missing,
+    }
+
+
+def print_dataset_info(dataroot, version: str, check_files: bool = True, console: Console | None = None) -> dict:
+    console = console or Console()
+    with console.status(f"loading {version} tables"):
+        ds = NuScenesDataset(dataroot, version)
+    summary = dataset_summary(ds, check_files=check_files)
+    console.print(f"[bold]{summary['dataroot']}[/bold]  version [bold]{version}[/bold]  (tables loaded in {ds.load_seconds:.2f} s)")
+    console.print(f"scenes {summary['scenes']}   samples {summary['samples']}")
+    console.print("locations: " + ", ".join(f"{loc} ({n} scenes)" for loc, n in sorted(summary["locations"].items())))
+
+    table = Table(title="splits and conditions")
+    table.add_column("group")
+    table.add_column("scenes", justify="right")
+    table.add_column("samples", justify="right")
+    for name, entry in summary["splits"].items():
+        table.add_row(f"split {name}", str(entry["scenes"]), str(entry["samples"]))
+    for name, entry in summary["conditions"].items():
+        table.add_row(f"condition {name}", str(entry["scenes"]), str(entry["samples"]))
+    console.print(table)
+
+    console.print("boxes: " + (", ".join(f"{k} {v}" for k, v in sorted(summary["boxes"].items())) or "none"))
+    layers = Table(title="map layers (polygons)")
+    layers.add_column("location")
+    layers.add_column("layers")
+    for loc, entry in summary["maps"].items():
+        text = entry["error"] if "error" in entry else ", ".join(f"{k} {v}" for k, v in entry.items())
+        layers.add_row(loc, text)
+    console.print(layers)
+    if check_files:
+        missing = summary["missing_files"]
+        console.print(f"key-frame files: {summary['files_checked']} checked, {len(missing)} missing")
+        for name in missing[:10]:
+            console.print(f"  missing: {name}")
+        if len(missing) > 10:
+            console.print(f"  ... and {len(missing) - 10} more")
+    return summary
