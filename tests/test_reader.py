@@ -1,0 +1,169 @@
+"""The nuScenes-format reader against the hand-made tables of tests/handmade.py."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from handmade import VERSION, make_dataset
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.nuscenes import NuScenesDataset, lidar_sweeps, load_lidar_points
+
+
+@pytest.fixture()
+def root(tmp_path):
+    return make_dataset(tmp_path / "data")
+
+
+def write_points(path, points):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.asarray(points, dtype="<f4").tofile(path)
+
+
+def test_scenes_samples_order_and_splits(root):
+    ds = NuScenesDataset(root, VERSION)
+    assert [s.name for s in ds.scenes] == ["scene-0001", "scene-0002"]
+    # official lists apply when there is no splits.json: both scenes are in nuScenes 'train'
+    assert [s.split for s in ds.scenes] == ["train", "train"]
+    assert [s.token for s in ds.samples()] == ["scene-0001_k0", "scene-0001_k1", "scene-0002_k0", "scene-0002_k1"]
+    assert ds.samples(["val"]) == []
+    with pytest.raises(LaptnetError, match="unknown split 'mini_val'"):
+        ds.samples(["mini_val"])
+    s = ds.sample("scene-0002_k0")
+    assert s.scene_description == "Night, rain, parking lot" and s.location == "singapore-onenorth"
+    assert ds.load_seconds > 0
+
+
+def test_splits_json_first_list_wins_and_mini_versions(tmp_path):
+    root = make_dataset(tmp_path / "a", splits={"val": ["scene-0002"], "train": ["scene-0002", "scene-0001"]})
+    ds = NuScenesDataset(root, VERSION)
+    assert {s.name: s.split for s in ds.scenes} == {"scene-0001": "train", "scene-0002": "val"}
+    assert [s.token for s in ds.samples(["val"])] == ["scene-0002_k0", "scene-0002_k1"]
+    mini = NuScenesDataset(make_dataset(tmp_path / "b", version="v1.0-mini"), "v1.0-mini")
+    # neither handmade scene is in mini_train / mini_val
+    assert [s.split for s in mini.scenes] == ["", ""]
+    assert mini.split_names == ["mini_train", "mini_val"]
+
+
+def test_sample_data_index_keeps_key_frames_and_lidar_chain_only(root):
+    ds = NuScenesDataset(root, VERSION)
+    s = ds.sample("scene-0001_k1")
+    assert s.data == {"LIDAR_TOP": "scene-0001_lk1", "CAM_FRONT": "scene-0001_k1_cam"}
+    assert ds.has_sample_data("scene-0001_lsweep")  # LIDAR_TOP sweep kept for --nsweeps
+    assert not ds.has_sample_data("scene-0001_camsweep")  # camera sweeps dropped
+    cam = ds.sample_data("scene-0001_k1_cam")
+    assert cam.channel == "CAM_FRONT" and cam.modality == "camera" and (cam.width, cam.height) == (800, 450)
+    assert np.allclose(cam.camera_intrinsic, [[800, 0, 400], [0, 800, 225], [0, 0, 1]])
+    assert np.allclose(cam.ego_translation, [502.1, 200, 0])
+    lidar = ds.sample_data("scene-0001_lk0")
+    assert lidar.camera_intrinsic is None and lidar.next == "scene-0001_lsweep"
+    # lidar at (1, 0, 2) on an ego at (500, 200, 0) with no rotation
+    assert np.allclose((lidar.global_from_ego() @ lidar.ego_from_sensor())[:3, 3], [501, 200, 2])
+
+
+def test_annotations_as_columns(root):
+    ds = NuScenesDataset(root, VERSION)
+    boxes = ds.annotations("scene-0001_k0")
+    assert boxes.token == ["a_car", "a_ped"]
+    assert boxes.category == ["vehicle.car", "human.pedestrian.adult"]
+    assert boxes.visibility.tolist() == [4, 0]  # '' counts as 0
+    assert np.allclose(boxes.size[0], [2, 4, 1.5])
+    assert len(ds.annotations("scene-0001_k1")) == 0
+
+
+def test_bev_frame_is_heading_only_lidar_ego_pose(root):
+    ds = NuScenesDataset(root, VERSION)
+    mat = ds.global_from_bev("scene-0002_k0")  # ego at (100, 200), heading +90 deg
+    assert np.allclose(mat @ [1, 0, 0, 1], [100, 201, 0, 1])
+    assert np.allclose(mat @ [0, 1, 0, 1], [99, 200, 0, 1])
+
+
+def test_lidar_sweep_chain_and_min_distance(root):
+    ds = NuScenesDataset(root, VERSION)
+    pts = np.array([[0.5, 0, 0, 1, 0], [3, 4, 0, 2, 1], [10, 0, 0, 3, 2]])
+    for name in ["samples/LIDAR_TOP/scene-0001_lk1", "sweeps/LIDAR_TOP/scene-0001_lsweep", "samples/LIDAR_TOP/scene-0001_lk0"]:
+        write_points(root / f"{name}.pcd.bin", pts)
+    sweeps = lidar_sweeps(ds, "scene-0001_lk1", nsweeps=5, min_distance=1.0)
+    assert [sd.token for _, _, sd in sweeps] == ["scene-0001_lk1", "scene-0001_lsweep", "scene-0001_lk0"]
+    assert all(p.shape == (2, 5) and p.dtype == np.float32 for p, _, _ in sweeps)  # 0.5 m point dropped
+    # the sweep's ego is at x = 501: its LiDAR origin (1, 0, 2) is at (502, 200, 2)
+    assert np.allclose(sweeps[1][1][:3, 3], [502, 200, 2])
+    assert len(lidar_sweeps(ds, "scene-0001_lk1", nsweeps=1)) == 1
+    with pytest.raises(LaptnetError, match="nsweeps"):
+        lidar_sweeps(ds, "scene-0001_lk1", nsweeps=0)
+
+
+def test_lidar_file_validation(tmp_path):
+    good = tmp_path / "good.pcd.bin"
+    write_points(good, [[1, 2, 3, 4, 5]])
+    assert load_lidar_points(good).tolist() == [[1, 2, 3, 4, 5]]
+    truncated = tmp_path / "trunc.pcd.bin"
+    truncated.write_bytes(good.read_bytes()[:-3])
+    with pytest.raises(LaptnetError, match=r"trunc\.pcd\.bin: truncated"):
+        load_lidar_points(truncated)
+    nan = tmp_path / "nan.pcd.bin"
+    write_points(nan, [[1, np.nan, 3, 4, 5]])
+    with pytest.raises(LaptnetError, match="non-finite"):
+        load_lidar_points(nan)
+    with pytest.raises(LaptnetError, match="LiDAR file missing"):
+        load_lidar_points(tmp_path / "none.pcd.bin")
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda v: (v / "sample_annotation.json").unlink(), r"sample_annotation\.json: table missing"),
+        (lambda v: (v / "scene.json").write_text('[{"token": "x",'), r"scene\.json: malformed JSON"),
+        (lambda v: (v / "scene.json").write_text('{"token": "x"}'), r"scene\.json: expected a JSON list"),
+        (lambda v: (v / "log.json").write_text('[{"location": "x"}]'), r"log\.json: record 0 .* no field 'token'"),
+        (lambda v: (v / "ego_pose.json").write_text("[]"), r"sample_data\.json: .* unknown ego_pose_token"),
+        (lambda v: (v / "instance.json").write_text("[]"), r"sample_annotation\.json: .* unknown instance_token"),
+    ],
+)
+def test_bad_tables_give_one_line_errors(root, damage, message):
+    damage(root / VERSION)
+    with pytest.raises(LaptnetError, match=message) as err:
+        NuScenesDataset(root, VERSION)
+    assert "\n" not in str(err.value)
+
+
+def test_bad_annotation_vector_names_the_field(root):
+    path = root / VERSION / "sample_annotation.json"
+    anns = json.loads(path.read_text())
+    anns[1]["size"] = [1, 2]
+    path.write_text(json.dumps(anns))
+    with pytest.raises(LaptnetError, match=r"a_ped field 'size' must be 3 finite numbers"):
+        NuScenesDataset(root, VERSION)
+
+
+def test_unknown_version_folder_lists_what_exists(root):
+    with pytest.raises(LaptnetError, match=r"v1\.0-trainval: no such version folder \(found: v1\.0-handmade\)"):
+        NuScenesDataset(root, "v1.0-trainval")
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "laptnet_cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_error_is_one_line_without_traceback(root):
+    (root / VERSION / "scene.json").write_text("[{")
+    proc = run_cli("info", "--dataroot", str(root), "--version", VERSION)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert "scene.json: malformed JSON" in proc.stderr
+    debug = run_cli("--debug", "info", "--dataroot", str(root), "--version", VERSION)
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
+
+
+def test_info_reports_counts_and_missing_files(root):
+    from laptnet_cli.info import dataset_summary
+
+    summary = dataset_summary(NuScenesDataset(root, VERSION))
+    assert summary["scenes"] == 2 and summary["samples"] == 4
+    assert summary["conditions"]["night"] == {"scenes": 1, "samples": 2}
+    assert summary["conditions"]["dry"] == {"scenes": 1, "samples": 2}
+    assert summary["boxes"] == {"vehicle": 1, "human": 1, "movable_object": 1}
+    assert summary["files_checked"] == 8 and len(summary["missing_files"]) == 8
+    assert "map expansion file missing" in summary["maps"]["singapore-onenorth"]["error"]

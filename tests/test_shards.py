@@ -1,0 +1,129 @@
+"""Sharded output folders: atomic writes, resume, job-array split, manifest last, errors."""
+
+import json
+import zipfile
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.shards import ShardWriter, npz_bytes, plan_shards, read_manifest, sha256_file, verify_shards
+
+HEADER = {"format": "laptnet-test", "format_version": 1, "grid": {"H": 2}}
+KEYS = [f"s{i}" for i in range(7)]
+
+
+def table_for(keys):
+    return pa.table({"key": keys, "value": [int(k[1:]) ** 2 for k in keys]})
+
+
+def run_all(out, plan, shard_index=0, num_shards=1, header=HEADER, stop_after=None):
+    w = ShardWriter(out, header, ".parquet", plan)
+    for n, i in enumerate(w.pending(shard_index, num_shards)):
+        if stop_after is not None and n == stop_after:
+            return w
+        w.write_table(i, table_for(plan[i]))
+    w.finalize()
+    return w
+
+
+def test_plan_is_consecutive_chunks():
+    assert plan_shards(KEYS, 3) == [["s0", "s1", "s2"], ["s3", "s4", "s5"], ["s6"]]
+    with pytest.raises(LaptnetError, match="--shard-size"):
+        plan_shards(KEYS, 0)
+
+
+def test_manifest_lists_shards_with_checksums(tmp_path):
+    plan = plan_shards(KEYS, 3)
+    run_all(tmp_path / "out", plan)
+    manifest = read_manifest(tmp_path / "out", "laptnet-test")
+    assert manifest["rows"] == 7 and manifest["grid"] == {"H": 2}
+    assert [s["file"] for s in manifest["shards"]] == ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
+    for s in manifest["shards"]:
+        assert s["sha256"] == sha256_file(tmp_path / "out" / s["file"])
+    assert pq.read_table(tmp_path / "out" / "part-00002.parquet").column("key").to_pylist() == ["s6"]
+    verify_shards(tmp_path / "out", manifest)
+
+
+def test_interrupted_run_has_no_manifest_and_resume_is_byte_identical(tmp_path):
+    plan = plan_shards(KEYS, 2)
+    run_all(tmp_path / "ref", plan)
+    w = run_all(tmp_path / "cut", plan, stop_after=2)  # "killed" after two shards
+    assert not (tmp_path / "cut" / "manifest.json").exists()
+    with pytest.raises(LaptnetError, match="not a finished output folder"):
+        read_manifest(tmp_path / "cut", "laptnet-test")
+    # a half-written temp file from the kill must be ignored
+    (tmp_path / "cut" / ".part-00002.parquet.tmp-1-dead").write_bytes(b"garbage")
+    # and a shard whose bytes were damaged after its record is redone
+    (tmp_path / "cut" / "part-00001.parquet").write_bytes(b"corrupt!")
+    w = ShardWriter(tmp_path / "cut", HEADER, ".parquet", plan)
+    assert w.pending() == [1, 2, 3]
+    run_all(tmp_path / "cut", plan)
+    for name in ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet", "part-00003.parquet", "manifest.json"]:
+        assert (tmp_path / "cut" / name).read_bytes() == (tmp_path / "ref" / name).read_bytes(), name
+    assert not list((tmp_path / "cut").glob(".part-*"))
+
+
+def test_job_array_jobs_share_the_folder_last_one_writes_manifest(tmp_path):
+    plan = plan_shards(KEYS, 2)
+    run_all(tmp_path / "ref", plan)
+    assert run_all(tmp_path / "arr", plan, 1, 3)._pending_all  # others' shards still missing
+    assert not (tmp_path / "arr" / "manifest.json").exists()
+    run_all(tmp_path / "arr", plan, 0, 3)
+    run_all(tmp_path / "arr", plan, 2, 3)
+    assert (tmp_path / "arr" / "manifest.json").read_bytes() == (tmp_path / "ref" / "manifest.json").read_bytes()
+    with pytest.raises(LaptnetError, match="--shard-index"):
+        ShardWriter(tmp_path / "arr", HEADER, ".parquet", plan).pending(3, 3)
+
+
+def test_finished_run_is_kept_and_changed_keys_are_redone(tmp_path):
+    plan = plan_shards(KEYS, 3)
+    run_all(tmp_path / "out", plan)
+    assert ShardWriter(tmp_path / "out", HEADER, ".parquet", plan).is_complete
+    changed = plan_shards(KEYS[:-1] + ["s9"], 3)
+    w = ShardWriter(tmp_path / "out", HEADER, ".parquet", changed)
+    assert w.pending() == [2]
+    assert not (tmp_path / "out" / "manifest.json").exists()  # unfinished again while it changes
+
+
+def test_other_settings_need_overwrite_and_foreign_folders_are_refused(tmp_path):
+    plan = plan_shards(KEYS, 3)
+    run_all(tmp_path / "out", plan)
+    other = dict(HEADER, grid={"H": 4})
+    with pytest.raises(LaptnetError, match=r"other settings \(differs in: grid\).*--overwrite"):
+        ShardWriter(tmp_path / "out", other, ".parquet", plan)
+    w = ShardWriter(tmp_path / "out", other, ".parquet", plan, overwrite=True)
+    assert w.pending() == [0, 1, 2] and not (tmp_path / "out" / "manifest.json").exists()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("x")
+    with pytest.raises(LaptnetError, match="not a laptnet output folder"):
+        ShardWriter(tmp_path / "mine", HEADER, ".parquet", plan, overwrite=True)
+    assert (tmp_path / "mine" / "thesis.tex").exists()
+
+
+def test_npz_is_deterministic_and_loads_with_numpy(tmp_path):
+    arrays = {"sample_token": np.array(["a", "bb"]), "grid": np.arange(6, dtype=np.uint8).reshape(2, 3)}
+    assert npz_bytes(arrays) == npz_bytes(dict(arrays))
+    path = tmp_path / "x.npz"
+    path.write_bytes(npz_bytes(arrays))
+    with np.load(path, allow_pickle=False) as data:
+        assert data["sample_token"].tolist() == ["a", "bb"] and data["grid"].tolist() == [[0, 1, 2], [3, 4, 5]]
+    assert all(i.date_time == (1980, 1, 1, 0, 0, 0) for i in zipfile.ZipFile(path).infolist())
+    w = ShardWriter(tmp_path / "o", HEADER, ".npz", [["a", "bb"]])
+    w.write_npz(0, arrays)
+    assert json.loads(w.finalize().read_text())["shards"][0]["file"] == "part-00000.npz"
+
+
+def test_verify_and_manifest_errors(tmp_path):
+    plan = plan_shards(KEYS, 4)
+    run_all(tmp_path / "out", plan)
+    manifest = read_manifest(tmp_path / "out", "laptnet-test")
+    with pytest.raises(LaptnetError, match="expected format 'laptnet-gt'"):
+        read_manifest(tmp_path / "out", "laptnet-gt")
+    (tmp_path / "out" / "part-00001.parquet").write_bytes(b"x")
+    with pytest.raises(LaptnetError, match=r"part-00001\.parquet: checksum does not match"):
+        verify_shards(tmp_path / "out", manifest)
+    with pytest.raises(LaptnetError, match="no such output folder"):
+        read_manifest(tmp_path / "none", "laptnet-test")
