@@ -1,0 +1,191 @@
+"""The GT rasteriser against brute force (shapely ``covers`` on every cell centre) and hand-worked cases."""
+
+import numpy as np
+import pytest
+import shapely
+from pyquaternion import Quaternion
+
+from laptnet_cli.conventions import GridConfig
+from laptnet_cli.gt import box_footprints, rasterise
+
+DEFAULT = GridConfig()
+
+
+def brute(geoms, grid):
+    """Slow, obvious reference: one shapely Point per cell centre, ``covers`` by each polygon."""
+    x0, _, dx = grid.xbound
+    y0, _, dy = grid.ybound
+    out = np.zeros((grid.H, grid.W), dtype=bool)
+    for i in range(grid.H):
+        for j in range(grid.W):
+            pt = shapely.Point(x0 + (i + 0.5) * dx, y0 + (j + 0.5) * dy)
+            out[i, j] = any(g.covers(pt) for g in geoms)
+    return out
+
+
+def brute_fast(geoms, grid):
+    """The same reference, with shapely's array form of ``covers`` (used for the many random cases)."""
+    x0, _, dx = grid.xbound
+    y0, _, dy = grid.ybound
+    xs = x0 + (np.arange(grid.H) + 0.5) * dx
+    ys = y0 + (np.arange(grid.W) + 0.5) * dy
+    pts = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
+    out = np.zeros((grid.H, grid.W), dtype=bool)
+    for g in geoms:
+        out |= shapely.covers(g, pts)
+    return out
+
+
+def block(i0, i1, j0, j1, grid=DEFAULT):
+    out = np.zeros((grid.H, grid.W), dtype=bool)
+    out[i0:i1, j0:j1] = True
+    return out
+
+
+# Default grid: centre of cell i is x = -49.75 + 0.5 i, so x = 0.25 is i = 100, x = 0.75 is i = 101, ...
+
+
+def test_axis_aligned_box_covers_known_block():
+    box = shapely.box(0.0, -1.0, 2.0, 1.0)  # centres 0.25..1.75 -> i 100..103; -0.75..0.75 -> j 98..101
+    np.testing.assert_array_equal(rasterise([box], DEFAULT), block(100, 104, 98, 102))
+
+
+def test_box_edges_through_centres_are_included():
+    box = shapely.box(0.25, -0.75, 1.75, 0.75)  # every edge passes through a row/column of centres
+    np.testing.assert_array_equal(rasterise([box], DEFAULT), block(100, 104, 98, 102))
+    thin = shapely.box(0.25, -0.75, 0.25 + 1e-9, 0.75)  # a sliver on the centre line x = 0.25
+    np.testing.assert_array_equal(rasterise([thin], DEFAULT), block(100, 101, 98, 102))
+
+
+def test_box_at_45_degrees_from_footprints():
+    # 2 m x 2 m box at yaw 45 deg centred on the centre of cell (100, 100): a diamond |dx|+|dy| <= sqrt(2),
+    # so the cells at offsets (a, b) with 0.5 (|a| + |b|) <= 1.414 are set: |a| + |b| <= 2, 13 cells.
+    corners = box_footprints([[0.25, 0.25, 0.0]], [[2.0, 2.0, 1.5]], [Quaternion(axis=[0, 0, 1], degrees=45).elements],
+                             np.eye(4))
+    expect = np.zeros((200, 200), dtype=bool)
+    for a in range(-2, 3):
+        for b in range(-2, 3):
+            if abs(a) + abs(b) <= 2:
+                expect[100 + a, 100 + b] = True
+    got = rasterise(shapely.polygons(corners), DEFAULT)
+    assert got.sum() == 13
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_diamond_with_vertices_on_centres():
+    diamond = shapely.Polygon([(0.75, 0.25), (0.25, 0.75), (-0.25, 0.25), (0.25, -0.25)])
+    expect = np.zeros((200, 200), dtype=bool)
+    expect[[100, 101, 100, 99, 100], [100, 100, 101, 100, 99]] = True
+    np.testing.assert_array_equal(rasterise([diamond], DEFAULT), expect)
+
+
+def test_centre_exactly_on_oblique_edge():
+    # The hypotenuse from (1.25, 0.25) to (0.25, 1.25) runs through the centre (0.75, 0.75) of cell (101, 101).
+    tri = shapely.Polygon([(0.25, 0.25), (1.25, 0.25), (0.25, 1.25)])
+    expect = np.zeros((200, 200), dtype=bool)
+    expect[[100, 101, 102, 100, 101, 100], [100, 100, 100, 101, 101, 102]] = True
+    np.testing.assert_array_equal(rasterise([tri], DEFAULT), expect)
+
+
+def test_box_half_outside_the_grid():
+    box = shapely.box(49.0, -0.4, 52.0, 0.4)  # x centres 49.25, 49.75 -> i 198, 199; y -0.25, 0.25 -> j 99, 100
+    np.testing.assert_array_equal(rasterise([box], DEFAULT), block(198, 200, 99, 101))
+    assert not rasterise([shapely.box(50.0, 0.0, 60.0, 5.0)], DEFAULT).any()  # touches x = 50: no centre there
+    assert not rasterise([], DEFAULT).any()
+
+
+def test_polygon_with_hole_edges_on_centres():
+    # Square [-5, 5]^2 (centres -4.75..4.75: i, j in 90..109) minus the open hole (-1.75, 1.75)^2: the hole's
+    # edge runs through centres, which stay set; the 6 x 6 centres strictly inside (-1.25..1.25) are cleared.
+    poly = shapely.Polygon(shapely.box(-5, -5, 5, 5).exterior.coords, [shapely.box(-1.75, -1.75, 1.75, 1.75).exterior.coords])
+    expect = block(90, 110, 90, 110)
+    expect[97:103, 97:103] = False
+    got = rasterise([poly], DEFAULT)
+    assert got.sum() == 400 - 36
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_small_grid_against_pointwise_brute_force():
+    grid = GridConfig((-4.0, 4.0, 0.5), (-3.0, 3.0, 0.25))
+    shapes = [
+        shapely.Polygon([(-3.75, -2.875), (2.25, -1.125), (0.25, 2.875)], [[(-0.25, -0.625), (0.75, -0.625), (0.25, 0.375)]]),
+        shapely.box(1.25, 0.125, 3.75, 2.625),
+    ]
+    np.testing.assert_array_equal(rasterise(shapes, grid), brute(shapes, grid))
+
+
+def _random_polygon(rng, snap):
+    c = rng.uniform(-60, 60, 2)
+    n = int(rng.integers(3, 14))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    r = rng.uniform(0.5, 30, n)
+    ring = c + np.c_[np.cos(ang) * r, np.sin(ang) * r]
+    hole = c + np.c_[np.cos(ang) * r, np.sin(ang) * r] * rng.uniform(0.2, 0.6)
+    if snap:  # vertices on the quarter-metre lattice: centres land on vertices, vertical edges, oblique edges
+        ring, hole = np.round(ring * 4) / 4, np.round(hole * 4) / 4
+    shell = shapely.Polygon(ring)
+    hole_poly = shapely.Polygon(hole)
+    if rng.random() < 0.6 and shell.is_valid and hole_poly.is_valid and shell.contains(hole_poly):
+        return shapely.Polygon(ring, [hole])
+    return shell
+
+
+@pytest.mark.parametrize("snap", [False, True])
+def test_random_polygons_with_holes_equal_brute_force(snap):
+    rng = np.random.default_rng(1234 + snap)
+    grids = [DEFAULT, GridConfig((-30.0, 45.0, 0.3), (-20.0, 40.0, 0.25))]
+    checked_holes = 0
+    for case in range(60):
+        grid = grids[case % 2]
+        geoms = [_random_polygon(rng, snap) for _ in range(int(rng.integers(1, 5)))]
+        checked_holes += sum(len(g.interiors) for g in geoms)
+        reference = brute_fast([shapely.make_valid(g) for g in geoms], grid)
+        np.testing.assert_array_equal(rasterise(geoms, grid), reference, err_msg=f"case {case}")
+    assert checked_holes > 10
+
+
+def test_random_boxes_equal_brute_force():
+    rng = np.random.default_rng(7)
+    # A far-away ego (thousands of metres) at a random heading: the boxes go through the global frame.
+    for case in range(30):
+        yaw = rng.uniform(-np.pi, np.pi)
+        ego = np.array([1800.0, 900.0, 0.0]) + rng.uniform(-100, 100, 3)
+        q_ego = Quaternion(axis=[0, 0, 1], angle=yaw)
+        global_from_grid = q_ego.transformation_matrix
+        global_from_grid[:3, 3] = ego
+        grid_from_global = np.linalg.inv(global_from_grid)
+        n = int(rng.integers(1, 40))
+        local = np.c_[rng.uniform(-55, 55, (n, 2)), rng.uniform(-1, 1, n)]
+        centres = local @ global_from_grid[:3, :3].T + ego
+        sizes = np.c_[rng.uniform(0.3, 3, n), rng.uniform(0.3, 12, n), rng.uniform(0.5, 4, n)]
+        rots = np.array([Quaternion(axis=[0, 0, 1], angle=a).elements for a in rng.uniform(-np.pi, np.pi, n)])
+        corners = box_footprints(centres, sizes, rots, grid_from_global)
+        polys = list(shapely.polygons(corners))
+        np.testing.assert_array_equal(rasterise(polys, DEFAULT), brute_fast(polys, DEFAULT), err_msg=f"case {case}")
+
+
+def test_box_footprints_match_devkit_box_with_pitch_and_roll():
+    from nuscenes.utils.data_classes import Box
+
+    rng = np.random.default_rng(3)
+    ego_q = Quaternion(axis=[0.1, -0.05, 1.0], angle=0.7)
+    ego_t = np.array([1234.5, 2345.6, 0.3])
+    grid_from_global = np.linalg.inv(np.r_[np.c_[ego_q.rotation_matrix, ego_t], [[0, 0, 0, 1]]])
+    centres = ego_t + rng.uniform(-40, 40, (10, 3))
+    sizes = rng.uniform(0.5, 6, (10, 3))
+    quats = [Quaternion(axis=rng.normal(size=3), angle=rng.uniform(-3, 3)) for _ in range(10)]
+    got = box_footprints(centres, sizes, np.array([q.elements for q in quats]), grid_from_global)
+    for k in range(10):
+        box = Box(centres[k], sizes[k], quats[k])
+        box.translate(-ego_t)
+        box.rotate(ego_q.inverse)
+        expect = box.bottom_corners()[:2].T  # devkit order: (+l,-w), (+l,+w), (-l,+w), (-l,-w)
+        np.testing.assert_allclose(got[k][[3, 0, 1, 2]], expect, atol=1e-9, rtol=0)
+        assert shapely.Polygon(got[k]).is_valid
+
+
+def test_multipolygon_and_invalid_polygon_are_handled():
+    bowtie = shapely.Polygon([(0, 0), (10, 10), (10, 0), (0, 10)])  # self-intersecting: repaired
+    multi = shapely.MultiPolygon([shapely.box(-20, -20, -10, -15), shapely.box(20.25, 20.25, 30, 21)])
+    geoms = [bowtie, multi]
+    np.testing.assert_array_equal(rasterise(geoms, DEFAULT), brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT))
