@@ -108,7 +108,12 @@ def _read_table(path: Path) -> list:
         raise LaptnetError(f"{path}: table missing")
     try:
         with open(path, "rb") as f:
-            data = json.load(f)
+            raw = f.read()
+        gc.disable()  # millions of small objects: the cyclic GC would rescan them again and again
+        try:
+            data = json.loads(raw)
+        finally:
+            gc.enable()
     except json.JSONDecodeError as exc:
         raise LaptnetError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     except UnicodeDecodeError:
@@ -131,15 +136,27 @@ def _check_fields(path: Path, records: list, fields: tuple) -> None:
                 raise LaptnetError(f"{path}: record {i} (token {token}) has no field '{name}'")
 
 
-def _vector(path: Path, rec: dict, name: str, length: int) -> np.ndarray:
-    value = rec[name]
+def _vectors(path: Path, records: list, name: str, length: int) -> np.ndarray:
+    """Field ``name`` of every record as one (N, length) float64 array, checked in bulk.
+
+    The slow per-record scan runs only to name the first bad record when the bulk check fails.
+    """
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = np.array([rec[name] for rec in records], dtype=np.float64)
+        ok = arr.shape == (len(records), length) and bool(np.isfinite(arr).all())
     except (TypeError, ValueError):
-        arr = None
-    if arr is None or arr.shape != (length,) or not np.all(np.isfinite(arr)):
+        ok = False
+    if ok:
+        return arr
+    for rec in records:
+        try:
+            one = np.asarray(rec[name], dtype=np.float64)
+            if one.shape == (length,) and np.isfinite(one).all():
+                continue
+        except (TypeError, ValueError):
+            pass
         raise LaptnetError(f"{path}: record {rec.get('token', '?')} field '{name}' must be {length} finite numbers")
-    return arr
+    return np.zeros((0, length))
 
 
 class NuScenesDataset:
@@ -182,7 +199,9 @@ class NuScenesDataset:
         sensor_by_token = {s["token"]: s for s in sensors}
         path, calibs = self._table("calibrated_sensor", ("token", "sensor_token", "translation", "rotation"))
         self._calib = {}
-        for rec in calibs:
+        calib_t = _vectors(path, calibs, "translation", 3)
+        calib_q = _vectors(path, calibs, "rotation", 4)
+        for rec, t, q in zip(calibs, calib_t, calib_q):
             sensor = sensor_by_token.get(rec["sensor_token"])
             if sensor is None:
                 raise LaptnetError(f"{path}: record {rec['token']} references unknown sensor_token {rec['sensor_token']}")
@@ -194,8 +213,8 @@ class NuScenesDataset:
             self._calib[rec["token"]] = (
                 sensor["channel"],
                 sensor["modality"],
-                _vector(path, rec, "translation", 3),
-                _vector(path, rec, "rotation", 4),
+                t,
+                q,
                 intrinsic,
             )
         _, categories = self._table("category", ("token", "name"))
@@ -230,16 +249,13 @@ class NuScenesDataset:
         gc.collect()
         needed_poses = {rec["ego_pose_token"] for rec in kept.values()}
         pose_path, poses = self._table("ego_pose", ("token", "translation", "rotation"))
-        self._ego_pose = {}
-        for rec in poses:
-            if rec["token"] in needed_poses:
-                self._ego_pose[rec["token"]] = (
-                    _vector(pose_path, rec, "translation", 3),
-                    _vector(pose_path, rec, "rotation", 4),
-                )
+        poses = [rec for rec in poses if rec["token"] in needed_poses]
+        self._pose_row = {rec["token"]: i for i, rec in enumerate(poses)}
+        self._pose_translation = _vectors(pose_path, poses, "translation", 3)
+        self._pose_rotation = _vectors(pose_path, poses, "rotation", 4)
         del poses
         for rec in kept.values():
-            if rec["ego_pose_token"] not in self._ego_pose:
+            if rec["ego_pose_token"] not in self._pose_row:
                 raise LaptnetError(f"{path}: record {rec['token']} references unknown ego_pose_token {rec['ego_pose_token']}")
         self._sample_data = kept
         self._key_frames: dict[str, dict] = {}
@@ -253,16 +269,13 @@ class NuScenesDataset:
             "sample_annotation", ("token", "sample_token", "instance_token", "translation", "size", "rotation")
         )
         n = len(records)
-        self._ann_translation = np.empty((n, 3))
-        self._ann_size = np.empty((n, 3))
-        self._ann_rotation = np.empty((n, 4))
+        self._ann_translation = _vectors(path, records, "translation", 3)
+        self._ann_size = _vectors(path, records, "size", 3)
+        self._ann_rotation = _vectors(path, records, "rotation", 4)
         self._ann_visibility = np.zeros(n, dtype=np.int64)
         self._ann_token, self._ann_instance, self._ann_category = [], [], []
         by_sample: dict[str, list] = {}
         for i, rec in enumerate(records):
-            self._ann_translation[i] = _vector(path, rec, "translation", 3)
-            self._ann_size[i] = _vector(path, rec, "size", 3)
-            self._ann_rotation[i] = _vector(path, rec, "rotation", 4)
             vis = rec.get("visibility_token", "") or ""
             if vis:
                 if not str(vis).isdigit():
@@ -348,7 +361,8 @@ class NuScenesDataset:
         if rec is None:
             raise LaptnetError(f"unknown or unindexed sample_data token {token} (camera/radar sweeps are not kept)")
         channel, modality, s_t, s_q, intrinsic = self._calib[rec["calibrated_sensor_token"]]
-        e_t, e_q = self._ego_pose[rec["ego_pose_token"]]
+        row = self._pose_row[rec["ego_pose_token"]]
+        e_t, e_q = self._pose_translation[row], self._pose_rotation[row]
         return SampleData(
             token=rec["token"],
             sample_token=rec["sample_token"],
