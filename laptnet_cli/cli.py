@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import typer
 
@@ -63,6 +63,60 @@ def info(
     from laptnet_cli.info import print_dataset_info
 
     print_dataset_info(dataroot, version, check_files=check_files)
+
+
+# --- precompute-depth -----------------------------------------------------------------------
+@app.command("precompute-depth")
+def precompute_depth(
+    dataroot: Path = DATAROOT_OPT,
+    version: str = VERSION_OPT,
+    out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and part-*.parquet (created)."),
+    split: Optional[List[str]] = typer.Option(
+        None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
+    ),
+    downsample: List[int] = typer.Option(
+        [16], "--downsample", help="Pooling factor d: maps of fH/d x fW/d (repeatable, e.g. 16 and 8)."
+    ),
+    nsweeps: int = typer.Option(
+        1, "--nsweeps", help="LiDAR sweeps per sample: the key frame and the N-1 before it, motion compensated."
+    ),
+    min_distance: float = typer.Option(
+        0.0, "--min-distance", help="Drop points closer than this (metres, Euclidean, in their LiDAR frame)."
+    ),
+    final_dim: Tuple[int, int] = typer.Option(
+        (128, 352), "--final-dim", help="Network input size fH fW after resize and crop (multiples of every factor)."
+    ),
+    resize: Optional[float] = typer.Option(
+        None, "--resize", help="Resize factor r. Default: the Lift-Splat-Shoot eval value max(fH/H, fW/W)."
+    ),
+    crop: Optional[Tuple[int, int, int, int]] = typer.Option(
+        None, "--crop", help="Crop box x0 y0 x1 y1 in resized pixels. Default: the Lift-Splat-Shoot eval crop."
+    ),
+    workers: Optional[int] = typer.Option(
+        None, "--workers", help="Worker processes. Default: the number of CPU cores, at most 8."
+    ),
+    shard_size: int = typer.Option(1000, "--shard-size", help="Samples per shard (each gives six rows)."),
+    shard_index: int = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based)."),
+    num_shards: int = typer.Option(
+        1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
+    ),
+):
+    """Closest-point, min-pooled sparse depth maps per camera for every sample (spec section 4)."""
+    import os
+
+    from laptnet_cli.depth import LidarSettings, precompute_depth as run
+
+    if workers is None:
+        workers = max(1, min(8, os.cpu_count() or 1))
+    run(
+        dataroot, version, out, splits=split or None, factors=downsample,
+        lidar=LidarSettings(nsweeps=nsweeps, min_distance=min_distance), final_dim=final_dim,
+        resize=resize, crop=crop, workers=workers, shard_size=shard_size, shard_index=shard_index,
+        num_shards=num_shards, overwrite=overwrite,
+    )
 
 
 def main(argv: Optional[List[str]] = None) -> None:

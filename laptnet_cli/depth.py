@@ -112,3 +112,477 @@ def depth_maps(sweeps, cam_from_global, intrinsics, final_dim, factors, min_dept
         proj = Projected(empty, empty, empty, np.zeros(0))
     maps = pool_min_depth(proj, n_cams, final_dim, factors)
     return maps, np.bincount(proj.cam, minlength=n_cams).astype(np.int64)
+
+
+# --- one sample of a dataset ---------------------------------------------------------------------
+def camera_geometry(dataset, sample, preprocessing, cameras=None):
+    """``cam_from_global`` (C, 4, 4) and K' (C, 3, 3) of a sample's cameras, float64.
+
+    ``cam_from_global = inv(ego_from_cam) @ inv(global_from_ego@cam)``: the ego pose is the one of
+    the camera's own sample_data (camera time), as in the devkit's ``map_pointcloud_to_image``.
+    LaptnetError when a camera is missing or its image size differs from the preprocessing's.
+    """
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+    from laptnet_cli.geometry import invert_transform
+
+    cameras = CAMERA_CHANNELS if cameras is None else cameras
+    mats, intrinsics = [], []
+    for channel in cameras:
+        sd = dataset.channel_data(sample.token, channel)
+        if (sd.width, sd.height) != tuple(preprocessing.image_size):
+            raise LaptnetError(
+                f"sample_data {sd.token} ({channel}, scene {sample.scene_name}): image is {sd.width} x {sd.height} "
+                f"but the preprocessing is for {preprocessing.image_size[0]} x {preprocessing.image_size[1]}; "
+                "all cameras must share one image size"
+            )
+        if sd.camera_intrinsic is None:
+            raise LaptnetError(f"sample_data {sd.token} ({channel}): calibrated_sensor has no camera_intrinsic")
+        mats.append(invert_transform(sd.ego_from_sensor()) @ invert_transform(sd.global_from_ego()))
+        intrinsics.append(preprocessing.intrinsics(sd.camera_intrinsic))
+    return np.stack(mats), np.stack(intrinsics)
+
+
+@dataclass(frozen=True)
+class LidarSettings:
+    """Which points feed a depth map (spec §4), recorded as the manifest's ``lidar`` block."""
+
+    nsweeps: int = 1
+    min_distance: float = 0.0
+    min_depth: float = MIN_DEPTH
+
+    def __post_init__(self):
+        if isinstance(self.nsweeps, bool) or int(self.nsweeps) != self.nsweeps or self.nsweeps < 1:
+            raise LaptnetError(f"--nsweeps: must be a whole number >= 1, got {self.nsweeps}")
+        if not (np.isfinite(self.min_distance) and self.min_distance >= 0):
+            raise LaptnetError(f"--min-distance: must be a finite number >= 0, got {self.min_distance}")
+        object.__setattr__(self, "nsweeps", int(self.nsweeps))
+        object.__setattr__(self, "min_distance", float(self.min_distance))
+        object.__setattr__(self, "min_depth", float(self.min_depth))
+
+    def to_dict(self) -> dict:
+        return {"nsweeps": self.nsweeps, "min_distance": self.min_distance, "min_depth": self.min_depth}
+
+
+def sample_depth(dataset, sample, preprocessing, factors, lidar: LidarSettings):
+    """``({d: float16 (6, fH/d, fW/d)}, n_points (6,))`` for one sample of a NuScenesDataset."""
+    from laptnet_cli.conventions import LIDAR_CHANNEL
+    from laptnet_cli.nuscenes import lidar_sweeps
+
+    lidar_sd = dataset.channel_data(sample.token, LIDAR_CHANNEL)
+    sweeps = lidar_sweeps(dataset, lidar_sd.token, lidar.nsweeps, lidar.min_distance)
+    cam_from_global, intrinsics = camera_geometry(dataset, sample, preprocessing)
+    return depth_maps(
+        [(points, global_from_lidar) for points, global_from_lidar, _ in sweeps],
+        cam_from_global, intrinsics, preprocessing.final_dim, factors, lidar.min_depth,
+    )
+
+
+# --- shards ----------------------------------------------------------------------------------------
+def _binary_column(maps: np.ndarray):
+    """A pyarrow ``binary`` array, one little-endian float16 map per row, built without a row loop."""
+    import pyarrow as pa
+
+    data = np.ascontiguousarray(maps, dtype="<f2")
+    n, size = len(data), int(np.prod(data.shape[1:])) * 2
+    offsets = (np.arange(n + 1, dtype=np.int64) * size)
+    if offsets[-1] < 2**31:
+        offsets, kind = offsets.astype(np.int32), pa.binary()
+    else:  # > 2 GiB in one shard: 64-bit offsets
+        kind = pa.large_binary()
+    return pa.Array.from_buffers(kind, n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
+
+
+def shard_table(tokens, maps_per_sample, n_points_per_sample, factors, cameras):
+    """The Parquet table of one shard: one row per (sample, camera), cameras in ``cameras`` order."""
+    import pyarrow as pa
+
+    n_cams = len(cameras)
+    columns = {
+        "sample_token": pa.array(np.repeat(np.asarray(tokens, dtype=object), n_cams).tolist(), pa.string()),
+        "camera": pa.array(list(cameras) * len(tokens), pa.string()),
+        "n_points": pa.array(np.concatenate(n_points_per_sample) if tokens else np.zeros(0, np.int64), pa.int64()),
+    }
+    for d in factors:
+        if tokens:
+            stacked = np.concatenate([m[d] for m in maps_per_sample])
+        else:
+            stacked = np.zeros((0, 1, 1), np.float16)
+        columns[f"depth_{d}"] = _binary_column(stacked)
+    return pa.table(columns)
+
+
+# --- the stage: precompute-depth ---------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def _init_worker(dataroot, version, preprocessing, factors, lidar) -> None:
+    """Worker set-up: reuse the dataset inherited through fork, else load it (spawn platforms)."""
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    ds = _WORKER.get("dataset")
+    if ds is None or str(ds.dataroot) != str(dataroot) or ds.version != version:
+        ds = NuScenesDataset(dataroot, version)
+    _WORKER.update(dataset=ds, preprocessing=preprocessing, factors=factors, lidar=lidar)
+
+
+def _work(token):
+    w = _WORKER
+    ds = w["dataset"]
+    return sample_depth(ds, ds.sample(token), w["preprocessing"], w["factors"], w["lidar"])
+
+
+def _check_samples(dataset, samples, preprocessing) -> None:
+    """Fail before writing anything if a sample lacks a sensor or a camera has another image size."""
+    from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+
+    want = tuple(preprocessing.image_size)
+    for sample in samples:
+        for channel in (LIDAR_CHANNEL,) + CAMERA_CHANNELS:
+            token = sample.data.get(channel)
+            if token is None:
+                raise LaptnetError(
+                    f"sample {sample.token} (scene {sample.scene_name}) has no {channel} key frame; "
+                    "depth maps need LIDAR_TOP and all six cameras"
+                )
+            if channel != LIDAR_CHANNEL:
+                sd = dataset.sample_data(token)
+                if (sd.width, sd.height) != want:
+                    raise LaptnetError(
+                        f"sample_data {sd.token} ({channel}, scene {sample.scene_name}): image is {sd.width} x "
+                        f"{sd.height} but other cameras are {want[0]} x {want[1]}; all cameras must share one image size"
+                    )
+
+
+def depth_header(dataset, preprocessing, factors, lidar, splits) -> dict:
+    """The manifest's fixed keys (spec §4); also what decides whether a folder can be resumed."""
+    from laptnet_cli import __version__
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tool_version": __version__,
+        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
+        "splits": None if splits is None else list(splits),
+        "preprocessing": preprocessing.to_dict(),
+        "downsample": list(factors),
+        "lidar": lidar.to_dict(),
+        "cameras": list(CAMERA_CHANNELS),
+        "dtype": DTYPE,
+        "columns": ["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in factors],
+    }
+
+
+def precompute_depth(
+    dataroot,
+    version: str,
+    out,
+    splits=None,
+    factors=(16,),
+    lidar: LidarSettings = LidarSettings(),
+    final_dim=None,
+    resize=None,
+    crop=None,
+    workers: int = 1,
+    shard_size: int = 1000,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    console=None,
+) -> dict:
+    """Write the depth shards of every selected sample (spec §4) and, when all are done, the manifest.
+
+    Resumable: shards finished by an earlier run with the same settings are kept. Returns a summary
+    dict (samples, computed, seconds, coverage per factor and camera, manifest path or None).
+    """
+    import multiprocessing as mp
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
+    from laptnet_cli.shards import ShardWriter, check_job_split, plan_shards
+
+    console = console or Console(stderr=True)
+    final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
+    factors = check_factors(final_dim, factors)
+    check_job_split(shard_index, num_shards)
+    if workers < 1:
+        raise LaptnetError(f"--workers: must be at least 1, got {workers}")
+    if shard_size < 1:
+        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    start = time.perf_counter()
+
+    dataset = NuScenesDataset(dataroot, version)
+    samples = dataset.samples(splits)
+    if not samples:
+        which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
+        raise LaptnetError(f"--split: {which} of {dataset.version_dir} hold no samples")
+    first = samples[0]
+    if CAMERA_CHANNELS[0] not in first.data:
+        raise LaptnetError(f"sample {first.token} (scene {first.scene_name}) has no {CAMERA_CHANNELS[0]} key frame")
+    cam0 = dataset.sample_data(first.data[CAMERA_CHANNELS[0]])
+    preprocessing = ImagePreprocessing.lss_eval((cam0.width, cam0.height), final_dim, resize, crop)
+    _check_samples(dataset, samples, preprocessing)
+
+    tokens = [s.token for s in samples]
+    plan = plan_shards(tokens, shard_size)
+    header = depth_header(dataset, preprocessing, factors, lidar, splits)
+    writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
+    pending = writer.pending(shard_index, num_shards)
+    todo = [t for i in pending for t in plan[i]]
+
+    n_cams = len(CAMERA_CHANNELS)
+    covered = {d: np.zeros(n_cams, np.int64) for d in factors}
+    points_sum = np.zeros(n_cams, np.int64)
+    computed = 0
+    init_args = (str(dataset.dataroot), dataset.version, preprocessing, factors, lidar)
+
+    def results():
+        if workers == 1 or len(todo) <= 1:
+            _init_worker(*init_args)
+            for token in todo:
+                yield _work(token)
+            return
+        methods = mp.get_all_start_methods()
+        ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+        _WORKER["dataset"] = dataset  # inherited by forked workers; spawned ones reload it
+        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=init_args) as pool:
+            yield from pool.imap(_work, todo, chunksize=max(1, min(16, len(todo) // (4 * workers))))
+
+    columns = [
+        TextColumn("[bold]depth[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+    ]
+    with Progress(*columns, console=console, disable=not progress, transient=False) as bar:
+        task = bar.add_task("depth", total=len(todo), rate="")
+        t0 = time.perf_counter()
+        stream = results()
+        try:
+            for i in pending:
+                maps_list, counts_list = [], []
+                for _ in plan[i]:
+                    maps, counts = next(stream)
+                    maps_list.append(maps)
+                    counts_list.append(counts)
+                    for d in factors:
+                        covered[d] += (maps[d] > 0).reshape(n_cams, -1).sum(axis=1)
+                    points_sum += counts
+                    computed += 1
+                    rate = computed / max(time.perf_counter() - t0, 1e-9)
+                    bar.update(task, advance=1, rate=f"{rate:.1f} samples/s")
+                writer.write_table(i, shard_table(plan[i], maps_list, counts_list, factors, CAMERA_CHANNELS))
+        finally:
+            stream.close()
+    manifest = writer.finalize()
+    seconds = time.perf_counter() - start
+    coverage = {}
+    for d in factors:
+        cells = computed * (final_dim[0] // d) * (final_dim[1] // d)
+        coverage[d] = (covered[d] / cells).tolist() if cells else [float("nan")] * n_cams
+    summary = {
+        "samples": len(tokens),
+        "computed": computed,
+        "kept": sum(len(plan[i]) for i in range(len(plan)) if i % num_shards == shard_index) - computed,
+        "shards": len(plan),
+        "seconds": seconds,
+        "samples_per_second": computed / seconds if seconds > 0 else 0.0,
+        "coverage": coverage,
+        "mean_points": (points_sum / computed).tolist() if computed else [float("nan")] * n_cams,
+        "manifest": str(manifest) if manifest else None,
+        "preprocessing": preprocessing.to_dict(),
+        "out": str(writer.out_dir),
+    }
+    if progress:
+        print_summary(summary, factors, console)
+    return summary
+
+
+def print_summary(summary: dict, factors, console) -> None:
+    """Samples, time, and the fraction of feature cells that got a depth, per camera and factor."""
+    from rich.table import Table
+
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    console.print(
+        f"{summary['samples']} samples in {summary['shards']} shard(s): {summary['computed']} computed, "
+        f"{summary['kept']} kept from an earlier run, {summary['seconds']:.1f} s "
+        f"({summary['samples_per_second']:.1f} samples/s)"
+    )
+    if summary["computed"]:
+        table = Table(title="feature cells with a depth (samples computed in this run)")
+        table.add_column("camera")
+        for d in factors:
+            table.add_column(f"d={d}", justify="right")
+        table.add_column("points/image", justify="right")
+        for c, name in enumerate(CAMERA_CHANNELS):
+            table.add_row(
+                name, *[f"{100 * summary['coverage'][d][c]:.1f} %" for d in factors], f"{summary['mean_points'][c]:.0f}"
+            )
+        console.print(table)
+    if summary["manifest"]:
+        console.print(f"wrote {summary['manifest']}")
+    else:
+        console.print(f"{summary['out']}: shards of this job done; the manifest is written when every job has finished")
+
+
+# --- reading ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DepthSample:
+    """The depth maps of one sample: ``maps[d]`` is (cameras, fH/d, fW/d), cameras in manifest order."""
+
+    sample_token: str
+    maps: dict
+    n_points: np.ndarray
+
+
+class DepthMaps:
+    """Reader of a ``precompute-depth`` folder, checked against the caller's preprocessing.
+
+    ``DepthMaps.open(out, preprocessing=prep)`` refuses (LaptnetError) a folder whose recorded
+    preprocessing differs from ``prep``; iterate for samples in GT order, shard by shard (one shard
+    in memory at a time), or ``get(token)`` for one sample.
+    """
+
+    def __init__(self, out, manifest: dict, factors, dtype):
+        from pathlib import Path
+
+        self.out = Path(out)
+        self.manifest = manifest
+        self.preprocessing = _recorded_preprocessing(self.out, manifest)
+        self.cameras = tuple(manifest["cameras"])
+        self.factors = tuple(factors)
+        self.dtype = np.dtype(dtype)
+        self._index = None
+        self._cached = (None, None)
+
+    @classmethod
+    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = False) -> "DepthMaps":
+        """Open a finished folder; ``factors`` None means all recorded ones; ``verify`` checks sha256s."""
+        from pathlib import Path
+
+        from laptnet_cli.shards import read_manifest, verify_shards
+
+        manifest = read_manifest(out, FORMAT)
+        where = Path(out) / "manifest.json"
+        for key in ("preprocessing", "downsample", "cameras", "dtype"):
+            if key not in manifest:
+                raise LaptnetError(f"{where}: missing key '{key}'")
+        if manifest["dtype"] != DTYPE:
+            raise LaptnetError(f"{where}: dtype '{manifest['dtype']}' is not supported (this tool reads {DTYPE})")
+        recorded = _recorded_preprocessing(out, manifest)
+        if preprocessing is not None:
+            preprocessing.ensure_same(recorded, str(where))
+        have = [int(d) for d in manifest["downsample"]]
+        if factors is None:
+            factors = have
+        else:
+            factors = [int(d) for d in factors]
+            missing = [d for d in factors if d not in have]
+            if missing:
+                raise LaptnetError(
+                    f"{where}: no depth maps for --downsample {', '.join(map(str, missing))} "
+                    f"(recorded: {', '.join(map(str, have))})"
+                )
+        if verify:
+            verify_shards(out, manifest)
+        return cls(out, manifest, factors, dtype)
+
+    def __len__(self) -> int:
+        return int(self.manifest["rows"]) // len(self.cameras)
+
+    def shape(self, factor: int) -> tuple[int, int, int]:
+        f_h, f_w = self.preprocessing.final_dim
+        return (len(self.cameras), f_h // factor, f_w // factor)
+
+    def _read_shard(self, k: int) -> list:
+        import pyarrow.parquet as pq
+
+        shard = self.manifest["shards"][k]
+        path = self.out / shard["file"]
+        try:
+            table = pq.read_table(path, columns=["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors])
+        except FileNotFoundError:
+            raise LaptnetError(f"{path}: shard listed in the manifest is missing") from None
+        except Exception as exc:  # pyarrow raises several types for damaged files
+            raise LaptnetError(f"{path}: cannot read as a depth shard ({exc})") from None
+        n_cams = len(self.cameras)
+        if table.num_rows != shard["rows"] or table.num_rows % n_cams:
+            raise LaptnetError(f"{path}: {table.num_rows} rows, the manifest says {shard['rows']}")
+        tokens = table.column("sample_token").to_pylist()[::n_cams]
+        cams = table.column("camera").to_pylist()
+        if cams != list(self.cameras) * len(tokens):
+            raise LaptnetError(f"{path}: rows are not grouped by sample in the camera order {', '.join(self.cameras)}")
+        counts = table.column("n_points").to_numpy().reshape(-1, n_cams)
+        maps = {
+            d: _decode(table.column(f"depth_{d}"), self.shape(d), path, d).astype(self.dtype).reshape((-1,) + self.shape(d))
+            for d in self.factors
+        }
+        return [
+            DepthSample(tok, {d: maps[d][i] for d in self.factors}, counts[i]) for i, tok in enumerate(tokens)
+        ]
+
+    def _shard(self, k: int) -> list:
+        if self._cached[0] != k:
+            self._cached = (k, self._read_shard(k))
+        return self._cached[1]
+
+    def __iter__(self):
+        for k in range(len(self.manifest["shards"])):
+            yield from self._read_shard(k)
+
+    def sample_tokens(self) -> list:
+        """All sample tokens in row order (reads only the token column of each shard)."""
+        return [tok for k in range(len(self.manifest["shards"])) for tok in self._tokens_of(k)]
+
+    def _tokens_of(self, k: int) -> list:
+        import pyarrow.parquet as pq
+
+        path = self.out / self.manifest["shards"][k]["file"]
+        try:
+            col = pq.read_table(path, columns=["sample_token"]).column("sample_token").to_pylist()
+        except FileNotFoundError:
+            raise LaptnetError(f"{path}: shard listed in the manifest is missing") from None
+        return col[:: len(self.cameras)]
+
+    def get(self, sample_token: str) -> DepthSample:
+        """The maps of one sample; its shard is read (and kept) whole."""
+        if self._index is None:
+            self._index = {
+                tok: (k, i) for k in range(len(self.manifest["shards"])) for i, tok in enumerate(self._tokens_of(k))
+            }
+        if sample_token not in self._index:
+            raise LaptnetError(f"{self.out}: no depth maps for sample {sample_token}")
+        k, i = self._index[sample_token]
+        return self._shard(k)[i]
+
+
+def _recorded_preprocessing(out, manifest):
+    from pathlib import Path
+
+    from laptnet_cli.preprocessing import ImagePreprocessing
+
+    return ImagePreprocessing.from_dict(manifest.get("preprocessing"), str(Path(out) / "manifest.json"))
+
+
+def _decode(column, shape, path, factor) -> np.ndarray:
+    """(rows, Hd, Wd) float16 from a binary (or fixed-size list) column, without a row loop."""
+    import pyarrow as pa
+
+    n = len(column)
+    cells = shape[1] * shape[2]
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if pa.types.is_binary(arr.type) or pa.types.is_large_binary(arr.type):
+        off_type = np.int64 if pa.types.is_large_binary(arr.type) else np.int32
+        offsets = np.frombuffer(arr.buffers()[1], off_type)[arr.offset : arr.offset + n + 1]
+        if arr.null_count or not np.all(np.diff(offsets) == 2 * cells):
+            raise LaptnetError(f"{path}: column depth_{factor} holds maps that are not {shape[1]} x {shape[2]} float16")
+        data = np.frombuffer(arr.buffers()[2], np.uint8)[offsets[0] : offsets[-1]]
+        return data.view("<f2").reshape(n, shape[1], shape[2])
+    if pa.types.is_fixed_size_list(arr.type) and arr.type.list_size == cells:
+        return arr.flatten().to_numpy(zero_copy_only=False).astype("<f2").reshape(n, shape[1], shape[2])
+    raise LaptnetError(f"{path}: column depth_{factor} has type {arr.type}, expected binary float16 maps")

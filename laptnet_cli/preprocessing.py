@@ -39,6 +39,28 @@ def _lss_crop(image_size, final_dim, resize) -> tuple[int, int, int, int]:
     return (x0, y0, x0 + f_w, y0 + f_h)
 
 
+def check_factors(final_dim, factors, option: str = "--downsample") -> tuple[int, ...]:
+    """Distinct positive integer factors that divide both fH and fW (order kept); LaptnetError otherwise."""
+    factors = tuple(factors)
+    if not factors:
+        raise LaptnetError(f"{option}: at least one factor is needed")
+    out = []
+    f_h, f_w = (int(v) for v in final_dim)
+    for d in factors:
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or int(d) <= 0:
+            raise LaptnetError(f"{option}: factor must be a positive integer, got {d!r}")
+        d = int(d)
+        if f_h % d or f_w % d:
+            raise LaptnetError(
+                f"{option}: factor {d} does not divide the final size {f_h} x {f_w} "
+                f"(fH and fW must be multiples of every factor)"
+            )
+        if d in out:
+            raise LaptnetError(f"{option}: factor {d} given twice")
+        out.append(d)
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class ImagePreprocessing:
     """Resize by ``resize``, then crop ``crop = (x0, y0, x1, y1)`` (resized pixels) to ``final_dim``.
@@ -128,25 +150,8 @@ class ImagePreprocessing:
         return self.scale_matrix() @ K
 
     def check_factors(self, factors, option: str = "--downsample") -> tuple[int, ...]:
-        """Validate downsample factors: distinct positive integers dividing both fH and fW (order kept)."""
-        factors = tuple(factors)
-        if not factors:
-            raise LaptnetError(f"{option}: at least one factor is needed")
-        out = []
-        f_h, f_w = self.final_dim
-        for d in factors:
-            if isinstance(d, bool) or int(d) != d or int(d) <= 0:
-                raise LaptnetError(f"{option}: factor must be a positive integer, got {d!r}")
-            d = int(d)
-            if f_h % d or f_w % d:
-                raise LaptnetError(
-                    f"{option}: factor {d} does not divide the final size {f_h} x {f_w} "
-                    f"(fH and fW must be multiples of every factor)"
-                )
-            if d in out:
-                raise LaptnetError(f"{option}: factor {d} given twice")
-            out.append(d)
-        return tuple(out)
+        """Validate downsample factors against this config's final size (see :func:`check_factors`)."""
+        return check_factors(self.final_dim, factors, option)
 
     def pooled_shape(self, factor: int) -> tuple[int, int]:
         """(fH / d, fW / d), after :meth:`check_factors`."""
