@@ -65,6 +65,53 @@ def info(
     print_dataset_info(dataroot, version, check_files=check_files)
 
 
+# --- gen-gt ---------------------------------------------------------------------------------
+@app.command("gen-gt")
+def gen_gt(
+    dataroot: Path = DATAROOT_OPT,
+    version: str = VERSION_OPT,
+    out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and the part-* shards (created)."),
+    split: Optional[List[str]] = typer.Option(
+        None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
+    ),
+    classes: Optional[List[str]] = typer.Option(
+        None, "--classes",
+        help="Classes, repeatable or comma-separated: vehicle, human, movable_object, or any map polygon layer "
+        "(drivable_area, walkway, ped_crossing, carpark_area, ...). Default: vehicle,human,movable_object,"
+        "drivable_area,walkway.",
+    ),
+    xbound: Tuple[float, float, float] = typer.Option(
+        (-50.0, 50.0, 0.5), "--xbound", help="Grid x (forward) range and cell size: MIN MAX STEP metres."
+    ),
+    ybound: Tuple[float, float, float] = typer.Option(
+        (-50.0, 50.0, 0.5), "--ybound", help="Grid y (left) range and cell size: MIN MAX STEP metres."
+    ),
+    min_visibility: int = typer.Option(
+        0, "--min-visibility", help="Keep boxes whose visibility token is >= K (1-4; an empty token counts as 0)."
+    ),
+    fmt: str = typer.Option("parquet", "--format", help="Shard format: parquet or npz."),
+    shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (each computes and writes whole shards)."),
+    shard_index: int = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based)."),
+    num_shards: int = typer.Option(
+        1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
+    ),
+):
+    """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (spec section 3)."""
+    from laptnet_cli.conventions import GridConfig
+    from laptnet_cli.gt import generate_gt
+
+    names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
+    generate_gt(
+        dataroot, version, out, splits=split or None, classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
+        min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=workers, shard_index=shard_index,
+        num_shards=num_shards, overwrite=overwrite,
+    )
+
+
 # --- precompute-depth -----------------------------------------------------------------------
 @app.command("precompute-depth")
 def precompute_depth(

@@ -17,6 +17,7 @@ import numpy as np
 import shapely
 
 from laptnet_cli.conventions import GridConfig
+from laptnet_cli.errors import LaptnetError
 
 _EPS = np.finfo(np.float64).eps
 _POLYGON = 3
@@ -186,3 +187,351 @@ def box_footprints(translation, size, rotation, grid_from_global) -> np.ndarray:
     corners_global = np.einsum("nij,nkj->nki", rot, local) + translation[:, None, :]
     mat = np.asarray(grid_from_global, dtype=np.float64)
     return (corners_global @ mat[:2, :3].T + mat[:2, 3])
+
+
+FORMAT = "laptnet-gt"
+FORMAT_VERSION = 1
+PACKING = "packbits-msb-row-major"
+META_COLUMNS = ("sample_token", "scene_token", "scene_name", "scene_description", "location", "timestamp", "split")
+
+
+def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
+    """The grid's rectangle (one cell wider on each side) in global metres, for the map's STRtree query."""
+    from laptnet_cli.geometry import transform_points
+
+    x0, x1, dx = grid.xbound
+    y0, y1, dy = grid.ybound
+    corners = np.array([[x0 - dx, y0 - dy, 0], [x1 + dx, y0 - dy, 0], [x1 + dx, y1 + dy, 0], [x0 - dx, y1 + dy, 0]])
+    return shapely.Polygon(transform_points(global_from_bev, corners)[:, :2])
+
+
+def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridConfig) -> np.ndarray:
+    """The polygons of ``layer`` near the ego (STRtree query), moved into the grid frame in float64."""
+    candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev))
+    if not candidates:
+        return np.zeros(0, dtype=object)
+    from laptnet_cli.geometry import invert_transform
+
+    mat = invert_transform(global_from_bev)  # grid <- global; its x-y rows do not involve z (heading only)
+    rot, shift = mat[:2, :2].copy(), mat[:2, 3].copy()
+    return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: xy @ rot.T + shift)
+
+
+def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
+    """The bool (H, W) ground-truth grid of every class for one sample (spec §3)."""
+    from laptnet_cli.conventions import BOX_CLASSES
+    from laptnet_cli.geometry import invert_transform
+
+    global_from_bev = dataset.global_from_bev(sample.token)
+    out = {}
+    box_classes = [c for c in classes if c in BOX_CLASSES]
+    if box_classes:
+        boxes = dataset.annotations(sample.token)
+        keep = np.asarray(boxes.visibility) >= min_visibility
+        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep],
+                                 invert_transform(global_from_bev))
+        polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
+        categories = np.asarray(boxes.category, dtype=object)[keep] if len(boxes) else np.zeros(0, dtype=object)
+        for name in box_classes:
+            chosen = np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
+            out[name] = rasterise(polys[chosen], grid)
+    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    if map_classes:
+        expansion = dataset.map(sample.location)
+        for layer in map_classes:
+            out[layer] = rasterise(map_polygons_in_grid(expansion, layer, global_from_bev, grid), grid)
+    return {name: out[name] for name in classes}
+
+
+def pack_grid(grid: np.ndarray) -> np.ndarray:
+    """``numpy.packbits`` of the row-major flattened bool grid (big-endian bit order, spec §3)."""
+    return np.packbits(np.asarray(grid, dtype=bool).reshape(-1))
+
+
+#: popcount of every byte value, to count positive cells in packed grids without unpacking.
+POPCOUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
+
+
+def shard_arrays(dataset, tokens, classes, grid: GridConfig, min_visibility: int, tick=None) -> dict:
+    """Metadata columns (lists / int64 array) and one packed uint8 (N, ceil(H*W/8)) array per class."""
+    nbytes = (grid.H * grid.W + 7) // 8
+    meta = {name: [] for name in META_COLUMNS}
+    packed = {name: np.zeros((len(tokens), nbytes), dtype=np.uint8) for name in classes}
+    for row, token in enumerate(tokens):
+        sample = dataset.sample(token)
+        for name in META_COLUMNS:
+            meta[name].append(sample.token if name == "sample_token" else getattr(sample, name))
+        for name, value in sample_grids(dataset, sample, classes, grid, min_visibility).items():
+            packed[name][row] = pack_grid(value)
+        if tick is not None:
+            tick()
+    meta["timestamp"] = np.asarray(meta["timestamp"], dtype=np.int64)
+    return {"meta": meta, "packed": packed}
+
+
+def arrow_table(arrays: dict, classes):
+    """The Parquet shard's table: metadata columns, then one ``binary`` column per class (spec §3)."""
+    import pyarrow as pa
+
+    meta, packed = arrays["meta"], arrays["packed"]
+    columns = {name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS}
+    for name in classes:
+        data = np.ascontiguousarray(packed[name])
+        n, width = data.shape
+        if n * width >= 2**31:
+            raise LaptnetError(f"--shard-size: a shard of {n} rows exceeds 2 GiB per class column; use a smaller one")
+        offsets = (np.arange(n + 1, dtype=np.int32) * width).astype(np.int32)
+        columns[name] = pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
+    return pa.table(columns)
+
+
+def npz_members(arrays: dict, classes) -> dict:
+    """The NPZ shard's arrays: string columns as fixed-width unicode, ``timestamp`` int64, packed uint8."""
+    meta, packed = arrays["meta"], arrays["packed"]
+    members = {}
+    for name in META_COLUMNS:
+        members[name] = meta[name] if name == "timestamp" else np.asarray(meta[name], dtype=np.str_)
+    for name in classes:
+        members[name] = packed[name]
+    return members
+
+
+
+# --- the gen-gt run: validation, shards, workers, summary -----------------------------------
+
+_WORKER: dict = {}
+
+
+def gt_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, fmt: str) -> dict:
+    """The manifest's fixed keys (spec §3); also what decides whether a folder can be resumed."""
+    from laptnet_cli import __version__
+
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "tool_version": __version__,
+        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
+        "splits": None if splits is None else list(splits),
+        "grid": grid.to_dict(),
+        "classes": list(classes),
+        "min_visibility": int(min_visibility),
+        "packing": PACKING,
+        "shard_format": fmt,
+        "columns": list(META_COLUMNS) + list(classes),
+    }
+
+
+def _init_worker(dataroot, version, counter, settings) -> None:
+    """Worker set-up: reuse the dataset (and loaded maps) inherited through fork, else load it."""
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    ds = _WORKER.get("dataset")
+    if ds is None or str(ds.dataroot) != str(dataroot) or ds.version != version:
+        _WORKER["dataset"] = NuScenesDataset(dataroot, version)
+    _WORKER.update(counter=counter, tick=_tick_counter, settings=settings)
+
+
+def _tick_counter():
+    counter = _WORKER.get("counter")
+    if counter is not None:
+        with counter.get_lock():
+            counter.value += 1
+
+
+def _write_shard(i: int) -> tuple:
+    """Compute and write shard ``i``; returns (i, progress record, positive cells per class)."""
+    writer, classes, grid, min_visibility, fmt = _WORKER["settings"]
+    arrays = shard_arrays(_WORKER["dataset"], writer.plan[i], classes, grid, min_visibility, tick=_WORKER.get("tick"))
+    if fmt == "parquet":
+        record = writer.write_table(i, arrow_table(arrays, classes))
+    else:
+        record = writer.write_npz(i, npz_members(arrays, classes))
+    positives = [int(POPCOUNT[arrays["packed"][name]].sum()) for name in classes]
+    return i, record, positives
+
+
+def _check_inputs(dataset, samples, classes) -> dict:
+    """Fail before writing anything: LIDAR_TOP key frames, map files and layers. Returns repaired counts."""
+    from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL
+
+    for sample in samples:
+        if LIDAR_CHANNEL not in sample.data:
+            raise LaptnetError(f"sample {sample.token} (scene {sample.scene_name}) has no {LIDAR_CHANNEL} key frame; "
+                               "the grid frame is its ego pose")
+    repaired = {}
+    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    for location in sorted({s.location for s in samples}) if map_classes else []:
+        expansion = dataset.map(location)
+        for layer in map_classes:
+            expansion.polygons(layer)  # builds the layer and its STRtree once, before workers fork
+            repaired[layer] = repaired.get(layer, 0) + int(expansion.repaired.get(layer, 0))
+    return repaired
+
+
+def generate_gt(
+    dataroot,
+    version: str,
+    out,
+    splits=None,
+    classes=None,
+    grid: GridConfig = GridConfig(),
+    min_visibility: int = 0,
+    fmt: str = "parquet",
+    shard_size: int = 1000,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    console=None,
+) -> dict:
+    """Write the GT shards of every selected sample (spec §3) and, when all are done, the manifest.
+
+    Resumable: shards finished by an earlier run with the same settings (and checksums) are kept.
+    Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...).
+    """
+    import multiprocessing as mp
+    import time
+
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from laptnet_cli.conventions import DEFAULT_CLASSES, validate_classes
+    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.shards import ShardWriter, check_job_split, plan_shards
+
+    console = console or Console(stderr=True)
+    classes = validate_classes(DEFAULT_CLASSES if classes is None else classes)
+    if fmt not in ("parquet", "npz"):
+        raise LaptnetError(f"--format: expected parquet or npz, got '{fmt}'")
+    if int(min_visibility) != min_visibility or min_visibility < 0:
+        raise LaptnetError(f"--min-visibility: expected a whole number >= 0, got {min_visibility}")
+    if workers < 1:
+        raise LaptnetError(f"--workers: must be at least 1, got {workers}")
+    if shard_size < 1:
+        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    check_job_split(shard_index, num_shards)
+    start = time.perf_counter()
+
+    dataset = NuScenesDataset(dataroot, version)
+    samples = dataset.samples(splits)
+    if not samples:
+        which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
+        raise LaptnetError(f"--split: {which} of {dataset.version_dir} hold no samples")
+    repaired = _check_inputs(dataset, samples, classes)
+
+    plan = plan_shards([s.token for s in samples], shard_size)
+    header = gt_header(dataset, splits, classes, grid, min_visibility, fmt)
+    writer = ShardWriter(out, header, ".parquet" if fmt == "parquet" else ".npz", plan, overwrite=overwrite)
+    pending = writer.pending(shard_index, num_shards)
+    mine = [i for i in range(len(plan)) if i % num_shards == shard_index]
+    kept = [i for i in mine if i not in set(pending)]
+    todo = sum(len(plan[i]) for i in pending)
+    positives = np.zeros(len(classes), dtype=np.int64)
+    settings = (writer, classes, grid, int(min_visibility), fmt)
+
+    columns = [
+        TextColumn("[bold]gen-gt[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+    ]
+    with Progress(*columns, console=console, disable=not progress, transient=False) as bar:
+        task = bar.add_task("gen-gt", total=todo, rate="")
+        t0 = time.perf_counter()
+
+        def show(done: int) -> None:
+            rate = done / max(time.perf_counter() - t0, 1e-9)
+            bar.update(task, completed=done, rate=f"{rate:.0f} samples/s")
+
+        if workers == 1 or len(pending) <= 1:
+            done = [0]
+
+            def tick():
+                done[0] += 1
+                if done[0] % 8 == 0 or done[0] == todo:
+                    show(done[0])
+
+            _WORKER.update(dataset=dataset, counter=None, tick=tick, settings=settings)
+            try:
+                for i in pending:
+                    _, _, pos = _write_shard(i)
+                    positives += pos
+            finally:
+                _WORKER.clear()
+        else:
+            methods = mp.get_all_start_methods()
+            ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+            counter = ctx.Value("q", 0)
+            _WORKER["dataset"] = dataset  # inherited by forked workers (maps already loaded); spawned ones reload
+            try:
+                with ctx.Pool(min(workers, len(pending)), initializer=_init_worker,
+                              initargs=(str(dataset.dataroot), dataset.version, counter, settings)) as pool:
+                    results = pool.imap_unordered(_write_shard, pending)
+                    remaining = len(pending)
+                    while remaining:
+                        try:
+                            _, _, pos = results.next(timeout=0.2)
+                        except mp.TimeoutError:
+                            show(counter.value)
+                            continue
+                        positives += pos
+                        remaining -= 1
+                        show(counter.value)
+            finally:
+                _WORKER.clear()
+        show(todo)
+    manifest = writer.finalize()
+    computed_rows = todo
+
+    # Kept shards count towards the class fractions too: popcount of their packed bytes.
+    if kept:
+        from laptnet_cli.gt_reader import shard_positives
+
+        for i in kept:
+            positives += shard_positives(writer.out_dir / writer.shard_name(i), classes, (grid.H * grid.W + 7) // 8)
+    rows = sum(len(plan[i]) for i in mine)
+    seconds = time.perf_counter() - start
+    summary = {
+        "samples": len(samples),
+        "job_samples": rows,
+        "computed": computed_rows,
+        "kept": rows - computed_rows,
+        "shards": len(plan),
+        "shards_written": len(pending),
+        "shards_kept": len(kept),
+        "seconds": seconds,
+        "load_seconds": dataset.load_seconds,
+        "samples_per_second": computed_rows / max(time.perf_counter() - t0, 1e-9) if computed_rows else 0.0,
+        "positive_fraction": {name: (float(positives[k]) / (rows * grid.H * grid.W) if rows else float("nan"))
+                              for k, name in enumerate(classes)},
+        "repaired_polygons": repaired,
+        "manifest": str(manifest) if manifest else None,
+        "out": str(writer.out_dir),
+    }
+    if progress:
+        print_summary(summary, console)
+    return summary
+
+
+def print_summary(summary: dict, console) -> None:
+    """Samples, shards, time, per-class positive-cell fraction, repaired polygons, manifest state."""
+    from rich.table import Table
+
+    console.print(
+        f"{summary['job_samples']} of {summary['samples']} samples in this job, {summary['shards']} shard(s) in all: "
+        f"{summary['shards_written']} written ({summary['computed']} samples, "
+        f"{summary['samples_per_second']:.0f} samples/s), {summary['shards_kept']} kept from an earlier run; "
+        f"{summary['seconds']:.1f} s in all (dataset load {summary['load_seconds']:.1f} s)"
+    )
+    table = Table(title="positive cells per class (samples of this job)")
+    table.add_column("class")
+    table.add_column("fraction", justify="right")
+    for name, frac in summary["positive_fraction"].items():
+        table.add_row(name, f"{100 * frac:.2f} %")
+    console.print(table)
+    if summary["repaired_polygons"]:
+        parts = ", ".join(f"{layer}: {n}" for layer, n in summary["repaired_polygons"].items())
+        console.print(f"map polygons repaired with make_valid: {parts}")
+    if summary["manifest"]:
+        console.print(f"wrote {summary['manifest']}")
+    else:
+        console.print(f"{summary['out']}: shards of other jobs are still missing; the last job writes manifest.json")
