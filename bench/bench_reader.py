@@ -2,9 +2,10 @@
 
 Writes tables with the record counts of v1.0-trainval times --scale (1.0: 2.63 M sample_data and
 ego_pose records, 1.17 M annotations, 34149 samples) into a temporary folder, then loads them in
-two fresh subprocesses each: the straightforward baseline (json.load every table into token ->
-record dicts plus the devkit's reverse index) and ``NuScenesDataset``. Prints seconds and peak
-memory (max RSS) of each and the ratios. Measures only; asserts nothing.
+fresh subprocesses: the straightforward baseline (json.load every table into token -> record dicts
+plus the devkit's reverse index), ``NuScenesDataset`` building its index, and ``NuScenesDataset``
+again served from its index cache (what every later command on the same folder gets). Prints
+seconds and peak memory (max RSS) of each and the ratios. Measures only; asserts nothing.
 
     python bench/bench_reader.py --scale 0.1
 """
@@ -13,7 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -94,12 +96,14 @@ LAPTNET = r"""
 import sys
 from laptnet_cli.nuscenes import NuScenesDataset
 ds = NuScenesDataset(sys.argv[1], sys.argv[2])
+assert ds.from_cache == (sys.argv[3] == "cached")
 """
 
 
 def timed(code: str, *args: str) -> tuple[float, float]:
     start = time.perf_counter()
-    wrapper = code + "\nimport resource; print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    # VmHWM is the peak RSS of this process image (ru_maxrss would include the parent's at fork)
+    wrapper = code + "\nprint([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])"
     out = subprocess.run([sys.executable, "-c", wrapper, *args], check=True, capture_output=True, text=True).stdout
     return time.perf_counter() - start, int(out.split()[-1]) / 1024 / 1024
 
@@ -116,10 +120,18 @@ def main() -> None:
         size = sum(p.stat().st_size for p in vdir.iterdir()) / 1e6
         print(f"tables: {counts} ({size:.0f} MB, written in {time.perf_counter() - t0:.1f} s)")
         base = min((timed(BASELINE, str(vdir)) for _ in range(args.repeat)), key=lambda r: r[0])
-        ours = min((timed(LAPTNET, tmp, "v1.0-bench") for _ in range(args.repeat)), key=lambda r: r[0])
+        os.environ["LAPTNET_CACHE_DIR"] = str(Path(tmp) / "cache")
+        runs = []
+        for _ in range(args.repeat):
+            shutil.rmtree(Path(tmp) / "cache", ignore_errors=True)
+            runs.append((timed(LAPTNET, tmp, "v1.0-bench", "fresh"), timed(LAPTNET, tmp, "v1.0-bench", "cached")))
+        ours = min((r[0] for r in runs), key=lambda r: r[0])
+        cached = min((r[1] for r in runs), key=lambda r: r[0])
         print(f"baseline (json.load + devkit-style index): {base[0]:6.2f} s  peak {base[1]:6.2f} GiB")
-        print(f"laptnet NuScenesDataset:                   {ours[0]:6.2f} s  peak {ours[1]:6.2f} GiB")
-        print(f"ratio baseline/laptnet: time {base[0] / ours[0]:.2f}x  memory {base[1] / ours[1]:.2f}x")
+        print(f"laptnet NuScenesDataset, first load:       {ours[0]:6.2f} s  peak {ours[1]:6.2f} GiB")
+        print(f"laptnet NuScenesDataset, index cached:     {cached[0]:6.2f} s  peak {cached[1]:6.2f} GiB")
+        print(f"ratio baseline/laptnet first load: time {base[0] / ours[0]:.2f}x  memory {base[1] / ours[1]:.2f}x")
+        print(f"ratio baseline/laptnet cached:     time {base[0] / cached[0]:.2f}x  memory {base[1] / cached[1]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -167,3 +167,30 @@ def test_info_reports_counts_and_missing_files(root):
     assert summary["boxes"] == {"vehicle": 1, "human": 1, "movable_object": 1}
     assert summary["files_checked"] == 8 and len(summary["missing_files"]) == 8
     assert "map expansion file missing" in summary["maps"]["singapore-onenorth"]["error"]
+
+
+def test_index_cache_serves_the_second_load_and_notices_edits(root, tmp_path, monkeypatch):
+    monkeypatch.setenv("LAPTNET_CACHE_DIR", str(tmp_path / "cache"))
+    first = NuScenesDataset(root, VERSION)
+    second = NuScenesDataset(root, VERSION)
+    assert not first.from_cache and second.from_cache
+    assert [s.token for s in second.samples()] == [s.token for s in first.samples()]
+    assert np.array_equal(second.annotations("scene-0001_k0").size, first.annotations("scene-0001_k0").size)
+    assert second.sample_data("scene-0001_k1_cam").camera_intrinsic.tolist() == first.sample_data("scene-0001_k1_cam").camera_intrinsic.tolist()
+    # an edited table is read again, not served from the stale index
+    path = root / VERSION / "scene.json"
+    scenes = json.loads(path.read_text())
+    scenes[0]["description"] = "Edited, rain"
+    path.write_text(json.dumps(scenes))
+    third = NuScenesDataset(root, VERSION)
+    assert not third.from_cache and third.scenes[1].description == "Edited, rain"
+    # a splits.json appearing changes the index too
+    (root / VERSION / "splits.json").write_text(json.dumps({"val": ["scene-0001"]}))
+    assert NuScenesDataset(root, VERSION).scenes[0].split == "val"
+    monkeypatch.setenv("LAPTNET_CACHE_DIR", "")
+    assert not NuScenesDataset(root, VERSION).from_cache
+    # a corrupt cache file is ignored
+    monkeypatch.setenv("LAPTNET_CACHE_DIR", str(tmp_path / "cache"))
+    for f in (tmp_path / "cache").iterdir():
+        f.write_bytes(b"not a pickle")
+    assert not NuScenesDataset(root, VERSION).from_cache

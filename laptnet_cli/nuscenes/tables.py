@@ -10,7 +10,10 @@ stops with a one-line message that names the file, the record and the field.
 from __future__ import annotations
 
 import gc
+import hashlib
 import json
+import os
+import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,6 +21,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from laptnet_cli import __version__
 from laptnet_cli.conventions import LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import heading_only, rigid_transform
@@ -159,13 +163,39 @@ def _vectors(path: Path, records: list, name: str, length: int) -> np.ndarray:
     return np.zeros((0, length))
 
 
+CACHE_FORMAT = 1
+
+
+def index_cache_path(version_dir: Path) -> Optional[Path]:
+    """Where the index of a version folder is cached, or None when caching is off.
+
+    ``$LAPTNET_CACHE_DIR`` (default ``~/.cache/laptnet``; empty string: no cache). The key covers
+    the folder, the size and mtime of every table and of ``splits.json``, and the tool version, so
+    an edited table is never served from a stale index.
+    """
+    root = os.environ.get("LAPTNET_CACHE_DIR")
+    if root == "":
+        return None
+    root_dir = Path(root) if root else Path.home() / ".cache" / "laptnet"
+    stats = []
+    for name in REQUIRED_TABLES + ("splits",):
+        path = version_dir / f"{name}.json"
+        if path.exists():
+            st = path.stat()
+            stats.append((name, st.st_size, st.st_mtime_ns))
+    key = json.dumps([str(version_dir), stats, __version__, CACHE_FORMAT])
+    return root_dir / f"index-{hashlib.sha256(key.encode()).hexdigest()[:32]}.pkl"
+
+
 class NuScenesDataset:
     """An indexed nuScenes-format dataset: ``NuScenesDataset(dataroot, version)``.
 
-    Loads the 13 tables of ``DATAROOT/<version>/`` once; ``load_seconds`` says how long it took.
+    Loads the 13 tables of ``DATAROOT/<version>/`` once and caches the resulting index (see
+    :func:`index_cache_path`), so that later commands on the same folder start in a second or two;
+    ``load_seconds`` says how long loading took and ``from_cache`` whether the cache served it.
     """
 
-    def __init__(self, dataroot, version: str):
+    def __init__(self, dataroot, version: str, use_cache: bool = True):
         start = time.perf_counter()
         self.dataroot = Path(dataroot).expanduser().resolve()
         self.version = version
@@ -180,12 +210,48 @@ class NuScenesDataset:
             if not (self.version_dir / f"{name}.json").exists():
                 raise LaptnetError(f"{self.version_dir / (name + '.json')}: table missing")
         self._maps: dict = {}
-        self._index_small_tables()
-        self._index_sample_data()
-        self._index_annotations()
-        self._index_scenes_and_samples()
-        gc.collect()
+        cache = index_cache_path(self.version_dir) if use_cache else None
+        self.from_cache = cache is not None and self._load_cache(cache)
+        if not self.from_cache:
+            self._index_small_tables()
+            self._index_sample_data()
+            self._index_annotations()
+            self._index_scenes_and_samples()
+            gc.collect()
+            if cache is not None:
+                self._save_cache(cache)
         self.load_seconds = time.perf_counter() - start
+
+    _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir")
+
+    def _load_cache(self, path: Path) -> bool:
+        try:
+            with open(path, "rb") as f:
+                gc.disable()
+                try:
+                    state = pickle.load(f)
+                finally:
+                    gc.enable()
+        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, TypeError, ValueError):
+            return False
+        if not isinstance(state, dict) or state.get("_cache_format") != CACHE_FORMAT:
+            return False
+        state.pop("_cache_format")
+        self.__dict__.update(state)
+        return True
+
+    def _save_cache(self, path: Path) -> None:
+        """Best effort: a read-only or full cache folder only costs the next load its speed."""
+        state = {k: v for k, v in self.__dict__.items() if k not in self._NOT_CACHED}
+        state["_cache_format"] = CACHE_FORMAT
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(tmp, "wb") as f:
+                pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        except OSError:
+            tmp.unlink(missing_ok=True)
 
     # -- loading ---------------------------------------------------------------------------
     def _table(self, name: str, fields: tuple) -> tuple[Path, list]:
