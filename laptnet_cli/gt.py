@@ -166,11 +166,12 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
 _BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
 
 
-def box_footprints(translation, size, rotation, grid_from_global) -> np.ndarray:
+def box_footprints(translation, size, rotation, global_from_bev) -> np.ndarray:
     """(N, 4, 2) grid-frame x-y of the bottom corners of 3D boxes given in the global frame.
 
     ``size`` is nuScenes' ``[width, length, height]`` (length along the box's x, its heading);
-    ``rotation`` (N, 4) wxyz. Float64 throughout (global coordinates are thousands of metres).
+    ``rotation`` (N, 4) wxyz. Float64 throughout, and the ego position is subtracted before any
+    rotation, so that thousands-of-metres global coordinates cost no precision.
     """
     from laptnet_cli.geometry import quaternion_to_rotation
 
@@ -184,9 +185,9 @@ def box_footprints(translation, size, rotation, grid_from_global) -> np.ndarray:
     local[:, :, 1] = _BOTTOM_CORNERS[None, :, 1] * size[:, None, 0]
     local[:, :, 2] = -0.5 * size[:, None, 2]
     rot = quaternion_to_rotation(np.asarray(rotation, dtype=np.float64).reshape(-1, 4))
-    corners_global = np.einsum("nij,nkj->nki", rot, local) + translation[:, None, :]
-    mat = np.asarray(grid_from_global, dtype=np.float64)
-    return (corners_global @ mat[:2, :3].T + mat[:2, 3])
+    mat = np.asarray(global_from_bev, dtype=np.float64)
+    relative = np.einsum("nij,nkj->nki", rot, local) + (translation - mat[:3, 3])[:, None, :]  # global axes, ego origin
+    return relative @ mat[:3, :2]  # = R^T (p - t), x-y rows only
 
 
 FORMAT = "laptnet-gt"
@@ -210,17 +211,14 @@ def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridC
     candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev))
     if not candidates:
         return np.zeros(0, dtype=object)
-    from laptnet_cli.geometry import invert_transform
-
-    mat = invert_transform(global_from_bev)  # grid <- global; its x-y rows do not involve z (heading only)
-    rot, shift = mat[:2, :2].copy(), mat[:2, 3].copy()
-    return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: xy @ rot.T + shift)
+    mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
+    rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
+    return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: (xy - origin) @ rot)  # R^T (p - t)
 
 
 def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
     """The bool (H, W) ground-truth grid of every class for one sample (spec §3)."""
     from laptnet_cli.conventions import BOX_CLASSES
-    from laptnet_cli.geometry import invert_transform
 
     global_from_bev = dataset.global_from_bev(sample.token)
     out = {}
@@ -228,8 +226,7 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
     if box_classes:
         boxes = dataset.annotations(sample.token)
         keep = np.asarray(boxes.visibility) >= min_visibility
-        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep],
-                                 invert_transform(global_from_bev))
+        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
         categories = np.asarray(boxes.category, dtype=object)[keep] if len(boxes) else np.zeros(0, dtype=object)
         for name in box_classes:

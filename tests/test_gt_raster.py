@@ -153,13 +153,12 @@ def test_random_boxes_equal_brute_force():
         q_ego = Quaternion(axis=[0, 0, 1], angle=yaw)
         global_from_grid = q_ego.transformation_matrix
         global_from_grid[:3, 3] = ego
-        grid_from_global = np.linalg.inv(global_from_grid)
         n = int(rng.integers(1, 40))
         local = np.c_[rng.uniform(-55, 55, (n, 2)), rng.uniform(-1, 1, n)]
         centres = local @ global_from_grid[:3, :3].T + ego
         sizes = np.c_[rng.uniform(0.3, 3, n), rng.uniform(0.3, 12, n), rng.uniform(0.5, 4, n)]
         rots = np.array([Quaternion(axis=[0, 0, 1], angle=a).elements for a in rng.uniform(-np.pi, np.pi, n)])
-        corners = box_footprints(centres, sizes, rots, grid_from_global)
+        corners = box_footprints(centres, sizes, rots, global_from_grid)
         polys = list(shapely.polygons(corners))
         np.testing.assert_array_equal(rasterise(polys, DEFAULT), brute_fast(polys, DEFAULT), err_msg=f"case {case}")
 
@@ -170,11 +169,11 @@ def test_box_footprints_match_devkit_box_with_pitch_and_roll():
     rng = np.random.default_rng(3)
     ego_q = Quaternion(axis=[0.1, -0.05, 1.0], angle=0.7)
     ego_t = np.array([1234.5, 2345.6, 0.3])
-    grid_from_global = np.linalg.inv(np.r_[np.c_[ego_q.rotation_matrix, ego_t], [[0, 0, 0, 1]]])
+    global_from_grid = np.r_[np.c_[ego_q.rotation_matrix, ego_t], [[0, 0, 0, 1]]]
     centres = ego_t + rng.uniform(-40, 40, (10, 3))
     sizes = rng.uniform(0.5, 6, (10, 3))
     quats = [Quaternion(axis=rng.normal(size=3), angle=rng.uniform(-3, 3)) for _ in range(10)]
-    got = box_footprints(centres, sizes, np.array([q.elements for q in quats]), grid_from_global)
+    got = box_footprints(centres, sizes, np.array([q.elements for q in quats]), global_from_grid)
     for k in range(10):
         box = Box(centres[k], sizes[k], quats[k])
         box.translate(-ego_t)

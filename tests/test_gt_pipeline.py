@@ -1,0 +1,397 @@
+"""gen-gt end to end on the hand-made tables (tests/handmade.py) plus a hand-written map expansion.
+
+Expectations are computed independently from the raw JSON tables with pyquaternion, the devkit's
+Box and shapely ``covers`` on every cell centre; Parquet shards are also read with plain pyarrow.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import shapely
+from pyquaternion import Quaternion
+
+from handmade import VERSION, make_dataset
+from laptnet_cli.conventions import GridConfig
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.gt import generate_gt
+from laptnet_cli.gt_reader import GroundTruth
+
+CLASSES = ["vehicle", "human", "movable_object", "drivable_area", "walkway", "carpark_area"]
+GRID = GridConfig((-20.0, 20.0, 0.5), (-15.0, 15.0, 0.25))  # H = 80, W = 120: non-square, dx != dy
+
+
+def _extra_boxes():
+    """More boxes (rotated ego in scene-0002, headings, visibility levels) on top of the hand-made three."""
+    boxes = []
+    specs = [  # sample, instance (-> category), visibility, centre, size [w, l, h], yaw deg
+        ("scene-0002_k1", "i_car", "1", (97.3, 207.1, 0.8), (1.9, 4.6, 1.6), 30.0),
+        ("scene-0002_k1", "i_car", "3", (110.0, 195.5, 0.8), (2.1, 5.2, 1.7), -75.0),
+        ("scene-0002_k1", "i_ped", "4", (101.2, 198.4, 0.9), (0.7, 0.8, 1.8), 10.0),
+        ("scene-0002_k1", "i_cone", "", (104.4, 192.6, 0.3), (0.9, 1.3, 0.7), 45.0),
+        ("scene-0001_k1", "i_car", "2", (515.0, 196.0, 0.8), (2.0, 4.4, 1.5), 90.0),
+        ("scene-0001_k1", "i_cone", "4", (498.6, 203.2, 0.3), (1.1, 1.1, 0.7), 0.0),
+    ]
+    for k, (sample, inst, vis, centre, size, yaw) in enumerate(specs):
+        boxes.append({"token": f"a_extra{k}", "sample_token": sample, "instance_token": inst, "visibility_token": vis,
+                      "translation": list(centre), "size": list(size),
+                      "rotation": list(Quaternion(axis=[0, 0, 1], degrees=yaw).elements), "attribute_tokens": [],
+                      "num_lidar_pts": 0, "num_radar_pts": 0, "prev": "", "next": ""})
+    return boxes
+
+
+def _write_map(root: Path) -> None:
+    """Map layers near both egos: a drivable area with a hole, walkways, one self-intersecting carpark."""
+    nodes, polygons = [], []
+
+    def polygon(exterior, holes=()):
+        token = f"p{len(polygons)}"
+        def ids(ring):
+            out = []
+            for x, y in ring:
+                out.append(f"n{len(nodes)}")
+                nodes.append({"token": out[-1], "x": float(x), "y": float(y)})
+            return out
+        polygons.append({"token": token, "exterior_node_tokens": ids(exterior),
+                         "holes": [{"node_tokens": ids(h)} for h in holes]})
+        return token
+
+    da1 = polygon([(485, 185), (530, 186), (526, 214), (490, 212)], [[(503, 196), (512, 196), (508, 204)]])
+    da2 = polygon([(90, 190), (112, 188), (110, 212), (94, 209), (99, 200)])
+    far = polygon([(4000, 4000), (4010, 4000), (4010, 4010)])  # never near an ego
+    ww1 = polygon([(495, 212.5), (520, 213), (520, 216), (495, 215)])
+    ww2 = polygon([(86, 195), (92.5, 195), (92.5, 206), (86, 206)])
+    bow = polygon([(505, 188), (515, 198), (515, 188), (505, 198)])  # bowtie: repaired with make_valid
+    data = {
+        "version": "1.3", "node": nodes, "polygon": polygons, "line": [],
+        "drivable_area": [{"token": "da0", "polygon_tokens": [da1, da2]}, {"token": "da1", "polygon_tokens": [far]}],
+        "walkway": [{"token": "w0", "polygon_token": ww1}, {"token": "w1", "polygon_token": ww2}],
+        "carpark_area": [{"token": "c0", "polygon_token": bow, "orientation": 0.0, "road_block_token": ""}],
+        "road_segment": [], "road_block": [], "ped_crossing": [], "stop_line": [],  # no "lane" layer
+    }
+    path = root / "maps" / "expansion" / "singapore-onenorth.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = make_dataset(tmp_path_factory.mktemp("gt") / "data")
+    ann_path = root / VERSION / "sample_annotation.json"
+    anns = json.loads(ann_path.read_text()) + _extra_boxes()
+    ann_path.write_text(json.dumps(anns))
+    _write_map(root)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _no_index_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("LAPTNET_CACHE_DIR", str(tmp_path / "cache"))
+
+
+def run(world, out, **kw):
+    kw.setdefault("classes", CLASSES)
+    kw.setdefault("grid", GRID)
+    kw.setdefault("progress", False)
+    return generate_gt(world, VERSION, out, **kw)
+
+
+# --- independent expectation from the raw tables ------------------------------------------------
+def _tables(root):
+    return {name: json.loads((root / VERSION / f"{name}.json").read_text())
+            for name in ("sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
+                         "instance", "category")}
+
+
+def expected_grids(root, sample_token, grid, min_visibility=0):
+    t = _tables(root)
+    sensor_channel = {s["token"]: s["channel"] for s in t["sensor"]}
+    calib_channel = {c["token"]: sensor_channel[c["sensor_token"]] for c in t["calibrated_sensor"]}
+    lidar = next(sd for sd in t["sample_data"] if sd["sample_token"] == sample_token and sd["is_key_frame"]
+                 and calib_channel[sd["calibrated_sensor_token"]] == "LIDAR_TOP")
+    pose = next(p for p in t["ego_pose"] if p["token"] == lidar["ego_pose_token"])
+    q = Quaternion(pose["rotation"])
+    yaw = np.arctan2(q.rotation_matrix[1, 0], q.rotation_matrix[0, 0])
+    ego_q, ego_t = Quaternion(axis=[0, 0, 1], angle=yaw), np.array(pose["translation"], dtype=float)
+
+    x0, _, dx = grid.xbound
+    y0, _, dy = grid.ybound
+    xs = x0 + (np.arange(grid.H) + 0.5) * dx
+    ys = y0 + (np.arange(grid.W) + 0.5) * dy
+    points = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
+
+    def cover(polys):
+        out = np.zeros((grid.H, grid.W), dtype=bool)
+        for p in polys:
+            out |= shapely.covers(p, points)
+        return out
+
+    from nuscenes.utils.data_classes import Box
+
+    cat_of_instance = {i["token"]: next(c["name"] for c in t["category"] if c["token"] == i["category_token"])
+                       for i in t["instance"]}
+    boxes = {"vehicle": [], "human": [], "movable_object": []}
+    for a in t["sample_annotation"]:
+        if a["sample_token"] != sample_token or int(a["visibility_token"] or 0) < min_visibility:
+            continue
+        box = Box(a["translation"], a["size"], Quaternion(a["rotation"]))
+        box.translate(-ego_t)
+        box.rotate(ego_q.inverse)
+        cat = cat_of_instance[a["instance_token"]]
+        boxes[cat.split(".")[0]].append(shapely.Polygon(box.bottom_corners()[:2].T))
+    out = {name: cover(polys) for name, polys in boxes.items()}
+    shapes = dict(boxes)
+
+    m = json.loads((root / "maps" / "expansion" / "singapore-onenorth.json").read_text())
+    node = {n["token"]: (n["x"], n["y"]) for n in m["node"]}
+    poly_rec = {p["token"]: p for p in m["polygon"]}
+    rot = ego_q.inverse.rotation_matrix[:2, :2]
+
+    def local(tokens):
+        xy = np.array([node[k] for k in tokens]) - ego_t[:2]
+        return xy @ rot.T
+
+    for layer in ("drivable_area", "walkway", "carpark_area"):
+        tokens = [tok for r in m[layer] for tok in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
+        polys = []
+        for tok in tokens:
+            rec = poly_rec[tok]
+            poly = shapely.Polygon(local(rec["exterior_node_tokens"]), [local(h["node_tokens"]) for h in rec["holes"]])
+            polys.append(poly if poly.is_valid else shapely.make_valid(poly))
+        out[layer] = cover(polys)
+        shapes[layer] = polys
+    out["_boundary_distance"] = {
+        name: (np.min([shapely.distance(p.boundary, points) for p in polys], axis=0) if polys
+               else np.full(points.shape, np.inf)) for name, polys in shapes.items()
+    }
+    return out
+
+
+def assert_grid_equal(got, expect, name, msg=""):
+    """Equal on every cell, except where the centre lies within 1e-6 m of the expected boundary.
+
+    Two float64 evaluations of one transform (ours, and pyquaternion/devkit Box here) differ by
+    ~1e-13 m, which decides a centre lying exactly on an edge either way; the rasteriser itself is
+    checked bit-exactly against covers on identical inputs in test_gt_raster.py.
+    """
+    diff = got != expect[name]
+    near = expect["_boundary_distance"][name] < 1e-6
+    assert not (diff & ~near).any(), f"{msg} {name}: {np.argwhere(diff & ~near)[:5].tolist()}"
+    assert diff.sum() <= 8, f"{msg} {name}: {diff.sum()} boundary cells differ"
+
+
+# --- tests ----------------------------------------------------------------------------------------
+def test_grids_match_independent_expectation_incl_rotated_ego(world, tmp_path):
+    summary = run(world, tmp_path / "gt", shard_size=3)
+    assert summary["repaired_polygons"] == {"drivable_area": 0, "walkway": 0, "carpark_area": 1}
+    gt = GroundTruth.open(tmp_path / "gt")
+    assert gt.tokens == ["scene-0001_k0", "scene-0001_k1", "scene-0002_k0", "scene-0002_k1"]
+    assert gt.classes == tuple(CLASSES) and (gt.H, gt.W) == (80, 120)
+    nonempty = {c: 0 for c in CLASSES}
+    for token in gt.tokens:
+        got, expect = gt.grids(token), expected_grids(world, token, GRID)
+        for name in CLASSES:
+            assert_grid_equal(got[name], expect, name, token)
+            nonempty[name] += bool(expect[name].any())
+    assert all(nonempty.values()), nonempty  # every class is exercised somewhere
+    # scene-0002 has a 90 deg ego yaw: its boxes and polygons are seen rotated
+    assert expected_grids(world, "scene-0002_k1", GRID)["vehicle"].sum() > 50
+    frac = summary["positive_fraction"]["vehicle"]
+    total = sum(expected_grids(world, tk, GRID)["vehicle"].sum() for tk in gt.tokens)
+    assert frac == pytest.approx(total / (4 * 80 * 120))
+
+
+def test_hand_worked_car_cells(world, tmp_path):
+    # a_car: centre (510, 200), ego of scene-0001_k0 at (500, 200) yaw 0, size w=2 l=4: x in [8, 12], y in [-1, 1]
+    run(world, tmp_path / "gt", classes=["vehicle"], grid=GridConfig())
+    grid = GroundTruth.open(tmp_path / "gt").grids("scene-0001_k0")["vehicle"]
+    expect = np.zeros((200, 200), dtype=bool)
+    expect[116:124, 98:102] = True  # x centres 8.25..11.75, y centres -0.75..0.75
+    np.testing.assert_array_equal(grid, expect)
+
+
+def test_min_visibility_removes_exactly_the_boxes_below(world, tmp_path):
+    for k in (2, 3):
+        run(world, tmp_path / f"v{k}", min_visibility=k, classes=["vehicle", "human", "movable_object"])
+        gt = GroundTruth.open(tmp_path / f"v{k}")
+        assert gt.manifest["min_visibility"] == k
+        for token in gt.tokens:
+            expect = expected_grids(world, token, GRID, min_visibility=k)
+            for name, grid in gt.grids(token).items():
+                assert_grid_equal(grid, expect, name, f"{token} K={k}")
+    # scene-0002_k1: the vis-1 car goes at K=2 while the vis-3 car stays; the '' cone goes, the vis-4 ped stays
+    full = expected_grids(world, "scene-0002_k1", GRID)
+    k2 = GroundTruth.open(tmp_path / "v2").grids("scene-0002_k1")
+    assert 0 < k2["vehicle"].sum() < full["vehicle"].sum()
+    assert k2["human"].sum() == full["human"].sum() > 0
+    assert not k2["movable_object"].any() and full["movable_object"].any()
+
+
+def test_parquet_with_plain_pyarrow_and_npz_agree(world, tmp_path):
+    run(world, tmp_path / "pq", shard_size=3)
+    run(world, tmp_path / "npz", shard_size=3, fmt="npz")
+    manifest = json.loads((tmp_path / "pq" / "manifest.json").read_text())
+    assert manifest["format"] == "laptnet-gt" and manifest["packing"] == "packbits-msb-row-major"
+    assert manifest["grid"] == {"xbound": [-20.0, 20.0, 0.5], "ybound": [-15.0, 15.0, 0.25], "H": 80, "W": 120}
+    assert manifest["classes"] == CLASSES and manifest["rows"] == 4 and manifest["min_visibility"] == 0
+    assert [s["file"] for s in manifest["shards"]] == ["part-00000.parquet", "part-00001.parquet"]
+    assert manifest["dataset"] == {"dataroot": str(Path(world).resolve()), "version": VERSION}
+    # plain pyarrow + numpy, following the spec only
+    table = pq.read_table([tmp_path / "pq" / s["file"] for s in manifest["shards"]][0])
+    assert table.column_names == ["sample_token", "scene_token", "scene_name", "scene_description", "location",
+                                  "timestamp", "split"] + CLASSES
+    assert str(table.schema.field("timestamp").type) == "int64"
+    assert all(str(table.schema.field(c).type) == "binary" for c in CLASSES)
+    rows = table.to_pylist()
+    assert [r["sample_token"] for r in rows] == ["scene-0001_k0", "scene-0001_k1", "scene-0002_k0"]
+    assert rows[2]["scene_description"] == "Night, rain, parking lot" and rows[2]["split"] == "train"
+    assert rows[0]["timestamp"] == 11_000_000
+    npz_files = sorted((tmp_path / "npz").glob("part-*.npz"))
+    assert len(npz_files) == 2
+    with np.load(npz_files[0]) as npz:
+        assert list(npz["sample_token"]) == [r["sample_token"] for r in rows]
+        assert npz["timestamp"].dtype == np.int64
+        for r_idx, row in enumerate(rows):
+            expect = expected_grids(world, row["sample_token"], GRID)
+            for name in CLASSES:
+                raw = np.frombuffer(row[name], dtype=np.uint8)
+                assert raw.size == (80 * 120 + 7) // 8
+                grid = np.unpackbits(raw)[: 80 * 120].reshape(80, 120).astype(bool)
+                assert_grid_equal(grid, expect, name, row["sample_token"])
+                assert npz[name].dtype == np.uint8 and npz[name].shape == (3, 1200)
+                np.testing.assert_array_equal(npz[name][r_idx], raw)
+    a, b = GroundTruth.open(tmp_path / "pq"), GroundTruth.open(tmp_path / "npz")
+    assert a.tokens == b.tokens
+    for sa, sb in zip(a, b):
+        assert sa.token == sb.token and sa.meta == sb.meta
+        for name in CLASSES:
+            np.testing.assert_array_equal(sa.grids[name], sb.grids[name])
+
+
+def _shard_bytes(out):
+    return {p.name: p.read_bytes() for p in sorted(Path(out).glob("part-*"))}
+
+
+def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monkeypatch):
+    import laptnet_cli.gt as gt_mod
+
+    run(world, tmp_path / "ref", shard_size=1)
+    reference = _shard_bytes(tmp_path / "ref")
+    assert len(reference) == 4
+
+    # An interrupted run: the third shard's table build raises (as Ctrl-C would) after two shards are written.
+    real = gt_mod.arrow_table
+    calls = {"n": 0}
+
+    def flaky(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gt_mod, "arrow_table", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        run(world, tmp_path / "cut", shard_size=1)
+    monkeypatch.setattr(gt_mod, "arrow_table", real)
+    assert not (tmp_path / "cut" / "manifest.json").exists()
+    assert len(_shard_bytes(tmp_path / "cut")) == 2
+    with pytest.raises(LaptnetError, match="manifest.json: missing"):
+        GroundTruth.open(tmp_path / "cut")
+
+    summary = run(world, tmp_path / "cut", shard_size=1)
+    assert summary["shards_kept"] == 2 and summary["shards_written"] == 2
+    assert _shard_bytes(tmp_path / "cut") == reference
+    assert (tmp_path / "cut" / "manifest.json").read_bytes() == (tmp_path / "ref" / "manifest.json").read_bytes()
+
+    # A corrupted and a deleted shard are redone; the rest kept.
+    (tmp_path / "cut" / "part-00001.parquet").write_bytes(b"garbage")
+    (tmp_path / "cut" / "part-00003.parquet").unlink()
+    with pytest.raises(LaptnetError, match="checksum"):
+        GroundTruth.open(tmp_path / "cut")
+    summary = run(world, tmp_path / "cut", shard_size=1)
+    assert summary["shards_written"] == 2 and summary["shards_kept"] == 2
+    assert _shard_bytes(tmp_path / "cut") == reference
+
+
+def test_killed_subprocess_then_resume(world, tmp_path):
+    """A real kill -9 between shards (the child stops itself right after writing the first shard)."""
+    run(world, tmp_path / "ref", shard_size=1)
+    script = (
+        "import os, signal, sys\n"
+        "from laptnet_cli.shards import ShardWriter\n"
+        "orig = ShardWriter.write_table\n"
+        "def write_then_die(self, i, table):\n"
+        "    rec = orig(self, i, table)\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+        "ShardWriter.write_table = write_then_die\n"
+        "from laptnet_cli.cli import main\n"
+        "main(sys.argv[1:])\n"
+    )
+    args = ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "killed"),
+            "--shard-size", "1", "--xbound", "-20", "20", "0.5", "--ybound", "-15", "15", "0.25",
+            "--classes", ",".join(CLASSES)]
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9
+    assert not (tmp_path / "killed" / "manifest.json").exists()
+    assert len(_shard_bytes(tmp_path / "killed")) == 1
+    proc = subprocess.run([sys.executable, "-m", "laptnet_cli", *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert _shard_bytes(tmp_path / "killed") == _shard_bytes(tmp_path / "ref")
+    assert (tmp_path / "killed" / "manifest.json").read_bytes() == (tmp_path / "ref" / "manifest.json").read_bytes()
+
+
+def test_job_array_split_and_workers_match_one_run(world, tmp_path):
+    run(world, tmp_path / "one", shard_size=1)
+    first = run(world, tmp_path / "split", shard_size=1, shard_index=1, num_shards=2)
+    assert first["manifest"] is None and not (tmp_path / "split" / "manifest.json").exists()
+    assert sorted(_shard_bytes(tmp_path / "split")) == ["part-00001.parquet", "part-00003.parquet"]
+    second = run(world, tmp_path / "split", shard_size=1, shard_index=0, num_shards=2)
+    assert second["manifest"] is not None
+    assert _shard_bytes(tmp_path / "split") == _shard_bytes(tmp_path / "one")
+    assert (tmp_path / "split" / "manifest.json").read_bytes() == (tmp_path / "one" / "manifest.json").read_bytes()
+    run(world, tmp_path / "pool", shard_size=1, workers=2)
+    assert _shard_bytes(tmp_path / "pool") == _shard_bytes(tmp_path / "one")
+
+
+def test_other_settings_in_out_need_overwrite(world, tmp_path):
+    run(world, tmp_path / "gt", classes=["vehicle"])
+    with pytest.raises(LaptnetError, match="other settings"):
+        run(world, tmp_path / "gt", classes=["human"])
+    run(world, tmp_path / "gt", classes=["human"], overwrite=True)
+    assert GroundTruth.open(tmp_path / "gt").classes == ("human",)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "laptnet_cli", "gen-gt", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--classes", "vehicle,car"], "--classes: unknown class or map layer 'car'"),
+        (["--xbound", "50", "-50", "0.5"], "--xbound: need MIN < MAX"),
+        (["--xbound", "-50", "50", "0.3"], "--xbound: (MAX - MIN) / STEP must be a whole number"),
+        (["--format", "csv"], "--format: expected parquet or npz"),
+        (["--classes", "lane"], "map has no polygon layer 'lane'"),
+        (["--split", "nope"], "--split: unknown split 'nope'"),
+    ],
+)
+def test_cli_errors_are_one_line_and_write_nothing(world, tmp_path, extra, message):
+    out = tmp_path / "gt"
+    proc = _cli("--dataroot", str(world), "--version", VERSION, "--out", str(out), *extra)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+    assert not out.exists()
+
+
+def test_cli_missing_dataroot(tmp_path):
+    out = tmp_path / "gt"
+    proc = _cli("--dataroot", str(tmp_path / "missing"), "--version", VERSION, "--out", str(out))
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "no such dataset folder" in proc.stderr
+    assert not out.exists()
