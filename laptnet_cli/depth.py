@@ -48,7 +48,8 @@ def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: fl
     """Project (N, 3+) points into C cameras at once; keep z > min_depth, 0 <= u < fW, 0 <= v < fH.
 
     ``cam_from_points`` (C, 4, 4) maps the points' frame into each camera frame (x right, y down,
-    z forward); ``intrinsics`` (C, 3, 3) are the preprocessed K'. ``(u, v) = K' (x/z, y/z, 1)``.
+    z forward); ``intrinsics`` (C, 3, 3) are the preprocessed K'. ``(u, v) = K' (x/z, y/z, 1)``;
+    the point lies in pixel (floor(v), floor(u)). All in float64.
     """
     pts = np.asarray(points)[:, :3].astype(np.float64, copy=False)
     mats = np.asarray(cam_from_points, dtype=np.float64).reshape(-1, 4, 4)
@@ -56,23 +57,22 @@ def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: fl
     if len(K) != len(mats):
         raise ValueError(f"{len(mats)} camera transforms but {len(K)} intrinsics")
     f_h, f_w = final_dim
-    # Camera depth of every point in every camera, (C, N): one small matmul per row.
-    z_all = pts @ mats[:, 2, :3].T + mats[:, 2, 3]  # (N, C)
-    pt_idx, cam = np.nonzero(z_all > min_depth)
-    z = z_all[pt_idx, cam]
-    p = pts[pt_idx]
-    m = mats[cam]
-    x = np.einsum("ij,ij->i", p, m[:, 0, :3]) + m[:, 0, 3]
-    y = np.einsum("ij,ij->i", p, m[:, 1, :3]) + m[:, 1, 3]
-    xn, yn = x / z, y / z
-    k = K[cam]
-    u = k[:, 0, 0] * xn + k[:, 0, 1] * yn + k[:, 0, 2]
-    v = k[:, 1, 0] * xn + k[:, 1, 1] * yn + k[:, 1, 2]
-    inside = (u >= 0) & (u < f_w) & (v >= 0) & (v < f_h)
+    # One (N, 3) @ (3, 3C) product gives, per camera, K'[0].p_cam, K'[1].p_cam and z = p_cam[2];
+    # u = K'[0].p_cam / z is the spec's K' (x/z, y/z, 1) (K' is applied to the camera frame).
+    proj = np.concatenate([K[:, :2, :] @ mats[:, :3, :], mats[:, 2:3, :]], axis=1)  # (C, 3, 4)
+    # einsum, not matmul: a skinny product that multi-threaded BLAS makes slower and erratic.
+    uvz = np.einsum("ni,ij->nj", pts, proj[:, :, :3].reshape(-1, 3).T) + proj[:, :, 3].reshape(-1)  # (N, 3C)
+    uvz = uvz.reshape(len(pts), len(mats), 3)
+    z = uvz[:, :, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # z <= 0 gives inf/nan: masked below
+        u = uvz[:, :, 0] / z
+        v = uvz[:, :, 1] / z
+    inside = (z > min_depth) & (u >= 0) & (u < f_w) & (v >= 0) & (v < f_h)
+    _, cam = np.nonzero(inside)  # row-major, the order of boolean indexing below
     return Projected(
-        cam=cam[inside].astype(np.int64),
-        row=np.floor(v[inside]).astype(np.int64),
-        col=np.floor(u[inside]).astype(np.int64),
+        cam=cam.astype(np.int64),
+        row=v[inside].astype(np.int64),  # truncation is floor here: v >= 0
+        col=u[inside].astype(np.int64),
         z=z[inside],
     )
 
