@@ -6,8 +6,9 @@ cell. For a downsample factor d that is ``delta[r, c] = min z`` over the points 
 the paper's closest-point depth image followed by a min-pool with kernel d. Since
 ``floor(floor(v)/d) == floor(v/d)``, both steps collapse into one segment-min over pooled cells,
 computed for every camera of a sample at once (flat key ``(cam*Hd + r)*Wd + c``) with
-``np.minimum.at``: no full-resolution image is built. (``np.minimum.at`` measured 60-80x faster
-than a lexsort/unique segment-min on 30k-200k points with numpy 2; see docs/precompute-depth.md.)
+``np.minimum.at``: no full-resolution image is built. (With numpy 2, ``np.minimum.at`` measured
+15-80x faster than a lexsort segment-min for this step; see bench/bench_depth.py and
+docs/precompute-depth.md.)
 
 Frames (nuscenes-format.md §3.2): each LiDAR point goes LiDAR -> ego (LiDAR time) -> global ->
 ego (camera time, the camera sample_data's own ego_pose) -> camera, composed in float64.
