@@ -42,27 +42,30 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return which, lo[which] + offset
 
 
-def polygon_parts(geoms) -> np.ndarray:
-    """The non-empty Polygon parts of geometries (multi-parts and collections flattened).
+def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
+    """The non-empty Polygon parts of geometries (multi-parts and collections flattened), each
+    with the label of the geometry it came from (default: its index).
 
     Invalid inputs are repaired with ``shapely.make_valid`` first, so that even-odd filling equals
     ``covers``; collapsed (zero-area) pieces such as lines and points cover no cell centre here.
     """
     parts = np.asarray(geoms, dtype=object).reshape(-1)
+    labels = np.arange(len(parts)) if labels is None else np.asarray(labels, dtype=np.int64).reshape(-1)
     if parts.size == 0:
-        return parts
+        return parts, labels
     invalid = ~shapely.is_valid(parts)
     if invalid.any():
         parts = parts.copy()
         parts[invalid] = shapely.make_valid(parts[invalid])
     while True:
-        types = shapely.get_type_id(parts)
-        multi = np.isin(types, _MULTI_TYPES)
+        multi = np.isin(shapely.get_type_id(parts), _MULTI_TYPES)
         if not multi.any():
             break
-        parts = np.concatenate([parts[~multi], shapely.get_parts(parts[multi])])
-    parts = parts[(shapely.get_type_id(parts) == _POLYGON)]
-    return parts[~shapely.is_empty(parts)]
+        inner, index = shapely.get_parts(parts[multi], return_index=True)
+        parts = np.concatenate([parts[~multi], inner])
+        labels = np.concatenate([labels[~multi], labels[multi][index]])
+    keep = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
+    return parts[keep], labels[keep]
 
 
 def rasterise(geoms, grid: GridConfig) -> np.ndarray:
@@ -70,18 +73,30 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
 
     ``geoms``: shapely geometries (Polygon, MultiPolygon, ...) in grid-frame metres, float64.
     """
+    return rasterise_layers([geoms], grid)[0]
+
+
+def rasterise_layers(layers, grid: GridConfig) -> np.ndarray:
+    """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``.
+
+    All layers go through one vectorised pass (the per-call overhead is paid once per sample).
+    """
     H, W = grid.H, grid.W
-    out = np.zeros((H, W), dtype=bool)
-    parts = polygon_parts(geoms)
+    layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
+    out = np.zeros((len(layers), H, W), dtype=bool)
+    sizes = [len(g) for g in layers]
+    if not sum(sizes):
+        return out
+    parts, part_layer = polygon_parts(np.concatenate(layers), np.repeat(np.arange(len(layers)), sizes))
     if parts.size == 0:
         return out
     xs, ys = cell_centres(grid)
-    x0, y0, dy = grid.xbound[0], grid.ybound[0], grid.ybound[2]
+    y0, dy = grid.ybound[0], grid.ybound[2]
 
     # A part whose bounding box holds no cell centre cannot cover one (exact comparisons).
     bounds = shapely.bounds(parts)
     near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
-    parts, bounds = parts[near], bounds[near]
+    parts, bounds, part_layer = parts[near], bounds[near], part_layer[near]
     if parts.size == 0:
         return out
 
@@ -111,7 +126,7 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     a, b = p1[edge], p2[edge]
     ycross = a[:, 1] + (xs[rows] - a[:, 0]) * ((b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0]))
     u = (ycross - y0) / dy - 0.5  # crossing position in units of j (cell centres at integers)
-    keys = edge_part[edge] * H + rows
+    keys = edge_part[edge] * H + rows  # (part, row) groups
     if vkeys.size:
         keep = ~np.isin(keys, vkeys)
         keys, u = keys[keep], u[keep]
@@ -119,24 +134,22 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     keys, u = keys[order], u[order]
     # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
     if keys.size:
-        gkeys, gstart, gcount = np.unique(keys, return_index=True, return_counts=True)
+        gkeys, gcount = np.unique(keys, return_counts=True)
         odd = gcount % 2 == 1
         if odd.any():
-            bad = gkeys[odd]
-            vkeys = np.union1d(vkeys, bad)
-            keep = ~np.isin(keys, bad)
+            vkeys = np.union1d(vkeys, gkeys[odd])
+            keep = ~np.isin(keys, gkeys[odd])
             keys, u = keys[keep], u[keep]
 
-    # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band.
-    ua, ub, prow = u[0::2], u[1::2], keys[0::2] % H
+    flat = out.reshape(-1)
+    # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band:
+    # O(cells filled), no pass over the whole grid.
+    ua, ub, pkey = u[0::2], u[1::2], keys[0::2]
     js = np.maximum(np.floor(ua + band) + 1, 0).astype(np.int64)
-    je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64)
-    ok = js <= je
-    stride = W + 1
-    size = H * stride
-    diff = np.bincount(prow[ok] * stride + js[ok], minlength=size)[:size]
-    diff -= np.bincount(prow[ok] * stride + je[ok] + 1, minlength=size)[:size]
-    out |= (np.cumsum(diff).reshape(H, stride)[:, :W] > 0)
+    je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64) + 1
+    base = (part_layer[pkey // H] * H + pkey % H) * W
+    which, cols = _ranges(js, je)
+    flat[base[which] + cols] = True
 
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
@@ -156,7 +169,7 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
         part, rest = np.divmod(cells, H * W)
         row, col = np.divmod(rest, W)
         hit = shapely.intersects_xy(parts[part], xs[row], ys[col])
-        out[row[hit], col[hit]] = True
+        flat[((part_layer[part[hit]] * H + row[hit]) * W + col[hit])] = True
     return out
 
 
@@ -221,23 +234,22 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
     from laptnet_cli.conventions import BOX_CLASSES
 
     global_from_bev = dataset.global_from_bev(sample.token)
-    out = {}
+    layers = []
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
         boxes = dataset.annotations(sample.token)
         keep = np.asarray(boxes.visibility) >= min_visibility
         corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
-        categories = np.asarray(boxes.category, dtype=object)[keep] if len(boxes) else np.zeros(0, dtype=object)
-        for name in box_classes:
+        categories = [c for c, k in zip(boxes.category, keep) if k]
+    expansion = dataset.map(sample.location) if len(box_classes) < len(classes) else None
+    for name in classes:
+        if name in BOX_CLASSES:
             chosen = np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
-            out[name] = rasterise(polys[chosen], grid)
-    map_classes = [c for c in classes if c not in BOX_CLASSES]
-    if map_classes:
-        expansion = dataset.map(sample.location)
-        for layer in map_classes:
-            out[layer] = rasterise(map_polygons_in_grid(expansion, layer, global_from_bev, grid), grid)
-    return {name: out[name] for name in classes}
+            layers.append(polys[chosen])
+        else:
+            layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
+    return dict(zip(classes, rasterise_layers(layers, grid)))
 
 
 def pack_grid(grid: np.ndarray) -> np.ndarray:

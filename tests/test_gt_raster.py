@@ -188,3 +188,16 @@ def test_multipolygon_and_invalid_polygon_are_handled():
     multi = shapely.MultiPolygon([shapely.box(-20, -20, -10, -15), shapely.box(20.25, 20.25, 30, 21)])
     geoms = [bowtie, multi]
     np.testing.assert_array_equal(rasterise(geoms, DEFAULT), brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT))
+
+
+def test_layers_in_one_pass_equal_separate_brute_force():
+    from laptnet_cli.gt import rasterise_layers
+
+    rng = np.random.default_rng(99)
+    layers = [[_random_polygon(rng, snap=bool(k % 2)) for _ in range(int(rng.integers(0, 4)))] for k in range(5)]
+    layers[2] = []  # an empty layer stays empty
+    got = rasterise_layers(layers, DEFAULT)
+    assert got.shape == (5, 200, 200)
+    for k, geoms in enumerate(layers):
+        np.testing.assert_array_equal(got[k], brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT), err_msg=f"layer {k}")
+    assert not got[2].any() and got.any()

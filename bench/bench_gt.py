@@ -1,0 +1,127 @@
+"""Benchmark: ground-truth grids per sample (default five classes), against a straightforward baseline.
+
+Measures only, asserts nothing. On one core, per sample:
+
+- ``ours``: laptnet_cli.gt.sample_grids: the map's STRtree query, one float64 transform of the
+  candidates, and the exact vectorised scanline rasteriser for boxes and polygons alike.
+- ``baseline``: for each map layer, clip *every* polygon of the layer to the grid's rectangle with
+  shapely (a scan of the layer, no index), move the pieces into the grid frame, then test every
+  cell centre with shapely ``covers``; boxes the same way (every centre against every footprint).
+  Both follow the same cell-centre rule, so the bench also prints how many cells differ (0 expected).
+- ``gen-gt``: the whole command on the whole dataset (tables, shards, checksums; one worker).
+
+Usage: ``python bench/bench_gt.py [--samples 200] [--baseline-samples 20]`` generates a small
+synthetic dataset in a temporary folder (laptnet_cli.synth.generate_dataset); or pass
+``--dataroot D --version V`` to use an existing nuScenes-format dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from laptnet_cli.conventions import BOX_CLASSES, DEFAULT_CLASSES, GridConfig
+from laptnet_cli.gt import box_footprints, cell_centres, generate_gt, sample_grids
+
+
+def baseline_grids(ds, sample, classes, grid, layer_polygons):
+    """Plain version: clip every layer polygon to the patch, transform, test all cell centres."""
+    from laptnet_cli.geometry import transform_points
+
+    global_from_bev = ds.global_from_bev(sample.token)
+    xs, ys = cell_centres(grid)
+    centres = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
+    out = {}
+    boxes = ds.annotations(sample.token)
+    corners = box_footprints(boxes.translation, boxes.size, boxes.rotation, global_from_bev)
+    for name in classes:
+        if name in BOX_CLASSES:
+            polys = [shapely.Polygon(c) for c, cat in zip(corners, boxes.category) if cat.startswith(BOX_CLASSES[name])]
+        else:
+            x0, x1, _ = grid.xbound
+            y0, y1, _ = grid.ybound
+            rect = np.array([[x0 - 1, y0 - 1, 0], [x1 + 1, y0 - 1, 0], [x1 + 1, y1 + 1, 0], [x0 - 1, y1 + 1, 0]])
+            patch = shapely.Polygon(transform_points(global_from_bev, rect)[:, :2])
+            rot, origin = global_from_bev[:2, :2], global_from_bev[:2, 3]
+            polys = []
+            for poly in layer_polygons[(sample.location, name)]:
+                piece = poly.intersection(patch)
+                if not piece.is_empty:
+                    polys.append(shapely.transform(piece, lambda xy: (xy - origin) @ rot))
+        grid_out = np.zeros((grid.H, grid.W), dtype=bool)
+        for poly in polys:
+            grid_out |= shapely.covers(poly, centres)
+        out[name] = grid_out
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataroot", help="An existing dataset (default: generate a synthetic one)")
+    parser.add_argument("--version", default="v1.0-synth")
+    parser.add_argument("--samples", type=int, default=200, help="samples timed for ours and for gen-gt")
+    parser.add_argument("--baseline-samples", type=int, default=20, help="samples timed for the baseline (slow)")
+    parser.add_argument("--scenes", type=int, default=4, help="scenes of the generated dataset")
+    args = parser.parse_args()
+
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    tmp = tempfile.TemporaryDirectory(prefix="bench_gt_")
+    os.environ.setdefault("LAPTNET_CACHE_DIR", str(Path(tmp.name) / "cache"))
+    if args.dataroot:
+        dataroot = Path(args.dataroot)
+    else:
+        from laptnet_cli.synth import generate_dataset
+
+        dataroot = Path(tmp.name) / "synth"
+        t = time.perf_counter()
+        generate_dataset(dataroot, version=args.version, scenes=args.scenes, image_size=(160, 90))
+        print(f"generated a synthetic dataset ({args.scenes} scenes) in {time.perf_counter() - t:.1f} s")
+    ds = NuScenesDataset(dataroot, args.version)
+    samples = ds.samples()[: args.samples]
+    grid, classes = GridConfig(), DEFAULT_CLASSES
+    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    layer_polygons = {}
+    for loc in sorted({s.location for s in samples}):
+        for layer in map_classes:
+            layer_polygons[(loc, layer)] = ds.map(loc).polygons(layer)  # also builds the STRtrees (not timed)
+    n_boxes = np.mean([len(ds.annotations(s.token)) for s in samples])
+    n_polys = {layer: sum(len(layer_polygons[(loc, layer)]) for loc in {s.location for s in samples}) for layer in map_classes}
+    print(f"{len(samples)} samples, {n_boxes:.1f} boxes per sample, map polygons per layer: {n_polys}; "
+          f"grid {grid.H} x {grid.W}, classes {', '.join(classes)}")
+
+    sample_grids(ds, samples[0], classes, grid)  # warm-up
+    t = time.perf_counter()
+    ours = [sample_grids(ds, s, classes, grid) for s in samples]
+    t_ours = (time.perf_counter() - t) / len(samples)
+
+    base_samples = samples[: args.baseline_samples]
+    t = time.perf_counter()
+    base = [baseline_grids(ds, s, classes, grid, layer_polygons) for s in base_samples]
+    t_base = (time.perf_counter() - t) / len(base_samples)
+    differ = sum(int((a[c] != b[c]).sum()) for a, b in zip(ours, base) for c in classes)
+
+    out = Path(tmp.name) / "gt"
+    t = time.perf_counter()
+    summary = generate_gt(dataroot, args.version, out, classes=classes, grid=grid, workers=1,
+                          shard_size=100, progress=False)
+    t_cmd = time.perf_counter() - t
+    size = sum(p.stat().st_size for p in out.glob("part-*"))
+
+    print(f"ours      {1e3 * t_ours:8.2f} ms/sample  {1 / t_ours:8.1f} samples/s")
+    print(f"baseline  {1e3 * t_base:8.2f} ms/sample  {1 / t_base:8.1f} samples/s  ({len(base_samples)} samples)")
+    print(f"ratio     {t_base / t_ours:8.1f} x faster; cells that differ from the baseline: {differ}")
+    print(f"gen-gt    {summary['computed']} samples in {t_cmd:.2f} s (dataset load {summary['load_seconds']:.2f} s): "
+          f"{summary['samples_per_second']:.1f} samples/s end to end, one worker; "
+          f"shards {size / 1e6:.2f} MB ({size / max(summary['computed'], 1) / 1e3:.1f} kB/sample)")
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
