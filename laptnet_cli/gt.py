@@ -42,18 +42,22 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return which, lo[which] + offset
 
 
-def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
+def polygon_parts(geoms, labels=None, check=None) -> tuple[np.ndarray, np.ndarray]:
     """The non-empty Polygon parts of geometries (multi-parts and collections flattened), each
     with the label of the geometry it came from (default: its index).
 
     Invalid inputs are repaired with ``shapely.make_valid`` first, so that even-odd filling equals
     ``covers``; collapsed (zero-area) pieces such as lines and points cover no cell centre here.
+    ``check`` (bool per geometry, default all): which to test for validity; map polygons, already
+    validated (and repaired) once when the map was loaded, can skip the costly test.
     """
     parts = np.asarray(geoms, dtype=object).reshape(-1)
     labels = np.arange(len(parts)) if labels is None else np.asarray(labels, dtype=np.int64).reshape(-1)
     if parts.size == 0:
         return parts, labels
-    invalid = ~shapely.is_valid(parts)
+    check = np.ones(len(parts), dtype=bool) if check is None else np.asarray(check, dtype=bool).reshape(-1)
+    invalid = np.zeros(len(parts), dtype=bool)
+    invalid[check] = ~shapely.is_valid(parts[check])
     if invalid.any():
         parts = parts.copy()
         parts[invalid] = shapely.make_valid(parts[invalid])
@@ -76,10 +80,11 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     return rasterise_layers([geoms], grid)[0]
 
 
-def rasterise_layers(layers, grid: GridConfig) -> np.ndarray:
+def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``.
 
     All layers go through one vectorised pass (the per-call overhead is paid once per sample).
+    ``valid[c]`` True: layer c's geometries are known valid (skip the validity test).
     """
     H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
@@ -87,7 +92,8 @@ def rasterise_layers(layers, grid: GridConfig) -> np.ndarray:
     sizes = [len(g) for g in layers]
     if not sum(sizes):
         return out
-    parts, part_layer = polygon_parts(np.concatenate(layers), np.repeat(np.arange(len(layers)), sizes))
+    check = None if valid is None else np.repeat(~np.asarray(valid, dtype=bool), sizes)
+    parts, part_layer = polygon_parts(np.concatenate(layers), np.repeat(np.arange(len(layers)), sizes), check)
     if parts.size == 0:
         return out
     xs, ys = cell_centres(grid)
@@ -113,20 +119,46 @@ def rasterise_layers(layers, grid: GridConfig) -> np.ndarray:
     tol = 64.0 * _EPS * scale
     band = tol / dy  # the same bound in index units of j
 
-    # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
-    vlo = np.searchsorted(xs, p1[:, 0] - tol, "left")
-    vhi = np.searchsorted(xs, p1[:, 0] + tol, "right")
-    which, vrows = _ranges(vlo, vhi)
-    vkeys = np.unique(edge_part[which] * H + vrows)
-
-    # Crossings of every edge with the centre lines x = xs[i], half-open in x (even-odd rule).
+    # Edges wholly above the centres' y range never change a centre's parity (counted from below):
+    # dropped. Edges wholly below only flip it: counted per (part, row), they become one virtual
+    # crossing under the grid when odd. Only the edges in between get their crossing y computed.
     ex_lo = np.minimum(p1[:, 0], p2[:, 0])
     ex_hi = np.maximum(p1[:, 0], p2[:, 0])
-    edge, rows = _ranges(np.searchsorted(xs, ex_lo, "left"), np.searchsorted(xs, ex_hi, "left"))
+    r0 = np.searchsorted(xs, ex_lo, "left")  # active rows r0 <= i < r1: ex_lo <= xs[i] < ex_hi
+    r1 = np.searchsorted(xs, ex_hi, "left")
+    ey_lo = np.minimum(p1[:, 1], p2[:, 1])
+    ey_hi = np.maximum(p1[:, 1], p2[:, 1])
+    above = ey_lo > ys[-1] + tol
+    below = ey_hi < ys[0] - tol
+    mid = ~(above | below)
+    n_parts = len(parts)
+    virtual_keys, virtual_u = [], []
+    for side, at in ((below, -2.0), (above, W + 1.0)):
+        if side.any():
+            stride = H + 1
+            diff = np.bincount(edge_part[side] * stride + r0[side], minlength=n_parts * stride)
+            diff -= np.bincount(edge_part[side] * stride + r1[side], minlength=n_parts * stride)
+            odd = np.flatnonzero(np.cumsum(diff).reshape(n_parts, stride)[:, :H] % 2 == 1)  # part * H + row
+            virtual_keys.append(odd)
+            virtual_u.append(np.full(len(odd), at))
+
+    # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
+    vx = np.concatenate([p1[mid, 0], p2[mid, 0]])
+    vpart_of = np.concatenate([edge_part[mid], edge_part[mid]])
+    which, vrows = _ranges(np.searchsorted(xs, vx - tol, "left"), np.searchsorted(xs, vx + tol, "right"))
+    vkeys = np.unique(vpart_of[which] * H + vrows)
+
+    # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
+    mid_idx = np.flatnonzero(mid)
+    which, rows = _ranges(r0[mid_idx], r1[mid_idx])
+    edge = mid_idx[which]
     a, b = p1[edge], p2[edge]
     ycross = a[:, 1] + (xs[rows] - a[:, 0]) * ((b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0]))
     u = (ycross - y0) / dy - 0.5  # crossing position in units of j (cell centres at integers)
     keys = edge_part[edge] * H + rows  # (part, row) groups
+    if virtual_keys:
+        keys = np.concatenate([keys] + virtual_keys)
+        u = np.concatenate([u] + virtual_u)
     if vkeys.size:
         keep = ~np.isin(keys, vkeys)
         keys, u = keys[keep], u[keep]
@@ -249,7 +281,9 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
             layers.append(polys[chosen])
         else:
             layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
-    return dict(zip(classes, rasterise_layers(layers, grid)))
+    # Map polygons were validated (invalid ones repaired) when the map was loaded; boxes are checked.
+    valid = [name not in BOX_CLASSES for name in classes]
+    return dict(zip(classes, rasterise_layers(layers, grid, valid)))
 
 
 def pack_grid(grid: np.ndarray) -> np.ndarray:
