@@ -166,6 +166,55 @@ def precompute_depth(
     )
 
 
+# --- synth ----------------------------------------------------------------------------------
+def _parse_image_size(text: str) -> tuple[int, int]:
+    """'1600x900', '1600,900' or '1600 900' -> (1600, 900)."""
+    parts = text.lower().replace("x", " ").replace(",", " ").split()
+    try:
+        width, height = (int(p) for p in parts)
+    except ValueError:
+        raise LaptnetError(f"--image-size: expected WIDTHxHEIGHT such as 1600x900, got '{text}'") from None
+    return width, height
+
+
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", help="Folder to write the dataset into (becomes its DATAROOT)."),
+    version: str = typer.Option("v1.0-synth", "--version", help="Name of the table folder under DATAROOT."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives byte-identical files."),
+    scenes: int = typer.Option(4, "--scenes", help="Number of scenes (20 s each in real nuScenes; here samples/2 s)."),
+    samples_per_scene: int = typer.Option(8, "--samples-per-scene", help="Key frames per scene (2 Hz)."),
+    image_size: str = typer.Option("1600x900", "--image-size", help="Camera image size WIDTHxHEIGHT (or 'W H')."),
+    location: Optional[List[str]] = typer.Option(
+        None, "--location", help="Location(s) cycled over the scenes (repeatable; default: all four real names)."
+    ),
+    condition: Optional[List[str]] = typer.Option(
+        None, "--condition",
+        help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable; default: that cycle).",
+    ),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: the CPU count)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the contents of a non-empty --out folder."),
+):
+    """Generate a synthetic nuScenes-format dataset (tables, maps, JPEGs, LiDAR) of a procedural town."""
+    from rich.console import Console
+
+    from laptnet_cli.synth import generate_dataset
+
+    summary = generate_dataset(
+        out, version=version, seed=seed, scenes=scenes, samples_per_scene=samples_per_scene,
+        image_size=_parse_image_size(image_size), locations=location or None, conditions=condition or None,
+        workers=workers, overwrite=overwrite, progress=True,
+    )
+    console = Console()
+    console.print(
+        f"[bold green]wrote[/] {summary['dataroot']} ({summary['version']}): {summary['scenes']} scenes, "
+        f"{summary['samples']} samples, {summary['sample_data']} sample_data, {summary['annotations']} annotations, "
+        f"{summary['files']} files, {summary['bytes'] / 1e6:.1f} MB in {summary['seconds']:.1f} s"
+    )
+    for name, text in zip(range(summary["scenes"]), summary["descriptions"]):
+        console.print(f"  scene {name}: {text}")
+
+
 def main(argv: Optional[List[str]] = None) -> None:
     """Entry point: run the app, turning LaptnetError into a one-line message and exit status 2."""
     args = list(sys.argv[1:] if argv is None else argv)
