@@ -101,14 +101,19 @@ def run(world, out, **kw):
 
 
 # --- independent expectation from the raw tables ------------------------------------------------
-def _tables(root):
-    return {name: json.loads((root / VERSION / f"{name}.json").read_text())
+def _tables(root, version):
+    return {name: json.loads((Path(root) / version / f"{name}.json").read_text())
             for name in ("sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "sample_annotation",
-                         "instance", "category")}
+                         "instance", "category", "scene", "log")}
 
 
-def expected_grids(root, sample_token, grid, min_visibility=0):
-    t = _tables(root)
+def expected_grids(root, sample_token, grid, min_visibility=0, version=VERSION,
+                   layers=("drivable_area", "walkway", "carpark_area"), tables=None):
+    """Per class the bool grid from the raw JSON: pyquaternion pose, devkit Box corners, covers per centre.
+
+    Also returns ``_shapes`` (class -> grid-frame polygons) and ``_centres`` for assert_grid_equal.
+    """
+    t = tables or _tables(root, version)
     sensor_channel = {s["token"]: s["channel"] for s in t["sensor"]}
     calib_channel = {c["token"]: sensor_channel[c["sensor_token"]] for c in t["calibrated_sensor"]}
     lidar = next(sd for sd in t["sample_data"] if sd["sample_token"] == sample_token and sd["is_key_frame"]
@@ -118,22 +123,24 @@ def expected_grids(root, sample_token, grid, min_visibility=0):
     yaw = np.arctan2(q.rotation_matrix[1, 0], q.rotation_matrix[0, 0])
     ego_q, ego_t = Quaternion(axis=[0, 0, 1], angle=yaw), np.array(pose["translation"], dtype=float)
 
-    x0, _, dx = grid.xbound
-    y0, _, dy = grid.ybound
+    x0, x1, dx = grid.xbound
+    y0, y1, dy = grid.ybound
     xs = x0 + (np.arange(grid.H) + 0.5) * dx
     ys = y0 + (np.arange(grid.W) + 0.5) * dy
     points = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
+    window = shapely.box(x0, y0, x1, y1)
 
     def cover(polys):
         out = np.zeros((grid.H, grid.W), dtype=bool)
         for p in polys:
-            out |= shapely.covers(p, points)
+            if p.intersects(window):  # a polygon away from the grid covers no centre
+                out |= shapely.covers(p, points)
         return out
 
     from nuscenes.utils.data_classes import Box
 
-    cat_of_instance = {i["token"]: next(c["name"] for c in t["category"] if c["token"] == i["category_token"])
-                       for i in t["instance"]}
+    cat_name = {c["token"]: c["name"] for c in t["category"]}
+    cat_of_instance = {i["token"]: cat_name[i["category_token"]] for i in t["instance"]}
     boxes = {"vehicle": [], "human": [], "movable_object": []}
     for a in t["sample_annotation"]:
         if a["sample_token"] != sample_token or int(a["visibility_token"] or 0) < min_visibility:
@@ -141,12 +148,16 @@ def expected_grids(root, sample_token, grid, min_visibility=0):
         box = Box(a["translation"], a["size"], Quaternion(a["rotation"]))
         box.translate(-ego_t)
         box.rotate(ego_q.inverse)
-        cat = cat_of_instance[a["instance_token"]]
-        boxes[cat.split(".")[0]].append(shapely.Polygon(box.bottom_corners()[:2].T))
+        prefix = cat_of_instance[a["instance_token"]].split(".")[0]
+        if prefix in boxes:
+            boxes[prefix].append(shapely.Polygon(box.bottom_corners()[:2].T))
     out = {name: cover(polys) for name, polys in boxes.items()}
     shapes = dict(boxes)
 
-    m = json.loads((root / "maps" / "expansion" / "singapore-onenorth.json").read_text())
+    sample = next(x for x in t["sample"] if x["token"] == sample_token)
+    scene = next(x for x in t["scene"] if x["token"] == sample["scene_token"])
+    location = next(x for x in t["log"] if x["token"] == scene["log_token"])["location"]
+    m = json.loads((Path(root) / "maps" / "expansion" / f"{location}.json").read_text())
     node = {n["token"]: (n["x"], n["y"]) for n in m["node"]}
     poly_rec = {p["token"]: p for p in m["polygon"]}
     rot = ego_q.inverse.rotation_matrix[:2, :2]
@@ -155,7 +166,7 @@ def expected_grids(root, sample_token, grid, min_visibility=0):
         xy = np.array([node[k] for k in tokens]) - ego_t[:2]
         return xy @ rot.T
 
-    for layer in ("drivable_area", "walkway", "carpark_area"):
+    for layer in layers:
         tokens = [tok for r in m[layer] for tok in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
         polys = []
         for tok in tokens:
@@ -164,10 +175,7 @@ def expected_grids(root, sample_token, grid, min_visibility=0):
             polys.append(poly if poly.is_valid else shapely.make_valid(poly))
         out[layer] = cover(polys)
         shapes[layer] = polys
-    out["_boundary_distance"] = {
-        name: (np.min([shapely.distance(p.boundary, points) for p in polys], axis=0) if polys
-               else np.full(points.shape, np.inf)) for name, polys in shapes.items()
-    }
+    out["_shapes"], out["_centres"] = shapes, (xs, ys)
     return out
 
 
@@ -178,10 +186,15 @@ def assert_grid_equal(got, expect, name, msg=""):
     ~1e-13 m, which decides a centre lying exactly on an edge either way; the rasteriser itself is
     checked bit-exactly against covers on identical inputs in test_gt_raster.py.
     """
-    diff = got != expect[name]
-    near = expect["_boundary_distance"][name] < 1e-6
-    assert not (diff & ~near).any(), f"{msg} {name}: {np.argwhere(diff & ~near)[:5].tolist()}"
-    assert diff.sum() <= 8, f"{msg} {name}: {diff.sum()} boundary cells differ"
+    diff = np.argwhere(got != expect[name])
+    if len(diff) == 0:
+        return
+    xs, ys = expect["_centres"]
+    pts = shapely.points(xs[diff[:, 0]], ys[diff[:, 1]])
+    dist = np.min([shapely.distance(p.boundary, pts) for p in expect["_shapes"][name]], axis=0)
+    far = diff[dist >= 1e-6]
+    assert len(far) == 0, f"{msg} {name}: cells {far[:5].tolist()} differ away from any boundary"
+    assert len(diff) <= 8, f"{msg} {name}: {len(diff)} boundary cells differ"
 
 
 # --- tests ----------------------------------------------------------------------------------------
