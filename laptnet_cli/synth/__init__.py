@@ -18,37 +18,19 @@ from pathlib import Path
 
 from laptnet_cli.errors import LaptnetError
 
-__all__ = ["generate_dataset", "LOCATIONS", "CONDITION_CYCLE"]
+__all__ = ["generate_dataset", "make_config", "LOCATIONS", "CONDITION_CYCLE"]
 
 from laptnet_cli.synth.layout import LOCATIONS  # noqa: E402
 from laptnet_cli.synth.world import CONDITION_CYCLE  # noqa: E402
 
 
-def generate_dataset(
-    out_dir,
-    *,
-    version: str = "v1.0-synth",
-    seed: int = 0,
-    scenes: int = 4,
-    samples_per_scene: int = 8,
-    image_size=(1600, 900),
-    locations=None,
-    progress: bool = True,
-    conditions=None,
-    workers: int | None = None,
-    overwrite: bool = False,
-    render_scale: float | None = None,
-) -> dict:
-    """Write a complete nuScenes-format dataset (DATAROOT = ``out_dir``) and return a summary.
+def make_config(*, version: str = "v1.0-synth", seed: int = 0, scenes: int = 4, samples_per_scene: int = 8,
+                image_size=(1600, 900), locations=None, conditions=None, render_scale: float | None = None):
+    """Validate the options and return the :class:`SynthConfig` that determines the output.
 
-    ``locations``: real location names cycled over the scenes (default: all four).
-    ``conditions``: cycled over the scenes, each 'day', 'night', 'rain' or 'night+rain'
-    (default: that cycle). ``workers``: processes (default: the CPU count). The output is
-    byte-identical for the same arguments (workers and progress aside). Raises LaptnetError for
-    bad options or a non-empty ``out_dir`` without ``overwrite``.
+    Tests use it to rebuild the world behind a written dataset (``world.SceneWorld(cfg, i)``).
     """
     from laptnet_cli.synth.world import SynthConfig, parse_condition
-    from laptnet_cli.synth.writer import generate
 
     if not isinstance(version, str) or not version or "/" in version or "\\" in version or version.startswith("."):
         raise LaptnetError(f"--version: '{version}' is not a usable folder name")
@@ -74,7 +56,36 @@ def generate_dataset(
             raise LaptnetError(f"--condition: '{c}' is not one of day, night, rain, night+rain") from None
     if render_scale is not None and not (0.1 <= float(render_scale) <= 1.0):
         raise LaptnetError(f"--render-scale: must lie in 0.1..1.0, got {render_scale}")
-    cfg = SynthConfig(version=version, seed=int(seed), scenes=int(scenes), samples_per_scene=int(samples_per_scene),
-                      image_size=(width, height), locations=locs, conditions=conds,
-                      render_scale=None if render_scale is None else float(render_scale))
+    return SynthConfig(version=version, seed=int(seed), scenes=int(scenes), samples_per_scene=int(samples_per_scene),
+                       image_size=(width, height), locations=locs, conditions=conds,
+                       render_scale=None if render_scale is None else float(render_scale))
+
+
+def generate_dataset(
+    out_dir,
+    *,
+    version: str = "v1.0-synth",
+    seed: int = 0,
+    scenes: int = 4,
+    samples_per_scene: int = 8,
+    image_size=(1600, 900),
+    locations=None,
+    progress: bool = True,
+    conditions=None,
+    workers: int | None = None,
+    overwrite: bool = False,
+    render_scale: float | None = None,
+) -> dict:
+    """Write a complete nuScenes-format dataset (DATAROOT = ``out_dir``) and return a summary.
+
+    ``locations``: real location names cycled over the scenes (default: all four).
+    ``conditions``: cycled over the scenes, each 'day', 'night', 'rain' or 'night+rain'
+    (default: that cycle). ``workers``: processes (default: the CPU count). The output is
+    byte-identical for the same arguments (workers and progress aside). Raises LaptnetError for
+    bad options or a non-empty ``out_dir`` without ``overwrite``.
+    """
+    from laptnet_cli.synth.writer import generate
+
+    cfg = make_config(version=version, seed=seed, scenes=scenes, samples_per_scene=samples_per_scene,
+                      image_size=image_size, locations=locations, conditions=conditions, render_scale=render_scale)
     return generate(cfg, Path(out_dir), progress=progress, workers=workers, overwrite=overwrite)

@@ -28,7 +28,7 @@ from laptnet_cli.synth.render import encode_jpeg, points_visible, render_camera,
 from laptnet_cli.synth.rig import CAMERAS, SWEEPS_PER_KEYFRAME
 from laptnet_cli.synth.world import PRE_SWEEPS, SceneWorld, SynthConfig, rng_for, token
 
-ANNOTATION_RANGE = 75.0  # metres from the ego within which actors are annotated
+ANNOTATION_RANGE = 88.0  # metres from the LiDAR: beyond its 80 m range plus half a bus, so every hit box is annotated
 CAMERA_ORDER = tuple(CAMERAS)
 
 CATEGORIES = (  # (name, lidarseg index, description)
