@@ -39,7 +39,7 @@ class SynthConfig:
     image_size: tuple[int, int] = (1600, 900)
     locations: tuple[str, ...] = tuple(LOCATIONS)
     conditions: tuple[str, ...] = CONDITION_CYCLE
-    render_scale: float | None = None  # internal resolution for boxes; None: 0.5 above 800 px wide
+    render_scale: float | None = None  # internal render resolution; None: 0.4 above 800 px wide (LSS input is 0.22)
     lidar_azimuth_steps: int = 1084  # 20 Hz HDL-32E: ~0.33 deg
     jpeg_quality: int = 90
 
@@ -47,7 +47,7 @@ class SynthConfig:
     def internal_scale(self) -> float:
         if self.render_scale is not None:
             return float(self.render_scale)
-        return 0.5 if self.image_size[0] > 800 else 1.0
+        return 0.4 if self.image_size[0] > 800 else 1.0
 
 
 def token(seed: int, kind: str, key) -> str:
