@@ -453,6 +453,9 @@ def generate_gt(
         raise LaptnetError(f"--workers: must be at least 1, got {workers}")
     if shard_size < 1:
         raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    if fmt == "parquet" and shard_size * ((grid.H * grid.W + 7) // 8) >= 2**31:
+        raise LaptnetError(f"--shard-size: {shard_size} rows of a {grid.H} x {grid.W} grid exceed 2 GiB per Parquet "
+                           "binary column; use a smaller --shard-size")
     check_job_split(shard_index, num_shards)
     start = time.perf_counter()
 
@@ -472,6 +475,8 @@ def generate_gt(
     todo = sum(len(plan[i]) for i in pending)
     positives = np.zeros(len(classes), dtype=np.int64)
     settings = (writer, classes, grid, int(min_visibility), fmt)
+    if fmt == "parquet":
+        import pyarrow.parquet  # noqa: F401  (imported once, before the clock and before workers fork)
 
     columns = [
         TextColumn("[bold]gen-gt[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
@@ -572,8 +577,9 @@ def print_summary(summary: dict, console) -> None:
         table.add_row(name, f"{100 * frac:.2f} %")
     console.print(table)
     if summary["repaired_polygons"]:
-        parts = ", ".join(f"{layer}: {n}" for layer, n in summary["repaired_polygons"].items())
-        console.print(f"map polygons repaired with make_valid: {parts}")
+        repaired = summary["repaired_polygons"]
+        parts = ", ".join(f"{layer}: {n}" for layer, n in repaired.items() if n) or "none"
+        console.print(f"map polygons repaired with make_valid (all locations of this job): {parts}")
     if summary["manifest"]:
         console.print(f"wrote {summary['manifest']}")
     else:
