@@ -22,17 +22,9 @@ CLASSES = ["vehicle", "human", "movable_object", *LAYERS]
 
 
 @pytest.fixture(scope="module")
-def world(request, tmp_path_factory):
-    """The session's synthetic dataset (tests/conftest.py ``synth_root``), else a small one made here."""
-    try:
-        return Path(request.getfixturevalue("synth_root"))
-    except pytest.FixtureLookupError:
-        from laptnet_cli.synth import generate_dataset
-
-        root = tmp_path_factory.mktemp("synth") / "data"
-        generate_dataset(root, version=VERSION, scenes=2, samples_per_scene=3, image_size=(64, 36), progress=False,
-                         workers=1)
-        return root
+def world(synth_root):
+    """The session's synthetic dataset (tests/conftest.py)."""
+    return Path(synth_root)
 
 
 @pytest.fixture(scope="module")
