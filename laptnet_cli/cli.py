@@ -48,6 +48,24 @@ DATAROOT_OPT = typer.Option(..., "--dataroot", help="Root folder of the nuScenes
 VERSION_OPT = typer.Option(
     "v1.0-trainval", "--version", help="Table folder under DATAROOT (v1.0-mini, v1.0-trainval, or any other name)."
 )
+# Options every sharded stage (gen-gt, precompute-depth) takes, with one meaning.
+SPLIT_OPT = typer.Option(
+    None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
+)
+WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the number of CPU cores, at most 8.")
+SHARD_INDEX_OPT = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based).")
+NUM_SHARDS_OPT = typer.Option(
+    1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
+)
+OVERWRITE_OPT = typer.Option(
+    False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
+)
+
+
+def _default_workers(workers: Optional[int]) -> int:
+    import os
+
+    return max(1, min(8, os.cpu_count() or 1)) if workers is None else workers
 
 
 # --- info -----------------------------------------------------------------------------------
@@ -71,9 +89,7 @@ def gen_gt(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and the part-* shards (created)."),
-    split: Optional[List[str]] = typer.Option(
-        None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
-    ),
+    split: Optional[List[str]] = SPLIT_OPT,
     classes: Optional[List[str]] = typer.Option(
         None, "--classes",
         help="Classes, repeatable or comma-separated: vehicle, human, movable_object, or any map polygon layer "
@@ -90,15 +106,11 @@ def gen_gt(
         0, "--min-visibility", help="Keep boxes whose visibility token is >= K (1-4; an empty token counts as 0)."
     ),
     fmt: str = typer.Option("parquet", "--format", help="Shard format: parquet or npz."),
-    shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
-    workers: int = typer.Option(1, "--workers", help="Worker processes (each computes and writes whole shards)."),
-    shard_index: int = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based)."),
-    num_shards: int = typer.Option(
-        1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
-    ),
-    overwrite: bool = typer.Option(
-        False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
-    ),
+    shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard; workers share out shards."),
+    workers: Optional[int] = WORKERS_OPT,
+    shard_index: int = SHARD_INDEX_OPT,
+    num_shards: int = NUM_SHARDS_OPT,
+    overwrite: bool = OVERWRITE_OPT,
 ):
     """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (spec section 3)."""
     from laptnet_cli.conventions import GridConfig
@@ -107,7 +119,8 @@ def gen_gt(
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     generate_gt(
         dataroot, version, out, splits=split or None, classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
-        min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=workers, shard_index=shard_index,
+        min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=_default_workers(workers),
+        shard_index=shard_index,
         num_shards=num_shards, overwrite=overwrite,
     )
 
@@ -118,9 +131,7 @@ def precompute_depth(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and part-*.parquet (created)."),
-    split: Optional[List[str]] = typer.Option(
-        None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
-    ),
+    split: Optional[List[str]] = SPLIT_OPT,
     downsample: List[int] = typer.Option(
         [16], "--downsample", help="Pooling factor d: maps of fH/d x fW/d (repeatable, e.g. 16 and 8)."
     ),
@@ -139,29 +150,19 @@ def precompute_depth(
     crop: Optional[Tuple[int, int, int, int]] = typer.Option(
         None, "--crop", help="Crop box x0 y0 x1 y1 in resized pixels. Default: the Lift-Splat-Shoot eval crop."
     ),
-    workers: Optional[int] = typer.Option(
-        None, "--workers", help="Worker processes. Default: the number of CPU cores, at most 8."
-    ),
+    workers: Optional[int] = WORKERS_OPT,
     shard_size: int = typer.Option(1000, "--shard-size", help="Samples per shard (each gives six rows)."),
-    shard_index: int = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based)."),
-    num_shards: int = typer.Option(
-        1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
-    ),
-    overwrite: bool = typer.Option(
-        False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
-    ),
+    shard_index: int = SHARD_INDEX_OPT,
+    num_shards: int = NUM_SHARDS_OPT,
+    overwrite: bool = OVERWRITE_OPT,
 ):
     """Closest-point, min-pooled sparse depth maps per camera for every sample (spec section 4)."""
-    import os
-
     from laptnet_cli.depth import LidarSettings, precompute_depth as run
 
-    if workers is None:
-        workers = max(1, min(8, os.cpu_count() or 1))
     run(
         dataroot, version, out, splits=split or None, factors=downsample,
         lidar=LidarSettings(nsweeps=nsweeps, min_distance=min_distance), final_dim=final_dim,
-        resize=resize, crop=crop, workers=workers, shard_size=shard_size, shard_index=shard_index,
+        resize=resize, crop=crop, workers=_default_workers(workers), shard_size=shard_size, shard_index=shard_index,
         num_shards=num_shards, overwrite=overwrite,
     )
 

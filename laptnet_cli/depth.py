@@ -25,7 +25,6 @@ from laptnet_cli.errors import LaptnetError
 #: Points with camera depth z <= MIN_DEPTH metres are dropped (spec §4; recorded as lidar.min_depth).
 MIN_DEPTH = 1.0
 FORMAT = "laptnet-depth"
-FORMAT_VERSION = 1
 DTYPE = "float16-le"
 
 
@@ -256,15 +255,11 @@ def _check_samples(dataset, samples, preprocessing) -> None:
 
 def depth_header(dataset, preprocessing, factors, lidar, splits) -> dict:
     """The manifest's fixed keys (spec §4); also what decides whether a folder can be resumed."""
-    from laptnet_cli import __version__
     from laptnet_cli.conventions import CAMERA_CHANNELS
+    from laptnet_cli.shards import stage_header
 
     return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "tool_version": __version__,
-        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
-        "splits": None if splits is None else list(splits),
+        **stage_header(FORMAT, dataset, splits),
         "preprocessing": preprocessing.to_dict(),
         "downsample": list(factors),
         "lidar": lidar.to_dict(),
@@ -297,32 +292,24 @@ def precompute_depth(
     Resumable: shards finished by an earlier run with the same settings are kept. Returns a summary
     dict (samples, computed, seconds, coverage per factor and camera, manifest path or None).
     """
-    import multiprocessing as mp
     import time
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from laptnet_cli.conventions import CAMERA_CHANNELS
     from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
-    from laptnet_cli.shards import ShardWriter, check_job_split, plan_shards
+    from laptnet_cli.runtime import process_pool, progress_bar, worker_died
+    from laptnet_cli.shards import ShardWriter, check_run_options, plan_shards
 
     console = console or Console(stderr=True)
     final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
     factors = check_factors(final_dim, factors)
-    check_job_split(shard_index, num_shards)
-    if workers < 1:
-        raise LaptnetError(f"--workers: must be at least 1, got {workers}")
-    if shard_size < 1:
-        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    check_run_options(workers, shard_size, shard_index, num_shards)
     start = time.perf_counter()
 
     dataset = NuScenesDataset(dataroot, version)
-    samples = dataset.samples(splits)
-    if not samples:
-        which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
-        raise LaptnetError(f"--split: {which} of {dataset.version_dir} hold no samples")
+    samples = dataset.selected_samples(splits)
     first = samples[0]
     if CAMERA_CHANNELS[0] not in first.data:
         raise LaptnetError(f"sample {first.token} (scene {first.scene_name}) has no {CAMERA_CHANNELS[0]} key frame")
@@ -349,17 +336,16 @@ def precompute_depth(
             for token in todo:
                 yield _work(token)
             return
-        methods = mp.get_all_start_methods()
-        ctx = mp.get_context("fork" if "fork" in methods else "spawn")
-        _WORKER["dataset"] = dataset  # inherited by forked workers; spawned ones reload it
-        with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=init_args) as pool:
-            yield from pool.imap(_work, todo, chunksize=max(1, min(16, len(todo) // (4 * workers))))
+        from concurrent.futures.process import BrokenProcessPool
 
-    columns = [
-        TextColumn("[bold]depth[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-        TimeElapsedColumn(), TimeRemainingColumn(),
-    ]
-    with Progress(*columns, console=console, disable=not progress, transient=False) as bar:
+        _WORKER["dataset"] = dataset  # inherited by forked workers; spawned ones reload it
+        try:
+            with process_pool(min(workers, len(todo)), _init_worker, init_args) as pool:
+                yield from pool.map(_work, todo, chunksize=max(1, min(16, len(todo) // (4 * workers))))
+        except BrokenProcessPool:
+            raise LaptnetError(worker_died(writer.out_dir)) from None
+
+    with progress_bar("depth", console, progress) as bar:
         task = bar.add_task("depth", total=len(todo), rate="")
         t0 = time.perf_counter()
         stream = results()

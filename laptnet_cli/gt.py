@@ -236,7 +236,6 @@ def box_footprints(translation, size, rotation, global_from_bev) -> np.ndarray:
 
 
 FORMAT = "laptnet-gt"
-FORMAT_VERSION = 1
 PACKING = "packbits-msb-row-major"
 META_COLUMNS = ("sample_token", "scene_token", "scene_name", "scene_description", "location", "timestamp", "split")
 
@@ -347,14 +346,10 @@ _WORKER: dict = {}
 
 def gt_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, fmt: str) -> dict:
     """The manifest's fixed keys (spec §3); also what decides whether a folder can be resumed."""
-    from laptnet_cli import __version__
+    from laptnet_cli.shards import stage_header
 
     return {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "tool_version": __version__,
-        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
-        "splits": None if splits is None else list(splits),
+        **stage_header(FORMAT, dataset, splits),
         "grid": grid.to_dict(),
         "classes": list(classes),
         "min_visibility": int(min_visibility),
@@ -433,15 +428,14 @@ def generate_gt(
     Resumable: shards finished by an earlier run with the same settings (and checksums) are kept.
     Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...).
     """
-    import multiprocessing as mp
     import time
 
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from laptnet_cli.conventions import DEFAULT_CLASSES, validate_classes
     from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.shards import ShardWriter, check_job_split, plan_shards
+    from laptnet_cli.runtime import process_pool, progress_bar, worker_context, worker_died
+    from laptnet_cli.shards import ShardWriter, check_run_options, plan_shards
 
     console = console or Console(stderr=True)
     classes = validate_classes(DEFAULT_CLASSES if classes is None else classes)
@@ -449,21 +443,14 @@ def generate_gt(
         raise LaptnetError(f"--format: expected parquet or npz, got '{fmt}'")
     if int(min_visibility) != min_visibility or min_visibility < 0:
         raise LaptnetError(f"--min-visibility: expected a whole number >= 0, got {min_visibility}")
-    if workers < 1:
-        raise LaptnetError(f"--workers: must be at least 1, got {workers}")
-    if shard_size < 1:
-        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    check_run_options(workers, shard_size, shard_index, num_shards)
     if fmt == "parquet" and shard_size * ((grid.H * grid.W + 7) // 8) >= 2**31:
         raise LaptnetError(f"--shard-size: {shard_size} rows of a {grid.H} x {grid.W} grid exceed 2 GiB per Parquet "
                            "binary column; use a smaller --shard-size")
-    check_job_split(shard_index, num_shards)
     start = time.perf_counter()
 
     dataset = NuScenesDataset(dataroot, version)
-    samples = dataset.samples(splits)
-    if not samples:
-        which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
-        raise LaptnetError(f"--split: {which} of {dataset.version_dir} hold no samples")
+    samples = dataset.selected_samples(splits)
     repaired = _check_inputs(dataset, samples, classes)
 
     plan = plan_shards([s.token for s in samples], shard_size)
@@ -478,11 +465,7 @@ def generate_gt(
     if fmt == "parquet":
         import pyarrow.parquet  # noqa: F401  (imported once, before the clock and before workers fork)
 
-    columns = [
-        TextColumn("[bold]gen-gt[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-        TimeElapsedColumn(), TimeRemainingColumn(),
-    ]
-    with Progress(*columns, console=console, disable=not progress, transient=False) as bar:
+    with progress_bar("gen-gt", console, progress) as bar:
         task = bar.add_task("gen-gt", total=todo, rate="")
         t0 = time.perf_counter()
 
@@ -506,24 +489,22 @@ def generate_gt(
             finally:
                 _WORKER.clear()
         else:
-            methods = mp.get_all_start_methods()
-            ctx = mp.get_context("fork" if "fork" in methods else "spawn")
-            counter = ctx.Value("q", 0)
+            from concurrent.futures import FIRST_COMPLETED, wait
+            from concurrent.futures.process import BrokenProcessPool
+
+            counter = worker_context().Value("q", 0)
             _WORKER["dataset"] = dataset  # inherited by forked workers (maps already loaded); spawned ones reload
+            initargs = (str(dataset.dataroot), dataset.version, counter, settings)
             try:
-                with ctx.Pool(min(workers, len(pending)), initializer=_init_worker,
-                              initargs=(str(dataset.dataroot), dataset.version, counter, settings)) as pool:
-                    results = pool.imap_unordered(_write_shard, pending)
-                    remaining = len(pending)
-                    while remaining:
-                        try:
-                            _, _, pos = results.next(timeout=0.2)
-                        except mp.TimeoutError:
-                            show(counter.value)
-                            continue
-                        positives += pos
-                        remaining -= 1
+                with process_pool(min(workers, len(pending)), _init_worker, initargs) as pool:
+                    running = {pool.submit(_write_shard, i) for i in pending}
+                    while running:
+                        finished, running = wait(running, timeout=0.2, return_when=FIRST_COMPLETED)
+                        for future in finished:
+                            positives += future.result()[2]
                         show(counter.value)
+            except BrokenProcessPool:
+                raise LaptnetError(worker_died(writer.out_dir)) from None
             finally:
                 _WORKER.clear()
         show(todo)

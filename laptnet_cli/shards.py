@@ -110,6 +110,28 @@ def check_job_split(shard_index: int, num_shards: int) -> None:
         raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
 
 
+def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int) -> None:
+    """The options every sharded stage takes, checked before anything is read or written."""
+    if workers < 1:
+        raise LaptnetError(f"--workers: must be at least 1, got {workers}")
+    if shard_size < 1:
+        raise LaptnetError(f"--shard-size: must be at least 1, got {shard_size}")
+    check_job_split(shard_index, num_shards)
+
+
+def stage_header(fmt: str, dataset, splits) -> dict:
+    """The manifest keys every stage starts with (spec §3, §4): format, versions, dataset, splits."""
+    from laptnet_cli import __version__
+
+    return {
+        "format": fmt,
+        "format_version": 1,
+        "tool_version": __version__,
+        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
+        "splits": None if splits is None else list(splits),
+    }
+
+
 class ShardWriter:
     """Writes the shards of one planned run into ``out_dir``; picklable, so workers can use it."""
 

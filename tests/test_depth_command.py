@@ -217,6 +217,30 @@ def test_job_array_and_workers_give_the_same_bytes(world, reference_run, tmp_pat
     assert shard_bytes(out) == shard_bytes(reference_run)
 
 
+def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, reference_run, tmp_path, monkeypatch):
+    """A worker that dies (kill -9, out of memory) must stop the run with a message, not hang it."""
+    import os
+    import signal
+
+    import laptnet_cli.depth as depth
+
+    parent, real = os.getpid(), depth.sample_depth
+
+    def die_in_a_worker(*args):
+        if os.getpid() != parent:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(*args)
+
+    out = tmp_path / "o"
+    monkeypatch.setattr(depth, "sample_depth", die_in_a_worker)  # forked workers inherit the patch
+    with pytest.raises(LaptnetError, match="a worker process died"):
+        precompute_depth(world, VERSION, out, factors=(16, 8), shard_size=2, workers=2, progress=False)
+    assert not (out / "manifest.json").exists()
+    monkeypatch.setattr(depth, "sample_depth", real)
+    precompute_depth(world, VERSION, out, factors=(16, 8), shard_size=2, workers=2, progress=False)
+    assert shard_bytes(out) == shard_bytes(reference_run)
+
+
 def test_summary_reports_coverage_per_camera_and_factor(world, tmp_path, capsys):
     main(["precompute-depth", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "o"),
           "--workers", "1", "--downsample", "16", "--downsample", "4", "--min-distance", "2.5"])

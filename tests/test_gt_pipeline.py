@@ -346,7 +346,7 @@ def test_killed_subprocess_then_resume(world, tmp_path):
     )
     args = ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "killed"),
             "--shard-size", "1", "--xbound", "-20", "20", "0.5", "--ybound", "-15", "15", "0.25",
-            "--classes", ",".join(CLASSES)]
+            "--classes", ",".join(CLASSES), "--workers", "1"]
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == -9
     assert not (tmp_path / "killed" / "manifest.json").exists()
@@ -355,6 +355,35 @@ def test_killed_subprocess_then_resume(world, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert _shard_bytes(tmp_path / "killed") == _shard_bytes(tmp_path / "ref")
     assert (tmp_path / "killed" / "manifest.json").read_bytes() == (tmp_path / "ref" / "manifest.json").read_bytes()
+
+
+def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, tmp_path):
+    """A worker process that dies (kill -9, out of memory) must not hang the pool."""
+    run(world, tmp_path / "ref", shard_size=1)
+    script = (
+        "import os, signal, sys\n"
+        "from laptnet_cli.shards import ShardWriter\n"
+        "orig = ShardWriter.write_table\n"
+        "parent = os.getpid()\n"
+        "def write_then_die(self, i, table):\n"
+        "    rec = orig(self, i, table)\n"
+        "    if os.getpid() != parent and i == 1:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return rec\n"
+        "ShardWriter.write_table = write_then_die\n"
+        "from laptnet_cli.cli import main\n"
+        "main(sys.argv[1:])\n"
+    )
+    args = ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "pool"),
+            "--shard-size", "1", "--xbound", "-20", "20", "0.5", "--ybound", "-15", "15", "0.25",
+            "--classes", ",".join(CLASSES), "--workers", "2"]
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "a worker process died" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "pool" / "manifest.json").exists()
+    proc = subprocess.run([sys.executable, "-m", "laptnet_cli", *args], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert _shard_bytes(tmp_path / "pool") == _shard_bytes(tmp_path / "ref")
 
 
 def test_job_array_split_and_workers_match_one_run(world, tmp_path):

@@ -416,6 +416,14 @@ class NuScenesDataset:
         wanted_set = set(wanted)
         return [s for s in self._ordered if s.split in wanted_set]
 
+    def selected_samples(self, splits: Optional[Iterable[str]] = None) -> list[Sample]:
+        """:meth:`samples`, refusing a selection that holds none (what every stage runs on)."""
+        samples = self.samples(splits)
+        if not samples:
+            which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
+            raise LaptnetError(f"--split: {which} of {self.version_dir} hold no samples")
+        return samples
+
     def sample(self, token: str) -> Sample:
         try:
             return self._samples[token]

@@ -10,10 +10,10 @@ sorted and keyed by deterministic tokens, so the output bytes depend on the conf
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import shutil
 import time
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import cv2
@@ -21,6 +21,7 @@ import numpy as np
 
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import invert_transform, quaternion_from_yaw
+from laptnet_cli.runtime import process_pool, progress_bar, worker_context
 from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
 from laptnet_cli.synth.lidar import scan
@@ -272,13 +273,6 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
     return t
 
 
-def _progress(enabled: bool):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("[bold]synth[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), disable=not enabled, transient=False)
-
-
 def _check_out_dir(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise LaptnetError(f"--out {out}: exists and is not a folder")
@@ -305,22 +299,31 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
             workers = os.cpu_count() or 1
         workers = max(1, min(int(workers), len(tasks)))
         results = {}
-        with _progress(progress) as bar:
-            job = bar.add_task(f"{cfg.scenes} scenes x {cfg.samples_per_scene} samples", total=len(tasks))
+        with progress_bar("synth", None, progress) as bar:
+            job = bar.add_task("synth", total=len(tasks), rate="")
+            t0 = time.perf_counter()
+
+            def advance():
+                bar.advance(job)
+                done = bar.tasks[0].completed
+                bar.update(job, rate=f"{done / max(time.perf_counter() - t0, 1e-9):.1f} samples/s")
+
             if workers == 1:
                 _init(cfg, str(tmp), {w.index: w for w in worlds})
                 for task in tasks:
                     results[task] = render_sample(task)
-                    bar.advance(job)
+                    advance()
             else:
-                methods = mp.get_all_start_methods()
-                ctx = mp.get_context("fork" if "fork" in methods else "spawn")
                 # With fork the workers inherit the built worlds; with spawn each rebuilds its own.
-                init_worlds = {w.index: w for w in worlds} if ctx.get_start_method() == "fork" else None
-                with ctx.Pool(workers, initializer=_init, initargs=(cfg, str(tmp), init_worlds)) as pool:
-                    for res in pool.imap_unordered(render_sample, tasks):
-                        results[(res["scene"], res["sample"])] = res
-                        bar.advance(job)
+                init_worlds = {w.index: w for w in worlds} if worker_context().get_start_method() == "fork" else None
+                try:
+                    with process_pool(workers, _init, (cfg, str(tmp), init_worlds)) as pool:
+                        for res in pool.map(render_sample, tasks):
+                            results[(res["scene"], res["sample"])] = res
+                            advance()
+                except BrokenProcessPool:
+                    raise LaptnetError(f"--out {out}: a worker process died (killed, or out of memory?); "
+                                       "nothing was written, run the command again") from None
         _init(cfg, str(tmp), {w.index: w for w in worlds})
 
         # Maps: expansion JSON per location, a placeholder semantic-prior png per map record.

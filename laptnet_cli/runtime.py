@@ -1,0 +1,44 @@
+"""What every long stage shares at run time: its progress bar and its worker-process context."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from contextlib import contextmanager
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+
+def progress_bar(label: str, console, enabled: bool = True) -> Progress:
+    """A rich bar ``label ━━━ done/total <rate> elapsed remaining``; tasks carry a ``rate`` field."""
+    return Progress(
+        TextColumn(f"[bold]{label}[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(), TimeRemainingColumn(),
+        console=console, disable=not enabled, transient=False,
+    )
+
+
+def worker_context():
+    """Fork where the platform has it (workers inherit the loaded dataset and maps), else spawn."""
+    return mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+
+
+@contextmanager
+def process_pool(workers: int, initializer, initargs):
+    """A process pool on :func:`worker_context`, its queued work cancelled on the way out.
+
+    ``concurrent.futures`` rather than ``multiprocessing.Pool``: a worker that dies (kill -9, the
+    out-of-memory killer) breaks the pool with ``BrokenProcessPool`` instead of hanging it forever;
+    and an error or Ctrl-C in the parent does not wait for the rest of the queue to be computed.
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=initializer, initargs=initargs)
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def worker_died(out) -> str:
+    """The message for a broken pool; finished shards are kept, so the fix is a re-run."""
+    return f"{out}: a worker process died (killed, or out of memory?); finished shards are kept: run the same command again to resume"
