@@ -297,9 +297,8 @@ def precompute_depth(
     from rich.console import Console
 
     from laptnet_cli.conventions import CAMERA_CHANNELS
-    from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
-    from laptnet_cli.runtime import process_pool, progress_bar, worker_died
+    from laptnet_cli.runtime import describe_load, load_dataset, process_pool, progress_bar, worker_died
     from laptnet_cli.shards import ShardWriter, check_run_options, plan_shards
 
     console = console or Console(stderr=True)
@@ -308,7 +307,7 @@ def precompute_depth(
     check_run_options(workers, shard_size, shard_index, num_shards)
     start = time.perf_counter()
 
-    dataset = NuScenesDataset(dataroot, version)
+    dataset = load_dataset(dataroot, version, console, progress)
     samples = dataset.selected_samples(splits)
     first = samples[0]
     if CAMERA_CHANNELS[0] not in first.data:
@@ -383,6 +382,8 @@ def precompute_depth(
         "manifest": str(manifest) if manifest else None,
         "preprocessing": preprocessing.to_dict(),
         "out": str(writer.out_dir),
+        "load_seconds": dataset.load_seconds,
+        "load": describe_load(dataset),
     }
     if progress:
         print_summary(summary, factors, console)
@@ -398,7 +399,7 @@ def print_summary(summary: dict, factors, console) -> None:
     console.print(
         f"{summary['samples']} samples in {summary['shards']} shard(s): {summary['computed']} computed, "
         f"{summary['kept']} kept from an earlier run, {summary['seconds']:.1f} s "
-        f"({summary['samples_per_second']:.1f} samples/s)"
+        f"({summary['samples_per_second']:.1f} samples/s; {summary['load']})"
     )
     if summary["computed"]:
         table = Table(title="feature cells with a depth (samples computed in this run)")

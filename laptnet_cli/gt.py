@@ -433,8 +433,7 @@ def generate_gt(
     from rich.console import Console
 
     from laptnet_cli.conventions import DEFAULT_CLASSES, validate_classes
-    from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.runtime import process_pool, progress_bar, worker_context, worker_died
+    from laptnet_cli.runtime import describe_load, load_dataset, process_pool, progress_bar, worker_context, worker_died
     from laptnet_cli.shards import ShardWriter, check_run_options, plan_shards
 
     console = console or Console(stderr=True)
@@ -449,7 +448,7 @@ def generate_gt(
                            "binary column; use a smaller --shard-size")
     start = time.perf_counter()
 
-    dataset = NuScenesDataset(dataroot, version)
+    dataset = load_dataset(dataroot, version, console, progress)
     samples = dataset.selected_samples(splits)
     repaired = _check_inputs(dataset, samples, classes)
 
@@ -529,6 +528,7 @@ def generate_gt(
         "shards_kept": len(kept),
         "seconds": seconds,
         "load_seconds": dataset.load_seconds,
+        "load": describe_load(dataset),
         "samples_per_second": computed_rows / max(time.perf_counter() - t0, 1e-9) if computed_rows else 0.0,
         "positive_fraction": {name: (float(positives[k]) / (rows * grid.H * grid.W) if rows else float("nan"))
                               for k, name in enumerate(classes)},
@@ -549,7 +549,7 @@ def print_summary(summary: dict, console) -> None:
         f"{summary['job_samples']} of {summary['samples']} samples in this job, {summary['shards']} shard(s) in all: "
         f"{summary['shards_written']} written ({summary['computed']} samples, "
         f"{summary['samples_per_second']:.0f} samples/s), {summary['shards_kept']} kept from an earlier run; "
-        f"{summary['seconds']:.1f} s in all (dataset load {summary['load_seconds']:.1f} s)"
+        f"{summary['seconds']:.1f} s in all ({summary['load']})"
     )
     table = Table(title="positive cells per class (samples of this job)")
     table.add_column("class")

@@ -11,6 +11,7 @@ from laptnet_cli.conditions import matches_condition
 from laptnet_cli.conventions import BOX_CLASSES
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.nuscenes import NuScenesDataset
+from laptnet_cli.runtime import describe_load, load_dataset
 
 SUMMARY_CONDITIONS = ("night", "rain", "day", "dry")
 
@@ -67,10 +68,9 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
 
 def print_dataset_info(dataroot, version: str, check_files: bool = True, console: Console | None = None) -> dict:
     console = console or Console()
-    with console.status(f"loading {version} tables"):
-        ds = NuScenesDataset(dataroot, version)
+    ds = load_dataset(dataroot, version, console)
     summary = dataset_summary(ds, check_files=check_files)
-    console.print(f"[bold]{summary['dataroot']}[/bold]  version [bold]{version}[/bold]  (tables loaded in {ds.load_seconds:.2f} s)")
+    console.print(f"[bold]{summary['dataroot']}[/bold]  version [bold]{version}[/bold]  ({describe_load(ds)})")
     console.print(f"scenes {summary['scenes']}   samples {summary['samples']}")
     console.print("locations: " + ", ".join(f"{loc} ({n} scenes)" for loc, n in sorted(summary["locations"].items())))
 

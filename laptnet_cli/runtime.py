@@ -42,3 +42,23 @@ def process_pool(workers: int, initializer, initargs):
 def worker_died(out) -> str:
     """The message for a broken pool; finished shards are kept, so the fix is a re-run."""
     return f"{out}: a worker process died (killed, or out of memory?); finished shards are kept: run the same command again to resume"
+
+
+def load_dataset(dataroot, version: str, console, enabled: bool = True):
+    """Load a dataset under a transient status line naming the table being parsed (v1.0-trainval
+    takes ~30 s the first time); ``dataset.load_seconds`` and ``from_cache`` say how it went."""
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    if not enabled:
+        return NuScenesDataset(dataroot, version)
+    with console.status(f"loading {version}") as status:
+        def on_table(name: str, nbytes: int) -> None:
+            status.update(f"loading {version}: parsing {name}.json ({nbytes / 1e6:.1f} MB)")
+
+        return NuScenesDataset(dataroot, version, on_table=on_table)
+
+
+def describe_load(dataset) -> str:
+    """``'loaded in 27.6 s'`` or ``'loaded from the index cache in 0.8 s'``, for summaries."""
+    how = " from the index cache" if dataset.from_cache else ""
+    return f"dataset loaded{how} in {dataset.load_seconds:.1f} s"

@@ -195,8 +195,10 @@ class NuScenesDataset:
     ``load_seconds`` says how long loading took and ``from_cache`` whether the cache served it.
     """
 
-    def __init__(self, dataroot, version: str, use_cache: bool = True):
+    def __init__(self, dataroot, version: str, use_cache: bool = True, on_table=None):
+        """``on_table(name, nbytes)`` is called before each table is parsed (for progress display)."""
         start = time.perf_counter()
+        self._on_table = on_table
         self.dataroot = Path(dataroot).expanduser().resolve()
         self.version = version
         if not self.dataroot.is_dir():
@@ -220,9 +222,10 @@ class NuScenesDataset:
             gc.collect()
             if cache is not None:
                 self._save_cache(cache)
+        self._on_table = None
         self.load_seconds = time.perf_counter() - start
 
-    _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir")
+    _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir", "_on_table")
 
     def _load_cache(self, path: Path) -> bool:
         try:
@@ -256,6 +259,8 @@ class NuScenesDataset:
     # -- loading ---------------------------------------------------------------------------
     def _table(self, name: str, fields: tuple) -> tuple[Path, list]:
         path = self.version_dir / f"{name}.json"
+        if self._on_table is not None:
+            self._on_table(name, path.stat().st_size if path.exists() else 0)
         records = _read_table(path)
         _check_fields(path, records, fields)
         return path, records
