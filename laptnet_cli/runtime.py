@@ -9,11 +9,18 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 
 def progress_bar(label: str, console, enabled: bool = True) -> Progress:
-    """A rich bar ``label ━━━ done/total <rate> elapsed remaining``; tasks carry a ``rate`` field."""
+    """A rich bar ``label ━━━ done/total <rate> elapsed remaining``; tasks carry a ``rate`` field.
+
+    Shown on a terminal only: redirected to a file, rich would print just the last frame, which
+    adds nothing to the summary and would stand before an error line.
+    """
+    from rich.console import Console
+
+    console = console or Console()
     return Progress(
         TextColumn(f"[bold]{label}[/bold]"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
         TimeElapsedColumn(), TimeRemainingColumn(),
-        console=console, disable=not enabled, transient=False,
+        console=console, disable=not (enabled and console.is_terminal), transient=False,
     )
 
 

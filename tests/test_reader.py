@@ -184,6 +184,15 @@ def test_index_cache_serves_the_second_load_and_notices_edits(root, tmp_path, mo
     path.write_text(json.dumps(scenes))
     third = NuScenesDataset(root, VERSION)
     assert not third.from_cache and third.scenes[1].description == "Edited, rain"
+    # an edit that keeps the size and puts the old mtime back is still noticed (ctime)
+    import os
+
+    before = path.stat()
+    scenes[0]["description"] = "Edited, snow"
+    path.write_text(json.dumps(scenes))
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    assert path.stat().st_size == before.st_size and path.stat().st_mtime_ns == before.st_mtime_ns
+    assert NuScenesDataset(root, VERSION).scenes[1].description == "Edited, snow"
     # a splits.json appearing changes the index too
     (root / VERSION / "splits.json").write_text(json.dumps({"val": ["scene-0001"]}))
     assert NuScenesDataset(root, VERSION).scenes[0].split == "val"

@@ -163,15 +163,16 @@ def _vectors(path: Path, records: list, name: str, length: int) -> np.ndarray:
     return np.zeros((0, length))
 
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 
 
 def index_cache_path(version_dir: Path) -> Optional[Path]:
     """Where the index of a version folder is cached, or None when caching is off.
 
     ``$LAPTNET_CACHE_DIR`` (default ``~/.cache/laptnet``; empty string: no cache). The key covers
-    the folder, the size and mtime of every table and of ``splits.json``, and the tool version, so
-    an edited table is never served from a stale index.
+    the folder, the tool version, and for every table and ``splits.json`` its size, inode, mtime and
+    ctime: ctime changes on every write and cannot be set back (an edit that keeps the size and
+    restores the mtime, as ``rsync -t`` or ``touch -r`` can, still misses the cache).
     """
     root = os.environ.get("LAPTNET_CACHE_DIR")
     if root == "":
@@ -182,7 +183,7 @@ def index_cache_path(version_dir: Path) -> Optional[Path]:
         path = version_dir / f"{name}.json"
         if path.exists():
             st = path.stat()
-            stats.append((name, st.st_size, st.st_mtime_ns))
+            stats.append((name, st.st_size, st.st_ino, st.st_mtime_ns, st.st_ctime_ns))
     key = json.dumps([str(version_dir), stats, __version__, CACHE_FORMAT])
     return root_dir / f"index-{hashlib.sha256(key.encode()).hexdigest()[:32]}.pkl"
 
