@@ -227,6 +227,76 @@ def test_map_expansion_schema_and_holes(db, synth_root):
                 assert any(p.covers(Point(ep["translation"][:2])) for p in drivable)
 
 
+def map_layers(m) -> dict:
+    """Every polygon layer of a map-expansion dict as shapely polygons (holes kept), parsed here."""
+    nodes = {n["token"]: (n["x"], n["y"]) for n in m["node"]}
+    polys = {p["token"]: p for p in m["polygon"]}
+
+    def shape(ptok):
+        p = polys[ptok]
+        return Polygon([nodes[n] for n in p["exterior_node_tokens"]], [[nodes[n] for n in h["node_tokens"]] for h in p["holes"]])
+
+    out = {}
+    for layer in ("drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "carpark_area"):
+        toks = [t for r in m[layer] for t in (r["polygon_tokens"] if "polygon_tokens" in r else [r["polygon_token"]])]
+        out[layer] = [shape(t) for t in toks]
+    return out
+
+
+@pytest.fixture(scope="module")
+def all_towns():
+    """(town, its map expansion as the JSON text parses) for all four locations, seed 0."""
+    from laptnet_cli.synth.layout import LOCATIONS, map_expansion
+    from laptnet_cli.synth.world import token, town_for
+
+    out = {}
+    for loc in LOCATIONS:
+        town = town_for(0, loc)
+        out[loc] = (town, json.loads(json.dumps(map_expansion(town, lambda kind, key: token(0, f"map.{kind}", key)))))
+    return out
+
+
+def test_every_map_polygon_is_valid(all_towns, synth_root):
+    # the devkit silently drops invalid non-drivable polygons while laptnet repairs them: the
+    # synthetic maps must be valid so that both read the same map
+    for loc, (_, m) in all_towns.items():
+        path = synth_root / "maps" / "expansion" / f"{loc}.json"
+        if path.exists():  # the written file is the dict this test checks
+            assert json.loads(path.read_text()) == m, loc
+        for layer, polys in map_layers(m).items():
+            assert polys, (loc, layer)
+            bad = [k for k, p in enumerate(polys) if not p.is_valid or p.area <= 0]
+            assert not bad, (loc, layer, bad)
+
+
+def test_zebra_stripes_lie_inside_the_crossing_polygons(all_towns):
+    """Raster labels (camera colours, LiDAR intensity) agree with the map: every CROSSING pixel
+    centre lies inside a ped_crossing polygon of the JSON, and each crossing is about half striped."""
+    import shapely
+    from laptnet_cli.synth.layout import CROSSING, RASTER_RES
+
+    for loc, (town, m) in all_towns.items():
+        crossings = map_layers(m)["ped_crossing"]
+        rows, cols = np.nonzero(town.raster == CROSSING)
+        x = town.raster_origin[0] + (cols + 0.5) * RASTER_RES
+        y = town.raster_origin[1] + (rows + 0.5) * RASTER_RES
+        # the bars end on the polygon's edge and cv2.fillPoly also fills the pixels its edge
+        # lines pass through: a filled centre may lie up to about one pixel outside
+        grown = shapely.unary_union([p.buffer(1.5 * RASTER_RES, join_style="mitre") for p in crossings])
+        inside = shapely.contains_xy(grown, x, y)
+        assert len(x) > 1000 and inside.all(), (loc, int((~inside).sum()), len(x))
+        for p in crossings:
+            x0, y0, x1, y1 = p.bounds
+            c0, c1 = int((x0 - town.raster_origin[0]) / RASTER_RES), int((x1 - town.raster_origin[0]) / RASTER_RES) + 1
+            r0, r1 = int((y0 - town.raster_origin[1]) / RASTER_RES), int((y1 - town.raster_origin[1]) / RASTER_RES) + 1
+            rr, cc = np.mgrid[r0:r1, c0:c1]
+            px = town.raster_origin[0] + (cc + 0.5) * RASTER_RES
+            py = town.raster_origin[1] + (rr + 0.5) * RASTER_RES
+            within = shapely.contains_xy(p, px, py)
+            share = (town.raster[rr, cc][within] == CROSSING).mean()
+            assert 0.35 < share < 0.65, (loc, share)  # 0.5 m bars, 0.5 m gaps
+
+
 # -- world consistency -------------------------------------------------------------------------------
 def test_lidar_box_hits_lie_inside_their_boxes(db, worlds, synth_root):
     from laptnet_cli.synth.writer import lidar_frame

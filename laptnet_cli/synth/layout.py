@@ -378,13 +378,14 @@ def _fill_zebra(raster, origin, poly: Polygon) -> None:
     """Paint zebra bars (0.5 m on, 0.5 m off across the road) inside a crossing rectangle."""
     rect = poly.minimum_rotated_rectangle
     pts = np.asarray(rect.exterior.coords)[:4]
-    e1, e2 = pts[1] - pts[0], pts[2] - pts[1]
+    # The two edges that leave corner 0 span the rectangle from there, whichever is longer.
+    e1, e2 = pts[1] - pts[0], pts[3] - pts[0]
     # the long side spans the road; bars run along the short side
     along, across = (e1, e2) if np.linalg.norm(e1) > np.linalg.norm(e2) else (e2, e1)
-    start = pts[0] if np.linalg.norm(e1) > np.linalg.norm(e2) else pts[1]
+    start = pts[0]
     length = np.linalg.norm(along)
     unit = along / length
-    for d in np.arange(0.25, length - 0.25, 1.0):
+    for d in np.arange(0.25, length - 0.75 + 1e-9, 1.0):  # every bar ends 0.25 m or more inside
         a = start + unit * d
         bar = Polygon([a, a + unit * 0.5, a + unit * 0.5 + across, a + across])
         _fill(raster, origin, bar, CROSSING)
