@@ -15,6 +15,7 @@ import typer
 
 from laptnet_cli import __version__
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.runtime import default_workers
 
 app = typer.Typer(
     name="laptnet",
@@ -23,9 +24,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-
-_state = {"debug": False}
-
 
 def _version_callback(value: bool):
     if value:
@@ -41,7 +39,7 @@ def _root(
     ),
 ):
     """LiDAR-aided BEV semantic grids (LAPTNet) on nuScenes-format datasets."""
-    _state["debug"] = debug
+    # --debug is acted on by main(), which must know it before any command runs.
 
 
 DATAROOT_OPT = typer.Option(..., "--dataroot", help="Root folder of the nuScenes-format dataset.")
@@ -62,10 +60,6 @@ OVERWRITE_OPT = typer.Option(
 )
 
 
-def _default_workers(workers: Optional[int]) -> int:
-    import os
-
-    return max(1, min(8, os.cpu_count() or 1)) if workers is None else workers
 
 
 # --- info -----------------------------------------------------------------------------------
@@ -119,7 +113,7 @@ def gen_gt(
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     generate_gt(
         dataroot, version, out, splits=split or None, classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
-        min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=_default_workers(workers),
+        min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=default_workers(workers),
         shard_index=shard_index,
         num_shards=num_shards, overwrite=overwrite,
     )
@@ -162,7 +156,7 @@ def precompute_depth(
     run(
         dataroot, version, out, splits=split or None, factors=downsample,
         lidar=LidarSettings(nsweeps=nsweeps, min_distance=min_distance), final_dim=final_dim,
-        resize=resize, crop=crop, workers=_default_workers(workers), shard_size=shard_size, shard_index=shard_index,
+        resize=resize, crop=crop, workers=default_workers(workers), shard_size=shard_size, shard_index=shard_index,
         num_shards=num_shards, overwrite=overwrite,
     )
 

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.shards import fixed_binary_column, fixed_binary_values, read_parquet_columns
 
 #: Points with camera depth z <= MIN_DEPTH metres are dropped (spec §4; recorded as lidar.min_depth).
 MIN_DEPTH = 1.0
@@ -178,20 +179,6 @@ def sample_depth(dataset, sample, preprocessing, factors, lidar: LidarSettings):
 
 
 # --- shards ----------------------------------------------------------------------------------------
-def _binary_column(maps: np.ndarray):
-    """A pyarrow ``binary`` array, one little-endian float16 map per row, built without a row loop."""
-    import pyarrow as pa
-
-    data = np.ascontiguousarray(maps, dtype="<f2")
-    n, size = len(data), int(np.prod(data.shape[1:])) * 2
-    offsets = (np.arange(n + 1, dtype=np.int64) * size)
-    if offsets[-1] < 2**31:
-        offsets, kind = offsets.astype(np.int32), pa.binary()
-    else:  # > 2 GiB in one shard: 64-bit offsets
-        kind = pa.large_binary()
-    return pa.Array.from_buffers(kind, n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
-
-
 def shard_table(tokens, maps_per_sample, n_points_per_sample, factors, cameras):
     """The Parquet table of one shard: one row per (sample, camera), cameras in ``cameras`` order."""
     import pyarrow as pa
@@ -207,7 +194,7 @@ def shard_table(tokens, maps_per_sample, n_points_per_sample, factors, cameras):
             stacked = np.concatenate([m[d] for m in maps_per_sample])
         else:
             stacked = np.zeros((0, 1, 1), np.float16)
-        columns[f"depth_{d}"] = _binary_column(stacked)
+        columns[f"depth_{d}"] = fixed_binary_column(np.ascontiguousarray(stacked, dtype="<f2"))
     return pa.table(columns)
 
 
@@ -304,7 +291,7 @@ def precompute_depth(
     console = console or Console(stderr=True)
     final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
     factors = check_factors(final_dim, factors)
-    check_run_options(workers, shard_size, shard_index, num_shards)
+    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
     start = time.perf_counter()
 
     dataset = load_dataset(dataroot, version, console, progress)
@@ -330,19 +317,21 @@ def precompute_depth(
     init_args = (str(dataset.dataroot), dataset.version, preprocessing, factors, lidar)
 
     def results():
-        if workers == 1 or len(todo) <= 1:
-            _init_worker(*init_args)
-            for token in todo:
-                yield _work(token)
-            return
         from concurrent.futures.process import BrokenProcessPool
 
-        _WORKER["dataset"] = dataset  # inherited by forked workers; spawned ones reload it
+        _WORKER["dataset"] = dataset  # reused in-process, inherited by forked workers; spawned ones reload it
         try:
+            if workers == 1 or len(todo) <= 1:
+                _init_worker(*init_args)
+                for token in todo:
+                    yield _work(token)
+                return
             with process_pool(min(workers, len(todo)), _init_worker, init_args) as pool:
                 yield from pool.map(_work, todo, chunksize=max(1, min(16, len(todo) // (4 * workers))))
         except BrokenProcessPool:
             raise LaptnetError(worker_died(writer.out_dir)) from None
+        finally:
+            _WORKER.clear()
 
     with progress_bar("depth", console, progress) as bar:
         task = bar.add_task("depth", total=len(todo), rate="")
@@ -488,16 +477,9 @@ class DepthMaps:
         return (len(self.cameras), f_h // factor, f_w // factor)
 
     def _read_shard(self, k: int) -> list:
-        import pyarrow.parquet as pq
-
         shard = self.manifest["shards"][k]
         path = self.out / shard["file"]
-        try:
-            table = pq.read_table(path, columns=["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors])
-        except FileNotFoundError:
-            raise LaptnetError(f"{path}: shard listed in the manifest is missing") from None
-        except Exception as exc:  # pyarrow raises several types for damaged files
-            raise LaptnetError(f"{path}: cannot read as a depth shard ({exc})") from None
+        table = read_parquet_columns(path, ["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors])
         n_cams = len(self.cameras)
         if table.num_rows != shard["rows"] or table.num_rows % n_cams:
             raise LaptnetError(f"{path}: {table.num_rows} rows, the manifest says {shard['rows']}")
@@ -528,14 +510,8 @@ class DepthMaps:
         return [tok for k in range(len(self.manifest["shards"])) for tok in self._tokens_of(k)]
 
     def _tokens_of(self, k: int) -> list:
-        import pyarrow.parquet as pq
-
         path = self.out / self.manifest["shards"][k]["file"]
-        try:
-            col = pq.read_table(path, columns=["sample_token"]).column("sample_token").to_pylist()
-        except FileNotFoundError:
-            raise LaptnetError(f"{path}: shard listed in the manifest is missing") from None
-        return col[:: len(self.cameras)]
+        return read_parquet_columns(path, ["sample_token"]).column("sample_token").to_pylist()[:: len(self.cameras)]
 
     def get(self, sample_token: str) -> DepthSample:
         """The maps of one sample; its shard is read (and kept) whole."""
@@ -565,11 +541,7 @@ def _decode(column, shape, path, factor) -> np.ndarray:
     cells = shape[1] * shape[2]
     arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
     if pa.types.is_binary(arr.type) or pa.types.is_large_binary(arr.type):
-        off_type = np.int64 if pa.types.is_large_binary(arr.type) else np.int32
-        offsets = np.frombuffer(arr.buffers()[1], off_type)[arr.offset : arr.offset + n + 1]
-        if arr.null_count or not np.all(np.diff(offsets) == 2 * cells):
-            raise LaptnetError(f"{path}: column depth_{factor} holds maps that are not {shape[1]} x {shape[2]} float16")
-        data = np.frombuffer(arr.buffers()[2], np.uint8)[offsets[0] : offsets[-1]]
+        data = fixed_binary_values(arr, 2 * cells, path, f"depth_{factor}")  # float16 maps of Hd x Wd
         return data.view("<f2").reshape(n, shape[1], shape[2])
     if pa.types.is_fixed_size_list(arr.type) and arr.type.list_size == cells:
         return arr.flatten().to_numpy(zero_copy_only=False).astype("<f2").reshape(n, shape[1], shape[2])

@@ -315,15 +315,12 @@ def arrow_table(arrays: dict, classes):
     """The Parquet shard's table: metadata columns, then one ``binary`` column per class (spec §3)."""
     import pyarrow as pa
 
+    from laptnet_cli.shards import fixed_binary_column
+
     meta, packed = arrays["meta"], arrays["packed"]
     columns = {name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS}
     for name in classes:
-        data = np.ascontiguousarray(packed[name])
-        n, width = data.shape
-        if n * width >= 2**31:
-            raise LaptnetError(f"--shard-size: a shard of {n} rows exceeds 2 GiB per class column; use a smaller one")
-        offsets = (np.arange(n + 1, dtype=np.int32) * width).astype(np.int32)
-        columns[name] = pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
+        columns[name] = fixed_binary_column(packed[name])
     return pa.table(columns)
 
 
@@ -442,7 +439,7 @@ def generate_gt(
         raise LaptnetError(f"--format: expected parquet or npz, got '{fmt}'")
     if int(min_visibility) != min_visibility or min_visibility < 0:
         raise LaptnetError(f"--min-visibility: expected a whole number >= 0, got {min_visibility}")
-    check_run_options(workers, shard_size, shard_index, num_shards)
+    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
     if fmt == "parquet" and shard_size * ((grid.H * grid.W + 7) // 8) >= 2**31:
         raise LaptnetError(f"--shard-size: {shard_size} rows of a {grid.H} x {grid.W} grid exceed 2 GiB per Parquet "
                            "binary column; use a smaller --shard-size")

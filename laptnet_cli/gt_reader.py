@@ -18,6 +18,7 @@ import numpy as np
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt import FORMAT, META_COLUMNS, PACKING, POPCOUNT
+from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
 
 
 def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:  # noqa: N803 - the spec's names
@@ -25,26 +26,6 @@ def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:  # noqa: N80
     packed = np.asarray(packed, dtype=np.uint8)
     flat = np.unpackbits(packed.reshape(len(packed), -1), axis=1, count=H * W)
     return flat.reshape(len(packed), H, W).astype(bool)
-
-
-def _binary_column_array(column, path: Path, name: str, nbytes: int) -> np.ndarray:
-    """A pyarrow binary column of equal-length values -> uint8 (N, nbytes), without a Python loop."""
-    import pyarrow as pa
-
-    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    if not (pa.types.is_binary(arr.type) or pa.types.is_large_binary(arr.type)):
-        raise LaptnetError(f"{path}: column '{name}' has type {arr.type}, expected binary")
-    n = len(arr)
-    if arr.null_count:
-        raise LaptnetError(f"{path}: column '{name}' holds nulls")
-    dtype = np.int64 if pa.types.is_large_binary(arr.type) else np.int32
-    offsets = np.frombuffer(arr.buffers()[1], dtype=dtype)[arr.offset : arr.offset + n + 1]
-    if n and not np.all(np.diff(offsets) == nbytes):
-        raise LaptnetError(f"{path}: column '{name}' values are not {nbytes} bytes (the packed H x W grid)")
-    if n == 0:
-        return np.zeros((0, nbytes), dtype=np.uint8)
-    data = np.frombuffer(arr.buffers()[2], dtype=np.uint8)
-    return data[offsets[0] : offsets[0] + n * nbytes].reshape(n, nbytes)
 
 
 def read_shard(path, classes, nbytes: int, columns=None) -> dict:
@@ -58,14 +39,12 @@ def read_shard(path, classes, nbytes: int, columns=None) -> dict:
     meta, packed = {}, {}
     try:
         if path.suffix == ".parquet":
-            import pyarrow.parquet as pq
-
-            table = pq.read_table(path, columns=wanted_meta + wanted_classes)
+            table = read_parquet_columns(path, wanted_meta + wanted_classes)
             for name in wanted_meta:
                 col = table.column(name)
                 meta[name] = np.asarray(col.to_numpy(), dtype=np.int64) if name == "timestamp" else col.to_pylist()
             for name in wanted_classes:
-                packed[name] = _binary_column_array(table.column(name), path, name, nbytes)
+                packed[name] = fixed_binary_values(table.column(name), nbytes, path, name)
         else:
             with np.load(path, allow_pickle=False) as npz:
                 for name in wanted_meta:

@@ -1,8 +1,11 @@
-"""What every long stage shares at run time: its progress bar and its worker-process context."""
+"""What every long stage shares at run time: progress bars, dataset loading, worker processes."""
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
+import os
+import signal
 from contextlib import contextmanager
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -24,6 +27,18 @@ def progress_bar(label: str, console, enabled: bool = True) -> Progress:
     )
 
 
+def default_workers(requested=None) -> int:
+    """``requested``, or the cores this process may run on (a cluster job's allocation, not the
+    whole node: ``sched_getaffinity``), at most 8."""
+    if requested is not None:
+        return requested
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(8, cores))
+
+
 def worker_context():
     """Fork where the platform has it (workers inherit the loaded dataset and maps), else spawn."""
     return mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
@@ -39,11 +54,23 @@ def process_pool(workers: int, initializer, initargs):
     """
     from concurrent.futures import ProcessPoolExecutor
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=initializer, initargs=initargs)
+    # Objects alive now (the dataset index, maps) move to a generation the cyclic GC never scans,
+    # so forked workers do not copy their pages just by collecting.
+    gc.freeze()
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=worker_context(), initializer=_start_worker, initargs=(initializer, initargs)
+    )
     try:
         yield pool
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+        gc.unfreeze()
+
+
+def _start_worker(initializer, initargs) -> None:
+    """Workers ignore Ctrl-C: the parent gets it, cancels the queue and reports once."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    initializer(*initargs)
 
 
 def worker_died(out) -> str:

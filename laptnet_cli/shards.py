@@ -95,6 +95,54 @@ def npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
+def fixed_binary_column(rows: np.ndarray):
+    """A pyarrow ``binary`` array holding the bytes of each row of ``rows`` (N, ...), built from
+    buffers without a row loop. Refuses more than 2 GiB, which ``binary`` (32-bit offsets) cannot hold."""
+    import pyarrow as pa
+
+    data = np.ascontiguousarray(rows)
+    n = len(data)
+    width = data.nbytes // n if n else 0
+    if data.nbytes >= 2**31:
+        raise LaptnetError(f"--shard-size: a shard of {n} rows exceeds 2 GiB in one column; use a smaller --shard-size")
+    offsets = np.arange(n + 1, dtype=np.int32) * np.int32(width)
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
+
+
+def fixed_binary_values(column, row_bytes: int, path, name: str) -> np.ndarray:
+    """uint8 (N, row_bytes) from a ``binary`` column whose values all have ``row_bytes`` bytes
+    (the inverse of :func:`fixed_binary_column`), without a row loop; LaptnetError otherwise."""
+    import pyarrow as pa
+
+    arr = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if not (pa.types.is_binary(arr.type) or pa.types.is_large_binary(arr.type)):
+        raise LaptnetError(f"{path}: column '{name}' has type {arr.type}, expected binary")
+    if arr.null_count:
+        raise LaptnetError(f"{path}: column '{name}' holds nulls")
+    n = len(arr)
+    if n == 0:
+        return np.zeros((0, row_bytes), dtype=np.uint8)
+    dtype = np.int64 if pa.types.is_large_binary(arr.type) else np.int32
+    offsets = np.frombuffer(arr.buffers()[1], dtype=dtype)[arr.offset : arr.offset + n + 1]
+    if not np.all(np.diff(offsets) == row_bytes):
+        raise LaptnetError(f"{path}: column '{name}' holds values that are not {row_bytes} bytes each")
+    data = np.frombuffer(arr.buffers()[2], dtype=np.uint8)
+    return data[offsets[0] : offsets[0] + n * row_bytes].reshape(n, row_bytes)
+
+
+def read_parquet_columns(path, columns):
+    """``pyarrow.parquet.read_table(path, columns)`` with a one-line LaptnetError for a missing,
+    damaged or foreign shard (pyarrow raises several exception types for those)."""
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(path, columns=columns)
+    except FileNotFoundError:
+        raise LaptnetError(f"{path}: shard listed in the manifest is missing") from None
+    except Exception as exc:
+        raise LaptnetError(f"{path}: cannot read shard ({type(exc).__name__}: {exc})") from None
+
+
 def plan_shards(keys, shard_size: int) -> list:
     """Split the ordered unit keys (e.g. sample tokens) into consecutive shards of ``shard_size``."""
     if shard_size < 1:
@@ -110,8 +158,13 @@ def check_job_split(shard_index: int, num_shards: int) -> None:
         raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
 
 
-def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int) -> None:
+def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int, overwrite: bool = False) -> None:
     """The options every sharded stage takes, checked before anything is read or written."""
+    if overwrite and num_shards > 1:
+        raise LaptnetError(
+            "--overwrite: not allowed with --num-shards > 1 (the jobs would delete each other's shards); "
+            "delete the --out folder before starting the array, or choose another --out"
+        )
     if workers < 1:
         raise LaptnetError(f"--workers: must be at least 1, got {workers}")
     if shard_size < 1:
@@ -128,7 +181,7 @@ def stage_header(fmt: str, dataset, splits) -> dict:
         "format_version": 1,
         "tool_version": __version__,
         "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
-        "splits": None if splits is None else list(splits),
+        "splits": None if splits is None else sorted(set(splits)),  # the order of --split changes nothing
     }
 
 
@@ -164,6 +217,12 @@ class ShardWriter:
                 shutil.rmtree(path) if path.is_dir() else path.unlink()
 
     def _prepare(self, overwrite: bool) -> None:
+        try:
+            self._prepare_folder(overwrite)
+        except OSError as exc:
+            raise LaptnetError(f"{exc.filename or self.out_dir}: cannot write the output folder ({exc.strerror or exc})") from None
+
+    def _prepare_folder(self, overwrite: bool) -> None:
         out = self.out_dir
         if out.exists() and not out.is_dir():
             raise LaptnetError(f"{out}: exists and is not a folder")
@@ -178,8 +237,8 @@ class ShardWriter:
             if header_path.exists():
                 try:
                     old = json.loads(header_path.read_text())
-                except (json.JSONDecodeError, OSError):
-                    old = None
+                except (json.JSONDecodeError, UnicodeDecodeError, OSError):
+                    old = {}  # unreadable: settings unknown, so they count as different
             elif (out / MANIFEST).exists() or any(out.glob("part-*")):
                 old = {}
             if old is not None and old != self.header:
@@ -264,6 +323,8 @@ class ShardWriter:
         try:
             pq.write_table(table, tmp, compression="zstd")
             return self._commit(i, tmp, table.num_rows)
+        except OSError as exc:
+            raise LaptnetError(f"{self.out_dir / self.shard_name(i)}: cannot write ({exc.strerror or exc})") from None
         finally:
             if tmp.exists():
                 tmp.unlink()
@@ -276,6 +337,8 @@ class ShardWriter:
         try:
             tmp.write_bytes(npz_bytes(arrays))
             return self._commit(i, tmp, rows)
+        except OSError as exc:
+            raise LaptnetError(f"{self.out_dir / self.shard_name(i)}: cannot write ({exc.strerror or exc})") from None
         finally:
             if tmp.exists():
                 tmp.unlink()
@@ -291,7 +354,10 @@ class ShardWriter:
         manifest["rows"] = sum(r["rows"] for r in records)
         manifest["shards"] = [{"file": r["file"], "rows": r["rows"], "sha256": r["sha256"]} for r in records]
         path = self.out_dir / MANIFEST
-        atomic_write_bytes(path, (json.dumps(manifest, indent=2) + "\n").encode())
+        try:
+            atomic_write_bytes(path, (json.dumps(manifest, indent=2) + "\n").encode())
+        except OSError as exc:
+            raise LaptnetError(f"{path}: cannot write ({exc.strerror or exc}); the shards are kept, re-run to finish") from None
         for stale in self.out_dir.glob(".part-*.tmp-*"):
             stale.unlink(missing_ok=True)
         self._pending_all = []
@@ -306,9 +372,11 @@ def read_manifest(out_dir, expected_format: str) -> dict:
     if not path.exists():
         raise LaptnetError(f"{path}: missing; {out_dir} is not a finished output folder (interrupted run?)")
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_bytes())
     except json.JSONDecodeError as exc:
         raise LaptnetError(f"{path}: malformed JSON ({exc.msg})") from None
+    except (UnicodeDecodeError, OSError) as exc:
+        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != expected_format:
         found = manifest.get("format") if isinstance(manifest, dict) else None
         raise LaptnetError(f"{path}: expected format '{expected_format}', found '{found}'")

@@ -119,3 +119,16 @@ def test_bad_map_files(tmp_path):
                                "walkway": [{"token": "w", "polygon_token": "p"}]}))
     with pytest.raises(LaptnetError, match="polygon p references unknown node a"):
         MapExpansion(bad).polygons("walkway")
+
+
+def test_hole_without_node_tokens_and_unreadable_file(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"node": [{"token": "a", "x": 0, "y": 0}, {"token": "b", "x": 1, "y": 0},
+                                        {"token": "c", "x": 0, "y": 1}],
+                               "polygon": [{"token": "p", "exterior_node_tokens": ["a", "b", "c"], "holes": [{}]}],
+                               "walkway": [{"token": "w", "polygon_token": "p"}]}))
+    with pytest.raises(LaptnetError, match="polygon p has a hole without 'node_tokens'"):
+        MapExpansion(bad).polygons("walkway")
+    bad.write_bytes(b'{"node": "\xff\xfe"}')
+    with pytest.raises(LaptnetError, match="not UTF-8 JSON"):
+        MapExpansion(bad)

@@ -203,3 +203,35 @@ def test_index_cache_serves_the_second_load_and_notices_edits(root, tmp_path, mo
     for f in (tmp_path / "cache").iterdir():
         f.write_bytes(b"not a pickle")
     assert not NuScenesDataset(root, VERSION).from_cache
+
+
+@pytest.mark.parametrize(
+    "table, field, value, message",
+    [
+        ("ego_pose", "rotation", [0, 0, 0, 0], r"ego_pose\.json: record .* 'rotation' must be a quaternion"),
+        ("sample_annotation", "rotation", [1, 0, 0], r"sample_annotation\.json: record a_car field 'rotation'"),
+        ("sample", "timestamp", "soon", r"sample\.json: record .* 'timestamp' must be an integer"),
+        ("sample_data", "timestamp", None, r"sample_data\.json: record .* 'timestamp' must be an integer"),
+    ],
+)
+def test_bad_values_are_named(root, table, field, value, message):
+    path = root / VERSION / f"{table}.json"
+    records = json.loads(path.read_text())
+    records[0][field] = value
+    path.write_text(json.dumps(records))
+    with pytest.raises(LaptnetError, match=message):
+        NuScenesDataset(root, VERSION)
+
+
+def test_broken_lidar_prev_chain_is_an_error(root):
+    path = root / VERSION / "sample_data.json"
+    records = json.loads(path.read_text())
+    for rec in records:
+        if rec["token"] == "scene-0001_lk1":
+            rec["prev"] = "vanished"
+    path.write_text(json.dumps(records))
+    ds = NuScenesDataset(root, VERSION)
+    write_points(root / "samples/LIDAR_TOP/scene-0001_lk1.pcd.bin", [[5, 0, 0, 1, 0]])
+    assert len(lidar_sweeps(ds, "scene-0001_lk1", nsweeps=1)) == 1
+    with pytest.raises(LaptnetError, match="prev chain of scene-0001_lk1 references unknown sample_data vanished"):
+        lidar_sweeps(ds, "scene-0001_lk1", nsweeps=2)

@@ -127,3 +127,24 @@ def test_verify_and_manifest_errors(tmp_path):
         verify_shards(tmp_path / "out", manifest)
     with pytest.raises(LaptnetError, match="no such output folder"):
         read_manifest(tmp_path / "none", "laptnet-test")
+
+
+def test_unwritable_out_and_overwrite_in_job_arrays_are_refused(tmp_path):
+    from laptnet_cli.shards import check_run_options
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(LaptnetError, match="cannot write the output folder"):
+        ShardWriter(blocker / "out", HEADER, ".parquet", [["a"]])
+    with pytest.raises(LaptnetError, match="--overwrite: not allowed with --num-shards > 1"):
+        check_run_options(1, 10, 0, 2, overwrite=True)
+    check_run_options(1, 10, 0, 1, overwrite=True)
+
+
+def test_unreadable_header_counts_as_other_settings(tmp_path):
+    plan = plan_shards(KEYS, 3)
+    run_all(tmp_path / "out", plan)
+    (tmp_path / "out" / ".laptnet" / "header.json").write_bytes(b"\xff garbage")
+    with pytest.raises(LaptnetError, match="other settings"):
+        ShardWriter(tmp_path / "out", HEADER, ".parquet", plan)
+    assert ShardWriter(tmp_path / "out", HEADER, ".parquet", plan, overwrite=True).pending() == [0, 1, 2]

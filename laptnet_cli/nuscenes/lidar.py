@@ -47,7 +47,10 @@ def lidar_sweeps(dataset, lidar_sd_token: str, nsweeps: int = 1, min_distance: f
     token = lidar_sd_token
     while token and len(out) < nsweeps:
         if not dataset.has_sample_data(token):
-            break
+            raise LaptnetError(
+                f"{dataset.version_dir / 'sample_data.json'}: LIDAR_TOP prev chain of {lidar_sd_token} "
+                f"references unknown sample_data {token}"
+            )
         sd = dataset.sample_data(token)
         points = load_lidar_points(dataset.dataroot / sd.filename)
         if min_distance > 0:

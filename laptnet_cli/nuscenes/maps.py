@@ -7,6 +7,7 @@ index); a 100 m patch here touches only the polygons whose bounding boxes meet i
 
 from __future__ import annotations
 
+import gc
 import json
 from pathlib import Path
 
@@ -35,9 +36,18 @@ class MapExpansion:
         if not self.path.exists():
             raise LaptnetError(f"{self.path}: map expansion file missing")
         try:
-            data = json.loads(self.path.read_bytes())
+            raw = self.path.read_bytes()
+            gc.disable()  # hundreds of thousands of small objects (real maps are 100+ MB)
+            try:
+                data = json.loads(raw)
+            finally:
+                gc.enable()
         except json.JSONDecodeError as exc:
             raise LaptnetError(f"{self.path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+        except UnicodeDecodeError:
+            raise LaptnetError(f"{self.path}: not UTF-8 JSON") from None
+        except OSError as exc:
+            raise LaptnetError(f"{self.path}: cannot read ({exc.strerror})") from None
         if not isinstance(data, dict):
             raise LaptnetError(f"{self.path}: expected a JSON object")
         for key in ("node", "polygon"):
@@ -72,7 +82,10 @@ class MapExpansion:
         if rec is None:
             raise LaptnetError(f"{self.path}: layer record references unknown polygon {token}")
         exterior = self._coords(rec["exterior_node_tokens"], token)
-        holes = [self._coords(h["node_tokens"], token) for h in rec.get("holes", []) or []]
+        holes = rec.get("holes", []) or []
+        if not all(isinstance(h, dict) and "node_tokens" in h for h in holes):
+            raise LaptnetError(f"{self.path}: polygon {token} has a hole without 'node_tokens'")
+        holes = [self._coords(h["node_tokens"], token) for h in holes]
         if len(exterior) < 3:
             raise LaptnetError(f"{self.path}: polygon {token} has fewer than 3 exterior nodes")
         return shapely.Polygon(exterior, [h for h in holes if len(h) >= 3])

@@ -143,24 +143,38 @@ def _check_fields(path: Path, records: list, fields: tuple) -> None:
 def _vectors(path: Path, records: list, name: str, length: int) -> np.ndarray:
     """Field ``name`` of every record as one (N, length) float64 array, checked in bulk.
 
-    The slow per-record scan runs only to name the first bad record when the bulk check fails.
+    Finite values; for ``rotation`` (a quaternion) also a non-zero norm. The slow per-record scan
+    runs only to name the first bad record when the bulk check fails.
     """
+    quaternion = name == "rotation"
+
+    def good(arr: np.ndarray) -> bool:
+        if arr.shape[-1:] != (length,) or not np.isfinite(arr).all():
+            return False
+        return not quaternion or bool((np.linalg.norm(arr, axis=-1) > 1e-9).all())
+
     try:
-        arr = np.array([rec[name] for rec in records], dtype=np.float64)
-        ok = arr.shape == (len(records), length) and bool(np.isfinite(arr).all())
+        arr = np.array([rec[name] for rec in records], dtype=np.float64).reshape(len(records), -1)
+        if good(arr):
+            return arr
     except (TypeError, ValueError):
-        ok = False
-    if ok:
-        return arr
+        pass
+    what = "a quaternion (w, x, y, z) of 4 finite numbers, not all zero" if quaternion else f"{length} finite numbers"
     for rec in records:
         try:
-            one = np.asarray(rec[name], dtype=np.float64)
-            if one.shape == (length,) and np.isfinite(one).all():
+            if good(np.asarray(rec[name], dtype=np.float64)):
                 continue
         except (TypeError, ValueError):
             pass
-        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field '{name}' must be {length} finite numbers")
+        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field '{name}' must be {what}")
     return np.zeros((0, length))
+
+
+def _timestamp(path: Path, rec: dict) -> int:
+    value = rec["timestamp"]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field 'timestamp' must be an integer (microseconds)")
+    return int(value)
 
 
 CACHE_FORMAT = 2
@@ -316,6 +330,7 @@ class NuScenesDataset:
                     f"{path}: record {rec['token']} references unknown calibrated_sensor_token {rec['calibrated_sensor_token']}"
                 )
             if rec["is_key_frame"] or calib[0] == LIDAR_CHANNEL:
+                _timestamp(path, rec)
                 kept[rec["token"]] = rec
         del records
         gc.collect()
@@ -387,7 +402,7 @@ class NuScenesDataset:
                 raise LaptnetError(f"{path}: record {rec['token']} references unknown scene_token {rec['scene_token']}")
             self._samples[rec["token"]] = Sample(
                 token=rec["token"],
-                timestamp=int(rec["timestamp"]),
+                timestamp=_timestamp(path, rec),
                 scene_token=scene.token,
                 scene_name=scene.name,
                 scene_description=scene.description,
