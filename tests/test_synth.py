@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -171,6 +173,42 @@ def test_cameras_have_own_times_and_poses(db):
     assert np.allclose(R @ [0, 1, 0], [1, 0, 0], atol=0.05)  # lidar y = ego forward
     cam = db.get("calibrated_sensor", db.sd_of(sample["token"], "CAM_FRONT")["calibrated_sensor_token"])
     assert np.allclose(rot(cam["rotation"]) @ [0, 0, 1], [1, 0, 0], atol=0.05)  # optical axis forward
+
+
+#: Nominal yaw (degrees, ego frame) of each camera's optical axis on the nuScenes rig.
+NOMINAL_YAW = {"CAM_FRONT": 0.0, "CAM_FRONT_RIGHT": -55.0, "CAM_BACK_RIGHT": -110.0, "CAM_BACK": 180.0,
+               "CAM_BACK_LEFT": 110.0, "CAM_FRONT_LEFT": 55.0}
+
+
+def test_every_camera_is_upright_and_looks_along_its_nominal_yaw(db):
+    channel = {s["token"]: s["channel"] for s in db.t["sensor"]}
+    seen = set()
+    for cs in db.t["calibrated_sensor"]:
+        ch = channel[cs["sensor_token"]]
+        if ch == "LIDAR_TOP":
+            continue
+        R = rot(cs["rotation"])
+        assert np.allclose(R @ [0, 1, 0], [0, 0, -1], atol=0.02), ch  # image down = ego down
+        axis = R @ [0, 0, 1]
+        yaw = np.degrees(np.arctan2(axis[1], axis[0]))
+        assert abs((yaw - NOMINAL_YAW[ch] + 180) % 360 - 180) < 1.5, (ch, yaw)
+        assert abs(axis[2]) < 0.02, ch  # optical axis level
+        right = R @ [1, 0, 0]  # image right = the right of the viewing direction
+        assert np.allclose(right, [np.sin(np.radians(yaw)), -np.cos(np.radians(yaw)), 0], atol=0.02), ch
+        seen.add(ch)
+    assert seen == set(NOMINAL_YAW)
+
+
+def test_day_front_image_has_sky_on_top_and_ground_below(db, synth_root, worlds):
+    scene = scene_named(db, worlds[0].name)  # the day scene
+    assert "night" not in scene["description"].lower()
+    top, bottom = [], []
+    for s in db.scene_samples(scene):
+        img = cv2.imread(str(synth_root / db.sd_of(s["token"], "CAM_FRONT")["filename"]))[..., ::-1] / 255.0
+        sky = (img[..., 2] > img[..., 0] + 0.15) & (img[..., 2] > 0.6)  # the blue sky gradient
+        top.append(sky[:10].mean())
+        bottom.append(sky[-20:].mean())
+    assert np.mean(top) > 0.15 and max(bottom) < 0.01, (top, bottom)
 
 
 def test_annotations_instances_and_categories(db):
@@ -447,8 +485,12 @@ def _tiny(root, seed):
 
 
 def test_deterministic_for_a_seed(tmp_path):
+    """Run b in a fresh process (no cached towns) with two workers: the same bytes as run a."""
     _tiny(tmp_path / "a", 5)
-    _tiny(tmp_path / "b", 5)
+    code = ("from laptnet_cli.synth import generate_dataset; import sys; "
+            "generate_dataset(sys.argv[1], seed=5, scenes=1, samples_per_scene=2, image_size=(160, 90), workers=2, "
+            "progress=False, locations=['boston-seaport'])")
+    subprocess.run([sys.executable, "-c", code, str(tmp_path / "b")], check=True, timeout=300)
     _tiny(tmp_path / "c", 6)
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     assert len(files) > 20
@@ -459,6 +501,28 @@ def test_deterministic_for_a_seed(tmp_path):
     jpg_a = sorted((tmp_path / "a" / "samples" / "CAM_FRONT").iterdir())[0].read_bytes()
     jpg_c = sorted((tmp_path / "c" / "samples" / "CAM_FRONT").iterdir())[0].read_bytes()
     assert jpg_a != jpg_c
+
+
+def test_ray_grids_are_bounded_and_dropped_after_a_run(worlds, monkeypatch, tmp_path):
+    from laptnet_cli.synth import render, writer
+
+    monkeypatch.setattr(render, "_RAYS_MAX", 2)
+    render.clear_ray_cache()
+    w = worlds[0]
+    for ch in CAMS[:3]:
+        rays = render._camera_rays(w, ch, 1.0)
+        assert rays.shape == (225, 400, 3) and rays.dtype == np.float32
+    assert len(render._RAYS) == 2  # the first camera's grid was dropped
+    assert "_ray_cache" not in w.__dict__
+    # a worker keeps one self-built world at a time
+    writer._init(w.config, str(tmp_path))
+    first = writer._world(1)
+    assert writer._world(1) is first
+    writer._world(2)
+    assert list(writer._STATE["built"]) == [2]
+    writer._reset()
+    _tiny(tmp_path / "ds", 2)  # a one-worker run leaves no worlds or ray grids behind
+    assert not writer._STATE["worlds"] and not writer._STATE["built"] and not render._RAYS
 
 
 def test_refuses_non_empty_folder_and_bad_options(tmp_path, capsys):

@@ -80,7 +80,7 @@ def generate_dataset(
 
     ``locations``: real location names cycled over the scenes (default: all four).
     ``conditions``: cycled over the scenes, each 'day', 'night', 'rain' or 'night+rain'
-    (default: that cycle). ``workers``: processes (default: the CPU count). The output is
+    (default: that cycle). ``workers``: processes (default: the cores this process may use, at most 8). The output is
     byte-identical for the same arguments (workers and progress aside). Raises LaptnetError for
     bad options or a non-empty ``out_dir`` without ``overwrite``.
     """

@@ -14,6 +14,7 @@ is reproducible on its own.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from functools import lru_cache
 
 import cv2
@@ -72,14 +73,31 @@ def pixel_rays(K: np.ndarray, width: int, height: int, scale: float = 1.0) -> np
     return rays / rays[..., 2:3]
 
 
+#: Pixel-ray grids by (intrinsics, image size, scale): the six cameras of the last two scenes a
+#: process rendered (~16 MB a scene at the defaults). Bounded, because a worker renders scene
+#: after scene and each scene has its own jittered intrinsics.
+_RAYS: OrderedDict = OrderedDict()
+_RAYS_MAX = 12
+
+
 def _camera_rays(world, channel: str, scale: float) -> np.ndarray:
-    """Pixel rays of a camera at the internal resolution, cached per scene and channel."""
-    cache = world.__dict__.setdefault("_ray_cache", {})
-    key = (channel, scale)
-    if key not in cache:
-        W, H = world.config.image_size
-        cache[key] = pixel_rays(world.rig[channel].intrinsic, W, H, scale).astype(np.float32)
-    return cache[key]
+    """Pixel rays of a camera at the internal resolution (float32), from the bounded cache."""
+    K = world.rig[channel].intrinsic
+    W, H = world.config.image_size
+    key = (K.tobytes(), W, H, float(scale))
+    rays = _RAYS.get(key)
+    if rays is None:
+        rays = pixel_rays(K, W, H, scale).astype(np.float32)
+        _RAYS[key] = rays
+        while len(_RAYS) > _RAYS_MAX:
+            _RAYS.popitem(last=False)
+    else:
+        _RAYS.move_to_end(key)
+    return rays
+
+
+def clear_ray_cache() -> None:
+    _RAYS.clear()
 
 
 @lru_cache(maxsize=2)

@@ -21,11 +21,11 @@ import numpy as np
 
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import invert_transform, quaternion_from_yaw
-from laptnet_cli.runtime import process_pool, progress_bar, worker_context
+from laptnet_cli.runtime import default_workers, process_pool, progress_bar, worker_context
 from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
 from laptnet_cli.synth.lidar import scan
-from laptnet_cli.synth.render import encode_jpeg, points_visible, render_camera, visibility_points
+from laptnet_cli.synth.render import clear_ray_cache, encode_jpeg, points_visible, render_camera, visibility_points
 from laptnet_cli.synth.rig import CAMERAS, SWEEPS_PER_KEYFRAME
 from laptnet_cli.synth.world import PRE_SWEEPS, SceneWorld, SynthConfig, rng_for, token
 
@@ -87,21 +87,29 @@ def camera_filename(world: SceneWorld, channel: str, k: int) -> str:
 
 
 # -- worker side ----------------------------------------------------------------------------------
-_STATE: dict = {"config": None, "root": None, "worlds": {}}
+# A worker's state: the config, the output folder, the worlds inherited from the parent (fork;
+# none with spawn) and the one scene it built itself. Tasks come scene by scene, so a worker
+# keeps one self-built world (and render's bounded ray cache) instead of every scene it touched.
+_STATE: dict = {"config": None, "root": None, "worlds": {}, "built": {}}
 
 
 def _init(config: SynthConfig, root: str, worlds=None) -> None:
-    _STATE["config"], _STATE["root"] = config, root
-    if worlds is not None:
-        _STATE["worlds"] = worlds
+    _STATE.update(config=config, root=root, worlds=dict(worlds or {}), built={})
     cv2.setNumThreads(1)
 
 
+def _reset() -> None:
+    """Forget the worlds and ray grids (the main process after a one-worker run)."""
+    _STATE.update(config=None, root=None, worlds={}, built={})
+    clear_ray_cache()
+
+
 def _world(i: int) -> SceneWorld:
-    worlds = _STATE["worlds"]
-    if i not in worlds:
-        worlds[i] = SceneWorld(_STATE["config"], i)
-    return worlds[i]
+    if i in _STATE["worlds"]:
+        return _STATE["worlds"][i]
+    if i not in _STATE["built"]:
+        _STATE["built"] = {i: SceneWorld(_STATE["config"], i)}
+    return _STATE["built"][i]
 
 
 def lidar_frame(world: SceneWorld, j: int):
@@ -295,9 +303,7 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
     try:
         worlds = [SceneWorld(cfg, i) for i in range(cfg.scenes)]
         tasks = [(i, k) for i in range(cfg.scenes) for k in range(cfg.samples_per_scene)]
-        if workers is None:
-            workers = os.cpu_count() or 1
-        workers = max(1, min(int(workers), len(tasks)))
+        workers = max(1, min(int(default_workers(workers)), len(tasks)))
         results = {}
         with progress_bar("synth", None, progress) as bar:
             job = bar.add_task("synth", total=len(tasks), rate="")
@@ -310,9 +316,12 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
 
             if workers == 1:
                 _init(cfg, str(tmp), {w.index: w for w in worlds})
-                for task in tasks:
-                    results[task] = render_sample(task)
-                    advance()
+                try:
+                    for task in tasks:
+                        results[task] = render_sample(task)
+                        advance()
+                finally:
+                    _reset()
             else:
                 # With fork the workers inherit the built worlds; with spawn each rebuilds its own.
                 init_worlds = {w.index: w for w in worlds} if worker_context().get_start_method() == "fork" else None
@@ -324,7 +333,6 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
                 except BrokenProcessPool:
                     raise LaptnetError(f"--out {out}: a worker process died (killed, or out of memory?); "
                                        "nothing was written, run the command again") from None
-        _init(cfg, str(tmp), {w.index: w for w in worlds})
 
         # Maps: expansion JSON per location, a placeholder semantic-prior png per map record.
         maps = tmp / "maps"
