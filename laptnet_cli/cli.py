@@ -106,7 +106,7 @@ def gen_gt(
     num_shards: int = NUM_SHARDS_OPT,
     overwrite: bool = OVERWRITE_OPT,
 ):
-    """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (spec section 3)."""
+    """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (docs/spec.md section 3)."""
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.gt import generate_gt
 
@@ -150,7 +150,7 @@ def precompute_depth(
     num_shards: int = NUM_SHARDS_OPT,
     overwrite: bool = OVERWRITE_OPT,
 ):
-    """Closest-point, min-pooled sparse depth maps per camera for every sample (spec section 4)."""
+    """Closest-point, min-pooled sparse depth maps per camera for every sample (docs/spec.md section 4)."""
     from laptnet_cli.depth import LidarSettings, precompute_depth as run
 
     run(
