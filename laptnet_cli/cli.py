@@ -214,7 +214,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     """Entry point: run the app, turning LaptnetError into a one-line message and exit status 2."""
     args = list(sys.argv[1:] if argv is None else argv)
     try:
-        app(args=args, standalone_mode=False)
+        # Outside standalone mode typer *returns* the exit status of typer.Exit, and Ctrl-C is
+        # turned into Exit(130): both must become this process's status.
+        status = app(args=args, standalone_mode=False)
+        if isinstance(status, int) and status:
+            if status == 130:
+                typer.echo("interrupted", err=True)
+            sys.exit(status)
     except LaptnetError as exc:
         if "--debug" in args:
             raise

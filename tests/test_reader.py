@@ -235,3 +235,17 @@ def test_broken_lidar_prev_chain_is_an_error(root):
     assert len(lidar_sweeps(ds, "scene-0001_lk1", nsweeps=1)) == 1
     with pytest.raises(LaptnetError, match="prev chain of scene-0001_lk1 references unknown sample_data vanished"):
         lidar_sweeps(ds, "scene-0001_lk1", nsweeps=2)
+
+
+def test_ctrl_c_exits_130_with_one_line(root):
+    script = (
+        "import sys, laptnet_cli.info as info\n"
+        "def interrupted(*a, **k):\n"
+        "    raise KeyboardInterrupt\n"
+        "info.print_dataset_info = interrupted\n"
+        "from laptnet_cli.cli import main\n"
+        "main(sys.argv[1:])\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script, "info", "--dataroot", str(root), "--version", VERSION],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and proc.stderr.strip() == "interrupted"
