@@ -59,6 +59,16 @@ def quaternion_from_yaw(yaw: float) -> np.ndarray:
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
+def rotation_from_ypr(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    """3x3 ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``: intrinsic z-y'-x'' angles in radians, the
+    vehicle convention (heading, then nose up/down about the new y, then roll about the new x)."""
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
+
+
 def quaternion_multiply(a, b) -> np.ndarray:
     """Hamilton product ``a * b`` (apply b first, then a), shape (..., 4)."""
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)

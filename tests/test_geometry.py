@@ -91,3 +91,14 @@ def test_float64_through_the_global_frame():
     back = g.transform_points(g.invert_transform(far), g.transform_points(far, pts))
     assert back.dtype == np.float64
     assert np.allclose(back, [[0.001, 0, 0]], atol=1e-9)
+
+
+def test_rotation_from_ypr_matches_rodrigues_composition():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        yaw, pitch, roll = rng.uniform(-np.pi, np.pi, 3)
+        want = rodrigues([0, 0, 1], yaw) @ rodrigues([0, 1, 0], pitch) @ rodrigues([1, 0, 0], roll)
+        assert np.allclose(g.rotation_from_ypr(yaw, pitch, roll), want, atol=1e-12)
+    # pure yaw agrees with quaternion_from_yaw; a positive pitch lowers the nose (x towards -z)
+    assert np.allclose(g.rotation_from_ypr(0.7, 0, 0), g.quaternion_to_rotation(g.quaternion_from_yaw(0.7)))
+    assert g.rotation_from_ypr(0, 0.1, 0)[2, 0] < 0
