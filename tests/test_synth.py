@@ -476,6 +476,61 @@ def test_descriptions_conditions_night_darker_rain_fewer_points(db, worlds, synt
     assert lap(rain) < lap(day)
 
 
+# -- small parts against hand-worked cases ------------------------------------------------------------
+def test_closed_ring_heading_is_continuous_at_the_seam():
+    from laptnet_cli.synth.actors import Path as Track
+
+    square = Track(np.array([[0.0, 0], [4, 0], [4, 4], [0, 4], [0, 0]]), closed=True)  # CCW, 16 m
+    wrap = lambda a: (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    _, yaw = square.at(np.array([0.0, 16.0, 2.0, 15.999]))
+    assert np.allclose(wrap(yaw[:2]), -np.pi / 4)  # the corner at the seam: between -90 and 0 degrees
+    assert np.isclose(wrap(yaw[2]), 0.0)  # mid first side
+    assert abs(wrap(yaw[3] - yaw[0])) < 1e-3  # no jump just before the seam
+    _, mid_corner = square.at(4.0)
+    assert np.isclose(wrap(mid_corner), np.pi / 4)  # the other corners were already averaged
+
+
+def test_prims_at_places_every_part_on_its_actor(worlds):
+    w = worlds[0]
+    us = int(w.sample_us[1])
+    prims = w.prims_at(us)
+    centres, yaws, _ = w.boxes_at(us)
+    n_static = len(w.town.buildings) + len(w.town.poles)
+    assert (prims.obj[:n_static] == -2).all() and np.allclose(prims.centre[:n_static, :2], np.concatenate(
+        [w.town.buildings[:, :2], w.town.poles]))
+    row = n_static
+    for k, a in enumerate(w.actors):  # one actor at a time, the obvious way
+        c, s = np.cos(yaws[k]), np.sin(yaws[k])
+        for part in a.parts:
+            want = [centres[k, 0] + c * part[0] - s * part[1], centres[k, 1] + s * part[0] + c * part[1], part[2]]
+            assert np.allclose(prims.centre[row], want) and prims.yaw[row] == yaws[k] and prims.obj[row] == k
+            assert np.array_equal(prims.half[row], part[3:6]) and np.array_equal(prims.colour[row], part[6:9])
+            row += 1
+    assert row == len(prims) and len(w.actors) > 10
+
+
+def test_ground_hit_keeps_the_ray_dtype():
+    from laptnet_cli.synth.raycast import ground_hit
+
+    origin = np.array([1000.0, 2000.0, 1.8413])
+    dirs = np.array([[[0.6, 0.0, -0.8], [0.0, 0.0, 1.0]], [[0.8, 0.0, -0.6], [0.1, 0.1, -1e-3]]])
+    t = ground_hit(origin, dirs, 80.0)
+    assert t.dtype == np.float64
+    assert t[0, 0] == 1.8413 / 0.8 and t[1, 0] == 1.8413 / 0.6  # exact in float64
+    assert np.isinf(t[0, 1]) and np.isinf(t[1, 1])  # upwards; beyond t_max
+    assert ground_hit(origin, dirs.astype(np.float32), 80.0).dtype == np.float32
+
+
+def test_long_scenes_in_one_location_do_not_overlap_in_time():
+    from laptnet_cli.synth import make_config
+    from laptnet_cli.synth.world import SceneWorld
+
+    cfg = make_config(scenes=2, samples_per_scene=200, image_size=(64, 36), locations=["boston-seaport"])
+    a, b = SceneWorld(cfg, 0), SceneWorld(cfg, 1)
+    assert a.lidar_us[-1] - a.lidar_us[0] > 90_000_000  # longer than the old fixed 90 s spacing
+    assert b.lidar_us[0] > a.lidar_us[-1] + 1_000_000
+
+
 # -- determinism, CLI, atomic output ---------------------------------------------------------------------
 def _tiny(root, seed):
     from laptnet_cli.synth import generate_dataset

@@ -13,13 +13,13 @@ vehicles have a chassis, a body and a glass cabin and pedestrians have legs and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from laptnet_cli.synth.layout import LANE_OFFSET, Town
 
-# category: (mean [w, l, h], relative jitter, group)
+# category: (mean [w, l, h], relative jitter)
 SIZES = {
     "vehicle.car": ((1.95, 4.6, 1.65), 0.08),
     "vehicle.truck": ((2.5, 7.2, 3.1), 0.08),
@@ -62,6 +62,12 @@ class Path:
         if len(seg):
             yaw = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
             self.node_yaw = np.concatenate([yaw[:1], (yaw[:-1] + yaw[1:]) / 2, yaw[-1:]])
+            if self.closed and len(seg) >= 2:
+                # the seam vertex (first = last point) is a corner like any other: average the
+                # last and first segments there, keeping the unwrapped turn count at the end
+                turns = 2 * np.pi * np.round((yaw[-1] - yaw[0]) / (2 * np.pi))
+                seam = (yaw[0] + yaw[-1] - turns) / 2
+                self.node_yaw[0], self.node_yaw[-1] = seam, seam + turns
         else:
             self.node_yaw = np.zeros(1)
 
@@ -94,7 +100,6 @@ class Actor:
     yaw_offset: float = 0.0  # heading relative to the path tangent (parked cars may face either way)
     lateral: float = 0.0  # offset to the left of the path, metres
     parked: bool = False
-    colour: np.ndarray = field(default_factory=lambda: np.ones(3))
     parts: np.ndarray = None  # (P, 10): cx, cy, cz, hl, hw, hh (object frame), r, g, b, reflectivity
 
     def arc(self, t) -> np.ndarray:
@@ -256,8 +261,8 @@ class Ego:
         return xy, yaw, pitch, roll
 
 
-def make_ego(town: Town, rng: np.random.Generator, duration: float, slow: bool = False) -> Ego:
-    speed = rng.uniform(2.0, 4.0) if slow else rng.uniform(4.5, 9.5)
+def make_ego(town: Town, rng: np.random.Generator, duration: float) -> Ego:
+    speed = rng.uniform(4.5, 9.5)
     path = lane_route(town, rng, speed * 1.3 * duration + 40.0)
     return Ego(path=path, s0=rng.uniform(15.0, 35.0), speed=speed, wobble=rng.uniform(0.05, 0.2),
                phase=rng.uniform(0, 2 * np.pi, 3))
@@ -289,9 +294,9 @@ EGO_HALF = (2.45, 0.98)  # half length / width of the ego body
 EGO_CENTRE = 1.45  # metres ahead of the rear axle (the ego origin)
 
 
-def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray, busy: float = 1.0) -> list[Actor]:
+def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray) -> list[Actor]:
     """Place the actors of one scene around the ego's drive. ``times``: LiDAR times (s) for the
-    clearance checks; ``busy`` scales the counts."""
+    clearance checks."""
     ego_xy, ego_yaw = ego.pose(times)[:2]
     ego_c = ego_xy + EGO_CENTRE * np.stack([np.cos(ego_yaw), np.sin(ego_yaw)], -1)
     centre = ego_xy.mean(axis=0)
@@ -334,7 +339,7 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray, 
 
     # Parked cars in kerb slots near the drive.
     for j in np.flatnonzero(near(slots, 95.0) & ~taken):
-        if rng.random() > 0.42 * busy:
+        if rng.random() > 0.42:
             continue
         x, y, yaw, _, lat = slots[j]
         faces = (lat > 0) == town.left_hand  # parked with the traffic on that side of the street
@@ -345,7 +350,7 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray, 
     # Car park bays.
     bays = town.carpark_slots
     for j in np.flatnonzero(near(bays, 110.0)) if len(bays) else []:
-        if rng.random() > 0.6 * busy:
+        if rng.random() > 0.6:
             continue
         x, y, yaw = bays[j]
         accept(_make("vehicle.car", rng, Path(np.array([[x, y]])), yaw_offset=yaw + (np.pi if rng.random() < 0.5 else 0),
@@ -356,7 +361,7 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray, 
     node_xy = np.array([[*town.to_global(town.node_uv(i, j))] for i in range(nu) for j in range(nv)])
     node_ids = [(i, j) for i in range(nu) for j in range(nv)]
     close_nodes = [node_ids[k] for k in np.flatnonzero(np.hypot(*(node_xy - centre).T) < 140.0)] or node_ids
-    want, tries = int(round(rng.integers(6, 12) * busy)), 0
+    want, tries = int(rng.integers(6, 12)), 0
     n_moving = 0
     while n_moving < want and tries < 60:
         tries += 1
@@ -370,7 +375,7 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray, 
 
     # Pedestrians on walkway rings near the drive, some standing; a few on zebra crossings.
     rings = [r for r in town.walk_rings if np.min(np.hypot(*(r - centre).T)) < 80.0]
-    want, tries, n_peds = int(round(rng.integers(12, 26) * busy)), 0, 0
+    want, tries, n_peds = int(rng.integers(12, 26)), 0, 0
     half = max(0.05, town.walk_width / 2 - 1.4)
     while rings and n_peds < want and tries < 80:
         tries += 1

@@ -38,7 +38,6 @@ CANVAS_EDGE = {
 
 # Ground labels of the raster (index into the renderer's palette and the LiDAR's intensity table).
 TERRAIN, DRIVABLE, WALKWAY, CROSSING, CARPARK, MARKING, PLAZA = range(7)
-LABEL_NAMES = ("terrain", "drivable", "walkway", "ped_crossing", "carpark", "marking", "plaza")
 
 LANE_OFFSET = 1.75  # lane centre from the street centre line, metres
 RASTER_RES = 0.1  # metres per raster pixel
@@ -79,8 +78,13 @@ class Town:
 
     def label_at(self, x, y) -> np.ndarray:
         """Ground label of global points (arrays); TERRAIN outside the raster."""
-        col = np.floor((np.asarray(x) - self.raster_origin[0]) / RASTER_RES).astype(np.int64)
-        row = np.floor((np.asarray(y) - self.raster_origin[1]) / RASTER_RES).astype(np.int64)
+        return self.label_at_offset(np.asarray(x) - self.raster_origin[0], np.asarray(y) - self.raster_origin[1])
+
+    def label_at_offset(self, dx, dy) -> np.ndarray:
+        """Ground label at metres ``(dx, dy)`` from the raster origin (any float dtype: the camera
+        passes float32 offsets it also uses for texture); TERRAIN outside the raster."""
+        col = np.floor(dx / dx.dtype.type(RASTER_RES)).astype(np.int64)
+        row = np.floor(dy / dy.dtype.type(RASTER_RES)).astype(np.int64)
         h, w = self.raster.shape
         ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
         out = np.zeros(np.shape(col), dtype=np.uint8)
@@ -114,7 +118,7 @@ def _polygons(geom) -> list[Polygon]:
     return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and not g.is_empty]
 
 
-def build_town(location: str, rng: np.random.Generator, index: int = 0) -> Town:
+def build_town(location: str, rng: np.random.Generator) -> Town:
     """Lay out the town of ``location`` from ``rng`` (deterministic for a given generator state)."""
     nu, nv = 5, 5  # street lines per direction -> 4 x 4 blocks
     U = np.concatenate([[0.0], np.cumsum(rng.uniform(62, 88, nu - 1))])

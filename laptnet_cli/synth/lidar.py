@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from laptnet_cli.conventions import LIDAR_CHANNEL
 from laptnet_cli.geometry import invert_transform
 from laptnet_cli.synth.layout import CARPARK, CROSSING, DRIVABLE, MARKING, PLAZA, TERRAIN, WALKWAY
 from laptnet_cli.synth.raycast import cast, ground_hit, spherical_windows, world_normals
@@ -33,17 +34,16 @@ def beam_directions(n_az: int, az0: float) -> np.ndarray:
 def scan(world, us: int, rng: np.random.Generator, n_az: int = 1084) -> tuple[np.ndarray, np.ndarray]:
     """One sweep at timestamp ``us``: points (N, 5) float32 in the LIDAR_TOP frame, and the
     actor index hit by each point (-1 ground, -2 static structure, -3 rain clutter)."""
-    g_from_l = world.global_from_sensor("LIDAR_TOP", us)
+    g_from_l = world.global_from_sensor(LIDAR_CHANNEL, us)
     l_from_g = invert_transform(g_from_l)
     origin = g_from_l[:3, 3]
     az0 = float(rng.uniform(0, 2 * np.pi / n_az))
     dirs_l = beam_directions(n_az, az0)
     dirs_g = dirs_l @ g_from_l[:3, :3].T
     prims = world.prims_at(us)
-    reach = np.hypot(prims.centre[:, 0] - origin[0], prims.centre[:, 1] - origin[1]) - np.hypot(prims.half[:, 0], prims.half[:, 1])
-    idx = np.flatnonzero(reach < MAX_RANGE)
+    idx = prims.near(origin, MAX_RANGE)
     windows = spherical_windows(prims, idx, l_from_g, ELEVATIONS, az0, 2 * np.pi / n_az, n_az)
-    depth = ground_hit(origin, dirs_g, MAX_RANGE).astype(np.float64)
+    depth = ground_hit(origin, dirs_g, MAX_RANGE)  # float64 like the beams
     depth, prim, face = cast(origin, dirs_g, prims, windows, depth)
     hit = np.isfinite(depth) & (depth < MAX_RANGE)
 

@@ -48,17 +48,21 @@ class Prims:
     def concat(items: list["Prims"]) -> "Prims":
         return Prims(*[np.concatenate([getattr(p, f) for p in items]) for f in Prims.__dataclass_fields__])
 
-    def subset(self, idx) -> "Prims":
-        return Prims(*[getattr(self, f)[idx] for f in Prims.__dataclass_fields__])
+    def near(self, origin, radius: float) -> np.ndarray:
+        """Indices of the boxes whose footprint may come within ``radius`` (horizontal) of
+        ``origin``: centre distance less the half diagonal (a cheap conservative cull)."""
+        reach = np.hypot(self.centre[:, 0] - origin[0], self.centre[:, 1] - origin[1]) - np.hypot(self.half[:, 0], self.half[:, 1])
+        return np.flatnonzero(reach < radius)
 
 
 def ground_hit(origin: np.ndarray, dirs: np.ndarray, t_max: float) -> np.ndarray:
-    """Ray parameter of the z = 0 plane (inf where the ray does not go down or hits beyond t_max)."""
+    """Ray parameter of the z = 0 plane (inf where the ray does not go down or hits beyond t_max),
+    in the dtype of ``dirs`` (float32 camera rays, float64 LiDAR beams)."""
     dz = dirs[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(dz < -1e-9, -origin[2] / dz, np.inf)
     t[t > t_max] = np.inf
-    return t.astype(np.float32)
+    return t.astype(dirs.dtype, copy=False)
 
 
 def cast(origin: np.ndarray, dirs: np.ndarray, prims: Prims, windows, depth: np.ndarray):
@@ -121,14 +125,6 @@ def world_normals(prims: Prims, prim_idx: np.ndarray, face: np.ndarray) -> np.nd
     yaw = prims.yaw[np.maximum(prim_idx, 0)]
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1], n[..., 2]], -1)
-
-
-def local_hits(prims: Prims, prim_idx: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Hit points (..., 3) expressed in their box frame (centre at the box centre)."""
-    m = np.maximum(prim_idx, 0)
-    rel = points - prims.centre[m]
-    c, s = np.cos(prims.yaw[m]), np.sin(prims.yaw[m])
-    return np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1], rel[..., 2]], -1)
 
 
 # -- windows ------------------------------------------------------------------------------------

@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 
 from laptnet_cli.geometry import invert_transform
-from laptnet_cli.synth.layout import CARPARK, CROSSING, DRIVABLE, MARKING, PLAZA, RASTER_RES, TERRAIN, WALKWAY
-from laptnet_cli.synth.raycast import ACTOR, BUILDING, cast, ground_hit, pinhole_windows, world_normals, local_hits
+from laptnet_cli.synth.layout import CARPARK, CROSSING, DRIVABLE, MARKING, PLAZA, TERRAIN, WALKWAY
+from laptnet_cli.synth.raycast import ACTOR, BUILDING, cast, ground_hit, pinhole_windows, world_normals
 
 #: Ground colours (RGB, 0..1) by raster label; tests compare pixels against these.
 PALETTE = {
@@ -135,12 +135,8 @@ def render_camera(world, channel: str, sample: int, prims, rng: np.random.Genera
     town = world.town
     gx = tg * d_g[..., 0] + f32(origin[0] - town.raster_origin[0])  # raster-relative metres
     gy = tg * d_g[..., 1] + f32(origin[1] - town.raster_origin[1])
-    col = np.floor(gx / f32(RASTER_RES)).astype(np.int32)
-    row = np.floor(gy / f32(RASTER_RES)).astype(np.int32)
-    rh, rw = town.raster.shape
-    inside = ground & (col >= 0) & (col < rw) & (row >= 0) & (row < rh)
-    labels = np.zeros((h_i, w_i), dtype=np.uint8)
-    labels[inside] = town.raster[row[inside], col[inside]]
+    labels = town.label_at_offset(gx, gy)
+    labels[~ground] = TERRAIN
     dist = tg * ray_len
     amp = np.clip(f32(1) - dist / f32(90), f32(0.15), f32(1))
     tex = f32(1) + f32(0.16) * amp * _texture(gx, gy)
@@ -150,8 +146,7 @@ def render_camera(world, channel: str, sample: int, prims, rng: np.random.Genera
 
     # -- boxes --------------------------------------------------------------------------------------
     depth = np.where(ground, t_g, f32(FAR)).astype(f32)
-    reach = np.hypot(prims.centre[:, 0] - origin[0], prims.centre[:, 1] - origin[1]) - np.hypot(prims.half[:, 0], prims.half[:, 1])
-    idx = np.flatnonzero(reach < BOX_RANGE)
+    idx = prims.near(origin, BOX_RANGE)
     K_i = np.diag([scale, scale, 1.0]) @ K
     windows = pinhole_windows(prims, idx, c_from_g, K_i, (h_i, w_i))
     depth, prim, face = cast(origin, d_g, prims, windows, depth)

@@ -13,10 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from laptnet_cli.geometry import quaternion_multiply, quaternion_to_rotation, rotation_to_quaternion
+from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from laptnet_cli.geometry import (quaternion_from_yaw, quaternion_multiply, rigid_transform, rotation_from_ypr,
+                                  rotation_to_quaternion)
 
 # channel: (translation in ego [m], yaw [deg], focal length at 1600 px width, ms before the lidar)
-CAMERAS = {
+_CAMERA_SPECS = {
     "CAM_FRONT": ((1.70, 0.016, 1.511), 0.0, 1266.4, 37.0),
     "CAM_FRONT_RIGHT": ((1.55, -0.493, 1.495), -55.0, 1260.5, 29.0),
     "CAM_BACK_RIGHT": ((1.03, -0.484, 1.591), -110.0, 1259.7, 21.0),
@@ -24,6 +26,9 @@ CAMERAS = {
     "CAM_BACK_LEFT": ((1.04, 0.483, 1.562), 110.0, 1256.7, 4.0),
     "CAM_FRONT_LEFT": ((1.52, 0.495, 1.509), 55.0, 1272.6, 45.0),
 }
+#: The cameras in the spec's order (conventions.CAMERA_CHANNELS): the order of the sensor table,
+#: of the per-camera random streams and of the calibration draws.
+CAMERAS = {ch: _CAMERA_SPECS[ch] for ch in CAMERA_CHANNELS}
 LIDAR_TRANSLATION = (0.943, 0.0, 1.841)
 LIDAR_YAW_DEG = -90.0
 LIDAR_HZ = 20
@@ -31,21 +36,6 @@ SWEEPS_PER_KEYFRAME = 10  # 20 Hz lidar, 2 Hz key frames: 9 sweeps between key f
 
 # Optical frame -> ego for a camera looking along ego +x: cam x -> ego -y, cam y -> ego -z, z -> +x.
 _CAM_TO_EGO_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
-
-
-def _rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def _rot_y(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0, s], [0, 1.0, 0], [-s, 0, c]])
-
-
-def _rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
 
 
 @dataclass
@@ -59,10 +49,7 @@ class Sensor:
 
     @property
     def ego_from_sensor(self) -> np.ndarray:
-        mat = np.eye(4)
-        mat[:3, :3] = quaternion_to_rotation(self.rotation)
-        mat[:3, 3] = self.translation
-        return mat
+        return rigid_transform(self.rotation, self.translation)
 
 
 def make_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> dict[str, Sensor]:
@@ -72,7 +59,7 @@ def make_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> dict[str,
     for channel, (t, yaw_deg, focal, before_ms) in CAMERAS.items():
         yaw = np.deg2rad(yaw_deg + rng.normal(0, 0.3))
         pitch, roll = rng.normal(0, 0.004), rng.normal(0, 0.003)  # radians, about ego y and x
-        rot = _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll) @ _CAM_TO_EGO_FORWARD
+        rot = rotation_from_ypr(yaw, pitch, roll) @ _CAM_TO_EGO_FORWARD
         scale = width / 1600.0
         f = focal * scale * (1 + rng.normal(0, 0.002))
         cx = width / 2 + (16 + rng.normal(0, 8)) * scale  # real principal points sit a little off centre
@@ -83,9 +70,7 @@ def make_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> dict[str,
             -int(round(before_ms * 1000 + rng.normal(0, 300))),
         )
     yaw = np.deg2rad(LIDAR_YAW_DEG + rng.normal(0, 0.3))
-    q = quaternion_multiply(
-        np.array([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]),
-        rotation_to_quaternion(_rot_y(rng.normal(0, 0.01)) @ _rot_x(rng.normal(0, 0.01))),
-    )
-    rig["LIDAR_TOP"] = Sensor("LIDAR_TOP", "lidar", np.asarray(LIDAR_TRANSLATION) + rng.normal(0, 0.003, 3), q, None, 0)
+    pitch, roll = rng.normal(0, 0.01), rng.normal(0, 0.01)
+    q = quaternion_multiply(quaternion_from_yaw(yaw), rotation_to_quaternion(rotation_from_ypr(0.0, pitch, roll)))
+    rig[LIDAR_CHANNEL] = Sensor(LIDAR_CHANNEL, "lidar", np.asarray(LIDAR_TRANSLATION) + rng.normal(0, 0.003, 3), q, None, 0)
     return rig

@@ -13,7 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from laptnet_cli.geometry import rotation_to_quaternion
+from laptnet_cli.conventions import LIDAR_CHANNEL
+from laptnet_cli.geometry import rigid_transform, rotation_from_ypr, rotation_to_quaternion
 from laptnet_cli.synth import actors as act
 from laptnet_cli.synth.layout import LOCATIONS, Town, build_town
 from laptnet_cli.synth.raycast import ACTOR, BUILDING, POLE, Prims
@@ -93,10 +94,15 @@ class SceneWorld:
         n_key = cfg.samples_per_scene
         n_lidar = PRE_SWEEPS + SWEEPS_PER_KEYFRAME * (n_key - 1) + 1
         crng = rng_for(cfg.seed, 3, i)
-        self.start_us = BASE_TIME_US + i * 90_000_000 + int(crng.integers(0, 5_000_000))
         step = 1_000_000 // LIDAR_HZ
+        # Scenes start a period apart that is longer than a scene, so that no two overlap in time
+        # (real logs hold consecutive scenes): 90 s, or the scene length plus 10 s for long scenes.
+        period = max(90_000_000, (n_lidar - 1) * step + 10_000_000)
+        self.start_us = BASE_TIME_US + i * period + int(crng.integers(0, 5_000_000))
         self.lidar_us = self.start_us + np.arange(n_lidar) * step + crng.integers(-400, 400, n_lidar)
         self.key_lidar = PRE_SWEEPS + SWEEPS_PER_KEYFRAME * np.arange(n_key)  # indices into lidar_us
+        self.is_key = np.zeros(n_lidar, bool)
+        self.is_key[self.key_lidar] = True
         self.sample_us = self.lidar_us[self.key_lidar]
         self.camera_us = {
             ch: self.sample_us + s.time_offset_us + crng.integers(-150, 150, n_key)
@@ -106,17 +112,16 @@ class SceneWorld:
         # Ego drive and actors.
         arng = rng_for(cfg.seed, 4, i)
         duration = (self.lidar_us[-1] - self.start_us) / 1e6 + 0.2
-        near_carpark = False
-        self.ego = act.make_ego(self.town, arng, duration, slow=False)
+        self.ego = act.make_ego(self.town, arng, duration)
         times = self.seconds(self.lidar_us)
         self.actors = act.populate(self.town, self.ego, arng, times)
         bays = self.town.carpark_slots
-        if len(bays):
-            ego_xy = self.ego.pose(times)[0]
-            near_carpark = float(np.min(np.hypot(*(bays[:, None, :2] - ego_xy[None]).reshape(-1, 2).T))) < 45.0
+        ego_xy = self.ego.pose(times)[0]
+        near_carpark = bool(len(bays)) and float(np.min(np.hypot(*(bays[:, None, :2] - ego_xy[None]).reshape(-1, 2).T))) < 45.0
         el, az = np.deg2rad(arng.uniform(30, 60)), arng.uniform(0, 2 * np.pi)
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         self._static = self._static_prims()
+        self._constant = self._constant_prims()
         self.description = self._describe(near_carpark)
 
     # -- time and poses ---------------------------------------------------------------------------
@@ -126,14 +131,11 @@ class SceneWorld:
     def ego_pose(self, us) -> tuple[np.ndarray, np.ndarray]:
         """ego -> global at timestamp ``us``: translation (3,) with z = 0, rotation wxyz (4,)."""
         xy, yaw, pitch, roll = self.ego.pose(self.seconds(us))
-        return np.array([xy[0], xy[1], 0.0]), rotation_to_quaternion(_rot(float(yaw), float(pitch), float(roll)))
+        return np.array([xy[0], xy[1], 0.0]), rotation_to_quaternion(rotation_from_ypr(float(yaw), float(pitch), float(roll)))
 
     def global_from_ego(self, us) -> np.ndarray:
         xy, yaw, pitch, roll = self.ego.pose(self.seconds(us))
-        mat = np.eye(4)
-        mat[:3, :3] = _rot(float(yaw), float(pitch), float(roll))
-        mat[:3, 3] = [xy[0], xy[1], 0.0]
-        return mat
+        return rigid_transform(rotation_from_ypr(float(yaw), float(pitch), float(roll)), [xy[0], xy[1], 0.0])
 
     def global_from_sensor(self, channel: str, us) -> np.ndarray:
         return self.global_from_ego(us) @ self.rig[channel].ego_from_sensor
@@ -166,17 +168,25 @@ class SceneWorld:
         sizes = np.array([a.size for a in self.actors]).reshape(-1, 3)
         return centres, yaws, sizes
 
+    def _constant_prims(self):
+        """What does not change over the scene: the static structures followed by every actor's
+        parts (their half sizes, colours, reflectivity, owners); ``prims_at`` only places them."""
+        if not self.actors:
+            return None
+        parts = np.concatenate([a.parts for a in self.actors])
+        owner = np.concatenate([np.full(len(a.parts), k, dtype=np.int32) for k, a in enumerate(self.actors)])
+        st = self._static
+        full = Prims.concat([st, Prims(np.zeros((len(owner), 3)), parts[:, 3:6], np.zeros(len(owner)), parts[:, 6:9],
+                                       parts[:, 9], np.full(len(owner), ACTOR, np.int8), owner)])
+        return full, parts, owner
+
     def prims_at(self, us) -> Prims:
-        """Static structures plus every actor's parts placed at timestamp ``us``."""
-        centres, yaws, _ = self.boxes_at(us)
-        rows, owner = [], []
-        for k, a in enumerate(self.actors):
-            rows.append(a.parts)
-            owner.append(np.full(len(a.parts), k))
-        if not rows:
+        """Static structures plus every actor's parts placed at timestamp ``us`` (the constant
+        columns are shared with the scene's cache, only centres and yaws are new)."""
+        if self._constant is None:
             return self._static
-        parts = np.concatenate(rows)
-        owner = np.concatenate(owner)
+        full, parts, owner = self._constant
+        centres, yaws, _ = self.boxes_at(us)
         yaw = yaws[owner]
         c, s = np.cos(yaw), np.sin(yaw)
         base = centres[owner]
@@ -185,9 +195,9 @@ class SceneWorld:
             base[:, 1] + s * parts[:, 0] + c * parts[:, 1],
             parts[:, 2],  # parts' z is measured from the ground
         ])
-        dyn = Prims(centre, parts[:, 3:6], yaw, parts[:, 6:9], parts[:, 9], np.full(len(owner), ACTOR, np.int8),
-                    owner.astype(np.int32))
-        return Prims.concat([self._static, dyn])
+        st = self._static
+        return Prims(np.concatenate([st.centre, centre]), full.half, np.concatenate([st.yaw, yaw]), full.colour,
+                     full.refl, full.kind, full.obj)
 
     # -- description ----------------------------------------------------------------------------
     def _describe(self, near_carpark: bool) -> str:
@@ -215,11 +225,3 @@ class SceneWorld:
             tags.append("bus")
         text = ", ".join(tags)
         return text[0].upper() + text[1:]
-
-
-def _rot(yaw: float, pitch: float, roll: float) -> np.ndarray:
-    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1.0]])
-    ry = np.array([[cp, 0, sp], [0, 1.0, 0], [-sp, 0, cp]])
-    rx = np.array([[1.0, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    return rz @ ry @ rx

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import invert_transform, quaternion_from_yaw
 from laptnet_cli.runtime import default_workers, process_pool, progress_bar, worker_context
@@ -26,11 +27,11 @@ from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
 from laptnet_cli.synth.lidar import scan
 from laptnet_cli.synth.render import clear_ray_cache, encode_jpeg, points_visible, render_camera, visibility_points
-from laptnet_cli.synth.rig import CAMERAS, SWEEPS_PER_KEYFRAME
+from laptnet_cli.synth.rig import SWEEPS_PER_KEYFRAME
 from laptnet_cli.synth.world import PRE_SWEEPS, SceneWorld, SynthConfig, rng_for, token
 
 ANNOTATION_RANGE = 88.0  # metres from the LiDAR: beyond its 80 m range plus half a bus, so every hit box is annotated
-CAMERA_ORDER = tuple(CAMERAS)
+CAMERA_ORDER = CAMERA_CHANNELS  # the sensor table's order and the per-camera random stream index
 
 CATEGORIES = (  # (name, lidarseg index, description)
     ("animal", 1, "All animals, e.g. cats, rats, dogs, deer, birds."),
@@ -70,16 +71,23 @@ def visibility_token(fraction: float) -> str:
     return "1" if fraction < 0.4 else "2" if fraction < 0.6 else "3" if fraction < 0.8 else "4"
 
 
+def log_of(location: str) -> dict:
+    """The log of a location: vehicle, capture date and the logfile name built from them
+    (one log per location, like the nuScenes naming ``n015-2018-08-01-15-12-00+0800``)."""
+    vehicle, tz = ("n015", "+0800") if location.startswith("singapore") else ("n008", "-0400")
+    k = list(LOCATIONS).index(location)
+    date = f"2018-08-0{1 + k}"
+    return {"logfile": f"{vehicle}-{date}-15-{12 + k:02d}-{(7 * k) % 60:02d}{tz}", "vehicle": vehicle,
+            "date_captured": date, "location": location}
+
+
 def logfile_of(world: SceneWorld) -> str:
-    loc = world.location
-    prefix, tz = ("n015", "+0800") if loc.startswith("singapore") else ("n008", "-0400")
-    k = list(LOCATIONS).index(loc)
-    return f"{prefix}-2018-08-0{1 + k}-15-{12 + k:02d}-{(7 * k) % 60:02d}{tz}"
+    return log_of(world.location)["logfile"]
 
 
 def lidar_filename(world: SceneWorld, j: int) -> str:
-    folder = "samples" if j in set(world.key_lidar.tolist()) else "sweeps"
-    return f"{folder}/LIDAR_TOP/{logfile_of(world)}__LIDAR_TOP__{int(world.lidar_us[j])}.pcd.bin"
+    folder = "samples" if world.is_key[j] else "sweeps"
+    return f"{folder}/{LIDAR_CHANNEL}/{logfile_of(world)}__{LIDAR_CHANNEL}__{int(world.lidar_us[j])}.pcd.bin"
 
 
 def camera_filename(world: SceneWorld, channel: str, k: int) -> str:
@@ -188,18 +196,15 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
                       for n in ATTRIBUTES]
     attr_tok = {a["name"]: a["token"] for a in t["attribute"]}
     t["visibility"] = [{"token": v, "level": lvl, "description": d} for v, lvl, d in VISIBILITY]
-    channels = CAMERA_ORDER + ("LIDAR_TOP",)
-    t["sensor"] = [{"token": tok("sensor", ch), "channel": ch, "modality": "lidar" if ch == "LIDAR_TOP" else "camera"}
+    channels = CAMERA_ORDER + (LIDAR_CHANNEL,)
+    t["sensor"] = [{"token": tok("sensor", ch), "channel": ch, "modality": "lidar" if ch == LIDAR_CHANNEL else "camera"}
                    for ch in channels]
     sensor_tok = {s["channel"]: s["token"] for s in t["sensor"]}
 
     logs = {}
     for w in worlds:
         if w.location not in logs:
-            logs[w.location] = {"token": tok("log", w.location), "logfile": logfile_of(w),
-                                "vehicle": "n015" if w.location.startswith("singapore") else "n008",
-                                "date_captured": "2018-08-0%d" % (1 + list(LOCATIONS).index(w.location)),
-                                "location": w.location}
+            logs[w.location] = {"token": tok("log", w.location), **log_of(w.location)}
     t["log"] = list(logs.values())
     t["map"] = [{"token": LOCATIONS[loc], "log_tokens": [log["token"]], "category": "semantic_prior",
                  "filename": f"maps/{LOCATIONS[loc]}.png"} for loc, log in logs.items()]
@@ -231,16 +236,15 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
             t["sample_data"].append({
                 "token": sd_tok, "sample_token": sample_tok[k_sample], "ego_pose_token": sd_tok,
                 "calibrated_sensor_token": cs_tok[ch], "timestamp": int(us),
-                "fileformat": "pcd" if ch == "LIDAR_TOP" else "jpg", "is_key_frame": bool(key),
+                "fileformat": "pcd" if ch == LIDAR_CHANNEL else "jpg", "is_key_frame": bool(key),
                 "height": height, "width": width, "filename": filename, "prev": prev, "next": nxt,
             })
 
         n_lidar = len(w.lidar_us)
-        lid_tok = [tok("sample_data", (i, "LIDAR_TOP", j)) for j in range(n_lidar)]
-        key_set = set(w.key_lidar.tolist())
+        lid_tok = [tok("sample_data", (i, LIDAR_CHANNEL, j)) for j in range(n_lidar)]
         for j in range(n_lidar):
             k_next = int(np.searchsorted(w.key_lidar, j))  # sweeps belong to the next key frame
-            add_sd(lid_tok[j], int(w.lidar_us[j]), "LIDAR_TOP", k_next, j in key_set, lidar_filename(w, j),
+            add_sd(lid_tok[j], int(w.lidar_us[j]), LIDAR_CHANNEL, k_next, bool(w.is_key[j]), lidar_filename(w, j),
                    lid_tok[j - 1] if j else "", lid_tok[j + 1] if j + 1 < n_lidar else "", 0, 0)
         W, H = cfg.image_size
         for ch in CAMERA_ORDER:
@@ -252,7 +256,7 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
         # Annotations: every actor within range of the ego, over its first..last in-range samples.
         lidar_keys = w.key_lidar
         boxes = [w.boxes_at(int(w.sample_us[k])) for k in range(n_key)]
-        ego_xy = np.array([w.global_from_sensor("LIDAR_TOP", int(w.lidar_us[j]))[:2, 3] for j in lidar_keys])
+        ego_xy = np.array([w.global_from_sensor(LIDAR_CHANNEL, int(w.lidar_us[j]))[:2, 3] for j in lidar_keys])
         for a_idx, actor in enumerate(w.actors):
             dist = np.array([np.hypot(*(boxes[k][0][a_idx, :2] - ego_xy[k])) for k in range(n_key)])
             inr = np.flatnonzero(dist <= ANNOTATION_RANGE)
@@ -345,6 +349,8 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
             data = map_expansion(town, lambda kind, key: token(cfg.seed, f"map.{kind}", key))
             n_bytes += _dump(maps / "expansion" / f"{loc}.json", data)
             ok, png = cv2.imencode(".png", np.zeros((8, 8), np.uint8))
+            if not ok:
+                raise LaptnetError(f"--out {out}: could not encode the placeholder map png")
             (maps / f"{LOCATIONS[loc]}.png").write_bytes(png.tobytes())
             n_bytes += len(png)
             n_files += 2
@@ -357,7 +363,7 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
         splits = {"train": [w.name for w in worlds if w.split == "train"],
                   "val": [w.name for w in worlds if w.split == "val"]}
         n_bytes += _dump(table_dir / "splits.json", splits)
-        n_files += len(tables) + 1 + 0
+        n_files += len(tables) + 1  # the tables and splits.json
 
         if out.exists():
             shutil.rmtree(out)
