@@ -13,7 +13,6 @@ from functools import lru_cache
 
 import numpy as np
 
-from laptnet_cli.conventions import LIDAR_CHANNEL
 from laptnet_cli.geometry import rigid_transform, rotation_from_ypr, rotation_to_quaternion
 from laptnet_cli.synth import actors as act
 from laptnet_cli.synth.layout import LOCATIONS, Town, build_town

@@ -27,8 +27,7 @@ from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
 from laptnet_cli.synth.lidar import scan
 from laptnet_cli.synth.render import clear_ray_cache, encode_jpeg, points_visible, render_camera, visibility_points
-from laptnet_cli.synth.rig import SWEEPS_PER_KEYFRAME
-from laptnet_cli.synth.world import PRE_SWEEPS, SceneWorld, SynthConfig, rng_for, token
+from laptnet_cli.synth.world import SceneWorld, SynthConfig, rng_for, token
 
 ANNOTATION_RANGE = 88.0  # metres from the LiDAR: beyond its 80 m range plus half a bus, so every hit box is annotated
 CAMERA_ORDER = CAMERA_CHANNELS  # the sensor table's order and the per-camera random stream index
