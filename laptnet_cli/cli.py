@@ -50,7 +50,7 @@ VERSION_OPT = typer.Option(
 SPLIT_OPT = typer.Option(
     None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
 )
-WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the number of CPU cores, at most 8.")
+WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the CPU cores available to this process (its job allocation), at most 8.")
 SHARD_INDEX_OPT = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based).")
 NUM_SHARDS_OPT = typer.Option(
     1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
@@ -187,7 +187,7 @@ def synth(
         None, "--condition",
         help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable; default: that cycle).",
     ),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: the CPU count)."),
+    workers: Optional[int] = WORKERS_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the contents of a non-empty --out folder."),
 ):
     """Generate a synthetic nuScenes-format dataset (tables, maps, JPEGs, LiDAR) of a procedural town."""
