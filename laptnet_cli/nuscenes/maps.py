@@ -7,8 +7,6 @@ index); a 100 m patch here touches only the polygons whose bounding boxes meet i
 
 from __future__ import annotations
 
-import gc
-import json
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ import shapely
 
 from laptnet_cli.conventions import MAP_POLYGON_LAYERS
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.nuscenes.jsonfile import read_json
 
 
 def _polygons_of(geometry) -> list:
@@ -33,23 +32,7 @@ class MapExpansion:
     def __init__(self, path):
         self.path = Path(path)
         self.location = self.path.stem
-        if not self.path.exists():
-            raise LaptnetError(f"{self.path}: map expansion file missing")
-        try:
-            raw = self.path.read_bytes()
-            gc.disable()  # hundreds of thousands of small objects (real maps are 100+ MB)
-            try:
-                data = json.loads(raw)
-            finally:
-                gc.enable()
-        except json.JSONDecodeError as exc:
-            raise LaptnetError(f"{self.path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
-        except UnicodeDecodeError:
-            raise LaptnetError(f"{self.path}: not UTF-8 JSON") from None
-        except OSError as exc:
-            raise LaptnetError(f"{self.path}: cannot read ({exc.strerror})") from None
-        if not isinstance(data, dict):
-            raise LaptnetError(f"{self.path}: expected a JSON object")
+        data = read_json(self.path, dict, missing="map expansion file missing")
         for key in ("node", "polygon"):
             if not isinstance(data.get(key), list):
                 raise LaptnetError(f"{self.path}: missing or invalid top-level key '{key}'")

@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.nuscenes.jsonfile import read_json
 
 
 @lru_cache(maxsize=1)
@@ -19,13 +20,8 @@ def official_splits() -> dict[str, tuple[str, ...]]:
 
 def load_splits_file(path: Path) -> dict[str, list[str]]:
     """Read ``splits.json``: an object mapping split names to lists of scene names."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as exc:
-        raise LaptnetError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
-    except OSError as exc:
-        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    if not isinstance(data, dict) or not all(
+    data = read_json(path, dict)
+    if not all(
         isinstance(k, str) and isinstance(v, list) and all(isinstance(s, str) for s in v) for k, v in data.items()
     ):
         raise LaptnetError(f"{path}: expected an object mapping split names to lists of scene names")

@@ -25,6 +25,7 @@ from laptnet_cli import __version__
 from laptnet_cli.conventions import LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import heading_only, rigid_transform
+from laptnet_cli.nuscenes.jsonfile import read_json
 from laptnet_cli.nuscenes.splits import assign_splits, split_lists
 
 REQUIRED_TABLES = (
@@ -105,28 +106,6 @@ class Boxes:
 
     def __len__(self) -> int:
         return len(self.token)
-
-
-def _read_table(path: Path) -> list:
-    if not path.exists():
-        raise LaptnetError(f"{path}: table missing")
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        gc.disable()  # millions of small objects: the cyclic GC would rescan them again and again
-        try:
-            data = json.loads(raw)
-        finally:
-            gc.enable()
-    except json.JSONDecodeError as exc:
-        raise LaptnetError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
-    except UnicodeDecodeError:
-        raise LaptnetError(f"{path}: not UTF-8 JSON") from None
-    except OSError as exc:
-        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    if not isinstance(data, list):
-        raise LaptnetError(f"{path}: expected a JSON list of records, got {type(data).__name__}")
-    return data
 
 
 def _check_fields(path: Path, records: list, fields: tuple) -> None:
@@ -276,7 +255,7 @@ class NuScenesDataset:
         path = self.version_dir / f"{name}.json"
         if self._on_table is not None:
             self._on_table(name, path.stat().st_size if path.exists() else 0)
-        records = _read_table(path)
+        records = read_json(path, list, missing="table missing")
         _check_fields(path, records, fields)
         return path, records
 
