@@ -29,12 +29,10 @@ def test_tables_load_with_reverse_index(nusc):
 
 # -- an independent float64 chain from the JSON tables -----------------------------------------------
 def _rot(q):
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    """Rotation of a wxyz quaternion by pyquaternion (what the devkit uses), not laptnet's code."""
+    from pyquaternion import Quaternion
+
+    return Quaternion(np.asarray(q, float)).normalised.rotation_matrix
 
 
 def _mat(rec):

@@ -330,24 +330,36 @@ def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monke
     assert _shard_bytes(tmp_path / "cut") == reference
 
 
-def test_killed_subprocess_then_resume(world, tmp_path):
-    """A real kill -9 between shards (the child stops itself right after writing the first shard)."""
-    run(world, tmp_path / "ref", shard_size=1)
-    script = (
+def _gen_gt_dying(when: str) -> str:
+    """A ``python -c`` script running ``laptnet gen-gt`` whose process SIGKILLs itself right after
+    writing a shard when the Python condition ``when`` (over ``i``, the shard, and ``parent``) holds."""
+    return (
         "import os, signal, sys\n"
         "from laptnet_cli.shards import ShardWriter\n"
         "orig = ShardWriter.write_table\n"
+        "parent = os.getpid()\n"
         "def write_then_die(self, i, table):\n"
         "    rec = orig(self, i, table)\n"
-        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+        f"    if {when}:\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return rec\n"
         "ShardWriter.write_table = write_then_die\n"
         "from laptnet_cli.cli import main\n"
         "main(sys.argv[1:])\n"
     )
-    args = ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "killed"),
+
+
+def _gen_gt_args(world, out, workers):
+    return ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(out),
             "--shard-size", "1", "--xbound", "-20", "20", "0.5", "--ybound", "-15", "15", "0.25",
-            "--classes", ",".join(CLASSES), "--workers", "1"]
-    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
+            "--classes", ",".join(CLASSES), "--workers", str(workers)]
+
+
+def test_killed_subprocess_then_resume(world, tmp_path):
+    """A real kill -9 between shards (the child stops itself right after writing the first shard)."""
+    run(world, tmp_path / "ref", shard_size=1)
+    args = _gen_gt_args(world, tmp_path / "killed", workers=1)
+    proc = subprocess.run([sys.executable, "-c", _gen_gt_dying("True"), *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == -9
     assert not (tmp_path / "killed" / "manifest.json").exists()
     assert len(_shard_bytes(tmp_path / "killed")) == 1
@@ -360,23 +372,8 @@ def test_killed_subprocess_then_resume(world, tmp_path):
 def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, tmp_path):
     """A worker process that dies (kill -9, out of memory) must not hang the pool."""
     run(world, tmp_path / "ref", shard_size=1)
-    script = (
-        "import os, signal, sys\n"
-        "from laptnet_cli.shards import ShardWriter\n"
-        "orig = ShardWriter.write_table\n"
-        "parent = os.getpid()\n"
-        "def write_then_die(self, i, table):\n"
-        "    rec = orig(self, i, table)\n"
-        "    if os.getpid() != parent and i == 1:\n"
-        "        os.kill(os.getpid(), signal.SIGKILL)\n"
-        "    return rec\n"
-        "ShardWriter.write_table = write_then_die\n"
-        "from laptnet_cli.cli import main\n"
-        "main(sys.argv[1:])\n"
-    )
-    args = ["gen-gt", "--dataroot", str(world), "--version", VERSION, "--out", str(tmp_path / "pool"),
-            "--shard-size", "1", "--xbound", "-20", "20", "0.5", "--ybound", "-15", "15", "0.25",
-            "--classes", ",".join(CLASSES), "--workers", "2"]
+    args = _gen_gt_args(world, tmp_path / "pool", workers=2)
+    script = _gen_gt_dying("os.getpid() != parent and i == 1")
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "a worker process died" in proc.stderr and "Traceback" not in proc.stderr
