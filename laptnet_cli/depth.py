@@ -204,12 +204,10 @@ _WORKER: dict = {}
 
 def _init_worker(dataroot, version, preprocessing, factors, lidar) -> None:
     """Worker set-up: reuse the dataset inherited through fork, else load it (spawn platforms)."""
-    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.runtime import worker_dataset
 
-    ds = _WORKER.get("dataset")
-    if ds is None or str(ds.dataroot) != str(dataroot) or ds.version != version:
-        ds = NuScenesDataset(dataroot, version)
-    _WORKER.update(dataset=ds, preprocessing=preprocessing, factors=factors, lidar=lidar)
+    dataset = worker_dataset(_WORKER.get("dataset"), dataroot, version)
+    _WORKER.update(dataset=dataset, preprocessing=preprocessing, factors=factors, lidar=lidar)
 
 
 def _work(token):

@@ -358,12 +358,10 @@ def gt_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, f
 
 def _init_worker(dataroot, version, counter, settings) -> None:
     """Worker set-up: reuse the dataset (and loaded maps) inherited through fork, else load it."""
-    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.runtime import worker_dataset
 
-    ds = _WORKER.get("dataset")
-    if ds is None or str(ds.dataroot) != str(dataroot) or ds.version != version:
-        _WORKER["dataset"] = NuScenesDataset(dataroot, version)
-    _WORKER.update(counter=counter, tick=_tick_counter, settings=settings)
+    dataset = worker_dataset(_WORKER.get("dataset"), dataroot, version)
+    _WORKER.update(dataset=dataset, counter=counter, tick=_tick_counter, settings=settings)
 
 
 def _tick_counter():

@@ -67,6 +67,16 @@ def process_pool(workers: int, initializer, initargs):
         gc.unfreeze()
 
 
+def worker_dataset(inherited, dataroot, version: str):
+    """In a worker: the dataset inherited through fork when it is the one asked for, else a fresh
+    load (spawn platforms, where nothing is inherited)."""
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    if inherited is not None and str(inherited.dataroot) == str(dataroot) and inherited.version == version:
+        return inherited
+    return NuScenesDataset(dataroot, version)
+
+
 def _start_worker(initializer, initargs) -> None:
     """Workers ignore Ctrl-C: the parent gets it, cancels the queue and reports once."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
