@@ -234,12 +234,24 @@ def main(argv: Optional[List[str]] = None) -> None:
     except typer.Abort:
         typer.echo("aborted", err=True)
         sys.exit(1)
-    except Exception as exc:  # click usage errors and the like
-        import click
-
-        if isinstance(exc, click.exceptions.ClickException):
+    except Exception as exc:  # usage errors (unknown option, missing value, ...) and the like
+        usage = _click_exceptions()
+        if isinstance(exc, usage.ClickException):
             exc.show()
             sys.exit(exc.exit_code)
-        if isinstance(exc, click.exceptions.Exit):
+        if isinstance(exc, usage.Exit):
             sys.exit(exc.exit_code)
         raise
+
+
+def _click_exceptions():
+    """The exception module of the click that typer runs on.
+
+    recent typer vendors click as ``typer._click`` and no longer installs it; older typer
+    depends on click itself. Whichever typer is installed raises its own click's exceptions.
+    """
+    try:
+        from typer._click import exceptions
+    except ImportError:  # typer with click as a dependency
+        from click import exceptions
+    return exceptions

@@ -21,3 +21,19 @@ def test_ci_runs_the_test_command_of_the_readme():
     ci = (ROOT / ".ci" / "run").read_text()
     command = next(line for line in ci.splitlines() if "pytest" in line)
     assert command.strip() in readme
+
+
+def test_ci_runs_both_readme_commands_in_fresh_virtual_environments():
+    import subprocess
+    import sys
+
+    ci = (ROOT / ".ci" / "run").read_text()
+    blocks = [
+        subprocess.run([sys.executable, str(ROOT / ".ci" / "readme_block.py"), str(n)], capture_output=True,
+                       text=True, check=True).stdout.strip()
+        for n in (1, 2)
+    ]
+    assert "laptnet" in blocks[0] and "pytest" in blocks[1]
+    assert blocks[1] in ci  # the test command, verbatim
+    assert "readme_block.py 1" in ci  # the demo command, read from README at run time
+    assert ci.count("python3 -m venv") == 1 and ci.count("fresh_venv ") == 2
