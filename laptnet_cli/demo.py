@@ -1,0 +1,178 @@
+"""``laptnet demo``: the whole pipeline on the built-in synthetic world, each stage by its real code.
+
+Output folder (fixed, documented in docs/demo.md)::
+
+    DIR/data/            the synthetic nuScenes-format dataset (DATAROOT, version v1.0-synth)
+    DIR/gt/              gen-gt output
+    DIR/depth/           precompute-depth output
+    DIR/runs/laptnet/    training run of LAPTNet   (config.json, metrics.jsonl, last.pt, best.pt, metrics.png)
+    DIR/runs/lss/        training run of the LSS baseline, same budget
+    DIR/report.json      eval report (spec §7): a row per model and condition (all, night, rain)
+    DIR/report.csv       the same as CSV
+    DIR/viz/             a few sample pictures (cameras with depth, GT and both predictions)
+
+A second run with the same DIR resumes: finished stages (a manifest, a run at its last step, a
+report) are kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from laptnet_cli.errors import LaptnetError
+
+VERSION = "v1.0-synth"
+#: Scene conditions in scene order; odd scenes are val, so both splits mix day, night and rain.
+#: Any 4 or 8 first scenes give val scenes of night, rain (and day) and train scenes of all three.
+CONDITIONS = ("day", "night", "night+rain", "rain", "rain", "day", "night", "night+rain")
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """What decides the demo's cost (measured on 2 CPU cores, see docs/demo.md)."""
+
+    scenes: int
+    samples_per_scene: int
+    image_size: tuple
+    final_dim: tuple
+    xbound: tuple
+    steps: int
+    batch_size: int
+    encoder_width: int
+    channels: int
+    decoder_width: int
+
+
+DEFAULT = DemoSize(scenes=8, samples_per_scene=10, image_size=(800, 450), final_dim=(128, 352),
+                   xbound=(-32.0, 32.0, 0.5), steps=300, batch_size=4, encoder_width=16, channels=32,
+                   decoder_width=16)
+QUICK = DemoSize(scenes=4, samples_per_scene=6, image_size=(400, 225), final_dim=(64, 176),
+                 xbound=(-32.0, 32.0, 1.0), steps=60, batch_size=4, encoder_width=8, channels=16, decoder_width=8)
+
+
+def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None) -> dict:
+    """Run (or resume) every stage; returns the eval report dict."""
+    import torch
+    from rich.console import Console
+
+    from laptnet_cli.depth.stage import precompute_depth
+    from laptnet_cli.gt.stage import generate_gt
+    from laptnet_cli.conventions import GridConfig
+    from laptnet_cli.runtime import default_workers
+    from laptnet_cli.synth import generate_dataset
+    from laptnet_cli.train.evaluate import evaluate
+    from laptnet_cli.train.loop import train
+
+    console = console or Console(stderr=True)
+    size = QUICK if quick else DEFAULT
+    if steps is not None:
+        if steps < 1:
+            raise LaptnetError(f"--steps: must be >= 1, got {steps}")
+        size = replace(size, steps=steps)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise LaptnetError(f"--out: {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    data, gt_dir, depth_dir = out / "data", out / "gt", out / "depth"
+    workers = default_workers()
+    gpu = torch.cuda.is_available()
+    console.print(f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
+                  f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found)'}")
+    timings = {}
+
+    def stage(name, done, fn):
+        t0 = time.perf_counter()
+        if done():
+            console.print(f"[dim]{name}: finished earlier, kept[/]")
+        else:
+            console.rule(name)
+            fn()
+        timings[name] = time.perf_counter() - t0
+
+    stamp = out / "data" / ".laptnet-demo-complete"
+    stage("synth", stamp.exists, lambda: (
+        generate_dataset(data, version=VERSION, seed=seed, scenes=size.scenes, samples_per_scene=size.samples_per_scene,
+                         image_size=size.image_size, conditions=CONDITIONS,
+                         workers=workers, overwrite=True, progress=True),
+        stamp.write_text("done\n"),
+    ))
+    grid = GridConfig(size.xbound, size.xbound)
+    stage("gen-gt", lambda: (gt_dir / "manifest.json").exists(), lambda: generate_gt(
+        data, VERSION, gt_dir, grid=grid, workers=workers, console=console))
+    stage("precompute-depth", lambda: (depth_dir / "manifest.json").exists(), lambda: precompute_depth(
+        data, VERSION, depth_dir, factors=(16,), final_dim=size.final_dim, workers=workers, console=console))
+
+    common = dict(encoder="resnet18", encoder_width=size.encoder_width, channels=size.channels,
+                  decoder_width=size.decoder_width, steps=size.steps, batch_size=size.batch_size,
+                  val_every=max(1, size.steps // 4), seed=seed, lr=2e-3)
+    checkpoints = {}
+    for model in ("laptnet", "lss"):
+        run = out / "runs" / model
+        checkpoints[model] = run / "best.pt"
+
+        def finished(run=run):
+            return _run_step(run / "last.pt") >= size.steps
+
+        def fit(run=run, model=model):
+            resume = (run / "last.pt").exists()
+            train(data, VERSION, gt_dir, depth_dir, run, dict(common, model=model), resume=resume,
+                  overwrite=not resume, console=console)
+
+        stage(f"train {model}", finished, fit)
+    report, csv_path = out / "report.json", out / "report.csv"
+
+    def run_eval():
+        evaluate([checkpoints["laptnet"], checkpoints["lss"]], data, VERSION, gt_dir, depth_dir, split="val",
+                 conditions=["all", "night", "rain"], report=report, csv_path=csv_path, console=console,
+                 distance_bands="0,10,20,32")
+
+    stage("eval", report.exists, run_eval)
+    from laptnet_cli import viz
+
+    for model in ("laptnet", "lss"):
+        viz.draw_metrics(out / "runs" / model)
+    import json
+
+    result = json.loads(report.read_text())
+    _draw_examples(out, data, gt_dir, depth_dir, checkpoints)
+    from laptnet_cli.train.evaluate import print_table
+
+    print_table(result, console)
+    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {out / 'runs' / 'laptnet' / 'metrics.png'}, "
+                  f"{out / 'runs' / 'lss' / 'metrics.png'}\npictures: {out / 'viz'}")
+    console.print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
+    return result
+
+
+def _run_step(path: Path) -> int:
+    if not path.exists():
+        return 0
+    from laptnet_cli.train.checkpoint import load_checkpoint
+
+    return int(load_checkpoint(path)["step"])
+
+
+def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, count: int = 2) -> None:
+    """The first samples of the first val scenes, with each model's prediction."""
+    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.viz import draw_samples
+
+    target = out / "viz"
+    if target.exists() and any(target.glob("*.png")):
+        return
+    dataset = NuScenesDataset(data, VERSION)
+    val = [s for s in dataset.samples(["val"])]
+    picks, seen = [], set()
+    for s in val:
+        if s.scene_name not in seen:
+            seen.add(s.scene_name)
+            picks.append(s.token)
+        if len(picks) == count:
+            break
+    for model, ckpt in checkpoints.items():
+        paths = draw_samples(data, VERSION, gt_dir, target / model, depth_dir, ckpt, picks)
+        for p in paths:
+            p.rename(target / f"{model}_{p.name}")
+        (target / model).rmdir()

@@ -1,0 +1,135 @@
+"""The training configuration: built-in defaults < ``--config FILE.toml`` < command-line flags.
+
+One dataclass, serialised into every checkpoint. Keys of the TOML file are the option names
+(``batch_size`` or ``batch-size``); an unknown key is an error naming the file and the key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from laptnet_cli.conventions import DEFAULT_CLASSES
+from laptnet_cli.errors import LaptnetError
+
+MODELS = ("laptnet", "lss")
+ENCODERS = ("efficientnet-b0", "resnet18")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+DEVICES = ("auto", "cpu", "cuda")
+#: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
+RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "workers", "device", "precision", "on_error"}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that decides a training run (see ``laptnet train --help`` for each option)."""
+
+    model: str = "laptnet"
+    encoder: str = "efficientnet-b0"
+    classes: tuple = DEFAULT_CLASSES
+    downsample: tuple = (16,)
+    channels: int = 64
+    encoder_width: int = 64
+    decoder_width: int = 64
+    zbound: tuple = (-10.0, 10.0)
+    steps: int | None = None
+    epochs: int | None = None
+    batch_size: int = 4
+    lr: float = 1e-3
+    weight_decay: float = 1e-7
+    grad_clip: float = 5.0
+    pos_weight: float = 2.13
+    precision: str = "auto"
+    device: str = "auto"
+    workers: int | None = None
+    seed: int = 0
+    split: str = "train"
+    val_split: str = "val"
+    val_every: int = 500
+    augment: bool = True
+    pretrained: str | None = None
+    on_error: str = "stop"
+    extra: dict = field(default_factory=dict)  # never set by users; keeps from_dict forward-compatible
+
+    def __post_init__(self):
+        self.classes = tuple(self.classes)
+        self.downsample = tuple(int(d) for d in self.downsample)
+        self.zbound = tuple(float(z) for z in self.zbound)
+        if self.model not in MODELS:
+            raise LaptnetError(f"--model: '{self.model}' is not one of {', '.join(MODELS)}")
+        if self.encoder not in ENCODERS:
+            raise LaptnetError(f"--encoder: '{self.encoder}' is not one of {', '.join(ENCODERS)}")
+        if self.precision not in PRECISIONS:
+            raise LaptnetError(f"--precision: '{self.precision}' is not one of {', '.join(PRECISIONS)}")
+        if self.device not in DEVICES:
+            raise LaptnetError(f"--device: '{self.device}' is not one of {', '.join(DEVICES)}")
+        if self.on_error not in ("stop", "skip"):
+            raise LaptnetError(f"--on-error: '{self.on_error}' is not 'stop' or 'skip'")
+        for name in ("channels", "encoder_width", "decoder_width", "batch_size", "val_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
+        for name in ("steps", "epochs", "workers"):
+            value = getattr(self, name)
+            low = 0 if name == "workers" else 1
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
+                raise LaptnetError(f"--{name}: must be a whole number >= {low}, got {value!r}")
+        if self.steps is not None and self.epochs is not None:
+            raise LaptnetError("--steps and --epochs: give one of them, not both")
+        for name in ("lr", "weight_decay", "grad_clip", "pos_weight"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 or (name == "lr" and value == 0):
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a finite number {'> 0' if name == 'lr' else '>= 0'}, got {value!r}")
+        if len(self.zbound) != 2 or not self.zbound[0] < self.zbound[1]:
+            raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(self.zbound)}")
+        if not self.classes:
+            raise LaptnetError("--class: at least one class is needed")
+        if len(set(self.classes)) != len(self.classes):
+            raise LaptnetError(f"--class: duplicate class in {', '.join(self.classes)}")
+        if not self.downsample or len(set(self.downsample)) != len(self.downsample):
+            raise LaptnetError(f"--downsample: need distinct factors, got {list(self.downsample)}")
+        if self.model == "lss" and self.downsample != (16,):
+            raise LaptnetError(f"--downsample: the lss baseline runs at factor 16 only, got {list(self.downsample)}")
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["classes"], data["downsample"], data["zbound"] = list(self.classes), list(self.downsample), list(self.zbound)
+        data.pop("extra")
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)} - {"extra"}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def read_config_file(path) -> dict:
+    """The keys of a TOML file as TrainConfig field names; LaptnetError naming the file and key."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise LaptnetError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise LaptnetError(f"{path}: malformed TOML ({exc})") from None
+    known = {f.name for f in fields(TrainConfig)} - {"extra"}
+    out = {}
+    for key, value in data.items():
+        name = key.replace("-", "_")
+        name = "classes" if name == "class" else name
+        if name not in known:
+            raise LaptnetError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(known))})")
+        out[name] = value
+    return out
+
+
+def build_config(flags: dict, config_file=None) -> TrainConfig:
+    """Defaults, then the file's keys, then the flags that were given (``None`` = not given)."""
+    values = read_config_file(config_file) if config_file else {}
+    values.update({k: v for k, v in flags.items() if v is not None})
+    return TrainConfig(**values)

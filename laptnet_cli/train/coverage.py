@@ -1,0 +1,154 @@
+"""``laptnet coverage``: where LiDAR-aided features can land at all, before any training (spec §6).
+
+For every sample of a depth folder: the count of lifted feature cells (all six cameras) per grid
+cell and factor, written as Parquet shards; and a table per class and factor of the fraction of
+ground-truth cells that receive at least one lifted feature, over the dataset and by range band.
+A GT cell no feature reaches can only be predicted by the decoder's spatial context, so this is
+an upper bound on what the lift itself sees.
+
+The lift is :func:`laptnet_cli.model.lift.lidar_lift_indices` on the inputs of
+:meth:`SampleReader.lift_inputs`: the very function and inputs the model uses in training.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+
+FORMAT = "laptnet-coverage"
+
+
+def lifted_counts(inputs: dict, factor: int, grid, zbound) -> np.ndarray:
+    """uint16 (H, W): lifted feature cells per grid cell, from one sample's lift inputs."""
+    import torch
+
+    from laptnet_cli.model.lift import lidar_lift_indices
+
+    depth = torch.from_numpy(inputs[f"depth_{factor}"])[None]  # (1, N, fH/d, fW/d)
+    lift = lidar_lift_indices(
+        depth, torch.from_numpy(inputs["inv_intrinsics"])[None], torch.from_numpy(inputs["grid_from_cam"])[None],
+        factor, grid.xbound, grid.ybound, zbound,
+    )
+    counts = torch.bincount(lift.bev_index, minlength=grid.H * grid.W).numpy()
+    return np.minimum(counts, np.iinfo(np.uint16).max).astype("<u2").reshape(grid.H, grid.W)
+
+
+def coverage(dataroot, version: str, depth_dir, gt_dir, out, zbound=(-10.0, 10.0), bands="0,20,35,50",
+             shard_size: int = 1000, overwrite: bool = False, progress: bool = True, console=None) -> dict:
+    """Write the count shards and manifest; print and return the covered fractions."""
+    import pyarrow as pa
+    from rich.console import Console
+
+    from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.runtime import load_dataset, progress_bar
+    from laptnet_cli.shards import ShardWriter, fixed_binary_column, plan_shards
+    from laptnet_cli.train.batches import SampleReader
+    from laptnet_cli.train.evaluate import band_masks, band_name, parse_bands
+
+    console = console or Console(stderr=True)
+    zbound = tuple(float(z) for z in zbound)
+    if len(zbound) != 2 or not zbound[0] < zbound[1]:
+        raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(zbound)}")
+    band_list = parse_bands(bands)
+    gt, depth = GroundTruth.open(gt_dir), DepthMaps.open(depth_dir)
+    factors = tuple(int(d) for d in depth.manifest["downsample"])
+    tokens = depth.sample_tokens()
+    known = set(gt.tokens)
+    absent = [t for t in tokens if t not in known]
+    if absent:
+        raise LaptnetError(f"{Path(gt_dir) / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}")
+    dataset = load_dataset(dataroot, version, console, progress)
+    reader = SampleReader(dataset, gt.out, depth.out, gt.classes, factors, depth.preprocessing, gt.grid)
+    grid = gt.grid
+    header = {
+        "format": FORMAT, "format_version": 1,
+        "tool_version": __import__("laptnet_cli").__version__,
+        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
+        "grid": {**grid.to_dict(), "zbound": list(zbound)},
+        "downsample": list(factors),
+        "preprocessing": depth.manifest["preprocessing"],
+        "lidar": depth.manifest["lidar"],
+        "gt": str(gt.out), "depth": str(depth.out),
+        "dtype": "uint16-le",
+        "columns": ["sample_token"] + [f"count_{d}" for d in factors],
+    }
+    plan = plan_shards(tokens, shard_size)
+    writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
+    masks = band_masks(grid, band_list)  # (n_bands, H, W)
+    n_cls = len(gt.classes)
+    reached = {d: np.zeros((n_cls, 1 + len(band_list)), np.int64) for d in factors}
+    positives = np.zeros((n_cls, 1 + len(band_list)), np.int64)
+    start = time.perf_counter()
+    done = 0
+    with progress_bar("coverage", console, progress) as bar:
+        task = bar.add_task("coverage", total=len(tokens), rate="")
+        for i in writer.pending():
+            counts = {d: [] for d in factors}
+            for token in plan[i]:
+                inputs, _, _ = reader.lift_inputs(token)
+                grids = gt.grids(token)
+                truth = np.stack([grids[c] for c in gt.classes])  # (n, H, W)
+                regions = np.concatenate([np.ones((1,) + truth.shape[1:], bool), masks])  # (1 + bands, H, W)
+                positives += np.einsum("nhw,khw->nk", truth, regions)
+                for d in factors:
+                    c = lifted_counts(inputs, d, grid, zbound)
+                    counts[d].append(c.reshape(-1))
+                    reached[d] += np.einsum("nhw,khw->nk", truth & (c > 0), regions)
+                done += 1
+                bar.update(task, advance=1, rate=f"{done / max(time.perf_counter() - start, 1e-9):.1f} samples/s")
+            table = {"sample_token": pa.array(plan[i], pa.string())}
+            for d in factors:
+                table[f"count_{d}"] = fixed_binary_column(np.stack(counts[d]).astype("<u2"))
+            writer.write_table(i, pa.table(table))
+    manifest = writer.finalize()
+    names = ["all"] + [band_name(b) for b in band_list]
+    fractions = {
+        d: {c: {names[k]: (float(reached[d][j, k]) / positives[j, k] if positives[j, k] else None)
+                for k in range(len(names))} for j, c in enumerate(gt.classes)}
+        for d in factors
+    }
+    summary = {"samples": len(tokens), "computed": done, "manifest": str(manifest) if manifest else None,
+               "fractions": fractions, "seconds": time.perf_counter() - start}
+    if progress:
+        _print(summary, names, console)
+    return summary
+
+
+def _print(summary, names, console) -> None:
+    from rich.table import Table
+
+    if summary["computed"]:
+        table = Table(title="GT cells reached by at least one lifted feature (samples computed in this run)")
+        table.add_column("factor")
+        table.add_column("class")
+        for name in names:
+            table.add_column(name, justify="right")
+        for d, per_class in summary["fractions"].items():
+            for c, values in per_class.items():
+                table.add_row(str(d), c, *["-" if v is None else f"{100 * v:.1f} %" for v in values.values()])
+        console.print(table)
+    console.print(f"{summary['samples']} samples, {summary['computed']} computed in {summary['seconds']:.1f} s"
+                  + (f"; wrote {summary['manifest']}" if summary["manifest"] else ""))
+
+
+def read_counts(out, factor: int) -> dict:
+    """{sample_token: uint16 (H, W)} of a coverage folder (checksums verified)."""
+    from laptnet_cli.shards import fixed_binary_values, read_manifest, read_parquet_columns, verify_shards
+
+    manifest = read_manifest(out, FORMAT)
+    verify_shards(out, manifest)
+    h, w = manifest["grid"]["H"], manifest["grid"]["W"]
+    result = {}
+    for shard in manifest["shards"]:
+        path = Path(out) / shard["file"]
+        table = read_parquet_columns(path, ["sample_token", f"count_{factor}"])
+        values = fixed_binary_values(table.column(f"count_{factor}").combine_chunks(), 2 * h * w, path, f"count_{factor}")
+        grids = values.view("<u2").reshape(-1, h, w)
+        for token, g in zip(table.column("sample_token").to_pylist(), grids):
+            result[token] = g
+    return result

@@ -1,0 +1,518 @@
+"""``laptnet train``: fit LAPTNet (or the LSS baseline) on GT and depth shards, validate, checkpoint.
+
+Shape of a run folder::
+
+    RUN/config.json      the resolved TrainConfig and the inputs (written at the start)
+    RUN/metrics.jsonl    one line per validation: step, epoch, loss, IoU per class, samples/s
+    RUN/last.pt          the latest checkpoint (spec §7), written atomically
+    RUN/best.pt          the checkpoint of the best mean validation IoU so far
+
+Determinism: the model is initialised from ``--seed``, the data order of every epoch and every
+augmentation draw are functions of (seed, epoch, position), and the checkpoint holds the step,
+the optimiser and the RNG state, so on CPU a run stopped and resumed reaches the same weights as
+one that never stopped. Under ``torchrun`` the same command runs DistributedDataParallel (gloo on
+CPU, NCCL on CUDA); rank 0 writes the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.train.config import RESUMABLE_CHANGES, TrainConfig
+
+
+# --- devices, precision, processes ----------------------------------------------------------------
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a (possibly single-process) run."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def resolve_device(name: str, dist: Dist):
+    """``auto`` is CUDA when available; under torchrun each rank takes GPU ``LOCAL_RANK``."""
+    import torch
+
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise LaptnetError("--device: cuda was asked for but torch sees no CUDA device")
+        torch.cuda.set_device(dist.local_rank)
+        return torch.device("cuda", dist.local_rank)
+    return torch.device("cpu")
+
+
+def init_distributed(device_name: str) -> Dist:
+    """Join the process group when started by torchrun (WORLD_SIZE > 1); a no-op otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    import torch
+    import torch.distributed as tdist
+
+    dist = Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
+    cuda = device_name == "cuda" or (device_name == "auto" and torch.cuda.is_available())
+    if not tdist.is_initialized():
+        tdist.init_process_group("nccl" if cuda else "gloo")
+    return dist
+
+
+def resolve_precision(name: str, device) -> str:
+    """``auto``: bf16 on CPU (measured ~2-5x faster than fp32 there, see docs/train.md), bf16 on
+    CUDA where supported, else fp16 (with a gradient scaler)."""
+    import torch
+
+    if name == "auto":
+        if device.type == "cuda":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+        return "bf16"
+    if name == "fp16" and device.type != "cuda":
+        raise LaptnetError("--precision: fp16 needs CUDA; use bf16 or fp32 on a CPU")
+    return name
+
+
+def autocast(device, precision: str):
+    import torch
+
+    if precision == "fp32":
+        return nullcontext()
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float16
+    return torch.autocast(device.type, dtype=dtype)
+
+
+def to_device(batch: dict, device, channels_last: bool) -> dict:
+    """Move a collated batch; images become normalised float32 (B, N, 3, fH, fW) on the device."""
+    import torch
+
+    from laptnet_cli.train.batches import normalise_images
+
+    non_blocking = device.type == "cuda"
+    out = {k: v.to(device, non_blocking=non_blocking) for k, v in batch.items()}
+    images = normalise_images(out["images"])  # (B, N, 3, fH, fW) float32
+    if channels_last:
+        b, n = images.shape[:2]
+        images = images.flatten(0, 1).contiguous(memory_format=torch.channels_last).unflatten(0, (b, n))
+    out["images"] = images
+    return out
+
+
+# --- inputs -----------------------------------------------------------------------------------------
+@dataclass
+class Inputs:
+    """The opened and cross-checked inputs of a run."""
+
+    dataset: object
+    gt: object
+    depth: object
+    preprocessing: object
+    train_tokens: list
+    val_tokens: list
+    shard_of: list
+
+
+def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=None, progress=False) -> Inputs:
+    """Open GT and depth (checksums verified), check they agree with each other, the config and
+    the images; select the train and validation samples."""
+    from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.runtime import load_dataset
+
+    gt = GroundTruth.open(gt_dir)
+    depth = DepthMaps.open(depth_dir)
+    gt_where, depth_where = Path(gt_dir) / "manifest.json", Path(depth_dir) / "manifest.json"
+    missing = [c for c in cfg.classes if c not in gt.classes]
+    if missing:
+        raise LaptnetError(f"--class: {', '.join(missing)} not in {gt_where} (it has {', '.join(gt.classes)})")
+    have = [int(d) for d in depth.manifest["downsample"]]
+    lacking = [d for d in cfg.downsample if d not in have]
+    if lacking:
+        raise LaptnetError(
+            f"--downsample: {', '.join(map(str, lacking))} not in {depth_where} (it has {', '.join(map(str, have))})"
+        )
+    gt_version = gt.manifest.get("dataset", {}).get("version")
+    depth_version = depth.manifest.get("dataset", {}).get("version")
+    if gt_version != depth_version:
+        raise LaptnetError(f"{gt_where} is of dataset version '{gt_version}' but {depth_where} of '{depth_version}'")
+    if gt_version != version:
+        raise LaptnetError(f"--version: '{version}' but {gt_where} was made from '{gt_version}'")
+
+    dataset = load_dataset(dataroot, version, console, progress and console is not None)
+    preprocessing = depth.preprocessing
+
+    def tokens_of(split: str, role: str) -> list:
+        samples = dataset.samples([split])
+        tokens = [s.token for s in samples]
+        for name, reader, where in (("ground truth", gt, gt_where), ("depth maps", depth, depth_where)):
+            known = set(reader.tokens) if name == "ground truth" else set(reader.sample_tokens())
+            absent = [t for t in tokens if t not in known]
+            if absent:
+                raise LaptnetError(
+                    f"{where}: no {name} for {len(absent)} of the {len(tokens)} {role} samples (split '{split}'), "
+                    f"e.g. {absent[0]}; run the stage with that split"
+                )
+        return tokens
+
+    train_tokens = tokens_of(cfg.split, "training")
+    if not train_tokens:
+        raise LaptnetError(f"--split: split '{cfg.split}' of {version} holds no samples")
+    val_tokens = tokens_of(cfg.val_split, "validation") if cfg.val_split else []
+    _check_image_sizes(dataset, train_tokens + val_tokens, preprocessing)
+
+    # Shard of each training sample in the GT folder: samples are visited shard by shard.
+    position = {t: i for i, t in enumerate(gt.tokens)}
+    bounds = np.cumsum([int(s["rows"]) for s in gt.manifest["shards"]])
+    shard_of = [int(np.searchsorted(bounds, position[t], side="right")) for t in train_tokens]
+    return Inputs(dataset, gt, depth, preprocessing, train_tokens, val_tokens, shard_of)
+
+
+def _check_image_sizes(dataset, tokens, preprocessing) -> None:
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    want = tuple(preprocessing.image_size)
+    for token in tokens:
+        for channel in CAMERA_CHANNELS:
+            sd = dataset.channel_data(token, channel)
+            if (sd.width, sd.height) != want:
+                raise LaptnetError(
+                    f"sample_data {sd.token} ({channel}): image is {sd.width} x {sd.height} but the depth maps "
+                    f"were made for {want[0]} x {want[1]}"
+                )
+
+
+# --- the model --------------------------------------------------------------------------------------
+def model_config(cfg: TrainConfig, grid, n_classes: int):
+    from laptnet_cli.model import ModelConfig, ModelError
+
+    try:
+        return ModelConfig(
+            model=cfg.model, encoder=cfg.encoder, channels=cfg.channels, factors=tuple(cfg.downsample),
+            encoder_base_width=cfg.encoder_width, decoder_width=cfg.decoder_width, n_classes=n_classes,
+            xbound=tuple(grid.xbound), ybound=tuple(grid.ybound), zbound=tuple(cfg.zbound),
+        )
+    except ModelError as exc:
+        raise LaptnetError(f"model: {exc}") from None
+
+
+def forward(model, batch: dict, factors) -> "torch.Tensor":  # noqa: F821
+    """logits (B, n, H, W) of a device batch."""
+    depth = {d: batch[f"depth_{d}"] for d in factors}  # {d: (B, N, fH/d, fW/d)}
+    return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"])
+
+
+def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: Dist, channels_last: bool):
+    """IoUAccumulator over a loader of EvalSamples (each rank its share, summed across ranks)."""
+    import torch
+
+    from laptnet_cli.train.metrics import IoUAccumulator
+
+    acc = IoUAccumulator(classes)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        for batch in loader:
+            batch = to_device(batch, device, channels_last)
+            with autocast(device, precision):
+                logits = forward(model, batch, factors)
+            acc.update(logits.float(), batch["target"])
+    model.train(was_training)
+    if dist.world > 1:
+        import torch.distributed as tdist
+
+        counts = torch.tensor(np.concatenate([acc.intersection, acc.union, [acc.samples]]), dtype=torch.int64)
+        tdist.all_reduce(counts)
+        n = len(classes)
+        merged = IoUAccumulator(classes)
+        merged.add_counts(counts[:n].numpy(), counts[n : 2 * n].numpy(), int(counts[-1]))
+        return merged
+    return acc
+
+
+# --- the run ----------------------------------------------------------------------------------------
+def train(
+    dataroot, version: str, gt_dir, depth_dir, out, flags: dict, config_file=None, resume: bool = False,
+    overwrite: bool = False, progress: bool = True, console=None,
+) -> dict:
+    """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options."""
+    import torch
+
+    from laptnet_cli.train.config import build_config
+
+    out = Path(out)
+    cfg = build_config(flags, config_file)
+    ckpt = None
+    last = out / "last.pt"
+    if resume:
+        from laptnet_cli.train.checkpoint import load_checkpoint
+
+        if not last.exists():
+            raise LaptnetError(f"{last}: nothing to resume (no checkpoint in --out)")
+        ckpt = load_checkpoint(last)
+        cfg = _resumed_config(ckpt, flags, config_file, last)
+    elif out.exists() and (last.exists() or (out / "metrics.jsonl").exists()) and not overwrite:
+        raise LaptnetError(f"{out}: holds a training run; --resume to continue it or --overwrite to start again")
+    elif out.exists() and not out.is_dir():
+        raise LaptnetError(f"--out: {out} exists and is not a folder")
+
+    dist = init_distributed(cfg.device)
+    device = resolve_device(cfg.device, dist)
+    precision = resolve_precision(cfg.precision, device)
+    if device.type == "cpu" and cfg.workers is None:
+        cfg.workers = min(2, os.cpu_count() or 1)
+    from rich.console import Console
+
+    console = console or Console(stderr=True)
+    show = progress and dist.main
+    inputs = open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console if show else None, show)
+    grid = inputs.gt.grid
+    mcfg = model_config(cfg, grid, len(cfg.classes))
+    if ckpt is not None:
+        from laptnet_cli.train.checkpoint import check_inputs_match
+
+        check_inputs_match(ckpt, str(last), inputs.gt, inputs.depth)
+
+    from laptnet_cli.model import build_model
+    from laptnet_cli.train.batches import Augment, EpochOrder, EvalSamples, SampleReader, TrainBatches, collate
+
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg)
+    if cfg.pretrained and ckpt is None:
+        from laptnet_cli.model import load_pretrained
+
+        report = load_pretrained(model.encoder, cfg.pretrained)
+        if show:
+            console.print(f"--pretrained {cfg.pretrained}: {_pretrained_summary(report)}")
+    channels_last = True
+    model = model.to(device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=precision == "fp16")
+    start_step, best = 0, {"step": None, "mean_iou": None}
+    if ckpt is not None:
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("scaler") and precision == "fp16":
+            scaler.load_state_dict(ckpt["scaler"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        start_step, best = int(ckpt["step"]), dict(ckpt.get("best") or best)
+
+    net = model
+    if dist.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
+    total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
+    if start_step >= total_steps:
+        raise LaptnetError(f"{last}: already at step {start_step} of {total_steps}; give a larger --steps/--epochs to go on")
+    reader = SampleReader(inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes, cfg.downsample,
+                          inputs.preprocessing, grid)
+    augment = Augment() if cfg.augment else Augment.off()
+    loader_opts = _loader_options(cfg.workers, device)
+    train_loader = torch.utils.data.DataLoader(
+        TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank),
+        batch_size=None, shuffle=False, **loader_opts,
+    )
+    val_loader = None
+    if inputs.val_tokens:
+        val_loader = torch.utils.data.DataLoader(
+            EvalSamples(reader, inputs.val_tokens[dist.rank :: dist.world]), batch_size=cfg.batch_size,
+            shuffle=False, collate_fn=collate, **loader_opts,
+        )
+    pos_weight = torch.full((len(cfg.classes), 1, 1), float(cfg.pos_weight), device=device)
+    loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        if ckpt is None:
+            (out / "metrics.jsonl").unlink(missing_ok=True)
+            for name in ("last.pt", "best.pt"):
+                (out / name).unlink(missing_ok=True)
+        else:
+            _truncate_metrics(out / "metrics.jsonl", start_step)
+        run_info = {
+            "config": cfg.to_dict(), "model_config": mcfg.to_dict(), "precision": precision, "device": str(device),
+            "world_size": dist.world, "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
+            "gt": str(Path(gt_dir).resolve()), "depth": str(Path(depth_dir).resolve()),
+            "train_samples": len(inputs.train_tokens), "val_samples": len(inputs.val_tokens),
+            "steps_per_epoch": order.steps_per_epoch, "total_steps": total_steps,
+        }
+        from laptnet_cli.shards import atomic_write_bytes
+
+        atomic_write_bytes(out / "config.json", (json.dumps(run_info, indent=2) + "\n").encode())
+    if show:
+        console.print(
+            f"training {cfg.model} ({cfg.encoder}, C={cfg.channels}, factors {list(cfg.downsample)}) on "
+            f"{len(inputs.train_tokens)} samples, {order.steps_per_epoch} steps/epoch x batch {cfg.batch_size}"
+            f"{f' x {dist.world} ranks' if dist.world > 1 else ''}; device {device}, {precision}; "
+            f"steps {start_step} -> {total_steps}"
+        )
+
+    from laptnet_cli.runtime import progress_bar
+
+    net.train()
+    losses, window_start, window_samples = [], time.perf_counter(), 0
+    step = start_step
+    last_val = None
+    with progress_bar("train", console, show) as bar:
+        task = bar.add_task("train", total=total_steps, completed=start_step, rate="")
+        for batch in train_loader:
+            batch = to_device(batch, device, channels_last)
+            with autocast(device, precision):
+                logits = forward(net, batch, cfg.downsample)
+                loss = loss_fn(logits.float(), batch["target"])
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            step += 1
+            value = float(loss.detach())
+            if not np.isfinite(value):
+                raise LaptnetError(f"training diverged at step {step}: loss is {value} (lower --lr?)")
+            losses.append(value)
+            window_samples += batch["target"].shape[0] * dist.world
+            rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
+            bar.update(task, completed=step, rate=f"loss {value:.4f}  {rate:.2f} samples/s")
+            if step % cfg.val_every == 0 or step == total_steps:
+                line = {"step": step, "epoch": step / order.steps_per_epoch,
+                        "loss": float(np.mean(losses)), "samples_per_second": rate}
+                if val_loader is not None:
+                    acc = evaluate_iou(net, val_loader, device, precision, cfg.downsample, cfg.classes, dist,
+                                       channels_last)
+                    line.update(iou=acc.iou(), mean_iou=acc.mean_iou(), val_samples=acc.samples)
+                    last_val = line
+                    if acc.mean_iou() is not None and (best["mean_iou"] is None or acc.mean_iou() > best["mean_iou"]):
+                        best = {"step": step, "mean_iou": acc.mean_iou()}
+                if dist.main:
+                    payload = _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line)
+                    with open(out / "metrics.jsonl", "a") as f:
+                        f.write(json.dumps(line) + "\n")
+                    from laptnet_cli.train.checkpoint import save_checkpoint
+
+                    save_checkpoint(out / "last.pt", payload)
+                    if best["step"] == step or not (out / "best.pt").exists():
+                        save_checkpoint(out / "best.pt", payload)
+                    if show:
+                        bar.console.print(_line_text(line))
+                losses, window_start, window_samples = [], time.perf_counter(), 0
+    if dist.world > 1:
+        _record_rank_weights(model, dist, out)
+    return {"out": str(out), "steps": step, "best": best, "last": last_val, "precision": precision,
+            "device": str(device)}
+
+
+def _record_rank_weights(model, dist: Dist, out: Path) -> None:
+    """Gather a sha256 of every rank's weights; rank 0 writes RUN/distributed.json. Ranks of one
+    DistributedDataParallel run must hold identical weights: this makes that checkable."""
+    import hashlib
+
+    import torch.distributed as tdist
+
+    digest = hashlib.sha256()
+    for key, value in sorted(model.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+    hashes = [None] * dist.world
+    tdist.all_gather_object(hashes, digest.hexdigest())
+    if dist.main:
+        from laptnet_cli.shards import atomic_write_bytes
+
+        info = {"world_size": dist.world, "weights_sha256": hashes, "identical": len(set(hashes)) == 1}
+        atomic_write_bytes(out / "distributed.json", (json.dumps(info, indent=2) + "\n").encode())
+    tdist.barrier()
+
+
+def _loader_options(workers: int | None, device) -> dict:
+    from laptnet_cli.runtime import worker_context
+
+    workers = 0 if workers is None else int(workers)
+    opts = {"num_workers": workers, "pin_memory": device.type == "cuda"}
+    if workers:
+        opts.update(prefetch_factor=2, multiprocessing_context=worker_context(), persistent_workers=False)
+    return opts
+
+
+def _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line) -> dict:
+    import torch
+
+    grid = inputs.gt.grid
+    return {
+        "model": cfg.model,
+        "model_config": mcfg.to_dict(),
+        "train_config": cfg.to_dict(),
+        "classes": list(cfg.classes),
+        "grid": {**grid.to_dict(), "zbound": list(cfg.zbound)},
+        "preprocessing": inputs.preprocessing.to_dict(),
+        "downsample": list(cfg.downsample),
+        "lidar": inputs.depth.manifest.get("lidar"),
+        "raster_rule": inputs.gt.manifest.get("raster_rule", "exact"),
+        "dataset": inputs.gt.manifest.get("dataset"),
+        "step": int(step),
+        "epoch": step / order.steps_per_epoch,
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+        "torch_rng": torch.get_rng_state(),
+        "best": dict(best),
+        "val": line,
+    }
+
+
+def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
+    """The checkpoint's config; explicit options may change only what a resume can change."""
+    from laptnet_cli.train.config import read_config_file
+
+    saved = TrainConfig.from_dict(ckpt["train_config"])
+    given = dict(read_config_file(config_file)) if config_file else {}
+    given.update({k: v for k, v in flags.items() if v is not None})
+    data = saved.to_dict()
+    for key, value in given.items():
+        normal = list(value) if isinstance(value, tuple) else value
+        if key in RESUMABLE_CHANGES:
+            data[key] = value
+        elif normal != data.get(key):
+            raise LaptnetError(f"--{key.replace('_', '-')}: {normal!r} differs from the resumed run's {data.get(key)!r} ({where})")
+    if "steps" in given and given["steps"] is not None:
+        data["epochs"] = None
+    if "epochs" in given and given["epochs"] is not None:
+        data["steps"] = None
+    return TrainConfig.from_dict(data)
+
+
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drop lines written after the checkpoint being resumed (a run killed between the two)."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
+    path.write_text("".join(line + "\n" for line in kept))
+
+
+def _pretrained_summary(report) -> str:
+    loaded, missing, unexpected = (len(getattr(report, k, [])) for k in ("loaded", "missing", "unexpected"))
+    return f"{loaded} tensors loaded, {missing} of the model not in the file, {unexpected} of the file not used"
+
+
+def _line_text(line: dict) -> str:
+    text = f"step {line['step']}  loss {line['loss']:.4f}  {line['samples_per_second']:.2f} samples/s"
+    if "iou" in line:
+        ious = "  ".join(f"{k} {100 * v:.1f}" if v is not None else f"{k} -" for k, v in line["iou"].items())
+        text += f"  val IoU %: {ious}"
+    return text

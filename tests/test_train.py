@@ -1,0 +1,162 @@
+"""laptnet train on the session's synthetic world: overfitting, resume == uninterrupted, LSS, torchrun.
+
+The run's inputs are made by the real stages (gen-gt on a 64 x 64 grid of 1 m cells, depth maps
+at 16 and 8 for 64 x 176 images) so every test goes through the same files a user would have.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from laptnet_cli.cli import main
+
+VERSION = "v1.0-synth"
+GRID = ["--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1"]
+TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
+
+
+@pytest.fixture(scope="session")
+def train_inputs(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_inputs")
+    main(["gen-gt", "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out / "gt"), *GRID,
+          "--workers", "1"])
+    main(["precompute-depth", "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out / "depth"),
+          "--final-dim", "64", "176", "--downsample", "16", "--downsample", "8", "--workers", "1"])
+    return {"root": Path(synth_root), "gt": out / "gt", "depth": out / "depth"}
+
+
+def _train_args(inputs, out, *extra):
+    return ["train", "--dataroot", str(inputs["root"]), "--version", VERSION, "--gt", str(inputs["gt"]),
+            "--depth", str(inputs["depth"]), "--out", str(out), *extra]
+
+
+def _metrics(run):
+    return [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
+
+
+def _state(path):
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def test_a_small_model_overfits_a_handful_of_samples(train_inputs, tmp_path):
+    run = tmp_path / "run"
+    main(_train_args(train_inputs, run, *TINY, "--class", "vehicle", "--split", "train", "--val-split", "train",
+                     "--steps", "200", "--val-every", "200", "--batch-size", "4", "--lr", "3e-3", "--no-augment",
+                     "--workers", "0", "--precision", "fp32", "--pos-weight", "1"))
+    last = _metrics(run)[-1]
+    assert last["step"] == 200
+    assert last["iou"]["vehicle"] > 0.9, last
+    ckpt = _state(run / "last.pt")
+    for key in ("model_config", "state_dict", "optimizer", "classes", "grid", "preprocessing", "downsample",
+                "lidar", "step"):
+        assert key in ckpt
+    assert ckpt["classes"] == ["vehicle"] and ckpt["grid"]["zbound"] == [-10.0, 10.0]
+    assert ckpt["grid"]["xbound"] == [-32.0, 32.0, 1.0]
+    assert ckpt["preprocessing"]["final_dim"] == [64, 176]
+    assert (run / "best.pt").exists() and json.loads((run / "config.json").read_text())["train_samples"] == 8
+
+
+def test_resume_reaches_the_weights_of_an_uninterrupted_run(train_inputs, tmp_path):
+    common = [*TINY, "--downsample", "16", "--downsample", "8", "--val-every", "2", "--batch-size", "2",
+              "--precision", "fp32", "--seed", "3"]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    main(_train_args(train_inputs, whole, *common, "--steps", "6", "--workers", "0"))
+    main(_train_args(train_inputs, parts, *common, "--steps", "2", "--workers", "0"))
+    # a second process and loader workers: the data of a step depends on neither
+    main(_train_args(train_inputs, parts, "--resume", "--steps", "6", "--workers", "2"))
+    a, b = _state(whole / "last.pt"), _state(parts / "last.pt")
+    assert a["step"] == b["step"] == 6
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    assert [m["step"] for m in _metrics(parts)] == [2, 4, 6]
+    assert [m["loss"] for m in _metrics(parts)] == [m["loss"] for m in _metrics(whole)]
+
+
+def test_lss_trains_through_the_same_path(train_inputs, tmp_path):
+    run = tmp_path / "lss"
+    main(_train_args(train_inputs, run, "--model", "lss", *TINY, "--steps", "2", "--val-every", "2",
+                     "--workers", "0"))
+    ckpt = _state(run / "last.pt")
+    assert ckpt["model"] == "lss" and ckpt["model_config"]["model"] == "lss"
+    assert set(_metrics(run)[-1]["iou"]) == {"vehicle", "human", "movable_object", "drivable_area", "walkway"}
+
+
+def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_path):
+    run = tmp_path / "ddp"
+    args = _train_args(train_inputs, run, *TINY, "--steps", "3", "--val-every", "3", "--batch-size", "1",
+                       "--device", "cpu", "--workers", "0", "--precision", "fp32")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         "-m", "laptnet_cli", *args], capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    info = json.loads((run / "distributed.json").read_text())
+    assert info["world_size"] == 2 and len(set(info["weights_sha256"])) == 1
+    assert _state(run / "last.pt")["step"] == 3
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--class", "bicycle"], "--class"),
+    (["--downsample", "4"], "--downsample"),
+    (["--model", "transformer"], "--model"),
+    (["--split", "nosuch"], "--split"),
+    (["--steps", "2", "--epochs", "1"], "--steps"),
+    (["--precision", "fp16", "--device", "cpu"], "--precision"),
+])
+def test_bad_options_are_one_line_errors(train_inputs, tmp_path, capsys, extra, needle):
+    with pytest.raises(SystemExit) as exc:
+        main(_train_args(train_inputs, tmp_path / "bad", *TINY, *extra))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and needle in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad" / "last.pt").exists()
+
+
+def test_an_existing_run_needs_resume_or_overwrite(train_inputs, tmp_path, capsys):
+    run = tmp_path / "run"
+    main(_train_args(train_inputs, run, *TINY, "--steps", "1", "--val-split", "", "--workers", "0"))
+    with pytest.raises(SystemExit):
+        main(_train_args(train_inputs, run, *TINY, "--steps", "1", "--workers", "0"))
+    assert "--resume" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(_train_args(train_inputs, tmp_path / "none", "--resume"))
+    assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path):
+    cfg = tmp_path / "train.toml"
+    cfg.write_text('encoder = "resnet18"\nencoder-width = 8\nchannels = 16\ndecoder_width = 8\nsteps = 1\n'
+                   'class = ["vehicle", "human"]\nlr = 0.5\nval_split = ""\n')
+    run = tmp_path / "run"
+    main(_train_args(train_inputs, run, "--config", str(cfg), "--lr", "0.001", "--workers", "0"))
+    saved = _state(run / "last.pt")["train_config"]
+    assert saved["lr"] == 0.001 and saved["classes"] == ["vehicle", "human"] and saved["steps"] == 1
+    bad = tmp_path / "bad.toml"
+    bad.write_text("learning_rate = 1\n")
+    with pytest.raises(SystemExit):
+        main(_train_args(train_inputs, tmp_path / "r2", "--config", str(bad)))
+
+
+def test_epoch_order_is_a_function_of_seed_and_epoch_and_splits_ranks():
+    from laptnet_cli.train.batches import EpochOrder
+
+    shard_of = [0] * 5 + [1] * 4
+    one = EpochOrder(shard_of, seed=1, batch_size=2)
+    assert np.array_equal(one.epoch(3), EpochOrder(shard_of, seed=1, batch_size=2).epoch(3))
+    assert not np.array_equal(one.epoch(0), one.epoch(1))
+    first = one.epoch(0)[:9]
+    assert sorted(first) == list(range(9))  # every sample once, then padding
+    runs = [first[:5], first[5:]] if first[0] < 5 else [first[:4], first[4:]]
+    assert all(len({shard_of[i] for i in run}) == 1 for run in runs)  # shard by shard
+    two = EpochOrder(shard_of, seed=1, batch_size=2, world=2)
+    b0, b1 = two.batch(0, 0, 0), two.batch(0, 0, 1)
+    assert len(set(b0) | set(b1)) == 4
