@@ -1,0 +1,181 @@
+"""Every output byte of gen-gt and precompute-depth on the session's synthetic world is pinned.
+
+The sha256 values below were recorded with the code of commit 6f19994 (before the layout of
+issue 8 moved the stages into ``gt/`` and ``depth/``), so any change to what the stages write
+fails here. Two levels:
+
+- ``files``: sha256 of every shard file and of each manifest (its volatile keys removed: the
+  absolute dataroot; the manifests hold no timings or dates). Parquet and NPZ bytes also depend
+  on the writing libraries (pyarrow stamps its version into every Parquet footer, zlib
+  compresses NPZ members), so these are compared only under the library versions they were
+  recorded with (``RECORDED_WITH``), and a newer pyarrow in a fresh CI venv does not fail here.
+- ``content``: sha256 of what the shards hold (column names, types and values; NPZ member
+  names, dtypes, shapes and bytes) and of the manifest without the shard checksums. These do
+  not depend on the file writers and are always compared.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow
+import pyarrow.parquet as pq
+import pytest
+import shapely
+
+VERSION = "v1.0-synth"
+
+#: The library versions the ``files`` digests were recorded with.
+RECORDED_WITH = {"numpy": "2.4.6", "pyarrow": "26.0.1", "shapely": "2.2.0"}
+
+#: (stage, settings) -> {"files": {name: sha256}, "content": {name: sha256}}; see the module docstring.
+RECORDED: dict = {
+    "gen-gt parquet": {
+        "files": {
+            "part-00000.parquet": "eba3ee1211b0b6c66b40b443c4c8b412956629862d0e8edd29c41d25c70d64a1",
+            "part-00001.parquet": "b4d0c0ad02c9226d759921c452e2b6c0e018b7fd4b4000eea0617a559d3d59c1",
+            "part-00002.parquet": "20548af32766b72d796cd519237f1ecebcb4c50adbfc46788576ee8e6ec5982e",
+            "manifest.json": "645a4875a77ddc734fc80da249f20b33932405bfa70e8959ea35b2359b48590e",
+        },
+        "content": {
+            "part-00000.parquet": "da650ab60451f4874dbb8427f6bc22c95fba21839cf53c104a3d3d05853de0b9",
+            "part-00001.parquet": "2c26c7ea0364bc1092ac3c2fdd85119d93119675cbe8ebd61cf09b9ec86ac044",
+            "part-00002.parquet": "ea00a809c9a3c6450880552105fa61ccf760111e9736e201248f6eb45ea43b70",
+            "manifest.json": "ccf7ba3d4908a0fecdb4351c60645b42177c5309e40c079db504b6db4995e16e",
+        },
+    },
+    "gen-gt npz": {
+        "files": {
+            "part-00000.npz": "121f925db7fa6c3065dbb33280a94251dddaf3c5cb7db669d65c593273ad7f5c",
+            "part-00001.npz": "9ca5178600f60dd6c5f059a26d1b759115425c28d1218e102d8defdc6c771858",
+            "part-00002.npz": "abdc38bb2dafbf7ec05442e1954a1a6e6119485109000c4a58b71f5f66715b88",
+            "manifest.json": "149d98990c0705e802519bcf850d69e5ff032414a6dacd7654f6160e741c7737",
+        },
+        "content": {
+            "part-00000.npz": "89c8976daa9270dc64e819f4b06744fa23e43f03801e65bf25443a6a79729f2d",
+            "part-00001.npz": "1c44c707d82014d643abdbd8736f31765f8d1259f07b403aed84e6a56b593b48",
+            "part-00002.npz": "e87c76c2e96fad79f48eb6c37d9de65e1e11f24b498da4c642420f5268791e5a",
+            "manifest.json": "d476089ff50e32d69d68c595aed5cdeaabd12ea7c72dce7fe300e07ba7847462",
+        },
+    },
+    "depth nsweeps 1": {
+        "files": {
+            "part-00000.parquet": "043ac32bc4f4663bfeed684481c5f6087b7aec2e72c985e2043c09a5ae7256df",
+            "part-00001.parquet": "772bbf2a40a837e524c9307ddc91cf8a405082ae9bca3e72b55da2604b789a8d",
+            "part-00002.parquet": "277004a26da0f2437a6986d8b69791f2396bc7049bb65fd3dafdfb1c626952cb",
+            "manifest.json": "c1b96179e4cec9967114b0854bfa1c71ca2ab305a7e0f70045ea075761d04de0",
+        },
+        "content": {
+            "part-00000.parquet": "99174e09585dd739a2616a6b7c2fbafbf0d3dae9d0680a2c386a3974813068e0",
+            "part-00001.parquet": "4bb1b1505fbc2aab2df4ac002bb9e5d18a94b95beacaa6703f3f8f20a17b2a3f",
+            "part-00002.parquet": "27562e1bf7b16930d3c4a2b67168251c327c1f70f52b8d3741c54bfac5468346",
+            "manifest.json": "61848508a4de243b8afe63c5d8c33b6e3bd5c4c3ebf4a85b479250b015867f0b",
+        },
+    },
+    "depth nsweeps 3": {
+        "files": {
+            "part-00000.parquet": "ff085a4c8e30fa7b97a657066d8d0e2fc53896470c8047c0775b9d6db7d7a1df",
+            "part-00001.parquet": "f9f9bdf4a26e890a01dc8a690a00d47be49f09db705335fff12fb9e8294ce0a1",
+            "part-00002.parquet": "5332aee32c7c0424a49989fb738ced075b6082855a002e699833084255fec686",
+            "manifest.json": "90a2629f6dd1449f855e5010b8fcb2a02fec96435a1ad51a843cef753c3da1b7",
+        },
+        "content": {
+            "part-00000.parquet": "53a00cb44ffe4c0f333c7213642d3f79c2cc7e67303d456635272eb71aa97b90",
+            "part-00001.parquet": "cb6e625c0ff58dbfc962b9044e3c485a1718f4853c1beb33ee5be15590e3a878",
+            "part-00002.parquet": "d28dad0c1267cee16006cef821dc8e07a4ab3a1e5a1febc524648dbda3387f32",
+            "manifest.json": "12d5a767c206a2eedb49418f5b649585f72f3203a8e9e5327f91357de23624cb",
+        },
+    },
+}
+
+
+def _environment() -> dict:
+    return {"numpy": np.__version__, "pyarrow": pyarrow.__version__, "shapely": shapely.__version__}
+
+
+def _manifest_without_volatile_keys(path: Path, drop_checksums: bool) -> bytes:
+    manifest = json.loads(path.read_text())
+    manifest["dataset"].pop("dataroot")  # an absolute path of this test session
+    if drop_checksums:
+        for shard in manifest["shards"]:
+            shard.pop("sha256")
+    return json.dumps(manifest, sort_keys=True).encode()
+
+
+def _parquet_content(path: Path) -> bytes:
+    table = pq.read_table(path)
+    digest = hashlib.sha256()
+    digest.update(str(table.schema).encode())
+    for name in table.column_names:
+        digest.update(name.encode())
+        for value in table.column(name).to_pylist():
+            digest.update(repr(value).encode())
+    return digest.hexdigest().encode()
+
+
+def _npz_content(path: Path) -> bytes:
+    digest = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as npz:
+        for name in npz.files:  # archive order: part of the format
+            value = npz[name]
+            digest.update(f"{name}|{value.dtype.str}|{value.shape}".encode())
+            digest.update(np.ascontiguousarray(value).tobytes())
+    return digest.hexdigest().encode()
+
+
+def digests(out: Path) -> dict:
+    """The two levels of digests of one output folder."""
+    files, content = {}, {}
+    for path in sorted(out.glob("part-*")):
+        files[path.name] = hashlib.sha256(path.read_bytes()).hexdigest()
+        reader = _parquet_content if path.suffix == ".parquet" else _npz_content
+        content[path.name] = hashlib.sha256(reader(path)).hexdigest()
+    manifest = out / "manifest.json"
+    files["manifest.json"] = hashlib.sha256(_manifest_without_volatile_keys(manifest, False)).hexdigest()
+    content["manifest.json"] = hashlib.sha256(_manifest_without_volatile_keys(manifest, True)).hexdigest()
+    return {"files": files, "content": content}
+
+
+#: The runs: gen-gt (default classes) in both shard formats, precompute-depth at factors 16 and 8
+#: with 1 and 3 sweeps. Shards of 5 samples (3 shards of 12 samples); some runs use 2 workers so
+#: that the parallel path and its re-assembly in shard order are covered too.
+RUNS = {
+    "gen-gt parquet": ["gen-gt", "--format", "parquet", "--shard-size", "5", "--workers", "2"],
+    "gen-gt npz": ["gen-gt", "--format", "npz", "--shard-size", "5", "--workers", "1"],
+    "depth nsweeps 1": ["precompute-depth", "--downsample", "16", "--downsample", "8", "--nsweeps", "1",
+                        "--shard-size", "5", "--workers", "1"],
+    "depth nsweeps 3": ["precompute-depth", "--downsample", "16", "--downsample", "8", "--nsweeps", "3",
+                        "--shard-size", "5", "--workers", "2"],
+}
+
+
+@pytest.fixture(scope="module")
+def outputs(synth_root, tmp_path_factory):
+    from laptnet_cli.cli import main
+
+    found = {}
+    for name, args in RUNS.items():
+        out = tmp_path_factory.mktemp("identity") / "out"
+        command, options = args[0], args[1:]
+        main([command, "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out), *options])
+        found[name] = digests(out)
+    return found
+
+
+@pytest.mark.parametrize("run", list(RUNS))
+def test_shard_content_and_manifest_are_unchanged(outputs, run):
+    got = outputs[run]["content"]
+    assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
+    assert got == RECORDED[run]["content"], f"{run}: output content changed; now {json.dumps(got, indent=1)}"
+
+
+@pytest.mark.parametrize("run", list(RUNS))
+def test_shard_files_are_byte_identical(outputs, run):
+    if _environment() != RECORDED_WITH:
+        pytest.skip(f"file bytes were recorded with {RECORDED_WITH}, this is {_environment()}; content is compared")
+    got = outputs[run]["files"]
+    assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
+    assert got == RECORDED[run]["files"], f"{run}: output bytes changed; now {json.dumps(got, indent=1)}"
