@@ -2,7 +2,7 @@
 
 Measures only, asserts nothing. On one core, per sample:
 
-- ``ours``: laptnet_cli.gt.sample_grids: the map's STRtree query, one float64 transform of the
+- ``ours``: laptnet_cli.gt.stage.sample_grids: the map's STRtree query, one float64 transform of the
   candidates, and the exact vectorised scanline rasteriser for boxes and polygons alike.
 - ``baseline``: for each map layer, clip *every* polygon of the layer to the grid's rectangle with
   shapely (a scan of the layer, no index), move the pieces into the grid frame, then test every
@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 
 from laptnet_cli.conventions import BOX_CLASSES, DEFAULT_CLASSES, GridConfig
-from laptnet_cli.gt import box_footprints, cell_centres, generate_gt, sample_grids
+from laptnet_cli.gt.stage import box_footprints, cell_centres, generate_gt, sample_grids
 
 
 def baseline_grids(ds, sample, classes, grid, layer_polygons):

@@ -108,7 +108,7 @@ def gen_gt(
 ):
     """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (docs/spec.md section 3)."""
     from laptnet_cli.conventions import GridConfig
-    from laptnet_cli.gt import generate_gt
+    from laptnet_cli.gt.stage import generate_gt
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     generate_gt(
@@ -151,7 +151,7 @@ def precompute_depth(
     overwrite: bool = OVERWRITE_OPT,
 ):
     """Closest-point, min-pooled sparse depth maps per camera for every sample (docs/spec.md section 4)."""
-    from laptnet_cli.depth import LidarSettings, precompute_depth as run
+    from laptnet_cli.depth.stage import LidarSettings, precompute_depth as run
 
     run(
         dataroot, version, out, splits=split or None, factors=downsample,

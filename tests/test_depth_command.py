@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from laptnet_cli.cli import main
-from laptnet_cli.depth import DepthMaps, LidarSettings, precompute_depth
+from laptnet_cli.depth.stage import DepthMaps, LidarSettings, precompute_depth
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.preprocessing import ImagePreprocessing
 from laptnet_cli.shards import ShardWriter
@@ -222,7 +222,7 @@ def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, referen
     import os
     import signal
 
-    import laptnet_cli.depth as depth
+    import laptnet_cli.depth.stage as depth
 
     parent, real = os.getpid(), depth.sample_depth
 

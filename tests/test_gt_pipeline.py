@@ -18,8 +18,8 @@ from pyquaternion import Quaternion
 from handmade import VERSION, make_dataset
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.gt import generate_gt
-from laptnet_cli.gt_reader import GroundTruth
+from laptnet_cli.gt.stage import generate_gt
+from laptnet_cli.gt.format import GroundTruth
 
 CLASSES = ["vehicle", "human", "movable_object", "drivable_area", "walkway", "carpark_area"]
 GRID = GridConfig((-20.0, 20.0, 0.5), (-15.0, 15.0, 0.25))  # H = 80, W = 120: non-square, dx != dy
@@ -290,7 +290,7 @@ def _shard_bytes(out):
 
 
 def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monkeypatch):
-    import laptnet_cli.gt as gt_mod
+    import laptnet_cli.gt.stage as gt_mod
 
     run(world, tmp_path / "ref", shard_size=1)
     reference = _shard_bytes(tmp_path / "ref")

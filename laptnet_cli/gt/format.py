@@ -17,7 +17,7 @@ import numpy as np
 
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.gt import FORMAT, META_COLUMNS, PACKING, POPCOUNT
+from laptnet_cli.gt.stage import FORMAT, META_COLUMNS, PACKING, POPCOUNT
 from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
 
 

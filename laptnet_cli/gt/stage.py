@@ -507,7 +507,7 @@ def generate_gt(
 
     # Kept shards count towards the class fractions too: popcount of their packed bytes.
     if kept:
-        from laptnet_cli.gt_reader import shard_positives
+        from laptnet_cli.gt.format import shard_positives
 
         for i in kept:
             positives += shard_positives(writer.out_dir / writer.shard_name(i), classes, (grid.H * grid.W + 7) // 8)
