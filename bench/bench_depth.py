@@ -4,7 +4,7 @@ Measures only, asserts nothing. The input is a generated nuScenes-like sample: a
 sweep (~34k points, ray-cast onto a ground plane and a wavy wall), the six-camera rig with
 nuScenes-like calibrations at 1600 x 900, and the default preprocessing (128 x 352, factor 16).
 
-- ``ours``: laptnet_cli.depth.stage.depth_maps (all cameras in one pass, segment-min at the pooled size).
+- ``ours``: laptnet_cli.depth.pooling.depth_maps (all cameras in one pass, segment-min at the pooled size).
 - ``baseline``: per camera: transform, project, then a Python loop writing the closest point of
   each pixel into a full-size depth image, then a min-pool (the paper's definition, written plainly).
 - ``lexsort``: our projection with a sort-based segment-min instead of ``np.minimum.at``.
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from laptnet_cli.depth.stage import Projected, depth_maps, pool_min_depth, project_points
+from laptnet_cli.depth.pooling import Projected, depth_maps, pool_min_depth, project_points
 from laptnet_cli.geometry import compose, invert_transform, quaternion_from_yaw, rigid_transform
 from laptnet_cli.preprocessing import ImagePreprocessing
 
@@ -162,7 +162,8 @@ def main():
     print(f"of which projection {1e3 * t_proj / args.samples:.2f} ms, pooling {1e3 * t_pool / args.samples:.2f} ms per sample")
 
     if args.dataroot:
-        from laptnet_cli.depth.stage import LidarSettings, precompute_depth
+        from laptnet_cli.depth import LidarSettings
+        from laptnet_cli.depth.stage import precompute_depth
 
         with tempfile.TemporaryDirectory() as tmp:
             s = precompute_depth(args.dataroot, args.version, f"{tmp}/out", factors=factors,

@@ -2,7 +2,7 @@
 
 Measures only, asserts nothing. On one core, per sample:
 
-- ``ours``: laptnet_cli.gt.stage.sample_grids: the map's STRtree query, one float64 transform of the
+- ``ours``: laptnet_cli.gt.targets.sample_grids: the map's STRtree query, one float64 transform of the
   candidates, and the exact vectorised scanline rasteriser for boxes and polygons alike.
 - ``baseline``: for each map layer, clip *every* polygon of the layer to the grid's rectangle with
   shapely (a scan of the layer, no index), move the pieces into the grid frame, then test every
@@ -27,14 +27,17 @@ import numpy as np
 import shapely
 
 from laptnet_cli.conventions import BOX_CLASSES, DEFAULT_CLASSES, GridConfig
-from laptnet_cli.gt.stage import box_footprints, cell_centres, generate_gt, sample_grids
+from laptnet_cli.frames import global_from_grid
+from laptnet_cli.gt.raster import cell_centres
+from laptnet_cli.gt.stage import generate_gt
+from laptnet_cli.gt.targets import box_footprints, sample_grids
 
 
 def baseline_grids(ds, sample, classes, grid, layer_polygons):
     """Plain version: clip every layer polygon to the patch, transform, test all cell centres."""
     from laptnet_cli.geometry import transform_points
 
-    global_from_bev = ds.global_from_bev(sample.token)
+    global_from_bev = global_from_grid(ds, sample.token)
     xs, ys = cell_centres(grid)
     centres = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
     out = {}

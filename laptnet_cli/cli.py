@@ -151,7 +151,8 @@ def precompute_depth(
     overwrite: bool = OVERWRITE_OPT,
 ):
     """Closest-point, min-pooled sparse depth maps per camera for every sample (docs/spec.md section 4)."""
-    from laptnet_cli.depth.stage import LidarSettings, precompute_depth as run
+    from laptnet_cli.depth import LidarSettings
+    from laptnet_cli.depth.stage import precompute_depth as run
 
     run(
         dataroot, version, out, splits=split or None, factors=downsample,

@@ -97,3 +97,13 @@ def make_dataset(root: Path, version: str = VERSION, splits: dict | None = None)
     if splits is not None:
         _write(vdir / "splits.json", splits)
     return root
+
+
+def set_ego_pose(root: Path, pose_token: str, translation, rotation, version: str = VERSION) -> None:
+    """Replace the translation and rotation (wxyz) of one ego_pose record of a written dataset."""
+    path = Path(root) / version / "ego_pose.json"
+    poses = json.loads(path.read_text())
+    (pose,) = [p for p in poses if p["token"] == pose_token]
+    pose["translation"] = [float(v) for v in translation]
+    pose["rotation"] = [float(v) for v in rotation]
+    path.write_text(json.dumps(poses))

@@ -9,7 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from laptnet_cli.cli import main
-from laptnet_cli.depth.stage import DepthMaps, LidarSettings, precompute_depth
+from laptnet_cli.depth import DepthMaps, LidarSettings
+from laptnet_cli.depth.stage import precompute_depth
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.preprocessing import ImagePreprocessing
 from laptnet_cli.shards import ShardWriter

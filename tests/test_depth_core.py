@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from laptnet_cli.depth.stage import depth_maps, pool_min_depth, project_points
+from laptnet_cli.depth.pooling import depth_maps, pool_min_depth, project_points
 from laptnet_cli.preprocessing import ImagePreprocessing
 
 PREP = ImagePreprocessing.lss_eval((1600, 900))

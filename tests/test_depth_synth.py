@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from laptnet_cli.cli import main
-from laptnet_cli.depth.stage import DepthMaps
+from laptnet_cli.depth import DepthMaps
 
 VERSION = "v1.0-synth"
 
@@ -140,7 +140,7 @@ def test_more_sweeps_raise_coverage_and_static_cars_stay_put(synth_root, synth_d
 def test_synth_point_sets_match_the_devkit(synth_root):
     """The devkit's map_pointcloud_to_image on the synthetic dataset keeps the points our chain keeps."""
     nuscenes = pytest.importorskip("nuscenes.nuscenes")
-    from laptnet_cli.depth.stage import camera_geometry
+    from laptnet_cli.frames import camera_geometry
     from laptnet_cli.nuscenes import NuScenesDataset, lidar_sweeps
     from laptnet_cli.preprocessing import ImagePreprocessing
 

@@ -226,7 +226,7 @@ def world(tmp_path_factory):
 def run_world(world, tmp_path_factory):
     """Run the command once per setting and return the reader."""
     from laptnet_cli.cli import main
-    from laptnet_cli.depth.stage import DepthMaps
+    from laptnet_cli.depth import DepthMaps
 
     cache = {}
 
@@ -309,7 +309,8 @@ def test_more_sweeps_raise_coverage_and_static_depths_stay_put(run_world):
 def test_point_sets_match_the_devkit(world):
     """Our chain (camera_geometry + lidar_sweeps + project) vs NuScenesExplorer.map_pointcloud_to_image."""
     nuscenes = pytest.importorskip("nuscenes.nuscenes")
-    from laptnet_cli.depth.stage import camera_geometry, project_points
+    from laptnet_cli.depth.pooling import project_points
+    from laptnet_cli.frames import camera_geometry
     from laptnet_cli.nuscenes import NuScenesDataset, lidar_sweeps
     from laptnet_cli.preprocessing import ImagePreprocessing
 

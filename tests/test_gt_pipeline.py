@@ -290,7 +290,7 @@ def _shard_bytes(out):
 
 
 def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monkeypatch):
-    import laptnet_cli.gt.stage as gt_mod
+    import laptnet_cli.gt.format as gt_mod
 
     run(world, tmp_path / "ref", shard_size=1)
     reference = _shard_bytes(tmp_path / "ref")
@@ -434,3 +434,34 @@ def test_cli_missing_dataroot(tmp_path):
     proc = _cli("--dataroot", str(tmp_path / "missing"), "--version", VERSION, "--out", str(out))
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "no such dataset folder" in proc.stderr
     assert not out.exists()
+
+
+def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, tmp_path):
+    """spec §7: eval --save-predictions writes the GT format ("laptnet-pred" plus checkpoint and
+    condition); the public writer (manifest_header + build_shard + write_shard) reproduces gen-gt's
+    shards byte for byte from the grids it wrote, and the reader opens them by format name."""
+    from laptnet_cli.gt.format import PRED_FORMAT, build_shard, manifest_header, write_shard
+    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.shards import ShardWriter, plan_shards
+
+    run(world, tmp_path / "gt", shard_size=3)
+    gt = GroundTruth.open(tmp_path / "gt")
+    dataset = NuScenesDataset(world, VERSION)
+    extra = {"checkpoint": "ckpt/step-100.pt", "condition": "all"}
+    header = manifest_header(dataset, None, CLASSES, GRID, 0, "parquet", format_name=PRED_FORMAT, extra=extra)
+    writer = ShardWriter(tmp_path / "pred", header, ".parquet", plan_shards(gt.tokens, 3))
+    for i, (meta, grids) in enumerate(gt.iter_shards()):
+        write_shard(writer, i, build_shard(meta, grids, CLASSES, "parquet"), "parquet")
+    writer.finalize()
+    assert _shard_bytes(tmp_path / "pred") == _shard_bytes(tmp_path / "gt")
+    pred_manifest = json.loads((tmp_path / "pred" / "manifest.json").read_text())
+    gt_manifest = json.loads((tmp_path / "gt" / "manifest.json").read_text())
+    assert pred_manifest == {**gt_manifest, "format": "laptnet-pred", **extra}
+    with pytest.raises(LaptnetError, match="expected format 'laptnet-gt', found 'laptnet-pred'"):
+        GroundTruth.open(tmp_path / "pred")
+    pred = GroundTruth.open(tmp_path / "pred", expected_format=PRED_FORMAT)
+    assert pred.format == "laptnet-pred" and pred.tokens == gt.tokens and pred.classes == gt.classes
+    for a, b in zip(pred, gt):
+        assert a.meta == b.meta and all(np.array_equal(a.grids[c], b.grids[c]) for c in CLASSES)
+    with pytest.raises(LaptnetError, match="expected format 'laptnet-pred', found 'laptnet-gt'"):
+        GroundTruth.open(tmp_path / "gt", expected_format=PRED_FORMAT)

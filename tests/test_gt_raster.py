@@ -6,7 +6,8 @@ import shapely
 from pyquaternion import Quaternion
 
 from laptnet_cli.conventions import GridConfig
-from laptnet_cli.gt.stage import box_footprints, rasterise
+from laptnet_cli.gt.raster import rasterise
+from laptnet_cli.gt.targets import box_footprints
 
 DEFAULT = GridConfig()
 
@@ -191,7 +192,7 @@ def test_multipolygon_and_invalid_polygon_are_handled():
 
 
 def test_layers_in_one_pass_equal_separate_brute_force():
-    from laptnet_cli.gt.stage import rasterise_layers
+    from laptnet_cli.gt.raster import rasterise_layers
 
     rng = np.random.default_rng(99)
     layers = [[_random_polygon(rng, snap=bool(k % 2)) for _ in range(int(rng.integers(0, 4)))] for k in range(5)]

@@ -1,5 +1,10 @@
-"""(3) ``laptnet precompute-depth``: closest-point, min-pooled sparse depth maps per camera (spec §4)."""
+"""(3) ``laptnet precompute-depth``: closest-point, min-pooled sparse depth maps per camera (spec §4).
 
-from laptnet_cli.depth.stage import DepthMaps, DepthSample, LidarSettings
+``pooling`` (the numeric core), ``sample`` (one sample of a dataset), ``format`` (the shards and
+their reader :class:`DepthMaps`), ``stage`` (the command).
+"""
+
+from laptnet_cli.depth.format import DepthMaps, DepthSample
+from laptnet_cli.depth.sample import LidarSettings
 
 __all__ = ["DepthMaps", "DepthSample", "LidarSettings"]

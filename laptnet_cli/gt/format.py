@@ -1,11 +1,20 @@
-"""Reading gen-gt output folders (spec §3): verify the manifest and checksums, index by sample token,
-decode the packed grids. Iteration streams shard by shard; at most one shard is held in memory.
+"""The on-disk ground-truth format (spec §3), written by gen-gt and, as predictions, by eval (spec §7).
+
+One folder: ``manifest.json`` plus shards ``part-00000.parquet`` (or ``.npz``), one row per
+sample: the metadata columns :data:`META_COLUMNS`, then per class ``numpy.packbits`` of the
+row-major bool (H, W) grid. Predictions (``eval --save-predictions``) are the same format with
+``"format": "laptnet-pred"`` and the manifest keys ``checkpoint`` and ``condition`` added; the
+writing side is :func:`manifest_header` + :func:`build_shard` + :func:`write_shard` for both,
+the reading side :class:`GroundTruth`::
 
     gt = GroundTruth.open("out/gt")          # LaptnetError if unfinished, corrupt or not a GT folder
     gt.classes, gt.grid, len(gt), gt.tokens
     grids = gt.grids(token)                   # {class: bool (H, W)}
     for sample in gt:                         # GTSample(token, meta, grids), in row order
         ...
+    pred = GroundTruth.open("out/pred", expected_format=PRED_FORMAT)
+
+Iteration streams shard by shard; at most one shard is held in memory.
 """
 
 from __future__ import annotations
@@ -17,8 +26,42 @@ import numpy as np
 
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.gt.stage import FORMAT, META_COLUMNS, PACKING, POPCOUNT
-from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
+from laptnet_cli.shards import (
+    fixed_binary_column,
+    fixed_binary_values,
+    read_manifest,
+    read_parquet_columns,
+    stage_header,
+    verify_shards,
+)
+
+GT_FORMAT = "laptnet-gt"
+PRED_FORMAT = "laptnet-pred"
+#: The format names of folders in this layout: ground truth, and predictions (spec §7).
+FORMATS = (GT_FORMAT, PRED_FORMAT)
+PACKING = "packbits-msb-row-major"
+META_COLUMNS = ("sample_token", "scene_token", "scene_name", "scene_description", "location", "timestamp", "split")
+#: Shard format (``--format``) -> file extension.
+SHARD_FORMATS = {"parquet": ".parquet", "npz": ".npz"}
+
+#: popcount of every byte value, to count positive cells in packed grids without unpacking.
+POPCOUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
+
+
+def packed_bytes(grid: GridConfig) -> int:
+    """Bytes of one packed grid: ``ceil(H * W / 8)``."""
+    return (grid.H * grid.W + 7) // 8
+
+
+def pack_grid(grid: np.ndarray) -> np.ndarray:
+    """``numpy.packbits`` of the row-major flattened bool grid (big-endian bit order, spec §3)."""
+    return np.packbits(np.asarray(grid, dtype=bool).reshape(-1))
+
+
+def pack_grids(grids: np.ndarray) -> np.ndarray:
+    """Bool (N, H, W) -> uint8 (N, ceil(H*W/8)): :func:`pack_grid` of every row."""
+    grids = np.asarray(grids, dtype=bool)
+    return np.packbits(grids.reshape(len(grids), -1), axis=1)
 
 
 def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:  # noqa: N803 - the spec's names
@@ -26,6 +69,96 @@ def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:  # noqa: N80
     packed = np.asarray(packed, dtype=np.uint8)
     flat = np.unpackbits(packed.reshape(len(packed), -1), axis=1, count=H * W)
     return flat.reshape(len(packed), H, W).astype(bool)
+
+
+def manifest_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, shard_format: str,
+                    format_name: str = GT_FORMAT, extra: dict | None = None) -> dict:
+    """The manifest's fixed keys (spec §3); also what decides whether a folder can be resumed.
+
+    ``format_name`` is :data:`GT_FORMAT` or :data:`PRED_FORMAT`; ``extra`` adds keys after the GT
+    ones (predictions: ``checkpoint`` and ``condition``).
+    """
+    _check_format_name(format_name)
+    return {
+        **stage_header(format_name, dataset, splits),
+        "grid": grid.to_dict(),
+        "classes": list(classes),
+        "min_visibility": int(min_visibility),
+        "packing": PACKING,
+        "shard_format": shard_format,
+        "columns": list(META_COLUMNS) + list(classes),
+        **(extra or {}),
+    }
+
+
+def meta_row(sample) -> dict:
+    """The metadata columns of one sample (a :class:`laptnet_cli.nuscenes.Sample`)."""
+    return {name: sample.token if name == "sample_token" else getattr(sample, name) for name in META_COLUMNS}
+
+
+def meta_columns(rows) -> dict:
+    """Rows of :func:`meta_row` -> ``{column: list}``, ``timestamp`` as an int64 array."""
+    rows = list(rows)
+    meta = {name: [row[name] for row in rows] for name in META_COLUMNS}
+    meta["timestamp"] = np.asarray(meta["timestamp"], dtype=np.int64)
+    return meta
+
+
+def arrow_table(meta: dict, packed: dict, classes):
+    """The Parquet shard's table: metadata columns, then one ``binary`` column per class (spec §3)."""
+    import pyarrow as pa
+
+    columns = {name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS}
+    for name in classes:
+        columns[name] = fixed_binary_column(packed[name])
+    return pa.table(columns)
+
+
+def npz_members(meta: dict, packed: dict, classes) -> dict:
+    """The NPZ shard's arrays: string columns as fixed-width unicode, ``timestamp`` int64, packed uint8."""
+    members = {}
+    for name in META_COLUMNS:
+        members[name] = meta[name] if name == "timestamp" else np.asarray(meta[name], dtype=np.str_)
+    for name in classes:
+        members[name] = packed[name]
+    return members
+
+
+def encode_shard(meta: dict, packed: dict, classes, shard_format: str = "parquet"):
+    """One shard from metadata columns and packed grids (uint8 (N, ceil(H*W/8)) per class): the
+    pyarrow Table (``parquet``) or the dict of arrays (``npz``) that :func:`write_shard` writes."""
+    if shard_format not in SHARD_FORMATS:
+        raise LaptnetError(f"--format: expected parquet or npz, got '{shard_format}'")
+    meta = dict(meta)
+    meta["timestamp"] = np.asarray(meta["timestamp"], dtype=np.int64)
+    rows = len(meta["sample_token"])
+    for name in META_COLUMNS:
+        if len(meta[name]) != rows:
+            raise ValueError(f"meta column {name} has {len(meta[name])} rows, sample_token {rows}")
+    for name in classes:
+        if packed[name].dtype != np.uint8 or packed[name].ndim != 2 or len(packed[name]) != rows:
+            raise ValueError(f"packed grids of {name}: expected uint8 ({rows}, nbytes), got {packed[name].shape}")
+    return (arrow_table if shard_format == "parquet" else npz_members)(meta, packed, classes)
+
+
+def build_shard(meta: dict, grids: dict, classes, shard_format: str = "parquet"):
+    """One shard, exactly as gen-gt writes it, from metadata columns (``{column: N values}``, see
+    :data:`META_COLUMNS` and :func:`meta_columns`) and bool grids (``{class: (N, H, W)}``).
+
+    Write it with ``write_shard(writer, i, shard, shard_format)`` into a :class:`ShardWriter`
+    whose header is :func:`manifest_header`: that is also how predictions are written (spec §7).
+    """
+    return encode_shard(meta, {name: pack_grids(grids[name]) for name in classes}, classes, shard_format)
+
+
+def write_shard(writer, i: int, shard, shard_format: str = "parquet") -> dict:
+    """Write shard ``i`` (from :func:`build_shard` / :func:`encode_shard`); returns its progress record."""
+    return writer.write_table(i, shard) if shard_format == "parquet" else writer.write_npz(i, shard)
+
+
+def _check_format_name(format_name: str) -> None:
+    if format_name not in FORMATS:
+        raise ValueError(f"format name must be one of {', '.join(FORMATS)}, got {format_name!r}")
 
 
 def read_shard(path, classes, nbytes: int, columns=None) -> dict:
@@ -80,11 +213,12 @@ class GTSample:
 
 
 class GroundTruth:
-    """A finished gen-gt output folder, verified on open."""
+    """A finished gen-gt (or predictions) output folder, verified on open."""
 
     def __init__(self, out, manifest: dict):
         self.out = Path(out)
         self.manifest = manifest
+        self.format = manifest.get("format", GT_FORMAT)
         try:
             self.grid = GridConfig.from_dict(manifest["grid"])
             self.classes = tuple(manifest["classes"])
@@ -102,11 +236,13 @@ class GroundTruth:
         self._cached = (None, None)  # (shard number, read_shard result)
 
     @classmethod
-    def open(cls, out, verify: bool = True) -> "GroundTruth":
-        """Open ``out``: read the manifest and (by default) check every shard's sha256 against it."""
-        from laptnet_cli.shards import read_manifest, verify_shards
+    def open(cls, out, verify: bool = True, expected_format: str = GT_FORMAT) -> "GroundTruth":
+        """Open ``out``: read the manifest and (by default) check every shard's sha256 against it.
 
-        manifest = read_manifest(out, FORMAT)
+        ``expected_format``: :data:`GT_FORMAT` (gen-gt) or :data:`PRED_FORMAT` (eval's predictions).
+        """
+        _check_format_name(expected_format)
+        manifest = read_manifest(out, expected_format)
         if verify:
             verify_shards(out, manifest)
         return cls(out, manifest)

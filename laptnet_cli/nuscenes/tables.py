@@ -24,7 +24,7 @@ import numpy as np
 from laptnet_cli import __version__
 from laptnet_cli.conventions import LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.geometry import heading_only, rigid_transform
+from laptnet_cli.geometry import rigid_transform
 from laptnet_cli.nuscenes.jsonfile import read_json
 from laptnet_cli.nuscenes.splits import assign_splits, split_lists
 
@@ -480,9 +480,10 @@ class NuScenesDataset:
         )
 
     def global_from_bev(self, sample_token: str) -> np.ndarray:
-        """4x4 grid (BEV) frame -> global: the LIDAR_TOP ego pose with its rotation reduced to the heading."""
-        lidar = self.channel_data(sample_token, LIDAR_CHANNEL)
-        return rigid_transform(heading_only(lidar.ego_rotation), lidar.ego_translation)
+        """4x4 grid (BEV) frame -> global: :func:`laptnet_cli.frames.global_from_grid` (kept for callers)."""
+        from laptnet_cli.frames import global_from_grid
+
+        return global_from_grid(self, sample_token)
 
     @property
     def locations(self) -> list[str]:

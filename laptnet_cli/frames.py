@@ -1,0 +1,83 @@
+"""The per-sample frame chains, in float64 (spec §2, §4, §6): one place for every stage.
+
+Frames of a sample (quaternions wxyz; ``calibrated_sensor``: sensor -> ego, ``ego_pose``: ego ->
+global at that reading's own timestamp):
+
+- the *grid* frame (spec §2): the ego pose of the sample's key-frame ``LIDAR_TOP`` reading with its
+  rotation reduced to the heading (origin at the ego, x forward, y left, z up; no pitch or roll);
+- a camera's frame (x right, y down, z forward) at the camera's own time: its key-frame
+  sample_data's ego pose (full rotation) and its calibration.
+
+::
+
+    global_from_grid(dataset, token)                   (4, 4)     grid -> global
+    camera_geometry(dataset, sample, preprocessing)    (C, 4, 4)  global -> camera, and K' (C, 3, 3)
+    grid_from_cam(dataset, sample)                     (C, 4, 4)  camera -> grid
+
+Everything is composed in float64: global coordinates are thousands of metres, and float32
+through the global frame moves far points by decimetres. Cameras default to CAMERA_CHANNELS,
+in that order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.geometry import heading_only, invert_transform, rigid_transform
+
+
+def global_from_grid(dataset, sample_token: str) -> np.ndarray:
+    """4x4 grid frame -> global (spec §2): the LIDAR_TOP ego pose, its rotation reduced to the heading."""
+    lidar = dataset.channel_data(sample_token, LIDAR_CHANNEL)
+    return rigid_transform(heading_only(lidar.ego_rotation), lidar.ego_translation)
+
+
+def camera_geometry(dataset, sample, preprocessing, cameras=None):
+    """``cam_from_global`` (C, 4, 4) and K' (C, 3, 3) of a sample's cameras, float64.
+
+    ``cam_from_global = inv(ego_from_cam) @ inv(global_from_ego@cam)``: the ego pose is the one of
+    the camera's own sample_data (camera time), as in the devkit's ``map_pointcloud_to_image``.
+    LaptnetError when a camera is missing or its image size differs from the preprocessing's.
+    """
+    cameras = CAMERA_CHANNELS if cameras is None else cameras
+    mats, intrinsics = [], []
+    for channel in cameras:
+        sd = dataset.channel_data(sample.token, channel)
+        if (sd.width, sd.height) != tuple(preprocessing.image_size):
+            raise LaptnetError(
+                f"sample_data {sd.token} ({channel}, scene {sample.scene_name}): image is {sd.width} x {sd.height} "
+                f"but the preprocessing is for {preprocessing.image_size[0]} x {preprocessing.image_size[1]}; "
+                "all cameras must share one image size"
+            )
+        if sd.camera_intrinsic is None:
+            raise LaptnetError(f"sample_data {sd.token} ({channel}): calibrated_sensor has no camera_intrinsic")
+        mats.append(invert_transform(sd.ego_from_sensor()) @ invert_transform(sd.global_from_ego()))
+        intrinsics.append(preprocessing.intrinsics(sd.camera_intrinsic))
+    return np.stack(mats), np.stack(intrinsics)
+
+
+def grid_from_cam(dataset, sample, cameras=None) -> np.ndarray:
+    """(C, 4, 4) camera -> grid frame of a sample's cameras (spec §6), float64.
+
+    ``grid_from_cam = inv(global_from_grid) @ global_from_ego(camera time) @ ego_from_cam``: the
+    grid frame of the key-frame LIDAR_TOP pose (heading only), the full ego pose of each camera's
+    own key-frame sample_data, its calibration. So it holds the ego motion between the camera's
+    and the LiDAR's timestamps and the pose's pitch and roll. ``sample``: a Sample or its token.
+    LaptnetError when the sample has no LIDAR_TOP or one of the cameras.
+    """
+    token = sample if isinstance(sample, str) else sample.token
+    grid = global_from_grid(dataset, token)
+    grid_rot_t, grid_origin = grid[:3, :3].T, grid[:3, 3]
+    out = []
+    for channel in CAMERA_CHANNELS if cameras is None else cameras:
+        sd = dataset.channel_data(token, channel)
+        global_from_ego = sd.global_from_ego()
+        mat = np.eye(4)
+        # inv(global_from_grid) @ global_from_ego, with the translations subtracted before the
+        # rotation (thousands of metres apart, metres between them): R_g^T R_e, R_g^T (t_e - t_g).
+        mat[:3, :3] = grid_rot_t @ global_from_ego[:3, :3]
+        mat[:3, 3] = grid_rot_t @ (global_from_ego[:3, 3] - grid_origin)
+        out.append(mat @ sd.ego_from_sensor())
+    return np.stack(out) if out else np.zeros((0, 4, 4))

@@ -1,0 +1,205 @@
+"""The cell-centre rule of ground-truth grids: one exact rasteriser for box footprints and map polygons (spec §2, §3).
+
+The rule (spec §2): cell ``(i, j)`` is set iff its centre ``(xmin + (i+0.5)dx, ymin + (j+0.5)dy)``
+is covered by the polygon (shapely ``covers``: boundary included, hole interior excluded, a hole's
+edge included). :func:`rasterise` implements it as a vectorised even-odd scanline over the grid
+rows (one row per cell-centre x), which is exact for every cell whose centre is farther than a
+rigorous floating-point error bound from the polygon's boundary; the few cells within that bound
+(centres lying on an edge, rows through a vertex or along a vertical edge) are decided by GEOS
+itself (``shapely.intersects_xy``, which for a point equals ``covers``). The result therefore
+equals the brute-force ``covers`` test on every cell, at the cost of O(edges + crossings + cells
+filled) per call, with no Python loop over polygons, rows or cells.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from laptnet_cli.conventions import GridConfig
+
+_EPS = np.finfo(np.float64).eps
+_POLYGON = 3
+_MULTI_TYPES = (4, 5, 6, 7)  # MultiPoint, MultiLineString, MultiPolygon, GeometryCollection
+
+
+def cell_centres(grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Cell-centre coordinates ``(xs (H,), ys (W,))`` in the grid frame, float64 (spec §2)."""
+    x0, _, dx = grid.xbound
+    y0, _, dy = grid.ybound
+    return x0 + (np.arange(grid.H) + 0.5) * dx, y0 + (np.arange(grid.W) + 0.5) * dy
+
+
+def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Expand integer ranges ``[lo, hi)`` into ``(which range, value)`` pairs, vectorised."""
+    n = np.maximum(hi - lo, 0)
+    total = int(n.sum())
+    which = np.repeat(np.arange(len(n)), n)
+    if total == 0:
+        return which, np.zeros(0, dtype=np.int64)
+    offset = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+    return which, lo[which] + offset
+
+
+def polygon_parts(geoms, labels=None, check=None) -> tuple[np.ndarray, np.ndarray]:
+    """The non-empty Polygon parts of geometries (multi-parts and collections flattened), each
+    with the label of the geometry it came from (default: its index).
+
+    Invalid inputs are repaired with ``shapely.make_valid`` first, so that even-odd filling equals
+    ``covers``; collapsed (zero-area) pieces such as lines and points cover no cell centre here.
+    ``check`` (bool per geometry, default all): which to test for validity; map polygons, already
+    validated (and repaired) once when the map was loaded, can skip the costly test.
+    """
+    parts = np.asarray(geoms, dtype=object).reshape(-1)
+    labels = np.arange(len(parts)) if labels is None else np.asarray(labels, dtype=np.int64).reshape(-1)
+    if parts.size == 0:
+        return parts, labels
+    check = np.ones(len(parts), dtype=bool) if check is None else np.asarray(check, dtype=bool).reshape(-1)
+    invalid = np.zeros(len(parts), dtype=bool)
+    invalid[check] = ~shapely.is_valid(parts[check])
+    if invalid.any():
+        parts = parts.copy()
+        parts[invalid] = shapely.make_valid(parts[invalid])
+    while True:
+        multi = np.isin(shapely.get_type_id(parts), _MULTI_TYPES)
+        if not multi.any():
+            break
+        inner, index = shapely.get_parts(parts[multi], return_index=True)
+        parts = np.concatenate([parts[~multi], inner])
+        labels = np.concatenate([labels[~multi], labels[multi][index]])
+    keep = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
+    return parts[keep], labels[keep]
+
+
+def rasterise(geoms, grid: GridConfig) -> np.ndarray:
+    """Bool (H, W) grid of the cells whose centre is covered by any of ``geoms`` (grid frame).
+
+    ``geoms``: shapely geometries (Polygon, MultiPolygon, ...) in grid-frame metres, float64.
+    """
+    return rasterise_layers([geoms], grid)[0]
+
+
+def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
+    """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``.
+
+    All layers go through one vectorised pass (the per-call overhead is paid once per sample).
+    ``valid[c]`` True: layer c's geometries are known valid (skip the validity test).
+    """
+    H, W = grid.H, grid.W
+    layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
+    out = np.zeros((len(layers), H, W), dtype=bool)
+    sizes = [len(g) for g in layers]
+    if not sum(sizes):
+        return out
+    check = None if valid is None else np.repeat(~np.asarray(valid, dtype=bool), sizes)
+    parts, part_layer = polygon_parts(np.concatenate(layers), np.repeat(np.arange(len(layers)), sizes), check)
+    if parts.size == 0:
+        return out
+    xs, ys = cell_centres(grid)
+    y0, dy = grid.ybound[0], grid.ybound[2]
+
+    # A part whose bounding box holds no cell centre cannot cover one (exact comparisons).
+    bounds = shapely.bounds(parts)
+    near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
+    parts, bounds, part_layer = parts[near], bounds[near], part_layer[near]
+    if parts.size == 0:
+        return out
+
+    rings, ring_part = shapely.get_rings(parts, return_index=True)
+    coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
+    same = coord_ring[1:] == coord_ring[:-1]  # consecutive vertices of one (closed) ring = an edge
+    p1, p2 = coords[:-1][same], coords[1:][same]
+    edge_part = ring_part[coord_ring[:-1][same]]
+
+    # Error bound (metres) of a computed crossing y and of the centre/index arithmetic. A crossing
+    # y1 + (x - x1) * ((y2 - y1) / (x2 - x1)) has |x - x1| <= |x2 - x1|, so its absolute error is
+    # below ~8 eps * S whatever the slope; 64 eps * S leaves a wide margin.
+    scale = 1.0 + max(float(np.abs(coords).max()), *(abs(v) for v in grid.xbound + grid.ybound))
+    tol = 64.0 * _EPS * scale
+    band = tol / dy  # the same bound in index units of j
+
+    # Edges wholly above the centres' y range never change a centre's parity (counted from below):
+    # dropped. Edges wholly below only flip it: counted per (part, row), they become one virtual
+    # crossing under the grid when odd. Only the edges in between get their crossing y computed.
+    ex_lo = np.minimum(p1[:, 0], p2[:, 0])
+    ex_hi = np.maximum(p1[:, 0], p2[:, 0])
+    r0 = np.searchsorted(xs, ex_lo, "left")  # active rows r0 <= i < r1: ex_lo <= xs[i] < ex_hi
+    r1 = np.searchsorted(xs, ex_hi, "left")
+    ey_lo = np.minimum(p1[:, 1], p2[:, 1])
+    ey_hi = np.maximum(p1[:, 1], p2[:, 1])
+    above = ey_lo > ys[-1] + tol
+    below = ey_hi < ys[0] - tol
+    mid = ~(above | below)
+    n_parts = len(parts)
+    virtual_keys, virtual_u = [], []
+    for side, at in ((below, -2.0), (above, W + 1.0)):
+        if side.any():
+            stride = H + 1
+            diff = np.bincount(edge_part[side] * stride + r0[side], minlength=n_parts * stride)
+            diff -= np.bincount(edge_part[side] * stride + r1[side], minlength=n_parts * stride)
+            odd = np.flatnonzero(np.cumsum(diff).reshape(n_parts, stride)[:, :H] % 2 == 1)  # part * H + row
+            virtual_keys.append(odd)
+            virtual_u.append(np.full(len(odd), at))
+
+    # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
+    vx = np.concatenate([p1[mid, 0], p2[mid, 0]])
+    vpart_of = np.concatenate([edge_part[mid], edge_part[mid]])
+    which, vrows = _ranges(np.searchsorted(xs, vx - tol, "left"), np.searchsorted(xs, vx + tol, "right"))
+    vkeys = np.unique(vpart_of[which] * H + vrows)
+
+    # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
+    mid_idx = np.flatnonzero(mid)
+    which, rows = _ranges(r0[mid_idx], r1[mid_idx])
+    edge = mid_idx[which]
+    a, b = p1[edge], p2[edge]
+    ycross = a[:, 1] + (xs[rows] - a[:, 0]) * ((b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0]))
+    u = (ycross - y0) / dy - 0.5  # crossing position in units of j (cell centres at integers)
+    keys = edge_part[edge] * H + rows  # (part, row) groups
+    if virtual_keys:
+        keys = np.concatenate([keys] + virtual_keys)
+        u = np.concatenate([u] + virtual_u)
+    if vkeys.size:
+        keep = ~np.isin(keys, vkeys)
+        keys, u = keys[keep], u[keep]
+    order = np.lexsort((u, keys))
+    keys, u = keys[order], u[order]
+    # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
+    if keys.size:
+        gkeys, gcount = np.unique(keys, return_counts=True)
+        odd = gcount % 2 == 1
+        if odd.any():
+            vkeys = np.union1d(vkeys, gkeys[odd])
+            keep = ~np.isin(keys, gkeys[odd])
+            keys, u = keys[keep], u[keep]
+
+    flat = out.reshape(-1)
+    # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band:
+    # O(cells filled), no pass over the whole grid.
+    ua, ub, pkey = u[0::2], u[1::2], keys[0::2]
+    js = np.maximum(np.floor(ua + band) + 1, 0).astype(np.int64)
+    je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64) + 1
+    base = (part_layer[pkey // H] * H + pkey % H) * W
+    which, cols = _ranges(js, je)
+    flat[base[which] + cols] = True
+
+    # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
+    clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
+    chi = np.minimum(np.floor(u + band), W - 1).astype(np.int64) + 1
+    which, cj = _ranges(clo, chi)
+    ukeys, uj = [keys[which]], [cj]
+    if vkeys.size:
+        vpart = vkeys // H
+        blo = np.maximum(np.ceil((bounds[vpart, 1] - y0) / dy - 0.5 - band), 0).astype(np.int64)
+        bhi = np.minimum(np.floor((bounds[vpart, 3] - y0) / dy - 0.5 + band), W - 1).astype(np.int64) + 1
+        which, vj = _ranges(blo, bhi)
+        ukeys.append(vkeys[which])
+        uj.append(vj)
+    ukeys, uj = np.concatenate(ukeys), np.concatenate(uj)
+    if ukeys.size:
+        cells = np.unique(ukeys.astype(np.int64) * W + uj)  # (part * H + row) * W + j
+        part, rest = np.divmod(cells, H * W)
+        row, col = np.divmod(rest, W)
+        hit = shapely.intersects_xy(parts[part], xs[row], ys[col])
+        flat[((part_layer[part[hit]] * H + row[hit]) * W + col[hit])] = True
+    return out
+

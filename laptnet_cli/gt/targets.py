@@ -1,0 +1,93 @@
+"""The ground truth of one sample (spec §3): its boxes and map polygons moved into the grid frame
+in float64, then rasterised by the cell-centre rule of :mod:`laptnet_cli.gt.raster`."""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from laptnet_cli.conventions import BOX_CLASSES, GridConfig
+from laptnet_cli.frames import global_from_grid
+from laptnet_cli.geometry import quaternion_to_rotation, transform_points
+from laptnet_cli.gt.raster import rasterise_layers
+
+#: Bottom corners of a box in its own frame, in units of (length, width): x along the heading.
+_BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
+
+
+def box_footprints(translation, size, rotation, global_from_bev) -> np.ndarray:
+    """(N, 4, 2) grid-frame x-y of the bottom corners of 3D boxes given in the global frame.
+
+    ``size`` is nuScenes' ``[width, length, height]`` (length along the box's x, its heading);
+    ``rotation`` (N, 4) wxyz; ``global_from_bev`` the grid frame (:func:`laptnet_cli.frames.global_from_grid`).
+    Float64 throughout, and the ego position is subtracted before any rotation, so that
+    thousands-of-metres global coordinates cost no precision.
+    """
+    translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
+    size = np.asarray(size, dtype=np.float64).reshape(-1, 3)
+    n = len(translation)
+    if n == 0:
+        return np.zeros((0, 4, 2))
+    local = np.empty((n, 4, 3))
+    local[:, :, 0] = _BOTTOM_CORNERS[None, :, 0] * size[:, None, 1]
+    local[:, :, 1] = _BOTTOM_CORNERS[None, :, 1] * size[:, None, 0]
+    local[:, :, 2] = -0.5 * size[:, None, 2]
+    rot = quaternion_to_rotation(np.asarray(rotation, dtype=np.float64).reshape(-1, 4))
+    mat = np.asarray(global_from_bev, dtype=np.float64)
+    # global axes, ego origin; then R^T (p - t), x-y rows only
+    relative = np.einsum("nij,nkj->nki", rot, local) + (translation - mat[:3, 3])[:, None, :]
+    return relative @ mat[:3, :2]
+
+
+def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
+    """The grid's rectangle (one cell wider on each side) in global metres, for the map's STRtree query."""
+    x0, x1, dx = grid.xbound
+    y0, y1, dy = grid.ybound
+    corners = np.array([[x0 - dx, y0 - dy, 0], [x1 + dx, y0 - dy, 0], [x1 + dx, y1 + dy, 0], [x0 - dx, y1 + dy, 0]])
+    return shapely.Polygon(transform_points(global_from_bev, corners)[:, :2])
+
+
+def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridConfig) -> np.ndarray:
+    """The polygons of ``layer`` near the ego (STRtree query), moved into the grid frame in float64."""
+    candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev))
+    if not candidates:
+        return np.zeros(0, dtype=object)
+    mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
+    rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
+    return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: (xy - origin) @ rot)  # R^T (p - t)
+
+
+def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
+    """The bool (H, W) ground-truth grid of every class for one sample (spec §3)."""
+    global_from_bev = global_from_grid(dataset, sample.token)
+    layers = []
+    box_classes = [c for c in classes if c in BOX_CLASSES]
+    if box_classes:
+        boxes = dataset.annotations(sample.token)
+        keep = np.asarray(boxes.visibility) >= min_visibility
+        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
+        polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
+        categories = [c for c, k in zip(boxes.category, keep) if k]
+    expansion = dataset.map(sample.location) if len(box_classes) < len(classes) else None
+    for name in classes:
+        if name in BOX_CLASSES:
+            chosen = np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
+            layers.append(polys[chosen])
+        else:
+            layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
+    # Map polygons were validated (invalid ones repaired) when the map was loaded; boxes are checked.
+    valid = [name not in BOX_CLASSES for name in classes]
+    return dict(zip(classes, rasterise_layers(layers, grid, valid)))
+
+
+def prepare_map_layers(dataset, samples, classes) -> dict:
+    """Load every map layer the samples need (and its STRtree) once, before workers fork; map files
+    and layers are checked here, before anything is written. Returns repaired polygons per layer."""
+    repaired = {}
+    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    for location in sorted({s.location for s in samples}) if map_classes else []:
+        expansion = dataset.map(location)
+        for layer in map_classes:
+            expansion.polygons(layer)
+            repaired[layer] = repaired.get(layer, 0) + int(expansion.repaired.get(layer, 0))
+    return repaired
