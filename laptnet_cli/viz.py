@@ -25,7 +25,7 @@ COLOURS = {
     "movable_object": (0, 200, 230),
 }
 DRAW_ORDER = ("drivable_area", "carpark_area", "walkway", "ped_crossing", "movable_object", "human", "vehicle")
-TP, FP, FN = (60, 200, 60), (40, 40, 230), (230, 150, 40)
+TP, FP, FN = (60, 200, 60), (40, 40, 230), (0, 165, 255)  # BGR: green, red, orange
 CAMERA_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 BG = (30, 30, 30)
 
@@ -107,7 +107,8 @@ def camera_panel(dataset, token: str, depth_sample=None, preprocessing=None, wid
 
 
 def _overlay_depth(tile, depth_sample, camera, preprocessing, scale) -> None:
-    """Cells of the finest depth factor as filled squares coloured by depth (near red, far blue)."""
+    """A dot at the centre of every feature cell (finest factor) with a depth, coloured by that
+    depth (near red, 50 m and beyond blue): what the lift places in 3D."""
     import cv2
 
     from laptnet_cli.conventions import CAMERA_CHANNELS
@@ -117,15 +118,12 @@ def _overlay_depth(tile, depth_sample, camera, preprocessing, scale) -> None:
     depth = depth_sample.maps[d][k]
     rows, cols = np.nonzero(depth > 0)
     r, (x0, y0) = preprocessing.resize, preprocessing.crop[:2]
-    overlay = tile.copy()
-    z = depth[rows, cols]
-    hue = np.clip(z / 50.0, 0, 1)
+    hue = np.clip(depth[rows, cols] / 50.0, 0, 1)
     colours = cv2.applyColorMap(np.uint8(255 * (1 - hue)).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+    radius = max(1, int(round(d / r * scale / 4)))
     for rr, cc, colour in zip(rows, cols, colours):
-        u0, v0 = (cc * d + x0) / r * scale, (rr * d + y0) / r * scale
-        u1, v1 = ((cc + 1) * d + x0) / r * scale, ((rr + 1) * d + y0) / r * scale
-        cv2.rectangle(overlay, (int(u0), int(v0)), (int(u1) - 1, int(v1) - 1), tuple(int(c) for c in colour), -1)
-    cv2.addWeighted(overlay, 0.55, tile, 0.45, 0, dst=tile)
+        u, v = ((cc + 0.5) * d + x0) / r * scale, ((rr + 0.5) * d + y0) / r * scale
+        cv2.circle(tile, (int(u), int(v)), radius, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
 
 
 def _legend(width: int, classes) -> np.ndarray:

@@ -1,7 +1,7 @@
 """laptnet train on the session's synthetic world: overfitting, resume == uninterrupted, LSS, torchrun.
 
-The run's inputs are made by the real stages (gen-gt on a 64 x 64 grid of 1 m cells, depth maps
-at 16 and 8 for 64 x 176 images) so every test goes through the same files a user would have.
+The run's inputs (fixture ``train_inputs`` in conftest.py) are made by the real stages, so every
+test goes through the same files a user would have.
 """
 
 from __future__ import annotations
@@ -19,18 +19,7 @@ import torch
 from laptnet_cli.cli import main
 
 VERSION = "v1.0-synth"
-GRID = ["--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1"]
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
-
-
-@pytest.fixture(scope="session")
-def train_inputs(synth_root, tmp_path_factory):
-    out = tmp_path_factory.mktemp("train_inputs")
-    main(["gen-gt", "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out / "gt"), *GRID,
-          "--workers", "1"])
-    main(["precompute-depth", "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out / "depth"),
-          "--final-dim", "64", "176", "--downsample", "16", "--downsample", "8", "--workers", "1"])
-    return {"root": Path(synth_root), "gt": out / "gt", "depth": out / "depth"}
 
 
 def _train_args(inputs, out, *extra):
@@ -48,7 +37,7 @@ def _state(path):
 
 def test_a_small_model_overfits_a_handful_of_samples(train_inputs, tmp_path):
     run = tmp_path / "run"
-    main(_train_args(train_inputs, run, *TINY, "--class", "vehicle", "--split", "train", "--val-split", "train",
+    main(_train_args(train_inputs, run, *TINY, "--class", "vehicle", "--split", "val", "--val-split", "val",
                      "--steps", "200", "--val-every", "200", "--batch-size", "4", "--lr", "3e-3", "--no-augment",
                      "--workers", "0", "--precision", "fp32", "--pos-weight", "1"))
     last = _metrics(run)[-1]
@@ -61,7 +50,7 @@ def test_a_small_model_overfits_a_handful_of_samples(train_inputs, tmp_path):
     assert ckpt["classes"] == ["vehicle"] and ckpt["grid"]["zbound"] == [-10.0, 10.0]
     assert ckpt["grid"]["xbound"] == [-32.0, 32.0, 1.0]
     assert ckpt["preprocessing"]["final_dim"] == [64, 176]
-    assert (run / "best.pt").exists() and json.loads((run / "config.json").read_text())["train_samples"] == 8
+    assert (run / "best.pt").exists() and json.loads((run / "config.json").read_text())["train_samples"] == 4
 
 
 def test_resume_reaches_the_weights_of_an_uninterrupted_run(train_inputs, tmp_path):

@@ -144,7 +144,8 @@ def evaluate(
         b_inter = np.zeros((r, nb, n), np.int64)
         b_union = np.zeros((r, nb, n), np.int64)
         positives = np.zeros((r, n), np.int64)  # GT positives, for the all-positive reference
-        preds_writer = _PredictionWriter(save_predictions, len(ckpts), k, ckpt, path, gt, conditions, samples)
+        preds_writer = _PredictionWriter(save_predictions, len(ckpts), k, ckpt, path, gt, conditions, samples,
+                                         dataset, split)
         loader = torch.utils.data.DataLoader(
             EvalSamples(reader, [s.token for s in samples]), batch_size=batch_size, shuffle=False,
             collate_fn=collate, **_loader_options(workers if workers is not None else 0, dev),
@@ -284,32 +285,61 @@ def print_table(result: dict, console) -> None:
 
 
 class _PredictionWriter:
-    """``--save-predictions DIR``: predicted grids in the GT format (spec §7), one row per sample.
+    """``--save-predictions DIR``: predicted grids in the GT format (spec §7), one row per sample,
+    streamed: a shard of :data:`SHARD_SIZE` samples is written as soon as its predictions are in
+    (the loader yields samples in order), so memory stays flat in the number of samples.
 
     One checkpoint writes DIR itself; several write DIR/<k>-<model>/ each.
     """
 
-    def __init__(self, out, n_ckpts, k, ckpt, path, gt, conditions, samples):
+    SHARD_SIZE = 1000
+
+    def __init__(self, out, n_ckpts, k, ckpt, path, gt, conditions, samples, dataset=None, split=None):
         self.enabled = out is not None
         if not self.enabled:
             return
+        from laptnet_cli.gt.format import PRED_FORMAT, manifest_header
+        from laptnet_cli.shards import ShardWriter, plan_shards
+
         out = Path(out)
-        self.out = out if n_ckpts == 1 else out / f"{k}-{ckpt.get('model', 'model')}"
-        self.ckpt, self.path, self.gt, self.conditions, self.samples = ckpt, path, gt, conditions, samples
+        target = out if n_ckpts == 1 else out / f"{k}-{ckpt.get('model', 'model')}"
         self.classes = tuple(ckpt["classes"])
-        self.grids = {name: np.zeros((len(samples), gt.grid.H, gt.grid.W), bool) for name in self.classes}
+        self.samples = samples
+        self.grid = gt.grid
+        self.plan = plan_shards([s.token for s in samples], self.SHARD_SIZE)
+        header = manifest_header(
+            dataset, None if split in (None, "all") else [split], self.classes, gt.grid, gt.min_visibility, "parquet",
+            format_name=PRED_FORMAT,
+            extra={"checkpoint": str(Path(path).resolve()), "condition": ",".join(conditions),
+                   "step": int(ckpt["step"]), "raster_rule": gt.manifest.get("raster_rule", "exact")},
+        )
+        self.writer = ShardWriter(target, header, ".parquet", self.plan, overwrite=True)
+        self.buffer = {}  # sample index -> (n, H, W) bool
+        self.next_shard = 0
 
     def add(self, idx, pred) -> None:
-        if self.enabled:
-            for j, name in enumerate(self.classes):
-                self.grids[name][idx] = pred[:, j]
-
-    def finish(self) -> None:
         if not self.enabled:
             return
-        from laptnet_cli.gt.format import write_prediction_folder
+        for i, grids in zip(idx.tolist(), pred):
+            self.buffer[i] = grids
+        while self.next_shard < len(self.plan):
+            first = self.next_shard * self.SHARD_SIZE
+            rows = range(first, first + len(self.plan[self.next_shard]))
+            if not all(i in self.buffer for i in rows):
+                break
+            self._write(self.next_shard, rows)
+            self.next_shard += 1
 
-        write_prediction_folder(
-            self.out, self.gt, [s.token for s in self.samples], self.grids, self.classes,
-            checkpoint=str(self.path.resolve()), condition=",".join(self.conditions),
-        )
+    def _write(self, k: int, rows) -> None:
+        from laptnet_cli.gt.format import build_shard, meta_columns, meta_row, write_shard
+
+        stack = np.stack([self.buffer.pop(i) for i in rows])  # (rows, n, H, W)
+        meta = meta_columns(meta_row(self.samples[i]) for i in rows)
+        grids = {name: stack[:, j] for j, name in enumerate(self.classes)}
+        write_shard(self.writer, k, build_shard(meta, grids, self.classes, "parquet"), "parquet")
+
+    def finish(self) -> None:
+        if self.enabled:
+            if self.next_shard != len(self.plan):
+                raise LaptnetError(f"{self.writer.out_dir}: not every prediction arrived (internal error)")
+            self.writer.finalize()
