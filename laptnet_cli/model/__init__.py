@@ -1,0 +1,55 @@
+"""The networks (stage 4): torch only, no file I/O.
+
+``encoder`` (camera trunks + head), ``lift`` (feature cells -> BEV cells, spec §6), ``bev_pool``
+(sum-pooling), ``decoder`` (BEV ResNet), ``laptnet`` (LAPTNet, ModelConfig, build_model) and
+``lss`` (the Lift-Splat-Shoot baseline).
+"""
+
+from laptnet_cli.model.bev_pool import POOL_METHODS, QuickCumsum, bev_sum_pool, bev_sum_pool_cumsum, splat
+from laptnet_cli.model.decoder import BevDecoder
+from laptnet_cli.model.encoder import (
+    ENCODER_FACTORS,
+    ENCODER_NAMES,
+    CameraEncoder,
+    ModelError,
+    PretrainedReport,
+    load_pretrained,
+)
+from laptnet_cli.model.laptnet import MODEL_NAMES, LAPTNet, ModelConfig, build_model
+from laptnet_cli.model.lift import (
+    DEFAULT_DEPTH_BINS,
+    DEFAULT_ZBOUND,
+    LiftIndex,
+    depth_bin_values,
+    frustum_lift_indices,
+    lidar_lift_indices,
+    num_depth_bins,
+)
+from laptnet_cli.model.lss import LSS
+
+__all__ = [
+    "DEFAULT_DEPTH_BINS",
+    "DEFAULT_ZBOUND",
+    "ENCODER_FACTORS",
+    "ENCODER_NAMES",
+    "LSS",
+    "MODEL_NAMES",
+    "POOL_METHODS",
+    "BevDecoder",
+    "CameraEncoder",
+    "LAPTNet",
+    "LiftIndex",
+    "ModelConfig",
+    "ModelError",
+    "PretrainedReport",
+    "QuickCumsum",
+    "bev_sum_pool",
+    "bev_sum_pool_cumsum",
+    "build_model",
+    "depth_bin_values",
+    "frustum_lift_indices",
+    "lidar_lift_indices",
+    "load_pretrained",
+    "num_depth_bins",
+    "splat",
+]

@@ -1,0 +1,164 @@
+"""LAPTNet: camera features placed in the BEV grid at their LiDAR depth (Diaz-Zapata et al.).
+
+    images ─► encoder ─► {d: features (B*N, C, h_d, w_d)}
+    depth_d ─► lidar lift ─► kept cells, BEV cells ─► gather + sum-pool ─► (B, C, H, W) per d
+    sum over d ─► BEV decoder ─► logits (B, n_classes, H, W)
+
+Also the model config that goes into checkpoints (:class:`ModelConfig`) and :func:`build_model`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+
+from torch import Tensor, nn
+
+from laptnet_cli.conventions import DEFAULT_CLASSES, GridConfig
+from laptnet_cli.model.bev_pool import POOL_METHODS, splat
+from laptnet_cli.model.decoder import BevDecoder
+from laptnet_cli.model.encoder import ENCODER_FACTORS, ENCODER_NAMES, CameraEncoder, ModelError
+from laptnet_cli.model.lift import DEFAULT_DEPTH_BINS, DEFAULT_ZBOUND, lidar_lift_indices, num_depth_bins
+from laptnet_cli.model.lss import FACTOR as LSS_FACTOR
+from laptnet_cli.model.lss import LSS
+
+MODEL_NAMES = ("laptnet", "lss")
+
+
+class LAPTNet(nn.Module):
+    """forward(images (B, N, 3, fH, fW), depth {d: (B, N, fH/d, fW/d)} pooled LiDAR depth,
+    inv_intrinsics (B, N, 3, 3) = inv(K'), grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None)
+    -> logits (B, n_classes, H, W), float32."""
+
+    def __init__(
+        self,
+        n_classes: int,
+        xbound: Sequence[float],
+        ybound: Sequence[float],
+        zbound: Sequence[float] = DEFAULT_ZBOUND,
+        encoder: str = "efficientnet-b0",
+        channels: int = 64,
+        factors: Sequence[int] = (16,),
+        decoder_width: int = 64,
+        encoder_base_width: int = 64,
+        head_channels: int | None = None,
+        pool: str = "index_add",
+    ):
+        super().__init__()
+        self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
+        self.factors, self.C, self.pool = tuple(factors), channels, pool
+        self.encoder = CameraEncoder(encoder, channels, self.factors, encoder_base_width, head_channels)
+        self.decoder = BevDecoder(channels, n_classes, decoder_width)
+
+    def forward(
+        self,
+        images: Tensor,
+        depth: Mapping[int, Tensor],
+        inv_intrinsics: Tensor,
+        grid_from_cam: Tensor,
+        bev_aug: Tensor | None = None,
+    ) -> Tensor:
+        B, N = images.shape[:2]
+        features = self.encoder(images.flatten(0, 1))  # {d: (B*N, C, fH/d, fW/d)}
+        bev = None
+        for d in self.factors:
+            h, w = features[d].shape[-2:]
+            if d not in depth or tuple(depth[d].shape) != (B, N, h, w):
+                got = tuple(depth[d].shape) if d in depth else "nothing"
+                raise ValueError(f"depth[{d}]: expected shape {(B, N, h, w)}, got {got}")
+            lift = lidar_lift_indices(
+                depth[d], inv_intrinsics, grid_from_cam, d, self.xbound, self.ybound, self.zbound, bev_aug
+            )
+            cells = features[d].permute(0, 2, 3, 1).reshape(B * N * h * w, self.C)  # (B*N*h*w, C)
+            pooled = splat(cells[lift.feature_index], lift, self.pool)  # (B, C, H, W)
+            bev = pooled if bev is None else bev + pooled  # multi-scale: the factors' maps summed
+        return self.decoder(bev).float()  # (B, n_classes, H, W)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that fixes a model's architecture and geometry; stored in checkpoints.
+
+    model: ``laptnet`` or ``lss``; encoder: ``efficientnet-b0`` or ``resnet18``; channels: C of
+    the lifted features; factors: LAPTNet's depth factors (LSS: 16 only); decoder_width and
+    encoder_base_width: ResNet base widths (64 = the papers'; smaller for CPU demos);
+    head_channels: the encoder head width (None: 512, or 8 x base width for resnet18);
+    depth_bins: LSS's (min, max, step); pool: ``index_add``, ``scatter_add`` or ``cumsum``
+    (same sums, a speed choice only).
+    """
+
+    model: str = "laptnet"
+    encoder: str = "efficientnet-b0"
+    n_classes: int = len(DEFAULT_CLASSES)
+    channels: int = 64
+    factors: tuple[int, ...] = (16,)
+    decoder_width: int = 64
+    encoder_base_width: int = 64
+    head_channels: int | None = None
+    depth_bins: tuple[float, float, float] = DEFAULT_DEPTH_BINS
+    xbound: tuple[float, float, float] = GridConfig().xbound
+    ybound: tuple[float, float, float] = GridConfig().ybound
+    zbound: tuple[float, float] = DEFAULT_ZBOUND
+    pool: str = "index_add"
+
+    def __post_init__(self):
+        for name in ("factors", "depth_bins", "xbound", "ybound", "zbound"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "factors", tuple(int(f) for f in self.factors))
+        if self.model not in MODEL_NAMES:
+            raise ModelError(f"model: expected one of {', '.join(MODEL_NAMES)}, got '{self.model}'")
+        if self.encoder not in ENCODER_NAMES:
+            raise ModelError(f"encoder: expected one of {', '.join(ENCODER_NAMES)}, got '{self.encoder}'")
+        if self.pool not in POOL_METHODS:
+            raise ModelError(f"pool: expected one of {', '.join(POOL_METHODS)}, got '{self.pool}'")
+        if not self.factors or len(set(self.factors)) != len(self.factors):
+            raise ModelError(f"factors: expected distinct factors, got {self.factors}")
+        if any(f not in ENCODER_FACTORS for f in self.factors):
+            raise ModelError(f"factors: expected a subset of {ENCODER_FACTORS}, got {self.factors}")
+        if self.model == "lss" and self.factors != (LSS_FACTOR,):
+            raise ModelError(f"factors: lss is single-scale ({LSS_FACTOR}), got {self.factors}")
+        for name in ("n_classes", "channels", "decoder_width", "encoder_base_width"):
+            if int(getattr(self, name)) < 1:
+                raise ModelError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        try:
+            grid = GridConfig(self.xbound, self.ybound)
+        except Exception as exc:  # LaptnetError with the option's name
+            raise ModelError(str(exc)) from exc
+        if grid.H % 8 or grid.W % 8:
+            raise ModelError(f"grid: the BEV decoder needs H and W divisible by 8, got {grid.H}x{grid.W}")
+        if len(self.zbound) < 2 or not self.zbound[0] < self.zbound[1]:
+            raise ModelError(f"zbound: expected MIN < MAX, got {self.zbound}")
+        try:
+            num_depth_bins(self.depth_bins)
+        except ValueError as exc:
+            raise ModelError(str(exc)) from exc
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> ModelConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ModelError(f"model config: unknown keys {', '.join(unknown)}")
+        return cls(**dict(data))
+
+
+def build_model(config: ModelConfig) -> nn.Module:
+    """The model a config describes (fresh weights)."""
+    common = {
+        "n_classes": config.n_classes,
+        "xbound": config.xbound,
+        "ybound": config.ybound,
+        "zbound": config.zbound,
+        "encoder": config.encoder,
+        "channels": config.channels,
+        "decoder_width": config.decoder_width,
+        "encoder_base_width": config.encoder_base_width,
+        "head_channels": config.head_channels,
+        "pool": config.pool,
+    }
+    if config.model == "lss":
+        return LSS(depth_bins=config.depth_bins, **common)
+    return LAPTNet(factors=config.factors, **common)
