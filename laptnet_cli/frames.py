@@ -45,17 +45,21 @@ def camera_geometry(dataset, sample, preprocessing, cameras=None):
     mats, intrinsics = [], []
     for channel in cameras:
         sd = dataset.channel_data(sample.token, channel)
-        if (sd.width, sd.height) != tuple(preprocessing.image_size):
-            raise LaptnetError(
-                f"sample_data {sd.token} ({channel}, scene {sample.scene_name}): image is {sd.width} x {sd.height} "
-                f"but the preprocessing is for {preprocessing.image_size[0]} x {preprocessing.image_size[1]}; "
-                "all cameras must share one image size"
-            )
+        check_image_size(sd, sample, preprocessing.image_size)
         if sd.camera_intrinsic is None:
             raise LaptnetError(f"sample_data {sd.token} ({channel}): calibrated_sensor has no camera_intrinsic")
         mats.append(invert_transform(sd.ego_from_sensor()) @ invert_transform(sd.global_from_ego()))
         intrinsics.append(preprocessing.intrinsics(sd.camera_intrinsic))
     return np.stack(mats), np.stack(intrinsics)
+
+
+def check_image_size(sd, sample, image_size) -> None:
+    """LaptnetError unless camera reading ``sd`` of ``sample`` has the preprocessing's ``image_size`` (W, H)."""
+    if (sd.width, sd.height) != tuple(image_size):
+        raise LaptnetError(
+            f"sample_data {sd.token} ({sd.channel}, scene {sample.scene_name}): image is {sd.width} x {sd.height} "
+            f"but the preprocessing is for {image_size[0]} x {image_size[1]}; all cameras must share one image size"
+        )
 
 
 def grid_from_cam(dataset, sample, cameras=None) -> np.ndarray:

@@ -1,4 +1,18 @@
-"""What every long stage shares at run time: progress bars, dataset loading, worker processes."""
+"""What every long stage shares at run time: progress, dataset loading, worker pools, and the one
+runner of the sharded stages (gen-gt, precompute-depth, and what comes after them).
+
+A sharded stage (:class:`ShardedStage`) says what one sample gives (``compute``, in a worker),
+how a shard is written from its samples' results (``write_shard``, in the parent, in shard
+order) and what its summary adds; :func:`run_sharded_stage` does the rest, once for all of them:
+the shared options, loading, sample selection, the shard plan and its resume state, the work
+over samples (a process pool or in-process), progress, the manifest, the summary. So
+"samples/s" and "kept" mean one thing everywhere:
+
+- ``samples_per_second``: samples computed in this run / seconds from the first sample started
+  to the last shard written (loading and the manifest excluded; load time is its own number);
+- ``kept``: samples of this job in shards that an earlier run finished (and whose checksums
+  match); ``computed``: the samples of this job's other shards.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +20,13 @@ import gc
 import multiprocessing as mp
 import os
 import signal
+import time
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from laptnet_cli.errors import LaptnetError
 
 
 def progress_bar(label: str, console, enabled: bool = True) -> Progress:
@@ -106,3 +124,220 @@ def describe_load(dataset) -> str:
     """``'loaded in 27.6 s'`` or ``'loaded from the index cache in 0.8 s'``, for summaries."""
     how = " from the index cache" if dataset.from_cache else ""
     return f"dataset loaded{how} in {dataset.load_seconds:.1f} s"
+
+
+# --- progress over tasks, in a pool or in-process -----------------------------------------------
+class Meter:
+    """Counts finished tasks on a progress bar; ``rate`` is tasks per second since it started."""
+
+    def __init__(self, bar: Progress, task, total: int):
+        self._bar, self._task, self.total = bar, task, total
+        self.done = 0
+        self._t0 = time.perf_counter()
+        self._t1 = None
+
+    @property
+    def seconds(self) -> float:
+        """Since the first task started; frozen by :meth:`stop`."""
+        return (self._t1 if self._t1 is not None else time.perf_counter()) - self._t0
+
+    @property
+    def rate(self) -> float:
+        return self.done / self.seconds if self.done else 0.0
+
+    def advance(self, n: int = 1) -> None:
+        self.done += n
+        self._bar.update(self._task, completed=self.done, rate=f"{self.rate:.1f} samples/s")
+
+    def stop(self) -> None:
+        if self._t1 is None:
+            self._t1 = time.perf_counter()
+
+
+@contextmanager
+def task_meter(label: str, total: int, console, enabled: bool = True):
+    """A :func:`progress_bar` with one task of ``total`` steps, as a :class:`Meter`."""
+    with progress_bar(label, console, enabled) as bar:
+        meter = Meter(bar, bar.add_task(label, total=total, rate=""), total)
+        try:
+            yield meter
+        finally:
+            meter.stop()
+
+
+def chunk_size(tasks: int, workers: int) -> int:
+    """Tasks per pool message: a few chunks per worker, at most 16 tasks each."""
+    return max(1, min(16, tasks // (4 * workers)))
+
+
+def pooled_map(work, tasks, workers: int, initializer=None, initargs=(), reset=None, chunksize: int = 1):
+    """``work(task)`` of every task, yielded in task order.
+
+    In-process when ``workers == 1`` or there is at most one task (``initializer(*initargs)``
+    first, ``reset()`` at the end); else in a :func:`process_pool` of ``min(workers, tasks)``
+    processes set up by ``initializer``. A worker that dies raises ``BrokenProcessPool``.
+    """
+    tasks = list(tasks)
+    if workers == 1 or len(tasks) <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        try:
+            for task in tasks:
+                yield work(task)
+        finally:
+            if reset is not None:
+                reset()
+        return
+    with process_pool(min(workers, len(tasks)), initializer or _no_setup, initargs) as pool:
+        yield from pool.map(work, tasks, chunksize=chunksize)
+
+
+def _no_setup(*_args) -> None:
+    pass
+
+
+# --- the sharded-stage runner ----------------------------------------------------------------------
+class ShardedStage:
+    """What one sharded stage supplies to :func:`run_sharded_stage` (subclass and fill in).
+
+    An instance reaches the worker processes (inherited through fork, pickled with spawn), so it
+    holds settings only: no dataset, no console. Parent-side counters set up in :meth:`prepare`
+    stay in the parent's copy.
+    """
+
+    #: Progress-bar label and the shards' file extension.
+    label = "stage"
+    extension = ".parquet"
+
+    def prepare(self, dataset, samples, splits) -> dict:
+        """Check the inputs (before anything is written) and return the manifest header."""
+        raise NotImplementedError
+
+    def compute(self, dataset, token: str):
+        """The result of one sample (runs in a worker); must be picklable."""
+        raise NotImplementedError
+
+    def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
+        """Write shard ``i`` from the results of its samples, in plan order (runs in the parent)."""
+        raise NotImplementedError
+
+    def count(self, result) -> None:
+        """Parent side: add a computed sample's result to the summary's statistics."""
+
+    def count_kept(self, writer, i: int) -> None:
+        """Parent side: add a shard kept from an earlier run to the statistics (read it if needed)."""
+
+    def summary(self, run: dict) -> dict:
+        """The stage's own summary entries (``run``: the common ones)."""
+        return {}
+
+    def print_details(self, summary: dict, console) -> None:
+        """The stage's own lines of the printed summary (after the common line)."""
+
+
+#: A stage worker's state: the stage and its dataset (inherited through fork, or loaded).
+_STAGE: dict = {}
+
+
+def _init_stage_worker(stage: ShardedStage, dataroot, version: str) -> None:
+    _STAGE.update(stage=stage, dataset=worker_dataset(_STAGE.get("dataset"), dataroot, version))
+
+
+def _compute_sample(token: str):
+    return _STAGE["stage"].compute(_STAGE["dataset"], token)
+
+
+def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, splits=None, workers: int = 1,
+                      shard_size: int = 1000, shard_index: int = 0, num_shards: int = 1, overwrite: bool = False,
+                      progress: bool = True, console=None) -> dict:
+    """Run a sharded stage over the selected samples of a dataset into ``out`` (spec §3, §4).
+
+    Shards of this job (``i % num_shards == shard_index``) that an earlier run finished are kept;
+    the others are computed, sample by sample over ``workers`` processes, and written in shard
+    order as soon as their samples are done, so the bytes do not depend on ``workers``. The
+    manifest is written when every shard of the plan exists. Returns the summary dict.
+    """
+    from rich.console import Console
+
+    from laptnet_cli.shards import ShardWriter, check_run_options, job_shards, plan_shards
+
+    console = console or Console(stderr=True)
+    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
+    start = time.perf_counter()
+    dataset = load_dataset(dataroot, version, console, progress)
+    samples = dataset.selected_samples(splits)
+    header = stage.prepare(dataset, samples, splits)
+    plan = plan_shards([s.token for s in samples], shard_size)
+    writer = ShardWriter(out, header, stage.extension, plan, overwrite=overwrite)
+    pending = writer.pending(shard_index, num_shards)
+    mine = job_shards(len(plan), shard_index, num_shards)
+    kept = sorted(set(mine) - set(pending))
+    for i in kept:
+        stage.count_kept(writer, i)
+    todo = [token for i in pending for token in plan[i]]
+    if stage.extension == ".parquet":
+        import pyarrow.parquet  # noqa: F401  (imported once, before the clock and before workers fork)
+
+    _STAGE["dataset"] = dataset  # used in-process, inherited by forked workers; spawned ones reload it
+    try:
+        with task_meter(stage.label, len(todo), console, progress) as meter:
+            results = pooled_map(_compute_sample, todo, workers, _init_stage_worker,
+                                 (stage, str(dataset.dataroot), dataset.version), chunksize=chunk_size(len(todo), workers))
+            try:
+                for i in pending:
+                    shard_results = []
+                    for _ in plan[i]:
+                        result = next(results)
+                        stage.count(result)
+                        shard_results.append(result)
+                        meter.advance()
+                    stage.write_shard(writer, i, plan[i], shard_results)
+            finally:
+                results.close()
+    except BrokenProcessPool:
+        raise LaptnetError(worker_died(writer.out_dir)) from None
+    finally:
+        _STAGE.clear()
+    manifest = writer.finalize()
+    summary = {
+        "samples": len(samples),
+        "job_samples": sum(len(plan[i]) for i in mine),
+        "computed": len(todo),
+        "kept": sum(len(plan[i]) for i in kept),
+        "shards": len(plan),
+        "shards_written": len(pending),
+        "shards_kept": len(kept),
+        "num_shards": num_shards,
+        "seconds": time.perf_counter() - start,
+        "compute_seconds": meter.seconds,
+        "samples_per_second": meter.rate,
+        "load_seconds": dataset.load_seconds,
+        "load": describe_load(dataset),
+        "manifest": str(manifest) if manifest else None,
+        "out": str(writer.out_dir),
+    }
+    summary.update(stage.summary(summary))
+    if progress:
+        print_run_summary(summary, console)
+        stage.print_details(summary, console)
+        print_manifest_state(summary, console)
+    return summary
+
+
+def print_run_summary(summary: dict, console) -> None:
+    """The common first line: samples, shards, computed and kept, rate, time."""
+    job = f", {summary['job_samples']} in this job" if summary["num_shards"] > 1 else ""
+    console.print(
+        f"{summary['samples']} samples in {summary['shards']} shard(s){job}: {summary['computed']} computed "
+        f"({summary['shards_written']} shard(s) written, {summary['samples_per_second']:.1f} samples/s), "
+        f"{summary['kept']} kept from an earlier run ({summary['shards_kept']} shard(s)); "
+        f"{summary['seconds']:.1f} s in all ({summary['load']})"
+    )
+
+
+def print_manifest_state(summary: dict, console) -> None:
+    if summary["manifest"]:
+        console.print(f"wrote {summary['manifest']}")
+    else:
+        console.print(f"{summary['out']}: shards of other jobs are still missing; the last job to finish writes "
+                      "manifest.json")

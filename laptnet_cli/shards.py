@@ -158,6 +158,12 @@ def check_job_split(shard_index: int, num_shards: int) -> None:
         raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
 
 
+def job_shards(n_shards: int, shard_index: int = 0, num_shards: int = 1) -> list:
+    """The shard ids of one job of an array: ``i % num_shards == shard_index``."""
+    check_job_split(shard_index, num_shards)
+    return [i for i in range(n_shards) if i % num_shards == shard_index]
+
+
 def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int, overwrite: bool = False) -> None:
     """The options every sharded stage takes, checked before anything is read or written."""
     if overwrite and num_shards > 1:
@@ -287,8 +293,8 @@ class ShardWriter:
 
     def pending(self, shard_index: int = 0, num_shards: int = 1) -> list:
         """The shard ids of this job (``i % num_shards == shard_index``) that are not finished."""
-        check_job_split(shard_index, num_shards)
-        return [i for i in self._pending_all if i % num_shards == shard_index]
+        mine = set(job_shards(len(self.plan), shard_index, num_shards))
+        return [i for i in self._pending_all if i in mine]
 
     # -- writing -----------------------------------------------------------------------------
     def _commit(self, i: int, tmp: Path, rows: int) -> dict:

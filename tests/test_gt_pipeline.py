@@ -330,20 +330,37 @@ def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monke
     assert _shard_bytes(tmp_path / "cut") == reference
 
 
-def _gen_gt_dying(when: str) -> str:
-    """A ``python -c`` script running ``laptnet gen-gt`` whose process SIGKILLs itself right after
-    writing a shard when the Python condition ``when`` (over ``i``, the shard, and ``parent``) holds."""
+def _gen_gt_dying(when: str, where: str = "after a shard") -> str:
+    """A ``python -c`` script running ``laptnet gen-gt`` whose process SIGKILLs itself when the
+    Python condition ``when`` holds: ``where="after a shard"``: right after writing shard ``i``
+    (in the process that writes shards); ``where="in a sample"``: while computing the sample
+    ``token`` (in the process that computes it). ``parent`` is the pid of the command."""
+    patch = {
+        "after a shard": (
+            "from laptnet_cli.shards import ShardWriter\n"
+            "orig = ShardWriter.write_table\n"
+            "def write_then_die(self, i, table):\n"
+            "    rec = orig(self, i, table)\n"
+            f"    if {when}:\n"
+            "        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return rec\n"
+            "ShardWriter.write_table = write_then_die\n"
+        ),
+        "in a sample": (
+            "import laptnet_cli.gt.stage as stage\n"
+            "orig = stage.sample_grids\n"
+            "def die_in_sample(dataset, sample, *args):\n"
+            "    token = sample.token\n"
+            f"    if {when}:\n"
+            "        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return orig(dataset, sample, *args)\n"
+            "stage.sample_grids = die_in_sample\n"
+        ),
+    }[where]
     return (
         "import os, signal, sys\n"
-        "from laptnet_cli.shards import ShardWriter\n"
-        "orig = ShardWriter.write_table\n"
         "parent = os.getpid()\n"
-        "def write_then_die(self, i, table):\n"
-        "    rec = orig(self, i, table)\n"
-        f"    if {when}:\n"
-        "        os.kill(os.getpid(), signal.SIGKILL)\n"
-        "    return rec\n"
-        "ShardWriter.write_table = write_then_die\n"
+        + patch +
         "from laptnet_cli.cli import main\n"
         "main(sys.argv[1:])\n"
     )
@@ -373,7 +390,7 @@ def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, tmp_pat
     """A worker process that dies (kill -9, out of memory) must not hang the pool."""
     run(world, tmp_path / "ref", shard_size=1)
     args = _gen_gt_args(world, tmp_path / "pool", workers=2)
-    script = _gen_gt_dying("os.getpid() != parent and i == 1")
+    script = _gen_gt_dying("os.getpid() != parent and token == 'scene-0001_k1'", where="in a sample")
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "a worker process died" in proc.stderr and "Traceback" not in proc.stderr

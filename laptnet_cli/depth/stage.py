@@ -1,54 +1,71 @@
 """``laptnet precompute-depth``: the depth maps of every selected sample into shards (spec §4).
 
-Per sample: :func:`laptnet_cli.depth.sample.sample_depth`; per shard: :mod:`laptnet_cli.depth.format`.
+Per sample :func:`laptnet_cli.depth.sample.sample_depth` (in a worker), per shard
+:mod:`laptnet_cli.depth.format`; the run itself (options, resume, workers, progress, manifest) is
+:func:`laptnet_cli.runtime.run_sharded_stage`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from laptnet_cli.depth.format import depth_header, shard_table
 from laptnet_cli.depth.sample import LidarSettings, sample_depth
-from laptnet_cli.errors import LaptnetError
-
-# --- the stage: precompute-depth ---------------------------------------------------------------------
-_WORKER: dict = {}
-
-
-def _init_worker(dataroot, version, preprocessing, factors, lidar) -> None:
-    """Worker set-up: reuse the dataset inherited through fork, else load it (spawn platforms)."""
-    from laptnet_cli.runtime import worker_dataset
-
-    dataset = worker_dataset(_WORKER.get("dataset"), dataroot, version)
-    _WORKER.update(dataset=dataset, preprocessing=preprocessing, factors=factors, lidar=lidar)
+from laptnet_cli.frames import check_image_size
+from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
+from laptnet_cli.runtime import ShardedStage, run_sharded_stage
 
 
-def _work(token):
-    w = _WORKER
-    ds = w["dataset"]
-    return sample_depth(ds, ds.sample(token), w["preprocessing"], w["factors"], w["lidar"])
+class DepthStage(ShardedStage):
+    """precompute-depth for :func:`run_sharded_stage`: one sample -> its pooled maps and point counts."""
 
+    label = "depth"
 
-def _check_samples(dataset, samples, preprocessing) -> None:
-    """Fail before writing anything if a sample lacks a sensor or a camera has another image size."""
-    from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+    def __init__(self, factors, lidar: LidarSettings, final_dim=None, resize=None, crop=None):
+        self.final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
+        self.factors = check_factors(self.final_dim, factors)
+        self.lidar, self.resize, self.crop = lidar, resize, crop
 
-    want = tuple(preprocessing.image_size)
-    for sample in samples:
-        for channel in (LIDAR_CHANNEL,) + CAMERA_CHANNELS:
-            token = sample.data.get(channel)
-            if token is None:
-                raise LaptnetError(
-                    f"sample {sample.token} (scene {sample.scene_name}) has no {channel} key frame; "
-                    "depth maps need LIDAR_TOP and all six cameras"
-                )
-            if channel != LIDAR_CHANNEL:
-                sd = dataset.sample_data(token)
-                if (sd.width, sd.height) != want:
-                    raise LaptnetError(
-                        f"sample_data {sd.token} ({channel}, scene {sample.scene_name}): image is {sd.width} x "
-                        f"{sd.height} but other cameras are {want[0]} x {want[1]}; all cameras must share one image size"
-                    )
+    def prepare(self, dataset, samples, splits) -> dict:
+        dataset.require_key_frames(samples, (LIDAR_CHANNEL,) + CAMERA_CHANNELS,
+                                   "depth maps need LIDAR_TOP and all six cameras")
+        cam0 = dataset.channel_data(samples[0].token, CAMERA_CHANNELS[0])
+        self.preprocessing = ImagePreprocessing.lss_eval((cam0.width, cam0.height), self.final_dim, self.resize, self.crop)
+        for sample in samples:  # every camera of every sample, before anything is written
+            for channel in CAMERA_CHANNELS:
+                check_image_size(dataset.channel_data(sample.token, channel), sample, self.preprocessing.image_size)
+        self.covered = {d: np.zeros(len(CAMERA_CHANNELS), np.int64) for d in self.factors}
+        self.points = np.zeros(len(CAMERA_CHANNELS), np.int64)
+        return depth_header(dataset, self.preprocessing, self.factors, self.lidar, splits)
+
+    def compute(self, dataset, token: str) -> tuple:
+        return sample_depth(dataset, dataset.sample(token), self.preprocessing, self.factors, self.lidar)
+
+    def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
+        maps, counts = [m for m, _ in results], [c for _, c in results]
+        writer.write_table(i, shard_table(tokens, maps, counts, self.factors, CAMERA_CHANNELS))
+
+    def count(self, result) -> None:
+        maps, counts = result
+        for d in self.factors:
+            self.covered[d] += (maps[d] > 0).reshape(len(CAMERA_CHANNELS), -1).sum(axis=1)
+        self.points += counts
+
+    def summary(self, run: dict) -> dict:
+        n_cams, computed = len(CAMERA_CHANNELS), run["computed"]
+        coverage = {}
+        for d in self.factors:
+            cells = computed * (self.final_dim[0] // d) * (self.final_dim[1] // d)
+            coverage[d] = (self.covered[d] / cells).tolist() if cells else [float("nan")] * n_cams
+        return {
+            "coverage": coverage,
+            "mean_points": (self.points / computed).tolist() if computed else [float("nan")] * n_cams,
+            "preprocessing": self.preprocessing.to_dict(),
+        }
+
+    def print_details(self, summary: dict, console) -> None:
+        print_summary(summary, self.factors, console)
 
 
 def precompute_depth(
@@ -74,117 +91,16 @@ def precompute_depth(
     Resumable: shards finished by an earlier run with the same settings are kept. Returns a summary
     dict (samples, computed, seconds, coverage per factor and camera, manifest path or None).
     """
-    import time
-
-    from rich.console import Console
-
-    from laptnet_cli.conventions import CAMERA_CHANNELS
-    from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
-    from laptnet_cli.runtime import describe_load, load_dataset, process_pool, progress_bar, worker_died
-    from laptnet_cli.shards import ShardWriter, check_run_options, plan_shards
-
-    console = console or Console(stderr=True)
-    final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
-    factors = check_factors(final_dim, factors)
-    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
-    start = time.perf_counter()
-
-    dataset = load_dataset(dataroot, version, console, progress)
-    samples = dataset.selected_samples(splits)
-    first = samples[0]
-    if CAMERA_CHANNELS[0] not in first.data:
-        raise LaptnetError(f"sample {first.token} (scene {first.scene_name}) has no {CAMERA_CHANNELS[0]} key frame")
-    cam0 = dataset.sample_data(first.data[CAMERA_CHANNELS[0]])
-    preprocessing = ImagePreprocessing.lss_eval((cam0.width, cam0.height), final_dim, resize, crop)
-    _check_samples(dataset, samples, preprocessing)
-
-    tokens = [s.token for s in samples]
-    plan = plan_shards(tokens, shard_size)
-    header = depth_header(dataset, preprocessing, factors, lidar, splits)
-    writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
-    pending = writer.pending(shard_index, num_shards)
-    todo = [t for i in pending for t in plan[i]]
-
-    n_cams = len(CAMERA_CHANNELS)
-    covered = {d: np.zeros(n_cams, np.int64) for d in factors}
-    points_sum = np.zeros(n_cams, np.int64)
-    computed = 0
-    init_args = (str(dataset.dataroot), dataset.version, preprocessing, factors, lidar)
-
-    def results():
-        from concurrent.futures.process import BrokenProcessPool
-
-        _WORKER["dataset"] = dataset  # reused in-process, inherited by forked workers; spawned ones reload it
-        try:
-            if workers == 1 or len(todo) <= 1:
-                _init_worker(*init_args)
-                for token in todo:
-                    yield _work(token)
-                return
-            with process_pool(min(workers, len(todo)), _init_worker, init_args) as pool:
-                yield from pool.map(_work, todo, chunksize=max(1, min(16, len(todo) // (4 * workers))))
-        except BrokenProcessPool:
-            raise LaptnetError(worker_died(writer.out_dir)) from None
-        finally:
-            _WORKER.clear()
-
-    with progress_bar("depth", console, progress) as bar:
-        task = bar.add_task("depth", total=len(todo), rate="")
-        t0 = time.perf_counter()
-        stream = results()
-        try:
-            for i in pending:
-                maps_list, counts_list = [], []
-                for _ in plan[i]:
-                    maps, counts = next(stream)
-                    maps_list.append(maps)
-                    counts_list.append(counts)
-                    for d in factors:
-                        covered[d] += (maps[d] > 0).reshape(n_cams, -1).sum(axis=1)
-                    points_sum += counts
-                    computed += 1
-                    rate = computed / max(time.perf_counter() - t0, 1e-9)
-                    bar.update(task, advance=1, rate=f"{rate:.1f} samples/s")
-                writer.write_table(i, shard_table(plan[i], maps_list, counts_list, factors, CAMERA_CHANNELS))
-        finally:
-            stream.close()
-    manifest = writer.finalize()
-    seconds = time.perf_counter() - start
-    coverage = {}
-    for d in factors:
-        cells = computed * (final_dim[0] // d) * (final_dim[1] // d)
-        coverage[d] = (covered[d] / cells).tolist() if cells else [float("nan")] * n_cams
-    summary = {
-        "samples": len(tokens),
-        "computed": computed,
-        "kept": sum(len(plan[i]) for i in range(len(plan)) if i % num_shards == shard_index) - computed,
-        "shards": len(plan),
-        "seconds": seconds,
-        "samples_per_second": computed / seconds if seconds > 0 else 0.0,
-        "coverage": coverage,
-        "mean_points": (points_sum / computed).tolist() if computed else [float("nan")] * n_cams,
-        "manifest": str(manifest) if manifest else None,
-        "preprocessing": preprocessing.to_dict(),
-        "out": str(writer.out_dir),
-        "load_seconds": dataset.load_seconds,
-        "load": describe_load(dataset),
-    }
-    if progress:
-        print_summary(summary, factors, console)
-    return summary
+    stage = DepthStage(factors, lidar, final_dim, resize, crop)
+    return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
+                             shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
+                             console=console)
 
 
 def print_summary(summary: dict, factors, console) -> None:
-    """Samples, time, and the fraction of feature cells that got a depth, per camera and factor."""
+    """The fraction of feature cells that got a depth, per camera and factor, and points per image."""
     from rich.table import Table
 
-    from laptnet_cli.conventions import CAMERA_CHANNELS
-
-    console.print(
-        f"{summary['samples']} samples in {summary['shards']} shard(s): {summary['computed']} computed, "
-        f"{summary['kept']} kept from an earlier run, {summary['seconds']:.1f} s "
-        f"({summary['samples_per_second']:.1f} samples/s; {summary['load']})"
-    )
     if summary["computed"]:
         table = Table(title="feature cells with a depth (samples computed in this run)")
         table.add_column("camera")
@@ -196,7 +112,3 @@ def print_summary(summary: dict, factors, console) -> None:
                 name, *[f"{100 * summary['coverage'][d][c]:.1f} %" for d in factors], f"{summary['mean_points'][c]:.0f}"
             )
         console.print(table)
-    if summary["manifest"]:
-        console.print(f"wrote {summary['manifest']}")
-    else:
-        console.print(f"{summary['out']}: shards of this job done; the manifest is written when every job has finished")

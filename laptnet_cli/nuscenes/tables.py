@@ -156,6 +156,11 @@ def _timestamp(path: Path, rec: dict) -> int:
     return int(value)
 
 
+def _no_key_frame(sample: Sample, channel: str, why: str = "") -> LaptnetError:
+    reason = f"; {why}" if why else ""
+    return LaptnetError(f"sample {sample.token} (scene {sample.scene_name}) has no {channel} key frame{reason}")
+
+
 CACHE_FORMAT = 2
 
 
@@ -464,8 +469,18 @@ class NuScenesDataset:
         sample = self.sample(sample_token)
         token = sample.data.get(channel)
         if token is None:
-            raise LaptnetError(f"sample {sample_token} (scene {sample.scene_name}) has no {channel} key frame")
+            raise _no_key_frame(sample, channel)
         return self.sample_data(token)
+
+    @staticmethod
+    def require_key_frames(samples: Iterable[Sample], channels: Iterable[str], why: str = "") -> None:
+        """LaptnetError naming the first sample without a key frame of one of ``channels`` (and ``why``
+        they are needed): stages call it before they write anything."""
+        channels = tuple(channels)
+        for sample in samples:
+            for channel in channels:
+                if channel not in sample.data:
+                    raise _no_key_frame(sample, channel, why)
 
     def annotations(self, sample_token: str) -> Boxes:
         idx = self._ann_by_sample.get(sample_token, np.zeros(0, dtype=np.int64))

@@ -22,7 +22,7 @@ import numpy as np
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import invert_transform, quaternion_from_yaw
-from laptnet_cli.runtime import default_workers, process_pool, progress_bar, worker_context
+from laptnet_cli.runtime import default_workers, pooled_map, task_meter, worker_context
 from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
 from laptnet_cli.synth.lidar import scan
@@ -308,34 +308,17 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
         tasks = [(i, k) for i in range(cfg.scenes) for k in range(cfg.samples_per_scene)]
         workers = max(1, min(int(default_workers(workers)), len(tasks)))
         results = {}
-        with progress_bar("synth", None, progress) as bar:
-            job = bar.add_task("synth", total=len(tasks), rate="")
-            t0 = time.perf_counter()
-
-            def advance():
-                bar.advance(job)
-                done = bar.tasks[0].completed
-                bar.update(job, rate=f"{done / max(time.perf_counter() - t0, 1e-9):.1f} samples/s")
-
-            if workers == 1:
-                _init(cfg, str(tmp), {w.index: w for w in worlds})
-                try:
-                    for task in tasks:
-                        results[task] = render_sample(task)
-                        advance()
-                finally:
-                    _reset()
-            else:
-                # With fork the workers inherit the built worlds; with spawn each rebuilds its own.
-                init_worlds = {w.index: w for w in worlds} if worker_context().get_start_method() == "fork" else None
-                try:
-                    with process_pool(workers, _init, (cfg, str(tmp), init_worlds)) as pool:
-                        for res in pool.map(render_sample, tasks):
-                            results[(res["scene"], res["sample"])] = res
-                            advance()
-                except BrokenProcessPool:
-                    raise LaptnetError(f"--out {out}: a worker process died (killed, or out of memory?); "
-                                       "nothing was written, run the command again") from None
+        # In-process, or workers that inherit the built worlds through fork (spawn: each rebuilds its own).
+        inherit = workers == 1 or worker_context().get_start_method() == "fork"
+        init_worlds = {w.index: w for w in worlds} if inherit else None
+        with task_meter("synth", len(tasks), None, progress) as meter:
+            try:
+                for res in pooled_map(render_sample, tasks, workers, _init, (cfg, str(tmp), init_worlds), reset=_reset):
+                    results[(res["scene"], res["sample"])] = res
+                    meter.advance()
+            except BrokenProcessPool:
+                raise LaptnetError(f"--out {out}: a worker process died (killed, or out of memory?); "
+                                   "nothing was written, run the command again") from None
 
         # Maps: expansion JSON per location, a placeholder semantic-prior png per map record.
         maps = tmp / "maps"
