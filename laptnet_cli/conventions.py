@@ -67,18 +67,7 @@ class GridConfig:
 
     def __post_init__(self):
         for name in ("xbound", "ybound"):
-            bound = tuple(float(v) for v in getattr(self, name))
-            if len(bound) != 3:
-                raise LaptnetError(f"--{name}: expected three numbers MIN MAX STEP, got {bound}")
-            lo, hi, step = bound
-            if not (math.isfinite(lo) and math.isfinite(hi) and math.isfinite(step)):
-                raise LaptnetError(f"--{name}: values must be finite, got {bound}")
-            if step <= 0 or hi <= lo:
-                raise LaptnetError(f"--{name}: need MIN < MAX and STEP > 0, got {bound}")
-            cells = (hi - lo) / step
-            if abs(cells - round(cells)) > 1e-6:
-                raise LaptnetError(f"--{name}: (MAX - MIN) / STEP must be a whole number, got {cells:g}")
-            object.__setattr__(self, name, bound)
+            object.__setattr__(self, name, _checked_bound(f"--{name}", getattr(self, name)))
 
     @property
     def H(self) -> int:  # noqa: N802 - the spec's name
@@ -92,5 +81,32 @@ class GridConfig:
         return {"xbound": list(self.xbound), "ybound": list(self.ybound), "H": self.H, "W": self.W}
 
     @classmethod
-    def from_dict(cls, data: dict) -> "GridConfig":
-        return cls(tuple(data["xbound"]), tuple(data["ybound"]))
+    def from_dict(cls, data, source: str = "grid") -> "GridConfig":
+        """Inverse of :meth:`to_dict`; errors name ``source`` (e.g. the manifest file) and the key."""
+        if not isinstance(data, dict):
+            raise LaptnetError(f"{source}: key 'grid' must be an object, got {type(data).__name__}")
+        bounds = []
+        for name in ("xbound", "ybound"):
+            if name not in data:
+                raise LaptnetError(f"{source}: key 'grid.{name}' is missing")
+            bounds.append(_checked_bound(f"{source}: key 'grid.{name}'", data[name]))
+        return cls(*bounds)
+
+
+def _checked_bound(label: str, value) -> tuple[float, float, float]:
+    """``(MIN, MAX, STEP)`` as floats, a whole number of cells; errors start with ``label``."""
+    try:
+        bound = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise LaptnetError(f"{label}: expected three numbers MIN MAX STEP, got {value!r}") from None
+    if len(bound) != 3:
+        raise LaptnetError(f"{label}: expected three numbers MIN MAX STEP, got {bound}")
+    lo, hi, step = bound
+    if not (math.isfinite(lo) and math.isfinite(hi) and math.isfinite(step)):
+        raise LaptnetError(f"{label}: values must be finite, got {bound}")
+    if step <= 0 or hi <= lo:
+        raise LaptnetError(f"{label}: need MIN < MAX and STEP > 0, got {bound}")
+    cells = (hi - lo) / step
+    if abs(cells - round(cells)) > 1e-6:
+        raise LaptnetError(f"{label}: (MAX - MIN) / STEP must be a whole number, got {cells:g}")
+    return bound

@@ -61,6 +61,46 @@ def check_factors(final_dim, factors, option: str = "--downsample") -> tuple[int
     return tuple(out)
 
 
+#: How errors name each field of a config built from options (a manifest's names its file and key).
+_OPTION_NAMES = {"image_size": "preprocessing image_size", "final_dim": "--final-dim", "resize": "--resize",
+                 "crop": "--crop"}
+
+
+def _validated(image_size, final_dim, resize, crop, names: dict) -> tuple:
+    """The four fields checked and normalised; errors start with ``names[field]``."""
+
+    def ints(name, value, n):
+        try:
+            vals = tuple(int(v) for v in value)
+            same = all(float(v) == float(i) for v, i in zip(value, vals))
+        except (TypeError, ValueError):
+            raise LaptnetError(f"{names[name]}: expected {n} integers, got {value!r}") from None
+        if len(vals) != n or not same:
+            raise LaptnetError(f"{names[name]}: expected {n} integers, got {value!r}")
+        return vals
+
+    image_size = ints("image_size", image_size, 2)
+    final_dim = ints("final_dim", final_dim, 2)
+    crop = ints("crop", crop, 4)
+    if min(image_size) <= 0:
+        raise LaptnetError(f"{names['image_size']}: must be positive, got {list(image_size)}")
+    if min(final_dim) <= 0:
+        raise LaptnetError(f"{names['final_dim']}: must be positive, got {list(final_dim)}")
+    try:
+        resize_value = float(resize)
+    except (TypeError, ValueError):
+        raise LaptnetError(f"{names['resize']}: expected a number, got {resize!r}") from None
+    if not (math.isfinite(resize_value) and resize_value > 0):
+        raise LaptnetError(f"{names['resize']}: must be a positive finite number, got {resize!r}")
+    x0, y0, x1, y1 = crop
+    if (x1 - x0, y1 - y0) != (final_dim[1], final_dim[0]):
+        raise LaptnetError(
+            f"{names['crop']}: box {list(crop)} is {x1 - x0} x {y1 - y0} pixels but the final size "
+            f"{final_dim[0]} x {final_dim[1]} (fH x fW) needs {final_dim[1]} x {final_dim[0]} (width x height)"
+        )
+    return image_size, final_dim, resize_value, crop
+
+
 @dataclass(frozen=True)
 class ImagePreprocessing:
     """Resize by ``resize``, then crop ``crop = (x0, y0, x1, y1)`` (resized pixels) to ``final_dim``.
@@ -75,35 +115,8 @@ class ImagePreprocessing:
     crop: tuple[int, int, int, int]
 
     def __post_init__(self):
-        def ints(name, value, n):
-            try:
-                vals = tuple(int(v) for v in value)
-                same = all(float(v) == float(i) for v, i in zip(value, vals))
-            except (TypeError, ValueError):
-                raise LaptnetError(f"preprocessing {name}: expected {n} integers, got {value!r}") from None
-            if len(vals) != n or not same:
-                raise LaptnetError(f"preprocessing {name}: expected {n} integers, got {value!r}")
-            return vals
-
-        image_size = ints("image_size", self.image_size, 2)
-        final_dim = ints("--final-dim", self.final_dim, 2)
-        crop = ints("--crop", self.crop, 4)
-        if min(image_size) <= 0:
-            raise LaptnetError(f"preprocessing image_size: must be positive, got {list(image_size)}")
-        if min(final_dim) <= 0:
-            raise LaptnetError(f"--final-dim: must be positive, got {list(final_dim)}")
-        try:
-            resize = float(self.resize)
-        except (TypeError, ValueError):
-            raise LaptnetError(f"--resize: expected a number, got {self.resize!r}") from None
-        if not (math.isfinite(resize) and resize > 0):
-            raise LaptnetError(f"--resize: must be a positive finite number, got {self.resize!r}")
-        x0, y0, x1, y1 = crop
-        if (x1 - x0, y1 - y0) != (final_dim[1], final_dim[0]):
-            raise LaptnetError(
-                f"--crop: box {list(crop)} is {x1 - x0} x {y1 - y0} pixels but --final-dim "
-                f"{final_dim[0]} {final_dim[1]} needs {final_dim[1]} x {final_dim[0]} (width x height)"
-            )
+        image_size, final_dim, resize, crop = _validated(self.image_size, self.final_dim, self.resize, self.crop,
+                                                         _OPTION_NAMES)
         object.__setattr__(self, "image_size", image_size)
         object.__setattr__(self, "final_dim", final_dim)
         object.__setattr__(self, "resize", resize)
@@ -200,16 +213,16 @@ class ImagePreprocessing:
 
     @classmethod
     def from_dict(cls, data, source: str = "preprocessing") -> "ImagePreprocessing":
-        """Inverse of :meth:`to_dict`; ``source`` names the file in error messages."""
+        """Inverse of :meth:`to_dict`; ``source`` names the file in error messages, which name the
+        manifest key (``preprocessing.crop``), not the option that made it."""
         if not isinstance(data, dict):
             raise LaptnetError(f"{source}: 'preprocessing' must be an object, got {type(data).__name__}")
         missing = [k for k in ("image_size", "final_dim", "resize", "crop") if k not in data]
         if missing:
             raise LaptnetError(f"{source}: preprocessing block lacks {', '.join(missing)}")
-        try:
-            return cls(tuple(data["image_size"]), tuple(data["final_dim"]), data["resize"], tuple(data["crop"]))
-        except TypeError:
-            raise LaptnetError(f"{source}: malformed preprocessing block {data!r}") from None
+        names = {key: f"{source}: key 'preprocessing.{key}'" for key in _OPTION_NAMES}
+        fields = _validated(data["image_size"], data["final_dim"], data["resize"], data["crop"], names)
+        return cls(*fields)
 
     def differences(self, other: "ImagePreprocessing") -> list[str]:
         """Human-readable field differences ``name: mine vs other`` (empty when equal)."""

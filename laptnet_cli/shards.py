@@ -389,9 +389,24 @@ def read_manifest(out_dir, expected_format: str) -> dict:
     if manifest.get("format_version") != 1:
         raise LaptnetError(f"{path}: unsupported format_version {manifest.get('format_version')} (this tool reads 1)")
     shards = manifest.get("shards")
-    if not isinstance(shards, list) or not all(isinstance(s, dict) and {"file", "rows", "sha256"} <= set(s) for s in shards):
-        raise LaptnetError(f"{path}: 'shards' must list objects with file, rows and sha256")
+    if not isinstance(shards, list) or not all(_is_shard_entry(s) for s in shards):
+        raise LaptnetError(f"{path}: key 'shards' must list objects with file (a name), rows (a count) and sha256")
+    rows = manifest.get("rows")
+    if not _is_count(rows) or rows != sum(s["rows"] for s in shards):
+        raise LaptnetError(f"{path}: key 'rows' must be the number of rows of all shards, got {rows!r}")
     return manifest
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_shard_entry(entry) -> bool:
+    """``{"file": "part-00000.parquet", "rows": 1000, "sha256": "..."}``."""
+    if not (isinstance(entry, dict) and {"file", "rows", "sha256"} <= set(entry)):
+        return False
+    return isinstance(entry["file"], str) and bool(entry["file"]) and _is_count(entry["rows"]) and isinstance(
+        entry["sha256"], str)
 
 
 def verify_shards(out_dir, manifest: dict) -> None:

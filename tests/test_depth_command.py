@@ -117,6 +117,9 @@ def test_reader_detects_a_corrupt_shard(reference_run, tmp_path):
     (copy / "part-00001.parquet").write_bytes(bytes(data))
     with pytest.raises(LaptnetError, match="part-00001.parquet: checksum"):
         DepthMaps.open(copy, verify=True)
+    with pytest.raises(LaptnetError, match="part-00001.parquet: checksum"):
+        DepthMaps.open(copy)  # verified by default, as GroundTruth.open
+    assert len(DepthMaps.open(copy, verify=False)) == 6
     (copy / "manifest.json").unlink()
     with pytest.raises(LaptnetError, match="not a finished output folder"):
         DepthMaps.open(copy)
@@ -256,3 +259,33 @@ def test_lidar_settings_validation():
     assert LidarSettings(3, 1).to_dict() == {"nsweeps": 3, "min_distance": 1.0, "min_depth": 1.0}
     with pytest.raises(LaptnetError, match="--nsweeps"):
         LidarSettings(1.5)
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("preprocessing", {"image_size": [1600, 900], "final_dim": [128, 352], "resize": 0.22, "crop": [0, 0, 100, 100]},
+         "key 'preprocessing.crop': box [0, 0, 100, 100] is 100 x 100 pixels"),
+        ("preprocessing", {"image_size": [1600, 900], "final_dim": [128, 352], "resize": -1, "crop": [0, 48, 352, 176]},
+         "key 'preprocessing.resize': must be a positive finite number"),
+        ("preprocessing", {"image_size": [1600, 900], "final_dim": [0, 352], "resize": 0.22, "crop": [0, 48, 352, 176]},
+         "key 'preprocessing.final_dim': must be positive"),
+        ("downsample", [16, 5], "key 'downsample': factor 5 does not divide the final size 128 x 352"),
+        ("downsample", 16, "key 'downsample' must be a list"),
+        ("cameras", "CAM_FRONT", "key 'cameras' must be a non-empty list"),
+        ("dtype", "float32", "key 'dtype': 'float32' is not supported"),
+    ],
+)
+def test_a_bad_manifest_names_its_file_and_key_not_an_option(reference_run, tmp_path, key, value, message):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference_run, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest[key] = value
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(LaptnetError) as err:
+        DepthMaps.open(copy)
+    text = str(err.value)
+    assert text.startswith(f"{copy / 'manifest.json'}: ") and message in text, text
+    assert "--" not in text, text  # no option the reader of the folder never typed

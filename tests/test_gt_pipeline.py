@@ -482,3 +482,53 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
         assert a.meta == b.meta and all(np.array_equal(a.grids[c], b.grids[c]) for c in CLASSES)
     with pytest.raises(LaptnetError, match="expected format 'laptnet-pred', found 'laptnet-gt'"):
         GroundTruth.open(tmp_path / "gt", expected_format=PRED_FORMAT)
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("grid", {"xbound": [50, -50, 0.5], "ybound": [-15, 15, 0.25]}, "key 'grid.xbound': need MIN < MAX"),
+        ("grid", {"xbound": [-20, 20, 0.5]}, "key 'grid.ybound' is missing"),
+        ("grid", "200x200", "key 'grid' must be an object"),
+        ("classes", "vehicle", "key 'classes' must be a non-empty list"),
+        ("min_visibility", "high", "key 'min_visibility' must be a whole number"),
+        ("packing", "lsb", "key 'packing': unsupported 'lsb'"),
+        ("rows", "four", "key 'rows' must be the number of rows"),
+    ],
+)
+def test_a_bad_manifest_names_its_file_and_key_not_an_option(world, tmp_path, key, value, message):
+    run(world, tmp_path / "gt", classes=["vehicle"])
+    path = tmp_path / "gt" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest[key] = value
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(LaptnetError) as err:
+        GroundTruth.open(tmp_path / "gt", verify=False)
+    text = str(err.value)
+    assert text.startswith(f"{path}: ") and message in text, text
+    assert "--" not in text, text  # no option the reader of the folder never typed
+
+
+def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
+    """Workers take samples, not shards: one shard (v1.0-mini's 404 samples in a 1000-sample shard)
+    still uses every worker, and the bytes are those of a one-worker run."""
+    import os
+    import time
+
+    import laptnet_cli.gt.stage as stage
+
+    run(world, tmp_path / "one", workers=1)
+    real, log = stage.sample_grids, tmp_path / "pids.txt"
+
+    def slow_and_logged(dataset, sample, *args):
+        with open(log, "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(0.3)  # long enough that one worker cannot take every sample
+        return real(dataset, sample, *args)
+
+    monkeypatch.setattr(stage, "sample_grids", slow_and_logged)  # forked workers inherit the patch
+    summary = run(world, tmp_path / "two", workers=2)
+    assert summary["shards_written"] == 1 and summary["computed"] == 4
+    pids = set(log.read_text().split())
+    assert len(pids) == 2 and str(os.getpid()) not in pids
+    assert _shard_bytes(tmp_path / "two") == _shard_bytes(tmp_path / "one")

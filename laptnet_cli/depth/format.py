@@ -18,7 +18,7 @@ import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.preprocessing import ImagePreprocessing
+from laptnet_cli.preprocessing import ImagePreprocessing, check_factors
 from laptnet_cli.shards import (
     fixed_binary_column,
     fixed_binary_values,
@@ -92,19 +92,25 @@ class DepthMaps:
         self._cached = (None, None)
 
     @classmethod
-    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = False) -> "DepthMaps":
-        """Open a finished folder; ``factors`` None means all recorded ones; ``verify`` checks sha256s."""
+    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = True) -> "DepthMaps":
+        """Open a finished folder: read the manifest, compare its preprocessing with ``preprocessing``
+        (when given) and (by default) check every shard's sha256. ``factors`` None: all recorded."""
         manifest = read_manifest(out, FORMAT)
         where = Path(out) / "manifest.json"
         for key in ("preprocessing", "downsample", "cameras", "dtype"):
             if key not in manifest:
                 raise LaptnetError(f"{where}: missing key '{key}'")
         if manifest["dtype"] != DTYPE:
-            raise LaptnetError(f"{where}: dtype '{manifest['dtype']}' is not supported (this tool reads {DTYPE})")
+            raise LaptnetError(f"{where}: key 'dtype': '{manifest['dtype']}' is not supported (this tool reads {DTYPE})")
+        cameras = manifest["cameras"]
+        if not isinstance(cameras, list) or not cameras or not all(isinstance(c, str) and c for c in cameras):
+            raise LaptnetError(f"{where}: key 'cameras' must be a non-empty list of channel names, got {cameras!r}")
         recorded = _recorded_preprocessing(out, manifest)
+        if not isinstance(manifest["downsample"], list):
+            raise LaptnetError(f"{where}: key 'downsample' must be a list of factors, got {manifest['downsample']!r}")
+        have = list(check_factors(recorded.final_dim, manifest["downsample"], f"{where}: key 'downsample'"))
         if preprocessing is not None:
             preprocessing.ensure_same(recorded, str(where))
-        have = [int(d) for d in manifest["downsample"]]
         if factors is None:
             factors = have
         else:

@@ -219,16 +219,20 @@ class GroundTruth:
         self.out = Path(out)
         self.manifest = manifest
         self.format = manifest.get("format", GT_FORMAT)
-        try:
-            self.grid = GridConfig.from_dict(manifest["grid"])
-            self.classes = tuple(manifest["classes"])
-            self.min_visibility = int(manifest.get("min_visibility", 0))
-        except (KeyError, TypeError, ValueError):
-            raise LaptnetError(f"{self.out / 'manifest.json'}: missing or bad 'grid' / 'classes'") from None
+        where = self.out / "manifest.json"
+        self.grid = GridConfig.from_dict(manifest.get("grid"), str(where))
+        classes = manifest.get("classes")
+        if not isinstance(classes, list) or not classes or not all(isinstance(c, str) and c for c in classes):
+            raise LaptnetError(f"{where}: key 'classes' must be a non-empty list of class names, got {classes!r}")
+        self.classes = tuple(classes)
+        min_visibility = manifest.get("min_visibility", 0)
+        if isinstance(min_visibility, bool) or not isinstance(min_visibility, int) or min_visibility < 0:
+            raise LaptnetError(f"{where}: key 'min_visibility' must be a whole number >= 0, got {min_visibility!r}")
+        self.min_visibility = min_visibility
         if manifest.get("packing", PACKING) != PACKING:
-            raise LaptnetError(f"{self.out / 'manifest.json'}: unsupported packing '{manifest.get('packing')}'")
+            raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads {PACKING})")
         self.H, self.W = self.grid.H, self.grid.W
-        self.nbytes = (self.H * self.W + 7) // 8
+        self.nbytes = packed_bytes(self.grid)
         self.files = [self.out / s["file"] for s in manifest["shards"]]
         self._rows = [int(s["rows"]) for s in manifest["shards"]]
         self._index = None  # token -> (shard, row), built on first use
