@@ -158,6 +158,12 @@ def check_job_split(shard_index: int, num_shards: int) -> None:
         raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
 
 
+def job_shards(n_shards: int, shard_index: int = 0, num_shards: int = 1) -> list:
+    """The shard ids of one job of an array: ``i % num_shards == shard_index``."""
+    check_job_split(shard_index, num_shards)
+    return [i for i in range(n_shards) if i % num_shards == shard_index]
+
+
 def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int, overwrite: bool = False) -> None:
     """The options every sharded stage takes, checked before anything is read or written."""
     if overwrite and num_shards > 1:
@@ -287,8 +293,8 @@ class ShardWriter:
 
     def pending(self, shard_index: int = 0, num_shards: int = 1) -> list:
         """The shard ids of this job (``i % num_shards == shard_index``) that are not finished."""
-        check_job_split(shard_index, num_shards)
-        return [i for i in self._pending_all if i % num_shards == shard_index]
+        mine = set(job_shards(len(self.plan), shard_index, num_shards))
+        return [i for i in self._pending_all if i in mine]
 
     # -- writing -----------------------------------------------------------------------------
     def _commit(self, i: int, tmp: Path, rows: int) -> dict:
@@ -383,9 +389,24 @@ def read_manifest(out_dir, expected_format: str) -> dict:
     if manifest.get("format_version") != 1:
         raise LaptnetError(f"{path}: unsupported format_version {manifest.get('format_version')} (this tool reads 1)")
     shards = manifest.get("shards")
-    if not isinstance(shards, list) or not all(isinstance(s, dict) and {"file", "rows", "sha256"} <= set(s) for s in shards):
-        raise LaptnetError(f"{path}: 'shards' must list objects with file, rows and sha256")
+    if not isinstance(shards, list) or not all(_is_shard_entry(s) for s in shards):
+        raise LaptnetError(f"{path}: key 'shards' must list objects with file (a name), rows (a count) and sha256")
+    rows = manifest.get("rows")
+    if not _is_count(rows) or rows != sum(s["rows"] for s in shards):
+        raise LaptnetError(f"{path}: key 'rows' must be the number of rows of all shards, got {rows!r}")
     return manifest
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _is_shard_entry(entry) -> bool:
+    """``{"file": "part-00000.parquet", "rows": 1000, "sha256": "..."}``."""
+    if not (isinstance(entry, dict) and {"file", "rows", "sha256"} <= set(entry)):
+        return False
+    return isinstance(entry["file"], str) and bool(entry["file"]) and _is_count(entry["rows"]) and isinstance(
+        entry["sha256"], str)
 
 
 def verify_shards(out_dir, manifest: dict) -> None:

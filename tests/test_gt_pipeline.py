@@ -330,20 +330,37 @@ def test_resume_after_interruption_gives_identical_shards(world, tmp_path, monke
     assert _shard_bytes(tmp_path / "cut") == reference
 
 
-def _gen_gt_dying(when: str) -> str:
-    """A ``python -c`` script running ``laptnet gen-gt`` whose process SIGKILLs itself right after
-    writing a shard when the Python condition ``when`` (over ``i``, the shard, and ``parent``) holds."""
+def _gen_gt_dying(when: str, where: str = "after a shard") -> str:
+    """A ``python -c`` script running ``laptnet gen-gt`` whose process SIGKILLs itself when the
+    Python condition ``when`` holds: ``where="after a shard"``: right after writing shard ``i``
+    (in the process that writes shards); ``where="in a sample"``: while computing the sample
+    ``token`` (in the process that computes it). ``parent`` is the pid of the command."""
+    patch = {
+        "after a shard": (
+            "from laptnet_cli.shards import ShardWriter\n"
+            "orig = ShardWriter.write_table\n"
+            "def write_then_die(self, i, table):\n"
+            "    rec = orig(self, i, table)\n"
+            f"    if {when}:\n"
+            "        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return rec\n"
+            "ShardWriter.write_table = write_then_die\n"
+        ),
+        "in a sample": (
+            "import laptnet_cli.gt.stage as stage\n"
+            "orig = stage.sample_grids\n"
+            "def die_in_sample(dataset, sample, *args):\n"
+            "    token = sample.token\n"
+            f"    if {when}:\n"
+            "        os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return orig(dataset, sample, *args)\n"
+            "stage.sample_grids = die_in_sample\n"
+        ),
+    }[where]
     return (
         "import os, signal, sys\n"
-        "from laptnet_cli.shards import ShardWriter\n"
-        "orig = ShardWriter.write_table\n"
         "parent = os.getpid()\n"
-        "def write_then_die(self, i, table):\n"
-        "    rec = orig(self, i, table)\n"
-        f"    if {when}:\n"
-        "        os.kill(os.getpid(), signal.SIGKILL)\n"
-        "    return rec\n"
-        "ShardWriter.write_table = write_then_die\n"
+        + patch +
         "from laptnet_cli.cli import main\n"
         "main(sys.argv[1:])\n"
     )
@@ -373,7 +390,7 @@ def test_a_worker_killed_in_the_pool_is_a_clear_error_then_resume(world, tmp_pat
     """A worker process that dies (kill -9, out of memory) must not hang the pool."""
     run(world, tmp_path / "ref", shard_size=1)
     args = _gen_gt_args(world, tmp_path / "pool", workers=2)
-    script = _gen_gt_dying("os.getpid() != parent and i == 1")
+    script = _gen_gt_dying("os.getpid() != parent and token == 'scene-0001_k1'", where="in a sample")
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "a worker process died" in proc.stderr and "Traceback" not in proc.stderr
@@ -465,3 +482,53 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
         assert a.meta == b.meta and all(np.array_equal(a.grids[c], b.grids[c]) for c in CLASSES)
     with pytest.raises(LaptnetError, match="expected format 'laptnet-pred', found 'laptnet-gt'"):
         GroundTruth.open(tmp_path / "gt", expected_format=PRED_FORMAT)
+
+
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("grid", {"xbound": [50, -50, 0.5], "ybound": [-15, 15, 0.25]}, "key 'grid.xbound': need MIN < MAX"),
+        ("grid", {"xbound": [-20, 20, 0.5]}, "key 'grid.ybound' is missing"),
+        ("grid", "200x200", "key 'grid' must be an object"),
+        ("classes", "vehicle", "key 'classes' must be a non-empty list"),
+        ("min_visibility", "high", "key 'min_visibility' must be a whole number"),
+        ("packing", "lsb", "key 'packing': unsupported 'lsb'"),
+        ("rows", "four", "key 'rows' must be the number of rows"),
+    ],
+)
+def test_a_bad_manifest_names_its_file_and_key_not_an_option(world, tmp_path, key, value, message):
+    run(world, tmp_path / "gt", classes=["vehicle"])
+    path = tmp_path / "gt" / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest[key] = value
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(LaptnetError) as err:
+        GroundTruth.open(tmp_path / "gt", verify=False)
+    text = str(err.value)
+    assert text.startswith(f"{path}: ") and message in text, text
+    assert "--" not in text, text  # no option the reader of the folder never typed
+
+
+def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
+    """Workers take samples, not shards: one shard (v1.0-mini's 404 samples in a 1000-sample shard)
+    still uses every worker, and the bytes are those of a one-worker run."""
+    import os
+    import time
+
+    import laptnet_cli.gt.stage as stage
+
+    run(world, tmp_path / "one", workers=1)
+    real, log = stage.sample_grids, tmp_path / "pids.txt"
+
+    def slow_and_logged(dataset, sample, *args):
+        with open(log, "a") as f:
+            f.write(f"{os.getpid()}\n")
+        time.sleep(0.3)  # long enough that one worker cannot take every sample
+        return real(dataset, sample, *args)
+
+    monkeypatch.setattr(stage, "sample_grids", slow_and_logged)  # forked workers inherit the patch
+    summary = run(world, tmp_path / "two", workers=2)
+    assert summary["shards_written"] == 1 and summary["computed"] == 4
+    pids = set(log.read_text().split())
+    assert len(pids) == 2 and str(os.getpid()) not in pids
+    assert _shard_bytes(tmp_path / "two") == _shard_bytes(tmp_path / "one")
