@@ -44,7 +44,8 @@ def lidar_sweep(rng, beams=32, azimuths=1085):
     t = np.minimum(t_wall, t_ground) * rng.uniform(0.995, 1.005, len(dirs))
     keep = t < 70
     pts = dirs[keep] * t[keep, None]
-    return np.column_stack([pts, rng.uniform(0, 255, len(pts)), np.repeat(np.arange(beams), azimuths)[keep]]).astype(np.float32)
+    rings = np.repeat(np.arange(beams), azimuths)[keep]
+    return np.column_stack([pts, rng.uniform(0, 255, len(pts)), rings]).astype(np.float32)
 
 
 def rig(prep):
@@ -77,7 +78,7 @@ def baseline(sweeps, cam_from_global, Ks, final_dim, factors, min_depth=1.0):
             with np.errstate(divide="ignore", invalid="ignore"):
                 u = Ks[c, 0, 0] * cam[:, 0] / z + Ks[c, 0, 1] * cam[:, 1] / z + Ks[c, 0, 2]
                 v = Ks[c, 1, 0] * cam[:, 0] / z + Ks[c, 1, 1] * cam[:, 1] / z + Ks[c, 1, 2]
-            for uu, vv, zz in zip(u.tolist(), v.tolist(), z.tolist()):
+            for uu, vv, zz in zip(u.tolist(), v.tolist(), z.tolist(), strict=True):
                 if zz > min_depth and 0 <= uu < f_w and 0 <= vv < f_h:
                     r, col = int(math.floor(vv)), int(math.floor(uu))
                     count += 1
@@ -148,7 +149,7 @@ def main():
     r_ours, r_lex, r_base = args.samples / t_ours, args.samples / t_lex, nb / t_base
     print(f"ours (np.minimum.at)  {r_ours:9.1f} samples/s  ({1e3 / r_ours:7.2f} ms/sample)")
     print(f"ours with lexsort     {r_lex:9.1f} samples/s  ({1e3 / r_lex:7.2f} ms/sample)")
-    print(f"baseline (per camera, Python closest-point loop, full-size image, min-pool)")
+    print("baseline (per camera, Python closest-point loop, full-size image, min-pool)")
     print(f"                      {r_base:9.2f} samples/s  ({1e3 / r_base:7.1f} ms/sample)")
     print(f"speed-up vs baseline: {r_ours / r_base:.0f}x; minimum.at vs lexsort: {r_ours / r_lex:.1f}x")
     print(f"maps identical to the baseline: {same}; to the lexsort variant: {same_lex}")
@@ -159,7 +160,8 @@ def main():
     t_proj, projs = timed(lambda s, m, k, f, fs: Projected.concatenate(project_points(p, m @ g, k, f) for p, g in s),
                           inputs, repeat=3)
     t_pool, _ = timed(lambda p: pool_min_depth(p, 6, prep.final_dim, factors), [(p,) for p in projs], repeat=3)
-    print(f"of which projection {1e3 * t_proj / args.samples:.2f} ms, pooling {1e3 * t_pool / args.samples:.2f} ms per sample")
+    print(f"of which projection {1e3 * t_proj / args.samples:.2f} ms, pooling {1e3 * t_pool / args.samples:.2f} ms "
+          "per sample")
 
     if args.dataroot:
         from laptnet_cli.depth import LidarSettings

@@ -18,6 +18,7 @@ synthetic dataset in a temporary folder (laptnet_cli.synth.generate_dataset); or
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import tempfile
 import time
@@ -45,7 +46,8 @@ def baseline_grids(ds, sample, classes, grid, layer_polygons):
     corners = box_footprints(boxes.translation, boxes.size, boxes.rotation, global_from_bev)
     for name in classes:
         if name in BOX_CLASSES:
-            polys = [shapely.Polygon(c) for c, cat in zip(corners, boxes.category) if cat.startswith(BOX_CLASSES[name])]
+            polys = [shapely.Polygon(c) for c, cat in zip(corners, boxes.category, strict=True)
+                     if cat.startswith(BOX_CLASSES[name])]
         else:
             x0, x1, _ = grid.xbound
             y0, y1, _ = grid.ybound
@@ -56,7 +58,7 @@ def baseline_grids(ds, sample, classes, grid, layer_polygons):
             for poly in layer_polygons[(sample.location, name)]:
                 piece = poly.intersection(patch)
                 if not piece.is_empty:
-                    polys.append(shapely.transform(piece, lambda xy: (xy - origin) @ rot))
+                    polys.append(shapely.transform(piece, lambda xy, origin=origin, rot=rot: (xy - origin) @ rot))
         grid_out = np.zeros((grid.H, grid.W), dtype=bool)
         for poly in polys:
             grid_out |= shapely.covers(poly, centres)
@@ -99,7 +101,8 @@ def main() -> None:
         for layer in map_classes:
             layer_polygons[(loc, layer)] = ds.map(loc).polygons(layer)  # also builds the STRtrees (not timed)
     n_boxes = np.mean([len(ds.annotations(s.token)) for s in samples])
-    n_polys = {layer: sum(len(layer_polygons[(loc, layer)]) for loc in {s.location for s in samples}) for layer in map_classes}
+    locations = {s.location for s in samples}
+    n_polys = {layer: sum(len(layer_polygons[(loc, layer)]) for loc in locations) for layer in map_classes}
     print(f"{len(samples)} samples, {n_boxes:.1f} boxes per sample, map polygons per layer: {n_polys}; "
           f"grid {grid.H} x {grid.W}, classes {', '.join(classes)}")
 
@@ -112,9 +115,9 @@ def main() -> None:
     t = time.perf_counter()
     base = [baseline_grids(ds, s, classes, grid, layer_polygons) for s in base_samples]
     t_base = (time.perf_counter() - t) / len(base_samples)
-    differ = sum(int((a[c] != b[c]).sum()) for a, b in zip(ours, base) for c in classes)
+    differ = sum(int((a[c] != b[c]).sum()) for a, b in zip(ours[: len(base)], base, strict=True) for c in classes)
 
-    import pyarrow.parquet  # noqa: F401  (a one-off import, not part of the per-sample cost)
+    importlib.import_module("pyarrow.parquet")  # a one-off import, not part of the per-sample cost
 
     out = Path(tmp.name) / "gt"
     t = time.perf_counter()

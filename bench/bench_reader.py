@@ -23,8 +23,8 @@ import time
 from pathlib import Path
 
 TRAINVAL = {"scene": 850, "sample": 34149, "sample_data": 2631083, "sample_annotation": 1166187, "instance": 64386}
-CHANNELS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "LIDAR_TOP",
-            "RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT"]
+CHANNELS = ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
+            "LIDAR_TOP", "RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT"]
 
 
 def tok(prefix: str, i: int) -> str:
@@ -39,7 +39,10 @@ def write_tables(vdir: Path, scale: float) -> dict:
     n_ann = int(TRAINVAL["sample_annotation"] * scale)
     n_inst = max(1, int(TRAINVAL["instance"] * scale))
     q = [1.0, 0.0, 0.0, 0.0]
-    dump = lambda name, recs: (vdir / f"{name}.json").write_text(json.dumps(recs, indent=0))
+
+    def dump(name, recs):
+        (vdir / f"{name}.json").write_text(json.dumps(recs, indent=0))
+
     dump("sensor", [{"token": tok("s", i), "channel": c, "modality": "camera" if c.startswith("CAM") else
                      ("lidar" if c == "LIDAR_TOP" else "radar")} for i, c in enumerate(CHANNELS)])
     dump("calibrated_sensor", [{"token": tok("c", i), "sensor_token": tok("s", i), "translation": [1.0, 0.0, 1.5],
@@ -49,13 +52,16 @@ def write_tables(vdir: Path, scale: float) -> dict:
     dump("attribute", [])
     dump("visibility", [{"token": str(i), "level": "", "description": ""} for i in range(1, 5)])
     dump("instance", [{"token": tok("i", i), "category_token": "cat0", "nbr_annotations": 1} for i in range(n_inst)])
-    dump("log", [{"token": "log0", "location": "boston-seaport", "logfile": "n008", "vehicle": "n008", "date_captured": ""}])
+    dump("log", [{"token": "log0", "location": "boston-seaport", "logfile": "n008", "vehicle": "n008",
+                  "date_captured": ""}])
     dump("map", [{"token": "m0", "category": "semantic_prior", "filename": "", "log_tokens": ["log0"]}])
     per_scene = n_sample // n_scene
-    dump("scene", [{"token": tok("sc", i), "name": f"scene-{i:04d}", "description": "Night, rain" if i % 7 == 0 else "Day",
-                    "log_token": "log0", "nbr_samples": per_scene} for i in range(n_scene)])
-    dump("sample", [{"token": tok("sa", i), "timestamp": 1_000_000 + 500_000 * i, "scene_token": tok("sc", min(i // per_scene, n_scene - 1)),
-                     "prev": "", "next": ""} for i in range(n_sample)])
+    dump("scene", [{"token": tok("sc", i), "name": f"scene-{i:04d}",
+                    "description": "Night, rain" if i % 7 == 0 else "Day", "log_token": "log0",
+                    "nbr_samples": per_scene} for i in range(n_scene)])
+    dump("sample", [{"token": tok("sa", i), "timestamp": 1_000_000 + 500_000 * i,
+                     "scene_token": tok("sc", min(i // per_scene, n_scene - 1)), "prev": "", "next": ""}
+                    for i in range(n_sample)])
     sds = []
     for i in range(n_sd):
         sample = i % n_sample
@@ -63,14 +69,16 @@ def write_tables(vdir: Path, scale: float) -> dict:
         key = i < n_sample * 12
         sds.append({"token": tok("sd", i), "sample_token": tok("sa", sample), "ego_pose_token": tok("sd", i),
                     "calibrated_sensor_token": tok("c", channel), "timestamp": 1_000_000 + i, "fileformat": "jpg",
-                    "is_key_frame": key, "height": 900, "width": 1600, "filename": f"samples/{CHANNELS[channel]}/{i}.jpg",
-                    "prev": "", "next": ""})
+                    "is_key_frame": key, "height": 900, "width": 1600,
+                    "filename": f"samples/{CHANNELS[channel]}/{i}.jpg", "prev": "", "next": ""})
     dump("sample_data", sds)
-    dump("ego_pose", [{"token": s["token"], "timestamp": s["timestamp"], "rotation": q, "translation": [1000.5, 2000.25, 0.0]} for s in sds])
+    dump("ego_pose", [{"token": s["token"], "timestamp": s["timestamp"], "rotation": q,
+                       "translation": [1000.5, 2000.25, 0.0]} for s in sds])
     del sds
-    dump("sample_annotation", [{"token": tok("a", i), "sample_token": tok("sa", i % n_sample), "instance_token": tok("i", i % n_inst),
-                                "visibility_token": str(1 + i % 4), "attribute_tokens": [], "translation": [1000.0, 2000.0, 1.0],
-                                "size": [2.0, 4.5, 1.6], "rotation": q, "num_lidar_pts": 5, "num_radar_pts": 0, "prev": "", "next": ""}
+    dump("sample_annotation", [{"token": tok("a", i), "sample_token": tok("sa", i % n_sample),
+                                "instance_token": tok("i", i % n_inst), "visibility_token": str(1 + i % 4),
+                                "attribute_tokens": [], "translation": [1000.0, 2000.0, 1.0], "size": [2.0, 4.5, 1.6],
+                                "rotation": q, "num_lidar_pts": 5, "num_radar_pts": 0, "prev": "", "next": ""}
                                for i in range(n_ann)])
     return {"scene": n_scene, "sample": n_sample, "sample_data": n_sd, "sample_annotation": n_ann}
 
@@ -110,7 +118,8 @@ def timed(code: str, *args: str) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scale", type=float, default=0.1, help="fraction of v1.0-trainval record counts (default 0.1)")
+    parser.add_argument("--scale", type=float, default=0.1, help="fraction of v1.0-trainval record counts (default "
+                                                                 "0.1)")
     parser.add_argument("--repeat", type=int, default=1, help="loads per implementation; the best is kept")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

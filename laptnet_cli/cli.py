@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import List, Optional, Tuple
 
 import typer
 
@@ -50,7 +49,8 @@ VERSION_OPT = typer.Option(
 SPLIT_OPT = typer.Option(
     None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
 )
-WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the CPU cores available to this process (its job allocation), at most 8.")
+WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the CPU cores available to this "
+                                                   "process (its job allocation), at most 8.")
 SHARD_INDEX_OPT = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based).")
 NUM_SHARDS_OPT = typer.Option(
     1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
@@ -83,30 +83,30 @@ def gen_gt(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and the part-* shards (created)."),
-    split: Optional[List[str]] = SPLIT_OPT,
-    classes: Optional[List[str]] = typer.Option(
+    split: list[str] | None = SPLIT_OPT,
+    classes: list[str] | None = typer.Option(
         None, "--classes",
         help="Classes, repeatable or comma-separated: vehicle, human, movable_object, or any map polygon layer "
         "(drivable_area, walkway, ped_crossing, carpark_area, ...). Default: vehicle,human,movable_object,"
         "drivable_area,walkway.",
     ),
-    xbound: Tuple[float, float, float] = typer.Option(
+    xbound: tuple[float, float, float] = typer.Option(
         (-50.0, 50.0, 0.5), "--xbound", help="Grid x (forward) range and cell size: MIN MAX STEP metres."
     ),
-    ybound: Tuple[float, float, float] = typer.Option(
+    ybound: tuple[float, float, float] = typer.Option(
         (-50.0, 50.0, 0.5), "--ybound", help="Grid y (left) range and cell size: MIN MAX STEP metres."
     ),
     min_visibility: int = typer.Option(
         0, "--min-visibility", help="Keep boxes whose visibility token is >= K (1-4; an empty token counts as 0)."
     ),
     fmt: str = typer.Option("parquet", "--format", help="Shard format: parquet or npz."),
-    shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard; workers share out shards."),
-    workers: Optional[int] = WORKERS_OPT,
+    shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
+    workers: int | None = WORKERS_OPT,
     shard_index: int = SHARD_INDEX_OPT,
     num_shards: int = NUM_SHARDS_OPT,
     overwrite: bool = OVERWRITE_OPT,
 ):
-    """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (docs/spec.md section 3)."""
+    """Ground-truth BEV grids (boxes and map layers) for every sample, as Parquet or NPZ shards (docs/spec.md §3)."""
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.gt.stage import generate_gt
 
@@ -125,8 +125,8 @@ def precompute_depth(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and part-*.parquet (created)."),
-    split: Optional[List[str]] = SPLIT_OPT,
-    downsample: List[int] = typer.Option(
+    split: list[str] | None = SPLIT_OPT,
+    downsample: list[int] = typer.Option(
         [16], "--downsample", help="Pooling factor d: maps of fH/d x fW/d (repeatable, e.g. 16 and 8)."
     ),
     nsweeps: int = typer.Option(
@@ -135,16 +135,16 @@ def precompute_depth(
     min_distance: float = typer.Option(
         0.0, "--min-distance", help="Drop points closer than this (metres, Euclidean, in their LiDAR frame)."
     ),
-    final_dim: Tuple[int, int] = typer.Option(
+    final_dim: tuple[int, int] = typer.Option(
         (128, 352), "--final-dim", help="Network input size fH fW after resize and crop (multiples of every factor)."
     ),
-    resize: Optional[float] = typer.Option(
+    resize: float | None = typer.Option(
         None, "--resize", help="Resize factor r. Default: the Lift-Splat-Shoot eval value max(fH/H, fW/W)."
     ),
-    crop: Optional[Tuple[int, int, int, int]] = typer.Option(
+    crop: tuple[int, int, int, int] | None = typer.Option(
         None, "--crop", help="Crop box x0 y0 x1 y1 in resized pixels. Default: the Lift-Splat-Shoot eval crop."
     ),
-    workers: Optional[int] = WORKERS_OPT,
+    workers: int | None = WORKERS_OPT,
     shard_size: int = typer.Option(1000, "--shard-size", help="Samples per shard (each gives six rows)."),
     shard_index: int = SHARD_INDEX_OPT,
     num_shards: int = NUM_SHARDS_OPT,
@@ -181,14 +181,14 @@ def synth(
     scenes: int = typer.Option(4, "--scenes", help="Number of scenes (20 s each in real nuScenes; here samples/2 s)."),
     samples_per_scene: int = typer.Option(8, "--samples-per-scene", help="Key frames per scene (2 Hz)."),
     image_size: str = typer.Option("1600x900", "--image-size", help="Camera image size WIDTHxHEIGHT (or 'W H')."),
-    location: Optional[List[str]] = typer.Option(
+    location: list[str] | None = typer.Option(
         None, "--location", help="Location(s) cycled over the scenes (repeatable; default: all four real names)."
     ),
-    condition: Optional[List[str]] = typer.Option(
+    condition: list[str] | None = typer.Option(
         None, "--condition",
         help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable; default: that cycle).",
     ),
-    workers: Optional[int] = WORKERS_OPT,
+    workers: int | None = WORKERS_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the contents of a non-empty --out folder."),
 ):
     """Generate a synthetic nuScenes-format dataset (tables, maps, JPEGs, LiDAR) of a procedural town."""
@@ -207,11 +207,11 @@ def synth(
         f"{summary['samples']} samples, {summary['sample_data']} sample_data, {summary['annotations']} annotations, "
         f"{summary['files']} files, {summary['bytes'] / 1e6:.1f} MB in {summary['seconds']:.1f} s"
     )
-    for name, text in zip(range(summary["scenes"]), summary["descriptions"]):
+    for name, text in enumerate(summary["descriptions"]):
         console.print(f"  scene {name}: {text}")
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turning LaptnetError into a one-line message and exit status 2."""
     args = list(sys.argv[1:] if argv is None else argv)
     try:

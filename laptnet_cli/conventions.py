@@ -70,18 +70,18 @@ class GridConfig:
             object.__setattr__(self, name, _checked_bound(f"--{name}", getattr(self, name)))
 
     @property
-    def H(self) -> int:  # noqa: N802 - the spec's name
+    def H(self) -> int:  # the spec's name (pep8-naming ignore-names)
         return int(round((self.xbound[1] - self.xbound[0]) / self.xbound[2]))
 
     @property
-    def W(self) -> int:  # noqa: N802 - the spec's name
+    def W(self) -> int:
         return int(round((self.ybound[1] - self.ybound[0]) / self.ybound[2]))
 
     def to_dict(self) -> dict:
         return {"xbound": list(self.xbound), "ybound": list(self.ybound), "H": self.H, "W": self.W}
 
     @classmethod
-    def from_dict(cls, data, source: str = "grid") -> "GridConfig":
+    def from_dict(cls, data, source: str = "grid") -> GridConfig:
         """Inverse of :meth:`to_dict`; errors name ``source`` (e.g. the manifest file) and the key."""
         if not isinstance(data, dict):
             raise LaptnetError(f"{source}: key 'grid' must be an object, got {type(data).__name__}")

@@ -72,7 +72,7 @@ def _validated(image_size, final_dim, resize, crop, names: dict) -> tuple:
     def ints(name, value, n):
         try:
             vals = tuple(int(v) for v in value)
-            same = all(float(v) == float(i) for v, i in zip(value, vals))
+            same = all(float(v) == float(i) for v, i in zip(value, vals, strict=True))
         except (TypeError, ValueError):
             raise LaptnetError(f"{names[name]}: expected {n} integers, got {value!r}") from None
         if len(vals) != n or not same:
@@ -124,7 +124,7 @@ class ImagePreprocessing:
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
-    def lss_eval(cls, image_size, final_dim=DEFAULT_FINAL_DIM, resize=None, crop=None) -> "ImagePreprocessing":
+    def lss_eval(cls, image_size, final_dim=DEFAULT_FINAL_DIM, resize=None, crop=None) -> ImagePreprocessing:
         """The Lift-Splat-Shoot evaluation transform for an image of ``image_size = (W, H)``.
 
         ``resize`` and ``crop`` override the spec §4 formulas; without ``crop`` the crop follows
@@ -155,7 +155,7 @@ class ImagePreprocessing:
         r, (x0, y0) = self.resize, self.crop[:2]
         return np.array([[r, 0.0, -x0], [0.0, r, -y0], [0.0, 0.0, 1.0]], dtype=np.float64)
 
-    def intrinsics(self, K) -> np.ndarray:  # noqa: N803 - the usual name
+    def intrinsics(self, K) -> np.ndarray:
         """Intrinsics of the preprocessed image, ``K' = S K`` (float64); works on (..., 3, 3)."""
         K = np.asarray(K, dtype=np.float64)
         if K.shape[-2:] != (3, 3):
@@ -212,7 +212,7 @@ class ImagePreprocessing:
         }
 
     @classmethod
-    def from_dict(cls, data, source: str = "preprocessing") -> "ImagePreprocessing":
+    def from_dict(cls, data, source: str = "preprocessing") -> ImagePreprocessing:
         """Inverse of :meth:`to_dict`; ``source`` names the file in error messages, which name the
         manifest key (``preprocessing.crop``), not the option that made it."""
         if not isinstance(data, dict):
@@ -224,7 +224,7 @@ class ImagePreprocessing:
         fields = _validated(data["image_size"], data["final_dim"], data["resize"], data["crop"], names)
         return cls(*fields)
 
-    def differences(self, other: "ImagePreprocessing") -> list[str]:
+    def differences(self, other: ImagePreprocessing) -> list[str]:
         """Human-readable field differences ``name: mine vs other`` (empty when equal)."""
         out = []
         for name in ("image_size", "final_dim", "resize", "crop"):
@@ -235,7 +235,7 @@ class ImagePreprocessing:
                 out.append(f"{name} {fmt(a)} vs {fmt(b)}")
         return out
 
-    def ensure_same(self, recorded: "ImagePreprocessing", where: str) -> None:
+    def ensure_same(self, recorded: ImagePreprocessing, where: str) -> None:
         """Raise LaptnetError if ``recorded`` (e.g. a manifest's) differs from this config.
 
         The message names ``where`` (the file) and every differing field, requested vs recorded.

@@ -17,6 +17,7 @@ over samples (a process pool or in-process), progress, the manifest, the summary
 from __future__ import annotations
 
 import gc
+import importlib
 import multiprocessing as mp
 import os
 import signal
@@ -103,7 +104,8 @@ def _start_worker(initializer, initargs) -> None:
 
 def worker_died(out) -> str:
     """The message for a broken pool; finished shards are kept, so the fix is a re-run."""
-    return f"{out}: a worker process died (killed, or out of memory?); finished shards are kept: run the same command again to resume"
+    return (f"{out}: a worker process died (killed, or out of memory?); finished shards are kept: run the same "
+            "command again to resume")
 
 
 def load_dataset(dataroot, version: str, console, enabled: bool = True):
@@ -276,13 +278,14 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
         stage.count_kept(writer, i)
     todo = [token for i in pending for token in plan[i]]
     if stage.extension == ".parquet":
-        import pyarrow.parquet  # noqa: F401  (imported once, before the clock and before workers fork)
+        importlib.import_module("pyarrow.parquet")  # imported once, before the clock and before workers fork
 
     _STAGE["dataset"] = dataset  # used in-process, inherited by forked workers; spawned ones reload it
     try:
         with task_meter(stage.label, len(todo), console, progress) as meter:
-            results = pooled_map(_compute_sample, todo, workers, _init_stage_worker,
-                                 (stage, str(dataset.dataroot), dataset.version), chunksize=chunk_size(len(todo), workers))
+            setup = (stage, str(dataset.dataroot), dataset.version)
+            results = pooled_map(_compute_sample, todo, workers, _init_stage_worker, setup,
+                                 chunksize=chunk_size(len(todo), workers))
             try:
                 for i in pending:
                     shard_results = []

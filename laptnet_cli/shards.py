@@ -23,7 +23,6 @@ import shutil
 import uuid
 import zipfile
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -155,7 +154,8 @@ def check_job_split(shard_index: int, num_shards: int) -> None:
     if num_shards < 1:
         raise LaptnetError(f"--num-shards: must be at least 1, got {num_shards}")
     if not 0 <= shard_index < num_shards:
-        raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got {shard_index}")
+        raise LaptnetError(f"--shard-index: must be in [0, {num_shards - 1}] for --num-shards {num_shards}, got "
+                           f"{shard_index}")
 
 
 def job_shards(n_shards: int, shard_index: int = 0, num_shards: int = 1) -> list:
@@ -164,7 +164,8 @@ def job_shards(n_shards: int, shard_index: int = 0, num_shards: int = 1) -> list
     return [i for i in range(n_shards) if i % num_shards == shard_index]
 
 
-def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int, overwrite: bool = False) -> None:
+def check_run_options(workers: int, shard_size: int, shard_index: int, num_shards: int,
+                      overwrite: bool = False) -> None:
     """The options every sharded stage takes, checked before anything is read or written."""
     if overwrite and num_shards > 1:
         raise LaptnetError(
@@ -226,7 +227,8 @@ class ShardWriter:
         try:
             self._prepare_folder(overwrite)
         except OSError as exc:
-            raise LaptnetError(f"{exc.filename or self.out_dir}: cannot write the output folder ({exc.strerror or exc})") from None
+            raise LaptnetError(f"{exc.filename or self.out_dir}: cannot write the output folder "
+                               f"({exc.strerror or exc})") from None
 
     def _prepare_folder(self, overwrite: bool) -> None:
         out = self.out_dir
@@ -236,7 +238,8 @@ class ShardWriter:
             foreign = sorted(p.name for p in out.iterdir() if not self._owned(p))
             if foreign:
                 raise LaptnetError(
-                    f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose another --out"
+                    f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose "
+                    "another --out"
                 )
             header_path = self.state_dir / "header.json"
             old = None
@@ -269,7 +272,7 @@ class ShardWriter:
     def _record_path(self, i: int) -> Path:
         return self.state_dir / f"part-{i:05d}.json"
 
-    def _record(self, i: int) -> Optional[dict]:
+    def _record(self, i: int) -> dict | None:
         try:
             return json.loads(self._record_path(i).read_text())
         except (OSError, json.JSONDecodeError):
@@ -349,7 +352,7 @@ class ShardWriter:
             if tmp.exists():
                 tmp.unlink()
 
-    def finalize(self) -> Optional[Path]:
+    def finalize(self) -> Path | None:
         """Write ``manifest.json`` atomically if every shard of the plan is done; else return None."""
         records = []
         for i in range(len(self.plan)):
@@ -363,7 +366,8 @@ class ShardWriter:
         try:
             atomic_write_bytes(path, (json.dumps(manifest, indent=2) + "\n").encode())
         except OSError as exc:
-            raise LaptnetError(f"{path}: cannot write ({exc.strerror or exc}); the shards are kept, re-run to finish") from None
+            raise LaptnetError(f"{path}: cannot write ({exc.strerror or exc}); the shards are kept, re-run to "
+                               "finish") from None
         for stale in self.out_dir.glob(".part-*.tmp-*"):
             stale.unlink(missing_ok=True)
         self._pending_all = []

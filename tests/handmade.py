@@ -30,7 +30,8 @@ def make_dataset(root: Path, version: str = VERSION, splits: dict | None = None)
         {"token": "s_cam", "channel": "CAM_FRONT", "modality": "camera"},
     ]
     calibs = [
-        {"token": "c_lidar", "sensor_token": "s_lidar", "translation": [1.0, 0.0, 2.0], "rotation": q_id, "camera_intrinsic": []},
+        {"token": "c_lidar", "sensor_token": "s_lidar", "translation": [1.0, 0.0, 2.0], "rotation": q_id,
+         "camera_intrinsic": []},
         {"token": "c_cam", "sensor_token": "s_cam", "translation": [1.5, 0.0, 1.5],
          "rotation": [0.5, -0.5, 0.5, -0.5], "camera_intrinsic": [[800.0, 0, 400.0], [0, 800.0, 225.0], [0, 0, 1]]},
     ]
@@ -43,7 +44,8 @@ def make_dataset(root: Path, version: str = VERSION, splits: dict | None = None)
                        "nbr_samples": 2, "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[1]})
         lidar_tokens = [f"{scene_name}_lk0", f"{scene_name}_lsweep", f"{scene_name}_lk1"]
         for k, tok in enumerate(sample_tokens):
-            samples.append({"token": tok, "timestamp": 1_000_000 * (k + 1) + s_idx * 10_000_000, "scene_token": f"sc_{scene_name}",
+            samples.append({"token": tok, "timestamp": 1_000_000 * (k + 1) + s_idx * 10_000_000,
+                            "scene_token": f"sc_{scene_name}",
                             "prev": sample_tokens[k - 1] if k else "", "next": sample_tokens[k + 1] if k == 0 else ""})
         for j, tok in enumerate(lidar_tokens):
             ts = 1_000_000 + 500_000 * j + s_idx * 10_000_000
@@ -53,16 +55,20 @@ def make_dataset(root: Path, version: str = VERSION, splits: dict | None = None)
                         "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
                         "filename": f"{'samples' if key else 'sweeps'}/LIDAR_TOP/{tok}.pcd.bin",
                         "prev": lidar_tokens[j - 1] if j else "", "next": lidar_tokens[j + 1] if j < 2 else ""})
-            poses.append({"token": f"ep_{tok}", "timestamp": ts, "translation": [x0 + j, 200.0, 0.0], "rotation": yaw_q})
+            poses.append({"token": f"ep_{tok}", "timestamp": ts, "translation": [x0 + j, 200.0, 0.0],
+                          "rotation": yaw_q})
         for k, tok in enumerate(sample_tokens):
             ctok = f"{tok}_cam"
-            sds.append({"token": ctok, "sample_token": tok, "ego_pose_token": f"ep_{ctok}", "calibrated_sensor_token": "c_cam",
+            sds.append({"token": ctok, "sample_token": tok, "ego_pose_token": f"ep_{ctok}",
+                        "calibrated_sensor_token": "c_cam",
                         "timestamp": 1_000_000 * (k + 1) + s_idx * 10_000_000 + 10_000, "fileformat": "jpg",
                         "is_key_frame": True, "height": 450, "width": 800, "filename": f"samples/CAM_FRONT/{ctok}.jpg",
                         "prev": "", "next": ""})
-            poses.append({"token": f"ep_{ctok}", "timestamp": 0, "translation": [x0 + 2 * k + 0.1, 200.0, 0.0], "rotation": yaw_q})
+            poses.append({"token": f"ep_{ctok}", "timestamp": 0, "translation": [x0 + 2 * k + 0.1, 200.0, 0.0],
+                          "rotation": yaw_q})
         # a camera sweep (non-key frame): must be dropped by the reader
-        sds.append({"token": f"{scene_name}_camsweep", "sample_token": sample_tokens[1], "ego_pose_token": f"ep_{scene_name}_camsweep",
+        sds.append({"token": f"{scene_name}_camsweep", "sample_token": sample_tokens[1],
+                    "ego_pose_token": f"ep_{scene_name}_camsweep",
                     "calibrated_sensor_token": "c_cam", "timestamp": 0, "fileformat": "jpg", "is_key_frame": False,
                     "height": 450, "width": 800, "filename": "sweeps/CAM_FRONT/x.jpg", "prev": "", "next": ""})
         poses.append({"token": f"ep_{scene_name}_camsweep", "timestamp": 0, "translation": [0, 0, 0], "rotation": q_id})
@@ -80,9 +86,12 @@ def make_dataset(root: Path, version: str = VERSION, splits: dict | None = None)
     categories = [{"token": "cat_car", "name": "vehicle.car", "description": "", "index": 17},
                   {"token": "cat_ped", "name": "human.pedestrian.adult", "description": "", "index": 2},
                   {"token": "cat_cone", "name": "movable_object.trafficcone", "description": "", "index": 12}]
-    instances = [{"token": "i_car", "category_token": "cat_car", "nbr_annotations": 1, "first_annotation_token": "a_car", "last_annotation_token": "a_car"},
-                 {"token": "i_ped", "category_token": "cat_ped", "nbr_annotations": 1, "first_annotation_token": "a_ped", "last_annotation_token": "a_ped"},
-                 {"token": "i_cone", "category_token": "cat_cone", "nbr_annotations": 1, "first_annotation_token": "a_cone", "last_annotation_token": "a_cone"}]
+    instances = [{"token": "i_car", "category_token": "cat_car", "nbr_annotations": 1,
+                  "first_annotation_token": "a_car", "last_annotation_token": "a_car"},
+                 {"token": "i_ped", "category_token": "cat_ped", "nbr_annotations": 1,
+                  "first_annotation_token": "a_ped", "last_annotation_token": "a_ped"},
+                 {"token": "i_cone", "category_token": "cat_cone", "nbr_annotations": 1,
+                  "first_annotation_token": "a_cone", "last_annotation_token": "a_cone"}]
     tables = {
         "sensor": sensors, "calibrated_sensor": calibs, "scene": scenes, "sample": samples, "sample_data": sds,
         "ego_pose": poses, "sample_annotation": anns, "category": categories, "instance": instances,

@@ -6,8 +6,10 @@ from laptnet_cli.conditions import matches_condition
 from laptnet_cli.errors import LaptnetError
 
 CASES = [
-    ("Night, big street, bus stop, high speed, construction vehicle", {"night": True, "rain": False, "day": False, "dry": True}),
-    ("Night, after rain, many peds, PMD, ped with bag, jaywalker", {"night": True, "rain": True, "day": False, "dry": False}),
+    ("Night, big street, bus stop, high speed, construction vehicle",
+     {"night": True, "rain": False, "day": False, "dry": True}),
+    ("Night, after rain, many peds, PMD, ped with bag, jaywalker",
+     {"night": True, "rain": True, "day": False, "dry": False}),
     ("Rain, parking lot", {"night": False, "rain": True, "day": True, "dry": False}),
     ("Parking lot, drain cover, nightclub", {"night": False, "rain": False, "day": True, "dry": True}),
     ("RAIN at NIGHT", {"night": True, "rain": True, "day": False, "dry": False}),

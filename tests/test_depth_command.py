@@ -91,7 +91,8 @@ def test_reader_returns_float_arrays_and_streams_in_order(reference_run):
     assert s.maps[16].shape == (6, 8, 22) and s.maps[16].dtype == np.float32 and s.maps[8].shape == (6, 16, 44)
     raw = pq.read_table(reference_run / "part-00002.parquet").to_pylist()
     row = [r for r in raw if r["sample_token"] == "scene-0002_k1" and r["camera"] == "CAM_BACK"][0]
-    np.testing.assert_array_equal(s.maps[8][CAMS.index("CAM_BACK")], np.frombuffer(row["depth_8"], "<f2").reshape(16, 44))
+    np.testing.assert_array_equal(s.maps[8][CAMS.index("CAM_BACK")],
+                                  np.frombuffer(row["depth_8"], "<f2").reshape(16, 44))
     assert s.n_points[CAMS.index("CAM_BACK")] == row["n_points"]
     only8 = DepthMaps.open(reference_run, factors=[8])
     assert set(only8.get("scene-0001_k0").maps) == {8}
@@ -99,7 +100,8 @@ def test_reader_returns_float_arrays_and_streams_in_order(reference_run):
 
 def test_reader_refuses_a_mismatched_preprocessing(reference_run):
     other = ImagePreprocessing.lss_eval((1600, 900), (256, 704))
-    with pytest.raises(LaptnetError, match=r"manifest.json: recorded image preprocessing differs.*final_dim \[256, 704\] vs \[128, 352\]"):
+    with pytest.raises(LaptnetError, match=r"manifest.json: recorded image preprocessing differs.*final_dim \[256, "
+                                           r"704\] vs \[128, 352\]"):
         DepthMaps.open(reference_run, preprocessing=other)
     with pytest.raises(LaptnetError, match="no depth maps for --downsample 4"):
         DepthMaps.open(reference_run, factors=[4])
@@ -138,9 +140,11 @@ def test_cli_bad_factor_writes_nothing(world, tmp_path, capsys):
 
 
 def test_cli_missing_dataroot_and_version(world, tmp_path, capsys):
-    code, err = run_cli(["precompute-depth", "--dataroot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")], capsys)
+    code, err = run_cli(["precompute-depth", "--dataroot", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")],
+                        capsys)
     assert code == 2 and "nowhere: no such dataset folder" in err and "Traceback" not in err
-    code, err = run_cli(["precompute-depth", "--dataroot", str(world), "--version", "v1.0-mini", "--out", str(tmp_path / "o")], capsys)
+    code, err = run_cli(["precompute-depth", "--dataroot", str(world), "--version", "v1.0-mini", "--out",
+                         str(tmp_path / "o")], capsys)
     assert code == 2 and "v1.0-mini: no such version folder" in err
     assert not (tmp_path / "o").exists()
 
@@ -180,7 +184,8 @@ def test_cameras_of_another_size_are_refused(tmp_path):
     odd = next(sd for sd in sds if sd["token"] == "scene-0002_k1_CAM_BACK")
     odd["width"] = 1280
     path.write_text(json.dumps(sds))
-    with pytest.raises(LaptnetError, match=r"sample_data scene-0002_k1_CAM_BACK \(CAM_BACK, scene scene-0002\): image is 1280 x 900"):
+    with pytest.raises(LaptnetError, match=r"sample_data scene-0002_k1_CAM_BACK \(CAM_BACK, scene scene-0002\): image "
+                                           r"is 1280 x 900"):
         precompute_depth(root, VERSION, tmp_path / "o", progress=False)
     assert not (tmp_path / "o").exists()
 
@@ -264,7 +269,8 @@ def test_lidar_settings_validation():
 @pytest.mark.parametrize(
     "key, value, message",
     [
-        ("preprocessing", {"image_size": [1600, 900], "final_dim": [128, 352], "resize": 0.22, "crop": [0, 0, 100, 100]},
+        ("preprocessing",
+         {"image_size": [1600, 900], "final_dim": [128, 352], "resize": 0.22, "crop": [0, 0, 100, 100]},
          "key 'preprocessing.crop': box [0, 0, 100, 100] is 100 x 100 pixels"),
         ("preprocessing", {"image_size": [1600, 900], "final_dim": [128, 352], "resize": -1, "crop": [0, 48, 352, 176]},
          "key 'preprocessing.resize': must be a positive finite number"),

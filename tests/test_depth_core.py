@@ -28,7 +28,7 @@ def brute_force(points, cam_poses, Ks, final_dim, factor, min_depth=1.0):
     """
     f_h, f_w = final_dim
     maps, counts = [], []
-    for (rot, t), K in zip(cam_poses, Ks):
+    for (rot, t), K in zip(cam_poses, Ks, strict=True):
         image = [[math.inf] * f_w for _ in range(f_h)]
         count = 0
         for p in points:
@@ -44,7 +44,8 @@ def brute_force(points, cam_poses, Ks, final_dim, factor, min_depth=1.0):
         pooled = np.zeros((f_h // factor, f_w // factor))
         for r in range(f_h // factor):
             for c in range(f_w // factor):
-                block = [image[i][j] for i in range(r * factor, (r + 1) * factor) for j in range(c * factor, (c + 1) * factor)]
+                block = [image[i][j] for i in range(r * factor, (r + 1) * factor)
+                         for j in range(c * factor, (c + 1) * factor)]
                 best = min(block)
                 pooled[r, c] = 0.0 if best == math.inf else best
         maps.append(pooled)
@@ -77,7 +78,8 @@ def test_matches_brute_force_on_random_clouds_and_poses(seed):
     for factors in ([16], [8, 4], [1, 16]):
         # Split the cloud into two "sweeps" in the same frame: the result must not depend on it.
         half = len(points) // 2
-        maps, counts = depth_maps([(points[:half], np.eye(4)), (points[half:], np.eye(4))], mats, np.stack(Ks), FINAL, factors)
+        maps, counts = depth_maps([(points[:half], np.eye(4)), (points[half:], np.eye(4))], mats, np.stack(Ks), FINAL,
+                                  factors)
         for d in factors:
             ref, ref_counts = brute_force(points, poses, Ks, FINAL, d)
             assert maps[d].dtype == np.float16 and maps[d].shape == (n_cams, 128 // d, 352 // d)
@@ -146,7 +148,7 @@ def test_cell_borders_follow_the_floor_rule():
         ]
     )
     proj = project_points(pts, np.eye(4)[None], K[None], final)
-    assert sorted(zip(proj.row.tolist(), proj.col.tolist())) == [(0, 0), (0, 16), (16, 31)]
+    assert sorted(zip(proj.row.tolist(), proj.col.tolist(), strict=True)) == [(0, 0), (0, 16), (16, 31)]
     maps = pool_min_depth(proj, 1, final, [d])[d][0]
     expected = np.zeros((2, 4))
     expected[0, 1], expected[1, 1], expected[0, 0] = 4.0, 2.0, 2.0

@@ -36,7 +36,8 @@ def synth_depth(synth_root, tmp_path_factory):
 
 def _tables(root):
     vdir = Path(root) / VERSION
-    names = ("sample_data", "ego_pose", "calibrated_sensor", "sample_annotation", "sensor", "attribute", "instance", "category")
+    names = ("sample_data", "ego_pose", "calibrated_sensor", "sample_annotation", "sensor", "attribute", "instance",
+             "category")
     return {n: {r["token"]: r for r in json.loads((vdir / f"{n}.json").read_text())} for n in names}
 
 
@@ -69,13 +70,14 @@ def car_views(root, cameras):
             Kp = np.array([[r, 0, -x0], [0, r, -y0], [0, 0, 1]]) @ np.array(cs["camera_intrinsic"])
             r_ego, r_cam = Quaternion(ep["rotation"]).rotation_matrix, Quaternion(cs["rotation"]).rotation_matrix
 
-            def to_cam(p):
+            def to_cam(p, r_cam=r_cam, r_ego=r_ego, ep=ep, cs=cs):
                 return (r_cam.T @ (r_ego.T @ (np.asarray(p).T - np.c_[ep["translation"]]) - np.c_[cs["translation"]])).T
 
             boxes = []
             for a in anns:
-                w, l, h = a["size"]
-                local = np.array([[sx * l / 2, sy * w / 2, sz * h / 2] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+                w, length, h = a["size"]
+                local = np.array([[sx * length / 2, sy * w / 2, sz * h / 2]
+                                  for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
                 corners = to_cam(local @ Quaternion(a["rotation"]).rotation_matrix.T + a["translation"])
                 boxes.append((a, to_cam(np.array([a["translation"]]))[0], corners))
             for a, centre, corners in boxes:
@@ -108,7 +110,7 @@ def test_car_depth_is_its_near_face(synth_root, synth_depth):
     near = np.array([v[4] for v in views])
     centre = np.array([v[5] for v in views])
     inside = (got >= near - 0.15) & (got <= centre)
-    assert inside.mean() >= 0.9, list(zip(near, got, centre))
+    assert inside.mean() >= 0.9, list(zip(near, got, centre, strict=True))
     # Nearer to the near face than to the centre for most cars.
     frac = (got[inside] - near[inside]) / (centre[inside] - near[inside])
     assert np.median(frac) < 0.5
@@ -118,7 +120,7 @@ def test_more_sweeps_raise_coverage_and_static_cars_stay_put(synth_root, synth_d
     one, three = synth_depth(1), synth_depth(3)
     assert one.sample_tokens() == three.sample_tokens()
     cells1 = cells3 = 0
-    for a, b in zip(one, three):
+    for a, b in zip(one, three, strict=True):
         for d in (16, 8):
             # The key-frame points are a subset of the three sweeps: never deeper, never emptier.
             assert ((b.maps[d] <= a.maps[d]) | (a.maps[d] == 0)).all()
@@ -152,7 +154,8 @@ def test_synth_point_sets_match_the_devkit(synth_root):
     identity = ImagePreprocessing((W, H), (H, W), 1.0, (0, 0, W, H))  # K' = K: raw image pixels
     (points, global_from_lidar, _), = lidar_sweeps(ds, sample.data["LIDAR_TOP"], 1)
     cam_from_global, Ks = camera_geometry(ds, sample, identity)
-    for c, cam in enumerate(("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT")):
+    for c, cam in enumerate(("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK",
+                             "CAM_BACK_RIGHT")):
         dk_pts, dk_depth, _ = nusc.explorer.map_pointcloud_to_image(sample.data["LIDAR_TOP"], sample.data[cam])
         mat = cam_from_global[c] @ global_from_lidar
         p = points[:, :3].astype(np.float64) @ mat[:3, :3].T + mat[:3, 3]

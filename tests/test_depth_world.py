@@ -27,7 +27,8 @@ PLATE_SAMPLE, PLATE_DEPTH = "scene-0001_k1", 10.0
 
 
 def _rot_zyx(yaw, pitch, roll):
-    cz, sz, cy, sy, cx, sx = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    cz, sz, cy, sy = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    cx, sx = math.cos(roll), math.sin(roll)
     rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -105,17 +106,20 @@ def make_world(root: Path, n_ground=6000, n_wall=6000, seed=0, images=False) -> 
         for j, (tok, s_tok, key, dt) in enumerate(lidar):
             e_t, e_r = _ego(dt * 1e-6, x0)
             folder = "samples" if key else "sweeps"
-            sds.append({"token": tok, "sample_token": s_tok, "ego_pose_token": f"ep_{tok}", "calibrated_sensor_token": "c_LIDAR_TOP",
+            sds.append({"token": tok, "sample_token": s_tok, "ego_pose_token": f"ep_{tok}",
+                        "calibrated_sensor_token": "c_LIDAR_TOP",
                         "timestamp": t_base + dt, "fileformat": "pcd", "is_key_frame": key, "height": 0, "width": 0,
                         "filename": f"{folder}/LIDAR_TOP/{tok}.pcd.bin",
                         "prev": lidar[j - 1][0] if j else "", "next": lidar[j + 1][0] if j + 1 < len(lidar) else ""})
-            poses.append({"token": f"ep_{tok}", "timestamp": t_base + dt, "translation": e_t.tolist(), "rotation": _quat(e_r)})
+            poses.append({"token": f"ep_{tok}", "timestamp": t_base + dt, "translation": e_t.tolist(),
+                          "rotation": _quat(e_r)})
             # The static world, sampled afresh for every sweep (as a spinning LiDAR would).
             r = 40 * np.sqrt(rng.uniform(0, 1, n_ground))
             phi = rng.uniform(0, 2 * np.pi, n_ground)
             ground = np.column_stack([e_t[0] + r * np.cos(phi), e_t[1] + r * np.sin(phi), np.zeros(n_ground)])
             phi = rng.uniform(0, 2 * np.pi, n_wall)
-            wall = np.column_stack([centre[0] + 30 * np.cos(phi), centre[1] + 30 * np.sin(phi), rng.uniform(0, 5, n_wall)])
+            wall = np.column_stack([centre[0] + 30 * np.cos(phi), centre[1] + 30 * np.sin(phi),
+                                    rng.uniform(0, 5, n_wall)])
             world = np.concatenate([ground, wall, plate_pts])
             lidar_r, lidar_t = e_r @ LIDAR_R, e_r @ LIDAR_T + e_t  # lidar -> global
             local = (world - lidar_t) @ lidar_r  # R^T (p - t) row-wise
@@ -128,10 +132,13 @@ def make_world(root: Path, n_ground=6000, n_wall=6000, seed=0, images=False) -> 
                 dt = 500_000 * k + CAM_DT_US[name]
                 e_t, e_r = _ego(dt * 1e-6, x0)
                 ctok = f"{tok}_{name}"
-                sds.append({"token": ctok, "sample_token": tok, "ego_pose_token": f"ep_{ctok}", "calibrated_sensor_token": f"c_{name}",
-                            "timestamp": t_base + dt, "fileformat": "jpg", "is_key_frame": True, "height": 900, "width": 1600,
+                sds.append({"token": ctok, "sample_token": tok, "ego_pose_token": f"ep_{ctok}",
+                            "calibrated_sensor_token": f"c_{name}",
+                            "timestamp": t_base + dt, "fileformat": "jpg", "is_key_frame": True, "height": 900,
+                            "width": 1600,
                             "filename": f"samples/{name}/{ctok}.jpg", "prev": "", "next": ""})
-                poses.append({"token": f"ep_{ctok}", "timestamp": t_base + dt, "translation": e_t.tolist(), "rotation": _quat(e_r)})
+                poses.append({"token": f"ep_{ctok}", "timestamp": t_base + dt, "translation": e_t.tolist(),
+                              "rotation": _quat(e_r)})
                 if images:
                     import cv2
 
@@ -180,7 +187,8 @@ def devkit_chain_points(root, lidar_sd_token, cam_sd_token):
 def lidar_chain(root, sample_token, nsweeps):
     t = _tables(root)
     tok = next(sd["token"] for sd in t["sample_data"].values()
-               if sd["sample_token"] == sample_token and sd["is_key_frame"] and sd["calibrated_sensor_token"] == "c_LIDAR_TOP")
+               if sd["sample_token"] == sample_token and sd["is_key_frame"]
+               and sd["calibrated_sensor_token"] == "c_LIDAR_TOP")
     out = []
     while tok and len(out) < nsweeps:
         out.append(tok)
@@ -281,7 +289,8 @@ def test_plate_depth_at_its_projected_centre(run_world):
     r, c = int(60.13 // 16), int(179.586 // 16)
     assert m[16][cam, r, c] == np.float16(PLATE_DEPTH)
     # The plate spans +-1 m at 10 m: +-27.9 px; the 4-px cells well inside it all read 10 m.
-    block = m[4][cam, int((60.13 - 20) // 4) + 1 : int((60.13 + 20) // 4), int((179.586 - 20) // 4) + 1 : int((179.586 + 20) // 4)]
+    block = m[4][cam, int((60.13 - 20) // 4) + 1 : int((60.13 + 20) // 4),
+                 int((179.586 - 20) // 4) + 1 : int((179.586 + 20) // 4)]
     assert block.size > 50 and (block == np.float16(PLATE_DEPTH)).all()
 
 

@@ -7,7 +7,8 @@ import pytest
 
 pytestmark = pytest.mark.oracle
 
-nuscenes = pytest.importorskip("nuscenes", reason="the official nuscenes-devkit is not installed (pip install nuscenes-devkit)")
+nuscenes = pytest.importorskip("nuscenes", reason="the official nuscenes-devkit is not installed (pip install "
+                                                  "nuscenes-devkit)")
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +48,14 @@ def tables(synth_root):
     import json
 
     names = ("sample_data", "ego_pose", "calibrated_sensor", "sample_annotation")
-    return {n: {r["token"]: r for r in json.loads((synth_root / "v1.0-synth" / f"{n}.json").read_text())} for n in names}
+    vdir = synth_root / "v1.0-synth"
+    return {n: {r["token"]: r for r in json.loads((vdir / f"{n}.json").read_text())} for n in names}
 
 
 def _global_from_sensor(tables, sd_token):
     sd = tables["sample_data"][sd_token]
-    return _mat(tables["ego_pose"][sd["ego_pose_token"]]) @ _mat(tables["calibrated_sensor"][sd["calibrated_sensor_token"]])
+    calib = tables["calibrated_sensor"][sd["calibrated_sensor_token"]]
+    return _mat(tables["ego_pose"][sd["ego_pose_token"]]) @ _mat(calib)
 
 
 def test_get_sample_data_camera_boxes_match_an_independent_chain(nusc, tables):
@@ -108,7 +111,8 @@ def test_map_masks_near_the_ego(nusc, synth_root):
         assert mask.shape == (3, 200, 200)
         assert mask[0].mean() > 0.1 and mask[1].mean() > 0.03
         assert mask[0, 100, 100] == 1  # the ego stands on the drivable area
-        assert nmap.is_record_in_patch("drivable_area", nmap.drivable_area[0]["token"], (x - 50, y - 50, x + 50, y + 50))
+        assert nmap.is_record_in_patch("drivable_area", nmap.drivable_area[0]["token"],
+                                       (x - 50, y - 50, x + 50, y + 50))
 
 
 def test_map_pointcloud_to_image_matches_an_independent_projection(nusc, tables, synth_root):
@@ -122,7 +126,8 @@ def test_map_pointcloud_to_image_matches_an_independent_projection(nusc, tables,
     raw = np.fromfile(synth_root / tables["sample_data"][lid_tok]["filename"], dtype="<f4").reshape(-1, 5)
     m = np.linalg.inv(_global_from_sensor(tables, cam_tok)) @ _global_from_sensor(tables, lid_tok)
     cam = raw[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    K = np.array(tables["calibrated_sensor"][tables["sample_data"][cam_tok]["calibrated_sensor_token"]]["camera_intrinsic"])
+    calib = tables["calibrated_sensor"][tables["sample_data"][cam_tok]["calibrated_sensor_token"]]
+    K = np.array(calib["camera_intrinsic"])
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (cam @ K[0]) / cam[:, 2]
         v = (cam @ K[1]) / cam[:, 2]

@@ -18,8 +18,8 @@ from pyquaternion import Quaternion
 from handmade import VERSION, make_dataset
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.gt.stage import generate_gt
 from laptnet_cli.gt.format import GroundTruth
+from laptnet_cli.gt.stage import generate_gt
 
 CLASSES = ["vehicle", "human", "movable_object", "drivable_area", "walkway", "carpark_area"]
 GRID = GridConfig((-20.0, 20.0, 0.5), (-15.0, 15.0, 0.25))  # H = 80, W = 120: non-square, dx != dy
@@ -167,7 +167,8 @@ def expected_grids(root, sample_token, grid, min_visibility=0, version=VERSION,
         return xy @ rot.T
 
     for layer in layers:
-        tokens = [tok for r in m[layer] for tok in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
+        tokens = [tok for r in m[layer]
+                  for tok in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
         polys = []
         for tok in tokens:
             rec = poly_rec[tok]
@@ -279,7 +280,7 @@ def test_parquet_with_plain_pyarrow_and_npz_agree(world, tmp_path):
                 np.testing.assert_array_equal(npz[name][r_idx], raw)
     a, b = GroundTruth.open(tmp_path / "pq"), GroundTruth.open(tmp_path / "npz")
     assert a.tokens == b.tokens
-    for sa, sb in zip(a, b):
+    for sa, sb in zip(a, b, strict=True):
         assert sa.token == sb.token and sa.meta == sb.meta
         for name in CLASSES:
             np.testing.assert_array_equal(sa.grids[name], sb.grids[name])
@@ -376,7 +377,8 @@ def test_killed_subprocess_then_resume(world, tmp_path):
     """A real kill -9 between shards (the child stops itself right after writing the first shard)."""
     run(world, tmp_path / "ref", shard_size=1)
     args = _gen_gt_args(world, tmp_path / "killed", workers=1)
-    proc = subprocess.run([sys.executable, "-c", _gen_gt_dying("True"), *args], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", _gen_gt_dying("True"), *args], capture_output=True, text=True,
+                          timeout=120)
     assert proc.returncode == -9
     assert not (tmp_path / "killed" / "manifest.json").exists()
     assert len(_shard_bytes(tmp_path / "killed")) == 1
@@ -478,7 +480,7 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
         GroundTruth.open(tmp_path / "pred")
     pred = GroundTruth.open(tmp_path / "pred", expected_format=PRED_FORMAT)
     assert pred.format == "laptnet-pred" and pred.tokens == gt.tokens and pred.classes == gt.classes
-    for a, b in zip(pred, gt):
+    for a, b in zip(pred, gt, strict=True):
         assert a.meta == b.meta and all(np.array_equal(a.grids[c], b.grids[c]) for c in CLASSES)
     with pytest.raises(LaptnetError, match="expected format 'laptnet-pred', found 'laptnet-gt'"):
         GroundTruth.open(tmp_path / "gt", expected_format=PRED_FORMAT)

@@ -98,7 +98,8 @@ def test_box_half_outside_the_grid():
 def test_polygon_with_hole_edges_on_centres():
     # Square [-5, 5]^2 (centres -4.75..4.75: i, j in 90..109) minus the open hole (-1.75, 1.75)^2: the hole's
     # edge runs through centres, which stay set; the 6 x 6 centres strictly inside (-1.25..1.25) are cleared.
-    poly = shapely.Polygon(shapely.box(-5, -5, 5, 5).exterior.coords, [shapely.box(-1.75, -1.75, 1.75, 1.75).exterior.coords])
+    poly = shapely.Polygon(shapely.box(-5, -5, 5, 5).exterior.coords,
+                           [shapely.box(-1.75, -1.75, 1.75, 1.75).exterior.coords])
     expect = block(90, 110, 90, 110)
     expect[97:103, 97:103] = False
     got = rasterise([poly], DEFAULT)
@@ -109,7 +110,8 @@ def test_polygon_with_hole_edges_on_centres():
 def test_small_grid_against_pointwise_brute_force():
     grid = GridConfig((-4.0, 4.0, 0.5), (-3.0, 3.0, 0.25))
     shapes = [
-        shapely.Polygon([(-3.75, -2.875), (2.25, -1.125), (0.25, 2.875)], [[(-0.25, -0.625), (0.75, -0.625), (0.25, 0.375)]]),
+        shapely.Polygon([(-3.75, -2.875), (2.25, -1.125), (0.25, 2.875)],
+                        [[(-0.25, -0.625), (0.75, -0.625), (0.25, 0.375)]]),
         shapely.box(1.25, 0.125, 3.75, 2.625),
     ]
     np.testing.assert_array_equal(rasterise(shapes, grid), brute(shapes, grid))
@@ -188,7 +190,8 @@ def test_multipolygon_and_invalid_polygon_are_handled():
     bowtie = shapely.Polygon([(0, 0), (10, 10), (10, 0), (0, 10)])  # self-intersecting: repaired
     multi = shapely.MultiPolygon([shapely.box(-20, -20, -10, -15), shapely.box(20.25, 20.25, 30, 21)])
     geoms = [bowtie, multi]
-    np.testing.assert_array_equal(rasterise(geoms, DEFAULT), brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT))
+    np.testing.assert_array_equal(rasterise(geoms, DEFAULT),
+                                  brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT))
 
 
 def test_layers_in_one_pass_equal_separate_brute_force():
@@ -200,5 +203,6 @@ def test_layers_in_one_pass_equal_separate_brute_force():
     got = rasterise_layers(layers, DEFAULT)
     assert got.shape == (5, 200, 200)
     for k, geoms in enumerate(layers):
-        np.testing.assert_array_equal(got[k], brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT), err_msg=f"layer {k}")
+        np.testing.assert_array_equal(got[k], brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT),
+                                      err_msg=f"layer {k}")
     assert not got[2].any() and got.any()

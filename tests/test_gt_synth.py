@@ -12,8 +12,8 @@ import pytest
 from pyquaternion import Quaternion
 
 from laptnet_cli.conventions import GridConfig
-from laptnet_cli.gt.stage import generate_gt
 from laptnet_cli.gt.format import GroundTruth
+from laptnet_cli.gt.stage import generate_gt
 from test_gt_pipeline import _tables, assert_grid_equal, expected_grids
 
 VERSION = "v1.0-synth"

@@ -37,9 +37,11 @@ class MapBuilder:
             })
             tokens.append(tok)
         if layer == "drivable_area":
-            self.layers.setdefault(layer, []).append({"token": f"d{len(self.layers.get(layer, []))}", "polygon_tokens": tokens})
+            records = self.layers.setdefault(layer, [])
+            records.append({"token": f"d{len(records)}", "polygon_tokens": tokens})
         else:
-            self.layers.setdefault(layer, []).extend({"token": f"{layer}{i}", "polygon_token": t} for i, t in enumerate(tokens))
+            records = self.layers.setdefault(layer, [])
+            records.extend({"token": f"{layer}{i}", "polygon_token": t} for i, t in enumerate(tokens))
 
     def write(self, path):
         data = {"version": "1.3", "node": self.nodes, "polygon": self.polygons, "line": []}
@@ -99,7 +101,8 @@ def test_query_equals_brute_force_scan_on_random_maps(tmp_path):
     stored = m.polygons("walkway")
     for _ in range(60):
         c = rng.uniform(0, 2000, 2)
-        patch = shapely.affinity.rotate(box(c[0] - 50, c[1] - 50, c[0] + 50, c[1] + 50), rng.uniform(0, 180), origin=tuple(c))
+        patch = shapely.affinity.rotate(box(c[0] - 50, c[1] - 50, c[0] + 50, c[1] + 50), rng.uniform(0, 180),
+                                        origin=tuple(c))
         expected = [p for p in stored if p.intersects(patch)]
         got = m.query("walkway", patch)
         assert [p.wkb for p in got] == [p.wkb for p in expected]
@@ -115,7 +118,8 @@ def test_bad_map_files(tmp_path):
     bad.write_text(json.dumps({"version": "1.3", "polygon": []}))
     with pytest.raises(LaptnetError, match="top-level key 'node'"):
         MapExpansion(bad)
-    bad.write_text(json.dumps({"node": [], "polygon": [{"token": "p", "exterior_node_tokens": ["a", "b", "c"], "holes": []}],
+    bad.write_text(json.dumps({"node": [],
+                               "polygon": [{"token": "p", "exterior_node_tokens": ["a", "b", "c"], "holes": []}],
                                "walkway": [{"token": "w", "polygon_token": "p"}]}))
     with pytest.raises(LaptnetError, match="polygon p references unknown node a"):
         MapExpansion(bad).polygons("walkway")

@@ -15,7 +15,8 @@ def test_default_for_nuscenes_size_is_lss_eval():
     assert p.resize == 0.22
     assert p.crop == (0, 48, 352, 176)
     assert p.resized_size == (352, 198)
-    assert p.to_dict() == {"image_size": [1600, 900], "final_dim": [128, 352], "resize": 0.22, "crop": [0, 48, 352, 176]}
+    assert p.to_dict() == {"image_size": [1600, 900], "final_dim": [128, 352], "resize": 0.22,
+                           "crop": [0, 48, 352, 176]}
 
 
 def test_other_final_dim_and_given_resize():

@@ -83,7 +83,8 @@ def test_bev_frame_is_heading_only_lidar_ego_pose(root):
 def test_lidar_sweep_chain_and_min_distance(root):
     ds = NuScenesDataset(root, VERSION)
     pts = np.array([[0.5, 0, 0, 1, 0], [3, 4, 0, 2, 1], [10, 0, 0, 3, 2]])
-    for name in ["samples/LIDAR_TOP/scene-0001_lk1", "sweeps/LIDAR_TOP/scene-0001_lsweep", "samples/LIDAR_TOP/scene-0001_lk0"]:
+    for name in ["samples/LIDAR_TOP/scene-0001_lk1", "sweeps/LIDAR_TOP/scene-0001_lsweep",
+                 "samples/LIDAR_TOP/scene-0001_lk0"]:
         write_points(root / f"{name}.pcd.bin", pts)
     sweeps = lidar_sweeps(ds, "scene-0001_lk1", nsweeps=5, min_distance=1.0)
     assert [sd.token for _, _, sd in sweeps] == ["scene-0001_lk1", "scene-0001_lsweep", "scene-0001_lk0"]
@@ -176,7 +177,8 @@ def test_index_cache_serves_the_second_load_and_notices_edits(root, tmp_path, mo
     assert not first.from_cache and second.from_cache
     assert [s.token for s in second.samples()] == [s.token for s in first.samples()]
     assert np.array_equal(second.annotations("scene-0001_k0").size, first.annotations("scene-0001_k0").size)
-    assert second.sample_data("scene-0001_k1_cam").camera_intrinsic.tolist() == first.sample_data("scene-0001_k1_cam").camera_intrinsic.tolist()
+    token = "scene-0001_k1_cam"
+    assert second.sample_data(token).camera_intrinsic.tolist() == first.sample_data(token).camera_intrinsic.tolist()
     # an edited table is read again, not served from the stale index
     path = root / VERSION / "scene.json"
     scenes = json.loads(path.read_text())

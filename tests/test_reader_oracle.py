@@ -33,7 +33,8 @@ def test_samples_and_their_readings_match_the_devkit(both):
             pose = nusc.get("ego_pose", ref["ego_pose_token"])
             calib = nusc.get("calibrated_sensor", ref["calibrated_sensor_token"])
             assert sd.channel == ref["channel"] == channel and sd.filename == ref["filename"]
-            assert np.array_equal(sd.ego_translation, pose["translation"]) and np.array_equal(sd.ego_rotation, pose["rotation"])
+            assert np.array_equal(sd.ego_translation, pose["translation"])
+            assert np.array_equal(sd.ego_rotation, pose["rotation"])
             assert np.array_equal(sd.sensor_translation, calib["translation"])
             assert np.array_equal(sd.sensor_rotation, calib["rotation"])
             if ref["sensor_modality"] == "camera":
@@ -90,7 +91,9 @@ def test_splits_match_splits_json_and_map_polygons_match_the_devkit(both):
             theirs = [nmap.extract_polygon(r["polygon_token"]) for r in getattr(nmap, layer)]
             ours = m.polygons(layer)
             assert len(ours) == len(theirs)
-            assert all(a.equals(b) for a, b in zip(ours, theirs))
+            assert all(a.equals(b) for a, b in zip(ours, theirs, strict=True))
         theirs = [nmap.extract_polygon(t) for r in nmap.drivable_area for t in r["polygon_tokens"]]
-        assert all(a.equals(b) for a, b in zip(m.polygons("drivable_area"), theirs))
+        ours = m.polygons("drivable_area")
+        assert len(ours) == len(theirs) > 0  # a missing (or extra) polygon fails here, not silently in zip
+        assert all(a.equals(b) for a, b in zip(ours, theirs, strict=True))
         assert any(len(p.interiors) for p in m.polygons("drivable_area"))

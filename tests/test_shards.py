@@ -61,7 +61,8 @@ def test_interrupted_run_has_no_manifest_and_resume_is_byte_identical(tmp_path):
     w = ShardWriter(tmp_path / "cut", HEADER, ".parquet", plan)
     assert w.pending() == [1, 2, 3]
     run_all(tmp_path / "cut", plan)
-    for name in ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet", "part-00003.parquet", "manifest.json"]:
+    for name in ["part-00000.parquet", "part-00001.parquet", "part-00002.parquet", "part-00003.parquet",
+                 "manifest.json"]:
         assert (tmp_path / "cut" / name).read_bytes() == (tmp_path / "ref" / name).read_bytes(), name
     assert not list((tmp_path / "cut").glob(".part-*"))
 

@@ -52,7 +52,8 @@ class DB:
     def sd_of(self, sample_tok, channel):
         for sd in self.t["sample_data"]:
             cs = self.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            if sd["sample_token"] == sample_tok and sd["is_key_frame"] and self.get("sensor", cs["sensor_token"])["channel"] == channel:
+            sensor = self.get("sensor", cs["sensor_token"])
+            if sd["sample_token"] == sample_tok and sd["is_key_frame"] and sensor["channel"] == channel:
                 return sd
         raise KeyError(channel)
 
@@ -73,10 +74,11 @@ class DB:
 
 
 def inside_box(points, ann, inflate):
-    """Which global points lie inside an annotation box ([w, l, h], yaw-only) grown by ``inflate``."""
-    w, l, h = ann["size"]
+    """Which global points lie inside an annotation box ([w, length, h], yaw-only) grown by ``inflate``."""
+    w, length, h = ann["size"]
     local = (points - np.asarray(ann["translation"])) @ rot(ann["rotation"])  # R^T p
-    return (np.abs(local[:, 0]) <= l / 2 + inflate) & (np.abs(local[:, 1]) <= w / 2 + inflate) & (np.abs(local[:, 2]) <= h / 2 + inflate)
+    return ((np.abs(local[:, 0]) <= length / 2 + inflate) & (np.abs(local[:, 1]) <= w / 2 + inflate)
+            & (np.abs(local[:, 2]) <= h / 2 + inflate))
 
 
 @pytest.fixture(scope="module")
@@ -137,11 +139,11 @@ def test_lidar_sweeps_chain_and_point_to_next_key_frame(db):
             chain.append(db.get("sample_data", chain[-1]["prev"]))
         chain = chain[::-1]
         ts = [c["timestamp"] for c in chain]
-        assert all(b > a for a, b in zip(ts, ts[1:]))
+        assert all(b > a for a, b in zip(ts[:-1], ts[1:], strict=True))
         assert np.allclose(np.diff(ts), 50_000, atol=1_000)  # 20 Hz
         keys = [n for n, c in enumerate(chain) if c["is_key_frame"]]
         assert len(keys) == len(samples)
-        assert all(b - a == 10 for a, b in zip(keys, keys[1:]))  # 9 sweeps between key frames
+        assert all(b - a == 10 for a, b in zip(keys[:-1], keys[1:], strict=True))  # 9 sweeps between key frames
         sample_ts = {s["token"]: s["timestamp"] for s in samples}
         for c in chain:  # a sweep belongs to the next key frame at or after it
             assert sample_ts[c["sample_token"]] >= c["timestamp"]
@@ -245,7 +247,7 @@ def test_map_expansion_schema_and_holes(db, synth_root):
         nodes = {n["token"]: (n["x"], n["y"]) for n in m["node"]}
         polys = {p["token"]: p for p in m["polygon"]}
 
-        def shape(ptok):
+        def shape(ptok, polys=polys, nodes=nodes):
             p = polys[ptok]
             return Polygon([nodes[n] for n in p["exterior_node_tokens"]],
                            [[nodes[n] for n in h["node_tokens"]] for h in p["holes"]])
@@ -270,7 +272,8 @@ def map_layers(m) -> dict:
 
     def shape(ptok):
         p = polys[ptok]
-        return Polygon([nodes[n] for n in p["exterior_node_tokens"]], [[nodes[n] for n in h["node_tokens"]] for h in p["holes"]])
+        return Polygon([nodes[n] for n in p["exterior_node_tokens"]],
+                       [[nodes[n] for n in h["node_tokens"]] for h in p["holes"]])
 
     out = {}
     for layer in ("drivable_area", "road_segment", "lane", "ped_crossing", "walkway", "carpark_area"):
@@ -309,6 +312,7 @@ def test_zebra_stripes_lie_inside_the_crossing_polygons(all_towns):
     """Raster labels (camera colours, LiDAR intensity) agree with the map: every CROSSING pixel
     centre lies inside a ped_crossing polygon of the JSON, and each crossing is about half striped."""
     import shapely
+
     from laptnet_cli.synth.layout import CROSSING, RASTER_RES
 
     for loc, (town, m) in all_towns.items():
@@ -402,8 +406,8 @@ def test_visible_box_centres_land_on_their_pixels(db, worlds):
 
 
 def test_drivable_ground_has_drivable_colour(db, worlds, synth_root):
-    from laptnet_cli.synth.render import PALETTE
     from laptnet_cli.synth.layout import DRIVABLE
+    from laptnet_cli.synth.render import PALETTE
     from laptnet_cli.synth.writer import camera_frame
 
     w = worlds[0]
@@ -411,8 +415,10 @@ def test_drivable_ground_has_drivable_colour(db, worlds, synth_root):
     m = json.loads((synth_root / "maps" / "expansion" / f"{w.location}.json").read_text())
     nodes = {n["token"]: (n["x"], n["y"]) for n in m["node"]}
     polys = {p["token"]: p for p in m["polygon"]}
-    shape = lambda t: Polygon([nodes[n] for n in polys[t]["exterior_node_tokens"]],  # noqa: E731
-                              [[nodes[n] for n in h["node_tokens"]] for h in polys[t]["holes"]])
+    def shape(t):
+        return Polygon([nodes[n] for n in polys[t]["exterior_node_tokens"]],
+                       [[nodes[n] for n in h["node_tokens"]] for h in polys[t]["holes"]])
+
     drivable = [shape(t) for r in m["drivable_area"] for t in r["polygon_tokens"]]
     crossings = [shape(r["polygon_token"]) for r in m["ped_crossing"]]
     palette = {k: np.array(v) * 255 for k, v in PALETTE.items()}
@@ -469,8 +475,11 @@ def test_descriptions_conditions_night_darker_rain_fewer_points(db, worlds, synt
         w.rain = True
     assert len(wet) < 0.92 * len(dry)  # ~15 % of returns lost (more at long range), droplets added
     # rain images are blurrier: less high-frequency energy than dry day images of the same size
-    lap = lambda scene: np.mean([cv2.Laplacian(cv2.imread(str(synth_root / db.sd_of(s["token"], "CAM_FRONT")["filename"]), 0),  # noqa: E731
-                                               cv2.CV_64F).var() for s in db.scene_samples(scene)])
+    def lap(scene):
+        images = [cv2.imread(str(synth_root / db.sd_of(s["token"], "CAM_FRONT")["filename"]), 0)
+                  for s in db.scene_samples(scene)]
+        return np.mean([cv2.Laplacian(image, cv2.CV_64F).var() for image in images])
+
     assert lap(rain) < lap(day)
 
 
@@ -479,7 +488,9 @@ def test_closed_ring_heading_is_continuous_at_the_seam():
     from laptnet_cli.synth.actors import Path as Track
 
     square = Track(np.array([[0.0, 0], [4, 0], [4, 4], [0, 4], [0, 0]]), closed=True)  # CCW, 16 m
-    wrap = lambda a: (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    def wrap(a):
+        return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
     _, yaw = square.at(np.array([0.0, 16.0, 2.0, 15.999]))
     assert np.allclose(wrap(yaw[:2]), -np.pi / 4)  # the corner at the seam: between -90 and 0 degrees
     assert np.isclose(wrap(yaw[2]), 0.0)  # mid first side

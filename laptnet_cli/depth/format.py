@@ -92,7 +92,7 @@ class DepthMaps:
         self._cached = (None, None)
 
     @classmethod
-    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = True) -> "DepthMaps":
+    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = True) -> DepthMaps:
         """Open a finished folder: read the manifest, compare its preprocessing with ``preprocessing``
         (when given) and (by default) check every shard's sha256. ``factors`` None: all recorded."""
         manifest = read_manifest(out, FORMAT)
@@ -101,7 +101,8 @@ class DepthMaps:
             if key not in manifest:
                 raise LaptnetError(f"{where}: missing key '{key}'")
         if manifest["dtype"] != DTYPE:
-            raise LaptnetError(f"{where}: key 'dtype': '{manifest['dtype']}' is not supported (this tool reads {DTYPE})")
+            raise LaptnetError(f"{where}: key 'dtype': '{manifest['dtype']}' is not supported (this tool reads "
+                               f"{DTYPE})")
         cameras = manifest["cameras"]
         if not isinstance(cameras, list) or not cameras or not all(isinstance(c, str) and c for c in cameras):
             raise LaptnetError(f"{where}: key 'cameras' must be a non-empty list of channel names, got {cameras!r}")
@@ -135,7 +136,8 @@ class DepthMaps:
     def _read_shard(self, k: int) -> list:
         shard = self.manifest["shards"][k]
         path = self.out / shard["file"]
-        table = read_parquet_columns(path, ["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors])
+        columns = ["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors]
+        table = read_parquet_columns(path, columns)
         n_cams = len(self.cameras)
         if table.num_rows != shard["rows"] or table.num_rows % n_cams:
             raise LaptnetError(f"{path}: {table.num_rows} rows, the manifest says {shard['rows']}")
@@ -145,7 +147,9 @@ class DepthMaps:
             raise LaptnetError(f"{path}: rows are not grouped by sample in the camera order {', '.join(self.cameras)}")
         counts = table.column("n_points").to_numpy().reshape(-1, n_cams)
         maps = {
-            d: _decode(table.column(f"depth_{d}"), self.shape(d), path, d).astype(self.dtype).reshape((-1,) + self.shape(d))
+            d: _decode(table.column(f"depth_{d}"), self.shape(d), path, d)
+            .astype(self.dtype)
+            .reshape((-1,) + self.shape(d))
             for d in self.factors
         }
         return [

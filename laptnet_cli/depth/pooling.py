@@ -33,7 +33,7 @@ class Projected:
     z: np.ndarray  # (M,) float64 camera depth (> min_depth)
 
     @staticmethod
-    def concatenate(parts) -> "Projected":
+    def concatenate(parts) -> Projected:
         parts = list(parts)
         return Projected(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("cam", "row", "col", "z")))
 
@@ -47,7 +47,7 @@ def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: fl
     """
     pts = np.asarray(points)[:, :3].astype(np.float64, copy=False)
     mats = np.asarray(cam_from_points, dtype=np.float64).reshape(-1, 4, 4)
-    K = np.asarray(intrinsics, dtype=np.float64).reshape(-1, 3, 3)  # noqa: N806
+    K = np.asarray(intrinsics, dtype=np.float64).reshape(-1, 3, 3)
     if len(K) != len(mats):
         raise ValueError(f"{len(mats)} camera transforms but {len(K)} intrinsics")
     f_h, f_w = final_dim

@@ -31,7 +31,8 @@ class DepthStage(ShardedStage):
         dataset.require_key_frames(samples, (LIDAR_CHANNEL,) + CAMERA_CHANNELS,
                                    "depth maps need LIDAR_TOP and all six cameras")
         cam0 = dataset.channel_data(samples[0].token, CAMERA_CHANNELS[0])
-        self.preprocessing = ImagePreprocessing.lss_eval((cam0.width, cam0.height), self.final_dim, self.resize, self.crop)
+        size = (cam0.width, cam0.height)
+        self.preprocessing = ImagePreprocessing.lss_eval(size, self.final_dim, self.resize, self.crop)
         for sample in samples:  # every camera of every sample, before anything is written
             for channel in CAMERA_CHANNELS:
                 check_image_size(dataset.channel_data(sample.token, channel), sample, self.preprocessing.image_size)

@@ -64,7 +64,7 @@ def pack_grids(grids: np.ndarray) -> np.ndarray:
     return np.packbits(grids.reshape(len(grids), -1), axis=1)
 
 
-def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:  # noqa: N803 - the spec's names
+def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:
     """Packed uint8 rows (N, ceil(H*W/8)) -> bool (N, H, W) (big-endian bits, row-major)."""
     packed = np.asarray(packed, dtype=np.uint8)
     flat = np.unpackbits(packed.reshape(len(packed), -1), axis=1, count=H * W)
@@ -108,7 +108,9 @@ def arrow_table(meta: dict, packed: dict, classes):
     """The Parquet shard's table: metadata columns, then one ``binary`` column per class (spec §3)."""
     import pyarrow as pa
 
-    columns = {name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS}
+    columns = {
+        name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS
+    }
     for name in classes:
         columns[name] = fixed_binary_column(packed[name])
     return pa.table(columns)
@@ -186,7 +188,8 @@ def read_shard(path, classes, nbytes: int, columns=None) -> dict:
                 for name in wanted_classes:
                     value = npz[name]
                     if value.dtype != np.uint8 or value.ndim != 2 or value.shape[1] != nbytes:
-                        raise LaptnetError(f"{path}: '{name}' must be uint8 (N, {nbytes}), got {value.dtype} {value.shape}")
+                        raise LaptnetError(f"{path}: '{name}' must be uint8 (N, {nbytes}), got {value.dtype} "
+                                           f"{value.shape}")
                     packed[name] = value
     except LaptnetError:
         raise
@@ -230,7 +233,8 @@ class GroundTruth:
             raise LaptnetError(f"{where}: key 'min_visibility' must be a whole number >= 0, got {min_visibility!r}")
         self.min_visibility = min_visibility
         if manifest.get("packing", PACKING) != PACKING:
-            raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads {PACKING})")
+            raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads "
+                               f"{PACKING})")
         self.H, self.W = self.grid.H, self.grid.W
         self.nbytes = packed_bytes(self.grid)
         self.files = [self.out / s["file"] for s in manifest["shards"]]
@@ -240,7 +244,7 @@ class GroundTruth:
         self._cached = (None, None)  # (shard number, read_shard result)
 
     @classmethod
-    def open(cls, out, verify: bool = True, expected_format: str = GT_FORMAT) -> "GroundTruth":
+    def open(cls, out, verify: bool = True, expected_format: str = GT_FORMAT) -> GroundTruth:
         """Open ``out``: read the manifest and (by default) check every shard's sha256 against it.
 
         ``expected_format``: :data:`GT_FORMAT` (gen-gt) or :data:`PRED_FORMAT` (eval's predictions).

@@ -67,7 +67,7 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
         keep = np.asarray(boxes.visibility) >= min_visibility
         corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
-        categories = [c for c, k in zip(boxes.category, keep) if k]
+        categories = [c for c, k in zip(boxes.category, keep, strict=True) if k]
     expansion = dataset.map(sample.location) if len(box_classes) < len(classes) else None
     for name in classes:
         if name in BOX_CLASSES:
@@ -77,7 +77,7 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
             layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
     # Map polygons were validated (invalid ones repaired) when the map was loaded; boxes are checked.
     valid = [name not in BOX_CLASSES for name in classes]
-    return dict(zip(classes, rasterise_layers(layers, grid, valid)))
+    return dict(zip(classes, rasterise_layers(layers, grid, valid), strict=True))
 
 
 def prepare_map_layers(dataset, samples, classes) -> dict:

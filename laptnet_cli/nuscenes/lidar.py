@@ -24,7 +24,8 @@ def load_lidar_points(path) -> np.ndarray:
         raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
     if len(raw) % RECORD_BYTES:
         raise LaptnetError(
-            f"{path}: truncated or not a .pcd.bin ({len(raw)} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 per point)"
+            f"{path}: truncated or not a .pcd.bin ({len(raw)} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 "
+            "per point)"
         )
     points = np.frombuffer(raw, dtype="<f4").reshape(-1, 5)
     if not np.isfinite(points).all():

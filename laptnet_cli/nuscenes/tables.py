@@ -15,9 +15,9 @@ import json
 import os
 import pickle
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Optional
 
 import numpy as np
 
@@ -81,7 +81,7 @@ class SampleData:
     ego_rotation: np.ndarray
     sensor_translation: np.ndarray
     sensor_rotation: np.ndarray
-    camera_intrinsic: Optional[np.ndarray]
+    camera_intrinsic: np.ndarray | None
 
     def global_from_ego(self) -> np.ndarray:
         """4x4 ego -> global at this reading's timestamp."""
@@ -152,7 +152,8 @@ def _vectors(path: Path, records: list, name: str, length: int) -> np.ndarray:
 def _timestamp(path: Path, rec: dict) -> int:
     value = rec["timestamp"]
     if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
-        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field 'timestamp' must be an integer (microseconds)")
+        raise LaptnetError(f"{path}: record {rec.get('token', '?')} field 'timestamp' must be an integer "
+                           "(microseconds)")
     return int(value)
 
 
@@ -164,7 +165,7 @@ def _no_key_frame(sample: Sample, channel: str, why: str = "") -> LaptnetError:
 CACHE_FORMAT = 2
 
 
-def index_cache_path(version_dir: Path) -> Optional[Path]:
+def index_cache_path(version_dir: Path) -> Path | None:
     """Where the index of a version folder is cached, or None when caching is off.
 
     ``$LAPTNET_CACHE_DIR`` (default ``~/.cache/laptnet``; empty string: no cache). The key covers
@@ -271,10 +272,11 @@ class NuScenesDataset:
         self._calib = {}
         calib_t = _vectors(path, calibs, "translation", 3)
         calib_q = _vectors(path, calibs, "rotation", 4)
-        for rec, t, q in zip(calibs, calib_t, calib_q):
+        for rec, t, q in zip(calibs, calib_t, calib_q, strict=True):
             sensor = sensor_by_token.get(rec["sensor_token"])
             if sensor is None:
-                raise LaptnetError(f"{path}: record {rec['token']} references unknown sensor_token {rec['sensor_token']}")
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown sensor_token "
+                                   f"{rec['sensor_token']}")
             intrinsic = rec.get("camera_intrinsic") or None
             if intrinsic is not None:
                 intrinsic = np.asarray(intrinsic, dtype=np.float64)
@@ -304,14 +306,16 @@ class NuScenesDataset:
     def _index_sample_data(self) -> None:
         path, records = self._table(
             "sample_data",
-            ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame", "filename"),
+            ("token", "sample_token", "ego_pose_token", "calibrated_sensor_token", "timestamp", "is_key_frame",
+             "filename"),
         )
         kept = {}
         for rec in records:
             calib = self._calib.get(rec["calibrated_sensor_token"])
             if calib is None:
                 raise LaptnetError(
-                    f"{path}: record {rec['token']} references unknown calibrated_sensor_token {rec['calibrated_sensor_token']}"
+                    f"{path}: record {rec['token']} references unknown calibrated_sensor_token "
+                    f"{rec['calibrated_sensor_token']}"
                 )
             if rec["is_key_frame"] or calib[0] == LIDAR_CHANNEL:
                 _timestamp(path, rec)
@@ -327,7 +331,8 @@ class NuScenesDataset:
         del poses
         for rec in kept.values():
             if rec["ego_pose_token"] not in self._pose_row:
-                raise LaptnetError(f"{path}: record {rec['token']} references unknown ego_pose_token {rec['ego_pose_token']}")
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown ego_pose_token "
+                                   f"{rec['ego_pose_token']}")
         self._sample_data = kept
         self._key_frames: dict[str, dict] = {}
         for rec in kept.values():
@@ -350,11 +355,13 @@ class NuScenesDataset:
             vis = rec.get("visibility_token", "") or ""
             if vis:
                 if not str(vis).isdigit():
-                    raise LaptnetError(f"{path}: record {rec['token']} visibility_token '{vis}' is not '' or an integer")
+                    raise LaptnetError(f"{path}: record {rec['token']} visibility_token '{vis}' is not '' or an "
+                                       "integer")
                 self._ann_visibility[i] = int(vis)
             category = self._instance_category.get(rec["instance_token"])
             if category is None:
-                raise LaptnetError(f"{path}: record {rec['token']} references unknown instance_token {rec['instance_token']}")
+                raise LaptnetError(f"{path}: record {rec['token']} references unknown instance_token "
+                                   f"{rec['instance_token']}")
             self._ann_token.append(rec["token"])
             self._ann_instance.append(rec["instance_token"])
             self._ann_category.append(category)
@@ -409,7 +416,7 @@ class NuScenesDataset:
         """Split names that apply to this version (from splits.json or the official lists)."""
         return list(split_lists(self.version_dir, self.version))
 
-    def samples(self, splits: Optional[Iterable[str]] = None) -> list[Sample]:
+    def samples(self, splits: Iterable[str] | None = None) -> list[Sample]:
         """Key frames ordered by scene name, then timestamp; only the given splits when set."""
         if splits is None:
             return list(self._ordered)
@@ -417,11 +424,12 @@ class NuScenesDataset:
         known = set(self.split_names)
         for name in wanted:
             if name not in known:
-                raise LaptnetError(f"--split: unknown split '{name}' for {self.version} (known: {', '.join(sorted(known))})")
+                raise LaptnetError(f"--split: unknown split '{name}' for {self.version} (known: "
+                                   f"{', '.join(sorted(known))})")
         wanted_set = set(wanted)
         return [s for s in self._ordered if s.split in wanted_set]
 
-    def selected_samples(self, splits: Optional[Iterable[str]] = None) -> list[Sample]:
+    def selected_samples(self, splits: Iterable[str] | None = None) -> list[Sample]:
         """:meth:`samples`, refusing a selection that holds none (what every stage runs on)."""
         samples = self.samples(splits)
         if not samples:

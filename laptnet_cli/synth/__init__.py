@@ -17,11 +17,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.synth.layout import LOCATIONS
+from laptnet_cli.synth.world import CONDITION_CYCLE
 
 __all__ = ["generate_dataset", "make_config", "LOCATIONS", "CONDITION_CYCLE"]
-
-from laptnet_cli.synth.layout import LOCATIONS  # noqa: E402
-from laptnet_cli.synth.world import CONDITION_CYCLE  # noqa: E402
 
 
 def make_config(*, version: str = "v1.0-synth", seed: int = 0, scenes: int = 4, samples_per_scene: int = 8,

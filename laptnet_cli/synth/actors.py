@@ -132,7 +132,7 @@ class Actor:
 
 def _parts(category: str, size: np.ndarray, rng: np.random.Generator, parked: bool = False) -> np.ndarray:
     """Drawing parts of an actor inside its box (object frame: x along length, z up from 0)."""
-    w, l, h = size
+    w, ln, h = size
     rows = []
 
     def part(cx, cy, z0, z1, hl, hw, colour, refl):
@@ -140,42 +140,42 @@ def _parts(category: str, size: np.ndarray, rng: np.random.Generator, parked: bo
 
     if category in ("vehicle.car",):
         paint = VEHICLE_PAINTS[rng.integers(len(VEHICLE_PAINTS))]
-        part(0, 0, 0.0, 0.22 * h, 0.42 * l, 0.46 * w, TYRE, 8)
-        part(0, 0, 0.22 * h, 0.6 * h, 0.5 * l, 0.5 * w, paint, 35)
-        part(-0.06 * l, 0, 0.6 * h, h, 0.27 * l, 0.45 * w, GLASS * 0.6 + paint * 0.4, 12)
+        part(0, 0, 0.0, 0.22 * h, 0.42 * ln, 0.46 * w, TYRE, 8)
+        part(0, 0, 0.22 * h, 0.6 * h, 0.5 * ln, 0.5 * w, paint, 35)
+        part(-0.06 * ln, 0, 0.6 * h, h, 0.27 * ln, 0.45 * w, GLASS * 0.6 + paint * 0.4, 12)
     elif category in ("vehicle.truck", "vehicle.construction"):
         paint = VEHICLE_PAINTS[rng.integers(len(VEHICLE_PAINTS))] if category == "vehicle.truck" else HIVIS
-        part(0, 0, 0.0, 0.16 * h, 0.45 * l, 0.46 * w, TYRE, 8)
-        part(0.39 * l, 0, 0.16 * h, 0.78 * h, 0.11 * l, 0.5 * w, paint, 30)  # cab
-        part(0.39 * l, 0, 0.78 * h, 0.92 * h, 0.1 * l, 0.47 * w, GLASS, 10)
-        part(-0.11 * l, 0, 0.16 * h, h, 0.39 * l, 0.5 * w, np.array([0.8, 0.8, 0.78]) * 0.7 + paint * 0.3, 40)
+        part(0, 0, 0.0, 0.16 * h, 0.45 * ln, 0.46 * w, TYRE, 8)
+        part(0.39 * ln, 0, 0.16 * h, 0.78 * h, 0.11 * ln, 0.5 * w, paint, 30)  # cab
+        part(0.39 * ln, 0, 0.78 * h, 0.92 * h, 0.1 * ln, 0.47 * w, GLASS, 10)
+        part(-0.11 * ln, 0, 0.16 * h, h, 0.39 * ln, 0.5 * w, np.array([0.8, 0.8, 0.78]) * 0.7 + paint * 0.3, 40)
     elif category == "vehicle.bus.rigid":
         paint = np.array([[0.8, 0.15, 0.1], [0.95, 0.95, 0.92], [0.1, 0.5, 0.3]])[rng.integers(3)]
-        part(0, 0, 0.0, 0.12 * h, 0.46 * l, 0.46 * w, TYRE, 8)
-        part(0, 0, 0.12 * h, 0.45 * h, 0.5 * l, 0.5 * w, paint, 35)
-        part(0, 0, 0.45 * h, 0.8 * h, 0.49 * l, 0.49 * w, GLASS, 12)
-        part(0, 0, 0.8 * h, h, 0.5 * l, 0.5 * w, paint, 35)
+        part(0, 0, 0.0, 0.12 * h, 0.46 * ln, 0.46 * w, TYRE, 8)
+        part(0, 0, 0.12 * h, 0.45 * h, 0.5 * ln, 0.5 * w, paint, 35)
+        part(0, 0, 0.45 * h, 0.8 * h, 0.49 * ln, 0.49 * w, GLASS, 12)
+        part(0, 0, 0.8 * h, h, 0.5 * ln, 0.5 * w, paint, 35)
     elif category in ("vehicle.motorcycle", "vehicle.bicycle"):
         frame = VEHICLE_PAINTS[rng.integers(len(VEHICLE_PAINTS))]
         if parked:
-            part(0, 0, 0.0, 0.75 * h, 0.5 * l, 0.3 * w, frame, 25)
+            part(0, 0, 0.0, 0.75 * h, 0.5 * ln, 0.3 * w, frame, 25)
         else:
-            part(0, 0, 0.0, 0.55 * h, 0.5 * l, 0.3 * w, frame, 25)
+            part(0, 0, 0.0, 0.55 * h, 0.5 * ln, 0.3 * w, frame, 25)
             rider = CLOTHES[rng.integers(len(CLOTHES))]
-            part(-0.05 * l, 0, 0.55 * h, h, 0.18 * l, 0.5 * w, rider, 15)
+            part(-0.05 * ln, 0, 0.55 * h, h, 0.18 * ln, 0.5 * w, rider, 15)
     elif category.startswith("human."):
         top = HIVIS if "construction" in category else CLOTHES[rng.integers(len(CLOTHES))]
         legs = CLOTHES[rng.integers(len(CLOTHES))] * 0.7
-        part(0, 0, 0.0, 0.48 * h, 0.3 * l, 0.36 * w, legs, 12)
-        part(0, 0, 0.48 * h, 0.86 * h, 0.42 * l, 0.5 * w, top, 15)
-        part(0, 0, 0.86 * h, h, 0.22 * l, 0.22 * w, np.array([0.75, 0.58, 0.45]), 10)
+        part(0, 0, 0.0, 0.48 * h, 0.3 * ln, 0.36 * w, legs, 12)
+        part(0, 0, 0.48 * h, 0.86 * h, 0.42 * ln, 0.5 * w, top, 15)
+        part(0, 0, 0.86 * h, h, 0.22 * ln, 0.22 * w, np.array([0.75, 0.58, 0.45]), 10)
     elif category == "movable_object.trafficcone":
-        part(0, 0, 0.0, 0.07 * h, 0.5 * l, 0.5 * w, CONE * 0.6, 40)
-        part(0, 0, 0.07 * h, h, 0.26 * l, 0.26 * w, CONE, 110)
+        part(0, 0, 0.0, 0.07 * h, 0.5 * ln, 0.5 * w, CONE * 0.6, 40)
+        part(0, 0, 0.07 * h, h, 0.26 * ln, 0.26 * w, CONE, 110)
     elif category == "movable_object.barrier":
-        part(0, 0, 0.0, h, 0.5 * l, 0.5 * w, np.array([0.95, 0.95, 0.9]) if rng.random() < 0.5 else CONE, 70)
+        part(0, 0, 0.0, h, 0.5 * ln, 0.5 * w, np.array([0.95, 0.95, 0.9]) if rng.random() < 0.5 else CONE, 70)
     else:  # pushable_pullable: a wheelie bin
-        part(0, 0, 0.0, h, 0.5 * l, 0.5 * w, np.array([0.15, 0.35, 0.2]), 20)
+        part(0, 0, 0.0, h, 0.5 * ln, 0.5 * w, np.array([0.15, 0.35, 0.2]), 20)
     return np.asarray(rows, dtype=np.float64)
 
 
@@ -250,7 +250,8 @@ class Ego:
     def arc(self, t):
         t = np.asarray(t, dtype=np.float64)
         w = 0.45
-        return self.s0 + self.speed * t + self.wobble * self.speed / w * (np.sin(w * t + self.phase[0]) - np.sin(self.phase[0]))
+        return (self.s0 + self.speed * t
+                + self.wobble * self.speed / w * (np.sin(w * t + self.phase[0]) - np.sin(self.phase[0])))
 
     def pose(self, t):
         """Ego x, y (T, 2), yaw, pitch, roll (T,) at scene times t (seconds). z is 0 (2-D localisation)."""
@@ -283,7 +284,9 @@ def _overlap(ca, ya, ha, cb, yb, hb, margin: float) -> bool:
     vb = np.stack([-ub[:, 1], ub[:, 0]], -1)
     separated = np.zeros(len(d), bool)
     for axis in (ua, va, ub, vb):
-        dot = lambda a: np.abs(np.sum(a * axis, axis=1))  # noqa: E731
+        def dot(a, axis=axis):
+            return np.abs(np.sum(a * axis, axis=1))
+
         ra = ha[0] * dot(ua) + ha[1] * dot(va)
         rb = hb[0] * dot(ub) + hb[1] * dot(vb)
         separated |= dot(d) > ra + rb + margin
@@ -314,7 +317,8 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray) 
         tracks.append((xy_t, yaw_t, half))
         return True
 
-    near = lambda pts, r: np.hypot(*(pts[:, :2] - centre).T) < r  # noqa: E731
+    def near(pts, r):
+        return np.hypot(*(pts[:, :2] - centre).T) < r
 
     # Construction zone: a run of kerb slots with cones, barriers, a worker and a machine.
     slots = town.kerb_slots
@@ -328,12 +332,14 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray) 
         fwd = np.array([np.cos(yaw), np.sin(yaw)])
         for j in sorted({run[0], run[-1]}):
             for d in (-2.5, 0.0, 2.5):
-                accept(_make("movable_object.trafficcone", rng, Path(np.array([slots[j, :2] + fwd * d]))), ego_margin=0.3)
+                cone = _make("movable_object.trafficcone", rng, Path(np.array([slots[j, :2] + fwd * d])))
+                accept(cone, ego_margin=0.3)
         accept(_make("movable_object.barrier", rng, Path(np.array([slots[run[0], :2] - fwd * 3.6])), yaw_offset=yaw),
                ego_margin=0.3)
         if len(run) >= 3:
             mid = (slots[run[1], :2] + slots[run[-2], :2]) / 2
-            accept(_make("vehicle.construction", rng, Path(np.array([mid])), parked=True, yaw_offset=yaw), ego_margin=0.5)
+            machine = _make("vehicle.construction", rng, Path(np.array([mid])), parked=True, yaw_offset=yaw)
+            accept(machine, ego_margin=0.5)
             accept(_make("human.pedestrian.construction_worker", rng, Path(np.array([slots[run[-1], :2] + fwd * 3.8])),
                          yaw_offset=yaw + np.pi), ego_margin=0.3)
 
@@ -353,8 +359,8 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray) 
         if rng.random() > 0.6:
             continue
         x, y, yaw = bays[j]
-        accept(_make("vehicle.car", rng, Path(np.array([[x, y]])), yaw_offset=yaw + (np.pi if rng.random() < 0.5 else 0),
-                     parked=True), ego_margin=0.3)
+        flip = np.pi if rng.random() < 0.5 else 0  # drawn before _make draws, as the arguments were
+        accept(_make("vehicle.car", rng, Path(np.array([[x, y]])), yaw_offset=yaw + flip, parked=True), ego_margin=0.3)
 
     # Moving traffic on random routes starting near the drive.
     nu, nv = town.grid_shape
@@ -366,7 +372,8 @@ def populate(town: Town, ego: Ego, rng: np.random.Generator, times: np.ndarray) 
     while n_moving < want and tries < 60:
         tries += 1
         r = rng.random()
-        cat = "vehicle.car" if r < 0.72 else "vehicle.truck" if r < 0.82 else "vehicle.bus.rigid" if r < 0.9 else "vehicle.motorcycle"
+        cat = ("vehicle.car" if r < 0.72 else "vehicle.truck" if r < 0.82 else "vehicle.bus.rigid" if r < 0.9
+               else "vehicle.motorcycle")
         path = lane_route(town, rng, 200.0, start=close_nodes[rng.integers(len(close_nodes))])
         speed = rng.uniform(3.0, 11.0)
         wait = rng.uniform(0, 3.0) if rng.random() < 0.25 else 0.0

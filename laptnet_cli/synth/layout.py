@@ -103,9 +103,9 @@ class Town:
 def _street_rects(U, V, HU, HV, ext):
     """Local strips of every street: vertical lines u = U[i] and horizontal v = V[j]."""
     rects = []
-    for u, hw in zip(U, HU):
+    for u, hw in zip(U, HU, strict=True):
         rects.append(box(u - hw, V[0] - ext, u + hw, V[-1] + ext))
-    for v, hw in zip(V, HV):
+    for v, hw in zip(V, HV, strict=True):
         rects.append(box(U[0] - ext, v - hw, U[-1] + ext, v + hw))
     return rects
 
@@ -241,12 +241,14 @@ def build_town(location: str, rng: np.random.Generator) -> Town:
         for j in range(nv - 1):
             seg = box(U[i] - HU[i], V[j] + HV[j], U[i] + HU[i], V[j + 1] - HV[j + 1])
             road_segments.append(seg)
-            lanes += [box(U[i] - HU[i], seg.bounds[1], U[i], seg.bounds[3]), box(U[i], seg.bounds[1], U[i] + HU[i], seg.bounds[3])]
+            lanes += [box(U[i] - HU[i], seg.bounds[1], U[i], seg.bounds[3]),
+                      box(U[i], seg.bounds[1], U[i] + HU[i], seg.bounds[3])]
     for j in range(nv):
         for i in range(nu - 1):
             seg = box(U[i] + HU[i], V[j] - HV[j], U[i + 1] - HU[i + 1], V[j] + HV[j])
             road_segments.append(seg)
-            lanes += [box(seg.bounds[0], V[j] - HV[j], seg.bounds[2], V[j]), box(seg.bounds[0], V[j], seg.bounds[2], V[j] + HV[j])]
+            lanes += [box(seg.bounds[0], V[j] - HV[j], seg.bounds[2], V[j]),
+                      box(seg.bounds[0], V[j], seg.bounds[2], V[j] + HV[j])]
 
     # Kerb-side parking slots along every street piece, both sides, away from intersections.
     slots = []
@@ -326,7 +328,8 @@ def _fill(raster, origin, poly: Polygon, value: int) -> None:
     scale = (1 << shift) / RASTER_RES
     rings = [poly.exterior] + list(poly.interiors)
     pts = [
-        np.round((np.asarray(r.coords)[:, :2] - origin - [c0 * RASTER_RES, r0 * RASTER_RES]) * scale - (1 << (shift - 1)))
+        np.round((np.asarray(r.coords)[:, :2] - origin - [c0 * RASTER_RES, r0 * RASTER_RES]) * scale
+                 - (1 << (shift - 1)))
         .astype(np.int32)
         for r in rings
     ]
@@ -355,11 +358,11 @@ def _rasterise(town: Town) -> None:
     # Lane markings: dashed centre lines on the street pieces, bay lines in the car park.
     marks = []
     U, V, HU, HV = town.U, town.V, town.HU, town.HV
-    for i, u in enumerate(U):
+    for u in U:
         for j in range(len(V) - 1):
             for t in np.arange(V[j] + HV[j] + 2.0, V[j + 1] - HV[j + 1] - 2.0, 9.0):
                 marks.append(box(u - 0.08, t, u + 0.08, min(t + 3.0, V[j + 1] - HV[j + 1] - 2.0)))
-    for j, v in enumerate(V):
+    for v in V:
         for i in range(len(U) - 1):
             for t in np.arange(U[i] + HU[i] + 2.0, U[i + 1] - HU[i + 1] - 2.0, 9.0):
                 marks.append(box(t, v - 0.08, min(t + 3.0, U[i + 1] - HU[i + 1] - 2.0), v + 0.08))
@@ -457,7 +460,8 @@ def map_expansion(town: Town, token) -> dict:
             "polygon_token": add_polygon(p, f"{loc}:ped_crossing:{k}"), "road_segment_token": "",
         })
     for k, p in enumerate(town.layers["walkway"]):
-        out["walkway"].append({"token": token("walkway", f"{loc}:{k}"), "polygon_token": add_polygon(p, f"{loc}:walkway:{k}")})
+        out["walkway"].append({"token": token("walkway", f"{loc}:{k}"),
+                               "polygon_token": add_polygon(p, f"{loc}:walkway:{k}")})
     for k, p in enumerate(town.layers["carpark_area"]):
         out["carpark_area"].append({
             "token": token("carpark_area", f"{loc}:{k}"), "polygon_token": add_polygon(p, f"{loc}:carpark:{k}"),

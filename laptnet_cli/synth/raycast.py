@@ -45,13 +45,14 @@ class Prims:
         return np.stack([c[:, :1] + cy * lx - syw * ly, c[:, 1:2] + syw * lx + cy * ly, c[:, 2:3] + lz], -1)
 
     @staticmethod
-    def concat(items: list["Prims"]) -> "Prims":
+    def concat(items: list[Prims]) -> Prims:
         return Prims(*[np.concatenate([getattr(p, f) for p in items]) for f in Prims.__dataclass_fields__])
 
     def near(self, origin, radius: float) -> np.ndarray:
         """Indices of the boxes whose footprint may come within ``radius`` (horizontal) of
         ``origin``: centre distance less the half diagonal (a cheap conservative cull)."""
-        reach = np.hypot(self.centre[:, 0] - origin[0], self.centre[:, 1] - origin[1]) - np.hypot(self.half[:, 0], self.half[:, 1])
+        reach = (np.hypot(self.centre[:, 0] - origin[0], self.centre[:, 1] - origin[1])
+                 - np.hypot(self.half[:, 0], self.half[:, 1]))
         return np.flatnonzero(reach < radius)
 
 
@@ -86,7 +87,9 @@ def cast(origin: np.ndarray, dirs: np.ndarray, prims: Prims, windows, depth: np.
         ft = d.dtype.type
         cy, sy = ft(np.cos(prims.yaw[m])), ft(np.sin(prims.yaw[m]))
         o = origin - prims.centre[m]  # float64: global coordinates are large
-        ox, oy, oz = ft(np.cos(prims.yaw[m]) * o[0] + np.sin(prims.yaw[m]) * o[1]), ft(-np.sin(prims.yaw[m]) * o[0] + np.cos(prims.yaw[m]) * o[1]), ft(o[2])
+        ox = ft(np.cos(prims.yaw[m]) * o[0] + np.sin(prims.yaw[m]) * o[1])
+        oy = ft(-np.sin(prims.yaw[m]) * o[0] + np.cos(prims.yaw[m]) * o[1])
+        oz = ft(o[2])
         dx = cy * d[..., 0] + sy * d[..., 1]
         dy = -sy * d[..., 0] + cy * d[..., 1]
         dz = d[..., 2]

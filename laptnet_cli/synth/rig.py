@@ -14,8 +14,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
-from laptnet_cli.geometry import (quaternion_from_yaw, quaternion_multiply, rigid_transform, rotation_from_ypr,
-                                  rotation_to_quaternion)
+from laptnet_cli.geometry import (
+    quaternion_from_yaw,
+    quaternion_multiply,
+    rigid_transform,
+    rotation_from_ypr,
+    rotation_to_quaternion,
+)
 
 # channel: (translation in ego [m], yaw [deg], focal length at 1600 px width, ms before the lidar)
 _CAMERA_SPECS = {
@@ -72,5 +77,6 @@ def make_rig(rng: np.random.Generator, image_size: tuple[int, int]) -> dict[str,
     yaw = np.deg2rad(LIDAR_YAW_DEG + rng.normal(0, 0.3))
     pitch, roll = rng.normal(0, 0.01), rng.normal(0, 0.01)
     q = quaternion_multiply(quaternion_from_yaw(yaw), rotation_to_quaternion(rotation_from_ypr(0.0, pitch, roll)))
-    rig[LIDAR_CHANNEL] = Sensor(LIDAR_CHANNEL, "lidar", np.asarray(LIDAR_TRANSLATION) + rng.normal(0, 0.003, 3), q, None, 0)
+    translation = np.asarray(LIDAR_TRANSLATION) + rng.normal(0, 0.003, 3)
+    rig[LIDAR_CHANNEL] = Sensor(LIDAR_CHANNEL, "lidar", translation, q, None, 0)
     return rig

@@ -116,7 +116,8 @@ class SceneWorld:
         self.actors = act.populate(self.town, self.ego, arng, times)
         bays = self.town.carpark_slots
         ego_xy = self.ego.pose(times)[0]
-        near_carpark = bool(len(bays)) and float(np.min(np.hypot(*(bays[:, None, :2] - ego_xy[None]).reshape(-1, 2).T))) < 45.0
+        near_carpark = (bool(len(bays))
+                        and float(np.min(np.hypot(*(bays[:, None, :2] - ego_xy[None]).reshape(-1, 2).T))) < 45.0)
         el, az = np.deg2rad(arng.uniform(30, 60)), arng.uniform(0, 2 * np.pi)
         self.sun = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         self._static = self._static_prims()
@@ -130,7 +131,8 @@ class SceneWorld:
     def ego_pose(self, us) -> tuple[np.ndarray, np.ndarray]:
         """ego -> global at timestamp ``us``: translation (3,) with z = 0, rotation wxyz (4,)."""
         xy, yaw, pitch, roll = self.ego.pose(self.seconds(us))
-        return np.array([xy[0], xy[1], 0.0]), rotation_to_quaternion(rotation_from_ypr(float(yaw), float(pitch), float(roll)))
+        rotation = rotation_from_ypr(float(yaw), float(pitch), float(roll))
+        return np.array([xy[0], xy[1], 0.0]), rotation_to_quaternion(rotation)
 
     def global_from_ego(self, us) -> np.ndarray:
         xy, yaw, pitch, roll = self.ego.pose(self.seconds(us))

@@ -186,10 +186,13 @@ def _dump(path: Path, records) -> int:
 
 
 def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[str, list]:
-    tok = lambda kind, key: token(cfg.seed, kind, key)  # noqa: E731
+    def tok(kind, key):
+        return token(cfg.seed, kind, key)
+
     t = {name: [] for name in ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
                                "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")}
-    t["category"] = [{"token": tok("category", n), "name": n, "description": d, "index": idx} for n, idx, d in CATEGORIES]
+    t["category"] = [{"token": tok("category", n), "name": n, "description": d, "index": idx}
+                     for n, idx, d in CATEGORIES]
     cat_tok = {c["name"]: c["token"] for c in t["category"]}
     t["attribute"] = [{"token": tok("attribute", n), "name": n, "description": n.replace(".", ": ").replace("_", " ")}
                       for n in ATTRIBUTES]
@@ -217,7 +220,8 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
                            "name": w.name, "description": w.description})
         for k in range(n_key):
             t["sample"].append({"token": sample_tok[k], "timestamp": int(w.sample_us[k]), "scene_token": w.token,
-                                "prev": sample_tok[k - 1] if k else "", "next": sample_tok[k + 1] if k + 1 < n_key else ""})
+                                "prev": sample_tok[k - 1] if k else "",
+                                "next": sample_tok[k + 1] if k + 1 < n_key else ""})
         cs_tok = {}
         for ch in channels:
             s = w.rig[ch]
@@ -228,7 +232,8 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
                 "camera_intrinsic": [] if s.intrinsic is None else [[float(v) for v in r] for r in s.intrinsic],
             })
 
-        def add_sd(sd_tok, us, ch, k_sample, key, filename, prev, nxt, width, height):
+        def add_sd(sd_tok, us, ch, k_sample, key, filename, prev, nxt, width, height,
+                   w=w, sample_tok=sample_tok, cs_tok=cs_tok):  # this scene's
             translation, rotation = w.ego_pose(us)
             t["ego_pose"].append({"token": sd_tok, "timestamp": int(us), "rotation": [float(v) for v in rotation],
                                   "translation": [float(v) for v in translation]})

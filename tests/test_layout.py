@@ -1,0 +1,112 @@
+"""The package's shape: no import cycles between laptnet_cli's modules, the pipeline visible at the top.
+
+Every import is read with ``ast``, also the ones deferred inside functions (a deferred import is
+still a dependency; it only hides a cycle from Python's import machinery). An edge goes to the
+module named, or to the package whose ``__init__`` defines the name. A module's implicit import
+of its parent packages is not an edge (every module has it).
+"""
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "laptnet_cli"
+
+
+def _modules(package: Path) -> dict:
+    """Module name -> path of every module of a package (subpackages by their ``__init__``)."""
+    out = {}
+    for path in sorted(package.rglob("*.py")):
+        parts = list(path.relative_to(package.parent).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        out[".".join(parts)] = path
+    return out
+
+
+def import_graph(package: Path = PACKAGE) -> dict:
+    """Module -> set of the package's modules it imports (anywhere in its body)."""
+    modules = _modules(package)
+    graph = {}
+    for name, path in modules.items():
+        is_package = path.name == "__init__.py"
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:  # relative: resolve against this module's package
+                    base = name.split(".") if is_package else name.split(".")[:-1]
+                    base = base[: len(base) - (node.level - 1)]
+                    module = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    module = node.module or ""
+                # `from pkg import sub` imports the submodule pkg.sub when there is one
+                targets = [f"{module}.{a.name}" if f"{module}.{a.name}" in modules else module for a in node.names]
+            else:
+                continue
+            for target in targets:
+                while target and target not in modules:  # `import laptnet_cli.x.y` names a module; trim attributes
+                    target = target.rpartition(".")[0]
+                if target and target != name:
+                    edges.add(target)
+        graph[name] = edges
+    return graph
+
+
+def find_cycle(graph: dict):
+    """One cycle as a list of modules (first == last), or None."""
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "open"
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == "open":
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = visit(nxt)
+                if found:
+                    return found
+        stack.pop()
+        state[node] = "done"
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None
+
+
+def test_the_import_graph_of_laptnet_cli_has_no_cycle():
+    graph = import_graph()
+    assert len(graph) > 20 and "laptnet_cli.gt.format" in graph["laptnet_cli.gt.stage"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_the_cycle_finder_sees_deferred_imports(tmp_path):
+    """The old gt.py <-> gt_reader.py pair: one import at the top, the other deferred into a function."""
+    pkg = tmp_path / "laptnet_cli"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "gt.py").write_text("FORMAT = 1\n\ndef run():\n    from laptnet_cli.gt_reader import GroundTruth\n")
+    (pkg / "gt_reader.py").write_text("from laptnet_cli.gt import FORMAT\n\nclass GroundTruth:\n    pass\n")
+    graph = import_graph(pkg)
+    assert graph["laptnet_cli.gt"] == {"laptnet_cli.gt_reader"}
+    assert find_cycle(graph) == ["laptnet_cli.gt", "laptnet_cli.gt_reader", "laptnet_cli.gt"]
+    (pkg / "gt.py").write_text("FORMAT = 1\n")
+    assert find_cycle(import_graph(pkg)) is None
+
+
+def test_the_top_level_reads_as_the_pipeline():
+    """Shared basics, then one folder per stage in the order data flows; no stage left as a loose module."""
+    entries = {p.name for p in PACKAGE.iterdir() if not p.name.startswith(("_", "."))}
+    for stage in ("nuscenes", "synth", "gt", "depth"):
+        assert (PACKAGE / stage / "__init__.py").exists(), stage
+    for inner in ("format.py", "stage.py"):
+        assert (PACKAGE / "gt" / inner).exists() and (PACKAGE / "depth" / inner).exists()
+    assert not {"gt.py", "gt_reader.py", "depth.py"} & entries
+    assert {"cli.py", "errors.py", "conventions.py", "geometry.py", "frames.py", "preprocessing.py", "shards.py",
+            "runtime.py"} <= entries
