@@ -42,7 +42,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
         print(f"generating {args.samples} synthetic samples at 1600 x 900 ...", flush=True)
-        generate_dataset(root, scenes=1, samples_per_scene=args.samples, image_size=(1600, 900), progress=False, workers=2)
+        generate_dataset(
+            root, scenes=1, samples_per_scene=args.samples, image_size=(1600, 900), progress=False, workers=2
+        )
         generate_gt(root, "v1.0-synth", Path(tmp) / "gt", grid=GridConfig(), progress=False, workers=1)
         precompute_depth(root, "v1.0-synth", Path(tmp) / "depth", progress=False, workers=1)
         dataset = NuScenesDataset(root, "v1.0-synth")
@@ -52,8 +54,9 @@ def main() -> None:
         prep = depth.preprocessing
         tokens = [s.token for s in dataset.samples()]
         paths = [[dataset.dataroot / dataset.channel_data(t, c).filename for c in CAMERA_CHANNELS] for t in tokens]
-        reader = SampleReader(dataset, Path(tmp) / "gt", Path(tmp) / "depth", ("vehicle", "drivable_area"), (16,),
-                              prep, GridConfig())
+        reader = SampleReader(
+            dataset, Path(tmp) / "gt", Path(tmp) / "depth", ("vehicle", "drivable_area"), (16,), prep, GridConfig()
+        )
         x0, y0, x1, y1 = prep.crop
 
         def pil_full(sample_paths):
@@ -72,9 +75,12 @@ def main() -> None:
         def whole(token):
             return reader.read(token)
 
-        methods = [("pil-full (baseline)", lambda i: pil_full(paths[i])), ("cv2-full", lambda i: cv2_full(paths[i])),
-                   (f"reduced decode 1/{reduced_decode_factor(prep)}", lambda i: reduced(paths[i])),
-                   ("laptnet SampleReader.read (whole sample)", lambda i: whole(tokens[i]))]
+        methods = [
+            ("pil-full (baseline)", lambda i: pil_full(paths[i])),
+            ("cv2-full", lambda i: cv2_full(paths[i])),
+            (f"reduced decode 1/{reduced_decode_factor(prep)}", lambda i: reduced(paths[i])),
+            ("laptnet SampleReader.read (whole sample)", lambda i: whole(tokens[i])),
+        ]
         results = {}
         for name, fn in methods:
             fn(0)  # warm caches (shard reads, imports)
@@ -89,8 +95,10 @@ def main() -> None:
         print(f"\n{'method':44s} {'samples/s':>10s} {'ms/sample':>10s} {'x baseline':>11s}")
         for name, rate in results.items():
             print(f"{name:44s} {rate:10.1f} {1000 / rate:10.1f} {rate / base:11.2f}")
-        print(f"(six 1600 x 900 JPEGs per sample, to {prep.final_dim[0]} x {prep.final_dim[1]}; one process, "
-              f"cv2 threads {cv2.getNumThreads()})")
+        print(
+            f"(six 1600 x 900 JPEGs per sample, to {prep.final_dim[0]} x {prep.final_dim[1]}; one process, "
+            f"cv2 threads {cv2.getNumThreads()})"
+        )
 
 
 if __name__ == "__main__":

@@ -33,9 +33,16 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
     from laptnet_cli.train.loop import forward, to_device
 
     batch = to_device(collate([reader.read(t) for t in tokens[: size["batch"]]]), torch.device("cpu"), False)
-    cfg = ModelConfig(encoder="resnet18", channels=size["channels"], encoder_base_width=size["width"],
-                      decoder_width=size["width"], n_classes=batch["target"].shape[1], xbound=size["grid"],
-                      ybound=size["grid"], pool="cumsum")
+    cfg = ModelConfig(
+        encoder="resnet18",
+        channels=size["channels"],
+        encoder_base_width=size["width"],
+        decoder_width=size["width"],
+        n_classes=batch["target"].shape[1],
+        xbound=size["grid"],
+        ybound=size["grid"],
+        pool="cumsum",
+    )
     torch.manual_seed(0)
     model = build_model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -55,8 +62,17 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
 def train_rate(data, gt, depth, run, model: str, size, steps: int) -> float:
     from laptnet_cli.train.loop import train
 
-    flags = dict(model=model, encoder="resnet18", channels=size["channels"], encoder_width=size["width"],
-                 decoder_width=size["width"], batch_size=size["batch"], steps=steps, val_every=steps, val_split="")
+    flags = dict(
+        model=model,
+        encoder="resnet18",
+        channels=size["channels"],
+        encoder_width=size["width"],
+        decoder_width=size["width"],
+        batch_size=size["batch"],
+        steps=steps,
+        val_every=steps,
+        val_split="",
+    )
     train(data, "v1.0-synth", gt, depth, run, flags, overwrite=True, progress=False)
     lines = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
     return lines[-1]["samples_per_second"]
@@ -81,23 +97,42 @@ def main() -> None:
         "paper": dict(image=(1600, 900), final_dim=(128, 352), grid=(-50.0, 50.0, 0.5), batch=4, channels=64, width=64),
     }
     for name, s in (("demo", demo.DEFAULT), ("quick", demo.QUICK)):
-        sizes[name] = dict(image=s.image_size, final_dim=s.final_dim, grid=s.xbound, batch=s.batch_size,
-                           channels=s.channels, width=s.encoder_width)
+        sizes[name] = dict(
+            image=s.image_size,
+            final_dim=s.final_dim,
+            grid=s.xbound,
+            batch=s.batch_size,
+            channels=s.channels,
+            width=s.encoder_width,
+        )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.sizes:
             size = sizes[name]
             base = Path(tmp) / name
             data = base / "data"
-            generate_dataset(data, scenes=1, samples_per_scene=max(8, 2 * size["batch"]), image_size=size["image"],
-                             progress=False, workers=2)
+            generate_dataset(
+                data,
+                scenes=1,
+                samples_per_scene=max(8, 2 * size["batch"]),
+                image_size=size["image"],
+                progress=False,
+                workers=2,
+            )
             grid = GridConfig(size["grid"], size["grid"])
             generate_gt(data, "v1.0-synth", base / "gt", grid=grid, progress=False, workers=1)
             precompute_depth(data, "v1.0-synth", base / "depth", final_dim=size["final_dim"], progress=False, workers=1)
             dataset = NuScenesDataset(data, "v1.0-synth")
             depth = DepthMaps.open(base / "depth")
-            reader = SampleReader(dataset, base / "gt", base / "depth", ("vehicle", "human", "movable_object",
-                                  "drivable_area", "walkway"), (16,), depth.preprocessing, grid)
+            reader = SampleReader(
+                dataset,
+                base / "gt",
+                base / "depth",
+                ("vehicle", "human", "movable_object", "drivable_area", "walkway"),
+                (16,),
+                depth.preprocessing,
+                grid,
+            )
             tokens = [s.token for s in dataset.samples()]
             recipe = recipe_step_rate(reader, tokens, size, max(2, args.steps // 2))
             # the train split: every scene of a one-scene synthetic dataset is 'train'
@@ -105,13 +140,17 @@ def main() -> None:
             lss = train_rate(data, base / "gt", base / "depth", base / "run_lss", "lss", size, args.steps)
             rows.append((name, size, recipe, laptnet, lss))
             print(f"{name}: recipe {recipe:.2f}, laptnet {laptnet:.2f}, lss {lss:.2f} samples/s", flush=True)
-    print(f"\n{'size':6s} {'image':>9s} {'grid':>8s} {'C/width':>8s} {'recipe step':>12s} {'laptnet train':>14s} "
-          f"{'x':>6s} {'lss train':>10s} {'x':>6s}")
+    print(
+        f"\n{'size':6s} {'image':>9s} {'grid':>8s} {'C/width':>8s} {'recipe step':>12s} {'laptnet train':>14s} "
+        f"{'x':>6s} {'lss train':>10s} {'x':>6s}"
+    )
     for name, size, recipe, laptnet, lss in rows:
         g = GridConfig(size["grid"], size["grid"])
-        print(f"{name:6s} {size['final_dim'][0]:>4d}x{size['final_dim'][1]:<4d} {g.H:>4d}x{g.W:<3d} "
-              f"{size['channels']:>3d}/{size['width']:<4d} {recipe:12.2f} {laptnet:14.2f} {laptnet / recipe:6.2f} "
-              f"{lss:10.2f} {lss / recipe:6.2f}")
+        print(
+            f"{name:6s} {size['final_dim'][0]:>4d}x{size['final_dim'][1]:<4d} {g.H:>4d}x{g.W:<3d} "
+            f"{size['channels']:>3d}/{size['width']:<4d} {recipe:12.2f} {laptnet:14.2f} {laptnet / recipe:6.2f} "
+            f"{lss:10.2f} {lss / recipe:6.2f}"
+        )
     print("samples/s; recipe = fp32 NCHW QuickCumsum step without loading; train = the real loop with loading")
 
 

@@ -170,42 +170,56 @@ def train(
     gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder (its manifest.json; checksums are verified)."),
     depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder made with the same dataset."),
     out: Path = typer.Option(..., "--out", help="Run folder: config.json, metrics.jsonl, last.pt, best.pt."),
-    model: Optional[str] = typer.Option(None, "--model", help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot baseline). Default laptnet."),
-    encoder: Optional[str] = typer.Option(None, "--encoder", help="Image trunk: efficientnet-b0 (default, the paper's) or resnet18."),
-    classes: Optional[List[str]] = typer.Option(
+    model: str | None = typer.Option(None, "--model", help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot "
+        "baseline). Default laptnet."),
+    encoder: str | None = typer.Option(None, "--encoder", help="Image trunk: efficientnet-b0 (default, the "
+        "paper's) or resnet18."),
+    classes: list[str] | None = typer.Option(
         None, "--class", help="Class to predict (repeatable or comma-separated; one output channel each). "
         "Default: the GT folder's five default classes in one model; --class vehicle alone is the paper's setting."
     ),
-    downsample: Optional[List[int]] = typer.Option(
-        None, "--downsample", help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps (multi-scale). Default 16."
+    downsample: list[int] | None = typer.Option(
+        None, "--downsample", help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
+            "(multi-scale). Default 16."
     ),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Optimiser steps in all (one of --steps/--epochs; default 1 epoch)."),
-    epochs: Optional[int] = typer.Option(None, "--epochs", help="Passes over the training split."),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Samples (of six images) per step and rank. Default 4."),
-    lr: Optional[float] = typer.Option(None, "--lr", help="Adam learning rate. Default 1e-3."),
-    weight_decay: Optional[float] = typer.Option(None, "--weight-decay", help="Adam weight decay. Default 1e-7."),
-    grad_clip: Optional[float] = typer.Option(None, "--grad-clip", help="Gradient norm clip. Default 5.0."),
-    pos_weight: Optional[float] = typer.Option(None, "--pos-weight", help="BCE positive-class weight. Default 2.13 (the paper's)."),
-    channels: Optional[int] = typer.Option(None, "--channels", help="Image feature channels C lifted to BEV. Default 64."),
-    encoder_width: Optional[int] = typer.Option(None, "--encoder-width", help="Base width of the resnet18 trunk (64 = torchvision's). Default 64."),
-    decoder_width: Optional[int] = typer.Option(None, "--decoder-width", help="Base width of the ResNet-18 BEV decoder. Default 64."),
-    zbound: Optional[Tuple[float, float]] = typer.Option(None, "--zbound", help="Height range kept in the lift, MIN MAX metres. Default -10 10."),
-    precision: Optional[str] = typer.Option(
+    steps: int | None = typer.Option(None, "--steps", help="Optimiser steps in all (one of --steps/--epochs; "
+        "default 1 epoch)."),
+    epochs: int | None = typer.Option(None, "--epochs", help="Passes over the training split."),
+    batch_size: int | None = typer.Option(None, "--batch-size", help="Samples (of six images) per step and rank. "
+        "Default 4."),
+    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate. Default 1e-3."),
+    weight_decay: float | None = typer.Option(None, "--weight-decay", help="Adam weight decay. Default 1e-7."),
+    grad_clip: float | None = typer.Option(None, "--grad-clip", help="Gradient norm clip. Default 5.0."),
+    pos_weight: float | None = typer.Option(None, "--pos-weight", help="BCE positive-class weight. Default 2.13 "
+        "(the paper's)."),
+    channels: int | None = typer.Option(None, "--channels", help="Image feature channels C lifted to BEV. Default 64."),
+    encoder_width: int | None = typer.Option(None, "--encoder-width", help="Base width of the resnet18 trunk (64 = "
+        "torchvision's). Default 64."),
+    decoder_width: int | None = typer.Option(None, "--decoder-width", help="Base width of the ResNet-18 BEV "
+        "decoder. Default 64."),
+    zbound: tuple[float, float] | None = typer.Option(None, "--zbound", help="Height range kept in the lift, MIN "
+        "MAX metres. Default -10 10."),
+    precision: str | None = typer.Option(
         None, "--precision", help="auto (bf16 on CPU and on CUDA where supported, else fp16), fp32, bf16, fp16 (CUDA)."
     ),
-    device: Optional[str] = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training process). Default 2 on CPU."),
-    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of the weights, the data order and the augmentations. Default 0."),
-    split: Optional[str] = typer.Option(None, "--split", help="Training split. Default train."),
-    val_split: Optional[str] = typer.Option(None, "--val-split", help="Validation split (empty: none). Default val."),
-    val_every: Optional[int] = typer.Option(None, "--val-every", help="Validate and checkpoint every N steps (and at the end). Default 500."),
-    augment: Optional[bool] = typer.Option(
+    device: str | None = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda."),
+    workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training "
+        "process). Default 2 on CPU."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the weights, the data order and the "
+        "augmentations. Default 0."),
+    split: str | None = typer.Option(None, "--split", help="Training split. Default train."),
+    val_split: str | None = typer.Option(None, "--val-split", help="Validation split (empty: none). Default val."),
+    val_every: int | None = typer.Option(None, "--val-every", help="Validate and checkpoint every N steps (and at "
+        "the end). Default 500."),
+    augment: bool | None = typer.Option(
         None, "--augment/--no-augment", help="Image flip and BEV rotation/flip augmentations (default on)."
     ),
-    pretrained: Optional[Path] = typer.Option(
-        None, "--pretrained", help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / resnet18 key names)."
+    pretrained: Path | None = typer.Option(
+        None, "--pretrained", help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / "
+            "resnet18 key names)."
     ),
-    config: Optional[Path] = typer.Option(None, "--config", help="TOML file of these options (keys as option names); flags override it."),
+    config: Path | None = typer.Option(None, "--config", help="TOML file of these options (keys as option names); "
+        "flags override it."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out."),
 ):
@@ -226,27 +240,31 @@ def train(
 # --- eval -----------------------------------------------------------------------------------
 @app.command("eval")
 def eval_(
-    checkpoint: List[Path] = typer.Option(..., "--checkpoint", help="A checkpoint (RUN/best.pt); repeatable: one table row per model and condition."),
+    checkpoint: list[Path] = typer.Option(..., "--checkpoint", help="A checkpoint (RUN/best.pt); repeatable: one "
+        "table row per model and condition."),
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder with the checkpoint's grid and classes."),
-    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder with the checkpoint's preprocessing."),
+    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder with the checkpoint's "
+        "preprocessing."),
     split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, mini_val, ... or all)."),
-    condition: Optional[List[str]] = typer.Option(
+    condition: list[str] | None = typer.Option(
         None, "--condition", help="Scene condition (repeatable): all, night, rain, day, dry, or any word of the "
         "scene descriptions (whole word, any case). Default: all."
     ),
-    distance_bands: Optional[str] = typer.Option(
+    distance_bands: str | None = typer.Option(
         None, "--distance-bands", help="Also IoU per range band from the ego, e.g. 0,20,35,50 (metres)."
     ),
     batch_size: int = typer.Option(4, "--batch-size", help="Samples per forward pass."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Data-loader processes (default 0: in this process)."),
+    workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (default 0: in this process)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto (bf16 on CPU/CUDA where supported), fp32, bf16, fp16."),
-    report: Optional[Path] = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
-    csv_path: Optional[Path] = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
-    save_predictions: Optional[Path] = typer.Option(
-        None, "--save-predictions", help="Write the predicted grids in the GT format here (several checkpoints: one sub-folder each)."
+    precision: str = typer.Option("auto", "--precision", help="auto (bf16 on CPU/CUDA where supported), fp32, "
+        "bf16, fp16."),
+    report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
+    csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
+    save_predictions: Path | None = typer.Option(
+        None, "--save-predictions", help="Write the predicted grids in the GT format here (several checkpoints: "
+            "one sub-folder each)."
     ),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
@@ -262,14 +280,14 @@ def eval_(
 # --- viz ------------------------------------------------------------------------------------
 @app.command()
 def viz(
-    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Root folder of the dataset (for samples)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="Root folder of the dataset (for samples)."),
     version: str = VERSION_OPT,
-    gt: Optional[Path] = typer.Option(None, "--gt", help="A gen-gt output folder (for samples)."),
-    depth: Optional[Path] = typer.Option(None, "--depth", help="Overlay these pooled depth maps on the images."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Draw this model's prediction beside the GT."),
-    sample: Optional[List[str]] = typer.Option(None, "--sample", help="Sample token to draw (repeatable)."),
-    scene: Optional[str] = typer.Option(None, "--scene", help="Draw every sample of this scene (e.g. scene-0001)."),
-    run: Optional[Path] = typer.Option(None, "--run", help="A training run folder: plot its metrics.jsonl instead."),
+    gt: Path | None = typer.Option(None, "--gt", help="A gen-gt output folder (for samples)."),
+    depth: Path | None = typer.Option(None, "--depth", help="Overlay these pooled depth maps on the images."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="Draw this model's prediction beside the GT."),
+    sample: list[str] | None = typer.Option(None, "--sample", help="Sample token to draw (repeatable)."),
+    scene: str | None = typer.Option(None, "--scene", help="Draw every sample of this scene (e.g. scene-0001)."),
+    run: Path | None = typer.Option(None, "--run", help="A training run folder: plot its metrics.jsonl instead."),
     out: Path = typer.Option(..., "--out", help="Folder for the PNG files (created)."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (for --checkpoint)."),
 ):
@@ -293,15 +311,18 @@ def viz(
 def coverage(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
-    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder (every factor in it is counted)."),
+    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder (every factor in it is "
+        "counted)."),
     gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder of the same samples (its grid is used)."),
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and the count shards (created)."),
-    zbound: Tuple[float, float] = typer.Option((-10.0, 10.0), "--zbound", help="Height range kept, MIN MAX metres (as in training)."),
-    distance_bands: str = typer.Option("0,20,35,50", "--distance-bands", help="Range bands of the table, metres from the ego."),
+    zbound: tuple[float, float] = typer.Option((-10.0, 10.0), "--zbound", help="Height range kept, MIN MAX metres "
+        "(as in training)."),
+    distance_bands: str = typer.Option("0,20,35,50", "--distance-bands", help="Range bands of the table, metres "
+        "from the ego."),
     shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
     overwrite: bool = OVERWRITE_OPT,
 ):
-    """Lifted feature cells per grid cell (spec section 6) and the fraction of GT cells they reach (docs/coverage.md)."""
+    """Lifted feature cells per grid cell (spec section 6), and the fraction of GT cells they reach."""
     from laptnet_cli.train.coverage import coverage as run
 
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
@@ -311,10 +332,12 @@ def coverage(
 # --- demo -----------------------------------------------------------------------------------
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, docs/demo.md)."),
-    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: about 2 minutes on 2 CPU cores."),
+    out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, "
+        "docs/demo.md)."),
+    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: about 2 minutes on 2 CPU "
+        "cores."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic world and of training."),
-    steps: Optional[int] = typer.Option(None, "--steps", help="Training steps per model (default: the size's budget)."),
+    steps: int | None = typer.Option(None, "--steps", help="Training steps per model (default: the size's budget)."),
 ):
     """The whole pipeline on the synthetic world: synth, gen-gt, precompute-depth, train LAPTNet and LSS, eval, viz."""
     from laptnet_cli.demo import run_demo

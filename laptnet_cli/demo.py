@@ -45,11 +45,30 @@ class DemoSize:
     decoder_width: int
 
 
-DEFAULT = DemoSize(scenes=8, samples_per_scene=10, image_size=(800, 450), final_dim=(128, 352),
-                   xbound=(-32.0, 32.0, 0.5), steps=300, batch_size=4, encoder_width=16, channels=32,
-                   decoder_width=16)
-QUICK = DemoSize(scenes=4, samples_per_scene=6, image_size=(400, 225), final_dim=(64, 176),
-                 xbound=(-32.0, 32.0, 1.0), steps=60, batch_size=4, encoder_width=8, channels=16, decoder_width=8)
+DEFAULT = DemoSize(
+    scenes=8,
+    samples_per_scene=10,
+    image_size=(800, 450),
+    final_dim=(128, 352),
+    xbound=(-32.0, 32.0, 0.5),
+    steps=300,
+    batch_size=4,
+    encoder_width=16,
+    channels=32,
+    decoder_width=16,
+)
+QUICK = DemoSize(
+    scenes=4,
+    samples_per_scene=6,
+    image_size=(400, 225),
+    final_dim=(64, 176),
+    xbound=(-32.0, 32.0, 1.0),
+    steps=60,
+    batch_size=4,
+    encoder_width=8,
+    channels=16,
+    decoder_width=8,
+)
 
 
 def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None) -> dict:
@@ -57,9 +76,9 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     import torch
     from rich.console import Console
 
+    from laptnet_cli.conventions import GridConfig
     from laptnet_cli.depth.stage import precompute_depth
     from laptnet_cli.gt.stage import generate_gt
-    from laptnet_cli.conventions import GridConfig
     from laptnet_cli.runtime import default_workers
     from laptnet_cli.synth import generate_dataset
     from laptnet_cli.train.evaluate import evaluate
@@ -78,8 +97,10 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     data, gt_dir, depth_dir = out / "data", out / "gt", out / "depth"
     workers = default_workers()
     gpu = torch.cuda.is_available()
-    console.print(f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
-                  f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found)'}")
+    console.print(
+        f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
+        f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found)'}"
+    )
     timings = {}
 
     def stage(name, done, fn):
@@ -92,21 +113,50 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         timings[name] = time.perf_counter() - t0
 
     stamp = out / "data" / ".laptnet-demo-complete"
-    stage("synth", stamp.exists, lambda: (
-        generate_dataset(data, version=VERSION, seed=seed, scenes=size.scenes, samples_per_scene=size.samples_per_scene,
-                         image_size=size.image_size, conditions=CONDITIONS,
-                         workers=workers, overwrite=True, progress=True),
-        stamp.write_text("done\n"),
-    ))
+    stage(
+        "synth",
+        stamp.exists,
+        lambda: (
+            generate_dataset(
+                data,
+                version=VERSION,
+                seed=seed,
+                scenes=size.scenes,
+                samples_per_scene=size.samples_per_scene,
+                image_size=size.image_size,
+                conditions=CONDITIONS,
+                workers=workers,
+                overwrite=True,
+                progress=True,
+            ),
+            stamp.write_text("done\n"),
+        ),
+    )
     grid = GridConfig(size.xbound, size.xbound)
-    stage("gen-gt", lambda: (gt_dir / "manifest.json").exists(), lambda: generate_gt(
-        data, VERSION, gt_dir, grid=grid, workers=workers, console=console))
-    stage("precompute-depth", lambda: (depth_dir / "manifest.json").exists(), lambda: precompute_depth(
-        data, VERSION, depth_dir, factors=(16,), final_dim=size.final_dim, workers=workers, console=console))
+    stage(
+        "gen-gt",
+        lambda: (gt_dir / "manifest.json").exists(),
+        lambda: generate_gt(data, VERSION, gt_dir, grid=grid, workers=workers, console=console),
+    )
+    stage(
+        "precompute-depth",
+        lambda: (depth_dir / "manifest.json").exists(),
+        lambda: precompute_depth(
+            data, VERSION, depth_dir, factors=(16,), final_dim=size.final_dim, workers=workers, console=console
+        ),
+    )
 
-    common = dict(encoder="resnet18", encoder_width=size.encoder_width, channels=size.channels,
-                  decoder_width=size.decoder_width, steps=size.steps, batch_size=size.batch_size,
-                  val_every=max(1, size.steps // 4), seed=seed, lr=2e-3)
+    common = dict(
+        encoder="resnet18",
+        encoder_width=size.encoder_width,
+        channels=size.channels,
+        decoder_width=size.decoder_width,
+        steps=size.steps,
+        batch_size=size.batch_size,
+        val_every=max(1, size.steps // 4),
+        seed=seed,
+        lr=2e-3,
+    )
     checkpoints = {}
     for model in ("laptnet", "lss"):
         run = out / "runs" / model
@@ -117,16 +167,35 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
         def fit(run=run, model=model):
             resume = (run / "last.pt").exists()
-            train(data, VERSION, gt_dir, depth_dir, run, dict(common, model=model), resume=resume,
-                  overwrite=not resume, console=console)
+            train(
+                data,
+                VERSION,
+                gt_dir,
+                depth_dir,
+                run,
+                dict(common, model=model),
+                resume=resume,
+                overwrite=not resume,
+                console=console,
+            )
 
         stage(f"train {model}", finished, fit)
     report, csv_path = out / "report.json", out / "report.csv"
 
     def run_eval():
-        evaluate([checkpoints["laptnet"], checkpoints["lss"]], data, VERSION, gt_dir, depth_dir, split="val",
-                 conditions=["all", "night", "rain"], report=report, csv_path=csv_path, console=console,
-                 distance_bands="0,10,20,32")
+        evaluate(
+            [checkpoints["laptnet"], checkpoints["lss"]],
+            data,
+            VERSION,
+            gt_dir,
+            depth_dir,
+            split="val",
+            conditions=["all", "night", "rain"],
+            report=report,
+            csv_path=csv_path,
+            console=console,
+            distance_bands="0,10,20,32",
+        )
 
     stage("eval", report.exists, run_eval)
     from laptnet_cli import viz
@@ -140,8 +209,10 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.train.evaluate import print_table
 
     print_table(result, console)
-    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {out / 'runs' / 'laptnet' / 'metrics.png'}, "
-                  f"{out / 'runs' / 'lss' / 'metrics.png'}\npictures: {out / 'viz'}")
+    console.print(
+        f"report: {report}\ncsv: {csv_path}\nmetrics plots: {out / 'runs' / 'laptnet' / 'metrics.png'}, "
+        f"{out / 'runs' / 'lss' / 'metrics.png'}\npictures: {out / 'viz'}"
+    )
     console.print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
     return result
 

@@ -64,8 +64,11 @@ def error_picture(pred: np.ndarray, true: np.ndarray, grid, size: int) -> np.nda
     img[pred & true] = TP
     img[pred & ~true] = FP
     img[~pred & true] = FN
-    img = cv2.resize(forward_up(img), (size * grid.W // max(grid.H, grid.W), size * grid.H // max(grid.H, grid.W)),
-                     interpolation=cv2.INTER_NEAREST)
+    img = cv2.resize(
+        forward_up(img),
+        (size * grid.W // max(grid.H, grid.W), size * grid.H // max(grid.H, grid.W)),
+        interpolation=cv2.INTER_NEAREST,
+    )
     _draw_ego(img, grid)
     return img
 
@@ -79,7 +82,9 @@ def _draw_ego(img, grid) -> None:
     row = (xmax - 0.0) / (xmax - xmin) * ph  # forward up: x = xmax at the top
     col = (ymax - 0.0) / (ymax - ymin) * pw  # left on the left: y = ymax at the left edge
     scale = ph / (xmax - xmin)
-    pts = np.array([[col, row - 2.5 * scale], [col - 1.0 * scale, row + 1.5 * scale], [col + 1.0 * scale, row + 1.5 * scale]])
+    pts = np.array(
+        [[col, row - 2.5 * scale], [col - 1.0 * scale, row + 1.5 * scale], [col + 1.0 * scale, row + 1.5 * scale]]
+    )
     cv2.fillPoly(img, [np.round(pts).astype(np.int32)], (255, 255, 255))
 
 
@@ -121,7 +126,7 @@ def _overlay_depth(tile, depth_sample, camera, preprocessing, scale) -> None:
     hue = np.clip(depth[rows, cols] / 50.0, 0, 1)
     colours = cv2.applyColorMap(np.uint8(255 * (1 - hue)).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
     radius = max(1, int(round(d / r * scale / 4)))
-    for rr, cc, colour in zip(rows, cols, colours):
+    for rr, cc, colour in zip(rows, cols, colours, strict=True):
         u, v = ((cc + 0.5) * d + x0) / r * scale, ((rr + 0.5) * d + y0) / r * scale
         cv2.circle(tile, (int(u), int(v)), radius, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
 
@@ -145,7 +150,9 @@ def _pad_to(img, width):
     return np.hstack([img, pad])
 
 
-def sample_picture(dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=400) -> np.ndarray:
+def sample_picture(
+    dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=400
+) -> np.ndarray:
     """One PNG-ready BGR image of a sample: cameras, GT BEV, and with ``prediction`` ({class: bool})
     the predicted BEV beside it and a TP/FP/FN panel per class."""
     grids = gt.grids(token)
@@ -157,8 +164,9 @@ def sample_picture(dataset, token, gt, depth_sample=None, preprocessing=None, pr
         pred_img = bev_picture(prediction, gt.grid, bev_size)
         _label(pred_img, "prediction", (6, 18))
         panels.append(pred_img)
-    bev_row = np.hstack([p if i == 0 else np.hstack([np.full((p.shape[0], 8, 3), BG, np.uint8), p])
-                         for i, p in enumerate(panels)])
+    bev_row = np.hstack(
+        [p if i == 0 else np.hstack([np.full((p.shape[0], 8, 3), BG, np.uint8), p]) for i, p in enumerate(panels)]
+    )
     parts = [cams, _legend(cams.shape[1], list(grids)), bev_row]
     if prediction is not None:
         size = max(120, min(bev_size // 2, cams.shape[1] // max(1, len(prediction)) - 8))
@@ -211,8 +219,9 @@ def predict_sample(ckpt: dict, dataset, gt, depth, token: str, device) -> dict:
     return {name: logits[j] > 0 for j, name in enumerate(ckpt["classes"])}
 
 
-def draw_samples(dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None, samples=None, scene=None,
-                 device="auto") -> list:
+def draw_samples(
+    dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None, samples=None, scene=None, device="auto"
+) -> list:
     """Write one PNG per sample (``samples`` tokens, or every sample of ``scene``); returns the paths."""
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
@@ -235,7 +244,9 @@ def draw_samples(dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None
     if scene:
         names = {s.name for s in dataset.scenes}
         if scene not in names:
-            raise LaptnetError(f"--scene: no scene '{scene}' in {version} (scenes: {', '.join(sorted(names)[:10])} ...)")
+            raise LaptnetError(
+                f"--scene: no scene '{scene}' in {version} (scenes: {', '.join(sorted(names)[:10])} ...)"
+            )
         tokens += [s.token for s in dataset.samples() if s.scene_name == scene]
     for token in tokens:
         dataset.sample(token)  # LaptnetError for an unknown token
@@ -251,8 +262,9 @@ def draw_samples(dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None
     paths = []
     for token in tokens:
         prediction = predict_sample(ckpt, dataset, gt, depth, token, dev) if ckpt is not None else None
-        image = sample_picture(dataset, token, gt, depth.get(token) if depth else None,
-                               depth.preprocessing if depth else None, prediction)
+        image = sample_picture(
+            dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None, prediction
+        )
         sample = dataset.sample(token)
         path = out / f"{sample.scene_name}_{sample.timestamp}_{token[:8]}.png"
         write_png(path, image)
@@ -270,9 +282,12 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
     panels = [("training loss", {"loss": np.array([m["loss"] for m in lines], float)})]
     classes = list(lines[-1].get("iou", {}))
     if classes:
-        panels.append(("validation IoU %", {
-            c: np.array([100 * (m.get("iou", {}).get(c) or 0.0) for m in lines], float) for c in classes
-        }))
+        panels.append(
+            (
+                "validation IoU %",
+                {c: np.array([100 * (m.get("iou", {}).get(c) or 0.0) for m in lines], float) for c in classes},
+            )
+        )
     pw = width // len(panels)
     for p, (title, series) in enumerate(panels):
         x0, x1, y0, y1 = p * pw + 60, (p + 1) * pw - 20, 30, height - 40
@@ -283,9 +298,19 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
         s_lo, s_hi = steps.min(), max(steps.max(), steps.min() + 1)
         for frac in (0.0, 0.5, 1.0):
             y = int(y1 - frac * (y1 - y0))
-            cv2.putText(img, f"{lo + frac * (hi - lo):.3g}", (x0 - 55, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            cv2.putText(
+                img, f"{lo + frac * (hi - lo):.3g}", (x0 - 55, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
+            )
             x = int(x0 + frac * (x1 - x0))
-            cv2.putText(img, f"{s_lo + frac * (s_hi - s_lo):.0f}", (x - 10, y1 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+            cv2.putText(
+                img,
+                f"{s_lo + frac * (s_hi - s_lo):.0f}",
+                (x - 10, y1 + 16),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (0, 0, 0),
+                1,
+            )
         cv2.putText(img, "step", ((x0 + x1) // 2 - 15, y1 + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         for k, (name, ys) in enumerate(series.items()):
             colour = COLOURS.get(name, (0, 0, 0))
@@ -296,7 +321,9 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
             for pt in pts:
                 cv2.circle(img, tuple(int(v) for v in pt), 3, colour, -1)
             if len(series) > 1:
-                cv2.putText(img, name, (x0 + 6, y0 + 16 + 15 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+                cv2.putText(
+                    img, name, (x0 + 6, y0 + 16 + 15 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA
+                )
     return img
 
 

@@ -17,19 +17,32 @@ VERSION = "v1.0-synth"
 
 
 def _coverage(train_inputs, out):
-    main(["coverage", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--depth", str(train_inputs["depth"]),
-          "--gt", str(train_inputs["gt"]), "--out", str(out)])
+    main(
+        [
+            "coverage",
+            "--dataroot",
+            str(train_inputs["root"]),
+            "--version",
+            VERSION,
+            "--depth",
+            str(train_inputs["depth"]),
+            "--gt",
+            str(train_inputs["gt"]),
+            "--out",
+            str(out),
+        ]
+    )
     manifest = json.loads((out / "manifest.json").read_text())
     table = pd.concat([pd.read_parquet(out / s["file"]) for s in manifest["shards"]])
     return manifest, table
 
 
 def test_coverage_counts_are_the_models_pooled_point_indices(train_inputs, tmp_path, monkeypatch):
-    from laptnet_cli.model import laptnet as laptnet_module
-    from laptnet_cli.model import ModelConfig, build_model
-    from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.model import ModelConfig, build_model
+    from laptnet_cli.model import laptnet as laptnet_module
+    from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.train.batches import SampleReader, collate
 
     manifest, table = _coverage(train_inputs, tmp_path / "cov")
@@ -49,17 +62,37 @@ def test_coverage_counts_are_the_models_pooled_point_indices(train_inputs, tmp_p
 
     monkeypatch.setattr(laptnet_module, "lidar_lift_indices", spy)
     gt, depth = GroundTruth.open(train_inputs["gt"]), DepthMaps.open(train_inputs["depth"])
-    reader = SampleReader(NuScenesDataset(train_inputs["root"], VERSION), gt.out, depth.out, gt.classes, (16, 8),
-                          depth.preprocessing, gt.grid)
-    model = build_model(ModelConfig(encoder="resnet18", encoder_base_width=8, channels=8, decoder_width=8,
-                                    factors=(16, 8), xbound=gt.grid.xbound, ybound=gt.grid.ybound))
+    reader = SampleReader(
+        NuScenesDataset(train_inputs["root"], VERSION),
+        gt.out,
+        depth.out,
+        gt.classes,
+        (16, 8),
+        depth.preprocessing,
+        gt.grid,
+    )
+    model = build_model(
+        ModelConfig(
+            encoder="resnet18",
+            encoder_base_width=8,
+            channels=8,
+            decoder_width=8,
+            factors=(16, 8),
+            xbound=gt.grid.xbound,
+            ybound=gt.grid.ybound,
+        )
+    )
     tokens = list(table["sample_token"][:3])
     batch = collate([reader.read(t) for t in tokens])
     with torch.no_grad():
-        model.eval()(batch["images"].float(), {d: batch[f"depth_{d}"] for d in (16, 8)}, batch["inv_intrinsics"],
-                     batch["grid_from_cam"])
+        model.eval()(
+            batch["images"].float(),
+            {d: batch[f"depth_{d}"] for d in (16, 8)},
+            batch["inv_intrinsics"],
+            batch["grid_from_cam"],
+        )
     assert len(captured) == 2  # one lift per factor
-    for lift, d in zip(captured, (16, 8)):
+    for lift, d in zip(captured, (16, 8), strict=True):
         counts = lift.counts().numpy()  # (B, H, W)
         for b, token in enumerate(tokens):
             row = table[table["sample_token"] == token].iloc[0]
@@ -71,8 +104,10 @@ def test_coverage_counts_are_the_models_pooled_point_indices(train_inputs, tmp_p
 def test_coverage_counts_match_an_independent_float64_lift(train_inputs, tmp_path):
     manifest, table = _coverage(train_inputs, tmp_path / "cov")
     root = Path(train_inputs["root"]) / VERSION
-    tables = {n: {r["token"]: r for r in json.loads((root / f"{n}.json").read_text())}
-              for n in ("sample_data", "ego_pose", "calibrated_sensor", "sensor")}
+    tables = {
+        n: {r["token"]: r for r in json.loads((root / f"{n}.json").read_text())}
+        for n in ("sample_data", "ego_pose", "calibrated_sensor", "sensor")
+    }
     channel = {c["token"]: tables["sensor"][c["sensor_token"]]["channel"] for c in tables["calibrated_sensor"].values()}
     prep = manifest["preprocessing"]
     r, (x0, y0) = prep["resize"], prep["crop"][:2]
@@ -98,7 +133,7 @@ def test_coverage_counts_match_an_independent_float64_lift(train_inputs, tmp_pat
         for d in (16, 8):
             expect = np.zeros((h, w), np.int64)
             near_edge = np.zeros((h, w), bool)
-            for k, cam in enumerate(cams):
+            for cam in cams:
                 sd = by_channel[cam]
                 calib = tables["calibrated_sensor"][sd["calibrated_sensor_token"]]
                 re_, te = pose(tables["ego_pose"][sd["ego_pose_token"]])
@@ -106,7 +141,7 @@ def test_coverage_counts_match_an_independent_float64_lift(train_inputs, tmp_pat
                 Kp = S @ np.array(calib["camera_intrinsic"])
                 row = depth[(depth["sample_token"] == token) & (depth["camera"] == cam)].iloc[0]
                 delta = np.frombuffer(row[f"depth_{d}"], "<f2").astype(np.float64).reshape(fh // d, fw // d)
-                for rr, cc in zip(*np.nonzero(delta > 0)):
+                for rr, cc in zip(*np.nonzero(delta > 0), strict=True):
                     p_cam = delta[rr, cc] * np.linalg.solve(Kp, [(cc + 0.5) * d, (rr + 0.5) * d, 1.0])
                     p_ego = rc @ p_cam + tc
                     p_glob = re_ @ p_ego + te

@@ -41,13 +41,16 @@ def test_iou_is_accumulated_then_divided_not_a_mean_of_samples():
     assert acc2.intersection.tolist() == [1, 0, 0] and acc2.samples == 1
 
 
-@pytest.mark.parametrize("description, night, rain", [
-    ("Night, after rain", True, True),
-    ("Drain works near the train station", False, False),
-    ("NIGHT drive; RAIN!", True, True),
-    ("nightly bus, rainy", False, False),
-    ("(rain) night.", True, True),
-])
+@pytest.mark.parametrize(
+    "description, night, rain",
+    [
+        ("Night, after rain", True, True),
+        ("Drain works near the train station", False, False),
+        ("NIGHT drive; RAIN!", True, True),
+        ("nightly bus, rainy", False, False),
+        ("(rain) night.", True, True),
+    ],
+)
 def test_condition_words(description, night, rain):
     assert matches_condition(description, "night") is night
     assert matches_condition(description, "rain") is rain
@@ -66,15 +69,29 @@ def _scene_counts(root):
         if scene["name"] not in splits["val"]:
             continue
         words = set(re.findall(r"[a-z0-9]+", scene["description"].lower()))
-        for cond, ok in (("all", True), ("night", "night" in words), ("rain", "rain" in words),
-                         ("fog", "fog" in words)):
+        for cond, ok in (
+            ("all", True),
+            ("night", "night" in words),
+            ("rain", "rain" in words),
+            ("fog", "fog" in words),
+        ):
             counts[cond] = counts.get(cond, 0) + int(ok)
     return counts
 
 
 def _eval_args(inputs, *extra):
-    return ["eval", "--dataroot", str(inputs["root"]), "--version", VERSION, "--gt", str(inputs["gt"]),
-            "--depth", str(inputs["depth"]), *extra]
+    return [
+        "eval",
+        "--dataroot",
+        str(inputs["root"]),
+        "--version",
+        VERSION,
+        "--gt",
+        str(inputs["gt"]),
+        "--depth",
+        str(inputs["depth"]),
+        *extra,
+    ]
 
 
 def _unpack(series, h, w):
@@ -84,9 +101,29 @@ def _unpack(series, h, w):
 
 def test_report_rows_counts_and_ious_match_an_independent_recomputation(train_inputs, trained_run, tmp_path):
     report, csv_path, preds = tmp_path / "report.json", tmp_path / "report.csv", tmp_path / "pred"
-    main(_eval_args(train_inputs, "--checkpoint", str(trained_run / "best.pt"), "--condition", "all",
-                    "--condition", "night", "--condition", "rain", "--condition", "fog", "--report", str(report),
-                    "--csv", str(csv_path), "--save-predictions", str(preds), "--distance-bands", "0,10,20,100"))
+    main(
+        _eval_args(
+            train_inputs,
+            "--checkpoint",
+            str(trained_run / "best.pt"),
+            "--condition",
+            "all",
+            "--condition",
+            "night",
+            "--condition",
+            "rain",
+            "--condition",
+            "fog",
+            "--report",
+            str(report),
+            "--csv",
+            str(csv_path),
+            "--save-predictions",
+            str(preds),
+            "--distance-bands",
+            "0,10,20,100",
+        )
+    )
     result = json.loads(report.read_text())
     assert result["format"] == "laptnet-eval" and result["format_version"] == 1 and result["split"] == "val"
     rows = {r["condition"]: r for r in result["rows"]}
@@ -118,12 +155,30 @@ def test_report_rows_counts_and_ious_match_an_independent_recomputation(train_in
 
 def test_two_checkpoints_give_a_row_per_model_and_condition(train_inputs, trained_run, tmp_path, capsys):
     report = tmp_path / "r.json"
-    main(_eval_args(train_inputs, "--checkpoint", str(trained_run / "best.pt"), "--checkpoint",
-                    str(trained_run / "last.pt"), "--condition", "all", "--condition", "night", "--report", str(report),
-                    "--split", "all"))
+    main(
+        _eval_args(
+            train_inputs,
+            "--checkpoint",
+            str(trained_run / "best.pt"),
+            "--checkpoint",
+            str(trained_run / "last.pt"),
+            "--condition",
+            "all",
+            "--condition",
+            "night",
+            "--report",
+            str(report),
+            "--split",
+            "all",
+        )
+    )
     rows = json.loads(report.read_text())["rows"]
     assert [(Path(r["checkpoint"]).name, r["condition"]) for r in rows] == [
-        ("best.pt", "all"), ("best.pt", "night"), ("last.pt", "all"), ("last.pt", "night")]
+        ("best.pt", "all"),
+        ("best.pt", "night"),
+        ("last.pt", "all"),
+        ("last.pt", "night"),
+    ]
     assert rows[0]["samples"] == 12
     reference = json.loads(report.read_text())["all_positive_iou"]
     assert set(reference) == {"all", "night"} and 0 < reference["all"]["drivable_area"] < 1
@@ -132,12 +187,46 @@ def test_two_checkpoints_give_a_row_per_model_and_condition(train_inputs, traine
 
 def test_a_checkpoint_from_another_grid_or_class_list_is_refused(train_inputs, trained_run, tmp_path, capsys):
     other = tmp_path / "gt_other"
-    main(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--out", str(other),
-          "--xbound", "-16", "16", "1", "--ybound", "-16", "16", "1", "--classes", "vehicle", "--workers", "1"])
+    main(
+        [
+            "gen-gt",
+            "--dataroot",
+            str(train_inputs["root"]),
+            "--version",
+            VERSION,
+            "--out",
+            str(other),
+            "--xbound",
+            "-16",
+            "16",
+            "1",
+            "--ybound",
+            "-16",
+            "16",
+            "1",
+            "--classes",
+            "vehicle",
+            "--workers",
+            "1",
+        ]
+    )
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
-        main(["eval", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt", str(other),
-              "--depth", str(train_inputs["depth"]), "--checkpoint", str(trained_run / "best.pt")])
+        main(
+            [
+                "eval",
+                "--dataroot",
+                str(train_inputs["root"]),
+                "--version",
+                VERSION,
+                "--gt",
+                str(other),
+                "--depth",
+                str(train_inputs["depth"]),
+                "--checkpoint",
+                str(trained_run / "best.pt"),
+            ]
+        )
     err = capsys.readouterr().err.strip()
     assert exc.value.code == 2 and len(err.splitlines()) == 1
     assert "xbound" in err and "-32.0" in err and "-16.0" in err

@@ -23,8 +23,20 @@ TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--
 
 
 def _train_args(inputs, out, *extra):
-    return ["train", "--dataroot", str(inputs["root"]), "--version", VERSION, "--gt", str(inputs["gt"]),
-            "--depth", str(inputs["depth"]), "--out", str(out), *extra]
+    return [
+        "train",
+        "--dataroot",
+        str(inputs["root"]),
+        "--version",
+        VERSION,
+        "--gt",
+        str(inputs["gt"]),
+        "--depth",
+        str(inputs["depth"]),
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def _metrics(run):
@@ -37,15 +49,49 @@ def _state(path):
 
 def test_a_small_model_overfits_a_handful_of_samples(train_inputs, tmp_path):
     run = tmp_path / "run"
-    main(_train_args(train_inputs, run, *TINY, "--class", "vehicle", "--split", "val", "--val-split", "val",
-                     "--steps", "200", "--val-every", "200", "--batch-size", "4", "--lr", "3e-3", "--no-augment",
-                     "--workers", "0", "--precision", "fp32", "--pos-weight", "1"))
+    main(
+        _train_args(
+            train_inputs,
+            run,
+            *TINY,
+            "--class",
+            "vehicle",
+            "--split",
+            "val",
+            "--val-split",
+            "val",
+            "--steps",
+            "200",
+            "--val-every",
+            "200",
+            "--batch-size",
+            "4",
+            "--lr",
+            "3e-3",
+            "--no-augment",
+            "--workers",
+            "0",
+            "--precision",
+            "fp32",
+            "--pos-weight",
+            "1",
+        )
+    )
     last = _metrics(run)[-1]
     assert last["step"] == 200
     assert last["iou"]["vehicle"] > 0.9, last
     ckpt = _state(run / "last.pt")
-    for key in ("model_config", "state_dict", "optimizer", "classes", "grid", "preprocessing", "downsample",
-                "lidar", "step"):
+    for key in (
+        "model_config",
+        "state_dict",
+        "optimizer",
+        "classes",
+        "grid",
+        "preprocessing",
+        "downsample",
+        "lidar",
+        "step",
+    ):
         assert key in ckpt
     assert ckpt["classes"] == ["vehicle"] and ckpt["grid"]["zbound"] == [-10.0, 10.0]
     assert ckpt["grid"]["xbound"] == [-32.0, 32.0, 1.0]
@@ -54,8 +100,21 @@ def test_a_small_model_overfits_a_handful_of_samples(train_inputs, tmp_path):
 
 
 def test_resume_reaches_the_weights_of_an_uninterrupted_run(train_inputs, tmp_path):
-    common = [*TINY, "--downsample", "16", "--downsample", "8", "--val-every", "2", "--batch-size", "2",
-              "--precision", "fp32", "--seed", "3"]
+    common = [
+        *TINY,
+        "--downsample",
+        "16",
+        "--downsample",
+        "8",
+        "--val-every",
+        "2",
+        "--batch-size",
+        "2",
+        "--precision",
+        "fp32",
+        "--seed",
+        "3",
+    ]
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     main(_train_args(train_inputs, whole, *common, "--steps", "6", "--workers", "0"))
     main(_train_args(train_inputs, parts, *common, "--steps", "2", "--workers", "0"))
@@ -71,8 +130,7 @@ def test_resume_reaches_the_weights_of_an_uninterrupted_run(train_inputs, tmp_pa
 
 def test_lss_trains_through_the_same_path(train_inputs, tmp_path):
     run = tmp_path / "lss"
-    main(_train_args(train_inputs, run, "--model", "lss", *TINY, "--steps", "2", "--val-every", "2",
-                     "--workers", "0"))
+    main(_train_args(train_inputs, run, "--model", "lss", *TINY, "--steps", "2", "--val-every", "2", "--workers", "0"))
     ckpt = _state(run / "last.pt")
     assert ckpt["model"] == "lss" and ckpt["model_config"]["model"] == "lss"
     assert set(_metrics(run)[-1]["iou"]) == {"vehicle", "human", "movable_object", "drivable_area", "walkway"}
@@ -80,12 +138,40 @@ def test_lss_trains_through_the_same_path(train_inputs, tmp_path):
 
 def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_path):
     run = tmp_path / "ddp"
-    args = _train_args(train_inputs, run, *TINY, "--steps", "3", "--val-every", "3", "--batch-size", "1",
-                       "--device", "cpu", "--workers", "0", "--precision", "fp32")
+    args = _train_args(
+        train_inputs,
+        run,
+        *TINY,
+        "--steps",
+        "3",
+        "--val-every",
+        "3",
+        "--batch-size",
+        "1",
+        "--device",
+        "cpu",
+        "--workers",
+        "0",
+        "--precision",
+        "fp32",
+    )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         "-m", "laptnet_cli", *args], capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "laptnet_cli",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     info = json.loads((run / "distributed.json").read_text())
@@ -93,14 +179,17 @@ def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_
     assert _state(run / "last.pt")["step"] == 3
 
 
-@pytest.mark.parametrize("extra, needle", [
-    (["--class", "bicycle"], "--class"),
-    (["--downsample", "4"], "--downsample"),
-    (["--model", "transformer"], "--model"),
-    (["--split", "nosuch"], "--split"),
-    (["--steps", "2", "--epochs", "1"], "--steps"),
-    (["--precision", "fp16", "--device", "cpu"], "--precision"),
-])
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--class", "bicycle"], "--class"),
+        (["--downsample", "4"], "--downsample"),
+        (["--model", "transformer"], "--model"),
+        (["--split", "nosuch"], "--split"),
+        (["--steps", "2", "--epochs", "1"], "--steps"),
+        (["--precision", "fp16", "--device", "cpu"], "--precision"),
+    ],
+)
 def test_bad_options_are_one_line_errors(train_inputs, tmp_path, capsys, extra, needle):
     with pytest.raises(SystemExit) as exc:
         main(_train_args(train_inputs, tmp_path / "bad", *TINY, *extra))
@@ -123,8 +212,10 @@ def test_an_existing_run_needs_resume_or_overwrite(train_inputs, tmp_path, capsy
 
 def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path):
     cfg = tmp_path / "train.toml"
-    cfg.write_text('encoder = "resnet18"\nencoder-width = 8\nchannels = 16\ndecoder_width = 8\nsteps = 1\n'
-                   'class = ["vehicle", "human"]\nlr = 0.5\nval_split = ""\n')
+    cfg.write_text(
+        'encoder = "resnet18"\nencoder-width = 8\nchannels = 16\ndecoder_width = 8\nsteps = 1\n'
+        'class = ["vehicle", "human"]\nlr = 0.5\nval_split = ""\n'
+    )
     run = tmp_path / "run"
     main(_train_args(train_inputs, run, "--config", str(cfg), "--lr", "0.001", "--workers", "0"))
     saved = _state(run / "last.pt")["train_config"]

@@ -29,9 +29,25 @@ def test_sample_pictures_and_metrics_plot(train_inputs, trained_run, tmp_path):
     out = tmp_path / "viz"
     manifest = json.loads((train_inputs["gt"] / "manifest.json").read_text())
     scene = "scene-9002"
-    main(["viz", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt", str(train_inputs["gt"]),
-          "--depth", str(train_inputs["depth"]), "--checkpoint", str(trained_run / "best.pt"), "--scene", scene,
-          "--out", str(out)])
+    main(
+        [
+            "viz",
+            "--dataroot",
+            str(train_inputs["root"]),
+            "--version",
+            VERSION,
+            "--gt",
+            str(train_inputs["gt"]),
+            "--depth",
+            str(train_inputs["depth"]),
+            "--checkpoint",
+            str(trained_run / "best.pt"),
+            "--scene",
+            scene,
+            "--out",
+            str(out),
+        ]
+    )
     pictures = sorted(out.glob("*.png"))
     assert len(pictures) == 4 and manifest["rows"] == 12
     image = cv2.imread(str(pictures[0]))

@@ -44,7 +44,7 @@ class Augment:
     bev_flip: float = 0.5  # probability of mirroring y (left <-> right)
 
     @classmethod
-    def off(cls) -> "Augment":
+    def off(cls) -> Augment:
         return cls(0.0, 0.0, 0.0)
 
     @property
@@ -192,13 +192,13 @@ class SampleReader:
         _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
         return intrinsics, grid_from_cam(self.dataset, sample, self.cameras), depth.get(token).maps
 
-    def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment = Augment.off()):
+    def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None):
         """What the lift takes, exactly as the model gets it (float32, after any augmentation):
         ``({inv_intrinsics, grid_from_cam, depth_<d>}, flip_image, bev_aug or None)``.
         Training and ``laptnet coverage`` both build their lift inputs here."""
         intrinsics, to_grid, maps = self.geometry(token)
         flip_image, aug = False, None
-        if rng is not None and augment.enabled:
+        if rng is not None and augment is not None and augment.enabled:
             flip_image = bool(rng.random() < augment.image_flip)
             angle = rng.uniform(-augment.bev_rotation, augment.bev_rotation) if augment.bev_rotation else 0.0
             flip_y = bool(rng.random() < augment.bev_flip)
@@ -216,14 +216,16 @@ class SampleReader:
             out[f"depth_{d}"] = np.ascontiguousarray(maps[d], dtype=np.float32)  # (N, fH/d, fW/d)
         return out, flip_image, aug
 
-    def read(self, token: str, rng: np.random.Generator | None = None, augment: Augment = Augment.off()) -> dict:
+    def read(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None) -> dict:
         """The numpy arrays of one sample (see the module docstring), augmented when ``rng`` is given."""
         gt, _ = self._readers()
         out, flip_image, aug = self.lift_inputs(token, rng, augment)
-        images = np.stack([
-            load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename, self.preprocessing)
-            for cam in self.cameras
-        ])  # (N, fH, fW, 3) uint8
+        images = np.stack(
+            [
+                load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename, self.preprocessing)
+                for cam in self.cameras
+            ]
+        )  # (N, fH, fW, 3) uint8
         if flip_image:
             images = images[:, :, ::-1]
         grids = gt.grids(token)
@@ -258,9 +260,9 @@ class EpochOrder:
         if self.shuffle:
             rng = np.random.default_rng([self.seed, epoch, 0x5EED])
             shards = np.unique(self.shard_of)
-            order = np.concatenate([
-                rng.permutation(np.flatnonzero(self.shard_of == s)) for s in rng.permutation(shards)
-            ])
+            order = np.concatenate(
+                [rng.permutation(np.flatnonzero(self.shard_of == s)) for s in rng.permutation(shards)]
+            )
         else:
             order = np.arange(n)
         total = self.steps_per_epoch * self.batch_size * self.world
@@ -284,8 +286,16 @@ class TrainBatches:
     feeds the exact batches an uninterrupted run would.
     """
 
-    def __init__(self, reader: SampleReader, tokens: list, order: EpochOrder, start_step: int, steps: int,
-                 augment: Augment, rank: int = 0):
+    def __init__(
+        self,
+        reader: SampleReader,
+        tokens: list,
+        order: EpochOrder,
+        start_step: int,
+        steps: int,
+        augment: Augment,
+        rank: int = 0,
+    ):
         self.reader, self.tokens, self.order = reader, list(tokens), order
         self.start_step, self.steps, self.augment, self.rank = int(start_step), int(steps), augment, int(rank)
 

@@ -43,7 +43,9 @@ def load_checkpoint(path) -> dict:
         reason = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
         raise LaptnetError(f"{path}: not a readable checkpoint (truncated or corrupt?): {reason}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise LaptnetError(f"{path}: not a laptnet checkpoint (format {data.get('format') if isinstance(data, dict) else None!r})")
+        raise LaptnetError(
+            f"{path}: not a laptnet checkpoint (format {data.get('format') if isinstance(data, dict) else None!r})"
+        )
     if data.get("format_version") != FORMAT_VERSION:
         raise LaptnetError(f"{path}: unsupported checkpoint format_version {data.get('format_version')}")
     for key in ("model_config", "state_dict", "classes", "grid", "preprocessing", "downsample", "step"):
@@ -85,4 +87,6 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
         )
     lidar, depth_lidar = ckpt.get("lidar"), depth.manifest.get("lidar")
     if lidar is not None and depth_lidar is not None and lidar != depth_lidar:
-        raise LaptnetError(f"{where}: trained with lidar settings {lidar} but {depth.out / 'manifest.json'} has {depth_lidar}")
+        raise LaptnetError(
+            f"{where}: trained with lidar settings {lidar} but {depth.out / 'manifest.json'} has {depth_lidar}"
+        )

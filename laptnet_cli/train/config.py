@@ -79,8 +79,14 @@ class TrainConfig:
             raise LaptnetError("--steps and --epochs: give one of them, not both")
         for name in ("lr", "weight_decay", "grad_clip", "pos_weight"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 or (name == "lr" and value == 0):
-                raise LaptnetError(f"--{name.replace('_', '-')}: must be a finite number {'> 0' if name == 'lr' else '>= 0'}, got {value!r}")
+            if (
+                not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or value < 0
+                or (name == "lr" and value == 0)
+            ):
+                bound = "> 0" if name == "lr" else ">= 0"
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a finite number {bound}, got {value!r}")
         if len(self.zbound) != 2 or not self.zbound[0] < self.zbound[1]:
             raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(self.zbound)}")
         if not self.classes:
@@ -94,12 +100,16 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         data = asdict(self)
-        data["classes"], data["downsample"], data["zbound"] = list(self.classes), list(self.downsample), list(self.zbound)
+        data["classes"], data["downsample"], data["zbound"] = (
+            list(self.classes),
+            list(self.downsample),
+            list(self.zbound),
+        )
         data.pop("extra")
         return data
 
     @classmethod
-    def from_dict(cls, data: dict) -> "TrainConfig":
+    def from_dict(cls, data: dict) -> TrainConfig:
         known = {f.name for f in fields(cls)} - {"extra"}
         return cls(**{k: v for k, v in data.items() if k in known})
 

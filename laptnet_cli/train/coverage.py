@@ -30,15 +30,31 @@ def lifted_counts(inputs: dict, factor: int, grid, zbound) -> np.ndarray:
 
     depth = torch.from_numpy(inputs[f"depth_{factor}"])[None]  # (1, N, fH/d, fW/d)
     lift = lidar_lift_indices(
-        depth, torch.from_numpy(inputs["inv_intrinsics"])[None], torch.from_numpy(inputs["grid_from_cam"])[None],
-        factor, grid.xbound, grid.ybound, zbound,
+        depth,
+        torch.from_numpy(inputs["inv_intrinsics"])[None],
+        torch.from_numpy(inputs["grid_from_cam"])[None],
+        factor,
+        grid.xbound,
+        grid.ybound,
+        zbound,
     )
     counts = torch.bincount(lift.bev_index, minlength=grid.H * grid.W).numpy()
     return np.minimum(counts, np.iinfo(np.uint16).max).astype("<u2").reshape(grid.H, grid.W)
 
 
-def coverage(dataroot, version: str, depth_dir, gt_dir, out, zbound=(-10.0, 10.0), bands="0,20,35,50",
-             shard_size: int = 1000, overwrite: bool = False, progress: bool = True, console=None) -> dict:
+def coverage(
+    dataroot,
+    version: str,
+    depth_dir,
+    gt_dir,
+    out,
+    zbound=(-10.0, 10.0),
+    bands="0,20,35,50",
+    shard_size: int = 1000,
+    overwrite: bool = False,
+    progress: bool = True,
+    console=None,
+) -> dict:
     """Write the count shards and manifest; print and return the covered fractions."""
     import pyarrow as pa
     from rich.console import Console
@@ -61,19 +77,23 @@ def coverage(dataroot, version: str, depth_dir, gt_dir, out, zbound=(-10.0, 10.0
     known = set(gt.tokens)
     absent = [t for t in tokens if t not in known]
     if absent:
-        raise LaptnetError(f"{Path(gt_dir) / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}")
+        raise LaptnetError(
+            f"{Path(gt_dir) / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}"
+        )
     dataset = load_dataset(dataroot, version, console, progress)
     reader = SampleReader(dataset, gt.out, depth.out, gt.classes, factors, depth.preprocessing, gt.grid)
     grid = gt.grid
     header = {
-        "format": FORMAT, "format_version": 1,
+        "format": FORMAT,
+        "format_version": 1,
         "tool_version": __import__("laptnet_cli").__version__,
         "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
         "grid": {**grid.to_dict(), "zbound": list(zbound)},
         "downsample": list(factors),
         "preprocessing": depth.manifest["preprocessing"],
         "lidar": depth.manifest["lidar"],
-        "gt": str(gt.out), "depth": str(depth.out),
+        "gt": str(gt.out),
+        "depth": str(depth.out),
         "dtype": "uint16-le",
         "columns": ["sample_token"] + [f"count_{d}" for d in factors],
     }
@@ -108,12 +128,22 @@ def coverage(dataroot, version: str, depth_dir, gt_dir, out, zbound=(-10.0, 10.0
     manifest = writer.finalize()
     names = ["all"] + [band_name(b) for b in band_list]
     fractions = {
-        d: {c: {names[k]: (float(reached[d][j, k]) / positives[j, k] if positives[j, k] else None)
-                for k in range(len(names))} for j, c in enumerate(gt.classes)}
+        d: {
+            c: {
+                names[k]: (float(reached[d][j, k]) / positives[j, k] if positives[j, k] else None)
+                for k in range(len(names))
+            }
+            for j, c in enumerate(gt.classes)
+        }
         for d in factors
     }
-    summary = {"samples": len(tokens), "computed": done, "manifest": str(manifest) if manifest else None,
-               "fractions": fractions, "seconds": time.perf_counter() - start}
+    summary = {
+        "samples": len(tokens),
+        "computed": done,
+        "manifest": str(manifest) if manifest else None,
+        "fractions": fractions,
+        "seconds": time.perf_counter() - start,
+    }
     if progress:
         _print(summary, names, console)
     return summary
@@ -132,8 +162,10 @@ def _print(summary, names, console) -> None:
             for c, values in per_class.items():
                 table.add_row(str(d), c, *["-" if v is None else f"{100 * v:.1f} %" for v in values.values()])
         console.print(table)
-    console.print(f"{summary['samples']} samples, {summary['computed']} computed in {summary['seconds']:.1f} s"
-                  + (f"; wrote {summary['manifest']}" if summary["manifest"] else ""))
+    console.print(
+        f"{summary['samples']} samples, {summary['computed']} computed in {summary['seconds']:.1f} s"
+        + (f"; wrote {summary['manifest']}" if summary["manifest"] else "")
+    )
 
 
 def read_counts(out, factor: int) -> dict:
@@ -147,8 +179,10 @@ def read_counts(out, factor: int) -> dict:
     for shard in manifest["shards"]:
         path = Path(out) / shard["file"]
         table = read_parquet_columns(path, ["sample_token", f"count_{factor}"])
-        values = fixed_binary_values(table.column(f"count_{factor}").combine_chunks(), 2 * h * w, path, f"count_{factor}")
+        values = fixed_binary_values(
+            table.column(f"count_{factor}").combine_chunks(), 2 * h * w, path, f"count_{factor}"
+        )
         grids = values.view("<u2").reshape(-1, h, w)
-        for token, g in zip(table.column("sample_token").to_pylist(), grids):
+        for token, g in zip(table.column("sample_token").to_pylist(), grids, strict=True):
             result[token] = g
     return result

@@ -42,7 +42,7 @@ class Row:
         union = self.union if union is None else union
         return {
             name: {"intersection": int(i), "union": int(u), "iou": (int(i) / int(u) if u else None)}
-            for name, i, u in zip(self.classes, inter.tolist(), union.tolist())
+            for name, i, u in zip(self.classes, inter.tolist(), union.tolist(), strict=True)
         }
 
 
@@ -53,10 +53,16 @@ def parse_bands(text: str | None) -> list:
     try:
         edges = [float(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError:
-        raise LaptnetError(f"--distance-bands: expected comma-separated metres such as 0,20,35,50, got '{text}'") from None
-    if len(edges) < 2 or any(not math.isfinite(e) or e < 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise LaptnetError(
+            f"--distance-bands: expected comma-separated metres such as 0,20,35,50, got '{text}'"
+        ) from None
+    if (
+        len(edges) < 2
+        or any(not math.isfinite(e) or e < 0 for e in edges)
+        or any(b <= a for a, b in zip(edges, edges[1:], strict=False))
+    ):
         raise LaptnetError(f"--distance-bands: need two or more increasing distances >= 0, got '{text}'")
-    return list(zip(edges, edges[1:]))
+    return list(zip(edges, edges[1:], strict=False))
 
 
 def band_masks(grid, bands) -> np.ndarray:
@@ -73,10 +79,23 @@ def band_name(band) -> str:
 
 
 def evaluate(
-    checkpoints, dataroot, version: str, gt_dir, depth_dir, split: str = "val", conditions=("all",),
-    batch_size: int = 4, workers: int | None = None, device: str = "auto", precision: str = "auto",
-    report=None, csv_path=None, save_predictions=None, distance_bands: str | None = None,
-    progress: bool = True, console=None,
+    checkpoints,
+    dataroot,
+    version: str,
+    gt_dir,
+    depth_dir,
+    split: str = "val",
+    conditions=("all",),
+    batch_size: int = 4,
+    workers: int | None = None,
+    device: str = "auto",
+    precision: str = "auto",
+    report=None,
+    csv_path=None,
+    save_predictions=None,
+    distance_bands: str | None = None,
+    progress: bool = True,
+    console=None,
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for."""
     import torch
@@ -89,7 +108,15 @@ def evaluate(
     from laptnet_cli.runtime import load_dataset, progress_bar
     from laptnet_cli.train.batches import EvalSamples, SampleReader, collate
     from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint
-    from laptnet_cli.train.loop import Dist, _loader_options, autocast, forward, resolve_device, resolve_precision, to_device
+    from laptnet_cli.train.loop import (
+        Dist,
+        _loader_options,
+        autocast,
+        forward,
+        resolve_device,
+        resolve_precision,
+        to_device,
+    )
 
     console = console or Console(stderr=True)
     if not checkpoints:
@@ -124,7 +151,7 @@ def evaluate(
             raise LaptnetError(f"{where}: no {name} for {len(absent)} of the {len(samples)} samples of split '{split}'")
     member = np.array([[matches_condition(s.scene_description, c) for c in conditions] for s in samples])  # (S, R)
     evaluated = member.any(axis=1)
-    samples = [s for s, keep in zip(samples, evaluated) if keep]
+    samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
     member = member[evaluated]
 
     dev = resolve_device(device, Dist())
@@ -144,11 +171,15 @@ def evaluate(
         b_inter = np.zeros((r, nb, n), np.int64)
         b_union = np.zeros((r, nb, n), np.int64)
         positives = np.zeros((r, n), np.int64)  # GT positives, for the all-positive reference
-        preds_writer = _PredictionWriter(save_predictions, len(ckpts), k, ckpt, path, gt, conditions, samples,
-                                         dataset, split)
+        preds_writer = _PredictionWriter(
+            save_predictions, len(ckpts), k, ckpt, path, gt, conditions, samples, dataset, split
+        )
         loader = torch.utils.data.DataLoader(
-            EvalSamples(reader, [s.token for s in samples]), batch_size=batch_size, shuffle=False,
-            collate_fn=collate, **_loader_options(workers if workers is not None else 0, dev),
+            EvalSamples(reader, [s.token for s in samples]),
+            batch_size=batch_size,
+            shuffle=False,
+            collate_fn=collate,
+            **_loader_options(workers if workers is not None else 0, dev),
         )
         with progress_bar(f"eval {path.name}", console, progress) as bar, torch.no_grad():
             task = bar.add_task("eval", total=len(samples), rate="")
@@ -177,9 +208,18 @@ def evaluate(
         cells = gt.grid.H * gt.grid.W
         for c, condition in enumerate(conditions):
             in_row = member[:, c]
-            row = Row(str(path), ckpt.get("model", ckpt["model_config"].get("model")), condition, classes,
-                      inter[c], union[c], b_inter[c], b_union[c], int(in_row.sum()),
-                      frozenset(s.scene_name for s, m in zip(samples, in_row) if m))
+            row = Row(
+                str(path),
+                ckpt.get("model", ckpt["model_config"].get("model")),
+                condition,
+                classes,
+                inter[c],
+                union[c],
+                b_inter[c],
+                b_union[c],
+                int(in_row.sum()),
+                frozenset(s.scene_name for s, m in zip(samples, in_row, strict=True) if m),
+            )
             all_rows.append(row)
         if all_positive is None:
             all_positive = {
@@ -191,13 +231,20 @@ def evaluate(
             }
 
     result = {
-        "format": FORMAT, "format_version": 1, "tool_version": _version(), "split": split,
+        "format": FORMAT,
+        "format_version": 1,
+        "tool_version": _version(),
+        "split": split,
         "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
-        "gt": str(gt.out.resolve()), "depth": str(depth.out.resolve()),
+        "gt": str(gt.out.resolve()),
+        "depth": str(depth.out.resolve()),
         "raster_rule": gt.manifest.get("raster_rule", "exact"),
-        "grid": first["grid"], "preprocessing": first["preprocessing"],
+        "grid": first["grid"],
+        "preprocessing": first["preprocessing"],
         "distance_bands": [band_name(b) for b in bands],
-        "rows": [_row_json(row, bands, ckpt) for row, ckpt in zip(all_rows, _repeat(ckpts, len(conditions)))],
+        "rows": [
+            _row_json(row, bands, ckpt) for row, ckpt in zip(all_rows, _repeat(ckpts, len(conditions)), strict=True)
+        ],
         "all_positive_iou": all_positive,
     }
     if report:
@@ -219,9 +266,14 @@ def _repeat(ckpts, times):
 
 def _row_json(row: Row, bands, ckpt) -> dict:
     out = {
-        "checkpoint": row.checkpoint, "model": row.model, "condition": row.condition,
-        "scenes": len(row.scenes), "samples": row.samples, "step": int(ckpt["step"]),
-        "encoder": ckpt["model_config"].get("encoder"), "downsample": list(ckpt["downsample"]),
+        "checkpoint": row.checkpoint,
+        "model": row.model,
+        "condition": row.condition,
+        "scenes": len(row.scenes),
+        "samples": row.samples,
+        "step": int(ckpt["step"]),
+        "encoder": ckpt["model_config"].get("encoder"),
+        "downsample": list(ckpt["downsample"]),
         "classes": row.classes_dict(),
     }
     if bands:
@@ -245,14 +297,28 @@ def write_csv(path, result: dict) -> None:
 
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["checkpoint", "model", "condition", "band", "scenes", "samples", "class", "intersection", "union", "iou"])
+    writer.writerow(
+        ["checkpoint", "model", "condition", "band", "scenes", "samples", "class", "intersection", "union", "iou"]
+    )
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
         for band, classes in groups:
             for name, v in classes.items():
                 iou = "" if v["iou"] is None else f"{v['iou']:.6f}"
-                writer.writerow([row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
-                                 name, v["intersection"], v["union"], iou])
+                writer.writerow(
+                    [
+                        row["checkpoint"],
+                        row["model"],
+                        row["condition"],
+                        band,
+                        row["scenes"],
+                        row["samples"],
+                        name,
+                        v["intersection"],
+                        v["union"],
+                        iou,
+                    ]
+                )
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
 
 
@@ -273,15 +339,23 @@ def print_table(result: dict, console) -> None:
         return "-" if v is None else f"{100 * v:.1f}"
 
     for row in result["rows"]:
-        table.add_row(row["model"], Path(row["checkpoint"]).name, row["condition"], str(row["scenes"]),
-                      str(row["samples"]), *[pct(row["classes"][c]["iou"]) if c in row["classes"] else "" for c in classes])
+        table.add_row(
+            row["model"],
+            Path(row["checkpoint"]).name,
+            row["condition"],
+            str(row["scenes"]),
+            str(row["samples"]),
+            *[pct(row["classes"][c]["iou"]) if c in row["classes"] else "" for c in classes],
+        )
     for condition, ious in (result.get("all_positive_iou") or {}).items():
         table.add_row("[dim]all-positive[/]", "", condition, "", "", *[pct(ious.get(c)) for c in classes])
     console.print(table)
     for row in result["rows"]:
         for band, values in row.get("bands", {}).items():
-            console.print(f"  {row['model']} {row['condition']} {band}: " + "  ".join(
-                f"{c} {pct(v['iou'])}" for c, v in values.items()))
+            console.print(
+                f"  {row['model']} {row['condition']} {band}: "
+                + "  ".join(f"{c} {pct(v['iou'])}" for c, v in values.items())
+            )
 
 
 class _PredictionWriter:
@@ -308,10 +382,19 @@ class _PredictionWriter:
         self.grid = gt.grid
         self.plan = plan_shards([s.token for s in samples], self.SHARD_SIZE)
         header = manifest_header(
-            dataset, None if split in (None, "all") else [split], self.classes, gt.grid, gt.min_visibility, "parquet",
+            dataset,
+            None if split in (None, "all") else [split],
+            self.classes,
+            gt.grid,
+            gt.min_visibility,
+            "parquet",
             format_name=PRED_FORMAT,
-            extra={"checkpoint": str(Path(path).resolve()), "condition": ",".join(conditions),
-                   "step": int(ckpt["step"]), "raster_rule": gt.manifest.get("raster_rule", "exact")},
+            extra={
+                "checkpoint": str(Path(path).resolve()),
+                "condition": ",".join(conditions),
+                "step": int(ckpt["step"]),
+                "raster_rule": gt.manifest.get("raster_rule", "exact"),
+            },
         )
         self.writer = ShardWriter(target, header, ".parquet", self.plan, overwrite=True)
         self.buffer = {}  # sample index -> (n, H, W) bool
@@ -320,7 +403,7 @@ class _PredictionWriter:
     def add(self, idx, pred) -> None:
         if not self.enabled:
             return
-        for i, grids in zip(idx.tolist(), pred):
+        for i, grids in zip(idx.tolist(), pred, strict=True):
             self.buffer[i] = grids
         while self.next_shard < len(self.plan):
             first = self.next_shard * self.SHARD_SIZE

@@ -200,15 +200,22 @@ def model_config(cfg: TrainConfig, grid, n_classes: int):
 
     try:
         return ModelConfig(
-            model=cfg.model, encoder=cfg.encoder, channels=cfg.channels, factors=tuple(cfg.downsample),
-            encoder_base_width=cfg.encoder_width, decoder_width=cfg.decoder_width, n_classes=n_classes,
-            xbound=tuple(grid.xbound), ybound=tuple(grid.ybound), zbound=tuple(cfg.zbound),
+            model=cfg.model,
+            encoder=cfg.encoder,
+            channels=cfg.channels,
+            factors=tuple(cfg.downsample),
+            encoder_base_width=cfg.encoder_width,
+            decoder_width=cfg.decoder_width,
+            n_classes=n_classes,
+            xbound=tuple(grid.xbound),
+            ybound=tuple(grid.ybound),
+            zbound=tuple(cfg.zbound),
         )
     except ModelError as exc:
         raise LaptnetError(f"model: {exc}") from None
 
 
-def forward(model, batch: dict, factors) -> "torch.Tensor":  # noqa: F821
+def forward(model, batch: dict, factors) -> torch.Tensor:  # noqa: F821
     """logits (B, n, H, W) of a device batch."""
     depth = {d: batch[f"depth_{d}"] for d in factors}  # {d: (B, N, fH/d, fW/d)}
     return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"])
@@ -244,8 +251,17 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
 
 # --- the run ----------------------------------------------------------------------------------------
 def train(
-    dataroot, version: str, gt_dir, depth_dir, out, flags: dict, config_file=None, resume: bool = False,
-    overwrite: bool = False, progress: bool = True, console=None,
+    dataroot,
+    version: str,
+    gt_dir,
+    depth_dir,
+    out,
+    flags: dict,
+    config_file=None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    console=None,
 ) -> dict:
     """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options."""
     import torch
@@ -320,20 +336,28 @@ def train(
     order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
     if start_step >= total_steps:
-        raise LaptnetError(f"{last}: already at step {start_step} of {total_steps}; give a larger --steps/--epochs to go on")
-    reader = SampleReader(inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes, cfg.downsample,
-                          inputs.preprocessing, grid)
+        raise LaptnetError(
+            f"{last}: already at step {start_step} of {total_steps}; give a larger --steps/--epochs to go on"
+        )
+    reader = SampleReader(
+        inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes, cfg.downsample, inputs.preprocessing, grid
+    )
     augment = Augment() if cfg.augment else Augment.off()
     loader_opts = _loader_options(cfg.workers, device)
     train_loader = torch.utils.data.DataLoader(
         TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank),
-        batch_size=None, shuffle=False, **loader_opts,
+        batch_size=None,
+        shuffle=False,
+        **loader_opts,
     )
     val_loader = None
     if inputs.val_tokens:
         val_loader = torch.utils.data.DataLoader(
-            EvalSamples(reader, inputs.val_tokens[dist.rank :: dist.world]), batch_size=cfg.batch_size,
-            shuffle=False, collate_fn=collate, **loader_opts,
+            EvalSamples(reader, inputs.val_tokens[dist.rank :: dist.world]),
+            batch_size=cfg.batch_size,
+            shuffle=False,
+            collate_fn=collate,
+            **loader_opts,
         )
     pos_weight = torch.full((len(cfg.classes), 1, 1), float(cfg.pos_weight), device=device)
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=pos_weight)
@@ -347,11 +371,18 @@ def train(
         else:
             _truncate_metrics(out / "metrics.jsonl", start_step)
         run_info = {
-            "config": cfg.to_dict(), "model_config": mcfg.to_dict(), "precision": precision, "device": str(device),
-            "world_size": dist.world, "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
-            "gt": str(Path(gt_dir).resolve()), "depth": str(Path(depth_dir).resolve()),
-            "train_samples": len(inputs.train_tokens), "val_samples": len(inputs.val_tokens),
-            "steps_per_epoch": order.steps_per_epoch, "total_steps": total_steps,
+            "config": cfg.to_dict(),
+            "model_config": mcfg.to_dict(),
+            "precision": precision,
+            "device": str(device),
+            "world_size": dist.world,
+            "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
+            "gt": str(Path(gt_dir).resolve()),
+            "depth": str(Path(depth_dir).resolve()),
+            "train_samples": len(inputs.train_tokens),
+            "val_samples": len(inputs.val_tokens),
+            "steps_per_epoch": order.steps_per_epoch,
+            "total_steps": total_steps,
         }
         from laptnet_cli.shards import atomic_write_bytes
 
@@ -392,11 +423,16 @@ def train(
             rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
             bar.update(task, completed=step, rate=f"loss {value:.4f}  {rate:.2f} samples/s")
             if step % cfg.val_every == 0 or step == total_steps:
-                line = {"step": step, "epoch": step / order.steps_per_epoch,
-                        "loss": float(np.mean(losses)), "samples_per_second": rate}
+                line = {
+                    "step": step,
+                    "epoch": step / order.steps_per_epoch,
+                    "loss": float(np.mean(losses)),
+                    "samples_per_second": rate,
+                }
                 if val_loader is not None:
-                    acc = evaluate_iou(net, val_loader, device, precision, cfg.downsample, cfg.classes, dist,
-                                       channels_last)
+                    acc = evaluate_iou(
+                        net, val_loader, device, precision, cfg.downsample, cfg.classes, dist, channels_last
+                    )
                     line.update(iou=acc.iou(), mean_iou=acc.mean_iou(), val_samples=acc.samples)
                     last_val = line
                     if acc.mean_iou() is not None and (best["mean_iou"] is None or acc.mean_iou() > best["mean_iou"]):
@@ -415,8 +451,14 @@ def train(
                 losses, window_start, window_samples = [], time.perf_counter(), 0
     if dist.world > 1:
         _record_rank_weights(model, dist, out)
-    return {"out": str(out), "steps": step, "best": best, "last": last_val, "precision": precision,
-            "device": str(device)}
+    return {
+        "out": str(out),
+        "steps": step,
+        "best": best,
+        "last": last_val,
+        "precision": precision,
+        "device": str(device),
+    }
 
 
 def _record_rank_weights(model, dist: Dist, out: Path) -> None:
@@ -489,7 +531,9 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
         if key in RESUMABLE_CHANGES:
             data[key] = value
         elif normal != data.get(key):
-            raise LaptnetError(f"--{key.replace('_', '-')}: {normal!r} differs from the resumed run's {data.get(key)!r} ({where})")
+            raise LaptnetError(
+                f"--{key.replace('_', '-')}: {normal!r} differs from the resumed run's {data.get(key)!r} ({where})"
+            )
     if "steps" in given and given["steps"] is not None:
         data["epochs"] = None
     if "epochs" in given and given["epochs"] is not None:

@@ -42,7 +42,7 @@ class IoUAccumulator:
         """``{class: intersection / union}``, None where the union is 0 (nothing predicted nor true)."""
         return {
             name: (float(i) / float(u) if u else None)
-            for name, i, u in zip(self.classes, self.intersection.tolist(), self.union.tolist())
+            for name, i, u in zip(self.classes, self.intersection.tolist(), self.union.tolist(), strict=True)
         }
 
     def mean_iou(self) -> float | None:
@@ -54,5 +54,5 @@ class IoUAccumulator:
         """``{class: {"intersection", "union", "iou"}}`` as the eval report writes it (spec §7)."""
         return {
             name: {"intersection": int(i), "union": int(u), "iou": (float(i) / float(u) if u else None)}
-            for name, i, u in zip(self.classes, self.intersection.tolist(), self.union.tolist())
+            for name, i, u in zip(self.classes, self.intersection.tolist(), self.union.tolist(), strict=True)
         }
