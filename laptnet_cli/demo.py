@@ -17,6 +17,7 @@ report) are kept.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -94,6 +95,17 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     if out.exists() and not out.is_dir():
         raise LaptnetError(f"--out: {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
+    settings = {"seed": int(seed), "size": "quick" if quick else "default"}
+    recorded = out / "demo.json"
+    if recorded.exists():
+        before = json.loads(recorded.read_text())
+        if before != settings:
+            raise LaptnetError(
+                f"{recorded}: this folder holds a demo made with {before}, not {settings}; "
+                "choose another --out or delete this one"
+            )
+    else:
+        recorded.write_text(json.dumps(settings) + "\n")
     data, gt_dir, depth_dir = out / "data", out / "gt", out / "depth"
     workers = default_workers()
     gpu = torch.cuda.is_available()
@@ -101,7 +113,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
         f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found)'}"
     )
-    timings = {}
+    timings, ran = {}, set()
 
     def stage(name, done, fn):
         t0 = time.perf_counter()
@@ -110,6 +122,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         else:
             console.rule(name)
             fn()
+            ran.add(name)
         timings[name] = time.perf_counter() - t0
 
     stamp = out / "data" / ".laptnet-demo-complete"
@@ -197,15 +210,19 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
             distance_bands="0,10,20,32",
         )
 
-    stage("eval", report.exists, run_eval)
+    def evaluated() -> bool:  # the report exists and was made from the current checkpoints
+        if not report.exists():
+            return False
+        steps = {r["model"]: r["step"] for r in json.loads(report.read_text())["rows"]}
+        return all(steps.get(m) == _run_step(p) for m, p in checkpoints.items())
+
+    stage("eval", evaluated, run_eval)
     from laptnet_cli import viz
 
     for model in ("laptnet", "lss"):
         viz.draw_metrics(out / "runs" / model)
-    import json
-
     result = json.loads(report.read_text())
-    _draw_examples(out, data, gt_dir, depth_dir, checkpoints)
+    _draw_examples(out, data, gt_dir, depth_dir, checkpoints, fresh="eval" in ran)
     from laptnet_cli.train.evaluate import print_table
 
     print_table(result, console)
@@ -225,13 +242,14 @@ def _run_step(path: Path) -> int:
     return int(load_checkpoint(path)["step"])
 
 
-def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, count: int = 2) -> None:
-    """The first samples of the first val scenes, with each model's prediction."""
+def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool, count: int = 2) -> None:
+    """The first samples of the first val scenes, with each model's prediction (redrawn when the
+    evaluation ran again)."""
     from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.viz import draw_samples
 
     target = out / "viz"
-    if target.exists() and any(target.glob("*.png")):
+    if target.exists() and any(target.glob("*.png")) and not fresh:
         return
     dataset = NuScenesDataset(data, VERSION)
     val = [s for s in dataset.samples(["val"])]

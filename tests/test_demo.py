@@ -1,0 +1,45 @@
+"""laptnet demo at its smallest settings, end to end: every stage's output is valid, the report
+has a row per model and condition, and a second run keeps everything."""
+
+from __future__ import annotations
+
+import json
+
+from laptnet_cli.cli import main
+
+
+def test_quick_demo_end_to_end_then_resumes(tmp_path, capsys):
+    out = tmp_path / "demo"
+    main(["demo", "--quick", "--out", str(out), "--steps", "2"])
+    for stage, fmt in (("gt", "laptnet-gt"), ("depth", "laptnet-depth")):
+        manifest = json.loads((out / stage / "manifest.json").read_text())
+        assert manifest["format"] == fmt and manifest["rows"] > 0
+    from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.train.checkpoint import load_checkpoint
+
+    GroundTruth.open(out / "gt")  # checksums verified
+    DepthMaps.open(out / "depth")
+    for model in ("laptnet", "lss"):
+        ckpt = load_checkpoint(out / "runs" / model / "best.pt")
+        assert ckpt["model"] == model and ckpt["step"] == 2
+        assert (out / "runs" / model / "metrics.png").stat().st_size > 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["format"] == "laptnet-eval" and report["split"] == "val"
+    rows = {(r["model"], r["condition"]) for r in report["rows"]}
+    assert rows == {(m, c) for m in ("laptnet", "lss") for c in ("all", "night", "rain")}
+    for row in report["rows"]:
+        assert row["samples"] > 0 and set(row["classes"]) == {
+            "vehicle",
+            "human",
+            "movable_object",
+            "drivable_area",
+            "walkway",
+        }
+    assert len(list((out / "viz").glob("*.png"))) == 4
+    assert (out / "report.csv").exists()
+    capsys.readouterr()
+    before = (out / "report.json").stat().st_mtime_ns
+    main(["demo", "--quick", "--out", str(out), "--steps", "2"])
+    assert "finished earlier, kept" in capsys.readouterr().err
+    assert (out / "report.json").stat().st_mtime_ns == before
