@@ -8,13 +8,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from depth_world import CAMS, VERSION, make_world
 from laptnet_cli.cli import main
 from laptnet_cli.depth import DepthMaps, LidarSettings
 from laptnet_cli.depth.stage import precompute_depth
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.preprocessing import ImagePreprocessing
 from laptnet_cli.shards import ShardWriter
-from test_depth_world import CAMS, VERSION, make_world
 
 
 @pytest.fixture(scope="module")
@@ -77,8 +77,19 @@ def test_manifest_and_columns_follow_the_spec(world, reference_run):
 
 
 def test_pandas_reads_a_shard(reference_run):
+    """pandas + numpy alone (docs/reading-shards.md) get every value the reader gets."""
     df = pq.read_table(reference_run / "part-00001.parquet").to_pandas()
-    assert list(df["camera"][:6]) == list(CAMS) and df["n_points"].dtype == np.int64
+    assert list(df.columns) == ["sample_token", "camera", "n_points", "depth_16", "depth_8"] and len(df) == 12
+    assert list(df["sample_token"]) == [t for t in ("scene-0001_k2", "scene-0002_k0") for _ in CAMS]
+    assert list(df["camera"]) == list(CAMS) * 2 and df["n_points"].dtype == np.int64
+    depth = DepthMaps.open(reference_run)
+    for (token, camera), row in df.set_index(["sample_token", "camera"]).iterrows():
+        sample, k = depth.get(token), CAMS.index(camera)
+        assert row["n_points"] == sample.n_points[k] > 0
+        for d, shape in ((16, (8, 22)), (8, (16, 44))):
+            got = np.frombuffer(row[f"depth_{d}"], dtype="<f2").reshape(shape)
+            np.testing.assert_array_equal(got, sample.maps[d][k])
+            assert (got > 0).any() and (got[got > 0] > 1.0).all()  # depths beyond min_depth, 0 = no point
 
 
 def test_reader_returns_float_arrays_and_streams_in_order(reference_run):

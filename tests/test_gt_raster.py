@@ -166,8 +166,9 @@ def test_random_boxes_equal_brute_force():
         np.testing.assert_array_equal(rasterise(polys, DEFAULT), brute_fast(polys, DEFAULT), err_msg=f"case {case}")
 
 
+@pytest.mark.oracle
 def test_box_footprints_match_devkit_box_with_pitch_and_roll():
-    from nuscenes.utils.data_classes import Box
+    data_classes = pytest.importorskip("nuscenes.utils.data_classes", reason="the nuscenes-devkit is not installed")
 
     rng = np.random.default_rng(3)
     ego_q = Quaternion(axis=[0.1, -0.05, 1.0], angle=0.7)
@@ -178,7 +179,7 @@ def test_box_footprints_match_devkit_box_with_pitch_and_roll():
     quats = [Quaternion(axis=rng.normal(size=3), angle=rng.uniform(-3, 3)) for _ in range(10)]
     got = box_footprints(centres, sizes, np.array([q.elements for q in quats]), global_from_grid)
     for k in range(10):
-        box = Box(centres[k], sizes[k], quats[k])
+        box = data_classes.Box(centres[k], sizes[k], quats[k])
         box.translate(-ego_t)
         box.rotate(ego_q.inverse)
         expect = box.bottom_corners()[:2].T  # devkit order: (+l,-w), (+l,+w), (-l,+w), (-l,-w)

@@ -1,7 +1,7 @@
 """gen-gt on the synthetic world: what the generator placed appears at the right cells.
 
 Expectations come from the raw JSON tables and map files only (pyquaternion, the devkit's Box,
-shapely covers per cell centre; see test_gt_pipeline.expected_grids), never from laptnet code.
+shapely covers per cell centre; see tests/gt_oracle.py), never from laptnet code.
 """
 
 import json
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
+from gt_oracle import assert_grid_equal, expected_grids, raw_tables
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.gt.format import GroundTruth
 from laptnet_cli.gt.stage import generate_gt
-from test_gt_pipeline import _tables, assert_grid_equal, expected_grids
 
 VERSION = "v1.0-synth"
 LAYERS = ("drivable_area", "walkway", "ped_crossing", "carpark_area")
@@ -29,7 +29,7 @@ def world(synth_root):
 
 @pytest.fixture(scope="module")
 def tables(world):
-    return _tables(world, VERSION)
+    return raw_tables(world, VERSION)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +61,7 @@ def test_rows_follow_scene_name_then_timestamp_with_splits(world, tables, gt_out
         assert meta["split"] == (listed[0] if listed else "")
 
 
+@pytest.mark.oracle  # expected_grids uses the devkit's Box
 def test_grids_match_the_raw_tables_incl_rotated_egos(world, tables, gt_out):
     out, summary = gt_out
     gt = GroundTruth.open(out)
@@ -101,6 +102,7 @@ def test_box_centres_land_in_their_class_cells(world, tables, gt_out):
     assert checked > 10
 
 
+@pytest.mark.oracle  # expected_grids uses the devkit's Box
 def test_min_visibility_on_the_synthetic_world(world, tables, tmp_path):
     boxes = ["vehicle", "human", "movable_object"]
     generate_gt(world, VERSION, tmp_path / "k3", classes=boxes, min_visibility=3, progress=False)
@@ -117,6 +119,7 @@ def test_min_visibility_on_the_synthetic_world(world, tables, tmp_path):
     assert low > 0 and removed > 0
 
 
+@pytest.mark.oracle  # expected_grids uses the devkit's Box
 def test_other_grid_config(world, tables, tmp_path):
     grid = GridConfig((-30.0, 30.0, 0.25), (-20.0, 20.0, 0.4))
     generate_gt(world, VERSION, tmp_path / "g", classes=CLASSES, grid=grid, progress=False, fmt="npz")

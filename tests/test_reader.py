@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -23,7 +24,9 @@ def write_points(path, points):
 
 
 def test_scenes_samples_order_and_splits(root):
+    t0 = time.perf_counter()
     ds = NuScenesDataset(root, VERSION)
+    elapsed = time.perf_counter() - t0
     assert [s.name for s in ds.scenes] == ["scene-0001", "scene-0002"]
     # official lists apply when there is no splits.json: both scenes are in nuScenes 'train'
     assert [s.split for s in ds.scenes] == ["train", "train"]
@@ -33,7 +36,8 @@ def test_scenes_samples_order_and_splits(root):
         ds.samples(["mini_val"])
     s = ds.sample("scene-0002_k0")
     assert s.scene_description == "Night, rain, parking lot" and s.location == "singapore-onenorth"
-    assert ds.load_seconds > 0
+    # the time of this load: within the constructor call, and not from a cache (none existed)
+    assert 0 < ds.load_seconds <= elapsed and not ds.from_cache
 
 
 def test_splits_json_first_list_wins_and_mini_versions(tmp_path):

@@ -104,9 +104,17 @@ def test_other_settings_need_overwrite_and_foreign_folders_are_refused(tmp_path)
     assert (tmp_path / "mine" / "thesis.tex").exists()
 
 
-def test_npz_is_deterministic_and_loads_with_numpy(tmp_path):
+def test_npz_is_deterministic_and_loads_with_numpy(tmp_path, monkeypatch):
+    import time
+
     arrays = {"sample_token": np.array(["a", "bb"]), "grid": np.arange(6, dtype=np.uint8).reshape(2, 3)}
-    assert npz_bytes(arrays) == npz_bytes(dict(arrays))
+    first = npz_bytes(arrays)
+    # A run resumed a day later (and a second later: zip times have 2 s steps) writes the same bytes:
+    # no member carries the time it was written (numpy.savez would stamp it).
+    real = time.time
+    monkeypatch.setattr(time, "time", lambda: real() + 86_400 + 3)
+    assert npz_bytes(dict(arrays)) == first
+    monkeypatch.undo()
     path = tmp_path / "x.npz"
     path.write_bytes(npz_bytes(arrays))
     with np.load(path, allow_pickle=False) as data:
