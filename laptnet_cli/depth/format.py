@@ -32,7 +32,7 @@ FORMAT = "laptnet-depth"
 DTYPE = "float16-le"
 
 
-def depth_header(dataset, preprocessing, factors, lidar, splits) -> dict:
+def manifest_header(dataset, preprocessing, factors, lidar, splits) -> dict:
     """The manifest's fixed keys (spec §4); also what decides whether a folder can be resumed."""
     return {
         **stage_header(FORMAT, dataset, splits),

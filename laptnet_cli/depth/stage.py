@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
-from laptnet_cli.depth.format import depth_header, shard_table
+from laptnet_cli.depth.format import manifest_header, shard_table
 from laptnet_cli.depth.sample import LidarSettings, sample_depth
 from laptnet_cli.frames import check_image_size
 from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
@@ -38,7 +38,7 @@ class DepthStage(ShardedStage):
                 check_image_size(dataset.channel_data(sample.token, channel), sample, self.preprocessing.image_size)
         self.covered = {d: np.zeros(len(CAMERA_CHANNELS), np.int64) for d in self.factors}
         self.points = np.zeros(len(CAMERA_CHANNELS), np.int64)
-        return depth_header(dataset, self.preprocessing, self.factors, self.lidar, splits)
+        return manifest_header(dataset, self.preprocessing, self.factors, self.lidar, splits)
 
     def compute(self, dataset, token: str) -> tuple:
         return sample_depth(dataset, dataset.sample(token), self.preprocessing, self.factors, self.lidar)
