@@ -21,8 +21,8 @@ def test_quick_demo_end_to_end_then_resumes(tmp_path, capsys):
     GroundTruth.open(out / "gt")  # checksums verified
     DepthMaps.open(out / "depth")
     for model in ("laptnet", "lss"):
-        ckpt = load_checkpoint(out / "runs" / model / "best.pt")
-        assert ckpt["model"] == model and ckpt["step"] == 2
+        last, best = (load_checkpoint(out / "runs" / model / name) for name in ("last.pt", "best.pt"))
+        assert last["model"] == best["model"] == model and last["step"] == 2 and 1 <= best["step"] <= 2
         assert (out / "runs" / model / "metrics.png").stat().st_size > 0
     report = json.loads((out / "report.json").read_text())
     assert report["format"] == "laptnet-eval" and report["split"] == "val"
