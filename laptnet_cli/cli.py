@@ -101,6 +101,12 @@ def gen_gt(
     ),
     fmt: str = typer.Option("parquet", "--format", help="Shard format: parquet or npz."),
     shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
+    raster_rule: str = typer.Option(
+        "exact", "--raster-rule",
+        help="exact: a cell is set iff its centre is covered (docs/spec.md §2). field: the labels of "
+        "Lift-Splat-Shoot and most papers (corner sampling with cv2.fillPoly, maps as the devkit's get_map_mask), "
+        "to compare with published IoUs; needs a grid centred on the ego. See docs/gen-gt.md.",
+    ),
     workers: int | None = WORKERS_OPT,
     shard_index: int = SHARD_INDEX_OPT,
     num_shards: int = NUM_SHARDS_OPT,
@@ -114,8 +120,7 @@ def gen_gt(
     generate_gt(
         dataroot, version, out, splits=split or None, classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
         min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=default_workers(workers),
-        shard_index=shard_index,
-        num_shards=num_shards, overwrite=overwrite,
+        shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, raster_rule=raster_rule,
     )
 
 

@@ -39,6 +39,8 @@ MAP_POLYGON_LAYERS = (
     "carpark_area",
 )
 DEFAULT_CLASSES = ("vehicle", "human", "movable_object", "drivable_area", "walkway")
+#: How gen-gt draws the grids (``--raster-rule``): the cell-centre rule of spec §2, or the field's labels.
+RASTER_RULES = ("exact", "field")
 
 
 def validate_classes(classes) -> tuple[str, ...]:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.conventions import GridConfig
+from laptnet_cli.conventions import RASTER_RULES, GridConfig
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.shards import (
     fixed_binary_column,
@@ -232,6 +232,10 @@ class GroundTruth:
         if isinstance(min_visibility, bool) or not isinstance(min_visibility, int) or min_visibility < 0:
             raise LaptnetError(f"{where}: key 'min_visibility' must be a whole number >= 0, got {min_visibility!r}")
         self.min_visibility = min_visibility
+        self.raster_rule = manifest.get("raster_rule", "exact")  # written by gen-gt only for the field rule
+        if self.raster_rule not in RASTER_RULES:
+            raise LaptnetError(f"{where}: key 'raster_rule': unknown '{self.raster_rule}' (this tool draws "
+                               f"{' or '.join(RASTER_RULES)})")
         if manifest.get("packing", PACKING) != PACKING:
             raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads "
                                f"{PACKING})")

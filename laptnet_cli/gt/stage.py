@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, LIDAR_CHANNEL, GridConfig, validate_classes
+from laptnet_cli.conventions import DEFAULT_CLASSES, LIDAR_CHANNEL, RASTER_RULES, GridConfig, validate_classes
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.gt.field import check_grid
 from laptnet_cli.gt.format import (
     POPCOUNT,
     SHARD_FORMATS,
@@ -32,8 +33,14 @@ class GroundTruthStage(ShardedStage):
 
     label = "gen-gt"
 
-    def __init__(self, classes, grid: GridConfig, min_visibility: int, fmt: str, shard_size: int):
+    def __init__(self, classes, grid: GridConfig, min_visibility: int, fmt: str, shard_size: int,
+                 raster_rule: str = "exact"):
         self.classes = validate_classes(DEFAULT_CLASSES if classes is None else classes)
+        if raster_rule not in RASTER_RULES:
+            raise LaptnetError(f"--raster-rule: expected exact or field, got '{raster_rule}'")
+        if raster_rule == "field":
+            check_grid(grid)
+        self.raster_rule = raster_rule
         if fmt not in SHARD_FORMATS:
             raise LaptnetError(f"--format: expected parquet or npz, got '{fmt}'")
         if int(min_visibility) != min_visibility or min_visibility < 0:
@@ -46,13 +53,15 @@ class GroundTruthStage(ShardedStage):
 
     def prepare(self, dataset, samples, splits) -> dict:
         dataset.require_key_frames(samples, (LIDAR_CHANNEL,), "the grid frame is its ego pose")
-        self.repaired = prepare_map_layers(dataset, samples, self.classes)  # before workers fork
+        self.repaired = prepare_map_layers(dataset, samples, self.classes, self.raster_rule)  # before workers fork
         self.positives = np.zeros(len(self.classes), dtype=np.int64)
-        return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt)
+        # The key only for the field rule: exact outputs stay byte-identical; readers take a missing key as exact.
+        extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None
+        return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra)
 
     def compute(self, dataset, token: str) -> tuple:
         sample = dataset.sample(token)
-        grids = sample_grids(dataset, sample, self.classes, self.grid, self.min_visibility)
+        grids = sample_grids(dataset, sample, self.classes, self.grid, self.min_visibility, self.raster_rule)
         return meta_row(sample), {name: pack_grid(grids[name]) for name in self.classes}
 
     def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
@@ -77,6 +86,7 @@ class GroundTruthStage(ShardedStage):
             "positive_fraction": {name: (float(self.positives[k]) / cells if cells else float("nan"))
                                   for k, name in enumerate(self.classes)},
             "repaired_polygons": self.repaired,
+            "raster_rule": self.raster_rule,
         }
 
     def print_details(self, summary: dict, console) -> None:
@@ -99,13 +109,16 @@ def generate_gt(
     overwrite: bool = False,
     progress: bool = True,
     console=None,
+    raster_rule: str = "exact",
 ) -> dict:
     """Write the GT shards of every selected sample (spec §3) and, when all are done, the manifest.
 
+    ``raster_rule``: ``exact`` (spec §2, :mod:`laptnet_cli.gt.raster`) or ``field`` (the labels of
+    Lift-Splat-Shoot and the literature, :mod:`laptnet_cli.gt.field`; recorded in the manifest).
     Resumable: shards finished by an earlier run with the same settings (and checksums) are kept.
     Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...).
     """
-    stage = GroundTruthStage(classes, grid, min_visibility, fmt, shard_size)
+    stage = GroundTruthStage(classes, grid, min_visibility, fmt, shard_size, raster_rule)
     return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
                              shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
                              console=console)
@@ -124,4 +137,6 @@ def print_details(summary: dict, console) -> None:
     if summary["repaired_polygons"]:
         repaired = summary["repaired_polygons"]
         parts = ", ".join(f"{layer}: {n}" for layer, n in repaired.items() if n) or "none"
-        console.print(f"map polygons repaired with make_valid (all locations of this job): {parts}")
+        what = ("repaired with make_valid" if summary.get("raster_rule", "exact") == "exact"
+                else "invalid, skipped as the devkit does (drivable_area: used as drawn)")
+        console.print(f"map polygons {what} (all locations of this job): {parts}")

@@ -1,14 +1,16 @@
 """The ground truth of one sample (spec §3): its boxes and map polygons moved into the grid frame
-in float64, then rasterised by the cell-centre rule of :mod:`laptnet_cli.gt.raster`."""
+in float64, then rasterised by the cell-centre rule of :mod:`laptnet_cli.gt.raster` (``exact``), or
+drawn the field's way by :mod:`laptnet_cli.gt.field` (``field``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import shapely
 
-from laptnet_cli.conventions import BOX_CLASSES, GridConfig
+from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
 from laptnet_cli.frames import global_from_grid
-from laptnet_cli.geometry import quaternion_to_rotation, transform_points
+from laptnet_cli.geometry import quaternion_to_rotation, transform_points, yaw_of_quaternion
+from laptnet_cli.gt import field
 from laptnet_cli.gt.raster import rasterise_layers
 
 #: Bottom corners of a box in its own frame, in units of (length, width): x along the heading.
@@ -57,22 +59,33 @@ def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridC
     return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: (xy - origin) @ rot)  # R^T (p - t)
 
 
-def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
-    """The bool (H, W) ground-truth grid of every class for one sample (spec §3)."""
+def _kept_boxes(dataset, sample, min_visibility: int):
+    """The sample's boxes with ``visibility >= min_visibility``, and their categories."""
+    boxes = dataset.annotations(sample.token)
+    keep = np.asarray(boxes.visibility) >= min_visibility
+    return boxes, keep, [c for c, k in zip(boxes.category, keep, strict=True) if k]
+
+
+def _of_class(categories, name: str) -> np.ndarray:
+    return np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
+
+
+def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
+                 raster_rule: str = "exact") -> dict:
+    """The bool (H, W) ground-truth grid of every class for one sample (spec §3), by ``raster_rule``."""
+    if raster_rule == "field":
+        return field_sample_grids(dataset, sample, classes, grid, min_visibility)
     global_from_bev = global_from_grid(dataset, sample.token)
     layers = []
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
-        boxes = dataset.annotations(sample.token)
-        keep = np.asarray(boxes.visibility) >= min_visibility
+        boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
         corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
         polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
-        categories = [c for c, k in zip(boxes.category, keep, strict=True) if k]
     expansion = dataset.map(sample.location) if len(box_classes) < len(classes) else None
     for name in classes:
         if name in BOX_CLASSES:
-            chosen = np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
-            layers.append(polys[chosen])
+            layers.append(polys[_of_class(categories, name)])
         else:
             layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
     # Map polygons were validated (invalid ones repaired) when the map was loaded; boxes are checked.
@@ -80,14 +93,45 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
     return dict(zip(classes, rasterise_layers(layers, grid, valid), strict=True))
 
 
-def prepare_map_layers(dataset, samples, classes) -> dict:
+def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
+    """The field rule's grids of one sample (:mod:`laptnet_cli.gt.field`): boxes in the ego frame of the
+    LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading."""
+    lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
+    out = {}
+    if any(name in BOX_CLASSES for name in classes):
+        boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
+        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep],
+                                 lidar.global_from_ego())
+    yaw = float(yaw_of_quaternion(lidar.ego_rotation))
+    ego_xy = lidar.ego_translation[:2]
+    patch = field.patch_polygon(*field.patch_of(ego_xy, yaw, grid))
+    for name in classes:
+        if name in BOX_CLASSES:
+            out[name] = field.box_grid(corners[_of_class(categories, name)], grid)
+            continue
+        # What the devkit iterates over: the whole layer in record order, the invalid polygons
+        # skipped except in drivable_area; the STRtree only drops those that cannot meet the patch.
+        polygons, valid, tree = dataset.map(sample.location).as_defined(name)
+        index = np.sort(tree.query(patch))
+        if name != "drivable_area":
+            index = index[valid[index]]
+        out[name] = field.map_grid(polygons[index], ego_xy, yaw, grid)
+    return out
+
+
+def prepare_map_layers(dataset, samples, classes, raster_rule: str = "exact") -> dict:
     """Load every map layer the samples need (and its STRtree) once, before workers fork; map files
-    and layers are checked here, before anything is written. Returns repaired polygons per layer."""
-    repaired = {}
+    and layers are checked here, before anything is written. Returns the invalid polygons per layer
+    (the exact rule repairs them; the field rule skips them, but in drivable_area)."""
+    invalid = {}
     map_classes = [c for c in classes if c not in BOX_CLASSES]
     for location in sorted({s.location for s in samples}) if map_classes else []:
         expansion = dataset.map(location)
         for layer in map_classes:
-            expansion.polygons(layer)
-            repaired[layer] = repaired.get(layer, 0) + int(expansion.repaired.get(layer, 0))
-    return repaired
+            if raster_rule == "field":
+                n = int((~expansion.as_defined(layer)[1]).sum())
+            else:
+                expansion.polygons(layer)
+                n = int(expansion.repaired.get(layer, 0))
+            invalid[layer] = invalid.get(layer, 0) + n
+    return invalid

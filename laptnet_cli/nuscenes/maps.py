@@ -49,7 +49,7 @@ class MapExpansion:
                 raise LaptnetError(f"{self.path}: a polygon record lacks 'token' or 'exterior_node_tokens'")
             self._polygon_records[rec["token"]] = rec
         self._node_index, self._node_xy = node_index, node_xy
-        self._cache: dict[str, tuple] = {}
+        self._cache: dict = {}
         self.repaired: dict[str, int] = {}
         self._layer_records = {name: data[name] for name in MAP_POLYGON_LAYERS if isinstance(data.get(name), list)}
         self.layer_names = [name for name, recs in self._layer_records.items() if recs]
@@ -98,6 +98,25 @@ class MapExpansion:
     def polygons(self, layer: str) -> list:
         """Every polygon of a layer (drivable_area records expand to all their polygons)."""
         return list(self._layer(layer)[0])
+
+    def as_defined(self, layer: str) -> tuple:
+        """``(polygons, valid, tree)``: a layer's polygons as the map defines them (none repaired), in
+        record order (drivable_area: each record's ``polygon_tokens`` in turn), their ``is_valid`` and
+        an STRtree over them. The field rule needs them so: the devkit's ``get_map_mask`` paints them
+        in this order (a later hole clears earlier fills) and skips the invalid ones of every layer
+        but drivable_area."""
+        key = ("as_defined", layer)
+        if key not in self._cache:
+            if layer not in self._layer_records:
+                raise LaptnetError(f"{self.path}: map has no polygon layer '{layer}'")
+            tokens = [t for rec in self._layer_records[layer]
+                      for t in (rec.get("polygon_tokens") if layer == "drivable_area" else [rec.get("polygon_token")])
+                      or [None]]
+            if any(t is None for t in tokens):
+                raise LaptnetError(f"{self.path}: a {layer} record has no polygon token")
+            polygons = np.array([self._build_polygon(t) for t in tokens], dtype=object)
+            self._cache[key] = (polygons, shapely.is_valid(polygons), shapely.STRtree(polygons))
+        return self._cache[key]
 
     def query(self, layer: str, geometry) -> list:
         """The polygons of ``layer`` that intersect ``geometry`` (global metres), via the STRtree."""
