@@ -116,3 +116,65 @@ def set_ego_pose(root: Path, pose_token: str, translation, rotation, version: st
     pose["translation"] = [float(v) for v in translation]
     pose["rotation"] = [float(v) for v in rotation]
     path.write_text(json.dumps(poses))
+
+
+def add_boxes(root: Path, sample_token: str, boxes, version: str = VERSION) -> list[str]:
+    """Add annotations to one sample of a written dataset: ``boxes`` of (category name, translation,
+    size [w, l, h], rotation wxyz), each its own instance (categories created as needed). Returns
+    the new annotation tokens."""
+    vdir = Path(root) / version
+    tables = {n: json.loads((vdir / f"{n}.json").read_text()) for n in ("sample_annotation", "instance", "category")}
+    category = {c["name"]: c["token"] for c in tables["category"]}
+    tokens = []
+    for name, translation, size, rotation in boxes:
+        if name not in category:
+            category[name] = f"cat_{len(category)}"
+            tables["category"].append({"token": category[name], "name": name, "description": "", "index": 0})
+        k = len(tables["sample_annotation"])
+        ann, inst = f"a_extra{k}", f"i_extra{k}"
+        tables["instance"].append({"token": inst, "category_token": category[name], "nbr_annotations": 1,
+                                   "first_annotation_token": ann, "last_annotation_token": ann})
+        tables["sample_annotation"].append({
+            "token": ann, "sample_token": sample_token, "instance_token": inst, "visibility_token": "4",
+            "translation": [float(v) for v in translation], "size": [float(v) for v in size],
+            "rotation": [float(v) for v in rotation], "attribute_tokens": [], "num_lidar_pts": 1,
+            "num_radar_pts": 0, "prev": "", "next": ""})
+        tokens.append(ann)
+    for name, records in tables.items():
+        _write(vdir / f"{name}.json", records)
+    return tokens
+
+
+#: The 19 top-level keys of a map-expansion file (all required by the devkit's NuScenesMap).
+MAP_KEYS = ("version", "canvas_edge", "node", "line", "polygon", "drivable_area", "road_segment", "road_block",
+            "lane", "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
+            "traffic_light", "arcline_path_3", "connectivity", "lane_connector")
+
+
+def write_map(root: Path, layers: dict, location: str = "singapore-onenorth") -> Path:
+    """Write ``maps/expansion/<location>.json`` (loadable by the devkit) from shapely polygons:
+    ``layers[name]`` is a list of polygons, or for drivable_area a list of records (lists of polygons)."""
+    data = {k: [] for k in MAP_KEYS}
+    data.update({"version": "1.3", "canvas_edge": [2000.0, 2000.0], "arcline_path_3": {}, "connectivity": {}})
+
+    def ring(coords):
+        tokens = []
+        for x, y in list(coords)[:-1]:
+            tokens.append(f"n{len(data['node'])}")
+            data["node"].append({"token": tokens[-1], "x": float(x), "y": float(y)})
+        return tokens
+
+    def polygon(poly):
+        data["polygon"].append({"token": f"p{len(data['polygon'])}", "exterior_node_tokens": ring(poly.exterior.coords),
+                                "holes": [{"node_tokens": ring(h.coords)} for h in poly.interiors]})
+        return data["polygon"][-1]["token"]
+
+    for name, items in layers.items():
+        for k, item in enumerate(items):
+            if name == "drivable_area":
+                data[name].append({"token": f"{name}{k}", "polygon_tokens": [polygon(p) for p in item]})
+            else:
+                data[name].append({"token": f"{name}{k}", "polygon_token": polygon(item)})
+    path = Path(root) / "maps" / "expansion" / f"{location}.json"
+    _write(path, data)
+    return path
