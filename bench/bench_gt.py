@@ -8,7 +8,11 @@ Measures only, asserts nothing. On one core, per sample:
   shapely (a scan of the layer, no index), move the pieces into the grid frame, then test every
   cell centre with shapely ``covers``; boxes the same way (every centre against every footprint).
   Both follow the same cell-centre rule, so the bench also prints how many cells differ (0 expected).
-- ``gen-gt``: the whole command on the whole dataset (tables, shards, checksums; one worker).
+- ``field``: the same samples by ``--raster-rule field`` (laptnet_cli.gt.field: LSS-style boxes, the
+  devkit's get_map_mask redone with an STRtree), timed in the same run, and its ratio to ``ours``
+  (the issue's bar: within 2x of the exact rule's samples/s).
+- ``gen-gt``: the whole command on the whole dataset (tables, shards, checksums; one worker), both rules
+  (each run twice, alternating; the second runs are reported).
 
 Usage: ``python bench/bench_gt.py [--samples 200] [--baseline-samples 20]`` generates a small
 synthetic dataset in a temporary folder (laptnet_cli.synth.generate_dataset); or pass
@@ -106,10 +110,15 @@ def main() -> None:
     print(f"{len(samples)} samples, {n_boxes:.1f} boxes per sample, map polygons per layer: {n_polys}; "
           f"grid {grid.H} x {grid.W}, classes {', '.join(classes)}")
 
-    sample_grids(ds, samples[0], classes, grid)  # warm-up
+    for rule in ("exact", "field"):  # warm-up (the field rule's layers as defined and their STRtrees)
+        sample_grids(ds, samples[0], classes, grid, raster_rule=rule)
     t = time.perf_counter()
     ours = [sample_grids(ds, s, classes, grid) for s in samples]
     t_ours = (time.perf_counter() - t) / len(samples)
+    t = time.perf_counter()
+    for s in samples:
+        sample_grids(ds, s, classes, grid, raster_rule="field")
+    t_field = (time.perf_counter() - t) / len(samples)
 
     base_samples = samples[: args.baseline_samples]
     t = time.perf_counter()
@@ -119,19 +128,26 @@ def main() -> None:
 
     importlib.import_module("pyarrow.parquet")  # a one-off import, not part of the per-sample cost
 
-    out = Path(tmp.name) / "gt"
-    t = time.perf_counter()
-    summary = generate_gt(dataroot, args.version, out, classes=classes, grid=grid, workers=args.workers,
-                          shard_size=100, progress=False)
-    t_cmd = time.perf_counter() - t
-    size = sum(p.stat().st_size for p in out.glob("part-*"))
+    runs = {}
+    for k, rule in enumerate(("exact", "field") * 2):  # each twice, alternating: the first runs pay one-off costs
+        out = Path(tmp.name) / f"gt-{rule}-{k}"
+        t = time.perf_counter()
+        summary = generate_gt(dataroot, args.version, out, classes=classes, grid=grid, workers=args.workers,
+                              shard_size=100, progress=False, raster_rule=rule)
+        runs[rule] = (summary, time.perf_counter() - t, sum(p.stat().st_size for p in out.glob("part-*")))
 
     print(f"ours      {1e3 * t_ours:8.2f} ms/sample  {1 / t_ours:8.1f} samples/s")
     print(f"baseline  {1e3 * t_base:8.2f} ms/sample  {1 / t_base:8.1f} samples/s  ({len(base_samples)} samples)")
     print(f"ratio     {t_base / t_ours:8.1f} x faster; cells that differ from the baseline: {differ}")
-    print(f"gen-gt    {summary['computed']} samples in {t_cmd:.2f} s (dataset load {summary['load_seconds']:.2f} s): "
-          f"{summary['samples_per_second']:.1f} samples/s end to end, {args.workers} worker(s); "
-          f"shards {size / 1e6:.2f} MB ({size / max(summary['computed'], 1) / 1e3:.1f} kB/sample)")
+    print(f"field     {1e3 * t_field:8.2f} ms/sample  {1 / t_field:8.1f} samples/s  "
+          f"(field / exact samples/s: {t_ours / t_field:.2f})")
+    for rule, (summary, t_cmd, size) in runs.items():
+        print(f"gen-gt {rule:5s} {summary['computed']} samples in {t_cmd:.2f} s (dataset load "
+              f"{summary['load_seconds']:.2f} s): {summary['samples_per_second']:.1f} samples/s end to end, "
+              f"{args.workers} worker(s); shards {size / 1e6:.2f} MB ({size / max(summary['computed'], 1) / 1e3:.1f} "
+              "kB/sample)")
+    rate = {rule: runs[rule][0]["samples_per_second"] for rule in runs}
+    print(f"gen-gt field / exact samples/s: {rate['field'] / rate['exact']:.2f}")
     tmp.cleanup()
 
 
