@@ -269,3 +269,18 @@ def test_reader_refuses_an_unknown_raster_rule(handmade_root, tmp_path):
     (out / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(LaptnetError, match="key 'raster_rule': unknown 'lss'"):
         GroundTruth.open(out)
+
+
+def test_eval_refuses_a_checkpoint_trained_on_the_other_rule(train_inputs, trained_run, tmp_path, capsys):
+    from laptnet_cli.cli import main
+
+    field_gt = tmp_path / "gt-field"
+    main(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", SYNTH, "--out", str(field_gt),
+          "--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1", "--workers", "1", "--raster-rule", "field"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["eval", "--dataroot", str(train_inputs["root"]), "--version", SYNTH, "--gt", str(field_gt),
+              "--depth", str(train_inputs["depth"]), "--checkpoint", str(trained_run / "best.pt")])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1
+    assert "trained on 'exact' labels" in err and "'field'" in err

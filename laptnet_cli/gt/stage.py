@@ -128,7 +128,8 @@ def print_details(summary: dict, console) -> None:
     """Per-class positive-cell fraction and repaired polygons."""
     from rich.table import Table
 
-    table = Table(title="positive cells per class (samples of this job)")
+    rule = summary.get("raster_rule", "exact")
+    table = Table(title="positive cells per class (samples of this job" + (", field rule)" if rule == "field" else ")"))
     table.add_column("class")
     table.add_column("fraction", justify="right")
     for name, frac in summary["positive_fraction"].items():
@@ -137,6 +138,8 @@ def print_details(summary: dict, console) -> None:
     if summary["repaired_polygons"]:
         repaired = summary["repaired_polygons"]
         parts = ", ".join(f"{layer}: {n}" for layer, n in repaired.items() if n) or "none"
-        what = ("repaired with make_valid" if summary.get("raster_rule", "exact") == "exact"
-                else "invalid, skipped as the devkit does (drivable_area: used as drawn)")
-        console.print(f"map polygons {what} (all locations of this job): {parts}")
+        if summary.get("raster_rule", "exact") == "exact":
+            console.print(f"map polygons repaired with make_valid (all locations of this job): {parts}")
+        else:
+            console.print(f"invalid map polygons, skipped as the devkit does but in drivable_area (all locations "
+                          f"of this job): {parts}")
