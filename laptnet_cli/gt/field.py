@@ -3,8 +3,8 @@ Lift-Splat-Shoot and most BEV papers on nuScenes draw them, so that IoUs compare
 
 Why a second rule: published IoUs are measured on these labels, not on the cell-centre rule of
 spec §2 (:mod:`laptnet_cli.gt.raster`). They sample cell *corners* and fill with ``cv2.fillPoly``
-(edges inclusive), so they hold about one more ring of cells around every region, which is 2-3x
-the cells of a pedestrian.
+(edges inclusive), so they hold about one more ring of cells around every region: about 3x the
+cells of a pedestrian or a cone (docs/gen-gt.md).
 
 - Boxes (:func:`box_grid`), as LSS's ``get_binimg``: the bottom corners in the ego frame of the
   LIDAR_TOP pose with its full rotation, indices ``round((p - [xmin, ymin]) / [dx, dy])`` (numpy,
@@ -48,7 +48,7 @@ def box_grid(corners, grid: GridConfig) -> np.ndarray:
     low = np.array([grid.xbound[0], grid.ybound[0]])
     step = np.array([grid.xbound[2], grid.ybound[2]])
     idx = np.round((corners - low) / step).astype(np.int32)
-    # A box wholly beyond one side of the grid paints nothing: skip it (and keep int32 far from overflow).
+    # A box wholly beyond one side of the grid paints nothing: skipped.
     lo, hi = idx.min(axis=1), idx.max(axis=1)
     inside = (hi[:, 0] >= 0) & (lo[:, 0] < grid.H) & (hi[:, 1] >= 0) & (lo[:, 1] < grid.W)
     img = np.zeros((grid.H, grid.W), dtype=np.uint8)
