@@ -1,7 +1,6 @@
 """LAPTNet and LSS end to end on tiny sizes: shapes, gradients, pretrained loading, bf16, overfitting."""
 
 import math
-import time
 
 import pytest
 import torch
@@ -221,12 +220,11 @@ def test_tiny_laptnet_overfits_a_fixed_batch():
     target[:, 1, 20:24, 12:16] = 1  # a "car"
     target[1, 2, 4:10, 14:18] = 1  # something behind, in one sample only
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
-    losses, start = [], time.perf_counter()
+    losses = []
     for _ in range(40):
         loss = torch.nn.functional.binary_cross_entropy_with_logits(model(images, depth, inv_k, poses), target)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.5 * losses[0], losses
-    assert time.perf_counter() - start < 30
+    assert losses[-1] < 0.5 * losses[0], losses  # about 1.5 s on 2 idle cores; no timing assert (shared CI)

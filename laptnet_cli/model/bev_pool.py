@@ -107,12 +107,13 @@ def bev_sum_pool_cumsum(features: Tensor, bev_index: Tensor, num_cells: int) -> 
         return out.index_copy_(0, ranks[run_last], sums)  # (num_cells, C)
 
 
-def splat(values: Tensor, lift, method: str = "index_add") -> Tensor:
-    """Sum lifted point features into the BEV grid: values (P, C) in the order of
-    ``lift.feature_index`` (a :class:`~laptnet_cli.model.lift.LiftIndex`) -> (B, C, H, W).
+def splat(values: Tensor, bev_index: Tensor, grid: tuple[int, int, int], method: str = "index_add") -> Tensor:
+    """Sum lifted point features into the BEV grid: values (P, C), bev_index (P,) flat
+    ``b*H*W + i*W + j``, grid (B, H, W) -> (B, C, H, W).
 
-    The result is a channels_last-strided view of the (B*H*W, C) sums, which a channels_last
-    decoder reads without a copy.
+    The result is the channels_last-strided view of the (B*H*W, C) sums: no copy, and a decoder
+    reads it as channels_last activations (see bench/bench_model.py for what that buys).
     """
-    pooled = bev_sum_pool(values, lift.bev_index, lift.num_cells, method)  # (B*H*W, C)
-    return pooled.view(lift.batch, lift.H, lift.W, -1).permute(0, 3, 1, 2)  # (B, C, H, W)
+    B, H, W = grid
+    pooled = bev_sum_pool(values, bev_index, B * H * W, method)  # (B*H*W, C)
+    return pooled.view(B, H, W, -1).permute(0, 3, 1, 2)  # (B, C, H, W)

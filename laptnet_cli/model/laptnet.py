@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 
+import torch
 from torch import Tensor, nn
 
 from laptnet_cli.conventions import DEFAULT_CLASSES, GridConfig
@@ -60,7 +61,7 @@ class LAPTNet(nn.Module):
     ) -> Tensor:
         B, N = images.shape[:2]
         features = self.encoder(images.flatten(0, 1))  # {d: (B*N, C, fH/d, fW/d)}
-        bev = None
+        values, bev_index = [], []
         for d in self.factors:
             h, w = features[d].shape[-2:]
             if d not in depth or tuple(depth[d].shape) != (B, N, h, w):
@@ -70,8 +71,10 @@ class LAPTNet(nn.Module):
                 depth[d], inv_intrinsics, grid_from_cam, d, self.xbound, self.ybound, self.zbound, bev_aug
             )
             cells = features[d].permute(0, 2, 3, 1).reshape(B * N * h * w, self.C)  # (B*N*h*w, C)
-            pooled = splat(cells[lift.feature_index], lift, self.pool)  # (B, C, H, W)
-            bev = pooled if bev is None else bev + pooled  # multi-scale: the factors' maps summed
+            values.append(cells[lift.feature_index])  # (P_d, C)
+            bev_index.append(lift.bev_index)  # (P_d,)
+        # Multi-scale: the factors' points pooled together, i.e. the sum of their BEV maps.
+        bev = splat(torch.cat(values), torch.cat(bev_index), (B, lift.H, lift.W), self.pool)  # (B, C, H, W)
         return self.decoder(bev).float()  # (B, n_classes, H, W)
 
 

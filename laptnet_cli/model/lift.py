@@ -14,7 +14,9 @@ ray goes through the centre ``((c+0.5)*d, (r+0.5)*d)``: ``p_cam = depth * inv(K'
 kept when ``0 <= i < H``, ``0 <= j < W`` and ``zmin <= z < zmax``.
 
 The geometry runs in float32 (float64 when any input is float64), never in half precision and
-never under autocast: at 50 m a bf16 coordinate is off by up to 0.25 m, half a grid cell.
+never under autocast: at 50 m a bf16 coordinate is off by up to 0.25 m, half a grid cell. float32
+moves a point by micrometres, which changes a cell only for points that close to a cell edge;
+pass float64 inputs where the contract's float64 evaluation must hold exactly (``coverage``).
 Whole-scene augmentations (rotation about z, y flip) are a per-sample 4x4 ``bev_aug`` applied
 after ``grid_from_cam``; a caller may equally fold it into ``grid_from_cam`` itself.
 """

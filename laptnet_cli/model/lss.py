@@ -71,5 +71,5 @@ class LSS(nn.Module):
             bev_aug,
         )
         points = frustum.reshape(B * N * self.D * h * w, self.C)[lift.feature_index]  # (P, C)
-        bev = splat(points, lift, self.pool)  # (B, C, H, W)
+        bev = splat(points, lift.bev_index, (B, lift.H, lift.W), self.pool)  # (B, C, H, W)
         return self.decoder(bev).float()  # (B, n_classes, H, W)
