@@ -22,6 +22,9 @@ def load_lidar_points(path) -> np.ndarray:
         raise LaptnetError(f"{path}: LiDAR file missing") from None
     except OSError as exc:
         raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
+    if not raw:
+        raise LaptnetError(f"{path}: empty LiDAR file (0 bytes: no points; a sweep always has points, so the file is "
+                           "truncated or was never written)")
     if len(raw) % RECORD_BYTES:
         raise LaptnetError(
             f"{path}: truncated or not a .pcd.bin ({len(raw)} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 "

@@ -43,6 +43,11 @@ class MapExpansion:
             node_xy = np.array([(n["x"], n["y"]) for n in data["node"]], dtype=np.float64).reshape(-1, 2)
         except (KeyError, TypeError, ValueError):
             raise LaptnetError(f"{self.path}: every node needs 'token', 'x' and 'y'") from None
+        finite = np.isfinite(node_xy).all(axis=1)
+        if not finite.all():  # shapely (GEOS) cannot build or test geometries with NaN or infinite corners
+            bad = int(np.flatnonzero(~finite)[0])
+            raise LaptnetError(f"{self.path}: node {data['node'][bad]['token']} has a non-finite coordinate "
+                               f"(x={data['node'][bad]['x']!r}, y={data['node'][bad]['y']!r})")
         self._polygon_records = {}
         for rec in data["polygon"]:
             if not isinstance(rec, dict) or "token" not in rec or "exterior_node_tokens" not in rec:

@@ -226,6 +226,15 @@ class NuScenesDataset:
         self.load_seconds = time.perf_counter() - start
 
     _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir", "_on_table")
+    #: What the index is: every attribute the loading steps set, with its type. A cache file must hold
+    #: exactly these (anything else is a damaged or foreign pickle: a miss, never a crash later).
+    _CACHED = {
+        "_calib": dict, "_instance_category": dict, "_log_location": dict, "_pose_row": dict,
+        "_pose_translation": np.ndarray, "_pose_rotation": np.ndarray, "_sample_data": dict, "_key_frames": dict,
+        "_ann_translation": np.ndarray, "_ann_size": np.ndarray, "_ann_rotation": np.ndarray,
+        "_ann_visibility": np.ndarray, "_ann_token": list, "_ann_instance": list, "_ann_category": list,
+        "_ann_by_sample": dict, "_scenes": dict, "_samples": dict, "_ordered": list,
+    }
 
     def _load_cache(self, path: Path) -> bool:
         try:
@@ -235,26 +244,35 @@ class NuScenesDataset:
                     state = pickle.load(f)
                 finally:
                     gc.enable()
-        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError, TypeError, ValueError):
+        except Exception:  # unreadable, truncated, foreign: any failure is a cache miss
             return False
         if not isinstance(state, dict) or state.get("_cache_format") != CACHE_FORMAT:
             return False
         state.pop("_cache_format")
+        if set(state) != set(self._CACHED) or not all(isinstance(state[k], t) for k, t in self._CACHED.items()):
+            return False
         self.__dict__.update(state)
         return True
 
     def _save_cache(self, path: Path) -> None:
-        """Best effort: a read-only or full cache folder only costs the next load its speed."""
-        state = {k: v for k, v in self.__dict__.items() if k not in self._NOT_CACHED}
+        """Best effort: a read-only or full cache folder (or a file in its place) only costs the next
+        load its speed. Temporaries of writers killed mid-write are removed on the way."""
+        from laptnet_cli.shards import remove_stale_temporaries
+
+        state = {k: self.__dict__[k] for k in self._CACHED}
         state["_cache_format"] = CACHE_FORMAT
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
+            remove_stale_temporaries(path.parent, ".index-*.pkl.tmp-*")
             with open(tmp, "wb") as f:
                 pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
             os.replace(tmp, path)
         except OSError:
-            tmp.unlink(missing_ok=True)
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
 
     # -- loading ---------------------------------------------------------------------------
     def _table(self, name: str, fields: tuple) -> tuple[Path, list]:
@@ -279,9 +297,16 @@ class NuScenesDataset:
                                    f"{rec['sensor_token']}")
             intrinsic = rec.get("camera_intrinsic") or None
             if intrinsic is not None:
-                intrinsic = np.asarray(intrinsic, dtype=np.float64)
+                try:
+                    intrinsic = np.asarray(intrinsic, dtype=np.float64)
+                except (TypeError, ValueError):
+                    intrinsic = np.zeros(0)
                 if intrinsic.shape != (3, 3):
                     raise LaptnetError(f"{path}: record {rec['token']} camera_intrinsic must be a 3x3 matrix")
+                # NaN would project no point at all (depth maps silently empty); a singular K has no inverse
+                if not np.isfinite(intrinsic).all() or abs(np.linalg.det(intrinsic)) < 1e-12:
+                    raise LaptnetError(f"{path}: record {rec['token']} camera_intrinsic must be an invertible 3x3 "
+                                       "matrix of finite numbers")
             self._calib[rec["token"]] = (
                 sensor["channel"],
                 sensor["modality"],
@@ -432,9 +457,10 @@ class NuScenesDataset:
     def selected_samples(self, splits: Iterable[str] | None = None) -> list[Sample]:
         """:meth:`samples`, refusing a selection that holds none (what every stage runs on)."""
         samples = self.samples(splits)
+        if not samples and splits:
+            raise LaptnetError(f"--split: split(s) {', '.join(splits)} of {self.version_dir} hold no samples")
         if not samples:
-            which = f"split(s) {', '.join(splits)}" if splits else "the dataset"
-            raise LaptnetError(f"--split: {which} of {self.version_dir} hold no samples")
+            raise LaptnetError(f"{self.version_dir / 'sample.json'}: the dataset holds no samples")
         return samples
 
     def sample(self, token: str) -> Sample:
