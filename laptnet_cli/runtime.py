@@ -21,6 +21,8 @@ import importlib
 import multiprocessing as mp
 import os
 import signal
+import sys
+import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
@@ -77,7 +79,8 @@ def process_pool(workers: int, initializer, initargs):
     # so forked workers do not copy their pages just by collecting.
     gc.freeze()
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=worker_context(), initializer=_start_worker, initargs=(initializer, initargs)
+        max_workers=workers, mp_context=worker_context(), initializer=_start_worker,
+        initargs=(initializer, initargs, os.getpid()),
     )
     try:
         yield pool
@@ -96,10 +99,48 @@ def worker_dataset(inherited, dataroot, version: str):
     return NuScenesDataset(dataroot, version)
 
 
-def _start_worker(initializer, initargs) -> None:
-    """Workers ignore Ctrl-C: the parent gets it, cancels the queue and reports once."""
+def _start_worker(initializer, initargs, parent: int) -> None:
+    """Workers ignore Ctrl-C: the parent gets it, cancels the queue and reports once. They die
+    with the parent (:func:`die_with_parent`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent)
     initializer(*initargs)
+
+
+#: PR_SET_PDEATHSIG of <linux/prctl.h>.
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this worker process end when ``parent`` does, however it ends (kill -9 included).
+
+    Why: a worker that outlives a killed command goes on using CPU and memory and holds the
+    command's stdout open, so ``laptnet ... | tee log`` never returns. On Linux the kernel sends the
+    worker SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``); elsewhere, and as a fallback,
+    a daemon thread checks once a second whether the parent changed (a reparented orphan).
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the line above ran
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), name="laptnet-parent-watch", daemon=True).start()
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        time.sleep(1.0)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def loader_worker_init(parent: int, worker_id: int) -> None:
+    """``worker_init_fn`` of the torch DataLoaders: loader workers die with the command too."""
+    die_with_parent(parent)
 
 
 def worker_died(out) -> str:
@@ -219,8 +260,10 @@ class ShardedStage:
         """The result of one sample (runs in a worker); must be picklable."""
         raise NotImplementedError
 
-    def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
-        """Write shard ``i`` from the results of its samples, in plan order (runs in the parent)."""
+    def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
+        """Write shard ``i`` from the results of its samples, in plan order (runs in the parent).
+        ``skipped``: samples of the shard left out under ``--on-error skip`` (``tokens`` lacks them),
+        to pass on to the writer."""
         raise NotImplementedError
 
     def count(self, result) -> None:
@@ -240,37 +283,76 @@ class ShardedStage:
 #: A stage worker's state: the stage and its dataset (inherited through fork, or loaded).
 _STAGE: dict = {}
 
+ON_ERROR = ("stop", "skip")
 
-def _init_stage_worker(stage: ShardedStage, dataroot, version: str) -> None:
-    _STAGE.update(stage=stage, dataset=worker_dataset(_STAGE.get("dataset"), dataroot, version))
+
+def check_on_error(value: str, option: str = "--on-error") -> str:
+    if value not in ON_ERROR:
+        raise LaptnetError(f"{option}: '{value}' is not 'stop' or 'skip'")
+    return value
+
+
+class Skipped:
+    """The result of a sample left out under ``--on-error skip``: its token and the reason."""
+
+    def __init__(self, token: str, reason: str):
+        self.token, self.reason = token, reason
+
+    def entry(self) -> dict:
+        return {"sample_token": self.token, "reason": self.reason}
+
+
+def _init_stage_worker(stage: ShardedStage, dataroot, version: str, on_error: str = "stop") -> None:
+    _STAGE.update(stage=stage, dataset=worker_dataset(_STAGE.get("dataset"), dataroot, version), on_error=on_error)
 
 
 def _compute_sample(token: str):
-    return _STAGE["stage"].compute(_STAGE["dataset"], token)
+    if _STAGE.get("on_error") != "skip":
+        return _STAGE["stage"].compute(_STAGE["dataset"], token)
+    try:
+        return _STAGE["stage"].compute(_STAGE["dataset"], token)
+    except LaptnetError as exc:  # a data error of this sample: recorded, and the run goes on
+        return Skipped(token, str(exc))
 
 
 def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, splits=None, workers: int = 1,
                       shard_size: int = 1000, shard_index: int = 0, num_shards: int = 1, overwrite: bool = False,
-                      progress: bool = True, console=None) -> dict:
+                      progress: bool = True, console=None, on_error: str = "stop") -> dict:
     """Run a sharded stage over the selected samples of a dataset into ``out`` (spec §3, §4).
 
     Shards of this job (``i % num_shards == shard_index``) that an earlier run finished are kept;
     the others are computed, sample by sample over ``workers`` processes, and written in shard
     order as soon as their samples are done, so the bytes do not depend on ``workers``. The
-    manifest is written when every shard of the plan exists. Returns the summary dict.
+    manifest is written when every shard of the plan exists. The folder is locked while this
+    runs (:func:`laptnet_cli.shards.lock_output_folder`). ``on_error="skip"``: a sample whose
+    ``compute`` raises LaptnetError is left out and recorded (manifest ``skipped``, summary).
+    Returns the summary dict.
     """
+    from laptnet_cli.shards import check_run_options, lock_output_folder
+
+    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
+    check_on_error(on_error)
+    start = time.perf_counter()
     from rich.console import Console
 
-    from laptnet_cli.shards import ShardWriter, check_run_options, job_shards, plan_shards
-
     console = console or Console(stderr=True)
-    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
-    start = time.perf_counter()
     dataset = load_dataset(dataroot, version, console, progress)
     samples = dataset.selected_samples(splits)
     header = stage.prepare(dataset, samples, splits)
+    with lock_output_folder(out, shard_index, num_shards):
+        return _run_locked(stage, dataset, samples, header, out, start, workers, shard_size, shard_index, num_shards,
+                           overwrite, progress, console, on_error)
+
+
+def _run_locked(stage, dataset, samples, header, out, start, workers, shard_size, shard_index, num_shards, overwrite,
+                progress, console, on_error) -> dict:
+    from laptnet_cli.shards import ShardWriter, job_shards, plan_shards
+
     plan = plan_shards([s.token for s in samples], shard_size)
     writer = ShardWriter(out, header, stage.extension, plan, overwrite=overwrite)
+    writer.exclusive = num_shards == 1
+    if on_error == "stop":
+        writer.redo_skipped()
     pending = writer.pending(shard_index, num_shards)
     mine = job_shards(len(plan), shard_index, num_shards)
     kept = sorted(set(mine) - set(pending))
@@ -281,20 +363,29 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
         importlib.import_module("pyarrow.parquet")  # imported once, before the clock and before workers fork
 
     _STAGE["dataset"] = dataset  # used in-process, inherited by forked workers; spawned ones reload it
+    skipped = []
     try:
         with task_meter(stage.label, len(todo), console, progress) as meter:
-            setup = (stage, str(dataset.dataroot), dataset.version)
+            setup = (stage, str(dataset.dataroot), dataset.version, on_error)
             results = pooled_map(_compute_sample, todo, workers, _init_stage_worker, setup,
                                  chunksize=chunk_size(len(todo), workers))
             try:
                 for i in pending:
-                    shard_results = []
-                    for _ in plan[i]:
+                    shard_results, tokens, shard_skipped = [], [], []
+                    for token in plan[i]:
                         result = next(results)
+                        meter.advance()
+                        if isinstance(result, Skipped):
+                            shard_skipped.append(result.entry())
+                            continue
                         stage.count(result)
                         shard_results.append(result)
-                        meter.advance()
-                    stage.write_shard(writer, i, plan[i], shard_results)
+                        tokens.append(token)
+                    if shard_skipped:
+                        stage.write_shard(writer, i, tokens, shard_results, skipped=shard_skipped)
+                    else:
+                        stage.write_shard(writer, i, tokens, shard_results)
+                    skipped += shard_skipped
             finally:
                 results.close()
     except BrokenProcessPool:
@@ -317,14 +408,30 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
         "load_seconds": dataset.load_seconds,
         "load": describe_load(dataset),
         "manifest": str(manifest) if manifest else None,
+        "wrote_manifest": bool(manifest) and writer.wrote_manifest,
         "out": str(writer.out_dir),
+        "skipped": skipped,
     }
+    summary["computed"] -= len(skipped)
     summary.update(stage.summary(summary))
     if progress:
         print_run_summary(summary, console)
         stage.print_details(summary, console)
+        print_skipped(skipped, console)
         print_manifest_state(summary, console)
     return summary
+
+
+def print_skipped(skipped: list, console, where: str = "manifest.json") -> None:
+    """One line per skipped sample (the first ten), after a count; nothing when none was."""
+    if not skipped:
+        return
+    console.print(f"skipped {len(skipped)} sample(s) after data errors (--on-error skip; listed in {where} under "
+                  "'skipped'):")
+    for entry in skipped[:10]:
+        console.print(f"  {entry['sample_token']}: {entry['reason']}", markup=False, highlight=False)
+    if len(skipped) > 10:
+        console.print(f"  ... and {len(skipped) - 10} more")
 
 
 def print_run_summary(summary: dict, console) -> None:
@@ -339,7 +446,9 @@ def print_run_summary(summary: dict, console) -> None:
 
 
 def print_manifest_state(summary: dict, console) -> None:
-    if summary["manifest"]:
+    if summary["manifest"] and not summary.get("wrote_manifest", True):
+        console.print(f"{summary['out']}: already finished ({summary['manifest']} is up to date); nothing to do")
+    elif summary["manifest"]:
         console.print(f"wrote {summary['manifest']}")
     else:
         console.print(f"{summary['out']}: shards of other jobs are still missing; the last job to finish writes "

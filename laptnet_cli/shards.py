@@ -5,6 +5,7 @@ Layout of an output folder::
     OUT/part-00000.parquet ...    finished shards (always written to a temporary name, then renamed)
     OUT/.laptnet/header.json      the settings of the run that owns the folder
     OUT/.laptnet/part-00000.json  one progress record per finished shard: rows, sha256, hash of its keys
+    OUT/.laptnet/lock             flock'ed by the run writing the folder (:class:`OutputLock`)
     OUT/manifest.json             written last and atomically, once every shard of the plan is done
 
 Why this shape: a folder without a valid manifest is unfinished, whatever else it holds; a re-run
@@ -15,10 +16,12 @@ whichever finishes last writes the manifest.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import uuid
 import zipfile
@@ -59,6 +62,200 @@ def _fsync_dir(path: Path) -> None:
 
 def _temp_name(final: Path) -> Path:
     return final.with_name(f".{final.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+_TEMP_PID = re.compile(r"\.tmp-(\d+)(?:-[0-9a-f]+)?$")
+
+
+def pid_alive(pid: int) -> bool:
+    """True when a process ``pid`` exists (of any user)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: Path, pattern: str = ".*.tmp-*", everything: bool = False,
+                              min_age: float = 60.0) -> int:
+    """Delete temporary files in ``folder`` left by writers that were killed (kill -9, power loss).
+
+    A temporary's name carries its writer's pid. ``everything``: the caller holds the folder's
+    exclusive lock, so no other writer exists and every temporary is stale. Otherwise one is stale
+    when no local process has its pid and it has not changed for ``min_age`` seconds (the folder
+    may be shared with other machines, whose pids mean nothing here). Best effort."""
+    import time
+
+    removed = 0
+    try:
+        candidates = list(Path(folder).glob(pattern))
+    except OSError:
+        return 0
+    for path in candidates:
+        match = _TEMP_PID.search(path.name)
+        if match is None:
+            continue
+        pid = int(match.group(1))
+        try:
+            if not everything and (pid == os.getpid() or pid_alive(pid) or
+                                   time.time() - path.stat().st_mtime < min_age):
+                continue
+            path.unlink()
+            removed += 1
+        except OSError:
+            pass
+    return removed
+
+
+def check_output_path(path, option: str, folder: bool = True) -> Path:
+    """Refuse, before any work, an output that cannot be made: a file where a folder is wanted (or a
+    folder where a file is), a path under a regular file, or a place that is not writable."""
+    path = Path(path).expanduser()
+    if path.exists():
+        if folder and not path.is_dir():
+            raise LaptnetError(f"{option}: {path} exists and is not a folder")
+        if not folder and path.is_dir():
+            raise LaptnetError(f"{option}: {path} is a folder; give a file name")
+        return path
+    parent = path.absolute().parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise LaptnetError(f"{option}: cannot create {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK):
+        raise LaptnetError(f"{option}: cannot create {path}: {parent} is not writable")
+    return path
+
+
+def owned_name(name: str) -> bool:
+    """Whether a name inside an output folder is one a laptnet stage writes."""
+    return name in (MANIFEST, STATE_DIR) or name.startswith("part-") or (name.startswith(".") and ".tmp-" in name)
+
+
+def check_out_folder(out: Path) -> None:
+    """``out`` is absent, or a folder holding nothing but laptnet output (else LaptnetError)."""
+    if out.exists() and not out.is_dir():
+        raise LaptnetError(f"{out}: exists and is not a folder; choose another --out")
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir() if not owned_name(p.name))
+        if foreign:
+            raise LaptnetError(
+                f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose "
+                "another --out"
+            )
+
+
+class OutputLock:
+    """An advisory lock (``flock``) on ``FOLDER/.laptnet/<name>``, held by the run writing the folder.
+
+    Why: two runs writing one folder at once replace each other's shards and records. The lock is
+    non-blocking (the second run stops at once with a message naming the folder) and the kernel
+    releases it when its holder exits in any way, kill -9 included, so a stale lock file never
+    blocks. ``shared=True`` is for the jobs of one array, which share a folder by design; each also
+    takes an exclusive lock of its own job index. On storage where the lock file cannot be created
+    (read-only), no lock is taken: nothing can be written there by anyone.
+    """
+
+    def __init__(self, folder, name: str = "lock", shared: bool = False):
+        self.folder = Path(folder).expanduser().absolute()
+        self.path = self.folder / STATE_DIR / name
+        self.shared = shared
+        self._fd = None
+
+    def acquire(self) -> OutputLock:
+        import fcntl
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            if exc.errno not in (errno.EROFS, errno.EACCES, errno.EPERM):
+                raise LaptnetError(f"{exc.filename or self.path}: cannot write the output folder "
+                                   f"({exc.strerror or exc})") from None
+            try:
+                fd = os.open(self.path, os.O_RDONLY)  # read-only storage: still see a holder elsewhere
+            except OSError:
+                return self
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = _read_pid(fd)
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise LaptnetError(f"{self.path}: cannot lock ({exc.strerror or exc})") from None
+            raise LaptnetError(
+                f"{self.folder}: another laptnet run{f' (pid {holder})' if holder else ''} is writing this folder "
+                f"(it holds {self.path}); wait for it to end or choose another --out"
+            ) from None
+        if not self.shared:
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            except OSError:
+                pass
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases the flock
+            self._fd = None
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __del__(self):
+        self.release()
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode().strip()
+        return int(text) if text.isdigit() else None
+    except (OSError, ValueError):
+        return None
+
+
+class FolderLocks:
+    """The locks of one writing run: :class:`OutputLock` ``lock`` on the folder (shared between the
+    jobs of an array) plus, in an array, an exclusive lock of the job index."""
+
+    def __init__(self, folder, shard_index: int = 0, num_shards: int = 1):
+        self._locks = [OutputLock(folder, shared=num_shards > 1)]
+        if num_shards > 1:
+            self._locks.append(OutputLock(folder, f"lock-job-{shard_index}-of-{num_shards}"))
+
+    def acquire(self) -> FolderLocks:
+        try:
+            for lock in self._locks:
+                lock.acquire()
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def release(self) -> None:
+        for lock in reversed(self._locks):
+            lock.release()
+
+    def __enter__(self) -> FolderLocks:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_output_folder(out, shard_index: int = 0, num_shards: int = 1) -> FolderLocks:
+    """Check that ``out`` can be a laptnet output folder, then lock it for this run (see
+    :class:`OutputLock`); use as ``with lock_output_folder(out): ...``."""
+    out = Path(out).expanduser().absolute()
+    check_out_folder(out)
+    return FolderLocks(out, shard_index, num_shards)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -203,6 +400,8 @@ class ShardWriter:
         self.extension = extension
         self.plan = [list(keys) for keys in plan]
         self.header_sha256 = _sha256_json(self.header)
+        self.exclusive = True  # False for a job of an array: other jobs may be writing temporaries
+        self.wrote_manifest = False
         self._keys_sha256 = [_sha256_json(keys) for keys in self.plan]
         self._prepare(overwrite)
 
@@ -215,13 +414,20 @@ class ShardWriter:
         return f"part-{i:05d}{self.extension}"
 
     def _owned(self, path: Path) -> bool:
-        name = path.name
-        return name in (MANIFEST, STATE_DIR) or name.startswith("part-") or (name.startswith(".") and ".tmp-" in name)
+        return owned_name(path.name)
 
     def _clear(self) -> None:
+        """Delete what a run wrote, except the lock files (held by this run, maybe by others)."""
         for path in self.out_dir.iterdir():
-            if self._owned(path):
-                shutil.rmtree(path) if path.is_dir() else path.unlink()
+            if not self._owned(path):
+                continue
+            inner = [path] if path.name != STATE_DIR else [p for p in path.iterdir() if not p.name.startswith("lock")]
+            for item in inner:
+                try:
+                    shutil.rmtree(item) if item.is_dir() and not item.is_symlink() else item.unlink()
+                except OSError as exc:
+                    name = exc.filename if exc.filename and os.path.isabs(str(exc.filename)) else item
+                    raise LaptnetError(f"{name}: cannot delete it to replace the run ({exc.strerror or exc})") from None
 
     def _prepare(self, overwrite: bool) -> None:
         try:
@@ -232,15 +438,8 @@ class ShardWriter:
 
     def _prepare_folder(self, overwrite: bool) -> None:
         out = self.out_dir
-        if out.exists() and not out.is_dir():
-            raise LaptnetError(f"{out}: exists and is not a folder")
+        check_out_folder(out)
         if out.is_dir():
-            foreign = sorted(p.name for p in out.iterdir() if not self._owned(p))
-            if foreign:
-                raise LaptnetError(
-                    f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose "
-                    "another --out"
-                )
             header_path = self.state_dir / "header.json"
             old = None
             if header_path.exists():
@@ -274,9 +473,10 @@ class ShardWriter:
 
     def _record(self, i: int) -> dict | None:
         try:
-            return json.loads(self._record_path(i).read_text())
-        except (OSError, json.JSONDecodeError):
+            record = json.loads(self._record_path(i).read_text())
+        except (OSError, ValueError):
             return None
+        return record if isinstance(record, dict) else None
 
     def _is_done(self, i: int, verify: bool) -> bool:
         rec = self._record(i)
@@ -300,7 +500,19 @@ class ShardWriter:
         return [i for i in self._pending_all if i in mine]
 
     # -- writing -----------------------------------------------------------------------------
-    def _commit(self, i: int, tmp: Path, rows: int) -> dict:
+    def redo_skipped(self) -> None:
+        """Count shards that a run with ``--on-error skip`` finished without some of their samples
+        as pending: a run that may not skip computes them again."""
+        skipped = [i for i in range(len(self.plan)) if i not in self._pending_all and (self._record(i) or {}).get(
+            "skipped")]
+        if skipped:
+            self._pending_all = sorted(set(self._pending_all) | set(skipped))
+            manifest = self.out_dir / MANIFEST
+            if manifest.exists():
+                manifest.unlink()
+                _fsync_dir(self.out_dir)
+
+    def _commit(self, i: int, tmp: Path, rows: int, skipped=None) -> dict:
         final = self.out_dir / self.shard_name(i)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
@@ -312,6 +524,8 @@ class ShardWriter:
             "keys_sha256": self._keys_sha256[i],
             "header_sha256": self.header_sha256,
         }
+        if skipped:
+            record["skipped"] = [dict(entry) for entry in skipped]
         os.replace(tmp, final)
         _fsync_dir(self.out_dir)
         atomic_write_bytes(self._record_path(i), json.dumps(record).encode())
@@ -323,29 +537,30 @@ class ShardWriter:
         if rows < 0:
             raise ValueError("negative row count")
 
-    def write_table(self, i: int, table) -> dict:
-        """Write shard ``i`` from a pyarrow Table (zstd-compressed Parquet)."""
+    def write_table(self, i: int, table, skipped=None) -> dict:
+        """Write shard ``i`` from a pyarrow Table (zstd-compressed Parquet). ``skipped``: the samples
+        of the shard left out (``[{"sample_token", "reason"}]``, ``--on-error skip``), for the manifest."""
         import pyarrow.parquet as pq
 
         self._check_rows(i, table.num_rows)
         tmp = _temp_name(self.out_dir / self.shard_name(i))
         try:
             pq.write_table(table, tmp, compression="zstd")
-            return self._commit(i, tmp, table.num_rows)
+            return self._commit(i, tmp, table.num_rows, skipped)
         except OSError as exc:
             raise LaptnetError(f"{self.out_dir / self.shard_name(i)}: cannot write ({exc.strerror or exc})") from None
         finally:
             if tmp.exists():
                 tmp.unlink()
 
-    def write_npz(self, i: int, arrays: dict) -> dict:
+    def write_npz(self, i: int, arrays: dict, skipped=None) -> dict:
         """Write shard ``i`` from a dict of equal-length arrays (deterministic .npz)."""
         rows = len(next(iter(arrays.values()))) if arrays else 0
         self._check_rows(i, rows)
         tmp = _temp_name(self.out_dir / self.shard_name(i))
         try:
             tmp.write_bytes(npz_bytes(arrays))
-            return self._commit(i, tmp, rows)
+            return self._commit(i, tmp, rows, skipped)
         except OSError as exc:
             raise LaptnetError(f"{self.out_dir / self.shard_name(i)}: cannot write ({exc.strerror or exc})") from None
         finally:
@@ -362,14 +577,21 @@ class ShardWriter:
         manifest = dict(self.header)
         manifest["rows"] = sum(r["rows"] for r in records)
         manifest["shards"] = [{"file": r["file"], "rows": r["rows"], "sha256": r["sha256"]} for r in records]
+        skipped = [entry for r in records for entry in r.get("skipped") or []]
+        if skipped:  # only then: the manifest of a run without errors keeps its exact bytes
+            manifest["skipped"] = skipped
+        data = (json.dumps(manifest, indent=2) + "\n").encode()
         path = self.out_dir / MANIFEST
-        try:
-            atomic_write_bytes(path, (json.dumps(manifest, indent=2) + "\n").encode())
-        except OSError as exc:
-            raise LaptnetError(f"{path}: cannot write ({exc.strerror or exc}); the shards are kept, re-run to "
-                               "finish") from None
-        for stale in self.out_dir.glob(".part-*.tmp-*"):
-            stale.unlink(missing_ok=True)
+        self.wrote_manifest = False
+        if not (path.exists() and path.read_bytes() == data):  # a finished folder is left as it is (read-only storage)
+            try:
+                atomic_write_bytes(path, data)
+            except OSError as exc:
+                raise LaptnetError(f"{path}: cannot write ({exc.strerror or exc}); the shards are kept, re-run to "
+                                   "finish") from None
+            self.wrote_manifest = True
+        # Alone in the folder (its exclusive lock, or no lock at all): every temporary is stale.
+        remove_stale_temporaries(self.out_dir, ".part-*.tmp-*", everything=self.exclusive, min_age=600.0)
         self._pending_all = []
         return path
 

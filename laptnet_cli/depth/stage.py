@@ -43,9 +43,10 @@ class DepthStage(ShardedStage):
     def compute(self, dataset, token: str) -> tuple:
         return sample_depth(dataset, dataset.sample(token), self.preprocessing, self.factors, self.lidar)
 
-    def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
+    def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
         maps, counts = [m for m, _ in results], [c for _, c in results]
-        writer.write_table(i, shard_table(tokens, maps, counts, self.factors, CAMERA_CHANNELS))
+        table = shard_table(tokens, maps, counts, self.factors, CAMERA_CHANNELS)
+        writer.write_table(i, table, **({"skipped": skipped} if skipped else {}))
 
     def count(self, result) -> None:
         maps, counts = result
@@ -86,16 +87,19 @@ def precompute_depth(
     overwrite: bool = False,
     progress: bool = True,
     console=None,
+    on_error: str = "stop",
 ) -> dict:
     """Write the depth shards of every selected sample (spec §4) and, when all are done, the manifest.
 
-    Resumable: shards finished by an earlier run with the same settings are kept. Returns a summary
-    dict (samples, computed, seconds, coverage per factor and camera, manifest path or None).
+    Resumable: shards finished by an earlier run with the same settings are kept. ``on_error="skip"``
+    leaves out a sample whose LiDAR data is missing or corrupt (its rows are absent; the manifest's
+    ``skipped`` names it and the reason). Returns a summary dict (samples, computed, seconds,
+    coverage per factor and camera, skipped, manifest path or None).
     """
     stage = DepthStage(factors, lidar, final_dim, resize, crop)
     return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
                              shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
-                             console=console)
+                             console=console, on_error=on_error)
 
 
 def print_summary(summary: dict, factors, console) -> None:

@@ -61,7 +61,7 @@ def pack_grid(grid: np.ndarray) -> np.ndarray:
 def pack_grids(grids: np.ndarray) -> np.ndarray:
     """Bool (N, H, W) -> uint8 (N, ceil(H*W/8)): :func:`pack_grid` of every row."""
     grids = np.asarray(grids, dtype=bool)
-    return np.packbits(grids.reshape(len(grids), -1), axis=1)
+    return np.packbits(grids.reshape(len(grids), int(np.prod(grids.shape[1:]))), axis=1)
 
 
 def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:
@@ -153,9 +153,11 @@ def build_shard(meta: dict, grids: dict, classes, shard_format: str = "parquet")
     return encode_shard(meta, {name: pack_grids(grids[name]) for name in classes}, classes, shard_format)
 
 
-def write_shard(writer, i: int, shard, shard_format: str = "parquet") -> dict:
-    """Write shard ``i`` (from :func:`build_shard` / :func:`encode_shard`); returns its progress record."""
-    return writer.write_table(i, shard) if shard_format == "parquet" else writer.write_npz(i, shard)
+def write_shard(writer, i: int, shard, shard_format: str = "parquet", skipped=None) -> dict:
+    """Write shard ``i`` (from :func:`build_shard` / :func:`encode_shard`); returns its progress record.
+    ``skipped``: samples of the shard left out (``--on-error skip``), recorded in the manifest."""
+    extra = {"skipped": skipped} if skipped else {}
+    return writer.write_table(i, shard, **extra) if shard_format == "parquet" else writer.write_npz(i, shard, **extra)
 
 
 def _check_format_name(format_name: str) -> None:

@@ -55,13 +55,13 @@ class GroundTruthStage(ShardedStage):
         grids = sample_grids(dataset, sample, self.classes, self.grid, self.min_visibility)
         return meta_row(sample), {name: pack_grid(grids[name]) for name in self.classes}
 
-    def write_shard(self, writer, i: int, tokens: list, results: list) -> None:
+    def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
         meta = meta_columns(row for row, _ in results)
         packed = {name: np.zeros((len(results), packed_bytes(self.grid)), dtype=np.uint8) for name in self.classes}
         for r, (_, grids) in enumerate(results):
             for name in self.classes:
                 packed[name][r] = grids[name]
-        write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt), self.fmt)
+        write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt), self.fmt, skipped=skipped)
 
     def count(self, result) -> None:
         self.positives += [int(POPCOUNT[result[1][name]].sum()) for name in self.classes]
