@@ -92,15 +92,14 @@ def camera_panel(dataset, token: str, depth_sample=None, preprocessing=None, wid
     """The six images in two rows (front row, then back row), with pooled depth cells overlaid when given."""
     import cv2
 
+    from laptnet_cli.train.batches import read_image
+
     rows = []
     for names in CAMERA_LAYOUT:
         tiles = []
         for name in names:
             sd = dataset.channel_data(token, name)
-            path = dataset.dataroot / sd.filename
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if image is None:
-                raise LaptnetError(f"{path}: not a readable image (missing, corrupt or truncated?)")
+            image = read_image(dataset.dataroot / sd.filename)
             scale = width / image.shape[1]
             tile = cv2.resize(image, (width, int(round(image.shape[0] * scale))), interpolation=cv2.INTER_AREA)
             if depth_sample is not None:
@@ -229,6 +228,9 @@ def draw_samples(
 
     if not samples and not scene:
         raise LaptnetError("--sample or --scene: say which sample(s) to draw")
+    from laptnet_cli.shards import check_output_path
+
+    check_output_path(out, "--out")
     dataset = NuScenesDataset(dataroot, version)
     gt = GroundTruth.open(gt_dir)
     depth = DepthMaps.open(depth_dir) if depth_dir else None
@@ -258,18 +260,18 @@ def draw_samples(
 
         dev = resolve_device(device, Dist())
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
+    pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
         prediction = predict_sample(ckpt, dataset, gt, depth, token, dev) if ckpt is not None else None
         image = sample_picture(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None, prediction
         )
         sample = dataset.sample(token)
-        path = out / f"{sample.scene_name}_{sample.timestamp}_{token[:8]}.png"
+        pictures.append((out / f"{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
+    out.mkdir(parents=True, exist_ok=True)
+    for path, image in pictures:
         write_png(path, image)
-        paths.append(path)
-    return paths
+    return [path for path, _ in pictures]
 
 
 # --- training curves ------------------------------------------------------------------------------
@@ -340,6 +342,9 @@ def draw_metrics(run, out=None) -> Path:
     if not lines:
         raise LaptnetError(f"{path}: no metrics yet")
     target = Path(out) / "metrics.png" if out else run / "metrics.png"
+    from laptnet_cli.shards import check_output_path
+
+    check_output_path(target.parent, "--out")
     target.parent.mkdir(parents=True, exist_ok=True)
     write_png(target, metrics_picture(lines))
     return target

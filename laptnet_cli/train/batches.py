@@ -71,6 +71,32 @@ def reduced_decode_factor(preprocessing) -> int:
 _REDUCED_FLAGS = {1: None, 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR_4", 8: "IMREAD_REDUCED_COLOR_8"}
 
 
+def read_image(path, flag=None) -> np.ndarray:
+    """BGR uint8 (H, W, 3) of the image file at ``path`` (``flag``: a ``cv2.IMREAD_*`` flag, colour by
+    default); LaptnetError naming the file when it is missing, truncated or not decodable.
+
+    Why not ``cv2.imread`` alone: libjpeg decodes a truncated JPEG "successfully", greying out the
+    missing rows with only a warning on stderr. A JPEG must end with its end-of-image marker.
+    """
+    import cv2
+
+    path = Path(path)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise LaptnetError(f"{path}: image file missing") from None
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not len(data):
+        raise LaptnetError(f"{path}: empty image file (0 bytes)")
+    if data[:2].tobytes() == b"\xff\xd8" and not data[-64:].tobytes().rstrip(b"\x00\r\n\t ").endswith(b"\xff\xd9"):
+        raise LaptnetError(f"{path}: truncated JPEG (no end-of-image marker)")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR if flag is None else flag)
+    if image is None:
+        raise LaptnetError(f"{path}: not a readable image (corrupt?)")
+    return image
+
+
 def load_image(path, preprocessing, factor: int | None = None) -> np.ndarray:
     """RGB uint8 (fH, fW, 3): the JPEG at ``path`` decoded (at 1/k when it can) then resized and
     cropped as ``preprocessing`` says. LaptnetError naming the file when it cannot be decoded."""
@@ -78,10 +104,7 @@ def load_image(path, preprocessing, factor: int | None = None) -> np.ndarray:
 
     k = reduced_decode_factor(preprocessing) if factor is None else factor
     flag = cv2.IMREAD_COLOR if k == 1 else getattr(cv2, _REDUCED_FLAGS[k])
-    image = cv2.imread(str(path), flag)
-    if image is None:
-        reason = "missing" if not Path(path).exists() else "not a readable image (corrupt or truncated?)"
-        raise LaptnetError(f"{path}: {reason}")
+    image = read_image(path, flag)
     width, height = preprocessing.image_size
     if (image.shape[1], image.shape[0]) != (width // k, height // k):
         raise LaptnetError(
@@ -284,6 +307,12 @@ class TrainBatches:
 
     Batching here (not in the DataLoader) keeps the step -> samples map explicit, so a resumed run
     feeds the exact batches an uninterrupted run would.
+
+    A sample that cannot be read (a corrupt JPEG) stops the run (``on_error="stop"``: the item is
+    ``{"error": message}``, raised by the training loop, so a loader worker's error is one line and
+    not a wrapped traceback) or, with ``on_error="skip"``, is replaced by the next sample of the
+    epoch order with the same augmentation draw: a function of (seed, epoch, position) still, so a
+    resumed run stays exact. The item then lists what it skipped under ``"skipped"`` (JSON text).
     """
 
     def __init__(
@@ -295,9 +324,11 @@ class TrainBatches:
         steps: int,
         augment: Augment,
         rank: int = 0,
+        on_error: str = "stop",
     ):
         self.reader, self.tokens, self.order = reader, list(tokens), order
         self.start_step, self.steps, self.augment, self.rank = int(start_step), int(steps), augment, int(rank)
+        self.on_error = on_error
 
     def __len__(self) -> int:
         return max(0, self.steps - self.start_step)
@@ -307,24 +338,58 @@ class TrainBatches:
         epoch, in_epoch = divmod(step, self.order.steps_per_epoch)
         indices = self.order.batch(epoch, in_epoch, self.rank)
         base = (in_epoch * self.order.world + self.rank) * self.order.batch_size
-        samples = [
-            self.reader.read(self.tokens[i], sample_rng(self.order.seed, epoch, base + b), self.augment)
-            for b, i in enumerate(indices)
-        ]
-        return collate(samples)
+        samples, skipped = [], []
+        try:
+            for b, i in enumerate(indices):
+                if self.on_error == "skip":
+                    samples.append(self._read_or_next(epoch, base + b, skipped))
+                else:
+                    samples.append(self.reader.read(self.tokens[i], sample_rng(self.order.seed, epoch, base + b),
+                                                    self.augment))
+        except LaptnetError as exc:
+            return {"error": str(exc)}
+        batch = collate(samples)
+        if skipped:
+            import json
+
+            batch["skipped"] = json.dumps(skipped)
+        return batch
+
+    def _read_or_next(self, epoch: int, position: int, skipped: list) -> dict:
+        """The sample at ``position`` of the epoch order or, when it fails to load, the first after
+        it that loads (wrapping around); the augmentation draw stays that of ``position``."""
+        order = self.order.epoch(epoch)
+        last = None
+        for offset in range(len(order)):
+            token = self.tokens[order[(position + offset) % len(order)]]
+            try:
+                return self.reader.read(token, sample_rng(self.order.seed, epoch, position), self.augment)
+            except LaptnetError as exc:
+                if not any(entry["sample_token"] == token for entry in skipped):
+                    skipped.append({"sample_token": token, "reason": str(exc)})
+                last = exc
+        raise LaptnetError(f"no training sample could be read (--on-error skip); the last error: {last}")
 
 
 class EvalSamples:
-    """A map-style torch dataset of single samples in a fixed order, unaugmented (validation, eval)."""
+    """A map-style torch dataset of single samples in a fixed order, unaugmented (validation, eval).
 
-    def __init__(self, reader: SampleReader, tokens: list):
-        self.reader, self.tokens = reader, list(tokens)
+    A sample that cannot be read gives ``{"error": message}`` (``on_error="stop"``) or, with
+    ``"skip"``, ``{"skipped": reason}``; :func:`collate_eval` sorts them out of the batch.
+    """
+
+    def __init__(self, reader: SampleReader, tokens: list, on_error: str = "stop"):
+        self.reader, self.tokens, self.on_error = reader, list(tokens), on_error
 
     def __len__(self) -> int:
         return len(self.tokens)
 
     def __getitem__(self, k: int) -> dict:
-        item = self.reader.read(self.tokens[k])
+        try:
+            item = self.reader.read(self.tokens[k])
+        except LaptnetError as exc:
+            key = "skipped" if self.on_error == "skip" else "error"
+            return {key: str(exc), "sample_token": self.tokens[k], "index": k}
         item["index"] = np.int64(k)
         return item
 
@@ -334,3 +399,32 @@ def collate(samples: list) -> dict:
     import torch
 
     return {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in samples[0]}
+
+
+def collate_eval(samples: list) -> dict:
+    """:func:`collate` of the samples of :class:`EvalSamples` that loaded. Runs in loader workers, so
+    it never raises: a failed sample makes the batch ``{"error": message}`` (stop) or is listed in
+    ``"skipped"`` (JSON text of ``[{"index", "sample_token", "reason"}]``); with every sample of the
+    batch skipped the batch holds ``"skipped"`` alone."""
+    import json
+
+    errors = [s["error"] for s in samples if "error" in s]
+    if errors:
+        return {"error": errors[0]}
+    good = [s for s in samples if "skipped" not in s]
+    batch = collate(good) if good else {}
+    skipped = [{"index": int(s["index"]), "sample_token": s["sample_token"], "reason": s["skipped"]}
+               for s in samples if "skipped" in s]
+    if skipped:
+        batch["skipped"] = json.dumps(skipped)
+    return batch
+
+
+def batch_problems(batch: dict) -> list:
+    """Take the loader's notes out of a batch: raise LaptnetError for ``"error"``, return (and remove)
+    the ``"skipped"`` list (empty when none)."""
+    import json
+
+    if "error" in batch:
+        raise LaptnetError(batch["error"])
+    return json.loads(batch.pop("skipped")) if "skipped" in batch else []

@@ -56,15 +56,14 @@ def coverage(
     console=None,
 ) -> dict:
     """Write the count shards and manifest; print and return the covered fractions."""
-    import pyarrow as pa
     from rich.console import Console
 
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.runtime import load_dataset, progress_bar
-    from laptnet_cli.shards import ShardWriter, fixed_binary_column, plan_shards
+    from laptnet_cli.runtime import load_dataset
+    from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards
     from laptnet_cli.train.batches import SampleReader
-    from laptnet_cli.train.evaluate import band_masks, band_name, parse_bands
+    from laptnet_cli.train.evaluate import parse_bands
 
     console = console or Console(stderr=True)
     zbound = tuple(float(z) for z in zbound)
@@ -72,6 +71,9 @@ def coverage(
         raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(zbound)}")
     band_list = parse_bands(bands)
     gt, depth = GroundTruth.open(gt_dir), DepthMaps.open(depth_dir)
+    from laptnet_cli.train.loop import check_same_dataset
+
+    check_same_dataset(gt, depth)
     factors = tuple(int(d) for d in depth.manifest["downsample"])
     tokens = depth.sample_tokens()
     known = set(gt.tokens)
@@ -98,7 +100,20 @@ def coverage(
         "columns": ["sample_token"] + [f"count_{d}" for d in factors],
     }
     plan = plan_shards(tokens, shard_size)
-    writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
+    with lock_output_folder(out):
+        writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
+        return _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, progress)
+
+
+def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, progress) -> dict:
+    """The counting loop of :func:`coverage` (under the folder's lock)."""
+    import pyarrow as pa
+
+    from laptnet_cli.runtime import progress_bar
+    from laptnet_cli.shards import fixed_binary_column
+    from laptnet_cli.train.evaluate import band_masks, band_name
+
+    tokens = [t for keys in plan for t in keys]
     masks = band_masks(grid, band_list)  # (n_bands, H, W)
     n_cls = len(gt.classes)
     reached = {d: np.zeros((n_cls, 1 + len(band_list)), np.int64) for d in factors}
@@ -141,6 +156,8 @@ def coverage(
         "samples": len(tokens),
         "computed": done,
         "manifest": str(manifest) if manifest else None,
+        "wrote_manifest": bool(manifest) and writer.wrote_manifest,
+        "out": str(writer.out_dir),
         "fractions": fractions,
         "seconds": time.perf_counter() - start,
     }
@@ -164,7 +181,8 @@ def _print(summary, names, console) -> None:
         console.print(table)
     console.print(
         f"{summary['samples']} samples, {summary['computed']} computed in {summary['seconds']:.1f} s"
-        + (f"; wrote {summary['manifest']}" if summary["manifest"] else "")
+        + (f"; wrote {summary['manifest']}" if summary["wrote_manifest"] else
+           f"; {summary['out']} was already finished, nothing written" if summary["manifest"] else "")
     )
 
 

@@ -96,8 +96,24 @@ def evaluate(
     distance_bands: str | None = None,
     progress: bool = True,
     console=None,
+    on_error: str = "stop",
 ) -> dict:
-    """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for."""
+    """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
+
+    ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
+    predictions) and listed in the report's ``skipped``; the default stops with its error.
+    """
+    from contextlib import ExitStack
+
+    with ExitStack() as locks:
+        return _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
+                         device, precision, report, csv_path, save_predictions, distance_bands, progress, console,
+                         on_error, locks)
+
+
+def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers, device,
+              precision, report, csv_path, save_predictions, distance_bands, progress, console, on_error,
+              locks) -> dict:
     import torch
     from rich.console import Console
 
@@ -105,22 +121,31 @@ def evaluate(
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.model import ModelConfig, build_model
-    from laptnet_cli.runtime import load_dataset, progress_bar
-    from laptnet_cli.train.batches import EvalSamples, SampleReader, collate
+    from laptnet_cli.runtime import check_on_error, load_dataset, print_skipped, progress_bar
+    from laptnet_cli.shards import check_output_path
+    from laptnet_cli.train.batches import EvalSamples, SampleReader, batch_problems, collate_eval
     from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint
     from laptnet_cli.train.loop import (
         Dist,
         _loader_options,
         autocast,
+        check_same_dataset,
         forward,
         resolve_device,
         resolve_precision,
+        samples_with_depth,
         to_device,
     )
 
     console = console or Console(stderr=True)
+    check_on_error(on_error)
     if not checkpoints:
         raise LaptnetError("--checkpoint: at least one checkpoint is needed")
+    for option, target in (("--report", report), ("--csv", csv_path)):
+        if target is not None:
+            check_output_path(target, option, folder=False)
+    if save_predictions is not None:
+        check_output_path(save_predictions, "--save-predictions")
     if isinstance(batch_size, bool) or int(batch_size) < 1:
         raise LaptnetError(f"--batch-size: must be >= 1, got {batch_size}")
     conditions = [c.strip().lower() for c in (conditions or ["all"])]
@@ -132,6 +157,7 @@ def evaluate(
     ckpts = [(Path(p), load_checkpoint(p)) for p in checkpoints]
     gt = GroundTruth.open(gt_dir)
     depth = DepthMaps.open(depth_dir)
+    check_same_dataset(gt, depth)
     for path, ckpt in ckpts:
         check_inputs_match(ckpt, str(path), gt, depth)
     first = ckpts[0][1]
@@ -144,17 +170,24 @@ def evaluate(
     if not samples:
         raise LaptnetError(f"--split: split '{split}' of {version} holds no samples")
     gt_tokens = set(gt.tokens)
-    depth_tokens = set(depth.sample_tokens())
-    for name, have, where in (("ground truth", gt_tokens, gt.out), ("depth maps", depth_tokens, depth.out)):
-        absent = [s.token for s in samples if s.token not in have]
-        if absent:
-            raise LaptnetError(f"{where}: no {name} for {len(absent)} of the {len(samples)} samples of split '{split}'")
+    absent = [s.token for s in samples if s.token not in gt_tokens]
+    if absent:
+        raise LaptnetError(f"{gt.out}: no ground truth for {len(absent)} of the {len(samples)} samples of split "
+                           f"'{split}'")
+    kept, skipped = samples_with_depth(depth, [s.token for s in samples], on_error, f"samples of split '{split}'")
+    samples = [s for s in samples if s.token in set(kept)]
     member = np.array([[matches_condition(s.scene_description, c) for c in conditions] for s in samples])  # (S, R)
     evaluated = member.any(axis=1)
     samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
     member = member[evaluated]
 
+    if save_predictions is not None:  # one writing run per predictions folder (see OutputLock)
+        from laptnet_cli.shards import lock_output_folder
+
+        for k, (_, ckpt) in enumerate(ckpts):
+            locks.enter_context(lock_output_folder(_prediction_folder(save_predictions, len(ckpts), k, ckpt)))
     dev = resolve_device(device, Dist())
+    dropped = np.zeros(len(samples), bool)  # samples whose images failed to load (--on-error skip)
     masks = torch.from_numpy(band_masks(gt.grid, bands)).to(dev)  # (n_bands, H, W)
     all_rows, all_positive = [], None
     for k, (path, ckpt) in enumerate(ckpts):
@@ -175,15 +208,24 @@ def evaluate(
             save_predictions, len(ckpts), k, ckpt, path, gt, conditions, samples, dataset, split
         )
         loader = torch.utils.data.DataLoader(
-            EvalSamples(reader, [s.token for s in samples]),
+            EvalSamples(reader, [s.token for s in samples], on_error),
             batch_size=batch_size,
             shuffle=False,
-            collate_fn=collate,
+            collate_fn=collate_eval,
             **_loader_options(workers if workers is not None else 0, dev),
         )
         with progress_bar(f"eval {path.name}", console, progress) as bar, torch.no_grad():
             task = bar.add_task("eval", total=len(samples), rate="")
             for batch in loader:
+                problems = batch_problems(batch)
+                for entry in problems:
+                    if not dropped[entry["index"]]:
+                        dropped[entry["index"]] = True
+                        skipped.append({"sample_token": entry["sample_token"], "reason": entry["reason"]})
+                preds_writer.skip([entry["index"] for entry in problems])
+                bar.update(task, advance=len(problems))
+                if "target" not in batch:
+                    continue
                 idx = batch["index"].numpy()
                 batch = to_device(batch, dev, True)
                 with autocast(dev, prec):
@@ -207,7 +249,7 @@ def evaluate(
         preds_writer.finish()
         cells = gt.grid.H * gt.grid.W
         for c, condition in enumerate(conditions):
-            in_row = member[:, c]
+            in_row = member[:, c] & ~dropped
             row = Row(
                 str(path),
                 ckpt.get("model", ckpt["model_config"].get("model")),
@@ -224,7 +266,8 @@ def evaluate(
         if all_positive is None:
             all_positive = {
                 condition: {
-                    name: (int(positives[c, j]) / (int(member[:, c].sum()) * cells) if member[:, c].any() else None)
+                    name: (int(positives[c, j]) / (int((member[:, c] & ~dropped).sum()) * cells)
+                           if (member[:, c] & ~dropped).any() else None)
                     for j, name in enumerate(classes)
                 }
                 for c, condition in enumerate(conditions)
@@ -247,6 +290,8 @@ def evaluate(
         ],
         "all_positive_iou": all_positive,
     }
+    if skipped:  # only then: a report without errors keeps its keys
+        result["skipped"] = skipped
     if report:
         from laptnet_cli.shards import atomic_write_bytes
 
@@ -255,7 +300,13 @@ def evaluate(
         write_csv(csv_path, result)
     if progress:
         print_table(result, console)
+        print_skipped(skipped, console, "the report" if report else "the report (--report)")
     return result
+
+
+def _prediction_folder(out, n_ckpts: int, k: int, ckpt: dict) -> Path:
+    """Where checkpoint ``k``'s predictions go: DIR itself for one checkpoint, else DIR/<k>-<model>/."""
+    return Path(out) if n_ckpts == 1 else Path(out) / f"{k}-{ckpt.get('model', 'model')}"
 
 
 def _repeat(ckpts, times):
@@ -375,8 +426,7 @@ class _PredictionWriter:
         from laptnet_cli.gt.format import PRED_FORMAT, manifest_header
         from laptnet_cli.shards import ShardWriter, plan_shards
 
-        out = Path(out)
-        target = out if n_ckpts == 1 else out / f"{k}-{ckpt.get('model', 'model')}"
+        target = _prediction_folder(out, n_ckpts, k, ckpt)
         self.classes = tuple(ckpt["classes"])
         self.samples = samples
         self.grid = gt.grid
@@ -397,14 +447,24 @@ class _PredictionWriter:
             },
         )
         self.writer = ShardWriter(target, header, ".parquet", self.plan, overwrite=True)
-        self.buffer = {}  # sample index -> (n, H, W) bool
+        self.buffer = {}  # sample index -> (n, H, W) bool, or None for a skipped sample
         self.next_shard = 0
+
+    def skip(self, idx) -> None:
+        """Samples that failed to load (``--on-error skip``): left out of their shard."""
+        if self.enabled and len(idx):
+            for i in idx:
+                self.buffer[int(i)] = None
+            self._flush()
 
     def add(self, idx, pred) -> None:
         if not self.enabled:
             return
         for i, grids in zip(idx.tolist(), pred, strict=True):
             self.buffer[i] = grids
+        self._flush()
+
+    def _flush(self) -> None:
         while self.next_shard < len(self.plan):
             first = self.next_shard * self.SHARD_SIZE
             rows = range(first, first + len(self.plan[self.next_shard]))
@@ -416,10 +476,15 @@ class _PredictionWriter:
     def _write(self, k: int, rows) -> None:
         from laptnet_cli.gt.format import build_shard, meta_columns, meta_row, write_shard
 
-        stack = np.stack([self.buffer.pop(i) for i in rows])  # (rows, n, H, W)
-        meta = meta_columns(meta_row(self.samples[i]) for i in rows)
+        grids_of = {i: self.buffer.pop(i) for i in rows}
+        kept = [i for i in rows if grids_of[i] is not None]
+        skipped = [{"sample_token": self.samples[i].token, "reason": "its images failed to load (see the report)"}
+                   for i in rows if grids_of[i] is None]
+        h, w = self.grid.H, self.grid.W
+        stack = np.stack([grids_of[i] for i in kept]) if kept else np.zeros((0, len(self.classes), h, w), bool)
+        meta = meta_columns(meta_row(self.samples[i]) for i in kept)
         grids = {name: stack[:, j] for j, name in enumerate(self.classes)}
-        write_shard(self.writer, k, build_shard(meta, grids, self.classes, "parquet"), "parquet")
+        write_shard(self.writer, k, build_shard(meta, grids, self.classes, "parquet"), "parquet", skipped=skipped)
 
     def finish(self) -> None:
         if self.enabled:

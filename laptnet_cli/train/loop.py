@@ -6,6 +6,12 @@ Shape of a run folder::
     RUN/metrics.jsonl    one line per validation: step, epoch, loss, IoU per class, samples/s
     RUN/last.pt          the latest checkpoint (spec §7), written atomically
     RUN/best.pt          the checkpoint of the best mean validation IoU so far
+    RUN/skipped.jsonl    only with --on-error skip and a sample that failed to load: one line per skip
+    RUN/.laptnet/lock    held (flock) by the run writing the folder
+
+At each checkpoint best.pt is written first, then last.pt, then the metrics line: a run killed
+anywhere resumes from a last.pt whose best.pt and metrics are at least as new, and the metrics
+line a kill cut off is restored from the checkpoint, which carries it.
 
 Determinism: the model is initialised from ``--seed``, the data order of every epoch and every
 augmentation draw are functions of (seed, epoch, position), and the checkpoint holds the step,
@@ -123,6 +129,7 @@ class Inputs:
     train_tokens: list
     val_tokens: list
     shard_of: list
+    skipped: list  # [{"sample_token", "reason", "split"}]: samples left out before training (--on-error skip)
 
 
 def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=None, progress=False) -> Inputs:
@@ -144,28 +151,27 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
         raise LaptnetError(
             f"--downsample: {', '.join(map(str, lacking))} not in {depth_where} (it has {', '.join(map(str, have))})"
         )
+    check_same_dataset(gt, depth)
     gt_version = gt.manifest.get("dataset", {}).get("version")
-    depth_version = depth.manifest.get("dataset", {}).get("version")
-    if gt_version != depth_version:
-        raise LaptnetError(f"{gt_where} is of dataset version '{gt_version}' but {depth_where} of '{depth_version}'")
     if gt_version != version:
         raise LaptnetError(f"--version: '{version}' but {gt_where} was made from '{gt_version}'")
 
     dataset = load_dataset(dataroot, version, console, progress and console is not None)
     preprocessing = depth.preprocessing
+    skipped = []
 
     def tokens_of(split: str, role: str) -> list:
         samples = dataset.samples([split])
         tokens = [s.token for s in samples]
-        for name, reader, where in (("ground truth", gt, gt_where), ("depth maps", depth, depth_where)):
-            known = set(reader.tokens) if name == "ground truth" else set(reader.sample_tokens())
-            absent = [t for t in tokens if t not in known]
-            if absent:
-                raise LaptnetError(
-                    f"{where}: no {name} for {len(absent)} of the {len(tokens)} {role} samples (split '{split}'), "
-                    f"e.g. {absent[0]}; run the stage with that split"
-                )
-        return tokens
+        absent_gt = [t for t in tokens if t not in set(gt.tokens)]
+        if absent_gt:
+            raise LaptnetError(
+                f"{gt_where}: no ground truth for {len(absent_gt)} of the {len(tokens)} {role} samples (split "
+                f"'{split}'), e.g. {absent_gt[0]}; run gen-gt with that split"
+            )
+        kept, left_out = samples_with_depth(depth, tokens, cfg.on_error, f"{role} samples (split '{split}')")
+        skipped.extend({**entry, "split": split} for entry in left_out)
+        return kept
 
     train_tokens = tokens_of(cfg.split, "training")
     if not train_tokens:
@@ -177,7 +183,45 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
     position = {t: i for i, t in enumerate(gt.tokens)}
     bounds = np.cumsum([int(s["rows"]) for s in gt.manifest["shards"]])
     shard_of = [int(np.searchsorted(bounds, position[t], side="right")) for t in train_tokens]
-    return Inputs(dataset, gt, depth, preprocessing, train_tokens, val_tokens, shard_of)
+    return Inputs(dataset, gt, depth, preprocessing, train_tokens, val_tokens, shard_of, skipped)
+
+
+def check_same_dataset(gt, depth) -> None:
+    """GT and depth folders must come from one dataset (the same folder and version): maps of one
+    dataset paired with the ground truth of another would train on nonsense without any error."""
+    gt_where, depth_where = gt.out / "manifest.json", depth.out / "manifest.json"
+    gt_set, depth_set = gt.manifest.get("dataset") or {}, depth.manifest.get("dataset") or {}
+    if gt_set.get("version") != depth_set.get("version"):
+        raise LaptnetError(f"{gt_where} is of dataset version '{gt_set.get('version')}' but {depth_where} of "
+                           f"'{depth_set.get('version')}'")
+    if gt_set.get("dataroot") != depth_set.get("dataroot"):
+        raise LaptnetError(f"{gt_where} was made from the dataset {gt_set.get('dataroot')} but {depth_where} from "
+                           f"{depth_set.get('dataroot')}; make both from one dataset")
+
+
+def samples_with_depth(depth, tokens, on_error: str, what: str) -> tuple[list, list]:
+    """``tokens`` that the depth folder has maps for, and the ``[{"sample_token", "reason"}]`` of those
+    it lacks because precompute-depth skipped them (``--on-error skip`` there). With ``on_error``
+    "stop" any missing sample is an error; with "skip" only a sample the depth folder never had is."""
+    known = set(depth.sample_tokens())
+    absent = [t for t in tokens if t not in known]
+    if not absent:
+        return list(tokens), []
+    where = depth.out / "manifest.json"
+    reasons = {e.get("sample_token"): e.get("reason", "") for e in depth.manifest.get("skipped") or []
+               if isinstance(e, dict)}
+    never = [t for t in absent if t not in reasons]
+    if never:
+        raise LaptnetError(f"{where}: no depth maps for {len(never)} of the {len(tokens)} {what}, e.g. {never[0]}; "
+                           "run precompute-depth with that split")
+    if on_error != "skip":
+        raise LaptnetError(
+            f"{where}: no depth maps for {len(absent)} of the {len(tokens)} {what}: precompute-depth skipped them "
+            f"(e.g. {absent[0]}: {reasons[absent[0]]}); pass --on-error skip to go on without them"
+        )
+    left_out = [{"sample_token": t, "reason": f"no depth maps (skipped by precompute-depth: {reasons[t]})"}
+                for t in absent]
+    return [t for t in tokens if t in known], left_out
 
 
 def _check_image_sizes(dataset, tokens, preprocessing) -> None:
@@ -221,10 +265,13 @@ def forward(model, batch: dict, factors) -> torch.Tensor:  # noqa: F821
     return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"])
 
 
-def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: Dist, channels_last: bool):
-    """IoUAccumulator over a loader of EvalSamples (each rank its share, summed across ranks)."""
+def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: Dist, channels_last: bool,
+                 skipped: list | None = None):
+    """IoUAccumulator over a loader of EvalSamples (each rank its share, summed across ranks).
+    Samples the loader skipped (``--on-error skip``) are appended to ``skipped``."""
     import torch
 
+    from laptnet_cli.train.batches import batch_problems
     from laptnet_cli.train.metrics import IoUAccumulator
 
     acc = IoUAccumulator(classes)
@@ -232,6 +279,12 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
     model.eval()
     with torch.no_grad():
         for batch in loader:
+            problems = batch_problems(batch)
+            if skipped is not None:
+                skipped.extend(problems)
+            if "target" not in batch:
+                continue
+            batch.pop("index", None)
             batch = to_device(batch, device, channels_last)
             with autocast(device, precision):
                 logits = forward(model, batch, factors)
@@ -266,23 +319,25 @@ def train(
     """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options."""
     import torch
 
+    from laptnet_cli.shards import check_output_path
     from laptnet_cli.train.config import build_config
 
-    out = Path(out)
+    out = check_output_path(out, "--out")
     cfg = build_config(flags, config_file)
     ckpt = None
     last = out / "last.pt"
-    if resume:
+    started_over = False
+    if resume and not last.exists() and (out / "config.json").exists():
+        started_over = True  # killed before its first checkpoint: nothing to keep, start again
+    elif resume:
         from laptnet_cli.train.checkpoint import load_checkpoint
 
         if not last.exists():
             raise LaptnetError(f"{last}: nothing to resume (no checkpoint in --out)")
         ckpt = load_checkpoint(last)
         cfg = _resumed_config(ckpt, flags, config_file, last)
-    elif out.exists() and (last.exists() or (out / "metrics.jsonl").exists()) and not overwrite:
+    elif _holds_run(out) and not overwrite:
         raise LaptnetError(f"{out}: holds a training run; --resume to continue it or --overwrite to start again")
-    elif out.exists() and not out.is_dir():
-        raise LaptnetError(f"--out: {out} exists and is not a folder")
 
     dist = init_distributed(cfg.device)
     device = resolve_device(cfg.device, dist)
@@ -302,7 +357,14 @@ def train(
         check_inputs_match(ckpt, str(last), inputs.gt, inputs.depth)
 
     from laptnet_cli.model import build_model
-    from laptnet_cli.train.batches import Augment, EpochOrder, EvalSamples, SampleReader, TrainBatches, collate
+    from laptnet_cli.train.batches import (
+        Augment,
+        EpochOrder,
+        EvalSamples,
+        SampleReader,
+        TrainBatches,
+        collate_eval,
+    )
 
     torch.manual_seed(cfg.seed)
     model = build_model(mcfg)
@@ -345,7 +407,7 @@ def train(
     augment = Augment() if cfg.augment else Augment.off()
     loader_opts = _loader_options(cfg.workers, device)
     train_loader = torch.utils.data.DataLoader(
-        TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank),
+        TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank, cfg.on_error),
         batch_size=None,
         shuffle=False,
         **loader_opts,
@@ -353,57 +415,100 @@ def train(
     val_loader = None
     if inputs.val_tokens:
         val_loader = torch.utils.data.DataLoader(
-            EvalSamples(reader, inputs.val_tokens[dist.rank :: dist.world]),
+            EvalSamples(reader, inputs.val_tokens[dist.rank :: dist.world], cfg.on_error),
             batch_size=cfg.batch_size,
             shuffle=False,
-            collate_fn=collate,
+            collate_fn=collate_eval,
             **loader_opts,
         )
     pos_weight = torch.full((len(cfg.classes), 1, 1), float(cfg.pos_weight), device=device)
     loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=pos_weight)
 
+    lock = None
     if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
-        if ckpt is None:
-            (out / "metrics.jsonl").unlink(missing_ok=True)
-            for name in ("last.pt", "best.pt"):
-                (out / name).unlink(missing_ok=True)
-        else:
-            _truncate_metrics(out / "metrics.jsonl", start_step)
-        run_info = {
-            "config": cfg.to_dict(),
-            "model_config": mcfg.to_dict(),
-            "precision": precision,
-            "device": str(device),
-            "world_size": dist.world,
-            "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
-            "gt": str(Path(gt_dir).resolve()),
-            "depth": str(Path(depth_dir).resolve()),
-            "train_samples": len(inputs.train_tokens),
-            "val_samples": len(inputs.val_tokens),
-            "steps_per_epoch": order.steps_per_epoch,
-            "total_steps": total_steps,
-        }
-        from laptnet_cli.shards import atomic_write_bytes
+        from laptnet_cli.shards import OutputLock
 
-        atomic_write_bytes(out / "config.json", (json.dumps(run_info, indent=2) + "\n").encode())
-    if show:
-        console.print(
-            f"training {cfg.model} ({cfg.encoder}, C={cfg.channels}, factors {list(cfg.downsample)}) on "
-            f"{len(inputs.train_tokens)} samples, {order.steps_per_epoch} steps/epoch x batch {cfg.batch_size}"
-            f"{f' x {dist.world} ranks' if dist.world > 1 else ''}; device {device}, {precision}; "
-            f"steps {start_step} -> {total_steps}"
-        )
+        lock = OutputLock(out).acquire()  # released when train() returns or the process ends
+    try:
+        if dist.main:
+            _prepare_run_folder(out, ckpt, start_step, overwrite or started_over)
+            if started_over and show:
+                console.print(f"--resume: {out} has no checkpoint yet (stopped before its first); starting at step 0")
+            _write_run_info(out, cfg, mcfg, precision, device, dist, dataroot, version, gt_dir, depth_dir, inputs,
+                            order, total_steps)
+        if show:
+            console.print(
+                f"training {cfg.model} ({cfg.encoder}, C={cfg.channels}, factors {list(cfg.downsample)}) on "
+                f"{len(inputs.train_tokens)} samples, {order.steps_per_epoch} steps/epoch x batch {cfg.batch_size}"
+                f"{f' x {dist.world} ranks' if dist.world > 1 else ''}; device {device}, {precision}; "
+                f"steps {start_step} -> {total_steps}"
+            )
+        return _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loader, cfg, mcfg, inputs,
+                            order, dist, device, precision, channels_last, start_step, total_steps, best, out,
+                            console, show)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _prepare_run_folder(out: Path, ckpt, start_step: int, replace: bool) -> None:
+    """Under the lock: refuse a run another process started meanwhile; clear a replaced run, or
+    cut a resumed one back to its checkpoint."""
+    if ckpt is None and not replace and _holds_run(out):
+        raise LaptnetError(f"{out}: holds a training run; --resume to continue it or --overwrite to start again")
+    if ckpt is None:
+        for name in ("metrics.jsonl", "skipped.jsonl", "last.pt", "best.pt"):
+            (out / name).unlink(missing_ok=True)
+    else:
+        _truncate_metrics(out / "metrics.jsonl", start_step, ckpt.get("val"))
+        _truncate_metrics(out / "skipped.jsonl", start_step)
+
+
+def _write_run_info(out, cfg, mcfg, precision, device, dist, dataroot, version, gt_dir, depth_dir, inputs, order,
+                    total_steps) -> None:
+    run_info = {
+        "config": cfg.to_dict(),
+        "model_config": mcfg.to_dict(),
+        "precision": precision,
+        "device": str(device),
+        "world_size": dist.world,
+        "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
+        "gt": str(Path(gt_dir).resolve()),
+        "depth": str(Path(depth_dir).resolve()),
+        "train_samples": len(inputs.train_tokens),
+        "val_samples": len(inputs.val_tokens),
+        "steps_per_epoch": order.steps_per_epoch,
+        "total_steps": total_steps,
+    }
+    from laptnet_cli.shards import atomic_write_bytes
+
+    atomic_write_bytes(out / "config.json", (json.dumps(run_info, indent=2) + "\n").encode())
+
+
+def _holds_run(out: Path) -> bool:
+    return out.is_dir() and ((out / "last.pt").exists() or (out / "metrics.jsonl").exists())
+
+
+def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loader, cfg, mcfg, inputs, order, dist,
+                 device, precision, channels_last, start_step, total_steps, best, out, console, show) -> dict:
+    """The loop of :func:`train`: steps, validation, checkpoints, skipped-sample records."""
+    import torch
 
     from laptnet_cli.runtime import progress_bar
+    from laptnet_cli.train.batches import batch_problems
 
     net.train()
     losses, window_start, window_samples = [], time.perf_counter(), 0
     step = start_step
     last_val = None
+    skipped_all = list(inputs.skipped) if start_step == 0 else []
+    pending_skips = [{"step": 0, **entry} for entry in skipped_all]
     with progress_bar("train", console, show) as bar:
         task = bar.add_task("train", total=total_steps, completed=start_step, rate="")
         for batch in train_loader:
+            problems = batch_problems(batch)
+            pending_skips += [{"step": step + 1, "split": cfg.split, **entry} for entry in problems]
+            skipped_all += problems
             batch = to_device(batch, device, channels_last)
             with autocast(device, precision):
                 logits = forward(net, batch, cfg.downsample)
@@ -430,27 +535,41 @@ def train(
                     "samples_per_second": rate,
                 }
                 if val_loader is not None:
+                    val_skipped = []
                     acc = evaluate_iou(
-                        net, val_loader, device, precision, cfg.downsample, cfg.classes, dist, channels_last
+                        net, val_loader, device, precision, cfg.downsample, cfg.classes, dist, channels_last,
+                        val_skipped,
                     )
                     line.update(iou=acc.iou(), mean_iou=acc.mean_iou(), val_samples=acc.samples)
+                    pending_skips += [{"step": step, "split": cfg.val_split, "sample_token": e["sample_token"],
+                                       "reason": e["reason"]} for e in val_skipped]
+                    skipped_all += val_skipped
+                if pending_skips:
+                    line["skipped"] = len(pending_skips)
                     last_val = line
                     if acc.mean_iou() is not None and (best["mean_iou"] is None or acc.mean_iou() > best["mean_iou"]):
                         best = {"step": step, "mean_iou": acc.mean_iou()}
                 if dist.main:
                     payload = _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line)
-                    with open(out / "metrics.jsonl", "a") as f:
-                        f.write(json.dumps(line) + "\n")
                     from laptnet_cli.train.checkpoint import save_checkpoint
 
-                    save_checkpoint(out / "last.pt", payload)
+                    _append_lines(out / "skipped.jsonl", pending_skips)  # before the checkpoint that covers them
                     if best["step"] == step or not (out / "best.pt").exists():
                         save_checkpoint(out / "best.pt", payload)
+                    save_checkpoint(out / "last.pt", payload)
+                    _append_lines(out / "metrics.jsonl", [line])
                     if show:
                         bar.console.print(_line_text(line))
+                pending_skips = []
                 losses, window_start, window_samples = [], time.perf_counter(), 0
     if dist.world > 1:
         _record_rank_weights(model, dist, out)
+    if show and skipped_all:
+        distinct = sorted({e["sample_token"]: e["reason"] for e in skipped_all}.items())
+        console.print(f"skipped {len(skipped_all)} sample load(s), {len(distinct)} distinct sample(s), after data "
+                      f"errors (--on-error skip; one line each in {out / 'skipped.jsonl'}):")
+        for token, reason in distinct[:10]:
+            console.print(f"  {token}: {reason}", markup=False, highlight=False)
     return {
         "out": str(out),
         "steps": step,
@@ -458,7 +577,18 @@ def train(
         "last": last_val,
         "precision": precision,
         "device": str(device),
+        "skipped": skipped_all,
     }
+
+
+def _append_lines(path: Path, lines: list) -> None:
+    """Append JSON lines, flushed to disk (a torn last line of a killed run is dropped on resume)."""
+    if not lines:
+        return
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(line) + "\n" for line in lines))
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _record_rank_weights(model, dist: Dist, out: Path) -> None:
@@ -483,12 +613,15 @@ def _record_rank_weights(model, dist: Dist, out: Path) -> None:
 
 
 def _loader_options(workers: int | None, device) -> dict:
-    from laptnet_cli.runtime import worker_context
+    from functools import partial
+
+    from laptnet_cli.runtime import loader_worker_init, worker_context
 
     workers = 0 if workers is None else int(workers)
     opts = {"num_workers": workers, "pin_memory": device.type == "cuda"}
     if workers:
-        opts.update(prefetch_factor=2, multiprocessing_context=worker_context(), persistent_workers=False)
+        opts.update(prefetch_factor=2, multiprocessing_context=worker_context(), persistent_workers=False,
+                    worker_init_fn=partial(loader_worker_init, os.getpid()))
     return opts
 
 
@@ -541,12 +674,24 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     return TrainConfig.from_dict(data)
 
 
-def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop lines written after the checkpoint being resumed (a run killed between the two)."""
-    if not path.exists():
+def _truncate_metrics(path: Path, step: int, restore: dict | None = None) -> None:
+    """Drop lines written after the checkpoint being resumed (a run killed between the two) and a
+    torn last line; ``restore``: the checkpoint's own line, put back when the kill came before it."""
+    if not path.exists() and restore is None:
         return
-    kept = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line)["step"] <= step]
-    path.write_text("".join(line + "\n" for line in kept))
+    kept = []
+    for text in path.read_text().splitlines() if path.exists() else []:
+        try:
+            line = json.loads(text)
+        except ValueError:
+            continue  # cut off mid-write
+        if isinstance(line, dict) and isinstance(line.get("step"), int) and line["step"] <= step:
+            kept.append(line)
+    if restore is not None and not any(line["step"] == step for line in kept):
+        kept.append(restore)
+    from laptnet_cli.shards import atomic_write_bytes
+
+    atomic_write_bytes(path, "".join(json.dumps(line) + "\n" for line in kept).encode())
 
 
 def _pretrained_summary(report) -> str:
