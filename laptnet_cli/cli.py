@@ -58,6 +58,8 @@ NUM_SHARDS_OPT = typer.Option(
 OVERWRITE_OPT = typer.Option(
     False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
 )
+ON_ERROR_HELP = ("What a sample with bad data does: stop (the default: the run ends with its error) or skip (left "
+                 "out, and listed with its reason")
 
 
 
@@ -149,6 +151,8 @@ def precompute_depth(
     shard_index: int = SHARD_INDEX_OPT,
     num_shards: int = NUM_SHARDS_OPT,
     overwrite: bool = OVERWRITE_OPT,
+    on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the manifest's 'skipped'): a "
+                                 "missing or corrupt LiDAR file."),
 ):
     """Closest-point, min-pooled sparse depth maps per camera for every sample (docs/spec.md section 4)."""
     from laptnet_cli.depth import LidarSettings
@@ -158,7 +162,7 @@ def precompute_depth(
         dataroot, version, out, splits=split or None, factors=downsample,
         lidar=LidarSettings(nsweeps=nsweeps, min_distance=min_distance), final_dim=final_dim,
         resize=resize, crop=crop, workers=default_workers(workers), shard_size=shard_size, shard_index=shard_index,
-        num_shards=num_shards, overwrite=overwrite,
+        num_shards=num_shards, overwrite=overwrite, on_error=on_error,
     )
 
 
@@ -220,6 +224,8 @@ def train(
     ),
     config: Path | None = typer.Option(None, "--config", help="TOML file of these options (keys as option names); "
         "flags override it."),
+    on_error: str | None = typer.Option(None, "--on-error", help=ON_ERROR_HELP + " in RUN/skipped.jsonl): a "
+        "corrupt or missing image; a training sample is replaced by the next of the epoch's order."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out."),
 ):
@@ -232,7 +238,7 @@ def train(
         batch_size=batch_size, lr=lr, weight_decay=weight_decay, grad_clip=grad_clip, pos_weight=pos_weight,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
-        val_every=val_every, augment=augment, pretrained=str(pretrained) if pretrained else None,
+        val_every=val_every, augment=augment, pretrained=str(pretrained) if pretrained else None, on_error=on_error,
     )
     run(dataroot, version, gt, depth, out, flags, config_file=config, resume=resume, overwrite=overwrite)
 
@@ -266,6 +272,8 @@ def eval_(
         None, "--save-predictions", help="Write the predicted grids in the GT format here (several checkpoints: "
             "one sub-folder each)."
     ),
+    on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the report's 'skipped'): a "
+                                 "corrupt or missing image; a skipped sample counts in no row."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.train.evaluate import evaluate
@@ -273,7 +281,7 @@ def eval_(
     evaluate(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report,
-        csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands,
+        csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
     )
 
 
@@ -327,6 +335,22 @@ def coverage(
 
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
         overwrite=overwrite)
+
+
+# --- verify ---------------------------------------------------------------------------------
+@app.command()
+def verify(
+    out: Path = typer.Argument(..., help="An output folder: gen-gt, precompute-depth, coverage, eval "
+                               "--save-predictions, or a training run."),
+):
+    """Check an output folder (manifest, every shard's checksum and rows, or a run's files); exit 1 if anything is
+    wrong."""
+    from rich.console import Console
+
+    from laptnet_cli.verify import print_verification
+
+    if not print_verification(out, Console(stderr=False, highlight=False)):
+        raise typer.Exit(1)
 
 
 # --- demo -----------------------------------------------------------------------------------
@@ -410,6 +434,12 @@ def main(argv: list[str] | None = None) -> None:
             raise
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
+    except OSError as exc:  # the system refused a read or write (disk full, read-only, ...) that no check foresaw
+        if "--debug" in args:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        typer.echo(f"error: {where}{exc.strerror or exc}", err=True)
+        sys.exit(2)
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
@@ -423,7 +453,7 @@ def main(argv: list[str] | None = None) -> None:
         if isinstance(exc, usage.ClickException):
             exc.show()
             sys.exit(exc.exit_code)
-        if isinstance(exc, usage.Exit):
+        if isinstance(exc, getattr(usage, "Exit", ())):
             sys.exit(exc.exit_code)
         raise
 
