@@ -250,10 +250,10 @@ class FolderLocks:
         self.release()
 
 
-def lock_output_folder(out, shard_index: int = 0, num_shards: int = 1) -> FolderLocks:
-    """Check that ``out`` can be a laptnet output folder, then lock it for this run (see
-    :class:`OutputLock`); use as ``with lock_output_folder(out): ...``."""
-    out = Path(out).expanduser().absolute()
+def lock_output_folder(out, shard_index: int = 0, num_shards: int = 1, option: str = "--out") -> FolderLocks:
+    """Check that ``out`` (given as ``option``) can be a laptnet output folder, then lock it for this
+    run (see :class:`OutputLock`); use as ``with lock_output_folder(out): ...``."""
+    out = check_output_path(out, option).absolute()
     check_out_folder(out)
     return FolderLocks(out, shard_index, num_shards)
 

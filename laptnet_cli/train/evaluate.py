@@ -185,7 +185,8 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
         from laptnet_cli.shards import lock_output_folder
 
         for k, (_, ckpt) in enumerate(ckpts):
-            locks.enter_context(lock_output_folder(_prediction_folder(save_predictions, len(ckpts), k, ckpt)))
+            target = _prediction_folder(save_predictions, len(ckpts), k, ckpt)
+            locks.enter_context(lock_output_folder(target, option="--save-predictions"))
     dev = resolve_device(device, Dist())
     dropped = np.zeros(len(samples), bool)  # samples whose images failed to load (--on-error skip)
     masks = torch.from_numpy(band_masks(gt.grid, bands)).to(dev)  # (n_bands, H, W)
