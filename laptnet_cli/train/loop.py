@@ -456,6 +456,9 @@ def _prepare_run_folder(out: Path, ckpt, start_step: int, replace: bool) -> None
     cut a resumed one back to its checkpoint."""
     if ckpt is None and not replace and _holds_run(out):
         raise LaptnetError(f"{out}: holds a training run; --resume to continue it or --overwrite to start again")
+    from laptnet_cli.shards import remove_stale_temporaries
+
+    remove_stale_temporaries(out, ".*.tmp-*", everything=True)  # torn writes of a killed run (we hold the lock)
     if ckpt is None:
         for name in ("metrics.jsonl", "skipped.jsonl", "last.pt", "best.pt"):
             (out / name).unlink(missing_ok=True)
