@@ -547,11 +547,11 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
                     pending_skips += [{"step": step, "split": cfg.val_split, "sample_token": e["sample_token"],
                                        "reason": e["reason"]} for e in val_skipped]
                     skipped_all += val_skipped
-                if pending_skips:
-                    line["skipped"] = len(pending_skips)
                     last_val = line
                     if acc.mean_iou() is not None and (best["mean_iou"] is None or acc.mean_iou() > best["mean_iou"]):
                         best = {"step": step, "mean_iou": acc.mean_iou()}
+                if pending_skips:
+                    line["skipped"] = len(pending_skips)
                 if dist.main:
                     payload = _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line)
                     from laptnet_cli.train.checkpoint import save_checkpoint
