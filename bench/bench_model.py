@@ -14,8 +14,12 @@ top of the one before, so that every ratio says what one change buys:
 Sizes: ``paper`` (batch 4, 6 cameras, 128 x 352, 200 x 200 grid, C 64, ResNet widths 64),
 ``w32`` (the same with widths 32), ``demo`` (batch 2, 64 x 176, 96 x 96 grid of 1 m, widths 16).
 
+Measured on a shared 2-core Sapphire Rapids VM (AMX-bf16), torch 2.13 CPU, ``--threads 1``, LAPTNet
+ResNet-18 at ``paper`` size: lss-recipe 10.16 s/step, +bev_cl 2.46 s, +channels_last 2.23 s (x4.55).
+With EfficientNet-B0 bf16 buys nothing on this CPU (depthwise convs), so CPU demos use resnet18.
+
 Usage: ``python bench/bench_model.py [--sizes paper w32 demo] [--model laptnet|lss]
-[--encoder resnet18|efficientnet-b0] [--steps 3] [--recipes lss-recipe tuned ...]``
+[--encoder resnet18|efficientnet-b0] [--factors 16 8] [--steps 3] [--threads N] [--recipes ...]``
 """
 
 from __future__ import annotations
@@ -113,7 +117,10 @@ def main():
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)  # 1 is steadier on a machine shared with other jobs
     print(f"torch {torch.__version__}, {args.device}, threads {torch.get_num_threads()}, {args.model} {args.encoder}")
     for name in args.sizes:
         size = SIZES[name]

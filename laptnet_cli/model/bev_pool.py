@@ -10,7 +10,9 @@ Two ways to the same sums, both differentiable with respect to the features:
   previous run's; the backward hands each run's gradient back to every point of the run.
 
 ``bench/bench_bev_pool.py`` measures both; ``index_add_`` wins on CPU at the LAPTNet and LSS sizes
-(see that file), so it is the default. Half-precision features (bf16 under CPU autocast, fp16 on
+(forward + backward, 2 cores: 8.5 vs 10.6 ms with LiDAR points, where zeroing the 200 x 200 x 64 grid
+is most of the time; 24.6 vs 210 ms for the 170k LSS frustum points), needs no sort, and has no
+cancellation between large running sums, so it is the default. Half-precision features (bf16 under CPU autocast, fp16 on
 CUDA) are accumulated in float32: a bf16 running sum keeps 8 bits of mantissa, so a cell that
 receives a few hundred LSS frustum points would lose most of them.
 """
@@ -77,7 +79,6 @@ class QuickCumsum(torch.autograd.Function):
         # Run id of every point: the number of runs that ended strictly before it.
         run_id = torch.cumsum(run_last, 0) - run_last.long()  # (P,)
         ctx.save_for_backward(run_id)
-        ctx.mark_non_differentiable(run_last)
         return sums
 
     @staticmethod
