@@ -1,6 +1,7 @@
 """Benchmark: BEV sum-pooling forward + backward, index_add_ / scatter_add_ against QuickCumsum.
 
-Measures only, asserts nothing; methods are interleaved, medians (and mins) reported. The points come from the real lifts on a nuScenes-like rig (six
+Measures only, asserts nothing; methods are interleaved, medians (and mins) reported. The points come from the real
+lifts on a nuScenes-like rig (six
 cameras 60 degrees apart, K' of a 1600 x 900 camera at the default 128 x 352 preprocessing), so
 their cells cluster the way real ones do:
 

@@ -1,6 +1,7 @@
 """Benchmark: one training step (forward + BCE loss + backward + Adam) of LAPTNet or LSS on CPU/CUDA.
 
-Measures only, asserts nothing; the recipes' steps are interleaved and the median (and min) reported,\nso that a load change on a shared machine hits every recipe alike. Random images and a nuScenes-like six-camera rig (see
+Measures only, asserts nothing; the recipes' steps are interleaved and the median (and min) reported, so that a load
+change on a shared machine hits every recipe alike. Random images and a nuScenes-like six-camera rig (see
 bench_bev_pool.py) with 60% of the feature cells holding a LiDAR depth. Recipes, each applied on
 top of the one before, so that every ratio says what one change buys:
 
@@ -125,7 +126,8 @@ def main():
     for name in args.sizes:
         size = SIZES[name]
         print(
-            f"\n{name}: batch {size['B']}, 6 cams {size['hw'][0]}x{size['hw'][1]}, grid {size['grid']}, widths {size['width']}"
+            f"\n{name}: batch {size['B']}, 6 cams {size['hw'][0]}x{size['hw'][1]}, grid {size['grid']}, "
+            f"widths {size['width']}"
         )
         steps = {recipe: make_step(args, size, recipe, args.device) for recipe in args.recipes}
         times = {recipe: [] for recipe in args.recipes}

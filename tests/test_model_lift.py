@@ -135,7 +135,8 @@ def test_matches_a_float64_loop_over_cells(seed):
         zb,
     )
     kept, ambiguous = reference_lift(depth, inv_k, poses, 16, xb, yb, zb)
-    got = {f: b for f, b in zip(lift.feature_index.tolist(), lift.bev_index.tolist()) if f not in ambiguous}
+    pairs = zip(lift.feature_index.tolist(), lift.bev_index.tolist(), strict=True)
+    got = {f: b for f, b in pairs if f not in ambiguous}
     assert len(kept) > 20 and len(kept) < (depth > 0).sum()  # the case keeps some and drops some
     assert got == kept
     assert lift.feature_index.dtype == lift.bev_index.dtype == torch.int64
@@ -156,7 +157,8 @@ def test_float64_inputs_stay_float64_and_autocast_does_not_touch_the_geometry():
 def test_bev_aug_equals_folding_it_into_grid_from_cam():
     depth, inv_k, poses = random_rig(5)
     aug = np.stack([rigid(yaw(0.4), [0, 0, 0]), np.diag([1.0, -1.0, 1.0, 1.0]) @ rigid(yaw(-1.1), [0, 0, 0])])
-    t = lambda a: torch.tensor(a, dtype=torch.float32)
+    def t(a):
+        return torch.tensor(a, dtype=torch.float32)
     bounds = ((-30, 30, 0.5), (-30, 30, 0.5))
     a = lidar_lift_indices(t(depth), t(inv_k), t(poses), 16, *bounds, bev_aug=t(aug))
     b = lidar_lift_indices(t(depth), t(inv_k), t(aug[:, None] @ poses), 16, *bounds)
@@ -197,7 +199,8 @@ def test_frustum_points_lie_on_the_cell_rays_at_the_bin_depths():
     for kk in range(D):
         plane = np.broadcast_to(full_depth[kk], (2, 2, h, w))
         kept, ambiguous = reference_lift(plane, inv_k, poses, factor, xb, yb, zb)
-        mine = {(bb * 2 + nn) * h * w + rr * w + cc for bb, nn, kb, rr, cc in zip(b, n, k, r, c) if kb == kk}
+        cells = zip(b, n, k, r, c, strict=True)
+        mine = {(bb * 2 + nn) * h * w + rr * w + cc for bb, nn, kb, rr, cc in cells if kb == kk}
         assert {x for x in mine if x not in ambiguous} == set(kept)
 
 

@@ -18,8 +18,10 @@ torchvision weights expect.
 
 Exporting the weights (on any machine with torchvision; this project never imports it)::
 
-    python -c "import torch, torchvision; torch.save(torchvision.models.efficientnet_b0(weights='IMAGENET1K_V1').state_dict(), 'efficientnet_b0.pth')"
-    python -c "import torch, torchvision; torch.save(torchvision.models.resnet18(weights='IMAGENET1K_V1').state_dict(), 'resnet18.pth')"
+    python -c "import torch, torchvision as tv; m = tv.models.efficientnet_b0(weights='IMAGENET1K_V1'); \
+torch.save(m.state_dict(), 'efficientnet_b0.pth')"
+    python -c "import torch, torchvision as tv; m = tv.models.resnet18(weights='IMAGENET1K_V1'); \
+torch.save(m.state_dict(), 'resnet18.pth')"
 """
 
 from __future__ import annotations
