@@ -6,9 +6,10 @@ gen-gt and precompute-depth on it, then for each size:
 
 - ``lss-recipe step`` (baseline): LAPTNet with a ResNet-18 trunk, float32, NCHW, QuickCumsum
   pooling; forward + loss + backward + Adam on one batch already in memory (no loading at all);
-- ``laptnet train`` / ``lss train``: the real training loop (``laptnet_cli.train.loop.train``) with
-  its defaults (bf16 autocast and channels_last on CPU, index_add_ pooling, loader workers),
-  samples/s over the run as the loop reports it in metrics.jsonl, loading included.
+- ``laptnet train`` / ``lss train``: the real command in its own process, with its defaults (bf16
+  autocast and channels_last on CPU, index_add_ pooling, two loader workers),
+  samples/s as the loop reports it in metrics.jsonl for its second window of ``--steps`` steps
+  (the steady state: the first holds the workers' start and warm-up), loading included.
 
 Sizes: ``paper`` (batch 4, 6 cameras, 128 x 352, 200 x 200 grid of 0.5 m, C 64, widths 64,
 ResNet-18 trunk: the issue's reference step) and the demo's two sizes (laptnet_cli/demo.py).
@@ -60,20 +61,18 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
 
 
 def train_rate(data, gt, depth, run, model: str, size, steps: int) -> float:
-    from laptnet_cli.train.loop import train
+    """samples/s of ``laptnet train`` run as a user runs it: its own process (a second training in
+    one process measured up to 25 % slower), two windows of ``steps``; the loop's samples/s of the
+    second window is the steady state (the first holds the loader workers' start and warm-up)."""
+    import subprocess
+    import sys
 
-    flags = dict(
-        model=model,
-        encoder="resnet18",
-        channels=size["channels"],
-        encoder_width=size["width"],
-        decoder_width=size["width"],
-        batch_size=size["batch"],
-        steps=steps,
-        val_every=steps,
-        val_split="",
-    )
-    train(data, "v1.0-synth", gt, depth, run, flags, overwrite=True, progress=False)
+    args = ["train", "--dataroot", str(data), "--version", "v1.0-synth", "--gt", str(gt), "--depth", str(depth),
+            "--out", str(run), "--model", model, "--encoder", "resnet18", "--channels", str(size["channels"]),
+            "--encoder-width", str(size["width"]), "--decoder-width", str(size["width"]),
+            "--batch-size", str(size["batch"]), "--steps", str(2 * steps), "--val-every", str(steps),
+            "--val-split", "", "--overwrite"]
+    subprocess.run([sys.executable, "-m", "laptnet_cli", *args], check=True, capture_output=True)
     lines = [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
     return lines[-1]["samples_per_second"]
 
@@ -111,6 +110,7 @@ def main() -> None:
             size = sizes[name]
             base = Path(tmp) / name
             data = base / "data"
+            base.mkdir(parents=True)
             generate_dataset(
                 data,
                 scenes=1,

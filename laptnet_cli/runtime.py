@@ -139,7 +139,12 @@ def _watch_parent(parent: int) -> None:
 
 
 def loader_worker_init(parent: int, worker_id: int) -> None:
-    """``worker_init_fn`` of the torch DataLoaders: loader workers die with the command too."""
+    """``worker_init_fn`` of the torch DataLoaders: loader workers die with the command too, and
+    decode with one cv2 thread each (cv2's default pool, one thread per core in every worker,
+    competes with the training process's own threads for the same cores)."""
+    import cv2
+
+    cv2.setNumThreads(1)
     die_with_parent(parent)
 
 
