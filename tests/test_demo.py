@@ -29,13 +29,7 @@ def test_quick_demo_end_to_end_then_resumes(tmp_path, capsys):
     rows = {(r["model"], r["condition"]) for r in report["rows"]}
     assert rows == {(m, c) for m in ("laptnet", "lss") for c in ("all", "night", "rain")}
     for row in report["rows"]:
-        assert row["samples"] > 0 and set(row["classes"]) == {
-            "vehicle",
-            "human",
-            "movable_object",
-            "drivable_area",
-            "walkway",
-        }
+        assert row["samples"] > 0 and set(row["classes"]) == {"vehicle", "drivable_area"}
     assert len(list((out / "viz").glob("*.png"))) == 4
     assert (out / "report.csv").exists()
     capsys.readouterr()
