@@ -12,26 +12,13 @@ import torch
 from pyquaternion import Quaternion
 
 from laptnet_cli.cli import main
+from stage_args import stage_args
 
 VERSION = "v1.0-synth"
 
 
 def _coverage(train_inputs, out):
-    main(
-        [
-            "coverage",
-            "--dataroot",
-            str(train_inputs["root"]),
-            "--version",
-            VERSION,
-            "--depth",
-            str(train_inputs["depth"]),
-            "--gt",
-            str(train_inputs["gt"]),
-            "--out",
-            str(out),
-        ]
-    )
+    main(stage_args("coverage", train_inputs, "--out", str(out)))
     manifest = json.loads((out / "manifest.json").read_text())
     table = pd.concat([pd.read_parquet(out / s["file"]) for s in manifest["shards"]])
     return manifest, table

@@ -15,6 +15,7 @@ import torch
 from laptnet_cli.cli import main
 from laptnet_cli.conditions import matches_condition
 from laptnet_cli.train.metrics import IoUAccumulator
+from stage_args import stage_args
 
 VERSION = "v1.0-synth"
 
@@ -80,18 +81,7 @@ def _scene_counts(root):
 
 
 def _eval_args(inputs, *extra):
-    return [
-        "eval",
-        "--dataroot",
-        str(inputs["root"]),
-        "--version",
-        VERSION,
-        "--gt",
-        str(inputs["gt"]),
-        "--depth",
-        str(inputs["depth"]),
-        *extra,
-    ]
+    return stage_args("eval", inputs, *extra)
 
 
 def _unpack(series, h, w):

@@ -17,26 +17,14 @@ import pytest
 import torch
 
 from laptnet_cli.cli import main
+from stage_args import stage_args
 
 VERSION = "v1.0-synth"
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
 
 
 def _train_args(inputs, out, *extra):
-    return [
-        "train",
-        "--dataroot",
-        str(inputs["root"]),
-        "--version",
-        VERSION,
-        "--gt",
-        str(inputs["gt"]),
-        "--depth",
-        str(inputs["depth"]),
-        "--out",
-        str(out),
-        *extra,
-    ]
+    return stage_args("train", inputs, "--out", str(out), *extra)
 
 
 def _metrics(run):
