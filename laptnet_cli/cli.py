@@ -213,7 +213,7 @@ def train(
     ),
     device: str | None = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda."),
     workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training "
-        "process). Default 2 on CPU."),
+        "process). Default 2 on a CPU, the cores of the job (at most 8) on a GPU."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the weights, the data order and the "
         "augmentations. Default 0."),
     split: str | None = typer.Option(None, "--split", help="Training split. Default train."),
@@ -267,7 +267,8 @@ def eval_(
         None, "--distance-bands", help="Also IoU per range band from the ego, e.g. 0,20,35,50 (metres)."
     ),
     batch_size: int = typer.Option(4, "--batch-size", help="Samples per forward pass."),
-    workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (default 0: in this process)."),
+    workers: int | None = typer.Option(None, "--workers",
+                                       help="Data-loader processes (0: in this process). Default as train."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
     precision: str = typer.Option("auto", "--precision", help="auto (bf16 on CPU/CUDA where supported), fp32, "
         "bf16, fp16."),

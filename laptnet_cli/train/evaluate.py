@@ -130,6 +130,7 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
         _loader_options,
         autocast,
         check_same_dataset,
+        default_loader_workers,
         forward,
         resolve_device,
         resolve_precision,
@@ -213,7 +214,7 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
             batch_size=batch_size,
             shuffle=False,
             collate_fn=collate_eval,
-            **_loader_options(workers if workers is not None else 0, dev),
+            **_loader_options(workers if workers is not None else default_loader_workers(dev), dev),
         )
         with progress_bar(f"eval {path.name}", console, progress) as bar, torch.no_grad():
             task = bar.add_task("eval", total=len(samples), rate="")

@@ -342,8 +342,7 @@ def train(
     dist = init_distributed(cfg.device)
     device = resolve_device(cfg.device, dist)
     precision = resolve_precision(cfg.precision, device)
-    if device.type == "cpu" and cfg.workers is None:
-        cfg.workers = min(2, os.cpu_count() or 1)
+    workers = cfg.workers if cfg.workers is not None else default_loader_workers(device)  # not saved: per machine
     from rich.console import Console
 
     console = console or Console(stderr=True)
@@ -405,7 +404,7 @@ def train(
         inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes, cfg.downsample, inputs.preprocessing, grid
     )
     augment = Augment() if cfg.augment else Augment.off()
-    loader_opts = _loader_options(cfg.workers, device)
+    loader_opts = _loader_options(workers, device)
     train_loader = torch.utils.data.DataLoader(
         TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank, cfg.on_error),
         batch_size=None,
@@ -613,6 +612,15 @@ def _record_rank_weights(model, dist: Dist, out: Path) -> None:
         info = {"world_size": dist.world, "weights_sha256": hashes, "identical": len(set(hashes)) == 1}
         atomic_write_bytes(out / "distributed.json", (json.dumps(info, indent=2) + "\n").encode())
     tdist.barrier()
+
+
+def default_loader_workers(device) -> int:
+    """Loader processes when --workers is not given: 2 on a CPU (measured: loading a sample is ~20 ms
+    against a step of seconds, and more workers take cores from the step), and on a GPU every core
+    of this job's allocation (at most 8), where loading is what keeps the device busy."""
+    from laptnet_cli.runtime import default_workers
+
+    return default_workers() if device.type == "cuda" else min(2, default_workers())
 
 
 def _loader_options(workers: int | None, device) -> dict:
