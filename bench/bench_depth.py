@@ -4,7 +4,9 @@ Measures only, asserts nothing. The input is a generated nuScenes-like sample: a
 sweep (~34k points, ray-cast onto a ground plane and a wavy wall), the six-camera rig with
 nuScenes-like calibrations at 1600 x 900, and the default preprocessing (128 x 352, factor 16).
 
-- ``ours``: laptnet_cli.depth.pooling.depth_maps (all cameras in one pass, segment-min at the pooled size).
+- ``ours``: laptnet_cli.depth.pooling.depth_maps (a conservative float32 cull per camera, the float64
+  projection of the survivors, segment-min at the pooled size).
+- ``old path``: the same with the plain float64 projection of every point into every camera.
 - ``baseline``: per camera: transform, project, then a Python loop writing the closest point of
   each pixel into a full-size depth image, then a min-pool (the paper's definition, written plainly).
 - ``lexsort``: our projection with a sort-based segment-min instead of ``np.minimum.at``.
@@ -23,7 +25,7 @@ import time
 
 import numpy as np
 
-from laptnet_cli.depth.pooling import Projected, depth_maps, pool_min_depth, project_points
+from laptnet_cli.depth.pooling import Projected, depth_maps, pool_min_depth, project_points, project_points_fast
 from laptnet_cli.geometry import compose, invert_transform, quaternion_from_yaw, rigid_transform
 from laptnet_cli.preprocessing import ImagePreprocessing
 
@@ -140,14 +142,20 @@ def main():
 
     inputs = [(s, cam_from_global, Ks, prep.final_dim, factors) for s in samples]
     t_ours, ours = timed(depth_maps, inputs, repeat=3)
+    t_old, old = timed(lambda *a: depth_maps(*a, project=project_points), inputs, repeat=3)
     t_lex, lex = timed(lexsort_variant, inputs, repeat=3)
     nb = min(args.baseline_samples, args.samples)
     t_base, base = timed(baseline, inputs[:nb])
     same = all(np.array_equal(ours[i][0][d], base[i][0][d]) and np.array_equal(ours[i][1], base[i][1])
                for i in range(nb) for d in factors)
     same_lex = all(np.array_equal(ours[i][0][d], lex[i][d]) for i in range(args.samples) for d in factors)
+    same_old = all(ours[i][0][d].tobytes() == old[i][0][d].tobytes() and np.array_equal(ours[i][1], old[i][1])
+                   for i in range(args.samples) for d in factors)
     r_ours, r_lex, r_base = args.samples / t_ours, args.samples / t_lex, nb / t_base
+    r_old = args.samples / t_old
     print(f"ours (np.minimum.at)  {r_ours:9.1f} samples/s  ({1e3 / r_ours:7.2f} ms/sample)")
+    print(f"old path (plain f64)  {r_old:9.1f} samples/s  ({1e3 / r_old:7.2f} ms/sample)")
+    print(f"new (culled) vs old path: {r_ours / r_old:.2f}x; maps identical: {same_old}")
     print(f"ours with lexsort     {r_lex:9.1f} samples/s  ({1e3 / r_lex:7.2f} ms/sample)")
     print("baseline (per camera, Python closest-point loop, full-size image, min-pool)")
     print(f"                      {r_base:9.2f} samples/s  ({1e3 / r_base:7.1f} ms/sample)")
@@ -157,10 +165,12 @@ def main():
     print(f"cells with a depth at d={factors[0]}: {100 * coverage:.1f} %")
 
     # Split of our time: projection vs pooling.
-    t_proj, projs = timed(lambda s, m, k, f, fs: Projected.concatenate(project_points(p, m @ g, k, f) for p, g in s),
+    t_proj, projs = timed(lambda s, m, k, f, fs: Projected.concatenate(project_points_fast(p, m @ g, k, f)
+                                                                       for p, g in s),
                           inputs, repeat=3)
     t_pool, _ = timed(lambda p: pool_min_depth(p, 6, prep.final_dim, factors), [(p,) for p in projs], repeat=3)
-    print(f"of which projection {1e3 * t_proj / args.samples:.2f} ms, pooling {1e3 * t_pool / args.samples:.2f} ms "
+    print(f"of which projection (culled) {1e3 * t_proj / args.samples:.2f} ms, "
+          f"pooling {1e3 * t_pool / args.samples:.2f} ms "
           "per sample")
 
     if args.dataroot:

@@ -171,3 +171,65 @@ def test_points_behind_the_camera_or_outside_never_appear():
 def test_no_sweeps_gives_empty_maps():
     maps, counts = depth_maps([], np.tile(np.eye(4), (6, 1, 1)), np.tile(np.eye(3), (6, 1, 1)), FINAL, [16])
     assert maps[16].shape == (6, 8, 22) and not maps[16].any() and counts.tolist() == [0] * 6
+
+
+def _sorted(proj):
+    order = np.lexsort((proj.z, proj.col, proj.row, proj.cam))
+    return [getattr(proj, f)[order] for f in ("cam", "row", "col", "z")]
+
+
+def _edge_cloud(rng, mats, Ks, final_dim, n, min_depth):
+    """Points whose float64 (u, v, z) lie right at the image edges, pixel borders and z = min_depth."""
+    f_h, f_w = final_dim
+    c = rng.integers(0, len(mats), n)
+    u = rng.choice([0.0, f_w, 1.0 * rng.integers(0, f_w + 1), rng.uniform(-1, f_w + 1)], n)
+    v = rng.choice([0.0, f_h, 1.0 * rng.integers(0, f_h + 1), rng.uniform(-1, f_h + 1)], n)
+    z = rng.choice([min_depth, np.nextafter(min_depth, 2), np.nextafter(min_depth, 0), 1.0 + rng.exponential(20)], n)
+    u = u + rng.choice([0.0, 1e-12, -1e-12], n) * f_w
+    v = v + rng.choice([0.0, 1e-12, -1e-12], n) * f_h
+    uv1 = np.stack([u, v, np.ones(n)], -1)
+    p_cam = np.einsum("nij,nj->ni", np.linalg.inv(Ks[c]), uv1) * z[:, None]
+    inv = np.linalg.inv(mats[c])
+    return np.einsum("nij,nj->ni", inv[:, :3, :3], p_cam) + inv[:, :3, 3]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_fast_projection_equals_the_float64_reference(seed):
+    """The float32-culled projection keeps exactly the points, pixels and depths of project_points."""
+    from laptnet_cli.depth.pooling import project_points_fast
+
+    rng = np.random.default_rng(100 + seed)
+    n_cams = int(rng.integers(1, 7))
+    mats = np.stack([as_matrix(random_rotation(rng), rng.normal(size=3) * 3) for _ in range(n_cams)])
+    f = rng.uniform(100, 2000, n_cams)
+    Ks = np.stack([PREP.intrinsics([[fi, rng.uniform(-5, 5), rng.uniform(600, 1000)],
+                                    [0, fi * rng.uniform(0.9, 1.1), rng.uniform(350, 550)], [0, 0, 1]])
+                   for fi in f])
+    min_depth = float(rng.choice([1.0, 0.0, 0.5, 2.5]))
+    cloud = np.concatenate([rng.normal(size=(20000, 3)) * rng.uniform(5, 60),
+                            _edge_cloud(rng, mats, Ks, FINAL, 20000, min_depth)])
+    if seed % 2:
+        cloud = cloud.astype(np.float32)
+    ref = project_points(cloud, mats, Ks, FINAL, min_depth)
+    fast = project_points_fast(cloud, mats, Ks, FINAL, min_depth)
+    assert len(ref.z) > 100
+    for a, b in zip(_sorted(ref), _sorted(fast), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
+    sweeps = [(cloud, np.eye(4))]
+    maps_ref, n_ref = depth_maps(sweeps, mats, Ks, FINAL, (16, 8), min_depth, project=project_points)
+    maps_fast, n_fast = depth_maps(sweeps, mats, Ks, FINAL, (16, 8), min_depth)
+    np.testing.assert_array_equal(n_ref, n_fast)
+    for d in (16, 8):
+        assert maps_ref[d].tobytes() == maps_fast[d].tobytes()
+
+
+def test_fast_projection_falls_back_on_non_finite_or_huge_points():
+    from laptnet_cli.depth.pooling import project_points_fast
+
+    K = PREP.intrinsics([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
+    pts = np.array([[0.0, 0.0, 10.0], [np.nan, 0.0, 10.0], [0.1, 0.1, 1e38], [np.inf, 0, 5]])
+    ref = project_points(pts, np.eye(4)[None], K[None], FINAL)
+    fast = project_points_fast(pts, np.eye(4)[None], K[None], FINAL)
+    for a, b in zip(_sorted(ref), _sorted(fast), strict=True):
+        np.testing.assert_array_equal(a, b)
