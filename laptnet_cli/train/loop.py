@@ -135,7 +135,9 @@ class Inputs:
 def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=None, progress=False) -> Inputs:
     """Open GT and depth (checksums verified), check they agree with each other, the config and
     the images; select the train and validation samples."""
+    from laptnet_cli.conventions import CAMERA_CHANNELS
     from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.frames import check_image_size
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.runtime import load_dataset
 
@@ -160,10 +162,12 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
     preprocessing = depth.preprocessing
     skipped = []
 
+    gt_tokens = set(gt.tokens)
+
     def tokens_of(split: str, role: str) -> list:
         samples = dataset.samples([split])
         tokens = [s.token for s in samples]
-        absent_gt = [t for t in tokens if t not in set(gt.tokens)]
+        absent_gt = [t for t in tokens if t not in gt_tokens]
         if absent_gt:
             raise LaptnetError(
                 f"{gt_where}: no ground truth for {len(absent_gt)} of the {len(tokens)} {role} samples (split "
@@ -177,7 +181,10 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
     if not train_tokens:
         raise LaptnetError(f"--split: split '{cfg.split}' of {version} holds no samples")
     val_tokens = tokens_of(cfg.val_split, "validation") if cfg.val_split else []
-    _check_image_sizes(dataset, train_tokens + val_tokens, preprocessing)
+    for token in train_tokens + val_tokens:  # every camera the loader will read, before the first step
+        sample = dataset.sample(token)
+        for channel in CAMERA_CHANNELS:
+            check_image_size(dataset.channel_data(token, channel), sample, preprocessing.image_size)
 
     # Shard of each training sample in the GT folder: samples are visited shard by shard.
     position = {t: i for i, t in enumerate(gt.tokens)}
@@ -222,20 +229,6 @@ def samples_with_depth(depth, tokens, on_error: str, what: str) -> tuple[list, l
     left_out = [{"sample_token": t, "reason": f"no depth maps (skipped by precompute-depth: {reasons[t]})"}
                 for t in absent]
     return [t for t in tokens if t in known], left_out
-
-
-def _check_image_sizes(dataset, tokens, preprocessing) -> None:
-    from laptnet_cli.conventions import CAMERA_CHANNELS
-
-    want = tuple(preprocessing.image_size)
-    for token in tokens:
-        for channel in CAMERA_CHANNELS:
-            sd = dataset.channel_data(token, channel)
-            if (sd.width, sd.height) != want:
-                raise LaptnetError(
-                    f"sample_data {sd.token} ({channel}): image is {sd.width} x {sd.height} but the depth maps "
-                    f"were made for {want[0]} x {want[1]}"
-                )
 
 
 # --- the model --------------------------------------------------------------------------------------
