@@ -61,7 +61,7 @@ def coverage(
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.runtime import load_dataset
-    from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards
+    from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards, stage_header
     from laptnet_cli.train.batches import SampleReader
     from laptnet_cli.train.evaluate import parse_bands
 
@@ -86,10 +86,7 @@ def coverage(
     reader = SampleReader(dataset, gt.out, depth.out, gt.classes, factors, depth.preprocessing, gt.grid)
     grid = gt.grid
     header = {
-        "format": FORMAT,
-        "format_version": 1,
-        "tool_version": __import__("laptnet_cli").__version__,
-        "dataset": {"dataroot": str(dataset.dataroot), "version": dataset.version},
+        **stage_header(FORMAT, dataset, None),
         "grid": {**grid.to_dict(), "zbound": list(zbound)},
         "downsample": list(factors),
         "preprocessing": depth.manifest["preprocessing"],
@@ -184,23 +181,3 @@ def _print(summary, names, console) -> None:
         + (f"; wrote {summary['manifest']}" if summary["wrote_manifest"] else
            f"; {summary['out']} was already finished, nothing written" if summary["manifest"] else "")
     )
-
-
-def read_counts(out, factor: int) -> dict:
-    """{sample_token: uint16 (H, W)} of a coverage folder (checksums verified)."""
-    from laptnet_cli.shards import fixed_binary_values, read_manifest, read_parquet_columns, verify_shards
-
-    manifest = read_manifest(out, FORMAT)
-    verify_shards(out, manifest)
-    h, w = manifest["grid"]["H"], manifest["grid"]["W"]
-    result = {}
-    for shard in manifest["shards"]:
-        path = Path(out) / shard["file"]
-        table = read_parquet_columns(path, ["sample_token", f"count_{factor}"])
-        values = fixed_binary_values(
-            table.column(f"count_{factor}").combine_chunks(), 2 * h * w, path, f"count_{factor}"
-        )
-        grids = values.view("<u2").reshape(-1, h, w)
-        for token, g in zip(table.column("sample_token").to_pylist(), grids, strict=True):
-            result[token] = g
-    return result
