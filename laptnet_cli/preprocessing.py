@@ -192,9 +192,15 @@ class ImagePreprocessing:
         resized = cv2.resize(image, self.resized_size, interpolation=interpolation)
         if resized.ndim < image.ndim:  # cv2 drops a trailing channel axis of size 1
             resized = resized[..., None]
+        return self.crop_resized(resized)
+
+    def crop_resized(self, resized: np.ndarray) -> np.ndarray:
+        """The crop box of an image already resized to :attr:`resized_size`: (fH, fW[, C]), zero
+        where the box reaches outside it. (Training decodes JPEGs at reduced size and resizes them
+        itself, then crops here.)"""
         x0, y0, x1, y1 = self.crop
         f_h, f_w = self.final_dim
-        out = np.zeros((f_h, f_w) + image.shape[2:], dtype=image.dtype)
+        out = np.zeros((f_h, f_w) + resized.shape[2:], dtype=resized.dtype)
         rw, rh = resized.shape[1], resized.shape[0]
         sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, rw), min(y1, rh)
         if sx1 > sx0 and sy1 > sy0:

@@ -112,13 +112,7 @@ def load_image(path, preprocessing, factor: int | None = None) -> np.ndarray:
             f"{width} x {height}"
         )
     resized = cv2.resize(image, preprocessing.resized_size, interpolation=cv2.INTER_AREA)
-    x0, y0, x1, y1 = preprocessing.crop
-    f_h, f_w = preprocessing.final_dim
-    out = np.zeros((f_h, f_w, 3), np.uint8)  # crop areas outside the resized image stay black
-    sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, resized.shape[1]), min(y1, resized.shape[0])
-    if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = resized[sy0:sy1, sx0:sx1, ::-1]  # BGR -> RGB
-    return out
+    return np.ascontiguousarray(preprocessing.crop_resized(resized)[:, :, ::-1])  # BGR -> RGB
 
 
 def normalise_images(images):
