@@ -199,23 +199,29 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_bytes(Path(path), data.tobytes())
 
 
-def predict_sample(ckpt: dict, dataset, gt, depth, token: str, device) -> dict:
-    """{class: bool (H, W)} of one sample from a checkpoint (logit > 0)."""
-    import torch
+class Predictor:
+    """{class: bool (H, W)} per sample from a checkpoint (logit > 0); the model is built once."""
 
-    from laptnet_cli.model import ModelConfig, build_model
-    from laptnet_cli.train.batches import SampleReader, collate
-    from laptnet_cli.train.loop import forward, to_device
+    def __init__(self, ckpt: dict, dataset, gt, depth, device):
+        from laptnet_cli.train.batches import SampleReader
+        from laptnet_cli.train.checkpoint import model_from_checkpoint
 
-    model = build_model(ModelConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["state_dict"])
-    model = model.to(device).eval()
-    factors = tuple(int(d) for d in ckpt["downsample"])
-    reader = SampleReader(dataset, gt.out, depth.out, ckpt["classes"], factors, depth.preprocessing, gt.grid)
-    batch = to_device(collate([reader.read(token)]), device, False)
-    with torch.no_grad():
-        logits = forward(model, batch, factors)[0].float().cpu().numpy()
-    return {name: logits[j] > 0 for j, name in enumerate(ckpt["classes"])}
+        self.classes = list(ckpt["classes"])
+        self.factors = tuple(int(d) for d in ckpt["downsample"])
+        self.device = device
+        self.model = model_from_checkpoint(ckpt, device, channels_last=False)
+        self.reader = SampleReader(dataset, gt.out, depth.out, self.classes, self.factors, depth.preprocessing, gt.grid)
+
+    def __call__(self, token: str) -> dict:
+        import torch
+
+        from laptnet_cli.train.batches import collate
+        from laptnet_cli.train.loop import forward, to_device
+
+        batch = to_device(collate([self.reader.read(token)]), self.device, False)
+        with torch.no_grad():
+            logits = forward(self.model, batch, self.factors)[0].float().cpu().numpy()
+        return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
 
 
 def draw_samples(
@@ -254,15 +260,15 @@ def draw_samples(
         dataset.sample(token)  # LaptnetError for an unknown token
         if token not in gt:
             raise LaptnetError(f"{Path(gt_dir) / 'manifest.json'}: no ground truth for sample {token}")
-    dev = None
+    predict = None
     if ckpt is not None:
         from laptnet_cli.train.loop import Dist, resolve_device
 
-        dev = resolve_device(device, Dist())
+        predict = Predictor(ckpt, dataset, gt, depth, resolve_device(device, Dist()))
     out = Path(out)
     pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
-        prediction = predict_sample(ckpt, dataset, gt, depth, token, dev) if ckpt is not None else None
+        prediction = predict(token) if predict is not None else None
         image = sample_picture(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None, prediction
         )

@@ -90,3 +90,17 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
         raise LaptnetError(
             f"{where}: trained with lidar settings {lidar} but {depth.out / 'manifest.json'} has {depth_lidar}"
         )
+
+
+def model_from_checkpoint(ckpt: dict, device, channels_last: bool = True):
+    """The model a checkpoint describes, with its weights, on ``device``, in eval mode (eval, viz)."""
+    import torch
+
+    from laptnet_cli.model import ModelConfig, build_model
+
+    model = build_model(ModelConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model = model.to(device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    return model.eval()

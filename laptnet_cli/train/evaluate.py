@@ -120,11 +120,10 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
     from laptnet_cli.conditions import matches_condition
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.model import ModelConfig, build_model
     from laptnet_cli.runtime import check_on_error, load_dataset, print_skipped, progress_bar
     from laptnet_cli.shards import check_output_path
     from laptnet_cli.train.batches import EvalSamples, SampleReader, batch_problems, collate_eval
-    from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint
+    from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint, model_from_checkpoint
     from laptnet_cli.train.loop import (
         Dist,
         _loader_options,
@@ -195,9 +194,7 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
     for k, (path, ckpt) in enumerate(ckpts):
         classes = tuple(ckpt["classes"])
         prec = resolve_precision(precision, dev)
-        model = build_model(ModelConfig.from_dict(ckpt["model_config"]))
-        model.load_state_dict(ckpt["state_dict"])
-        model = model.to(dev).to(memory_format=torch.channels_last).eval()
+        model = model_from_checkpoint(ckpt, dev)
         factors = tuple(int(d) for d in ckpt["downsample"])
         reader = SampleReader(dataset, gt.out, depth.out, classes, factors, depth.preprocessing, gt.grid)
         n, r, nb = len(classes), len(conditions), len(bands)
