@@ -21,6 +21,8 @@ in that order.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
@@ -48,9 +50,23 @@ def camera_geometry(dataset, sample, preprocessing, cameras=None):
         check_image_size(sd, sample, preprocessing.image_size)
         if sd.camera_intrinsic is None:
             raise LaptnetError(f"sample_data {sd.token} ({channel}): calibrated_sensor has no camera_intrinsic")
-        mats.append(invert_transform(sd.ego_from_sensor()) @ invert_transform(sd.global_from_ego()))
-        intrinsics.append(preprocessing.intrinsics(sd.camera_intrinsic))
+        sensor_from_ego, intrinsic = _calibration(sd.sensor_rotation.tobytes(), sd.sensor_translation.tobytes(),
+                                                  sd.camera_intrinsic.tobytes(), preprocessing)
+        mats.append(sensor_from_ego @ invert_transform(sd.global_from_ego()))
+        intrinsics.append(intrinsic)
     return np.stack(mats), np.stack(intrinsics)
+
+
+@functools.lru_cache(maxsize=1024)
+def _calibration(rotation: bytes, translation: bytes, intrinsic: bytes, preprocessing):
+    """``inv(ego_from_cam)`` and K' of one camera calibration: computed once per calibration, not
+    once per sample (the same functions, so the same bits). Read-only arrays."""
+    ego_from_cam = rigid_transform(np.frombuffer(rotation), np.frombuffer(translation))
+    sensor_from_ego = invert_transform(ego_from_cam)
+    intrinsic = preprocessing.intrinsics(np.frombuffer(intrinsic).reshape(3, 3))
+    sensor_from_ego.flags.writeable = False
+    intrinsic.flags.writeable = False
+    return sensor_from_ego, intrinsic
 
 
 def check_image_size(sd, sample, image_size) -> None:

@@ -9,6 +9,8 @@ points by decimetres.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -18,6 +20,19 @@ def quaternion_to_rotation(q) -> np.ndarray:
     The quaternion is normalised first, so slightly off-unit inputs (rounded JSON) are fine.
     """
     q = np.asarray(q, dtype=np.float64)
+    if q.shape == (4,):
+        # One quaternion (every pose and calibration): the array path's IEEE operations (the norm
+        # is np.linalg.norm's own sqrt(add.reduce(q * q))) on Python floats, so the same bits,
+        # without its per-call array overhead.
+        norm = math.sqrt(float(np.add.reduce(q * q)))
+        if norm == 0:
+            raise ValueError("zero quaternion")
+        w, x, y, z = (v / norm for v in q.tolist())
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(norm == 0):
         raise ValueError("zero quaternion")
@@ -93,12 +108,15 @@ def yaw_of_quaternion(q) -> np.ndarray:
     return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
 
 
+_EYE4 = np.eye(4)  # copied, never written: cheaper than np.eye per call
+
+
 def rigid_transform(rotation, translation) -> np.ndarray:
     """4x4 matrix ``[R t; 0 1]`` from a 3x3 rotation (or a wxyz quaternion) and a translation."""
     rotation = np.asarray(rotation, dtype=np.float64)
     if rotation.shape == (4,):
         rotation = quaternion_to_rotation(rotation)
-    mat = np.eye(4)
+    mat = _EYE4.copy()
     mat[:3, :3] = rotation
     mat[:3, 3] = np.asarray(translation, dtype=np.float64)
     return mat
@@ -108,7 +126,7 @@ def invert_transform(mat) -> np.ndarray:
     """Inverse of a rigid 4x4 transform, ``[R^T  -R^T t; 0 1]`` (exact, no general inverse)."""
     mat = np.asarray(mat, dtype=np.float64)
     rot_t = mat[:3, :3].T
-    inv = np.eye(4)
+    inv = _EYE4.copy()
     inv[:3, :3] = rot_t
     inv[:3, 3] = -rot_t @ mat[:3, 3]
     return inv

@@ -208,8 +208,12 @@ def test_fast_projection_equals_the_float64_reference(seed):
     min_depth = float(rng.choice([1.0, 0.0, 0.5, 2.5]))
     cloud = np.concatenate([rng.normal(size=(20000, 3)) * rng.uniform(5, 60),
                             _edge_cloud(rng, mats, Ks, FINAL, 20000, min_depth)])
-    if seed % 2:
-        cloud = cloud.astype(np.float32)
+    if seed % 3 == 2:  # far from the origin: a large float32 bound, the cull's margin at its widest
+        offset = rng.normal(size=3) * 2000
+        cloud, mats = cloud + offset, mats @ as_matrix(np.eye(3), offset)  # the same scene, moved
+    # float32 like .pcd.bin: the edge points then sit within a float32 rounding of the edges, where
+    # only the cull's margin keeps them (float64 input takes the reference itself)
+    cloud = cloud.astype(np.float32)
     ref = project_points(cloud, mats, Ks, FINAL, min_depth)
     fast = project_points_fast(cloud, mats, Ks, FINAL, min_depth)
     assert len(ref.z) > 100

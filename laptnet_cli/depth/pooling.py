@@ -41,9 +41,10 @@ class Projected:
 def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: float = MIN_DEPTH) -> Projected:
     """Project (N, 3+) points into C cameras at once; keep z > min_depth, 0 <= u < fW, 0 <= v < fH.
 
-    ``cam_from_points`` (C, 4, 4) maps the points' frame into each camera frame (x right, y down,
-    z forward); ``intrinsics`` (C, 3, 3) are the preprocessed K'. ``(u, v) = K' (x/z, y/z, 1)``;
-    the point lies in pixel (floor(v), floor(u)). All in float64.
+    The float64 reference (spec §4), whose result decides every boundary case: ``cam_from_points``
+    (C, 4, 4) maps the points' frame into each camera frame (x right, y down, z forward);
+    ``intrinsics`` (C, 3, 3) are the preprocessed K'. ``(u, v) = K' (x/z, y/z, 1)``, evaluated as
+    :func:`exact_uvz` then ``u = U / z``; the point lies in pixel (floor(v), floor(u)).
     """
     pts = np.asarray(points)[:, :3].astype(np.float64, copy=False)
     mats = np.asarray(cam_from_points, dtype=np.float64).reshape(-1, 4, 4)
@@ -51,12 +52,7 @@ def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: fl
     if len(K) != len(mats):
         raise ValueError(f"{len(mats)} camera transforms but {len(K)} intrinsics")
     f_h, f_w = final_dim
-    # One (N, 3) @ (3, 3C) product gives, per camera, K'[0].p_cam, K'[1].p_cam and z = p_cam[2];
-    # u = K'[0].p_cam / z is the spec's K' (x/z, y/z, 1) (K' is applied to the camera frame).
-    proj = _projection_rows(mats, K)  # (C, 3, 4)
-    # einsum, not matmul: a skinny product that multi-threaded BLAS makes slower and erratic.
-    uvz = np.einsum("ni,ij->nj", pts, proj[:, :, :3].reshape(-1, 3).T) + proj[:, :, 3].reshape(-1)  # (N, 3C)
-    uvz = uvz.reshape(len(pts), len(mats), 3)
+    uvz = exact_uvz(pts, projection_rows(mats, K))  # (N, C, 3)
     z = uvz[:, :, 2]
     with np.errstate(divide="ignore", invalid="ignore"):  # z <= 0 gives inf/nan: masked below
         u = uvz[:, :, 0] / z
@@ -71,93 +67,109 @@ def project_points(points, cam_from_points, intrinsics, final_dim, min_depth: fl
     )
 
 
-def _projection_rows(mats, K):
-    """(C, 3, 4) rows giving K'[0].p_cam, K'[1].p_cam and z from a point: the same float64 product as
-    :func:`project_points`."""
+def projection_rows(mats, K) -> np.ndarray:
+    """(C, 3, 4) rows giving (U, V, z) = (K'[0].p_cam, K'[1].p_cam, p_cam z) from a point's [x y z 1].
+
+    ``u = U / z`` is the spec's K' (x/z, y/z, 1), K' being applied to the camera frame.
+    """
     return np.concatenate([K[:, :2, :] @ mats[:, :3, :], mats[:, 2:3, :]], axis=1)
 
 
-#: Relative margin of the float32 cull: far above the float32 error of a 4-term dot product (plus
-#: rounding of its inputs, ~1e-6 of the sum of the absolute terms) and of the float64 reference.
+def exact_uvz(pts, rows) -> np.ndarray:
+    """(N, C, 3) float64 (U, V, z) of (N, 3) float64 points for (C, 3, 4) projection rows.
+
+    Written out as ``((x a0 + y a1) + z a2) + a3``, one rounding per operation and no fused
+    multiply-add, so the result is the same on every machine and for every array layout (the fast
+    path recomputes single points with it and must agree to the bit). It equals the ``einsum``
+    this module used before on the machines we measured.
+    """
+    x, y, z = (pts[:, k, None, None] for k in range(3))
+    with np.errstate(invalid="ignore", over="ignore"):  # non-finite points: masked by the callers' tests
+        return ((x * rows[:, :, 0] + y * rows[:, :, 1]) + z * rows[:, :, 2]) + rows[:, :, 3]
+
+
+#: Relative margin of the float32 cull: a float32 dot product of 4 terms (the bias included) errs
+#: by at most ~4 * 2**-24 of the sum of its absolute terms, the float32 rounding of the
+#: coefficients adds 2**-24, the float64 reference ~1e-15: 300x that bound.
 _CULL_REL = 1e-4
-#: Beyond this a float32 product could overflow: such sweeps go through the float64 path alone.
+#: Beyond this float32 products could overflow: such sweeps take the float64 reference.
 _CULL_MAX = 1e30
 
 
-def _down(value: float) -> np.float32:
-    """The float32 at or below ``value``: a cull threshold rounded the safe way."""
-    f = np.float32(value)
-    return f if float(f) <= value else np.nextafter(f, np.float32(-np.inf))
+def _down(value: np.ndarray) -> np.ndarray:
+    """The float32 at or below each float64 ``value`` (thresholds rounded the safe way)."""
+    f = value.astype(np.float32)
+    return np.where(f.astype(np.float64) > value, np.nextafter(f, np.float32(-np.inf)), f)
 
 
 def project_points_fast(points, cam_from_points, intrinsics, final_dim, min_depth: float = MIN_DEPTH) -> Projected:
-    """:func:`project_points` with a conservative float32 cull first; the same points, cameras,
-    pixels and depths (bit for bit), grouped by camera instead of by point.
+    """:func:`project_points` for float32 points (what ``.pcd.bin`` files hold): the same points,
+    cameras, pixels and depths, bit for bit, ordered by camera instead of by point.
 
-    A float32 product gives each camera's (U, V, Z) = (K'[0].p, K'[1].p, p_cam z) for every point.
-    With S the sum of the absolute terms of a dot product, both the float32 value and the float64
-    value of :func:`project_points` lie within ~1e-6 S of the exact one, so a point the float64
-    test keeps (Z > min_depth, 0 <= U/Z < fW, 0 <= V/Z < fH, i.e. 0 <= U and U < fW Z up to one
-    rounding of the division) passes the same tests on the float32 values widened by
-    ``_CULL_REL * S_max`` (S bounded per sweep from the largest coordinate). Only the survivors are
-    then projected in float64, with the very operations of :func:`project_points`
-    (the same einsum on the same operand layout, the same bias addition, then ``U / Z``), and the
-    float64 test decides each of them.
+    1. A float32 cull: per camera the four planes ``U >= 0``, ``fW z - U > 0``, ``V >= 0``,
+       ``fH z - V > 0`` through its centre, widened by ``_CULL_REL`` of the largest sum of
+       absolute terms, so that no point the reference keeps is lost; one float32 product
+       ``(4C, 4) @ (4, N)`` for all cameras. About one (point, camera) pair in ten survives.
+    2. The survivors of all cameras at once through :func:`exact_uvz`'s very operations (each
+       survivor with its camera's coefficients) and the reference's tests.
+
+    Other dtypes, and sweeps whose coordinates could overflow the float32 bound, take the reference.
     """
-    pts = np.asarray(points)[:, :3].astype(np.float64, copy=False)
+    cloud = np.asarray(points)
     mats = np.asarray(cam_from_points, dtype=np.float64).reshape(-1, 4, 4)
     K = np.asarray(intrinsics, dtype=np.float64).reshape(-1, 3, 3)
     if len(K) != len(mats):
         raise ValueError(f"{len(mats)} camera transforms but {len(K)} intrinsics")
-    n_cams = len(mats)
-    f_h, f_w = final_dim
-    proj = _projection_rows(mats, K)  # (C, 3, 4) float64
-    big = float(np.abs(pts).max()) if len(pts) else 0.0
-    bound = big * np.abs(proj[:, :, :3]).sum(axis=2) + np.abs(proj[:, :, 3])  # (C, 3): max S per row
-    if not (min_depth >= 0 and np.isfinite(bound).all() and bound.max(initial=0.0) < _CULL_MAX):
-        p = project_points(pts, mats, K, final_dim, min_depth)
+    n_cams, (f_h, f_w) = len(mats), final_dim
+    rows = projection_rows(mats, K)  # (C, 3, 4)
+    n = len(cloud) if cloud.ndim == 2 else 0
+    xyz1 = np.empty((4, n), dtype=np.float32)  # [x; y; z; 1]: the bias rides in the product
+    if n:
+        xyz1[:3] = cloud[:, :3].T
+        xyz1[3] = 1.0
+    big = max(float(xyz1[:3].max()), -float(xyz1[:3].min())) if n else 0.0  # the largest |coordinate|
+    s_max = big * np.abs(rows[:, :, :3]).sum(axis=2) + np.abs(rows[:, :, 3])  # (C, 3) largest sum of |terms|
+    if cloud.dtype != np.float32 or not n_cams or not (
+            min_depth >= 0 and np.isfinite(s_max).all() and s_max.max(initial=0.0) < _CULL_MAX):
+        p = project_points(cloud, mats, K, final_dim, min_depth)
         order = np.argsort(p.cam, kind="stable")
         return Projected(p.cam[order], p.row[order], p.col[order], p.z[order])
-    margin = (_CULL_REL * bound + 1e-30).astype(np.float32)
-    cols32 = np.ascontiguousarray(pts.T, dtype=np.float32)  # (3, N): x, y, z rows
-    uvz32 = proj[:, :, :3].reshape(-1, 3).astype(np.float32) @ cols32  # (3C, N)
-    uvz32 += proj[:, :, 3].reshape(-1, 1).astype(np.float32)
-    cams, rows, colss, zs = [], [], [], []
-    for c in range(n_cams):
-        u32, v32, z32 = uvz32[3 * c], uvz32[3 * c + 1], uvz32[3 * c + 2]
-        m_u, m_v, m_z = (float(m) for m in margin[c])
-        near = z32 > _down(min_depth - m_z)
-        z_hi = z32 * np.float32(1 + _CULL_REL) + np.float32(m_z)  # >= the exact Z and above
-        keep = near & (u32 >= _down(-m_u)) & (u32 < z_hi * np.float32(f_w) + np.float32(m_u))
-        keep &= (v32 >= _down(-m_v)) & (v32 < z_hi * np.float32(f_h) + np.float32(m_v))
-        idx = np.flatnonzero(keep)
-        # The reference's own einsum (same operand layout: the reduction runs over contiguous
-        # rows of the points and contiguous columns of the rows), whose per-point result does not
-        # depend on the other points; then the same bias addition and divisions.
-        uvz = np.einsum("ni,ij->nj", pts[idx], proj[c, :, :3].T) + proj[c, :, 3]
-        uu, vv, zc = uvz[:, 0], uvz[:, 1], uvz[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uu = uu / zc
-            vv = vv / zc
-        inside = (zc > min_depth) & (uu >= 0) & (uu < f_w) & (vv >= 0) & (vv < f_h)
-        n = int(np.count_nonzero(inside))
-        cams.append(np.full(n, c, dtype=np.int64))
-        rows.append(vv[inside].astype(np.int64))
-        colss.append(uu[inside].astype(np.int64))
-        zs.append(zc[inside])
-    if not n_cams:
-        empty = np.zeros(0, dtype=np.int64)
-        return Projected(empty, empty, empty, np.zeros(0))
-    return Projected(np.concatenate(cams), np.concatenate(rows), np.concatenate(colss), np.concatenate(zs))
+
+    # 1. cull: plane . [p 1] >= 0, with the plane's bias raised by the margin (and rounded up)
+    u_row, v_row, z_row = rows[:, 0], rows[:, 1], rows[:, 2]
+    planes = np.stack([u_row, f_w * z_row - u_row, v_row, f_h * z_row - v_row], axis=1)  # (C, 4, 4)
+    m_u = _CULL_REL * (s_max[:, 0] + f_w * s_max[:, 2])
+    m_v = _CULL_REL * (s_max[:, 1] + f_h * s_max[:, 2])
+    weights = planes.astype(np.float32)
+    weights[:, :, 3] = -_down(-(planes[:, :, 3] + np.stack([m_u, m_u, m_v, m_v], axis=1)))
+    passed = weights.reshape(-1, 4) @ xyz1 >= 0  # (4C, N)
+    flat = np.flatnonzero(np.logical_and.reduce(passed.reshape(n_cams, 4, n), axis=1))  # c * N + i
+    cam = flat // n  # sorted: by camera, then point
+
+    # 2. the reference on the survivors: float64 coordinates, per survivor its camera's 12
+    # coefficients (array instead of scalar factors: the same IEEE operations)
+    x, y, z = np.take(xyz1[:3], flat - cam * n, axis=1).astype(np.float64)  # (3, M)
+    r = np.repeat(rows.reshape(n_cams, 12).T, np.bincount(cam, minlength=n_cams), axis=1)  # (12, M)
+    U = ((x * r[0] + y * r[1]) + z * r[2]) + r[3]
+    V = ((x * r[4] + y * r[5]) + z * r[6]) + r[7]
+    z = ((x * r[8] + y * r[9]) + z * r[10]) + r[11]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = U / z, V / z
+    inside = (z > min_depth) & (u >= 0) & (u < f_w) & (v >= 0) & (v < f_h)
+    return Projected(cam[inside], v[inside].astype(np.int64), u[inside].astype(np.int64), z[inside])
 
 
 def pool_min_depth(projected: Projected, n_cams: int, final_dim, factors) -> dict[int, np.ndarray]:
     """Per factor d: float16 (n_cams, fH/d, fW/d) maps of the min depth per cell, 0 where empty."""
     f_h, f_w = final_dim
     out = {}
-    for d in factors:
+    for d in (int(d) for d in factors):
         h_d, w_d = f_h // d, f_w // d
-        key = (projected.cam * h_d + projected.row // d) * w_d + projected.col // d
+        if d & (d - 1) == 0:  # a power of two: a shift is the floor division here (rows, cols >= 0), and fast
+            shift = d.bit_length() - 1
+            key = (projected.cam * h_d + (projected.row >> shift)) * w_d + (projected.col >> shift)
+        else:
+            key = (projected.cam * h_d + projected.row // d) * w_d + projected.col // d
         flat = np.full(n_cams * h_d * w_d, np.inf)
         np.minimum.at(flat, key, projected.z)
         flat[np.isinf(flat)] = 0.0
@@ -182,7 +194,9 @@ def depth_maps(sweeps, cam_from_global, intrinsics, final_dim, factors, min_dept
     for points, global_from_lidar in sweeps:
         cam_from_lidar = cam_from_global @ np.asarray(global_from_lidar, dtype=np.float64)
         parts.append(project(points, cam_from_lidar, intrinsics, final_dim, min_depth))
-    if parts:
+    if len(parts) == 1:
+        proj = parts[0]
+    elif parts:
         proj = Projected.concatenate(parts)
     else:
         empty = np.zeros(0, dtype=np.int64)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,27 +15,43 @@ RECORD_BYTES = 4 * len(POINT_FIELDS)
 
 
 def load_lidar_points(path) -> np.ndarray:
-    """(N, 5) float32 x, y, z, intensity, ring in the sensor frame; LaptnetError if the file is bad."""
+    """(N, 5) float32 x, y, z, intensity, ring in the sensor frame; LaptnetError if the file is bad.
+
+    Read straight into the array (one copy from the page cache, none for byte order on a
+    little-endian machine): the read is a fair share of precompute-depth's time per sample.
+    """
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        fd = os.open(path, os.O_RDONLY)
     except FileNotFoundError:
         raise LaptnetError(f"{path}: LiDAR file missing") from None
     except OSError as exc:
         raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    if not raw:
-        raise LaptnetError(f"{path}: empty LiDAR file (0 bytes: no points; a sweep always has points, so the file is "
-                           "truncated or was never written)")
-    if len(raw) % RECORD_BYTES:
-        raise LaptnetError(
-            f"{path}: truncated or not a .pcd.bin ({len(raw)} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 "
-            "per point)"
-        )
-    points = np.frombuffer(raw, dtype="<f4").reshape(-1, 5)
+    try:
+        size = os.fstat(fd).st_size
+        if size == 0:
+            raise LaptnetError(f"{path}: empty LiDAR file (0 bytes: no points; a sweep always has points, so the file "
+                               "is truncated or was never written)")
+        if size % RECORD_BYTES:
+            raise LaptnetError(
+                f"{path}: truncated or not a .pcd.bin ({size} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 "
+                "per point)"
+            )
+        points = np.empty((size // RECORD_BYTES, len(POINT_FIELDS)), dtype="<f4")
+        view, got = memoryview(points).cast("B"), 0
+        while got < size:
+            n = os.readv(fd, [view[got:]])
+            if n == 0:
+                raise LaptnetError(f"{path}: truncated while reading ({got} of {size} bytes)")
+            got += n
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
+    finally:
+        os.close(fd)
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points)).any(axis=1).sum())
         raise LaptnetError(f"{path}: {bad} points with non-finite values")
-    return points.astype(np.float32)  # native-endian, writable copy
+    return points.astype(np.float32, copy=False)  # native byte order (a copy only on big-endian machines)
 
 
 def lidar_sweeps(dataset, lidar_sd_token: str, nsweeps: int = 1, min_distance: float = 0.0) -> list:
