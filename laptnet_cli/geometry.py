@@ -37,15 +37,12 @@ def quaternion_to_rotation(q) -> np.ndarray:
     if np.any(norm == 0):
         raise ValueError("zero quaternion")
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    rot = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=-1,
-    )
-    return rot.reshape(q.shape[:-1] + (3, 3))
+    xx, yy, zz, xy, xz, yz, wx, wy, wz = x * x, y * y, z * z, x * y, x * z, y * z, w * x, w * y, w * z
+    rot = np.empty(q.shape[:-1] + (3, 3))
+    rot[..., 0, 0], rot[..., 0, 1], rot[..., 0, 2] = 1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)
+    rot[..., 1, 0], rot[..., 1, 1], rot[..., 1, 2] = 2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)
+    rot[..., 2, 0], rot[..., 2, 1], rot[..., 2, 2] = 2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)
+    return rot
 
 
 def rotation_to_quaternion(rot) -> np.ndarray:

@@ -261,9 +261,17 @@ class ShardedStage:
         """Check the inputs (before anything is written) and return the manifest header."""
         raise NotImplementedError
 
+    #: Samples per :meth:`compute_batch` call: a stage whose per-call cost is mostly fixed
+    #: (many small numpy calls) pays it once per batch. Results do not depend on it.
+    batch = 1
+
     def compute(self, dataset, token: str):
         """The result of one sample (runs in a worker); must be picklable."""
         raise NotImplementedError
+
+    def compute_batch(self, dataset, tokens: list) -> list:
+        """The results of consecutive samples, in order (default: :meth:`compute` of each)."""
+        return [self.compute(dataset, token) for token in tokens]
 
     def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
         """Write shard ``i`` from the results of its samples, in plan order (runs in the parent).
@@ -320,6 +328,25 @@ def _compute_sample(token: str):
         return Skipped(token, str(exc))
 
 
+def _compute_batch(tokens: list) -> list:
+    """:meth:`ShardedStage.compute_batch`; under ``--on-error skip`` a batch that fails is redone
+    sample by sample, so that only the bad samples are skipped."""
+    stage, dataset = _STAGE["stage"], _STAGE["dataset"]
+    if len(tokens) == 1:
+        return [_compute_sample(tokens[0])]
+    if _STAGE.get("on_error") != "skip":
+        return stage.compute_batch(dataset, tokens)
+    try:
+        return stage.compute_batch(dataset, tokens)
+    except LaptnetError:
+        return [_compute_sample(token) for token in tokens]
+
+
+def _flatten(batches):
+    for batch in batches:
+        yield from batch
+
+
 def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, splits=None, workers: int = 1,
                       shard_size: int = 1000, shard_index: int = 0, num_shards: int = 1, overwrite: bool = False,
                       progress: bool = True, console=None, on_error: str = "stop") -> dict:
@@ -372,8 +399,12 @@ def _run_locked(stage, dataset, samples, header, out, start, workers, shard_size
     try:
         with task_meter(stage.label, len(todo), console, progress) as meter:
             setup = (stage, str(dataset.dataroot), dataset.version, on_error)
-            results = pooled_map(_compute_sample, todo, workers, _init_stage_worker, setup,
-                                 chunksize=chunk_size(len(todo), workers))
+            # batches of up to stage.batch samples, but a few batches per worker even on a small job
+            size = max(1, min(int(stage.batch), len(todo) // (4 * workers)))
+            batches = [todo[k:k + size] for k in range(0, len(todo), size)]
+            batch_results = pooled_map(_compute_batch, batches, workers, _init_stage_worker, setup,
+                                       chunksize=chunk_size(len(batches), workers))
+            results = _flatten(batch_results)
             try:
                 for i in pending:
                     shard_results, tokens, shard_skipped = [], [], []
@@ -393,6 +424,7 @@ def _run_locked(stage, dataset, samples, header, out, start, workers, shard_size
                     skipped += shard_skipped
             finally:
                 results.close()
+                batch_results.close()
     except BrokenProcessPool:
         raise LaptnetError(worker_died(writer.out_dir)) from None
     finally:

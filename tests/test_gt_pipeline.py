@@ -254,13 +254,13 @@ def _gen_gt_dying(when: str, where: str = "after a shard") -> str:
         ),
         "in a sample": (
             "import laptnet_cli.gt.stage as stage\n"
-            "orig = stage.sample_grids\n"
-            "def die_in_sample(dataset, sample, *args):\n"
-            "    token = sample.token\n"
-            f"    if {when}:\n"
-            "        os.kill(os.getpid(), signal.SIGKILL)\n"
-            "    return orig(dataset, sample, *args)\n"
-            "stage.sample_grids = die_in_sample\n"
+            "orig = stage.batch_grids\n"
+            "def die_in_sample(dataset, samples, *args):\n"
+            "    for token in [s.token for s in samples]:\n"
+            f"        if {when}:\n"
+            "            os.kill(os.getpid(), signal.SIGKILL)\n"
+            "    return orig(dataset, samples, *args)\n"
+            "stage.batch_grids = die_in_sample\n"
         ),
     }[where]
     return (
@@ -425,17 +425,35 @@ def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
     import laptnet_cli.gt.stage as stage
 
     run(world, tmp_path / "one", workers=1)
-    real, log = stage.sample_grids, tmp_path / "pids.txt"
+    real, log = stage.batch_grids, tmp_path / "pids.txt"
 
-    def slow_and_logged(dataset, sample, *args):
+    def slow_and_logged(dataset, samples, *args):
         with open(log, "a") as f:
             f.write(f"{os.getpid()}\n")
         time.sleep(0.3)  # long enough that one worker cannot take every sample
-        return real(dataset, sample, *args)
+        return real(dataset, samples, *args)
 
-    monkeypatch.setattr(stage, "sample_grids", slow_and_logged)  # forked workers inherit the patch
+    monkeypatch.setattr(stage, "batch_grids", slow_and_logged)  # forked workers inherit the patch
     summary = run(world, tmp_path / "two", workers=2)
     assert summary["shards_written"] == 1 and summary["computed"] == 4
     pids = set(log.read_text().split())
     assert len(pids) == 2 and str(os.getpid()) not in pids
     assert _shard_bytes(tmp_path / "two") == _shard_bytes(tmp_path / "one")
+
+
+def test_gt_of_a_batch_equals_each_sample_alone(world):
+    """gen-gt rasterises several samples in one pass (GroundTruthStage.batch): the grids of a
+    batch are those of each sample rasterised alone, for both rules."""
+    from laptnet_cli.conventions import DEFAULT_CLASSES
+    from laptnet_cli.gt.targets import batch_grids, sample_grids
+    from laptnet_cli.nuscenes import NuScenesDataset
+
+    ds = NuScenesDataset(world, VERSION)
+    samples = ds.samples()
+    for rule in ("exact", "field"):
+        together = batch_grids(ds, samples, DEFAULT_CLASSES, GridConfig(), raster_rule=rule)
+        assert len(together) == len(samples)
+        for sample, grids in zip(samples, together, strict=True):
+            alone = sample_grids(ds, sample, DEFAULT_CLASSES, GridConfig(), raster_rule=rule)
+            for k, name in enumerate(DEFAULT_CLASSES):
+                np.testing.assert_array_equal(grids[k], alone[name], err_msg=f"{rule} {sample.token} {name}")

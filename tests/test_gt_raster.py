@@ -207,3 +207,47 @@ def test_layers_in_one_pass_equal_separate_brute_force():
         np.testing.assert_array_equal(got[k], brute_fast([shapely.make_valid(g) for g in geoms], DEFAULT),
                                       err_msg=f"layer {k}")
     assert not got[2].any() and got.any()
+
+
+def test_convex_quads_by_hand():
+    from laptnet_cli.gt.raster import convex_quads
+
+    square = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    clockwise = square[::-1]
+    bow_tie = [[0, 0], [1, 1], [1, 0], [0, 1]]
+    flat = [[0, 0], [1, 0], [2, 0], [1, 0]]  # zero area
+    point = [[5, 5]] * 4
+    needle = [[0, 0], [10, 0], [10, 1e-14], [0, 1e-14]]  # thinner than the rounding of its coordinates' bound
+    far_box = [[1800.0, 900.0], [1804.5, 900.0], [1804.5, 902.0], [1800.0, 902.0]]
+    got = convex_quads(np.array([square, clockwise, bow_tie, flat, point, needle, far_box], dtype=np.float64))
+    np.testing.assert_array_equal(got, [True, True, False, False, False, False, True])
+
+
+def test_box_quads_equal_the_shapely_path_and_brute_force():
+    """Footprints given as corner arrays (no shapely, see rasterise_layers) rasterise like the same
+    footprints as shapely polygons, degenerate ones included (those take the shapely path)."""
+    from laptnet_cli.gt.raster import rasterise_layers
+
+    rng = np.random.default_rng(21)
+    for case in range(20):
+        yaw = rng.uniform(-np.pi, np.pi)
+        ego = np.array([1800.0, 900.0, 0.0]) + rng.uniform(-100, 100, 3)
+        global_from_grid = Quaternion(axis=[0, 0, 1], angle=yaw).transformation_matrix
+        global_from_grid[:3, 3] = ego
+        n = int(rng.integers(1, 60))
+        local = np.c_[rng.uniform(-55, 55, (n, 2)), rng.uniform(-1, 1, n)]
+        local[: n // 4, :2] = np.round(local[: n // 4, :2] * 4) / 4  # centres and edges on cell borders/centres
+        sizes = np.c_[rng.uniform(0.3, 3, n), rng.uniform(0.3, 12, n), rng.uniform(0.5, 4, n)]
+        sizes[rng.random(n) < 0.1, :2] = 0.0  # degenerate: a point
+        sizes[rng.random(n) < 0.1, 0] = 0.0  # degenerate: a segment
+        rots = np.array([Quaternion(axis=[0, 0, 1], angle=a).elements
+                         for a in rng.choice([0.0, np.pi / 2, np.pi / 4, *rng.uniform(-np.pi, np.pi, 3)], n)])
+        corners = box_footprints(local @ global_from_grid[:3, :3].T + ego, sizes, rots, global_from_grid)
+        split = int(rng.integers(0, n + 1))  # two layers: boxes in both forms side by side
+        got = rasterise_layers([[], list(shapely.polygons(corners[split:]))], DEFAULT, quads=[corners[:split],
+                                                                                              np.zeros((0, 4, 2))])
+        polys = list(shapely.polygons(corners))
+        want = rasterise(polys, DEFAULT)
+        np.testing.assert_array_equal(got[0] | got[1], want, err_msg=f"case {case}")
+        np.testing.assert_array_equal(got[0], rasterise(polys[:split], DEFAULT), err_msg=f"case {case}")
+        np.testing.assert_array_equal(want, brute_fast(polys, DEFAULT), err_msg=f"case {case}")

@@ -79,42 +79,124 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     return rasterise_layers([geoms], grid)[0]
 
 
-def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
+def convex_quads(corners) -> np.ndarray:
+    """Bool (N,): which (N, 4, 2) quadrilaterals are provably strictly convex (hence valid polygons).
+
+    All four turns ``(c[k+1] - c[k]) x (c[k+2] - c[k+1])`` must share a sign with a magnitude above
+    a bound of their floating-point error (the differences err by <= eps * S each, S the largest
+    |coordinate|; the products by a few eps more), so the exact turns share it too.
+    """
+    c = np.asarray(corners, dtype=np.float64)
+    if len(c) == 0:
+        return np.zeros(0, dtype=bool)
+    nxt = [1, 2, 3, 0]
+    d = c[:, nxt] - c  # (N, 4, 2) edge vectors
+    e = d[:, nxt]  # the next edge
+    a, b = d[:, :, 0] * e[:, :, 1], d[:, :, 1] * e[:, :, 0]
+    turn = a - b
+    scale = np.abs(c).max(axis=(1, 2))[:, None]
+    bound = 16 * _EPS * (scale * (np.abs(d).sum(axis=2) + np.abs(e).sum(axis=2)) + np.abs(a) + np.abs(b))
+    return ((turn > bound).all(axis=1)) | ((turn < -bound).all(axis=1))
+
+
+def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``.
 
     All layers go through one vectorised pass (the per-call overhead is paid once per sample).
-    ``valid[c]`` True: layer c's geometries are known valid (skip the validity test).
+    ``valid[c]`` True: layer c's geometries are known to be valid, non-empty Polygons (no test,
+    no splitting; the map's layers are, see :class:`laptnet_cli.nuscenes.maps.MapExpansion`).
+    ``quads[c]`` (optional): more polygons of layer c as (n, 4, 2) corner arrays (box footprints);
+    those :func:`convex_quads` proves strictly convex skip shapely altogether (their edges are
+    their corners), the others are made shapely polygons and join ``layers[c]``.
     """
     H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
     out = np.zeros((len(layers), H, W), dtype=bool)
-    sizes = [len(g) for g in layers]
-    if not sum(sizes):
-        return out
-    check = None if valid is None else np.repeat(~np.asarray(valid, dtype=bool), sizes)
-    parts, part_layer = polygon_parts(np.concatenate(layers), np.repeat(np.arange(len(layers)), sizes), check)
-    if parts.size == 0:
+    valid = [False] * len(layers) if valid is None else list(valid)
+    quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
+    if quads is not None:
+        corners = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
+        quad_corners = np.concatenate(corners)
+        quad_layer = np.repeat(np.arange(len(corners)), [len(q) for q in corners])
+        convex = convex_quads(quad_corners)
+        if not convex.all():  # degenerate or not provably convex: the shapely way (make_valid and all)
+            other = np.flatnonzero(~convex)
+            extra = shapely.polygons(quad_corners[other])
+            for c in range(len(layers)):
+                mine = extra[quad_layer[other] == c]
+                if mine.size:
+                    layers[c] = np.concatenate([layers[c], mine])
+                    valid[c] = False
+            quad_corners, quad_layer = quad_corners[convex], quad_layer[convex]
+    # Layers known valid hold valid non-empty Polygons already (the map's, repaired and split when
+    # it was loaded): used as they are. The others are split into valid Polygon parts.
+    pieces, piece_layer = [], []
+    for c, geoms in enumerate(layers):
+        if valid[c]:
+            pieces.append(geoms)
+            piece_layer.append(np.full(len(geoms), c, dtype=np.int64))
+        elif len(geoms):
+            got, labels = polygon_parts(geoms, np.full(len(geoms), c, dtype=np.int64))
+            pieces.append(got)
+            piece_layer.append(labels)
+    parts = np.concatenate(pieces) if pieces else np.zeros(0, dtype=object)
+    part_layer = np.concatenate(piece_layer) if piece_layer else np.zeros(0, dtype=np.int64)
+    if parts.size == 0 and len(quad_corners) == 0:
         return out
     xs, ys = cell_centres(grid)
-    y0, dy = grid.ybound[0], grid.ybound[2]
 
-    # A part whose bounding box holds no cell centre cannot cover one (exact comparisons).
-    bounds = shapely.bounds(parts)
+    # Parts: the shapely ones, then the quads. A part whose bounding box holds no cell centre cannot
+    # cover one (exact comparisons).
+    bounds = np.concatenate([shapely.bounds(parts).reshape(-1, 4),
+                             np.concatenate([quad_corners.min(axis=1), quad_corners.max(axis=1)], axis=1)])
+    part_layer = np.concatenate([part_layer, quad_layer])
+    n_shapely = len(parts)
     near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
-    parts, bounds, part_layer = parts[near], bounds[near], part_layer[near]
-    if parts.size == 0:
+    if not near.any():
         return out
+    near_s, near_q = near[:n_shapely], near[n_shapely:]
+    parts, quad_corners = parts[near_s], quad_corners[near_q]
+    bounds, part_layer = bounds[near], part_layer[near]
+    n_shapely = len(parts)
 
     rings, ring_part = shapely.get_rings(parts, return_index=True)
     coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
     same = coord_ring[1:] == coord_ring[:-1]  # consecutive vertices of one (closed) ring = an edge
-    p1, p2 = coords[:-1][same], coords[1:][same]
-    edge_part = ring_part[coord_ring[:-1][same]]
+    quad_part = np.repeat(np.arange(n_shapely, n_shapely + len(quad_corners)), 4)
+    p1 = np.concatenate([coords[:-1][same], quad_corners.reshape(-1, 2)])
+    p2 = np.concatenate([coords[1:][same], np.roll(quad_corners, -1, axis=1).reshape(-1, 2)])
+    edge_part = np.concatenate([ring_part[coord_ring[:-1][same]], quad_part])
+    extent = max(float(np.abs(coords).max()) if coords.size else 0.0,
+                 float(np.abs(quad_corners).max()) if quad_corners.size else 0.0)
+
+    def exact(part, x, y):
+        """GEOS's covers for (part, centre) pairs: the quads made shapely polygons only here."""
+        hit = np.zeros(len(part), dtype=bool)
+        sh = part < n_shapely
+        if sh.any():
+            hit[sh] = shapely.intersects_xy(parts[part[sh]], x[sh], y[sh])
+        if not sh.all():
+            q = part[~sh] - n_shapely
+            wanted, inverse = np.unique(q, return_inverse=True)
+            hit[~sh] = shapely.intersects_xy(shapely.polygons(quad_corners[wanted])[inverse], x[~sh], y[~sh])
+        return hit
+
+    _scanline(out, p1, p2, edge_part, bounds, part_layer, extent, exact, grid)
+    return out
+
+
+def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, grid: GridConfig) -> None:
+    """The even-odd scanline over the grid rows for parts given as edges ``p1 -> p2`` of part
+    ``edge_part`` (bounds (P, 4), layer per part); ``exact(part, x, y)`` decides the cells within the
+    error band. Sets the covered cells of ``out`` (C, H, W)."""
+    H, W = grid.H, grid.W
+    xs, ys = cell_centres(grid)
+    y0, dy = grid.ybound[0], grid.ybound[2]
 
     # Error bound (metres) of a computed crossing y and of the centre/index arithmetic. A crossing
     # y1 + (x - x1) * ((y2 - y1) / (x2 - x1)) has |x - x1| <= |x2 - x1|, so its absolute error is
     # below ~8 eps * S whatever the slope; 64 eps * S leaves a wide margin.
-    scale = 1.0 + max(float(np.abs(coords).max()), *(abs(v) for v in grid.xbound + grid.ybound))
+    scale = 1.0 + max(extent, *(abs(v) for v in grid.xbound + grid.ybound))
     tol = 64.0 * _EPS * scale
     band = tol / dy  # the same bound in index units of j
 
@@ -130,14 +212,16 @@ def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
     above = ey_lo > ys[-1] + tol
     below = ey_hi < ys[0] - tol
     mid = ~(above | below)
-    n_parts = len(parts)
     virtual_keys, virtual_u = [], []
     for side, at in ((below, -2.0), (above, W + 1.0)):
         if side.any():
+            # only the parts that have such edges: a row-difference count per (part, row), compacted
+            touched, local = np.unique(edge_part[side], return_inverse=True)
             stride = H + 1
-            diff = np.bincount(edge_part[side] * stride + r0[side], minlength=n_parts * stride)
-            diff -= np.bincount(edge_part[side] * stride + r1[side], minlength=n_parts * stride)
-            odd = np.flatnonzero(np.cumsum(diff).reshape(n_parts, stride)[:, :H] % 2 == 1)  # part * H + row
+            diff = np.bincount(local * stride + r0[side], minlength=len(touched) * stride)
+            diff -= np.bincount(local * stride + r1[side], minlength=len(touched) * stride)
+            odd_local = np.flatnonzero(np.cumsum(diff).reshape(len(touched), stride)[:, :H] % 2 == 1)
+            odd = touched[odd_local // H] * H + odd_local % H  # part * H + row
             virtual_keys.append(odd)
             virtual_u.append(np.full(len(odd), at))
 
@@ -165,11 +249,12 @@ def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
     keys, u = keys[order], u[order]
     # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
     if keys.size:
-        gkeys, gcount = np.unique(keys, return_counts=True)
-        odd = gcount % 2 == 1
-        if odd.any():
-            vkeys = np.union1d(vkeys, gkeys[odd])
-            keep = ~np.isin(keys, gkeys[odd])
+        starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+        count = np.diff(np.append(starts, len(keys)))
+        if (count % 2).any():
+            bad = keys[starts[count % 2 == 1]]
+            vkeys = np.union1d(vkeys, bad)
+            keep = ~np.isin(keys, bad)
             keys, u = keys[keep], u[keep]
 
     flat = out.reshape(-1)
@@ -199,7 +284,5 @@ def rasterise_layers(layers, grid: GridConfig, valid=None) -> np.ndarray:
         cells = np.unique(ukeys.astype(np.int64) * W + uj)  # (part * H + row) * W + j
         part, rest = np.divmod(cells, H * W)
         row, col = np.divmod(rest, W)
-        hit = shapely.intersects_xy(parts[part], xs[row], ys[col])
+        hit = exact(part, xs[row], ys[col])
         flat[((part_layer[part[hit]] * H + row[hit]) * W + col[hit])] = True
-    return out
-

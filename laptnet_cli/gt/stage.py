@@ -13,18 +13,17 @@ from laptnet_cli.conventions import DEFAULT_CLASSES, LIDAR_CHANNEL, RASTER_RULES
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt.field import check_grid
 from laptnet_cli.gt.format import (
-    POPCOUNT,
     SHARD_FORMATS,
     encode_shard,
     manifest_header,
     meta_columns,
     meta_row,
-    pack_grid,
+    pack_grids,
     packed_bytes,
     shard_positives,
     write_shard,
 )
-from laptnet_cli.gt.targets import prepare_map_layers, sample_grids
+from laptnet_cli.gt.targets import batch_grids, prepare_map_layers
 from laptnet_cli.runtime import ShardedStage, run_sharded_stage
 
 
@@ -59,21 +58,33 @@ class GroundTruthStage(ShardedStage):
         extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None
         return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra)
 
+    #: Samples rasterised together (see :func:`laptnet_cli.gt.targets.batch_grids`): measured best
+    #: at 16 (bench/bench_preprocess.py); the shards are the same for any value.
+    batch = 16
+
     def compute(self, dataset, token: str) -> tuple:
-        sample = dataset.sample(token)
-        grids = sample_grids(dataset, sample, self.classes, self.grid, self.min_visibility, self.raster_rule)
-        return meta_row(sample), {name: pack_grid(grids[name]) for name in self.classes}
+        return self.compute_batch(dataset, [token])[0]
+
+    def compute_batch(self, dataset, tokens: list) -> list:
+        """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
+        samples = [dataset.sample(token) for token in tokens]
+        grids = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule)
+        stacked = np.stack(grids).reshape(len(samples) * len(self.classes), -1)  # one packbits, one count
+        packed = pack_grids(stacked).reshape(len(samples), len(self.classes), -1)
+        positives = np.count_nonzero(stacked, axis=1).reshape(len(samples), len(self.classes))
+        return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])
+                for k, sample in enumerate(samples)]
 
     def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
-        meta = meta_columns(row for row, _ in results)
+        meta = meta_columns(row for row, _, _ in results)
         packed = {name: np.zeros((len(results), packed_bytes(self.grid)), dtype=np.uint8) for name in self.classes}
-        for r, (_, grids) in enumerate(results):
+        for r, (_, grids, _) in enumerate(results):
             for name in self.classes:
                 packed[name][r] = grids[name]
         write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt), self.fmt, skipped=skipped)
 
     def count(self, result) -> None:
-        self.positives += [int(POPCOUNT[result[1][name]].sum()) for name in self.classes]
+        self.positives += result[2]
 
     def count_kept(self, writer, i: int) -> None:
         # Kept shards count towards the class fractions too: popcount of their packed bytes.

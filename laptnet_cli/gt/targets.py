@@ -49,9 +49,11 @@ def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
     return shapely.Polygon(transform_points(global_from_bev, corners)[:, :2])
 
 
-def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridConfig) -> np.ndarray:
-    """The polygons of ``layer`` near the ego (STRtree query), moved into the grid frame in float64."""
-    candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev))
+def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridConfig, patch=None) -> np.ndarray:
+    """The polygons of ``layer`` near the ego (STRtree query), moved into the grid frame in float64.
+
+    ``patch``: the grid's query rectangle (:func:`_grid_patch`), when the caller has it already."""
+    candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev) if patch is None else patch)
     if not candidates:
         return np.zeros(0, dtype=object)
     mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
@@ -70,27 +72,70 @@ def _of_class(categories, name: str) -> np.ndarray:
     return np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
 
 
+#: A code per box class (-1: none), and the code of each category name seen so far.
+BOX_CODES = {name: k for k, name in enumerate(BOX_CLASSES)}
+_CATEGORY_CODES: dict[str, int] = {}
+
+
+def _box_class_codes(categories) -> np.ndarray:
+    """(N,) int: the box class of each category name (the first prefix that matches; -1 for none),
+    looked up once per distinct name."""
+    codes = _CATEGORY_CODES
+    for c in set(categories) - codes.keys():
+        codes[c] = next((BOX_CODES[n] for n, prefix in BOX_CLASSES.items() if c.startswith(prefix)), -1)
+    return np.fromiter((codes[c] for c in categories), np.int64, len(categories))
+
+
 def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
                  raster_rule: str = "exact") -> dict:
     """The bool (H, W) ground-truth grid of every class for one sample (spec §3), by ``raster_rule``."""
+    return dict(zip(classes, batch_grids(dataset, [sample], classes, grid, min_visibility, raster_rule)[0],
+                    strict=True))
+
+
+def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
+                raster_rule: str = "exact") -> list:
+    """Bool (C, H, W) grids of several samples, one per sample.
+
+    Exact rule: the polygons of all the samples go through one :func:`rasterise_layers` call (its
+    fixed per-call cost, most of it for a single sample, is paid once per batch; cells do not
+    depend on the batch).
+    """
     if raster_rule == "field":
-        return field_sample_grids(dataset, sample, classes, grid, min_visibility)
+        return [np.stack([g[name] for name in classes]) for g in
+                (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)]
+    layers, quads, valid = [], [], []
+    for sample in samples:
+        sample_layers, sample_quads = _exact_inputs(dataset, sample, classes, grid, min_visibility)
+        layers += sample_layers
+        quads += sample_quads
+        # Map polygons were validated (invalid ones repaired) when the map was loaded.
+        valid += [name not in BOX_CLASSES for name in classes]
+    out = rasterise_layers(layers, grid, valid, quads)  # (B * C, H, W)
+    return list(out.reshape(len(samples), len(classes), grid.H, grid.W))
+
+
+def _exact_inputs(dataset, sample, classes, grid: GridConfig, min_visibility: int) -> tuple:
+    """Per class of one sample: its map polygons and its box footprints (corner arrays), grid frame."""
     global_from_bev = global_from_grid(dataset, sample.token)
-    layers = []
+    layers, quads = [], []
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
         boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
         corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
-        polys = shapely.polygons(corners) if len(corners) else np.zeros(0, dtype=object)
-    expansion = dataset.map(sample.location) if len(box_classes) < len(classes) else None
+        box_class = _box_class_codes(categories)
+    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    if map_classes:
+        expansion = dataset.map(sample.location)
+        patch = _grid_patch(grid, global_from_bev)
     for name in classes:
-        if name in BOX_CLASSES:
-            layers.append(polys[_of_class(categories, name)])
+        if name in BOX_CLASSES:  # footprints as corner arrays: the rasteriser needs no shapely for them
+            layers.append(np.zeros(0, dtype=object))
+            quads.append(corners[box_class == BOX_CODES[name]])
         else:
-            layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid))
-    # Map polygons were validated (invalid ones repaired) when the map was loaded; boxes are checked.
-    valid = [name not in BOX_CLASSES for name in classes]
-    return dict(zip(classes, rasterise_layers(layers, grid, valid), strict=True))
+            layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid, patch))
+            quads.append(np.zeros((0, 4, 2)))
+    return layers, quads
 
 
 def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
