@@ -4,9 +4,11 @@ Measures only, asserts nothing. The input is a generated nuScenes-like sample: a
 sweep (~34k points, ray-cast onto a ground plane and a wavy wall), the six-camera rig with
 nuScenes-like calibrations at 1600 x 900, and the default preprocessing (128 x 352, factor 16).
 
-- ``ours``: laptnet_cli.depth.pooling.depth_maps (a conservative float32 cull per camera, the float64
-  projection of the survivors, segment-min at the pooled size).
-- ``old path``: the same with the plain float64 projection of every point into every camera.
+- ``ours``: laptnet_cli.depth.pooling.depth_maps (one conservative float32 cull product for all
+  cameras, the float64 reference's operations on the survivors of all cameras at once, segment-min
+  at the pooled size).
+- ``old path``: the same pooling after the plain float64 reference projection of every point into
+  every camera (``project=project_points``).
 - ``baseline``: per camera: transform, project, then a Python loop writing the closest point of
   each pixel into a full-size depth image, then a min-pool (the paper's definition, written plainly).
 - ``lexsort``: our projection with a sort-based segment-min instead of ``np.minimum.at``.

@@ -3,7 +3,8 @@
 Measures only, asserts nothing. On one core, per sample:
 
 - ``ours``: laptnet_cli.gt.targets.sample_grids: the map's STRtree query, one float64 transform of the
-  candidates, and the exact vectorised scanline rasteriser for boxes and polygons alike.
+  candidates, and the exact vectorised scanline rasteriser for boxes and polygons alike; and
+  batch_grids, several samples in one rasteriser pass, as gen-gt runs it.
 - ``baseline``: for each map layer, clip *every* polygon of the layer to the grid's rectangle with
   shapely (a scan of the layer, no index), move the pieces into the grid frame, then test every
   cell centre with shapely ``covers``; boxes the same way (every centre against every footprint).
@@ -34,8 +35,8 @@ import shapely
 from laptnet_cli.conventions import BOX_CLASSES, DEFAULT_CLASSES, GridConfig
 from laptnet_cli.frames import global_from_grid
 from laptnet_cli.gt.raster import cell_centres
-from laptnet_cli.gt.stage import generate_gt
-from laptnet_cli.gt.targets import box_footprints, sample_grids
+from laptnet_cli.gt.stage import GroundTruthStage, generate_gt
+from laptnet_cli.gt.targets import batch_grids, box_footprints, sample_grids
 
 
 def baseline_grids(ds, sample, classes, grid, layer_polygons):
@@ -119,6 +120,10 @@ def main() -> None:
     for s in samples:
         sample_grids(ds, s, classes, grid, raster_rule="field")
     t_field = (time.perf_counter() - t) / len(samples)
+    t = time.perf_counter()
+    for k in range(0, len(samples), GroundTruthStage.batch):  # what gen-gt does
+        batch_grids(ds, samples[k:k + GroundTruthStage.batch], classes, grid)
+    t_batch = (time.perf_counter() - t) / len(samples)
 
     base_samples = samples[: args.baseline_samples]
     t = time.perf_counter()
@@ -136,7 +141,9 @@ def main() -> None:
                               shard_size=100, progress=False, raster_rule=rule)
         runs[rule] = (summary, time.perf_counter() - t, sum(p.stat().st_size for p in out.glob("part-*")))
 
-    print(f"ours      {1e3 * t_ours:8.2f} ms/sample  {1 / t_ours:8.1f} samples/s")
+    print(f"ours      {1e3 * t_ours:8.2f} ms/sample  {1 / t_ours:8.1f} samples/s  (one sample per call)")
+    print(f"ours      {1e3 * t_batch:8.2f} ms/sample  {1 / t_batch:8.1f} samples/s  "
+          f"(batches of {GroundTruthStage.batch}, as gen-gt)")
     print(f"baseline  {1e3 * t_base:8.2f} ms/sample  {1 / t_base:8.1f} samples/s  ({len(base_samples)} samples)")
     print(f"ratio     {t_base / t_ours:8.1f} x faster; cells that differ from the baseline: {differ}")
     print(f"field     {1e3 * t_field:8.2f} ms/sample  {1 / t_field:8.1f} samples/s  "

@@ -3,11 +3,12 @@
 Measures only, asserts nothing. On a nuScenes-format dataset (default: a generated synthetic one of
 ``--scenes x --samples-per-scene`` samples at 1600 x 900 with ~30k LiDAR points per sweep), one core:
 
-- ``precompute-depth`` and ``gen-gt`` (exact rule, the default): the whole command (tables, workers=1,
-  shards, checksums, manifest) on the first half of the shards and on all of them; the *marginal
-  cost per sample* is ``(t_all - t_half) / (n - n_half)``, so dataset loading and other one-off
-  costs drop out. Each is run ``--repeat`` times, alternating, and the fastest is kept.
-- the field's path, per sample, timed the same way over the same samples:
+- ``precompute-depth`` and ``gen-gt`` (exact rule, the default): the whole command (tables, shards,
+  checksums, manifest; ``--workers 1`` unless asked) in a fresh process, per sample by the command's
+  own rate (samples over the time from the first sample to the last shard written: dataset loading
+  and start-up drop out). With ``--before DIR`` an older checkout's commands are timed too, in the
+  same run. Every timing is repeated ``--repeat`` times, interleaved, and the fastest kept.
+- the field's path, per sample over the second half of the samples (the first half warms up):
   - depth: per camera, the nuScenes devkit's ``map_pointcloud_to_image`` steps without the image
     (``LidarPointCloud.from_file``, the four pyquaternion rotate/translate steps, ``view_points``
     with the preprocessed K', the depth/FOV mask), a full-size closest-point image by
@@ -18,14 +19,17 @@ Measures only, asserts nothing. On a nuScenes-format dataset (default: a generat
 
 The devkit (``pip install --no-deps nuscenes-devkit==1.2.0`` plus the test extra) must be installed.
 Usage: ``python bench/bench_preprocess.py [--scenes 10 --samples-per-scene 24] [--dataroot D --version V]``
-``[--only depth|gt] [--repeat 2]``.
+``[--only depth|gt] [--repeat 3] [--before DIR] [--workers 1]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import os
-import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -36,7 +40,7 @@ from laptnet_cli.conventions import BOX_CLASSES, CAMERA_CHANNELS, DEFAULT_CLASSE
 from laptnet_cli.preprocessing import ImagePreprocessing
 
 
-def field_depth(nusc, sample_token: str, prep: ImagePreprocessing, factor: int) -> np.ndarray:
+def field_depth(nusc, prep: ImagePreprocessing, factor: int, sample_token: str) -> np.ndarray:
     """(6, fH/d, fW/d) float16 pooled depth of one sample, the devkit's way, camera by camera."""
     from nuscenes.utils.data_classes import LidarPointCloud
     from nuscenes.utils.geometry_utils import view_points
@@ -72,7 +76,7 @@ def field_depth(nusc, sample_token: str, prep: ImagePreprocessing, factor: int) 
     return np.stack(out)
 
 
-def field_gt(nusc, maps: dict, sample_token: str, classes, grid: GridConfig) -> dict:
+def field_gt(nusc, maps: dict, classes, grid: GridConfig, sample_token: str) -> dict:
     """Every class of one sample: boxes by cv2.fillPoly (LSS get_binimg), map layers by get_map_mask."""
     import cv2
     from nuscenes.eval.common.utils import quaternion_yaw
@@ -109,28 +113,28 @@ def field_gt(nusc, maps: dict, sample_token: str, classes, grid: GridConfig) -> 
     return out
 
 
-def command_seconds(kind: str, dataroot, version: str, out: Path, shard_size: int, num_shards: int) -> tuple:
-    """Wall seconds of the whole command (in this process, one worker) on shard 0 of ``num_shards``."""
-    from laptnet_cli.depth.stage import precompute_depth
-    from laptnet_cli.gt.stage import generate_gt
-
-    shutil.rmtree(out, ignore_errors=True)
+_RUN = """
+import json, os, sys, tempfile
+from laptnet_cli.depth.stage import precompute_depth
+from laptnet_cli.gt.stage import generate_gt
+kind, dataroot, version, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+with tempfile.TemporaryDirectory() as tmp:
     run = precompute_depth if kind == "depth" else generate_gt
-    t = time.perf_counter()
-    summary = run(dataroot, version, out, workers=1, shard_size=shard_size, shard_index=0, num_shards=num_shards,
-                  progress=False)
-    return time.perf_counter() - t, summary["computed"]
+    s = run(dataroot, version, tmp + "/out", workers=workers, progress=False)
+print(json.dumps({"rate": s["samples_per_second"], "seconds": s["seconds"], "computed": s["computed"]}))
+"""
 
 
-def marginal(kind: str, dataroot, version: str, tmp: Path, n: int, repeat: int) -> tuple:
-    """(ms per sample between half and all samples, samples/s of the full run by its own summary)."""
-    half = n // 2
-    best_half, best_all = np.inf, np.inf
-    for k in range(repeat):
-        t_half, c_half = command_seconds(kind, dataroot, version, tmp / f"{kind}-half-{k}", half, 2)
-        t_all, c_all = command_seconds(kind, dataroot, version, tmp / f"{kind}-all-{k}", n, 1)
-        best_half, best_all = min(best_half, t_half), min(best_all, t_all)
-    return 1e3 * (best_all - best_half) / (c_all - c_half), best_half, best_all, c_half, c_all
+def command_ms(kind: str, dataroot, version: str, tree, workers: int) -> float:
+    """ms per sample of the whole command by its own rate (samples computed over the time from the
+    first sample to the last shard written: dataset loading and start-up excluded), in a fresh
+    process running the code of ``tree`` (None: this checkout)."""
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(Path(tree).resolve())
+    out = subprocess.run([sys.executable, "-c", _RUN, kind, str(dataroot), version, str(workers)], env=env,
+                         capture_output=True, text=True, check=True, cwd=tree or None)
+    return 1e3 / json.loads(out.stdout.strip().splitlines()[-1])["rate"]
 
 
 def field_marginal(fn, tokens, repeat: int) -> float:
@@ -153,7 +157,11 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=10, help="scenes of the generated dataset")
     parser.add_argument("--samples-per-scene", type=int, default=24, help="samples per generated scene")
     parser.add_argument("--only", choices=("depth", "gt"), help="time one command only")
-    parser.add_argument("--repeat", type=int, default=2, help="runs of each timing; the fastest is kept")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each timing; the fastest is kept")
+    parser.add_argument("--before", help="an older checkout (e.g. git worktree add /tmp/before <commit>): its "
+                                         "commands are timed in the same run, interleaved with this one's")
+    parser.add_argument("--workers", type=int, default=1, help="--workers of the timed commands (the field's "
+                                                               "path runs on one core)")
     args = parser.parse_args()
 
     from nuscenes.nuscenes import NuScenes
@@ -183,22 +191,31 @@ def main() -> None:
     print(f"{n} samples, {points:.0f} LiDAR points per sweep, {np.mean([len(ds.annotations(t)) for t in tokens]):.1f}"
           " boxes per sample; one core")
 
-    rows = []
-    if args.only in (None, "depth"):
-        cam0 = ds.channel_data(tokens[0], CAMERA_CHANNELS[0])
-        prep = ImagePreprocessing.lss_eval((cam0.width, cam0.height))
-        ms_field = field_marginal(lambda t: field_depth(nusc, t, prep, 16), tokens, args.repeat)
-        ms_ours, t_half, t_all, c_half, c_all = marginal("depth", dataroot, args.version, tmp, n, args.repeat)
-        rows.append(("precompute-depth", ms_ours, ms_field, t_half, t_all, c_half, c_all))
-    if args.only in (None, "gt"):
-        grid, maps = GridConfig(), {}
-        field_gt(nusc, maps, tokens[0], DEFAULT_CLASSES, grid)  # loads the map APIs (not timed)
-        ms_field = field_marginal(lambda t: field_gt(nusc, maps, t, DEFAULT_CLASSES, grid), tokens, args.repeat)
-        ms_ours, t_half, t_all, c_half, c_all = marginal("gt", dataroot, args.version, tmp, n, args.repeat)
-        rows.append(("gen-gt", ms_ours, ms_field, t_half, t_all, c_half, c_all))
-    for name, ms_ours, ms_field, t_half, t_all, c_half, c_all in rows:
-        print(f"{name:17s} ours {ms_ours:6.2f} ms/sample marginal ({c_half} samples {t_half:.2f} s, {c_all} samples "
-              f"{t_all:.2f} s whole command)  field's path {ms_field:6.2f} ms/sample  ->  {ms_field / ms_ours:5.1f}x")
+    trees = [("before", args.before)] if args.before else []
+    trees.append(("now", None))
+    for kind, label in (("depth", "precompute-depth"), ("gt", "gen-gt")):
+        if args.only not in (None, kind):
+            continue
+        if kind == "depth":
+            cam0 = ds.channel_data(tokens[0], CAMERA_CHANNELS[0])
+            prep = ImagePreprocessing.lss_eval((cam0.width, cam0.height))
+            field = functools.partial(field_depth, nusc, prep, 16)
+        else:
+            grid, maps = GridConfig(), {}
+            field = functools.partial(field_gt, nusc, maps, DEFAULT_CLASSES, grid)
+            field(tokens[0])  # loads the map APIs (not timed)
+        best = {name: np.inf for name, _ in trees}
+        best_field = np.inf
+        for _ in range(args.repeat):  # interleaved, so that a slow spell of a shared machine hits all alike
+            best_field = min(best_field, field_marginal(field, tokens, 1))
+            for name, tree in trees:
+                best[name] = min(best[name], command_ms(kind, dataroot, args.version, tree, args.workers))
+        line = f"{label:17s} field's path {best_field:6.2f} ms/sample"
+        for name, _ in trees:
+            line += f" | {name} {best[name]:5.2f} ms/sample ({best_field / best[name]:5.1f}x)"
+        if args.before:
+            line += f" | now / before: {best['before'] / best['now']:.2f}x faster"
+        print(line)
     tmp_dir.cleanup()
 
 
