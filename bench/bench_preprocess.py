@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.conventions import BOX_CLASSES, CAMERA_CHANNELS, DEFAULT_CLASSES, GridConfig
+from laptnet_cli.conventions import CAMERA_CHANNELS, DEFAULT_CLASSES, GridConfig
 from laptnet_cli.preprocessing import ImagePreprocessing
 
 
@@ -77,40 +77,12 @@ def field_depth(nusc, prep: ImagePreprocessing, factor: int, sample_token: str) 
 
 
 def field_gt(nusc, maps: dict, classes, grid: GridConfig, sample_token: str) -> dict:
-    """Every class of one sample: boxes by cv2.fillPoly (LSS get_binimg), map layers by get_map_mask."""
-    import cv2
-    from nuscenes.eval.common.utils import quaternion_yaw
-    from nuscenes.map_expansion.map_api import NuScenesMap
-    from nuscenes.utils.data_classes import Box
-    from pyquaternion import Quaternion
+    """Every class of one sample, the field's way: tests/test_gt_field.py's devkit oracle (boxes by
+    ``cv2.fillPoly`` as LSS's get_binimg, map layers by ``NuScenesMap.get_map_mask``)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_gt_field import devkit_field_grids
 
-    rec = nusc.get("sample", sample_token)
-    pose = nusc.get("ego_pose", nusc.get("sample_data", rec["data"]["LIDAR_TOP"])["ego_pose_token"])
-    (xmin, xmax, dx), (ymin, ymax, dy) = grid.xbound, grid.ybound
-    out = {}
-    for name in classes:
-        if name in BOX_CLASSES:
-            img = np.zeros((grid.H, grid.W), dtype=np.uint8)
-            for token in rec["anns"]:
-                ann = nusc.get("sample_annotation", token)
-                if not ann["category_name"].startswith(BOX_CLASSES[name]):
-                    continue
-                box = Box(ann["translation"], ann["size"], Quaternion(ann["rotation"]))
-                box.translate(-np.array(pose["translation"]))
-                box.rotate(Quaternion(pose["rotation"]).inverse)
-                pts = np.round((box.bottom_corners()[:2].T - [xmin, ymin]) / [dx, dy]).astype(np.int32)
-                pts[:, [1, 0]] = pts[:, [0, 1]]
-                cv2.fillPoly(img, [pts], 1)
-            out[name] = img.astype(bool)
-        else:
-            location = nusc.get("log", nusc.get("scene", rec["scene_token"])["log_token"])["location"]
-            if location not in maps:
-                maps[location] = NuScenesMap(str(nusc.dataroot), location)
-            yaw = quaternion_yaw(Quaternion(pose["rotation"]))
-            patch = (pose["translation"][0], pose["translation"][1], xmax - xmin, ymax - ymin)
-            mask = maps[location].get_map_mask(patch, yaw / np.pi * 180 - 90, [name], (grid.H, grid.W))
-            out[name] = np.flip(mask, axis=-1)[0].astype(bool)
-    return out
+    return devkit_field_grids(nusc, maps, sample_token, classes, grid)
 
 
 _RUN = """
@@ -201,8 +173,7 @@ def main() -> None:
             prep = ImagePreprocessing.lss_eval((cam0.width, cam0.height))
             field = functools.partial(field_depth, nusc, prep, 16)
         else:
-            grid, maps = GridConfig(), {}
-            field = functools.partial(field_gt, nusc, maps, DEFAULT_CLASSES, grid)
+            field = functools.partial(field_gt, nusc, {}, DEFAULT_CLASSES, GridConfig())
             field(tokens[0])  # loads the map APIs (not timed)
         best = {name: np.inf for name, _ in trees}
         best_field = np.inf
