@@ -209,7 +209,8 @@ def train(
     zbound: tuple[float, float] | None = typer.Option(None, "--zbound", help="Height range kept in the lift, MIN "
         "MAX metres. Default -10 10."),
     precision: str | None = typer.Option(
-        None, "--precision", help="auto (bf16 on CPU and on CUDA where supported, else fp16), fp32, bf16, fp16 (CUDA)."
+        None, "--precision", help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
+        "supported, else fp16), fp32, bf16, fp16 (CUDA)."
     ),
     device: str | None = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda."),
     workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training "
@@ -270,8 +271,8 @@ def eval_(
     workers: int | None = typer.Option(None, "--workers",
                                        help="Data-loader processes (0: in this process). Default as train."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
-    precision: str = typer.Option("auto", "--precision", help="auto (bf16 on CPU/CUDA where supported), fp32, "
-        "bf16, fp16."),
+    precision: str = typer.Option("auto", "--precision", help="auto (as train: bf16 where the CPU or GPU "
+        "computes it natively), fp32, bf16, fp16."),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
     save_predictions: Path | None = typer.Option(

@@ -78,15 +78,33 @@ def init_distributed(device_name: str) -> Dist:
     return dist
 
 
+def cpu_has_fast_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this CPU computes bf16 natively (AMX-BF16 or AVX512-BF16, from /proc/cpuinfo).
+
+    Elsewhere torch emulates bf16: a conv step measured 20x slower than fp32 on an AVX2-only AMD
+    EPYC, while on an AMX CPU bf16 was 2-5x faster (docs/train.md). Unknown (no /proc/cpuinfo): no.
+    """
+    try:
+        with open(cpuinfo, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    except OSError:
+        pass
+    return False
+
+
 def resolve_precision(name: str, device) -> str:
-    """``auto``: bf16 on CPU (measured ~2-5x faster than fp32 there, see docs/train.md), bf16 on
-    CUDA where supported, else fp16 (with a gradient scaler)."""
+    """``auto``: on CPU bf16 where the CPU computes it natively (:func:`cpu_has_fast_bf16`;
+    measured ~2-5x faster than fp32 there, see docs/train.md), else fp32; on CUDA bf16 where
+    supported, else fp16 (with a gradient scaler)."""
     import torch
 
     if name == "auto":
         if device.type == "cuda":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-        return "bf16"
+        return "bf16" if cpu_has_fast_bf16() else "fp32"
     if name == "fp16" and device.type != "cuda":
         raise LaptnetError("--precision: fp16 needs CUDA; use bf16 or fp32 on a CPU")
     return name
