@@ -22,32 +22,31 @@ def load_lidar_points(path) -> np.ndarray:
     """
     path = Path(path)
     try:
-        fd = os.open(path, os.O_RDONLY)
+        f = open(path, "rb", buffering=0)  # unbuffered: readinto goes straight into the array
     except FileNotFoundError:
         raise LaptnetError(f"{path}: LiDAR file missing") from None
     except OSError as exc:
         raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        size = os.fstat(fd).st_size
-        if size == 0:
-            raise LaptnetError(f"{path}: empty LiDAR file (0 bytes: no points; a sweep always has points, so the file "
-                               "is truncated or was never written)")
-        if size % RECORD_BYTES:
-            raise LaptnetError(
-                f"{path}: truncated or not a .pcd.bin ({size} bytes is not a multiple of {RECORD_BYTES}: float32 x 5 "
-                "per point)"
-            )
-        points = np.empty((size // RECORD_BYTES, len(POINT_FIELDS)), dtype="<f4")
-        view, got = memoryview(points).cast("B"), 0
-        while got < size:
-            n = os.readv(fd, [view[got:]])
-            if n == 0:
-                raise LaptnetError(f"{path}: truncated while reading ({got} of {size} bytes)")
-            got += n
-    except OSError as exc:
-        raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    finally:
-        os.close(fd)
+    with f:
+        try:
+            size = os.fstat(f.fileno()).st_size
+            if size == 0:
+                raise LaptnetError(f"{path}: empty LiDAR file (0 bytes: no points; a sweep always has points, so the "
+                                   "file is truncated or was never written)")
+            if size % RECORD_BYTES:
+                raise LaptnetError(
+                    f"{path}: truncated or not a .pcd.bin ({size} bytes is not a multiple of {RECORD_BYTES}: float32 "
+                    "x 5 per point)"
+                )
+            points = np.empty((size // RECORD_BYTES, len(POINT_FIELDS)), dtype="<f4")
+            view, got = memoryview(points).cast("B"), 0
+            while got < size:
+                n = f.readinto(view[got:])
+                if not n:
+                    raise LaptnetError(f"{path}: truncated while reading ({got} of {size} bytes)")
+                got += n
+        except OSError as exc:
+            raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
     if not np.isfinite(points).all():
         bad = int((~np.isfinite(points)).any(axis=1).sum())
         raise LaptnetError(f"{path}: {bad} points with non-finite values")
