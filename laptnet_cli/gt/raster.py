@@ -115,6 +115,8 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
     valid = [False] * len(layers) if valid is None else list(valid)
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
     if quads is not None:
+        if len(quads) != len(layers):
+            raise ValueError(f"{len(quads)} quad lists for {len(layers)} layers")
         corners = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
         quad_corners = np.concatenate(corners)
         quad_layer = np.repeat(np.arange(len(corners)), [len(q) for q in corners])
