@@ -41,22 +41,20 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return which, lo[which] + offset
 
 
-def polygon_parts(geoms, labels=None, check=None) -> tuple[np.ndarray, np.ndarray]:
+def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
     """The non-empty Polygon parts of geometries (multi-parts and collections flattened), each
     with the label of the geometry it came from (default: its index).
 
     Invalid inputs are repaired with ``shapely.make_valid`` first, so that even-odd filling equals
     ``covers``; collapsed (zero-area) pieces such as lines and points cover no cell centre here.
-    ``check`` (bool per geometry, default all): which to test for validity; map polygons, already
-    validated (and repaired) once when the map was loaded, can skip the costly test.
+    (Map polygons, validated and split once when the map was loaded, do not come here: see
+    :func:`rasterise_layers`' ``valid``.)
     """
     parts = np.asarray(geoms, dtype=object).reshape(-1)
     labels = np.arange(len(parts)) if labels is None else np.asarray(labels, dtype=np.int64).reshape(-1)
     if parts.size == 0:
         return parts, labels
-    check = np.ones(len(parts), dtype=bool) if check is None else np.asarray(check, dtype=bool).reshape(-1)
-    invalid = np.zeros(len(parts), dtype=bool)
-    invalid[check] = ~shapely.is_valid(parts[check])
+    invalid = ~shapely.is_valid(parts)
     if invalid.any():
         parts = parts.copy()
         parts[invalid] = shapely.make_valid(parts[invalid])

@@ -68,10 +68,6 @@ def _kept_boxes(dataset, sample, min_visibility: int):
     return boxes, keep, [c for c, k in zip(boxes.category, keep, strict=True) if k]
 
 
-def _of_class(categories, name: str) -> np.ndarray:
-    return np.fromiter((c.startswith(BOX_CLASSES[name]) for c in categories), bool, len(categories))
-
-
 #: A code per box class (-1: none), and the code of each category name seen so far.
 BOX_CODES = {name: k for k, name in enumerate(BOX_CLASSES)}
 _CATEGORY_CODES: dict[str, int] = {}
@@ -147,12 +143,13 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
         boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
         corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep],
                                  lidar.global_from_ego())
+        box_class = _box_class_codes(categories)
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
     ego_xy = lidar.ego_translation[:2]
     patch = field.patch_polygon(*field.patch_of(ego_xy, yaw, grid))
     for name in classes:
         if name in BOX_CLASSES:
-            out[name] = field.box_grid(corners[_of_class(categories, name)], grid)
+            out[name] = field.box_grid(corners[box_class == BOX_CODES[name]], grid)
             continue
         # What the devkit iterates over: the whole layer in record order, the invalid polygons
         # skipped except in drivable_area; the STRtree only drops those that cannot meet the patch.
