@@ -291,6 +291,34 @@ def npz_bytes(arrays: dict) -> bytes:
     return buf.getvalue()
 
 
+def string_column(values):
+    """A pyarrow ``string`` array of ``values`` (str), built from buffers.
+
+    Equal to ``pa.array(values, pa.string())``, which however imports pandas (when installed) on its
+    first call, 0.2 s here: most of a writing stage's fixed cost. ``None`` (a null) takes pa.array."""
+    import pyarrow as pa
+
+    values = list(values)
+    if any(not isinstance(v, str) for v in values):
+        return pa.array(values, pa.string())
+    encoded = [v.encode("utf-8") for v in values]
+    offsets = np.zeros(len(encoded) + 1, dtype=np.int64)
+    np.cumsum([len(b) for b in encoded], out=offsets[1:])
+    if offsets[-1] >= 2**31:
+        raise LaptnetError("a shard's string column exceeds 2 GiB; use a smaller --shard-size")
+    data = b"".join(encoded)
+    return pa.Array.from_buffers(pa.string(), len(encoded), [None, pa.py_buffer(offsets.astype(np.int32)),
+                                                             pa.py_buffer(data)])
+
+
+def int64_column(values):
+    """A pyarrow ``int64`` array of ``values``, built from a buffer (no pandas import, see string_column)."""
+    import pyarrow as pa
+
+    data = np.ascontiguousarray(values, dtype="<i8").reshape(-1)
+    return pa.Array.from_buffers(pa.int64(), len(data), [None, pa.py_buffer(data.tobytes())])
+
+
 def fixed_binary_column(rows: np.ndarray):
     """A pyarrow ``binary`` array holding the bytes of each row of ``rows`` (N, ...), built from
     buffers without a row loop. Refuses more than 2 GiB, which ``binary`` (32-bit offsets) cannot hold."""

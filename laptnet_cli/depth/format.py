@@ -22,9 +22,11 @@ from laptnet_cli.preprocessing import ImagePreprocessing, check_factors
 from laptnet_cli.shards import (
     fixed_binary_column,
     fixed_binary_values,
+    int64_column,
     read_manifest,
     read_parquet_columns,
     stage_header,
+    string_column,
     verify_shards,
 )
 
@@ -51,9 +53,9 @@ def shard_table(tokens, maps_per_sample, n_points_per_sample, factors, cameras):
 
     n_cams = len(cameras)
     columns = {
-        "sample_token": pa.array(np.repeat(np.asarray(tokens, dtype=object), n_cams).tolist(), pa.string()),
-        "camera": pa.array(list(cameras) * len(tokens), pa.string()),
-        "n_points": pa.array(np.concatenate(n_points_per_sample) if tokens else np.zeros(0, np.int64), pa.int64()),
+        "sample_token": string_column(token for token in tokens for _ in range(n_cams)),
+        "camera": string_column(list(cameras) * len(tokens)),
+        "n_points": int64_column(np.concatenate(n_points_per_sample) if tokens else np.zeros(0, np.int64)),
     }
     for d in factors:
         if tokens:

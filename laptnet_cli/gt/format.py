@@ -29,9 +29,11 @@ from laptnet_cli.errors import LaptnetError
 from laptnet_cli.shards import (
     fixed_binary_column,
     fixed_binary_values,
+    int64_column,
     read_manifest,
     read_parquet_columns,
     stage_header,
+    string_column,
     verify_shards,
 )
 
@@ -109,7 +111,7 @@ def arrow_table(meta: dict, packed: dict, classes):
     import pyarrow as pa
 
     columns = {
-        name: pa.array(meta[name], type=pa.int64() if name == "timestamp" else pa.string()) for name in META_COLUMNS
+        name: int64_column(meta[name]) if name == "timestamp" else string_column(meta[name]) for name in META_COLUMNS
     }
     for name in classes:
         columns[name] = fixed_binary_column(packed[name])

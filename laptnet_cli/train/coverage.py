@@ -107,7 +107,7 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     import pyarrow as pa
 
     from laptnet_cli.runtime import progress_bar
-    from laptnet_cli.shards import fixed_binary_column
+    from laptnet_cli.shards import fixed_binary_column, string_column
     from laptnet_cli.train.evaluate import band_masks, band_name
 
     tokens = [t for keys in plan for t in keys]
@@ -133,7 +133,7 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
                     reached[d] += np.einsum("nhw,khw->nk", truth & (c > 0), regions)
                 done += 1
                 bar.update(task, advance=1, rate=f"{done / max(time.perf_counter() - start, 1e-9):.1f} samples/s")
-            table = {"sample_token": pa.array(plan[i], pa.string())}
+            table = {"sample_token": string_column(plan[i])}
             for d in factors:
                 table[f"count_{d}"] = fixed_binary_column(np.stack(counts[d]).astype("<u2"))
             writer.write_table(i, pa.table(table))
