@@ -94,6 +94,9 @@ def exact_uvz(pts, rows) -> np.ndarray:
 _CULL_REL = 1e-4
 #: Beyond this float32 products could overflow: such sweeps take the float64 reference.
 _CULL_MAX = 1e30
+#: Points per block of the float32 cull: its (4C, chunk) product then stays in cache (measured
+#: ~20 % faster than one product over the whole sweep; 4096 and 8192 alike).
+_CULL_CHUNK = 4096
 
 
 def _down(value: np.ndarray) -> np.ndarray:
@@ -108,10 +111,12 @@ def project_points_fast(points, cam_from_points, intrinsics, final_dim, min_dept
 
     1. A float32 cull: per camera the four planes ``U >= 0``, ``fW z - U > 0``, ``V >= 0``,
        ``fH z - V > 0`` through its centre, widened by ``_CULL_REL`` of the largest sum of
-       absolute terms, so that no point the reference keeps is lost; one float32 product
-       ``(4C, 4) @ (4, N)`` for all cameras. About one (point, camera) pair in ten survives.
-    2. The survivors of all cameras at once through :func:`exact_uvz`'s very operations (each
-       survivor with its camera's coefficients) and the reference's tests.
+       absolute terms, so that no point the reference keeps is lost; float32 products
+       ``(4C, 4) @ (4, chunk)`` for all cameras, block by block. About one (point, camera) pair
+       in ten survives.
+    2. The survivors through :func:`exact_uvz`'s very operations in float64, camera by camera
+       (its coefficients as (3, 1) columns: U, V and z in one pass), then the reference's tests
+       on all of them at once.
 
     Other dtypes, and sweeps whose coordinates could overflow the float32 bound, take the reference.
     """
@@ -135,24 +140,41 @@ def project_points_fast(points, cam_from_points, intrinsics, final_dim, min_dept
         order = np.argsort(p.cam, kind="stable")
         return Projected(p.cam[order], p.row[order], p.col[order], p.z[order])
 
-    # 1. cull: plane . [p 1] >= 0, with the plane's bias raised by the margin (and rounded up)
+    # 1. cull: plane . [p 1] >= 0, with the plane's bias raised by the margin (and rounded up);
+    # chunk by chunk, so that the (4C, chunk) product stays in cache
     u_row, v_row, z_row = rows[:, 0], rows[:, 1], rows[:, 2]
     planes = np.stack([u_row, f_w * z_row - u_row, v_row, f_h * z_row - v_row], axis=1)  # (C, 4, 4)
     m_u = _CULL_REL * (s_max[:, 0] + f_w * s_max[:, 2])
     m_v = _CULL_REL * (s_max[:, 1] + f_h * s_max[:, 2])
     weights = planes.astype(np.float32)
     weights[:, :, 3] = -_down(-(planes[:, :, 3] + np.stack([m_u, m_u, m_v, m_v], axis=1)))
-    passed = weights.reshape(-1, 4) @ xyz1 >= 0  # (4C, N)
-    flat = np.flatnonzero(np.logical_and.reduce(passed.reshape(n_cams, 4, n), axis=1))  # c * N + i
-    cam = flat // n  # sorted: by camera, then point
+    weights = weights.reshape(-1, 4)  # (4C, 4)
+    seen = np.empty((n_cams, n), dtype=bool)  # all four planes passed
+    for start in range(0, n, _CULL_CHUNK):
+        stop = min(start + _CULL_CHUNK, n)
+        passed = weights @ xyz1[:, start:stop] >= 0  # (4C, chunk)
+        np.logical_and.reduce(passed.reshape(n_cams, 4, stop - start), axis=1, out=seen[:, start:stop])
+    flat = np.flatnonzero(seen)  # c * N + i: by camera, then point
+    bounds = np.searchsorted(flat, np.arange(n_cams + 1) * n)  # camera c's survivors: flat[bounds[c]:bounds[c+1]]
+    cam = flat // n
 
-    # 2. the reference on the survivors: float64 coordinates, per survivor its camera's 12
-    # coefficients (array instead of scalar factors: the same IEEE operations)
-    x, y, z = np.take(xyz1[:3], flat - cam * n, axis=1).astype(np.float64)  # (3, M)
-    r = np.repeat(rows.reshape(n_cams, 12).T, np.bincount(cam, minlength=n_cams), axis=1)  # (12, M)
-    U = ((x * r[0] + y * r[1]) + z * r[2]) + r[3]
-    V = ((x * r[4] + y * r[5]) + z * r[6]) + r[7]
-    z = ((x * r[8] + y * r[9]) + z * r[10]) + r[11]
+    # 2. the reference on the survivors: float64 coordinates; per camera its (3, 1) coefficient
+    # columns times a coordinate row gives U, V, z at once, in exact_uvz's order of operations
+    pts = np.take(xyz1[:3], flat - cam * n, axis=1).astype(np.float64)  # (3, M) x, y, z
+    uvz = np.empty_like(pts)  # (3, M) U, V, z
+    term = np.empty_like(pts)
+    for c in range(n_cams):
+        s, e = bounds[c], bounds[c + 1]
+        if s == e:
+            continue
+        a, out, tmp = rows[c], uvz[:, s:e], term[:, s:e]  # (3, 4), (3, m), (3, m)
+        np.multiply(a[:, 0:1], pts[0, s:e], out=out)  # x a0
+        np.multiply(a[:, 1:2], pts[1, s:e], out=tmp)
+        out += tmp  # + y a1
+        np.multiply(a[:, 2:3], pts[2, s:e], out=tmp)
+        out += tmp  # + z a2
+        out += a[:, 3:4]  # + a3
+    U, V, z = uvz
     with np.errstate(divide="ignore", invalid="ignore"):
         u, v = U / z, V / z
     inside = (z > min_depth) & (u >= 0) & (u < f_w) & (v >= 0) & (v < f_h)
