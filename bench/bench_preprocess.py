@@ -15,7 +15,8 @@ Measures only, asserts nothing. On a nuScenes-format dataset (default: a generat
     ``np.minimum.at`` and a min-pool of kernel d;
   - GT: the devkit's ``NuScenesMap.get_map_mask`` for the map layers and, per box,
     ``Box`` + pyquaternion + ``cv2.fillPoly`` (Lift-Splat-Shoot's ``get_binimg``).
-- the ratios field / ours.
+- the ratios field / ours; last, the field's path once more with the glibc malloc settings our
+  commands use (``laptnet_cli.runtime.keep_freed_memory``), a like-for-like figure.
 
 The devkit (``pip install --no-deps nuscenes-devkit==1.2.0`` plus the test extra) must be installed.
 Usage: ``python bench/bench_preprocess.py [--scenes 10 --samples-per-scene 24] [--dataroot D --version V]``
@@ -138,6 +139,7 @@ def main() -> None:
 
     from nuscenes.nuscenes import NuScenes
 
+    from laptnet_cli import runtime
     from laptnet_cli.nuscenes import NuScenesDataset
 
     tmp_dir = tempfile.TemporaryDirectory(prefix="bench_preprocess_")
@@ -165,6 +167,7 @@ def main() -> None:
 
     trees = [("before", args.before)] if args.before else []
     trees.append(("now", None))
+    fields, ours = {}, {}
     for kind, label in (("depth", "precompute-depth"), ("gt", "gen-gt")):
         if args.only not in (None, kind):
             continue
@@ -187,6 +190,15 @@ def main() -> None:
         if args.before:
             line += f" | now / before: {best['before'] / best['now']:.2f}x faster"
         print(line)
+        fields[kind], ours[kind] = field, best["now"]
+    # Our commands set glibc's malloc thresholds (laptnet_cli.runtime.keep_freed_memory); the field's
+    # path above ran with the defaults, as its tools do. The same settings here, for a like-for-like
+    # figure (last: they cannot be undone in this process).
+    if runtime.keep_freed_memory():
+        for kind, field in fields.items():
+            tuned = min(field_marginal(field, tokens, 1) for _ in range(args.repeat))
+            label = "precompute-depth" if kind == "depth" else "gen-gt"
+            print(f"{label:17s} field's path, our malloc settings {tuned:6.2f} ms/sample ({tuned / ours[kind]:5.1f}x)")
     tmp_dir.cleanup()
 
 

@@ -213,6 +213,31 @@ def task_meter(label: str, total: int, console, enabled: bool = True):
             meter.stop()
 
 
+#: glibc malloc settings of the sharded stages (mallopt parameters M_MMAP_THRESHOLD, M_TRIM_THRESHOLD).
+MMAP_THRESHOLD = 32 << 20  # glibc's largest: blocks below it come from the heap, not from a fresh mmap
+TRIM_THRESHOLD = 128 << 20  # freed heap kept up to this much instead of going back to the kernel
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc reuse freed memory for the large numpy temporaries of a per-sample loop.
+
+    By default glibc serves blocks of 128 KiB and more (a sweep's coordinates, a batch of grids)
+    with a fresh ``mmap`` and unmaps them when freed, or trims them off the heap; each sample then
+    page-faults its temporaries in again, zero-filled by the kernel: 0.8 of 2.3 ms per sample of
+    precompute-depth here (bench/bench_preprocess.py). With these thresholds they come from the heap
+    and stay mapped: the process keeps up to ``TRIM_THRESHOLD`` of freed memory. Process-wide;
+    returns False (and changes nothing) where the C library has no ``mallopt`` (macOS, ...).
+    """
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    return bool(mallopt(m_mmap_threshold, MMAP_THRESHOLD)) and bool(mallopt(m_trim_threshold, TRIM_THRESHOLD))
+
+
 def chunk_size(tasks: int, workers: int) -> int:
     """Tasks per pool message: a few chunks per worker, at most 16 tasks each."""
     return max(1, min(16, tasks // (4 * workers)))
@@ -316,6 +341,7 @@ class Skipped:
 
 
 def _init_stage_worker(stage: ShardedStage, dataroot, version: str, on_error: str = "stop") -> None:
+    keep_freed_memory()  # spawned workers start with glibc's defaults (forked ones inherit the parent's)
     _STAGE.update(stage=stage, dataset=worker_dataset(_STAGE.get("dataset"), dataroot, version), on_error=on_error)
 
 
@@ -368,6 +394,7 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
     from rich.console import Console
 
     console = console or Console(stderr=True)
+    keep_freed_memory()
     dataset = load_dataset(dataroot, version, console, progress)
     samples = dataset.selected_samples(splits)
     header = stage.prepare(dataset, samples, splits)

@@ -157,3 +157,41 @@ def test_unreadable_header_counts_as_other_settings(tmp_path):
     with pytest.raises(LaptnetError, match="other settings"):
         ShardWriter(tmp_path / "out", HEADER, ".parquet", plan)
     assert ShardWriter(tmp_path / "out", HEADER, ".parquet", plan, overwrite=True).pending() == [0, 1, 2]
+
+
+def test_columns_from_buffers_equal_pyarrows_own_and_write_the_same_parquet(tmp_path):
+    """string_column / int64_column (built from buffers) against pa.array, value for value and as
+    Parquet bytes; nulls and non-ASCII strings included."""
+    from laptnet_cli.shards import int64_column, string_column
+
+    cases = [[], ["a"], ["", "ß-ü", "token" * 20, ""], ["x", None, "y"]]
+    for values in cases:
+        ours, theirs = string_column(values), pa.array(values, pa.string())
+        assert ours.type == pa.string() and ours.equals(theirs), values
+    ints = np.array([0, -1, 2**62, 7], dtype=np.int64)
+    assert int64_column(ints).equals(pa.array(ints.tolist(), pa.int64()))
+    assert int64_column(np.zeros(0, np.int64)).equals(pa.array([], pa.int64()))
+    for name, columns in (("ours", {"s": string_column(["a", "bc"]), "i": int64_column([3, 4])}),
+                          ("theirs", {"s": pa.array(["a", "bc"], pa.string()), "i": pa.array([3, 4], pa.int64())})):
+        pq.write_table(pa.table(columns), tmp_path / f"{name}.parquet", compression="zstd")
+    assert (tmp_path / "ours.parquet").read_bytes() == (tmp_path / "theirs.parquet").read_bytes()
+
+
+def test_writing_a_shard_does_not_import_pandas(tmp_path):
+    """pa.array imports pandas (when installed) on its first call, 0.2 s: the shard writers avoid it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from laptnet_cli.depth.format import shard_table\n"
+        "from laptnet_cli.gt.format import arrow_table, meta_columns, META_COLUMNS\n"
+        "import pyarrow.parquet as pq\n"
+        "t = shard_table(['t0'], [{16: np.zeros((6, 8, 22), np.float16)}], [np.arange(6)], (16,), 'ABCDEF')\n"
+        "row = {n: 5 if n == 'timestamp' else 'x' for n in META_COLUMNS}\n"
+        "g = arrow_table(meta_columns([row]), {'vehicle': np.zeros((1, 3), np.uint8)}, ['vehicle'])\n"
+        f"pq.write_table(t, {str(tmp_path / 'd.parquet')!r}); pq.write_table(g, {str(tmp_path / 'g.parquet')!r})\n"
+        "print('pandas' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
