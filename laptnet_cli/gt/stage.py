@@ -69,7 +69,7 @@ class GroundTruthStage(ShardedStage):
         """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
         samples = [dataset.sample(token) for token in tokens]
         grids = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule)
-        stacked = np.stack(grids).reshape(len(samples) * len(self.classes), -1)  # one packbits, one count
+        stacked = grids.reshape(len(samples) * len(self.classes), -1)  # (B, C, H, W), no copy: one packbits, one count
         packed = pack_grids(stacked).reshape(len(samples), len(self.classes), -1)
         positives = np.count_nonzero(stacked, axis=1).reshape(len(samples), len(self.classes))
         return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])

@@ -90,16 +90,16 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
 
 
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
-                raster_rule: str = "exact") -> list:
-    """Bool (C, H, W) grids of several samples, one per sample.
+                raster_rule: str = "exact") -> np.ndarray:
+    """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W).
 
     Exact rule: the polygons of all the samples go through one :func:`rasterise_layers` call (its
     fixed per-call cost, most of it for a single sample, is paid once per batch; cells do not
     depend on the batch).
     """
     if raster_rule == "field":
-        return [np.stack([g[name] for name in classes]) for g in
-                (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)]
+        return np.stack([np.stack([g[name] for name in classes]) for g in
+                         (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
     layers, quads, valid = [], [], []
     for sample in samples:
         sample_layers, sample_quads = _exact_inputs(dataset, sample, classes, grid, min_visibility)
@@ -108,7 +108,7 @@ def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int
         # Map polygons were validated (invalid ones repaired) when the map was loaded.
         valid += [name not in BOX_CLASSES for name in classes]
     out = rasterise_layers(layers, grid, valid, quads)  # (B * C, H, W)
-    return list(out.reshape(len(samples), len(classes), grid.H, grid.W))
+    return out.reshape(len(samples), len(classes), grid.H, grid.W)
 
 
 def _exact_inputs(dataset, sample, classes, grid: GridConfig, min_visibility: int) -> tuple:
