@@ -457,3 +457,19 @@ def test_gt_of_a_batch_equals_each_sample_alone(world):
             alone = sample_grids(ds, sample, DEFAULT_CLASSES, GridConfig(), raster_rule=rule)
             for k, name in enumerate(DEFAULT_CLASSES):
                 np.testing.assert_array_equal(grids[k], alone[name], err_msg=f"{rule} {sample.token} {name}")
+
+
+@pytest.mark.parametrize("popcount", [True, False])
+def test_packed_positives_count_the_cells_of_each_grid(popcount, monkeypatch):
+    """Positives counted on packed bytes equal the True cells of the unpacked grids, padding bits
+    (H * W not a multiple of 8) included, with numpy's popcount and with the byte table."""
+    from laptnet_cli.gt.format import pack_grids, packed_positives
+
+    if not popcount:
+        monkeypatch.delattr(np, "bitwise_count", raising=False)
+    rng = np.random.default_rng(3)
+    for shape in ((7, 5, 3), (4, 200, 200), (1, 1, 1), (0, 4, 4)):
+        grids = rng.random(shape) < rng.uniform(0, 1)
+        got = packed_positives(pack_grids(grids))
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, [int(g.sum()) for g in grids])

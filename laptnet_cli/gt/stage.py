@@ -20,6 +20,7 @@ from laptnet_cli.gt.format import (
     meta_row,
     pack_grids,
     packed_bytes,
+    packed_positives,
     shard_positives,
     write_shard,
 )
@@ -69,9 +70,9 @@ class GroundTruthStage(ShardedStage):
         """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
         samples = [dataset.sample(token) for token in tokens]
         grids = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule)
-        stacked = grids.reshape(len(samples) * len(self.classes), -1)  # (B, C, H, W), no copy: one packbits, one count
-        packed = pack_grids(stacked).reshape(len(samples), len(self.classes), -1)
-        positives = np.count_nonzero(stacked, axis=1).reshape(len(samples), len(self.classes))
+        packed = pack_grids(grids.reshape(len(samples) * len(self.classes), -1))  # (B * C, nbytes): one packbits
+        positives = packed_positives(packed).reshape(len(samples), len(self.classes))
+        packed = packed.reshape(len(samples), len(self.classes), -1)
         return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])
                 for k, sample in enumerate(samples)]
 
