@@ -237,3 +237,14 @@ def test_fast_projection_falls_back_on_non_finite_or_huge_points():
     fast = project_points_fast(pts, np.eye(4)[None], K[None], FINAL)
     for a, b in zip(_sorted(ref), _sorted(fast), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_camera_counts_equal_bincount_sorted_or_not():
+    from laptnet_cli.depth.pooling import camera_counts
+
+    rng = np.random.default_rng(5)
+    for cam in (np.zeros(0, np.int64), np.array([2]), np.sort(rng.integers(0, 6, 500)), rng.integers(0, 6, 500),
+                np.array([0, 0, 5, 5]), np.array([3, 1])):
+        got = camera_counts(cam, 6)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, np.bincount(cam, minlength=6))

@@ -112,6 +112,13 @@ def test_lidar_file_validation(tmp_path):
     write_points(nan, [[1, np.nan, 3, 4, 5]])
     with pytest.raises(LaptnetError, match="non-finite"):
         load_lidar_points(nan)
+    for bad in ([[1, 2, np.inf, 4, 5], [0, 0, 0, 0, 0]], [[1, 2, 3, 4, 5], [0, -np.inf, 0, 0, 0]],
+                [[3e38, -3e38, 1, 2, 3], [0, 0, 0, np.nan, np.inf]]):
+        write_points(nan, bad)
+        with pytest.raises(LaptnetError, match=r"1 points with non-finite"):
+            load_lidar_points(nan)
+    write_points(good, [[3e38, -3e38, 0, 0, 0]])  # huge but finite: accepted
+    assert load_lidar_points(good).shape == (1, 5)
     with pytest.raises(LaptnetError, match="LiDAR file missing"):
         load_lidar_points(tmp_path / "none.pcd.bin")
 

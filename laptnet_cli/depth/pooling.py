@@ -224,4 +224,12 @@ def depth_maps(sweeps, cam_from_global, intrinsics, final_dim, factors, min_dept
         empty = np.zeros(0, dtype=np.int64)
         proj = Projected(empty, empty, empty, np.zeros(0))
     maps = pool_min_depth(proj, n_cams, final_dim, factors)
-    return maps, np.bincount(proj.cam, minlength=n_cams).astype(np.int64)
+    return maps, sum(camera_counts(p.cam, n_cams) for p in parts) if parts else np.zeros(n_cams, dtype=np.int64)
+
+
+def camera_counts(cam: np.ndarray, n_cams: int) -> np.ndarray:
+    """int64 (n_cams,): points per camera; by binary search when ``cam`` is sorted (the fast path's
+    order), which costs a fraction of ``np.bincount``."""
+    if len(cam) and not (cam[1:] >= cam[:-1]).all():
+        return np.bincount(cam, minlength=n_cams).astype(np.int64)
+    return np.diff(np.searchsorted(cam, np.arange(n_cams + 1))).astype(np.int64)

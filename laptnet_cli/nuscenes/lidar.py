@@ -47,7 +47,8 @@ def load_lidar_points(path) -> np.ndarray:
                 got += n
         except OSError as exc:
             raise LaptnetError(f"{path}: cannot read ({exc.strerror})") from None
-    if not np.isfinite(points).all():
+    # max and min are NaN or infinite exactly when some value is (one pass each, no bool array)
+    if not (np.isfinite(points.max(initial=0.0)) and np.isfinite(points.min(initial=0.0))):
         bad = int((~np.isfinite(points)).any(axis=1).sum())
         raise LaptnetError(f"{path}: {bad} points with non-finite values")
     return points.astype(np.float32, copy=False)  # native byte order (a copy only on big-endian machines)
