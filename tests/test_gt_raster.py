@@ -251,3 +251,26 @@ def test_box_quads_equal_the_shapely_path_and_brute_force():
         np.testing.assert_array_equal(got[0] | got[1], want, err_msg=f"case {case}")
         np.testing.assert_array_equal(got[0], rasterise(polys[:split], DEFAULT), err_msg=f"case {case}")
         np.testing.assert_array_equal(want, brute_fast(polys, DEFAULT), err_msg=f"case {case}")
+
+
+def test_box_footprints_of_several_samples_equal_each_sample_alone_bit_for_bit():
+    """gen-gt computes the footprints of a batch's boxes at once (``counts`` per sample, a frame
+    each): every corner equals the one-sample call's, to the bit, whatever the batch around it."""
+    from laptnet_cli.geometry import quaternion_from_yaw, rigid_transform
+
+    rng = np.random.default_rng(11)
+    counts = [0, 1, 5, 0, 37, 2, 78]
+    frames = [rigid_transform(quaternion_from_yaw(rng.uniform(-np.pi, np.pi)), rng.uniform(-2000, 2000, 3))
+              for _ in counts]
+    n = sum(counts)
+    translation = np.repeat([f[:3, 3] for f in frames], counts, axis=0) + rng.normal(size=(n, 3)) * 30
+    size = rng.uniform(0.3, 12, (n, 3))
+    rotation = rng.normal(size=(n, 4))
+    together = box_footprints(translation, size, rotation, frames, counts)
+    start = 0
+    for frame, count in zip(frames, counts, strict=True):
+        alone = box_footprints(translation[start:start + count], size[start:start + count],
+                               rotation[start:start + count], frame)
+        assert alone.tobytes() == together[start:start + count].tobytes()
+        start += count
+    assert box_footprints(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), frames[:2], [0, 0]).shape == (0, 4, 2)

@@ -99,6 +99,7 @@ def test_query_equals_brute_force_scan_on_random_maps(tmp_path):
     b.add("walkway", polys)
     m = MapExpansion(b.write(tmp_path / "m.json"))
     stored = m.polygons("walkway")
+    patches, expected_all = [], []
     for _ in range(60):
         c = rng.uniform(0, 2000, 2)
         patch = shapely.affinity.rotate(box(c[0] - 50, c[1] - 50, c[0] + 50, c[1] + 50), rng.uniform(0, 180),
@@ -106,6 +107,13 @@ def test_query_equals_brute_force_scan_on_random_maps(tmp_path):
         expected = [p for p in stored if p.intersects(patch)]
         got = m.query("walkway", patch)
         assert [p.wkb for p in got] == [p.wkb for p in expected]
+        patches.append(patch)
+        expected_all.append(expected)
+    # several patches in one STRtree call: each one's polygons, in layer order (an empty one too)
+    patches.append(box(-900, -900, -800, -800))
+    expected_all.append([])
+    got_all = m.query_many("walkway", patches)
+    assert [[p.wkb for p in got] for got in got_all] == [[p.wkb for p in exp] for exp in expected_all]
 
 
 def test_bad_map_files(tmp_path):

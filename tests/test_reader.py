@@ -75,6 +75,13 @@ def test_annotations_as_columns(root):
     assert boxes.visibility.tolist() == [4, 0]  # '' counts as 0
     assert np.allclose(boxes.size[0], [2, 4, 1.5])
     assert len(ds.annotations("scene-0001_k1")) == 0
+    # box_columns: the same boxes as arrays, categories as indices into category_names
+    translation, size, rotation, visibility, category = ds.box_columns("scene-0001_k0")
+    for ours, theirs in ((translation, boxes.translation), (size, boxes.size), (rotation, boxes.rotation),
+                         (visibility, boxes.visibility)):
+        assert ours.tobytes() == theirs.tobytes()
+    assert [ds.category_names()[k] for k in category] == boxes.category
+    assert all(len(c) == 0 for c in ds.box_columns("scene-0001_k1"))
 
 
 def test_bev_frame_is_heading_only_lidar_ego_pose(root):

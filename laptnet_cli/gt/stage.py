@@ -54,6 +54,7 @@ class GroundTruthStage(ShardedStage):
     def prepare(self, dataset, samples, splits) -> dict:
         dataset.require_key_frames(samples, (LIDAR_CHANNEL,), "the grid frame is its ego pose")
         self.repaired = prepare_map_layers(dataset, samples, self.classes, self.raster_rule)  # before workers fork
+        dataset.category_names()  # derived once here, inherited by forked workers
         self.positives = np.zeros(len(self.classes), dtype=np.int64)
         # The key only for the field rule: exact outputs stay byte-identical; readers take a missing key as exact.
         extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None

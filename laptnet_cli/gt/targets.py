@@ -17,17 +17,21 @@ from laptnet_cli.gt.raster import rasterise_layers
 _BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
 
 
-def box_footprints(translation, size, rotation, global_from_bev) -> np.ndarray:
+def box_footprints(translation, size, rotation, global_from_bev, counts=None) -> np.ndarray:
     """(N, 4, 2) grid-frame x-y of the bottom corners of 3D boxes given in the global frame.
 
     ``size`` is nuScenes' ``[width, length, height]`` (length along the box's x, its heading);
     ``rotation`` (N, 4) wxyz; ``global_from_bev`` the grid frame (:func:`laptnet_cli.frames.global_from_grid`).
     Float64 throughout, and the ego position is subtracted before any rotation, so that
-    thousands-of-metres global coordinates cost no precision.
+    thousands-of-metres global coordinates cost no precision. Several samples at once: ``counts``
+    boxes of each, ``global_from_bev`` a list of their frames (the same operations per box).
     """
     translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
     size = np.asarray(size, dtype=np.float64).reshape(-1, 3)
     n = len(translation)
+    mats = [np.asarray(global_from_bev, dtype=np.float64)] if counts is None else \
+        [np.asarray(m, dtype=np.float64) for m in global_from_bev]
+    counts = np.array([n] if counts is None else counts, dtype=np.int64)
     if n == 0:
         return np.zeros((0, 4, 2))
     local = np.empty((n, 4, 3))
@@ -35,10 +39,15 @@ def box_footprints(translation, size, rotation, global_from_bev) -> np.ndarray:
     local[:, :, 1] = _BOTTOM_CORNERS[None, :, 1] * size[:, None, 0]
     local[:, :, 2] = -0.5 * size[:, None, 2]
     rot = quaternion_to_rotation(np.asarray(rotation, dtype=np.float64).reshape(-1, 4))
-    mat = np.asarray(global_from_bev, dtype=np.float64)
-    # global axes, ego origin; then R^T (p - t), x-y rows only
-    relative = np.einsum("nij,nkj->nki", rot, local) + (translation - mat[:3, 3])[:, None, :]
-    return relative @ mat[:3, :2]
+    origin = np.repeat(np.stack([m[:3, 3] for m in mats]), counts, axis=0)  # each box's ego position
+    # global axes, ego origin; then R^T (p - t), x-y rows only, sample by sample
+    relative = np.einsum("nij,nkj->nki", rot, local) + (translation - origin)[:, None, :]
+    out = np.empty((n, 4, 2))
+    stops = np.cumsum(counts)
+    for mat, stop, count in zip(mats, stops, counts, strict=True):
+        if count:
+            out[stop - count:stop] = relative[stop - count:stop] @ mat[:3, :2]
+    return out
 
 
 def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
@@ -54,7 +63,12 @@ def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridC
 
     ``patch``: the grid's query rectangle (:func:`_grid_patch`), when the caller has it already."""
     candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev) if patch is None else patch)
-    if not candidates:
+    return _moved_to_grid(candidates, global_from_bev)
+
+
+def _moved_to_grid(candidates, global_from_bev) -> np.ndarray:
+    """Map polygons (global metres) moved into a grid frame, float64, all coordinates in one call."""
+    if not len(candidates):
         return np.zeros(0, dtype=object)
     mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
     rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
@@ -100,37 +114,48 @@ def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int
     if raster_rule == "field":
         return np.stack([np.stack([g[name] for name in classes]) for g in
                          (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
-    layers, quads, valid = [], [], []
-    for sample in samples:
-        sample_layers, sample_quads = _exact_inputs(dataset, sample, classes, grid, min_visibility)
-        layers += sample_layers
-        quads += sample_quads
-        # Map polygons were validated (invalid ones repaired) when the map was loaded.
-        valid += [name not in BOX_CLASSES for name in classes]
+    layers, quads = _batch_inputs(dataset, samples, classes, grid, min_visibility)
+    valid = [name not in BOX_CLASSES for name in classes] * len(samples)  # map polygons: repaired on loading
     out = rasterise_layers(layers, grid, valid, quads)  # (B * C, H, W)
     return out.reshape(len(samples), len(classes), grid.H, grid.W)
 
 
-def _exact_inputs(dataset, sample, classes, grid: GridConfig, min_visibility: int) -> tuple:
-    """Per class of one sample: its map polygons and its box footprints (corner arrays), grid frame."""
-    global_from_bev = global_from_grid(dataset, sample.token)
-    layers, quads = [], []
+def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
+    """Per sample and class (sample-major): its map polygons and its box footprints (corner arrays),
+    grid frame. Batched where the result per sample cannot change: one footprint computation for
+    all boxes, one STRtree query per layer and location."""
+    frames = [global_from_grid(dataset, s.token) for s in samples]
+    n_classes = len(classes)
+    layers = [np.zeros(0, dtype=object)] * (len(samples) * n_classes)
+    quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
-        boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
-        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep], global_from_bev)
-        box_class = _box_class_codes(categories)
-    map_classes = [c for c in classes if c not in BOX_CLASSES]
+        class_of = _box_class_codes(dataset.category_names())  # per distinct category name
+        columns = [dataset.box_columns(s.token) for s in samples]
+        keep = [vis >= min_visibility for _, _, _, vis, _ in columns]
+        counts = [int(k.sum()) for k in keep]
+        kept = [np.concatenate([col[j][k] for col, k in zip(columns, keep, strict=True)]) for j in (0, 1, 2, 4)]
+        translation, size, rotation, category = kept
+        corners = box_footprints(translation, size, rotation, frames, counts)
+        box_class = class_of[category] if len(category) else np.zeros(0, dtype=np.int64)
+        stops = np.cumsum(counts)
+        for b, (stop, count) in enumerate(zip(stops, counts, strict=True)):
+            mine, codes = corners[stop - count:stop], box_class[stop - count:stop]
+            for c, name in enumerate(classes):
+                if name in BOX_CLASSES:  # corner arrays: the rasteriser needs no shapely for them
+                    quads[b * n_classes + c] = mine[codes == BOX_CODES[name]]
+    map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
     if map_classes:
-        expansion = dataset.map(sample.location)
-        patch = _grid_patch(grid, global_from_bev)
-    for name in classes:
-        if name in BOX_CLASSES:  # footprints as corner arrays: the rasteriser needs no shapely for them
-            layers.append(np.zeros(0, dtype=object))
-            quads.append(corners[box_class == BOX_CODES[name]])
-        else:
-            layers.append(map_polygons_in_grid(expansion, name, global_from_bev, grid, patch))
-            quads.append(np.zeros((0, 4, 2)))
+        patches = [_grid_patch(grid, f) for f in frames]
+        by_location: dict[str, list[int]] = {}
+        for b, sample in enumerate(samples):
+            by_location.setdefault(sample.location, []).append(b)
+        for location, members in by_location.items():
+            expansion = dataset.map(location)
+            for c, name in map_classes:
+                found = expansion.query_many(name, [patches[b] for b in members])
+                for b, candidates in zip(members, found, strict=True):
+                    layers[b * n_classes + c] = _moved_to_grid(candidates, frames[b])
     return layers, quads
 
 

@@ -125,9 +125,16 @@ class MapExpansion:
 
     def query(self, layer: str, geometry) -> list:
         """The polygons of ``layer`` that intersect ``geometry`` (global metres), via the STRtree."""
+        return self.query_many(layer, [geometry])[0]
+
+    def query_many(self, layer: str, geometries) -> list:
+        """:meth:`query` of each geometry, in one STRtree call: per geometry its polygons, in layer order."""
         polygons, tree = self._layer(layer)
-        index = tree.query(geometry, predicate="intersects")
-        return [polygons[i] for i in np.sort(index)]
+        which, index = tree.query(np.asarray(geometries, dtype=object).reshape(-1), predicate="intersects")
+        order = np.lexsort((index, which))  # by geometry, then layer order
+        which, index = which[order], index[order]
+        bounds = np.searchsorted(which, np.arange(len(geometries) + 1))
+        return [[polygons[i] for i in index[bounds[k]:bounds[k + 1]]] for k in range(len(geometries))]
 
     @property
     def bounds(self) -> tuple:

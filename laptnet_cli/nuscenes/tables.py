@@ -225,7 +225,8 @@ class NuScenesDataset:
         self._on_table = None
         self.load_seconds = time.perf_counter() - start
 
-    _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir", "_on_table")
+    _NOT_CACHED = ("_maps", "from_cache", "load_seconds", "dataroot", "version", "version_dir", "_on_table",
+                   "_category_index")
     #: What the index is: every attribute the loading steps set, with its type. A cache file must hold
     #: exactly these (anything else is a damaged or foreign pickle: a miss, never a crash later).
     _CACHED = {
@@ -515,6 +516,27 @@ class NuScenesDataset:
             for channel in channels:
                 if channel not in sample.data:
                     raise _no_key_frame(sample, channel, why)
+
+    def box_columns(self, sample_token: str) -> tuple:
+        """``(translation, size, rotation, visibility, category)`` of a sample's boxes as arrays, in
+        :meth:`annotations` order; ``category`` indexes :meth:`category_names`. What gen-gt needs,
+        without the per-box lists of :meth:`annotations`."""
+        idx = self._ann_by_sample.get(sample_token, np.zeros(0, dtype=np.int64))
+        return (self._ann_translation[idx], self._ann_size[idx], self._ann_rotation[idx], self._ann_visibility[idx],
+                self._category_codes()[1][idx])
+
+    def category_names(self) -> list[str]:
+        """The distinct category names of the annotations (first-seen order): what :meth:`box_columns`
+        indexes. Derived once (0.1 s per million annotations); call it before forking workers."""
+        return self._category_codes()[0]
+
+    def _category_codes(self) -> tuple:
+        if "_category_index" not in self.__dict__:  # derived from the cached lists, not cached itself
+            codes: dict[str, int] = {}
+            index = np.fromiter((codes.setdefault(c, len(codes)) for c in self._ann_category), np.int64,
+                                len(self._ann_category))
+            self._category_index = (list(codes), index)
+        return self._category_index
 
     def annotations(self, sample_token: str) -> Boxes:
         idx = self._ann_by_sample.get(sample_token, np.zeros(0, dtype=np.int64))
