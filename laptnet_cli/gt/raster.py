@@ -41,6 +41,13 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return which, lo[which] + offset
 
 
+def _flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The integers of every range ``[lo, hi)`` (empty where ``hi <= lo``), concatenated: what
+    :func:`_ranges` gives as ``lo[which] + offset``, in three passes instead of eight."""
+    n = np.maximum(hi - lo, 0)
+    return np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+
+
 def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
     """The non-empty Polygon parts of geometries (multi-parts and collections flattened), each
     with the label of the geometry it came from (default: its index).
@@ -264,8 +271,7 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     js = np.maximum(np.floor(ua + band) + 1, 0).astype(np.int64)
     je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64) + 1
     base = (part_layer[pkey // H] * H + pkey % H) * W
-    which, cols = _ranges(js, je)
-    flat[base[which] + cols] = True
+    flat[_flat_ranges(base + js, base + je)] = True
 
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
