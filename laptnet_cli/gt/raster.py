@@ -235,8 +235,8 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
     vx = np.concatenate([p1[mid, 0], p2[mid, 0]])
     vpart_of = np.concatenate([edge_part[mid], edge_part[mid]])
-    which, vrows = _ranges(np.searchsorted(xs, vx - tol, "left"), np.searchsorted(xs, vx + tol, "right"))
-    vkeys = np.unique(vpart_of[which] * H + vrows)
+    vkeys = np.unique(_flat_ranges(vpart_of * H + np.searchsorted(xs, vx - tol, "left"),
+                                   vpart_of * H + np.searchsorted(xs, vx + tol, "right")))
 
     # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
     mid_idx = np.flatnonzero(mid)
@@ -276,18 +276,15 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
     chi = np.minimum(np.floor(u + band), W - 1).astype(np.int64) + 1
-    which, cj = _ranges(clo, chi)
-    ukeys, uj = [keys[which]], [cj]
+    ucells = [_flat_ranges(keys * W + clo, keys * W + chi)]  # (part * H + row) * W + j
     if vkeys.size:
         vpart = vkeys // H
         blo = np.maximum(np.ceil((bounds[vpart, 1] - y0) / dy - 0.5 - band), 0).astype(np.int64)
         bhi = np.minimum(np.floor((bounds[vpart, 3] - y0) / dy - 0.5 + band), W - 1).astype(np.int64) + 1
-        which, vj = _ranges(blo, bhi)
-        ukeys.append(vkeys[which])
-        uj.append(vj)
-    ukeys, uj = np.concatenate(ukeys), np.concatenate(uj)
-    if ukeys.size:
-        cells = np.unique(ukeys.astype(np.int64) * W + uj)  # (part * H + row) * W + j
+        ucells.append(_flat_ranges(vkeys * W + blo, vkeys * W + bhi))
+    ucells = np.concatenate(ucells)
+    if ucells.size:
+        cells = np.unique(ucells)  # (part * H + row) * W + j
         part, rest = np.divmod(cells, H * W)
         row, col = np.divmod(rest, W)
         hit = exact(part, xs[row], ys[col])
