@@ -285,3 +285,16 @@ def test_flat_ranges_concatenate_the_ranges():
     expected = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)] + [np.zeros(0, np.int64)])
     np.testing.assert_array_equal(_flat_ranges(lo, hi), expected)
     assert _flat_ranges(np.zeros(0, np.int64), np.zeros(0, np.int64)).size == 0
+
+
+def test_sorted_groups_equal_lexsort():
+    from laptnet_cli.gt.raster import _sorted_groups
+
+    rng = np.random.default_rng(4)
+    for n, n_keys in ((0, 1), (1, 1), (2, 1), (500, 40), (3000, 1500), (3000, 3)):
+        keys = rng.integers(0, n_keys, n)
+        u = rng.choice([rng.uniform(-2, 300), 1.5, -2.0], n) if n else np.zeros(0)  # ties included
+        order = np.lexsort((u, keys))
+        got_keys, got_u = _sorted_groups(keys.copy(), u.copy())
+        np.testing.assert_array_equal(got_keys, keys[order])
+        np.testing.assert_array_equal(got_u, u[order])

@@ -192,6 +192,26 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
     return out
 
 
+def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``keys`` and ``u`` ordered by key, then by u within a key: ``np.lexsort((u, keys))``'s order
+    up to ties. One stable sort of the keys (runs of them come ordered already: edge by edge, row
+    by row); most groups are pairs, ordered by a swap; the larger ones get a lexsort of their own."""
+    order = np.argsort(keys, kind="stable")
+    keys, u = keys[order], u[order]
+    if not keys.size:
+        return keys, u
+    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+    count = np.diff(np.append(starts, len(keys)))
+    first = starts[count == 2]
+    swap = first[u[first] > u[first + 1]]
+    u[swap], u[swap + 1] = u[swap + 1], u[swap].copy()
+    big = count > 2
+    if big.any():
+        idx = _flat_ranges(starts[big], starts[big] + count[big])
+        u[idx] = u[idx][np.lexsort((u[idx], keys[idx]))]
+    return keys, u
+
+
 def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, grid: GridConfig) -> None:
     """The even-odd scanline over the grid rows for parts given as edges ``p1 -> p2`` of part
     ``edge_part`` (bounds (P, 4), layer per part); ``exact(part, x, y)`` decides the cells within the
@@ -239,21 +259,22 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
                                    vpart_of * H + np.searchsorted(xs, vx + tol, "right")))
 
     # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
-    mid_idx = np.flatnonzero(mid)
-    which, rows = _ranges(r0[mid_idx], r1[mid_idx])
-    edge = mid_idx[which]
-    a, b = p1[edge], p2[edge]
-    ycross = a[:, 1] + (xs[rows] - a[:, 0]) * ((b[:, 1] - a[:, 1]) / (b[:, 0] - a[:, 0]))
+    # Per edge its slope (only edges that cross a centre line: none is vertical), per crossing
+    # y1 + (x - x1) * slope: the same operations as computing the slope per crossing.
+    active = np.flatnonzero(mid & (r1 > r0))
+    x1, y1 = p1[active, 0], p1[active, 1]
+    slope = (p2[active, 1] - y1) / (p2[active, 0] - x1)
+    which, rows = _ranges(r0[active], r1[active])
+    ycross = y1[which] + (xs[rows] - x1[which]) * slope[which]
     u = (ycross - y0) / dy - 0.5  # crossing position in units of j (cell centres at integers)
-    keys = edge_part[edge] * H + rows  # (part, row) groups
+    keys = edge_part[active][which] * H + rows  # (part, row) groups
     if virtual_keys:
         keys = np.concatenate([keys] + virtual_keys)
         u = np.concatenate([u] + virtual_u)
     if vkeys.size:
         keep = ~np.isin(keys, vkeys)
         keys, u = keys[keep], u[keep]
-    order = np.lexsort((u, keys))
-    keys, u = keys[order], u[order]
+    keys, u = _sorted_groups(keys, u)
     # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
     if keys.size:
         starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
