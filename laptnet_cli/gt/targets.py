@@ -58,14 +58,6 @@ def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
     return shapely.Polygon(transform_points(global_from_bev, corners)[:, :2])
 
 
-def map_polygons_in_grid(map_expansion, layer: str, global_from_bev, grid: GridConfig, patch=None) -> np.ndarray:
-    """The polygons of ``layer`` near the ego (STRtree query), moved into the grid frame in float64.
-
-    ``patch``: the grid's query rectangle (:func:`_grid_patch`), when the caller has it already."""
-    candidates = map_expansion.query(layer, _grid_patch(grid, global_from_bev) if patch is None else patch)
-    return _moved_to_grid(candidates, global_from_bev)
-
-
 def _moved_to_grid(candidates, global_from_bev) -> np.ndarray:
     """Map polygons (global metres) moved into a grid frame, float64, all coordinates in one call."""
     if not len(candidates):
