@@ -255,8 +255,11 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
     vx = np.concatenate([p1[mid, 0], p2[mid, 0]])
     vpart_of = np.concatenate([edge_part[mid], edge_part[mid]])
-    vkeys = np.unique(_flat_ranges(vpart_of * H + np.searchsorted(xs, vx - tol, "left"),
-                                   vpart_of * H + np.searchsorted(xs, vx + tol, "right")))
+    lo = np.searchsorted(xs, vx - tol, "left")  # the rows r with vx - tol <= xs[r] <= vx + tol: lo ..
+    on = np.flatnonzero(xs[np.minimum(lo, H - 1)] <= vx + tol)  # .. if any (rare): only those searched on
+    on = on[lo[on] < H]
+    vkeys = np.unique(_flat_ranges(vpart_of[on] * H + lo[on],
+                                   vpart_of[on] * H + np.searchsorted(xs, vx[on] + tol, "right")))
 
     # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
     # Per edge its slope (only edges that cross a centre line: none is vertical), per crossing

@@ -50,12 +50,13 @@ def box_footprints(translation, size, rotation, global_from_bev, counts=None) ->
     return out
 
 
-def _grid_patch(grid: GridConfig, global_from_bev) -> shapely.Polygon:
-    """The grid's rectangle (one cell wider on each side) in global metres, for the map's STRtree query."""
+def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
+    """Per grid frame, the grid's rectangle (one cell wider on each side) in global metres, for the
+    map's STRtree query: (B,) shapely Polygons, made in one call."""
     x0, x1, dx = grid.xbound
     y0, y1, dy = grid.ybound
     corners = np.array([[x0 - dx, y0 - dy, 0], [x1 + dx, y0 - dy, 0], [x1 + dx, y1 + dy, 0], [x0 - dx, y1 + dy, 0]])
-    return shapely.Polygon(transform_points(global_from_bev, corners)[:, :2])
+    return shapely.polygons(np.stack([transform_points(f, corners)[:, :2] for f in frames]).reshape(-1, 4, 2))
 
 
 def _moved_to_grid(candidates, global_from_bev) -> np.ndarray:
@@ -138,7 +139,7 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
                     quads[b * n_classes + c] = mine[codes == BOX_CODES[name]]
     map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
     if map_classes:
-        patches = [_grid_patch(grid, f) for f in frames]
+        patches = _grid_patches(grid, frames)
         by_location: dict[str, list[int]] = {}
         for b, sample in enumerate(samples):
             by_location.setdefault(sample.location, []).append(b)
