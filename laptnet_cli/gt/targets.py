@@ -68,11 +68,13 @@ def _moved_to_grid(candidates, global_from_bev) -> np.ndarray:
     return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: (xy - origin) @ rot)  # R^T (p - t)
 
 
-def _kept_boxes(dataset, sample, min_visibility: int):
-    """The sample's boxes with ``visibility >= min_visibility``, and their categories."""
-    boxes = dataset.annotations(sample.token)
-    keep = np.asarray(boxes.visibility) >= min_visibility
-    return boxes, keep, [c for c, k in zip(boxes.category, keep, strict=True) if k]
+def _kept_boxes(dataset, sample, min_visibility: int) -> tuple:
+    """The sample's boxes with ``visibility >= min_visibility``, in annotation order: translation,
+    size, rotation (arrays) and the box class code of each (:data:`BOX_CODES`, -1 for none)."""
+    translation, size, rotation, visibility, category = dataset.box_columns(sample.token)
+    keep = visibility >= min_visibility
+    class_of = _box_class_codes(dataset.category_names())  # per distinct category name
+    return translation[keep], size[keep], rotation[keep], class_of[category[keep]]
 
 
 #: A code per box class (-1: none), and the code of each category name seen so far.
@@ -123,14 +125,10 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
     quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
-        class_of = _box_class_codes(dataset.category_names())  # per distinct category name
-        columns = [dataset.box_columns(s.token) for s in samples]
-        keep = [vis >= min_visibility for _, _, _, vis, _ in columns]
-        counts = [int(k.sum()) for k in keep]
-        kept = [np.concatenate([col[j][k] for col, k in zip(columns, keep, strict=True)]) for j in (0, 1, 2, 4)]
-        translation, size, rotation, category = kept
+        kept = [_kept_boxes(dataset, s, min_visibility) for s in samples]
+        counts = [len(k[3]) for k in kept]
+        translation, size, rotation, box_class = (np.concatenate(column) for column in zip(*kept, strict=True))
         corners = box_footprints(translation, size, rotation, frames, counts)
-        box_class = class_of[category] if len(category) else np.zeros(0, dtype=np.int64)
         stops = np.cumsum(counts)
         for b, (stop, count) in enumerate(zip(stops, counts, strict=True)):
             mine, codes = corners[stop - count:stop], box_class[stop - count:stop]
@@ -158,10 +156,8 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
     lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
     out = {}
     if any(name in BOX_CLASSES for name in classes):
-        boxes, keep, categories = _kept_boxes(dataset, sample, min_visibility)
-        corners = box_footprints(boxes.translation[keep], boxes.size[keep], boxes.rotation[keep],
-                                 lidar.global_from_ego())
-        box_class = _box_class_codes(categories)
+        translation, size, rotation, box_class = _kept_boxes(dataset, sample, min_visibility)
+        corners = box_footprints(translation, size, rotation, lidar.global_from_ego())
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
     ego_xy = lidar.ego_translation[:2]
     patch = field.patch_polygon(*field.patch_of(ego_xy, yaw, grid))
