@@ -190,15 +190,14 @@ def main() -> None:
         if args.before:
             line += f" | now / before: {best['before'] / best['now']:.2f}x faster"
         print(line)
-        fields[kind], ours[kind] = field, best["now"]
+        fields[label], ours[label] = field, best["now"]
     # Our commands set glibc's malloc thresholds (laptnet_cli.runtime.keep_freed_memory); the field's
     # path above ran with the defaults, as its tools do. The same settings here, for a like-for-like
     # figure (last: they cannot be undone in this process).
     if runtime.keep_freed_memory():
-        for kind, field in fields.items():
+        for label, field in fields.items():
             tuned = min(field_marginal(field, tokens, 1) for _ in range(args.repeat))
-            label = "precompute-depth" if kind == "depth" else "gen-gt"
-            print(f"{label:17s} field's path, our malloc settings {tuned:6.2f} ms/sample ({tuned / ours[kind]:5.1f}x)")
+            print(f"{label:17s} field's path, our malloc settings {tuned:6.2f} ms/sample ({tuned / ours[label]:5.1f}x)")
     tmp_dir.cleanup()
 
 

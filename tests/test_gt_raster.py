@@ -295,6 +295,9 @@ def test_sorted_groups_equal_lexsort():
         keys = rng.integers(0, n_keys, n)
         u = rng.choice([rng.uniform(-2, 300), 1.5, -2.0], n) if n else np.zeros(0)  # ties included
         order = np.lexsort((u, keys))
-        got_keys, got_u = _sorted_groups(keys.copy(), u.copy())
+        got_keys, got_u, starts, count = _sorted_groups(keys.copy(), u.copy())
         np.testing.assert_array_equal(got_keys, keys[order])
         np.testing.assert_array_equal(got_u, u[order])
+        distinct, _, size = np.unique(keys, return_index=True, return_counts=True)
+        np.testing.assert_array_equal(got_keys[starts], distinct)
+        np.testing.assert_array_equal(count, size)

@@ -30,22 +30,16 @@ def cell_centres(grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
     return x0 + (np.arange(grid.H) + 0.5) * dx, y0 + (np.arange(grid.W) + 0.5) * dy
 
 
-def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Expand integer ranges ``[lo, hi)`` into ``(which range, value)`` pairs, vectorised."""
-    n = np.maximum(hi - lo, 0)
-    total = int(n.sum())
-    which = np.repeat(np.arange(len(n)), n)
-    if total == 0:
-        return which, np.zeros(0, dtype=np.int64)
-    offset = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
-    return which, lo[which] + offset
-
-
 def _flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The integers of every range ``[lo, hi)`` (empty where ``hi <= lo``), concatenated: what
-    :func:`_ranges` gives as ``lo[which] + offset``, in three passes instead of eight."""
+    """The integers of every range ``[lo, hi)`` (empty where ``hi <= lo``), concatenated, in three
+    passes (a repeat of each range's offset, an arange, their sum)."""
     n = np.maximum(hi - lo, 0)
     return np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+
+
+def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Expand integer ranges ``[lo, hi)`` into ``(which range, value)`` pairs, vectorised."""
+    return np.repeat(np.arange(len(lo)), np.maximum(hi - lo, 0)), _flat_ranges(lo, hi)
 
 
 def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
@@ -192,14 +186,15 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
     return out
 
 
-def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
     """``keys`` and ``u`` ordered by key, then by u within a key: ``np.lexsort((u, keys))``'s order
-    up to ties. One stable sort of the keys (runs of them come ordered already: edge by edge, row
-    by row); most groups are pairs, ordered by a swap; the larger ones get a lexsort of their own."""
+    up to ties, and each key group's start and size. One stable sort of the keys (runs of them come
+    ordered already: edge by edge, row by row); most groups are pairs, ordered by a swap; the
+    larger ones get a lexsort of their own."""
     order = np.argsort(keys, kind="stable")
     keys, u = keys[order], u[order]
     if not keys.size:
-        return keys, u
+        return keys, u, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
     count = np.diff(np.append(starts, len(keys)))
     first = starts[count == 2]
@@ -209,7 +204,7 @@ def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndar
     if big.any():
         idx = _flat_ranges(starts[big], starts[big] + count[big])
         u[idx] = u[idx][np.lexsort((u[idx], keys[idx]))]
-    return keys, u
+    return keys, u, starts, count
 
 
 def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, grid: GridConfig) -> None:
@@ -277,16 +272,13 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     if vkeys.size:
         keep = ~np.isin(keys, vkeys)
         keys, u = keys[keep], u[keep]
-    keys, u = _sorted_groups(keys, u)
+    keys, u, starts, count = _sorted_groups(keys, u)
     # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
-    if keys.size:
-        starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-        count = np.diff(np.append(starts, len(keys)))
-        if (count % 2).any():
-            bad = keys[starts[count % 2 == 1]]
-            vkeys = np.union1d(vkeys, bad)
-            keep = ~np.isin(keys, bad)
-            keys, u = keys[keep], u[keep]
+    if (count % 2).any():
+        bad = keys[starts[count % 2 == 1]]
+        vkeys = np.union1d(vkeys, bad)
+        keep = ~np.isin(keys, bad)
+        keys, u = keys[keep], u[keep]
 
     flat = out.reshape(-1)
     # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band:
