@@ -301,3 +301,49 @@ def test_sorted_groups_equal_lexsort():
         distinct, _, size = np.unique(keys, return_index=True, return_counts=True)
         np.testing.assert_array_equal(got_keys[starts], distinct)
         np.testing.assert_array_equal(count, size)
+
+
+def test_unique_equals_numpy_unique():
+    from laptnet_cli.gt.raster import _unique
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 7, 5000):
+        a = rng.integers(-20, 300, n)
+        np.testing.assert_array_equal(_unique(a.copy()), np.unique(a))
+
+
+def test_vertices_one_ulp_off_centre_lines_equal_brute_force():
+    """Vertices and vertical edges a float64 step beside a centre line (either side), quads and shapely
+    parts: the rows near them go to the exact test; the result is the brute force's."""
+    from laptnet_cli.gt.raster import rasterise_layers
+
+    x = 0.25  # the centre line of row 100
+    shapes, quads = [], []
+    for k, side in enumerate((-np.inf, np.inf)):
+        xv = np.nextafter(x, side)
+        y = -20.0 + 12 * k
+        shapes.append(shapely.Polygon([(xv, y), (xv + 3.1, y - 2.3), (xv + 5.0, y + 4.7), (xv, y + 6.0)]))
+        shapes.append(shapely.Polygon([(xv - 4.0, y + 1.1), (xv, y + 3.25), (xv + 2.2, y + 2.0), (xv - 1.3, y - 1.7)]))
+        quads.append([[xv, 20.0 + k], [xv + 2.0, 20.0 + k], [xv + 2.0, 23.75 + k], [xv, 23.75 + k]])
+    got = rasterise_layers([shapes, []], DEFAULT, quads=[np.zeros((0, 4, 2)), np.array(quads)])
+    np.testing.assert_array_equal(got[0], brute_fast(shapes, DEFAULT))
+    np.testing.assert_array_equal(got[1], brute_fast(list(shapely.polygons(np.array(quads))), DEFAULT))
+    assert got[0].any() and got[1].any()
+
+
+def test_rasterising_does_not_import_numpy_ma():
+    """np.unique (numpy 2) imports numpy.ma on its first call, ~20 ms inside gen-gt's first batch: the
+    rasteriser avoids it, even where it decides cells exactly."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, shapely\n"
+        "from laptnet_cli.conventions import GridConfig\n"
+        "from laptnet_cli.gt.raster import rasterise\n"
+        "g = rasterise([shapely.box(0.25, -0.75, 1.75, 0.75), shapely.Point(3, 3).buffer(2)], GridConfig())\n"
+        "assert g.sum() > 0\n"
+        "print('numpy.ma' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -112,6 +112,7 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
     out = np.zeros((len(layers), H, W), dtype=bool)
     valid = [False] * len(layers) if valid is None else list(valid)
+    xs, ys = cell_centres(grid)
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
     if quads is not None:
         if len(quads) != len(layers):
@@ -119,6 +120,11 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
         corners = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
         quad_corners = np.concatenate(corners)
         quad_layer = np.repeat(np.arange(len(corners)), [len(q) for q in corners])
+        # A quad whose bounding box holds no cell centre cannot cover one, nor can the pieces that
+        # make_valid makes of it (they lie in its convex hull): dropped first (exact comparisons).
+        qx, qy = quad_corners[:, :, 0], quad_corners[:, :, 1]
+        near = ((_max4(qx) >= xs[0]) & (_min4(qx) <= xs[-1]) & (_max4(qy) >= ys[0]) & (_min4(qy) <= ys[-1]))
+        quad_corners, quad_layer = quad_corners[near], quad_layer[near]
         convex = convex_quads(quad_corners)
         if not convex.all():  # degenerate or not provably convex: the shapely way (make_valid and all)
             other = np.flatnonzero(~convex)
@@ -142,33 +148,28 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
             piece_layer.append(labels)
     parts = np.concatenate(pieces) if pieces else np.zeros(0, dtype=object)
     part_layer = np.concatenate(piece_layer) if piece_layer else np.zeros(0, dtype=np.int64)
-    if parts.size == 0 and len(quad_corners) == 0:
-        return out
-    xs, ys = cell_centres(grid)
 
-    # Parts: the shapely ones, then the quads. A part whose bounding box holds no cell centre cannot
-    # cover one (exact comparisons).
-    bounds = np.concatenate([shapely.bounds(parts).reshape(-1, 4),
-                             np.concatenate([quad_corners.min(axis=1), quad_corners.max(axis=1)], axis=1)])
+    # The shapely parts whose bounding box holds a cell centre (exact comparisons), then the quads.
+    bounds = shapely.bounds(parts).reshape(-1, 4)
+    near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
+    parts, bounds, part_layer = parts[near], bounds[near], part_layer[near]
+    if not len(parts) and not len(quad_corners):
+        return out
+    qx, qy = quad_corners[:, :, 0], quad_corners[:, :, 1]
+    bounds = np.concatenate([bounds, np.stack([_min4(qx), _min4(qy), _max4(qx), _max4(qy)], axis=1)])
     part_layer = np.concatenate([part_layer, quad_layer])
     n_shapely = len(parts)
-    near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
-    if not near.any():
-        return out
-    near_s, near_q = near[:n_shapely], near[n_shapely:]
-    parts, quad_corners = parts[near_s], quad_corners[near_q]
-    bounds, part_layer = bounds[near], part_layer[near]
-    n_shapely = len(parts)
 
+    # Every ring as a closed run of vertices (its first vertex repeated last): the shapely parts'
+    # rings, then each quad's four corners and its first again. An edge joins two consecutive
+    # vertices of one ring.
     rings, ring_part = shapely.get_rings(parts, return_index=True)
     coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
-    same = coord_ring[1:] == coord_ring[:-1]  # consecutive vertices of one (closed) ring = an edge
-    quad_part = np.repeat(np.arange(n_shapely, n_shapely + len(quad_corners)), 4)
-    p1 = np.concatenate([coords[:-1][same], quad_corners.reshape(-1, 2)])
-    p2 = np.concatenate([coords[1:][same], np.roll(quad_corners, -1, axis=1).reshape(-1, 2)])
-    edge_part = np.concatenate([ring_part[coord_ring[:-1][same]], quad_part])
-    extent = max(float(np.abs(coords).max()) if coords.size else 0.0,
-                 float(np.abs(quad_corners).max()) if quad_corners.size else 0.0)
+    closed = np.concatenate([quad_corners, quad_corners[:, :1]], axis=1).reshape(-1, 2)
+    vertices = np.concatenate([coords, closed])
+    vertex_part = np.concatenate([ring_part[coord_ring], np.repeat(np.arange(n_shapely, len(bounds)), 5)])
+    vertex_ring = np.concatenate([coord_ring, np.repeat(np.arange(len(rings), len(rings) + len(quad_corners)), 5)])
+    extent = float(np.abs(vertices).max()) if vertices.size else 0.0
 
     def exact(part, x, y):
         """GEOS's covers for (part, centre) pairs: the quads made shapely polygons only here."""
@@ -182,8 +183,25 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
             hit[~sh] = shapely.intersects_xy(shapely.polygons(quad_corners[wanted])[inverse], x[~sh], y[~sh])
         return hit
 
-    _scanline(out, p1, p2, edge_part, bounds, part_layer, extent, exact, grid)
+    _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, extent, exact, grid)
     return out
+
+
+def _min4(a: np.ndarray) -> np.ndarray:
+    """Row minima of an (N, 4) array (pairwise: faster than a reduction over a short axis)."""
+    return np.minimum(np.minimum(a[:, 0], a[:, 1]), np.minimum(a[:, 2], a[:, 3]))
+
+
+def _max4(a: np.ndarray) -> np.ndarray:
+    """Row maxima of an (N, 4) array."""
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), np.maximum(a[:, 2], a[:, 3]))
+
+
+def _unique(a: np.ndarray) -> np.ndarray:
+    """``np.unique(a)`` of a 1-D integer array by one sort (numpy's own touches ``np.ma``, whose
+    first import costs ~20 ms inside the first batch)."""
+    a = np.sort(a)
+    return a[np.concatenate([[True], a[1:] != a[:-1]])] if a.size else a
 
 
 def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
@@ -207,10 +225,12 @@ def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
     return keys, u, starts, count
 
 
-def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, grid: GridConfig) -> None:
-    """The even-odd scanline over the grid rows for parts given as edges ``p1 -> p2`` of part
-    ``edge_part`` (bounds (P, 4), layer per part); ``exact(part, x, y)`` decides the cells within the
-    error band. Sets the covered cells of ``out`` (C, H, W)."""
+def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, extent: float, exact,
+              grid: GridConfig) -> None:
+    """The even-odd scanline over the grid rows for parts given as closed rings of ``vertices``
+    (V, 2) (ring and part of each; an edge joins consecutive vertices of one ring; bounds (P, 4),
+    layer per part); ``exact(part, x, y)`` decides the cells within the error band. Sets the
+    covered cells of ``out`` (C, H, W)."""
     H, W = grid.H, grid.W
     xs, ys = cell_centres(grid)
     y0, dy = grid.ybound[0], grid.ybound[2]
@@ -222,13 +242,22 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     tol = 64.0 * _EPS * scale
     band = tol / dy  # the same bound in index units of j
 
+    # Each vertex's rank: the centre lines left of it (xs[i] < x). An edge crosses the centre lines
+    # xs[i] with min(x) <= xs[i] < max(x) (half-open: the even-odd rule), i.e. the rows from the
+    # lower of its two ranks to the higher: only edges whose ranks differ cross any (most map edges
+    # are shorter than a cell and cross none); the others are not looked at again.
+    vx = vertices[:, 0]
+    rank = np.searchsorted(xs, vx, "left")
+    ra, rb = rank[:-1], rank[1:]
+    cross = np.flatnonzero((ra != rb) & (vertex_ring[:-1] == vertex_ring[1:]))
+    p1, p2 = vertices[cross], vertices[cross + 1]
+    edge_part = vertex_part[cross]
+    r0 = np.minimum(ra[cross], rb[cross])  # active rows r0 <= i < r1
+    r1 = np.maximum(ra[cross], rb[cross])
+
     # Edges wholly above the centres' y range never change a centre's parity (counted from below):
     # dropped. Edges wholly below only flip it: counted per (part, row), they become one virtual
     # crossing under the grid when odd. Only the edges in between get their crossing y computed.
-    ex_lo = np.minimum(p1[:, 0], p2[:, 0])
-    ex_hi = np.maximum(p1[:, 0], p2[:, 0])
-    r0 = np.searchsorted(xs, ex_lo, "left")  # active rows r0 <= i < r1: ex_lo <= xs[i] < ex_hi
-    r1 = np.searchsorted(xs, ex_hi, "left")
     ey_lo = np.minimum(p1[:, 1], p2[:, 1])
     ey_hi = np.maximum(p1[:, 1], p2[:, 1])
     above = ey_lo > ys[-1] + tol
@@ -247,19 +276,20 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
             virtual_keys.append(odd)
             virtual_u.append(np.full(len(odd), at))
 
-    # Rows where a vertex sits (or a vertical edge runs) on the centre line: decided exactly.
-    vx = np.concatenate([p1[mid, 0], p2[mid, 0]])
-    vpart_of = np.concatenate([edge_part[mid], edge_part[mid]])
-    lo = np.searchsorted(xs, vx - tol, "left")  # the rows r with vx - tol <= xs[r] <= vx + tol: lo ..
-    on = np.flatnonzero(xs[np.minimum(lo, H - 1)] <= vx + tol)  # .. if any (rare): only those searched on
-    on = on[lo[on] < H]
-    vkeys = np.unique(_flat_ranges(vpart_of[on] * H + lo[on],
-                                   vpart_of[on] * H + np.searchsorted(xs, vx[on] + tol, "right")))
+    # Rows where a vertex sits (or a vertical edge runs) within tol of the centre line: decided
+    # exactly, whole. The nearest centre lines of a vertex are xs[rank - 1] < x <= xs[rank].
+    pad = np.concatenate([[-np.inf], xs, [np.inf]])
+    near_lo = vx - pad[rank] <= tol  # xs[rank - 1]
+    near_hi = pad[rank + 1] - vx <= tol  # xs[rank]
+    on = np.flatnonzero(near_lo | near_hi)  # rare: only those searched on
+    lo = np.minimum(np.searchsorted(xs, vx[on] - tol, "left"), np.where(near_lo[on], rank[on] - 1, H))
+    hi = np.maximum(np.searchsorted(xs, vx[on] + tol, "right"), np.where(near_hi[on], rank[on] + 1, 0))
+    vkeys = _unique(_flat_ranges(vertex_part[on] * H + lo, vertex_part[on] * H + hi))
 
     # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
     # Per edge its slope (only edges that cross a centre line: none is vertical), per crossing
     # y1 + (x - x1) * slope: the same operations as computing the slope per crossing.
-    active = np.flatnonzero(mid & (r1 > r0))
+    active = np.flatnonzero(mid)
     x1, y1 = p1[active, 0], p1[active, 1]
     slope = (p2[active, 1] - y1) / (p2[active, 0] - x1)
     which, rows = _ranges(r0[active], r1[active])
@@ -276,7 +306,7 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
     # Each (part, row) group holds an even number of crossings; guard anyway (then decide exactly).
     if (count % 2).any():
         bad = keys[starts[count % 2 == 1]]
-        vkeys = np.union1d(vkeys, bad)
+        vkeys = _unique(np.concatenate([vkeys, bad]))
         keep = ~np.isin(keys, bad)
         keys, u = keys[keep], u[keep]
 
@@ -300,7 +330,7 @@ def _scanline(out, p1, p2, edge_part, bounds, part_layer, extent: float, exact, 
         ucells.append(_flat_ranges(vkeys * W + blo, vkeys * W + bhi))
     ucells = np.concatenate(ucells)
     if ucells.size:
-        cells = np.unique(ucells)  # (part * H + row) * W + j
+        cells = _unique(ucells)  # (part * H + row) * W + j
         part, rest = np.divmod(cells, H * W)
         row, col = np.divmod(rest, W)
         hit = exact(part, xs[row], ys[col])
