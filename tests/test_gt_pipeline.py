@@ -255,11 +255,11 @@ def _gen_gt_dying(when: str, where: str = "after a shard") -> str:
         "in a sample": (
             "import laptnet_cli.gt.stage as stage\n"
             "orig = stage.batch_grids\n"
-            "def die_in_sample(dataset, samples, *args):\n"
+            "def die_in_sample(dataset, samples, *args, **kwargs):\n"
             "    for token in [s.token for s in samples]:\n"
             f"        if {when}:\n"
             "            os.kill(os.getpid(), signal.SIGKILL)\n"
-            "    return orig(dataset, samples, *args)\n"
+            "    return orig(dataset, samples, *args, **kwargs)\n"
             "stage.batch_grids = die_in_sample\n"
         ),
     }[where]
@@ -427,11 +427,11 @@ def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
     run(world, tmp_path / "one", workers=1)
     real, log = stage.batch_grids, tmp_path / "pids.txt"
 
-    def slow_and_logged(dataset, samples, *args):
+    def slow_and_logged(dataset, samples, *args, **kwargs):
         with open(log, "a") as f:
             f.write(f"{os.getpid()}\n")
         time.sleep(0.3)  # long enough that one worker cannot take every sample
-        return real(dataset, samples, *args)
+        return real(dataset, samples, *args, **kwargs)
 
     monkeypatch.setattr(stage, "batch_grids", slow_and_logged)  # forked workers inherit the patch
     summary = run(world, tmp_path / "two", workers=2)

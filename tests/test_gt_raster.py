@@ -347,3 +347,40 @@ def test_rasterising_does_not_import_numpy_ma():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_set_bit_ranges_equal_packbits_of_the_filled_cells():
+    """Ranges within one byte, across bytes, sharing bytes, overlapping, empty, reversed: the bits
+    equal numpy.packbits of a bool array filled range by range."""
+    from laptnet_cli.gt.raster import _set_bit_ranges, _set_bits
+
+    rng = np.random.default_rng(6)
+    n_bits = 8 * 97
+    for n in (0, 1, 40, 600):
+        lo = rng.integers(0, n_bits, n)
+        hi = np.minimum(lo + rng.choice([0, 1, 3, 7, 8, 9, 30], n) - rng.choice([0, 0, 0, 2], n), n_bits)
+        bits = rng.integers(0, n_bits, n // 3)
+        want = np.zeros(n_bits, dtype=bool)
+        for a, b in zip(lo, hi, strict=True):
+            want[a:b] = True
+        want[bits] = True
+        buf = np.zeros(n_bits // 8, dtype=np.uint8)
+        _set_bit_ranges(buf, lo, hi)
+        _set_bits(buf, bits)
+        np.testing.assert_array_equal(buf, np.packbits(want))
+
+
+def test_packed_layers_on_a_grid_whose_rows_are_not_whole_bytes():
+    """W = 101 (rows straddle bytes, the last byte padded): packed output = packbits of the brute
+    force, padding bits 0."""
+    from laptnet_cli.gt.raster import rasterise_layers_packed
+
+    grid = GridConfig((-20.0, 21.1, 0.3), (-15.0, 15.3, 0.3))
+    assert grid.W % 8 and (grid.H * grid.W) % 8
+    rng = np.random.default_rng(8)
+    geoms = [_random_polygon(rng, snap) for snap in (False, True) for _ in range(6)]
+    quads = [[[-3.0, -2.0], [4.1, -2.5], [4.6, 3.3], [-2.2, 2.9]]]
+    got = rasterise_layers_packed([geoms[:6], geoms[6:]], grid, quads=[np.array(quads), np.zeros((0, 4, 2))])
+    ref0 = brute_fast([shapely.make_valid(g) for g in geoms[:6]] + list(shapely.polygons(np.array(quads))), grid)
+    ref1 = brute_fast([shapely.make_valid(g) for g in geoms[6:]], grid)
+    np.testing.assert_array_equal(got, np.stack([np.packbits(ref0.reshape(-1)), np.packbits(ref1.reshape(-1))]))

@@ -78,6 +78,12 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     return rasterise_layers([geoms], grid)[0]
 
 
+def unpack_layers(packed: np.ndarray, grid: GridConfig) -> np.ndarray:
+    """Packed layers (C, ceil(H*W/8)) -> bool (C, H, W) (``numpy.packbits`` of each row-major grid)."""
+    flat = np.unpackbits(packed, axis=1, count=grid.H * grid.W)
+    return flat.reshape(len(packed), grid.H, grid.W).view(bool)
+
+
 def convex_quads(corners) -> np.ndarray:
     """Bool (N,): which (N, 4, 2) quadrilaterals are provably strictly convex (hence valid polygons).
 
@@ -99,7 +105,15 @@ def convex_quads(corners) -> np.ndarray:
 
 
 def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.ndarray:
-    """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``.
+    """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``
+    (:func:`rasterise_layers_packed`, unpacked)."""
+    return unpack_layers(rasterise_layers_packed(layers, grid, valid, quads), grid)
+
+
+def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None) -> np.ndarray:
+    """uint8 (C, ceil(H*W/8)): layer c's cells whose centre is covered by any geometry of
+    ``layers[c]``, as ``numpy.packbits`` of the row-major bool grid (spec §3's packing), written
+    bit-packed directly (the runs of covered cells become whole bytes and two masks).
 
     All layers go through one vectorised pass (the per-call overhead is paid once per sample).
     ``valid[c]`` True: layer c's geometries are known to be valid, non-empty Polygons (no test,
@@ -110,7 +124,7 @@ def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.nda
     """
     H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
-    out = np.zeros((len(layers), H, W), dtype=bool)
+    out = np.zeros((len(layers), (H * W + 7) // 8), dtype=np.uint8)
     valid = [False] * len(layers) if valid is None else list(valid)
     xs, ys = cell_centres(grid)
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
@@ -195,6 +209,27 @@ def _min4(a: np.ndarray) -> np.ndarray:
 def _max4(a: np.ndarray) -> np.ndarray:
     """Row maxima of an (N, 4) array."""
     return np.maximum(np.maximum(a[:, 0], a[:, 1]), np.maximum(a[:, 2], a[:, 3]))
+
+
+def _set_bit_ranges(buf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Set bits ``[lo, hi)`` of the flat uint8 ``buf`` (bit k: byte k // 8, value 0x80 >> k % 8, as
+    ``numpy.packbits`` orders them), for every range (empty where ``hi <= lo``): whole bytes
+    assigned, the partial first and last byte of a range OR-ed (ranges may share a byte)."""
+    keep = hi > lo
+    lo, hi = lo[keep], hi[keep]
+    first, last = lo >> 3, (hi - 1) >> 3
+    head = (0xFF >> (lo & 7)).astype(np.uint8)
+    tail = ((0xFF << (7 - ((hi - 1) & 7))) & 0xFF).astype(np.uint8)
+    one = first == last
+    head[one] &= tail[one]
+    many = ~one
+    np.bitwise_or.at(buf, np.concatenate([first, last[many]]), np.concatenate([head, tail[many]]))
+    buf[_flat_ranges(first[many] + 1, last[many])] = 0xFF
+
+
+def _set_bits(buf: np.ndarray, bits: np.ndarray) -> None:
+    """Set single bits of the flat uint8 ``buf`` (packbits order, as :func:`_set_bit_ranges`)."""
+    np.bitwise_or.at(buf, bits >> 3, (0x80 >> (bits & 7)).astype(np.uint8))
 
 
 def _unique(a: np.ndarray) -> np.ndarray:
@@ -311,13 +346,14 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
         keys, u = keys[keep], u[keep]
 
     flat = out.reshape(-1)
+    layer_bits = 8 * out.shape[1]  # bit k of layer c's grid is bit c * layer_bits + k of flat
     # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band:
-    # O(cells filled), no pass over the whole grid.
+    # O(cells filled / 8), no pass over the whole grid.
     ua, ub, pkey = u[0::2], u[1::2], keys[0::2]
     js = np.maximum(np.floor(ua + band) + 1, 0).astype(np.int64)
     je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64) + 1
-    base = (part_layer[pkey // H] * H + pkey % H) * W
-    flat[_flat_ranges(base + js, base + je)] = True
+    base = part_layer[pkey // H] * layer_bits + pkey % H * W
+    _set_bit_ranges(flat, base + js, base + je)
 
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
@@ -334,4 +370,4 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
         part, rest = np.divmod(cells, H * W)
         row, col = np.divmod(rest, W)
         hit = exact(part, xs[row], ys[col])
-        flat[((part_layer[part[hit]] * H + row[hit]) * W + col[hit])] = True
+        _set_bits(flat, part_layer[part[hit]] * layer_bits + row[hit] * W + col[hit])

@@ -18,7 +18,6 @@ from laptnet_cli.gt.format import (
     manifest_header,
     meta_columns,
     meta_row,
-    pack_grids,
     packed_bytes,
     packed_positives,
     shard_positives,
@@ -70,10 +69,9 @@ class GroundTruthStage(ShardedStage):
     def compute_batch(self, dataset, tokens: list) -> list:
         """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
         samples = [dataset.sample(token) for token in tokens]
-        grids = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule)
-        packed = pack_grids(grids.reshape(len(samples) * len(self.classes), -1))  # (B * C, nbytes): one packbits
-        positives = packed_positives(packed).reshape(len(samples), len(self.classes))
-        packed = packed.reshape(len(samples), len(self.classes), -1)
+        packed = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule,
+                             packed=True)  # (B, C, nbytes)
+        positives = packed_positives(packed)  # (B, C)
         return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])
                 for k, sample in enumerate(samples)]
 

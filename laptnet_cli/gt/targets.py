@@ -11,7 +11,7 @@ from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
 from laptnet_cli.frames import global_from_grid
 from laptnet_cli.geometry import quaternion_to_rotation, transform_points, yaw_of_quaternion
 from laptnet_cli.gt import field
-from laptnet_cli.gt.raster import rasterise_layers
+from laptnet_cli.gt.raster import rasterise_layers_packed, unpack_layers
 
 #: Bottom corners of a box in its own frame, in units of (length, width): x along the heading.
 _BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
@@ -99,20 +99,25 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
 
 
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
-                raster_rule: str = "exact") -> np.ndarray:
-    """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W).
+                raster_rule: str = "exact", packed: bool = False) -> np.ndarray:
+    """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W); ``packed``: uint8
+    (B, C, ceil(H*W/8)), each grid as ``numpy.packbits`` of it (spec §3), as gen-gt writes them.
 
-    Exact rule: the polygons of all the samples go through one :func:`rasterise_layers` call (its
-    fixed per-call cost, most of it for a single sample, is paid once per batch; cells do not
-    depend on the batch).
+    Exact rule: the polygons of all the samples go through one :func:`rasterise_layers_packed`
+    call (its fixed per-call cost, most of it for a single sample, is paid once per batch; cells do
+    not depend on the batch).
     """
+    B, C = len(samples), len(classes)
     if raster_rule == "field":
-        return np.stack([np.stack([g[name] for name in classes]) for g in
-                         (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
+        grids = np.stack([np.stack([g[name] for name in classes]) for g in
+                          (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
+        return np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
     layers, quads = _batch_inputs(dataset, samples, classes, grid, min_visibility)
-    valid = [name not in BOX_CLASSES for name in classes] * len(samples)  # map polygons: repaired on loading
-    out = rasterise_layers(layers, grid, valid, quads)  # (B * C, H, W)
-    return out.reshape(len(samples), len(classes), grid.H, grid.W)
+    valid = [name not in BOX_CLASSES for name in classes] * B  # map polygons: repaired on loading
+    out = rasterise_layers_packed(layers, grid, valid, quads)  # (B * C, nbytes)
+    if packed:
+        return out.reshape(B, C, -1)
+    return unpack_layers(out, grid).reshape(B, C, grid.H, grid.W)
 
 
 def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
