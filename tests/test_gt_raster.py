@@ -276,15 +276,15 @@ def test_box_footprints_of_several_samples_equal_each_sample_alone_bit_for_bit()
     assert box_footprints(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), frames[:2], [0, 0]).shape == (0, 4, 2)
 
 
-def test_flat_ranges_concatenate_the_ranges():
-    from laptnet_cli.gt.raster import _flat_ranges
+def testflat_ranges_concatenate_the_ranges():
+    from laptnet_cli.gt.raster import flat_ranges
 
     rng = np.random.default_rng(2)
     lo = rng.integers(-50, 1000, 300)
     hi = lo + rng.integers(-5, 40, 300)  # some empty or reversed: nothing from those
     expected = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)] + [np.zeros(0, np.int64)])
-    np.testing.assert_array_equal(_flat_ranges(lo, hi), expected)
-    assert _flat_ranges(np.zeros(0, np.int64), np.zeros(0, np.int64)).size == 0
+    np.testing.assert_array_equal(flat_ranges(lo, hi), expected)
+    assert flat_ranges(np.zeros(0, np.int64), np.zeros(0, np.int64)).size == 0
 
 
 def test_sorted_groups_equal_lexsort():

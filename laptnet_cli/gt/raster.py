@@ -13,6 +13,9 @@ filled) per call, with no Python loop over polygons, rows or cells.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 import shapely
 
@@ -30,7 +33,7 @@ def cell_centres(grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
     return x0 + (np.arange(grid.H) + 0.5) * dx, y0 + (np.arange(grid.W) + 0.5) * dy
 
 
-def _flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The integers of every range ``[lo, hi)`` (empty where ``hi <= lo``), concatenated, in three
     passes (a repeat of each range's offset, an arange, their sum)."""
     n = np.maximum(hi - lo, 0)
@@ -39,7 +42,7 @@ def _flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Expand integer ranges ``[lo, hi)`` into ``(which range, value)`` pairs, vectorised."""
-    return np.repeat(np.arange(len(lo)), np.maximum(hi - lo, 0)), _flat_ranges(lo, hi)
+    return np.repeat(np.arange(len(lo)), np.maximum(hi - lo, 0)), flat_ranges(lo, hi)
 
 
 def polygon_parts(geoms, labels=None) -> tuple[np.ndarray, np.ndarray]:
@@ -104,23 +107,61 @@ def convex_quads(corners) -> np.ndarray:
     return ((turn > bound).all(axis=1)) | ((turn < -bound).all(axis=1))
 
 
-def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None) -> np.ndarray:
+@dataclass(frozen=True)
+class RingParts:
+    """Polygon parts given as closed rings of vertices (grid frame, float64): the rasteriser's own
+    input form, for callers that hold polygon coordinates already (the map's, see
+    :func:`laptnet_cli.gt.targets.map_ring_parts`) and need no shapely geometry per sample.
+
+    ``vertices`` (V, 2); ``ring`` (V,) a label per vertex (an edge joins consecutive vertices of one
+    label; each ring repeats its first vertex last, as shapely's coordinates do; consecutive rings
+    have different labels); ``part`` (V,) the part of each vertex, 0 .. P-1; ``bounds`` (P, 4)
+    xmin, ymin, xmax, ymax of each part's vertices; ``layer`` (P,) its output layer; ``shapes(ids)``
+    the shapely Polygons of parts ``ids`` (the same coordinates), only for the few cells decided
+    exactly. Each part must be a valid Polygon (holes inside its shell, no self-crossing).
+    """
+
+    vertices: np.ndarray
+    ring: np.ndarray
+    part: np.ndarray
+    bounds: np.ndarray
+    layer: np.ndarray
+    shapes: Callable
+
+
+def _shapely_ring_parts(parts: np.ndarray, bounds: np.ndarray, layer: np.ndarray) -> RingParts:
+    """Valid shapely Polygons as :class:`RingParts`."""
+    rings, ring_part = shapely.get_rings(parts, return_index=True)
+    coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
+    return RingParts(coords, coord_ring, ring_part[coord_ring], bounds, layer, lambda ids: parts[ids])
+
+
+def _quad_ring_parts(corners: np.ndarray, layer: np.ndarray) -> RingParts:
+    """Strictly convex (n, 4, 2) quads as :class:`RingParts`: four corners and the first again."""
+    closed = np.concatenate([corners, corners[:, :1]], axis=1).reshape(-1, 2)
+    label = np.repeat(np.arange(len(corners)), 5)
+    qx, qy = corners[:, :, 0], corners[:, :, 1]
+    bounds = np.stack([_min4(qx), _min4(qy), _max4(qx), _max4(qy)], axis=1)
+    return RingParts(closed, label, label, bounds, layer, lambda ids: shapely.polygons(corners[ids]))
+
+
+def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``
     (:func:`rasterise_layers_packed`, unpacked)."""
-    return unpack_layers(rasterise_layers_packed(layers, grid, valid, quads), grid)
+    return unpack_layers(rasterise_layers_packed(layers, grid, valid, quads, rings), grid)
 
 
-def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None) -> np.ndarray:
+def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
     """uint8 (C, ceil(H*W/8)): layer c's cells whose centre is covered by any geometry of
     ``layers[c]``, as ``numpy.packbits`` of the row-major bool grid (spec §3's packing), written
     bit-packed directly (the runs of covered cells become whole bytes and two masks).
 
     All layers go through one vectorised pass (the per-call overhead is paid once per sample).
     ``valid[c]`` True: layer c's geometries are known to be valid, non-empty Polygons (no test,
-    no splitting; the map's layers are, see :class:`laptnet_cli.nuscenes.maps.MapExpansion`).
-    ``quads[c]`` (optional): more polygons of layer c as (n, 4, 2) corner arrays (box footprints);
-    those :func:`convex_quads` proves strictly convex skip shapely altogether (their edges are
-    their corners), the others are made shapely polygons and join ``layers[c]``.
+    no splitting). ``quads[c]`` (optional): more polygons of layer c as (n, 4, 2) corner arrays
+    (box footprints); those :func:`convex_quads` proves strictly convex skip shapely altogether
+    (their edges are their corners), the others are made shapely polygons and join ``layers[c]``.
+    ``rings`` (optional): more parts as :class:`RingParts` (their ``layer`` indexes ``layers``).
     """
     H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
@@ -149,8 +190,8 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None) ->
                     layers[c] = np.concatenate([layers[c], mine])
                     valid[c] = False
             quad_corners, quad_layer = quad_corners[convex], quad_layer[convex]
-    # Layers known valid hold valid non-empty Polygons already (the map's, repaired and split when
-    # it was loaded): used as they are. The others are split into valid Polygon parts.
+    # Layers known valid hold valid non-empty Polygons already: used as they are. The others are
+    # split into valid Polygon parts.
     pieces, piece_layer = [], []
     for c, geoms in enumerate(layers):
         if valid[c]:
@@ -163,38 +204,38 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None) ->
     parts = np.concatenate(pieces) if pieces else np.zeros(0, dtype=object)
     part_layer = np.concatenate(piece_layer) if piece_layer else np.zeros(0, dtype=np.int64)
 
-    # The shapely parts whose bounding box holds a cell centre (exact comparisons), then the quads.
+    # The shapely parts whose bounding box holds a cell centre (exact comparisons), the quads, and
+    # the given ring parts (a part that holds no centre changes no cell: no need to drop those).
     bounds = shapely.bounds(parts).reshape(-1, 4)
     near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
-    parts, bounds, part_layer = parts[near], bounds[near], part_layer[near]
-    if not len(parts) and not len(quad_corners):
+    groups = []
+    if near.any():
+        groups.append(_shapely_ring_parts(parts[near], bounds[near], part_layer[near]))
+    if len(quad_corners):
+        groups.append(_quad_ring_parts(quad_corners, quad_layer))
+    if rings is not None and len(rings.bounds):
+        groups.append(rings)
+    if not groups:
         return out
-    qx, qy = quad_corners[:, :, 0], quad_corners[:, :, 1]
-    bounds = np.concatenate([bounds, np.stack([_min4(qx), _min4(qy), _max4(qx), _max4(qy)], axis=1)])
-    part_layer = np.concatenate([part_layer, quad_layer])
-    n_shapely = len(parts)
 
-    # Every ring as a closed run of vertices (its first vertex repeated last): the shapely parts'
-    # rings, then each quad's four corners and its first again. An edge joins two consecutive
-    # vertices of one ring.
-    rings, ring_part = shapely.get_rings(parts, return_index=True)
-    coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
-    closed = np.concatenate([quad_corners, quad_corners[:, :1]], axis=1).reshape(-1, 2)
-    vertices = np.concatenate([coords, closed])
-    vertex_part = np.concatenate([ring_part[coord_ring], np.repeat(np.arange(n_shapely, len(bounds)), 5)])
-    vertex_ring = np.concatenate([coord_ring, np.repeat(np.arange(len(rings), len(rings) + len(quad_corners)), 5)])
+    # All groups as one set of rings; parts numbered group after group.
+    first_part = np.cumsum([0] + [len(g.bounds) for g in groups])
+    ring_offset = np.cumsum([0] + [int(g.ring.max()) + 1 if len(g.ring) else 0 for g in groups])
+    vertices = np.concatenate([g.vertices for g in groups])
+    vertex_part = np.concatenate([g.part + o for g, o in zip(groups, first_part, strict=False)])
+    vertex_ring = np.concatenate([g.ring + o for g, o in zip(groups, ring_offset, strict=False)])
+    bounds = np.concatenate([g.bounds for g in groups])
+    part_layer = np.concatenate([g.layer for g in groups])
     extent = float(np.abs(vertices).max()) if vertices.size else 0.0
 
     def exact(part, x, y):
-        """GEOS's covers for (part, centre) pairs: the quads made shapely polygons only here."""
+        """GEOS's covers for (part, centre) pairs, group by group (each part's shapely Polygon made once)."""
         hit = np.zeros(len(part), dtype=bool)
-        sh = part < n_shapely
-        if sh.any():
-            hit[sh] = shapely.intersects_xy(parts[part[sh]], x[sh], y[sh])
-        if not sh.all():
-            q = part[~sh] - n_shapely
-            wanted, inverse = np.unique(q, return_inverse=True)
-            hit[~sh] = shapely.intersects_xy(shapely.polygons(quad_corners[wanted])[inverse], x[~sh], y[~sh])
+        for g, lo, hi in zip(groups, first_part[:-1], first_part[1:], strict=True):
+            mine = (part >= lo) & (part < hi)
+            if mine.any():
+                wanted, inverse = np.unique(part[mine] - lo, return_inverse=True)
+                hit[mine] = shapely.intersects_xy(np.asarray(g.shapes(wanted), dtype=object)[inverse], x[mine], y[mine])
         return hit
 
     _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, extent, exact, grid)
@@ -224,7 +265,7 @@ def _set_bit_ranges(buf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     head[one] &= tail[one]
     many = ~one
     np.bitwise_or.at(buf, np.concatenate([first, last[many]]), np.concatenate([head, tail[many]]))
-    buf[_flat_ranges(first[many] + 1, last[many])] = 0xFF
+    buf[flat_ranges(first[many] + 1, last[many])] = 0xFF
 
 
 def _set_bits(buf: np.ndarray, bits: np.ndarray) -> None:
@@ -255,7 +296,7 @@ def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
     u[swap], u[swap + 1] = u[swap + 1], u[swap].copy()
     big = count > 2
     if big.any():
-        idx = _flat_ranges(starts[big], starts[big] + count[big])
+        idx = flat_ranges(starts[big], starts[big] + count[big])
         u[idx] = u[idx][np.lexsort((u[idx], keys[idx]))]
     return keys, u, starts, count
 
@@ -319,7 +360,7 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     on = np.flatnonzero(near_lo | near_hi)  # rare: only those searched on
     lo = np.minimum(np.searchsorted(xs, vx[on] - tol, "left"), np.where(near_lo[on], rank[on] - 1, H))
     hi = np.maximum(np.searchsorted(xs, vx[on] + tol, "right"), np.where(near_hi[on], rank[on] + 1, 0))
-    vkeys = _unique(_flat_ranges(vertex_part[on] * H + lo, vertex_part[on] * H + hi))
+    vkeys = _unique(flat_ranges(vertex_part[on] * H + lo, vertex_part[on] * H + hi))
 
     # Crossings of the middle edges with the centre lines x = xs[i], half-open in x (even-odd rule).
     # Per edge its slope (only edges that cross a centre line: none is vertical), per crossing
@@ -358,12 +399,12 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
     chi = np.minimum(np.floor(u + band), W - 1).astype(np.int64) + 1
-    ucells = [_flat_ranges(keys * W + clo, keys * W + chi)]  # (part * H + row) * W + j
+    ucells = [flat_ranges(keys * W + clo, keys * W + chi)]  # (part * H + row) * W + j
     if vkeys.size:
         vpart = vkeys // H
         blo = np.maximum(np.ceil((bounds[vpart, 1] - y0) / dy - 0.5 - band), 0).astype(np.int64)
         bhi = np.minimum(np.floor((bounds[vpart, 3] - y0) / dy - 0.5 + band), W - 1).astype(np.int64) + 1
-        ucells.append(_flat_ranges(vkeys * W + blo, vkeys * W + bhi))
+        ucells.append(flat_ranges(vkeys * W + blo, vkeys * W + bhi))
     ucells = np.concatenate(ucells)
     if ucells.size:
         cells = _unique(ucells)  # (part * H + row) * W + j

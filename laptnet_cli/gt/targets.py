@@ -11,7 +11,7 @@ from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
 from laptnet_cli.frames import global_from_grid
 from laptnet_cli.geometry import quaternion_to_rotation, transform_points, yaw_of_quaternion
 from laptnet_cli.gt import field
-from laptnet_cli.gt.raster import rasterise_layers_packed, unpack_layers
+from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed, unpack_layers
 
 #: Bottom corners of a box in its own frame, in units of (length, width): x along the heading.
 _BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
@@ -59,15 +59,6 @@ def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
     return shapely.polygons(np.stack([transform_points(f, corners)[:, :2] for f in frames]).reshape(-1, 4, 2))
 
 
-def _moved_to_grid(candidates, global_from_bev) -> np.ndarray:
-    """Map polygons (global metres) moved into a grid frame, float64, all coordinates in one call."""
-    if not len(candidates):
-        return np.zeros(0, dtype=object)
-    mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
-    rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
-    return shapely.transform(np.asarray(candidates, dtype=object), lambda xy: (xy - origin) @ rot)  # R^T (p - t)
-
-
 def _kept_boxes(dataset, sample, min_visibility: int) -> tuple:
     """The sample's boxes with ``visibility >= min_visibility``, in annotation order: translation,
     size, rotation (arrays) and the box class code of each (:data:`BOX_CODES`, -1 for none)."""
@@ -112,21 +103,20 @@ def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int
         grids = np.stack([np.stack([g[name] for name in classes]) for g in
                           (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
         return np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
-    layers, quads = _batch_inputs(dataset, samples, classes, grid, min_visibility)
-    valid = [name not in BOX_CLASSES for name in classes] * B  # map polygons: repaired on loading
-    out = rasterise_layers_packed(layers, grid, valid, quads)  # (B * C, nbytes)
+    quads, rings = _batch_inputs(dataset, samples, classes, grid, min_visibility)
+    out = rasterise_layers_packed([()] * (B * C), grid, None, quads, rings)  # (B * C, nbytes)
     if packed:
         return out.reshape(B, C, -1)
     return unpack_layers(out, grid).reshape(B, C, grid.H, grid.W)
 
 
 def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
-    """Per sample and class (sample-major): its map polygons and its box footprints (corner arrays),
-    grid frame. Batched where the result per sample cannot change: one footprint computation for
-    all boxes, one STRtree query per layer and location."""
+    """Per sample and class (sample-major, B * C layers): its box footprints (corner arrays), and
+    the map polygons of all of them as one :class:`RingParts`, grid frame. Batched where the result
+    per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
+    and location."""
     frames = [global_from_grid(dataset, s.token) for s in samples]
     n_classes = len(classes)
-    layers = [np.zeros(0, dtype=object)] * (len(samples) * n_classes)
     quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
@@ -141,6 +131,7 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
                 if name in BOX_CLASSES:  # corner arrays: the rasteriser needs no shapely for them
                     quads[b * n_classes + c] = mine[codes == BOX_CODES[name]]
     map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
+    found = []  # (flat layer, class, sample per candidate, polygon index per candidate)
     if map_classes:
         patches = _grid_patches(grid, frames)
         by_location: dict[str, list[int]] = {}
@@ -149,10 +140,66 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
         for location, members in by_location.items():
             expansion = dataset.map(location)
             for c, name in map_classes:
-                found = expansion.query_many(name, [patches[b] for b in members])
-                for b, candidates in zip(members, found, strict=True):
-                    layers[b * n_classes + c] = _moved_to_grid(candidates, frames[b])
-    return layers, quads
+                which, index = expansion.query_index_many(name, patches[members])
+                found.append((expansion.flat(name), c, np.asarray(members)[which], index))
+    return quads, map_ring_parts(found, frames, n_classes)
+
+
+def map_ring_parts(found, frames, n_classes: int) -> RingParts:
+    """Map polygons moved into their samples' grid frames, as the rasteriser's :class:`RingParts`.
+
+    ``found``: ``(flat, c, sample, index)`` chunks, ``flat`` a layer's
+    :meth:`~laptnet_cli.nuscenes.maps.MapExpansion.flat` arrays, ``index`` the polygons (in layer
+    order within each sample, samples ascending) for ``sample`` (per polygon) and class ``c``; part
+    k goes to layer ``sample * n_classes + c``. Each sample's polygons of a layer are moved by one
+    ``R^T (p - t)`` over all their coordinates (:func:`_moved_coords`, float64): what
+    ``shapely.transform`` of those polygons would compute, without a geometry per sample.
+    """
+    vertices, ring, part, layer, chunks = [], [], [], [], []
+    n_parts = n_rings = 0
+    for (polygons, coords, ring_start, offsets), c, sample, index in found:
+        lo, hi = offsets[index], offsets[index + 1]
+        moved = coords[flat_ranges(lo, hi)]  # (n, 2) the global coordinates, polygon after polygon
+        count = hi - lo
+        stops = np.cumsum(count)
+        per_sample = np.searchsorted(sample, np.unique(sample), "right")  # polygons of each sample end here
+        start = 0
+        for stop in per_sample:
+            v0, v1 = (stops[start - 1] if start else 0), stops[stop - 1]
+            moved[v0:v1] = _moved_coords(moved[v0:v1], frames[sample[start]])
+            start = stop
+        labels = np.cumsum(ring_start[flat_ranges(lo, hi)]) - 1
+        vertices.append(moved)
+        ring.append(labels + n_rings)
+        part.append(np.repeat(np.arange(n_parts, n_parts + len(index)), count))
+        layer.append(sample * n_classes + c)
+        chunks.append((polygons[index], n_parts, stops - count))
+        n_parts += len(index)
+        n_rings += int(labels[-1]) + 1 if len(labels) else 0
+    if not n_parts:
+        return RingParts(np.zeros((0, 2)), *(np.zeros(0, dtype=np.int64),) * 2, np.zeros((0, 4)),
+                         np.zeros(0, dtype=np.int64), lambda ids: np.zeros(0, dtype=object))
+    vertices = np.concatenate(vertices)
+    part = np.concatenate(part)
+    starts = np.flatnonzero(np.concatenate([[True], part[1:] != part[:-1]]))  # every part has vertices
+    x, y = vertices[:, 0], vertices[:, 1]
+    bounds = np.stack([np.minimum.reduceat(x, starts), np.minimum.reduceat(y, starts),
+                       np.maximum.reduceat(x, starts), np.maximum.reduceat(y, starts)], axis=1)
+    objects = np.concatenate([chunk[0] for chunk in chunks])
+
+    def shapes(ids):
+        """The parts' shapely Polygons in the grid frame: their own geometry with the moved coordinates."""
+        taken = flat_ranges(starts[ids], np.append(starts, len(part))[ids + 1])
+        return shapely.transform(objects[ids], lambda _: vertices[taken])
+
+    return RingParts(vertices, np.concatenate(ring), part, bounds, np.concatenate(layer), shapes)
+
+
+def _moved_coords(xy: np.ndarray, global_from_bev) -> np.ndarray:
+    """Global x-y (n, 2) -> grid frame: ``R^T (p - t)`` with the frame's heading, float64."""
+    mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
+    rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
+    return (xy - origin) @ rot
 
 
 def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
@@ -192,7 +239,7 @@ def prepare_map_layers(dataset, samples, classes, raster_rule: str = "exact") ->
             if raster_rule == "field":
                 n = int((~expansion.as_defined(layer)[1]).sum())
             else:
-                expansion.polygons(layer)
+                expansion.flat(layer)  # the polygons and their flat coordinates
                 n = int(expansion.repaired.get(layer, 0))
             invalid[layer] = invalid.get(layer, 0) + n
     return invalid

@@ -129,12 +129,35 @@ class MapExpansion:
 
     def query_many(self, layer: str, geometries) -> list:
         """:meth:`query` of each geometry, in one STRtree call: per geometry its polygons, in layer order."""
-        polygons, tree = self._layer(layer)
-        which, index = tree.query(np.asarray(geometries, dtype=object).reshape(-1), predicate="intersects")
-        order = np.lexsort((index, which))  # by geometry, then layer order
-        which, index = which[order], index[order]
+        polygons = self._layer(layer)[0]
+        which, index = self.query_index_many(layer, geometries)
         bounds = np.searchsorted(which, np.arange(len(geometries) + 1))
         return [[polygons[i] for i in index[bounds[k]:bounds[k + 1]]] for k in range(len(geometries))]
+
+    def query_index_many(self, layer: str, geometries) -> tuple:
+        """``(which, index)``: each (geometry, polygon) pair that intersects, as the geometry's position
+        and the polygon's index in :meth:`polygons`, ordered by geometry, then layer order."""
+        tree = self._layer(layer)[1]
+        which, index = tree.query(np.asarray(geometries, dtype=object).reshape(-1), predicate="intersects")
+        order = np.lexsort((index, which))
+        return which[order], index[order]
+
+    def flat(self, layer: str) -> tuple:
+        """A layer's polygons (:meth:`polygons`, an object array) and their coordinates as flat arrays,
+        read once: ``(polygons, coords (V, 2), ring_start (V,) bool, offsets (P + 1,))``, polygon k's
+        rings (shell, then holes, each closed) being ``coords[offsets[k]:offsets[k + 1]]`` in shapely's
+        order, ``ring_start`` True at each ring's first vertex. Lets gen-gt move the coordinates of a
+        sample's polygons to its grid frame without a shapely geometry per sample."""
+        key = ("flat", layer)
+        if key not in self._cache:
+            polygons = np.empty(len(self._layer(layer)[0]), dtype=object)
+            polygons[:] = self._layer(layer)[0]
+            rings, ring_polygon = shapely.get_rings(polygons, return_index=True)
+            coords, coord_ring = shapely.get_coordinates(rings, return_index=True)
+            offsets = np.searchsorted(ring_polygon[coord_ring], np.arange(len(polygons) + 1))
+            ring_start = np.concatenate([[True], coord_ring[1:] != coord_ring[:-1]])[:len(coords)]
+            self._cache[key] = (polygons, coords, ring_start, offsets)
+        return self._cache[key]
 
     @property
     def bounds(self) -> tuple:
