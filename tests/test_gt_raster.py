@@ -333,7 +333,7 @@ def test_vertices_one_ulp_off_centre_lines_equal_brute_force():
 
 def test_rasterising_does_not_import_numpy_ma():
     """np.unique (numpy 2) imports numpy.ma on its first call, ~20 ms inside gen-gt's first batch: the
-    rasteriser avoids it, even where it decides cells exactly."""
+    rasteriser and the map's ring parts avoid it, even where cells are decided exactly."""
     import subprocess
     import sys
 
@@ -341,8 +341,16 @@ def test_rasterising_does_not_import_numpy_ma():
         "import sys, shapely\n"
         "from laptnet_cli.conventions import GridConfig\n"
         "from laptnet_cli.gt.raster import rasterise\n"
+        "import numpy as np\n"
+        "from laptnet_cli.gt.raster import rasterise_layers_packed\n"
+        "from laptnet_cli.gt.targets import map_ring_parts\n"
         "g = rasterise([shapely.box(0.25, -0.75, 1.75, 0.75), shapely.Point(3, 3).buffer(2)], GridConfig())\n"
         "assert g.sum() > 0\n"
+        "polys = np.array([shapely.box(0.25, -0.75, 1.75, 0.75), shapely.box(5, 5, 9, 9)], dtype=object)\n"
+        "coords = shapely.get_coordinates(polys)\n"
+        "flat = (polys, coords, np.arange(len(coords)) % 5 == 0, np.array([0, 5, 10]))\n"
+        "parts = map_ring_parts([(flat, 0, np.array([0, 0, 1]), np.array([0, 1, 1]))], [np.eye(4)] * 2, 1)\n"
+        "assert rasterise_layers_packed([(), ()], GridConfig(), rings=parts).any()\n"
         "print('numpy.ma' in sys.modules)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

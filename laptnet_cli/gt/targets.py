@@ -162,7 +162,7 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
         moved = coords[flat_ranges(lo, hi)]  # (n, 2) the global coordinates, polygon after polygon
         count = hi - lo
         stops = np.cumsum(count)
-        per_sample = np.searchsorted(sample, np.unique(sample), "right")  # polygons of each sample end here
+        per_sample = np.append(np.flatnonzero(sample[1:] != sample[:-1]) + 1, len(sample))  # each sample's end
         start = 0
         for stop in per_sample:
             v0, v1 = (stops[start - 1] if start else 0), stops[stop - 1]
