@@ -321,7 +321,9 @@ def int64_column(values):
 
 def fixed_binary_column(rows: np.ndarray):
     """A pyarrow ``binary`` array holding the bytes of each row of ``rows`` (N, ...), built from
-    buffers without a row loop. Refuses more than 2 GiB, which ``binary`` (32-bit offsets) cannot hold."""
+    buffers without a row loop, the values' buffer wrapping the array's memory (no copy; the
+    pyarrow buffer keeps the array alive). Refuses more than 2 GiB, which ``binary`` (32-bit
+    offsets) cannot hold."""
     import pyarrow as pa
 
     data = np.ascontiguousarray(rows)
@@ -330,7 +332,8 @@ def fixed_binary_column(rows: np.ndarray):
     if data.nbytes >= 2**31:
         raise LaptnetError(f"--shard-size: a shard of {n} rows exceeds 2 GiB in one column; use a smaller --shard-size")
     offsets = np.arange(n + 1, dtype=np.int32) * np.int32(width)
-    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), pa.py_buffer(data.tobytes())])
+    values = pa.py_buffer(data.reshape(-1).view(np.uint8))
+    return pa.Array.from_buffers(pa.binary(), n, [None, pa.py_buffer(offsets), values])
 
 
 def fixed_binary_values(column, row_bytes: int, path, name: str) -> np.ndarray:

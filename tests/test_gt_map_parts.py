@@ -68,7 +68,9 @@ def test_moved_coordinates_bit_equal_shapely_transform(tmp_path):
     frames = [_frame(0.3, 1800.25, -950.5), _frame(-2.0, 3.0, 4.0), _frame(1.0, -7.0, 2.0)]
     sample = np.array([0, 0, 0, 2, 2])
     index = np.array([0, 2, 5, 1, 2])
-    parts = map_ring_parts([(flat, 1, sample, index)], frames, n_classes=3)
+    none = np.zeros(0, dtype=np.int64)  # a layer without polygons near any sample: nothing from it
+    parts = map_ring_parts([(flat, 0, none, none), (flat, 1, sample, index), (flat, 2, none, none)], frames,
+                           n_classes=3)
     assert parts.layer.tolist() == [1, 1, 1, 7, 7]
     for b in (0, 2):
         mat = frames[b]
@@ -100,8 +102,11 @@ def test_map_ring_parts_rasterise_like_brute_force(tmp_path):
     assert got.any()
 
 
-def test_no_map_parts_rasterise_to_nothing():
+def test_no_map_parts_rasterise_to_nothing(tmp_path):
+    none = np.zeros(0, dtype=np.int64)
     parts = map_ring_parts([], [np.eye(4)], n_classes=2)
     assert len(parts.bounds) == 0
+    flat = _map(tmp_path, [box(0, 0, 1, 1)]).flat("walkway")
+    assert len(map_ring_parts([(flat, 1, none, none)], [np.eye(4)], n_classes=2).bounds) == 0
     assert not unpack_layers(np.zeros((2, (GRID.H * GRID.W + 7) // 8), np.uint8), GRID).any()
     assert not rasterise_layers([(), ()], GRID, rings=parts).any()

@@ -77,10 +77,8 @@ class GroundTruthStage(ShardedStage):
 
     def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
         meta = meta_columns(row for row, _, _ in results)
-        packed = {name: np.zeros((len(results), packed_bytes(self.grid)), dtype=np.uint8) for name in self.classes}
-        for r, (_, grids, _) in enumerate(results):
-            for name in self.classes:
-                packed[name][r] = grids[name]
+        packed = {name: np.stack([grids[name] for _, grids, _ in results]) if results else
+                  np.zeros((0, packed_bytes(self.grid)), dtype=np.uint8) for name in self.classes}
         write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt), self.fmt, skipped=skipped)
 
     def count(self, result) -> None:

@@ -158,6 +158,8 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
     vertices, ring, part, layer, chunks = [], [], [], [], []
     n_parts = n_rings = 0
     for (polygons, coords, ring_start, offsets), c, sample, index in found:
+        if not len(index):
+            continue
         lo, hi = offsets[index], offsets[index + 1]
         moved = coords[flat_ranges(lo, hi)]  # (n, 2) the global coordinates, polygon after polygon
         count = hi - lo
