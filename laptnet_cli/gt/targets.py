@@ -13,8 +13,9 @@ from laptnet_cli.geometry import quaternion_to_rotation, transform_points, yaw_o
 from laptnet_cli.gt import field
 from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed, unpack_layers
 
-#: Bottom corners of a box in its own frame, in units of (length, width): x along the heading.
-_BOTTOM_CORNERS = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])
+#: Signs of the bottom corners of a box in its own frame, along its length (x, its heading) and width.
+_ALONG = np.array([[1.0, -1.0, -1.0, 1.0]])
+_ACROSS = np.array([[1.0, 1.0, -1.0, -1.0]])
 
 
 def box_footprints(translation, size, rotation, global_from_bev, counts=None) -> np.ndarray:
@@ -24,7 +25,9 @@ def box_footprints(translation, size, rotation, global_from_bev, counts=None) ->
     ``rotation`` (N, 4) wxyz; ``global_from_bev`` the grid frame (:func:`laptnet_cli.frames.global_from_grid`).
     Float64 throughout, and the ego position is subtracted before any rotation, so that
     thousands-of-metres global coordinates cost no precision. Several samples at once: ``counts``
-    boxes of each, ``global_from_bev`` a list of their frames (the same operations per box).
+    boxes of each, ``global_from_bev`` a list of their frames. Elementwise products and sums in a
+    fixed order (no BLAS call, whose kernels may fuse them differently from machine to machine),
+    so a box's corners do not depend on the batch or the machine.
     """
     translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
     size = np.asarray(size, dtype=np.float64).reshape(-1, 3)
@@ -34,19 +37,18 @@ def box_footprints(translation, size, rotation, global_from_bev, counts=None) ->
     counts = np.array([n] if counts is None else counts, dtype=np.int64)
     if n == 0:
         return np.zeros((0, 4, 2))
-    local = np.empty((n, 4, 3))
-    local[:, :, 0] = _BOTTOM_CORNERS[None, :, 0] * size[:, None, 1]
-    local[:, :, 1] = _BOTTOM_CORNERS[None, :, 1] * size[:, None, 0]
-    local[:, :, 2] = -0.5 * size[:, None, 2]
-    rot = quaternion_to_rotation(np.asarray(rotation, dtype=np.float64).reshape(-1, 4))
-    origin = np.repeat(np.stack([m[:3, 3] for m in mats]), counts, axis=0)  # each box's ego position
-    # global axes, ego origin; then R^T (p - t), x-y rows only, sample by sample
-    relative = np.einsum("nij,nkj->nki", rot, local) + (translation - origin)[:, None, :]
+    rot = quaternion_to_rotation(np.asarray(rotation, dtype=np.float64).reshape(-1, 4))  # (N, 3, 3)
+    frame = np.repeat(np.stack(mats), counts, axis=0)  # (N, 4, 4) each box's grid frame
+    # Per global axis i, (N, 4) over the corners: R @ (+-L/2, +-W/2, -H/2) as three terms (the box's
+    # axes scaled to half its length and width, and its bottom), then the centre relative to the ego.
+    half_l, half_w, down = 0.5 * size[:, 1:2], 0.5 * size[:, 0:1], -0.5 * size[:, 2:3]
+    relative = [((_ALONG * (rot[:, i, 0:1] * half_l) + _ACROSS * (rot[:, i, 1:2] * half_w)) + rot[:, i, 2:3] * down)
+                + (translation[:, i:i + 1] - frame[:, i, 3:4]) for i in range(3)]
+    # R_grid^T (p - t), its x and y rows: column k of the grid rotation dotted with each corner
     out = np.empty((n, 4, 2))
-    stops = np.cumsum(counts)
-    for mat, stop, count in zip(mats, stops, counts, strict=True):
-        if count:
-            out[stop - count:stop] = relative[stop - count:stop] @ mat[:3, :2]
+    for k in range(2):
+        m = frame[:, :3, k:k + 1]  # (N, 3, 1)
+        out[:, :, k] = (relative[0] * m[:, 0] + relative[1] * m[:, 1]) + relative[2] * m[:, 2]
     return out
 
 
