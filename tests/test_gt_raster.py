@@ -392,3 +392,28 @@ def test_packed_layers_on_a_grid_whose_rows_are_not_whole_bytes():
     ref0 = brute_fast([shapely.make_valid(g) for g in geoms[:6]] + list(shapely.polygons(np.array(quads))), grid)
     ref1 = brute_fast([shapely.make_valid(g) for g in geoms[6:]], grid)
     np.testing.assert_array_equal(got, np.stack([np.packbits(ref0.reshape(-1)), np.packbits(ref1.reshape(-1))]))
+
+
+def test_rank_equals_searchsorted():
+    """The arithmetic rank of the row centres equals searchsorted: random values, the centres
+    themselves and their float64 neighbours, values far outside, infinities, NaN."""
+    from laptnet_cli.gt.raster import _rank, cell_centres
+
+    rng = np.random.default_rng(9)
+    for grid in (DEFAULT, GridConfig((-30.0, 45.0, 0.3), (-20.0, 40.0, 0.25)), GridConfig((-1e4, 1e4, 0.1), (0, 1, 1))):
+        xs, _ = cell_centres(grid)
+        v = np.concatenate([rng.uniform(xs[0] - 5, xs[-1] + 5, 3000), xs, np.nextafter(xs, np.inf),
+                            np.nextafter(xs, -np.inf), [-1e300, 1e300, np.inf, -np.inf, np.nan, 0.0, -0.0]])
+        np.testing.assert_array_equal(_rank(xs, v, grid.xbound[0], grid.xbound[2]), np.searchsorted(xs, v, "left"))
+
+
+def test_compact_equals_unique_with_inverse():
+    from laptnet_cli.gt.raster import _compact
+
+    rng = np.random.default_rng(10)
+    for n in (0, 1, 50, 4000):
+        ids = rng.integers(0, 700, n)
+        got, inverse = _compact(ids, 700)
+        want, want_inverse = np.unique(ids, return_inverse=True)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(inverse, want_inverse)

@@ -97,14 +97,17 @@ def convex_quads(corners) -> np.ndarray:
     c = np.asarray(corners, dtype=np.float64)
     if len(c) == 0:
         return np.zeros(0, dtype=bool)
+    cx, cy = c[:, :, 0], c[:, :, 1]  # (N, 4) each: per component, no short axes to reduce over
     nxt = [1, 2, 3, 0]
-    d = c[:, nxt] - c  # (N, 4, 2) edge vectors
-    e = d[:, nxt]  # the next edge
-    a, b = d[:, :, 0] * e[:, :, 1], d[:, :, 1] * e[:, :, 0]
+    dx, dy = cx[:, nxt] - cx, cy[:, nxt] - cy  # edge vectors
+    ex, ey = dx[:, nxt], dy[:, nxt]  # the next edge
+    a, b = dx * ey, dy * ex
     turn = a - b
-    scale = np.abs(c).max(axis=(1, 2))[:, None]
-    bound = 16 * _EPS * (scale * (np.abs(d).sum(axis=2) + np.abs(e).sum(axis=2)) + np.abs(a) + np.abs(b))
-    return ((turn > bound).all(axis=1)) | ((turn < -bound).all(axis=1))
+    scale = np.maximum(_max4(np.abs(cx)), _max4(np.abs(cy)))[:, None]
+    bound = 16 * _EPS * (scale * ((np.abs(dx) + np.abs(dy)) + (np.abs(ex) + np.abs(ey))) + np.abs(a) + np.abs(b))
+    positive, negative = turn > bound, turn < -bound
+    return (positive[:, 0] & positive[:, 1] & positive[:, 2] & positive[:, 3]) | \
+        (negative[:, 0] & negative[:, 1] & negative[:, 2] & negative[:, 3])
 
 
 @dataclass(frozen=True)
@@ -252,6 +255,31 @@ def _max4(a: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(a[:, 0], a[:, 1]), np.maximum(a[:, 2], a[:, 3]))
 
 
+def _rank(xs: np.ndarray, v: np.ndarray, x0: float, dx: float) -> np.ndarray:
+    """``np.searchsorted(xs, v, "left")`` (the centres ``xs[i] < v``) for the evenly spaced cell
+    centres ``xs = x0 + (i + 0.5) dx`` of :func:`cell_centres`: an estimate by arithmetic, then
+    exact comparisons with the neighbouring centres put it right (the estimate is off by far less
+    than one index). NaN counts as above every centre, as in searchsorted."""
+    n = len(xs)
+    k = np.fmax(np.fmin(np.ceil((v - x0) / dx - 0.5), n), 0).astype(np.int64)  # fmin: NaN -> n
+    # upper[k] = xs[k], the first centre not counted; lower[k] = xs[k - 1], the last one counted;
+    # NaN past the ends, which compares False with everything
+    upper = np.append(xs, np.nan)
+    k += (upper[k] < v)
+    lower = np.concatenate([[np.nan], xs])
+    k -= (lower[k] >= v)
+    return k
+
+
+def _compact(ids: np.ndarray, n: int) -> tuple:
+    """``np.unique(ids, return_inverse=True)`` for integers in ``[0, n)``, by a table of size n
+    (no sort)."""
+    present = np.zeros(n, dtype=bool)
+    present[ids] = True
+    position = np.cumsum(present) - 1
+    return np.flatnonzero(present), position[ids]
+
+
 def _set_bit_ranges(buf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     """Set bits ``[lo, hi)`` of the flat uint8 ``buf`` (bit k: byte k // 8, value 0x80 >> k % 8, as
     ``numpy.packbits`` orders them), for every range (empty where ``hi <= lo``): whole bytes
@@ -323,7 +351,7 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     # lower of its two ranks to the higher: only edges whose ranks differ cross any (most map edges
     # are shorter than a cell and cross none); the others are not looked at again.
     vx = vertices[:, 0]
-    rank = np.searchsorted(xs, vx, "left")
+    rank = _rank(xs, vx, grid.xbound[0], grid.xbound[2])
     ra, rb = rank[:-1], rank[1:]
     cross = np.flatnonzero((ra != rb) & (vertex_ring[:-1] == vertex_ring[1:]))
     p1, p2 = vertices[cross], vertices[cross + 1]
@@ -343,7 +371,7 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     for side, at in ((below, -2.0), (above, W + 1.0)):
         if side.any():
             # only the parts that have such edges: a row-difference count per (part, row), compacted
-            touched, local = np.unique(edge_part[side], return_inverse=True)
+            touched, local = _compact(edge_part[side], len(bounds))
             stride = H + 1
             diff = np.bincount(local * stride + r0[side], minlength=len(touched) * stride)
             diff -= np.bincount(local * stride + r1[side], minlength=len(touched) * stride)
@@ -399,7 +427,8 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     # Uncertain cells: centres within the band of a crossing, and whole vertex rows of a part.
     clo = np.maximum(np.ceil(u - band), 0).astype(np.int64)
     chi = np.minimum(np.floor(u + band), W - 1).astype(np.int64) + 1
-    ucells = [flat_ranges(keys * W + clo, keys * W + chi)]  # (part * H + row) * W + j
+    near = np.flatnonzero(chi > clo)  # crossings with a centre in their band (rare)
+    ucells = [flat_ranges(keys[near] * W + clo[near], keys[near] * W + chi[near])]  # (part * H + row) * W + j
     if vkeys.size:
         vpart = vkeys // H
         blo = np.maximum(np.ceil((bounds[vpart, 1] - y0) / dy - 0.5 - band), 0).astype(np.int64)
