@@ -60,9 +60,10 @@ def test_flat_layer_equals_shapely_coordinates(tmp_path):
                                       np.cumsum([0] + ring_sizes[:-1]))
 
 
-def test_moved_coordinates_bit_equal_shapely_transform(tmp_path):
-    """Each sample's polygons moved by R^T (p - t): the very coordinates shapely.transform gives, and
-    the parts' shapes (for exact decisions) are those polygons."""
+def test_moved_coordinates_are_the_float64_transform(tmp_path):
+    """Each sample's polygons moved by R^T (p - t): bit for bit the float64 evaluation
+    ``(x - tx) r00 + (y - ty) r10`` (Python floats, vertex by vertex), within a few ulps of shapely's
+    transform by a matrix product; the parts' shapes (for exact decisions) carry those coordinates."""
     m = _map(tmp_path, _polygons(np.random.default_rng(1), False))
     flat = m.flat("walkway")
     frames = [_frame(0.3, 1800.25, -950.5), _frame(-2.0, 3.0, 4.0), _frame(1.0, -7.0, 2.0)]
@@ -74,13 +75,20 @@ def test_moved_coordinates_bit_equal_shapely_transform(tmp_path):
     assert parts.layer.tolist() == [1, 1, 1, 7, 7]
     for b in (0, 2):
         mat = frames[b]
-        rot, origin = mat[:2, :2], mat[:2, 3]
-        theirs = shapely.transform(flat[0][index[sample == b]], lambda xy, o=origin, r=rot: (xy - o) @ r)
+        (r00, r01), (r10, r11) = mat[:2, :2].tolist()
+        tx, ty = mat[:2, 3].tolist()
+        polygons = flat[0][index[sample == b]]
+        want = np.array([[(x - tx) * r00 + (y - ty) * r10, (x - tx) * r01 + (y - ty) * r11]
+                         for x, y in shapely.get_coordinates(polygons).tolist()])
         mine = np.isin(parts.part, np.flatnonzero(sample == b))
-        np.testing.assert_array_equal(parts.vertices[mine], shapely.get_coordinates(theirs))
+        np.testing.assert_array_equal(parts.vertices[mine], want)
+        rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
+        by_matmul = shapely.transform(polygons, lambda xy, o=origin, r=rot: (xy - o) @ r)
+        np.testing.assert_allclose(parts.vertices[mine], shapely.get_coordinates(by_matmul), rtol=0, atol=1e-12)
         got = parts.shapes(np.flatnonzero(sample == b))
-        assert all(shapely.equals_exact(g, t, tolerance=0) for g, t in zip(got, theirs, strict=True))
-        np.testing.assert_array_equal(parts.bounds[sample == b], shapely.bounds(theirs))
+        np.testing.assert_array_equal(shapely.get_coordinates(got), want)
+        assert all(len(g.interiors) == len(p.interiors) for g, p in zip(got, polygons, strict=True))
+        np.testing.assert_array_equal(parts.bounds[sample == b], shapely.bounds(got))
 
 
 def test_map_ring_parts_rasterise_like_brute_force(tmp_path):

@@ -443,18 +443,19 @@ def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
 
 def test_gt_of_a_batch_equals_each_sample_alone(world):
     """gen-gt rasterises several samples in one pass (GroundTruthStage.batch): the grids of a
-    batch are those of each sample rasterised alone, for both rules."""
+    batch are those of each sample rasterised alone, for both rules, with and without a visibility
+    filter (boxes dropped from some samples of the batch but not others)."""
     from laptnet_cli.conventions import DEFAULT_CLASSES
     from laptnet_cli.gt.targets import batch_grids, sample_grids
     from laptnet_cli.nuscenes import NuScenesDataset
 
     ds = NuScenesDataset(world, VERSION)
     samples = ds.samples()
-    for rule in ("exact", "field"):
-        together = batch_grids(ds, samples, DEFAULT_CLASSES, GridConfig(), raster_rule=rule)
+    for rule, min_visibility in (("exact", 0), ("field", 0), ("exact", 3), ("field", 4)):
+        together = batch_grids(ds, samples, DEFAULT_CLASSES, GridConfig(), min_visibility, raster_rule=rule)
         assert len(together) == len(samples)
         for sample, grids in zip(samples, together, strict=True):
-            alone = sample_grids(ds, sample, DEFAULT_CLASSES, GridConfig(), raster_rule=rule)
+            alone = sample_grids(ds, sample, DEFAULT_CLASSES, GridConfig(), min_visibility, raster_rule=rule)
             for k, name in enumerate(DEFAULT_CLASSES):
                 np.testing.assert_array_equal(grids[k], alone[name], err_msg=f"{rule} {sample.token} {name}")
 

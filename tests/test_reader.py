@@ -269,3 +269,13 @@ def test_ctrl_c_exits_130_with_one_line(root):
     proc = subprocess.run([sys.executable, "-c", script, "info", "--dataroot", str(root), "--version", VERSION],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 130 and proc.stderr.strip() == "interrupted"
+
+
+def test_box_columns_of_several_samples(root):
+    ds = NuScenesDataset(root, VERSION)
+    tokens = ["scene-0001_k1", "scene-0001_k0", "scene-0001_k1", "scene-0001_k0"]  # empty ones first and between
+    *columns, counts = ds.box_columns_many(tokens)
+    assert counts.tolist() == [len(ds.annotations(t)) for t in tokens]
+    for got, *each in zip(columns, *(ds.box_columns(t) for t in tokens), strict=True):
+        np.testing.assert_array_equal(got, np.concatenate(each))
+    assert [len(c) for c in ds.box_columns_many([])] == [0] * 6

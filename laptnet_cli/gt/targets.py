@@ -61,13 +61,15 @@ def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
     return shapely.polygons(np.stack([transform_points(f, corners)[:, :2] for f in frames]).reshape(-1, 4, 2))
 
 
-def _kept_boxes(dataset, sample, min_visibility: int) -> tuple:
-    """The sample's boxes with ``visibility >= min_visibility``, in annotation order: translation,
-    size, rotation (arrays) and the box class code of each (:data:`BOX_CODES`, -1 for none)."""
-    translation, size, rotation, visibility, category = dataset.box_columns(sample.token)
+def _kept_boxes(dataset, samples, min_visibility: int) -> tuple:
+    """The samples' boxes with ``visibility >= min_visibility``, in sample then annotation order:
+    translation, size, rotation (arrays), the box class code of each (:data:`BOX_CODES`, -1 for
+    none) and the number kept per sample."""
+    translation, size, rotation, visibility, category, counts = dataset.box_columns_many([s.token for s in samples])
     keep = visibility >= min_visibility
     class_of = _box_class_codes(dataset.category_names())  # per distinct category name
-    return translation[keep], size[keep], rotation[keep], class_of[category[keep]]
+    kept = np.bincount(np.repeat(np.arange(len(counts)), counts)[keep], minlength=len(counts))
+    return translation[keep], size[keep], rotation[keep], class_of[category[keep]], kept
 
 
 #: A code per box class (-1: none), and the code of each category name seen so far.
@@ -122,9 +124,7 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
     quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
     box_classes = [c for c in classes if c in BOX_CLASSES]
     if box_classes:
-        kept = [_kept_boxes(dataset, s, min_visibility) for s in samples]
-        counts = [len(k[3]) for k in kept]
-        translation, size, rotation, box_class = (np.concatenate(column) for column in zip(*kept, strict=True))
+        translation, size, rotation, box_class, counts = _kept_boxes(dataset, samples, min_visibility)
         corners = box_footprints(translation, size, rotation, frames, counts)
         stops = np.cumsum(counts)
         for b, (stop, count) in enumerate(zip(stops, counts, strict=True)):
@@ -153,9 +153,8 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
     ``found``: ``(flat, c, sample, index)`` chunks, ``flat`` a layer's
     :meth:`~laptnet_cli.nuscenes.maps.MapExpansion.flat` arrays, ``index`` the polygons (in layer
     order within each sample, samples ascending) for ``sample`` (per polygon) and class ``c``; part
-    k goes to layer ``sample * n_classes + c``. Each sample's polygons of a layer are moved by one
-    ``R^T (p - t)`` over all their coordinates (:func:`_moved_coords`, float64): what
-    ``shapely.transform`` of those polygons would compute, without a geometry per sample.
+    k goes to layer ``sample * n_classes + c``. Coordinates are moved by ``R^T (p - t)``
+    (:func:`_moved_coords`, float64), without a shapely geometry per sample.
     """
     vertices, ring, part, layer, chunks = [], [], [], [], []
     n_parts = n_rings = 0
@@ -163,23 +162,16 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
         if not len(index):
             continue
         lo, hi = offsets[index], offsets[index + 1]
-        moved = coords[flat_ranges(lo, hi)]  # (n, 2) the global coordinates, polygon after polygon
+        taken = flat_ranges(lo, hi)  # the polygons' coordinates, polygon after polygon
         count = hi - lo
-        stops = np.cumsum(count)
-        per_sample = np.append(np.flatnonzero(sample[1:] != sample[:-1]) + 1, len(sample))  # each sample's end
-        start = 0
-        for stop in per_sample:
-            v0, v1 = (stops[start - 1] if start else 0), stops[stop - 1]
-            moved[v0:v1] = _moved_coords(moved[v0:v1], frames[sample[start]])
-            start = stop
-        labels = np.cumsum(ring_start[flat_ranges(lo, hi)]) - 1
-        vertices.append(moved)
+        vertices.append(_moved_coords(coords[taken], frames, np.repeat(sample, count)))
+        labels = np.cumsum(ring_start[taken]) - 1
         ring.append(labels + n_rings)
         part.append(np.repeat(np.arange(n_parts, n_parts + len(index)), count))
         layer.append(sample * n_classes + c)
-        chunks.append((polygons[index], n_parts, stops - count))
+        chunks.append(polygons[index])
         n_parts += len(index)
-        n_rings += int(labels[-1]) + 1 if len(labels) else 0
+        n_rings += int(labels[-1]) + 1
     if not n_parts:
         return RingParts(np.zeros((0, 2)), *(np.zeros(0, dtype=np.int64),) * 2, np.zeros((0, 4)),
                          np.zeros(0, dtype=np.int64), lambda ids: np.zeros(0, dtype=object))
@@ -189,7 +181,7 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
     x, y = vertices[:, 0], vertices[:, 1]
     bounds = np.stack([np.minimum.reduceat(x, starts), np.minimum.reduceat(y, starts),
                        np.maximum.reduceat(x, starts), np.maximum.reduceat(y, starts)], axis=1)
-    objects = np.concatenate([chunk[0] for chunk in chunks])
+    objects = np.concatenate(chunks)
 
     def shapes(ids):
         """The parts' shapely Polygons in the grid frame: their own geometry with the moved coordinates."""
@@ -199,11 +191,17 @@ def map_ring_parts(found, frames, n_classes: int) -> RingParts:
     return RingParts(vertices, np.concatenate(ring), part, bounds, np.concatenate(layer), shapes)
 
 
-def _moved_coords(xy: np.ndarray, global_from_bev) -> np.ndarray:
-    """Global x-y (n, 2) -> grid frame: ``R^T (p - t)`` with the frame's heading, float64."""
-    mat = np.asarray(global_from_bev, dtype=np.float64)  # heading only: x-y of the grid frame ignore z
-    rot, origin = mat[:2, :2].copy(), mat[:2, 3].copy()
-    return (xy - origin) @ rot
+def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
+    """Global x-y (n, 2) -> grid frame of ``frames[sample[k]]`` for each row k: ``R^T (p - t)``
+    with the frame's heading, float64, elementwise in a fixed order (no BLAS call, whose kernels
+    may fuse the products differently from machine to machine)."""
+    mats = np.stack([np.asarray(m, dtype=np.float64) for m in frames])[:, :2]  # (B, 2, 4) x-y rows
+    m = mats[sample]  # (n, 2, 4)
+    dx, dy = xy[:, 0] - m[:, 0, 3], xy[:, 1] - m[:, 1, 3]
+    out = np.empty_like(xy)
+    out[:, 0] = dx * m[:, 0, 0] + dy * m[:, 1, 0]
+    out[:, 1] = dx * m[:, 0, 1] + dy * m[:, 1, 1]
+    return out
 
 
 def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
@@ -212,7 +210,7 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
     lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
     out = {}
     if any(name in BOX_CLASSES for name in classes):
-        translation, size, rotation, box_class = _kept_boxes(dataset, sample, min_visibility)
+        translation, size, rotation, box_class, _ = _kept_boxes(dataset, [sample], min_visibility)
         corners = box_footprints(translation, size, rotation, lidar.global_from_ego())
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
     ego_xy = lidar.ego_translation[:2]

@@ -521,9 +521,17 @@ class NuScenesDataset:
         """``(translation, size, rotation, visibility, category)`` of a sample's boxes as arrays, in
         :meth:`annotations` order; ``category`` indexes :meth:`category_names`. What gen-gt needs,
         without the per-box lists of :meth:`annotations`."""
-        idx = self._ann_by_sample.get(sample_token, np.zeros(0, dtype=np.int64))
+        return self.box_columns_many([sample_token])[:5]
+
+    def box_columns_many(self, sample_tokens) -> tuple:
+        """:meth:`box_columns` of several samples, concatenated in their order, and the number of
+        boxes of each: ``(translation, size, rotation, visibility, category, counts)``."""
+        empty = np.zeros(0, dtype=np.int64)
+        parts = [self._ann_by_sample.get(token, empty) for token in sample_tokens]
+        idx = np.concatenate(parts) if parts else empty
+        counts = np.array([len(p) for p in parts], dtype=np.int64)
         return (self._ann_translation[idx], self._ann_size[idx], self._ann_rotation[idx], self._ann_visibility[idx],
-                self._category_codes()[1][idx])
+                self._category_codes()[1][idx], counts)
 
     def category_names(self) -> list[str]:
         """The distinct category names of the annotations (first-seen order): what :meth:`box_columns`
