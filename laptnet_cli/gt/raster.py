@@ -148,6 +148,21 @@ def _quad_ring_parts(corners: np.ndarray, layer: np.ndarray) -> RingParts:
     return RingParts(closed, label, label, bounds, layer, lambda ids: shapely.polygons(corners[ids]))
 
 
+def _holds_a_centre(bounds: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Bool (P,): which (P, 4) bounding boxes hold a cell centre (exact comparisons); a part whose
+    box holds none covers none."""
+    return (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
+
+
+def _near_ring_parts(rings: RingParts, near: np.ndarray) -> RingParts:
+    """The parts ``near`` of ``rings`` only, renumbered (their vertices and rings as they were)."""
+    kept = np.flatnonzero(near)
+    renumber = np.cumsum(near) - 1
+    vertex = near[rings.part]
+    return RingParts(rings.vertices[vertex], rings.ring[vertex], renumber[rings.part[vertex]], rings.bounds[kept],
+                     rings.layer[kept], lambda ids: rings.shapes(kept[ids]))
+
+
 def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``
     (:func:`rasterise_layers_packed`, unpacked)."""
@@ -207,17 +222,21 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     parts = np.concatenate(pieces) if pieces else np.zeros(0, dtype=object)
     part_layer = np.concatenate(piece_layer) if piece_layer else np.zeros(0, dtype=np.int64)
 
-    # The shapely parts whose bounding box holds a cell centre (exact comparisons), the quads, and
-    # the given ring parts (a part that holds no centre changes no cell: no need to drop those).
+    # The parts whose bounding box holds a cell centre (exact comparisons): the shapely ones, the
+    # quads (near ones only, see above) and the given ring parts.
     bounds = shapely.bounds(parts).reshape(-1, 4)
-    near = (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
+    near = _holds_a_centre(bounds, xs, ys)
     groups = []
     if near.any():
         groups.append(_shapely_ring_parts(parts[near], bounds[near], part_layer[near]))
     if len(quad_corners):
         groups.append(_quad_ring_parts(quad_corners, quad_layer))
     if rings is not None and len(rings.bounds):
-        groups.append(rings)
+        near = _holds_a_centre(rings.bounds, xs, ys)
+        if near.all():
+            groups.append(rings)
+        elif near.any():
+            groups.append(_near_ring_parts(rings, near))
     if not groups:
         return out
 

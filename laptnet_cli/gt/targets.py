@@ -142,7 +142,9 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
         for location, members in by_location.items():
             expansion = dataset.map(location)
             for c, name in map_classes:
-                which, index = expansion.query_index_many(name, patches[members])
+                # bounding boxes only: a polygon that misses the patch covers no centre of it,
+                # and the rasteriser is exact for any polygon (cheaper than GEOS's intersects here)
+                which, index = expansion.query_index_many(name, patches[members], predicate=None)
                 found.append((expansion.flat(name), c, np.asarray(members)[which], index))
     return quads, map_ring_parts(found, frames, n_classes)
 
@@ -195,12 +197,13 @@ def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
     """Global x-y (n, 2) -> grid frame of ``frames[sample[k]]`` for each row k: ``R^T (p - t)``
     with the frame's heading, float64, elementwise in a fixed order (no BLAS call, whose kernels
     may fuse the products differently from machine to machine)."""
-    mats = np.stack([np.asarray(m, dtype=np.float64) for m in frames])[:, :2]  # (B, 2, 4) x-y rows
-    m = mats[sample]  # (n, 2, 4)
-    dx, dy = xy[:, 0] - m[:, 0, 3], xy[:, 1] - m[:, 1, 3]
+    mats = np.stack([np.asarray(m, dtype=np.float64) for m in frames])  # (B, 4, 4)
+    r00, r01, r10, r11, tx, ty = (np.ascontiguousarray(mats[:, i, j])[sample]
+                                  for i, j in ((0, 0), (0, 1), (1, 0), (1, 1), (0, 3), (1, 3)))
+    dx, dy = xy[:, 0] - tx, xy[:, 1] - ty
     out = np.empty_like(xy)
-    out[:, 0] = dx * m[:, 0, 0] + dy * m[:, 1, 0]
-    out[:, 1] = dx * m[:, 0, 1] + dy * m[:, 1, 1]
+    out[:, 0] = dx * r00 + dy * r10
+    out[:, 1] = dx * r01 + dy * r11
     return out
 
 
