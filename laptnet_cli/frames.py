@@ -11,6 +11,7 @@ global at that reading's own timestamp):
 ::
 
     global_from_grid(dataset, token)                   (4, 4)     grid -> global
+    global_from_grid_many(dataset, tokens)             (B, 4, 4)  the same, several samples
     camera_geometry(dataset, sample, preprocessing)    (C, 4, 4)  global -> camera, and K' (C, 3, 3)
     grid_from_cam(dataset, sample)                     (C, 4, 4)  camera -> grid
 
@@ -27,13 +28,30 @@ import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.geometry import heading_only, invert_transform, rigid_transform
+from laptnet_cli.geometry import heading_only, invert_transform, quaternion_to_rotation, rigid_transform
 
 
 def global_from_grid(dataset, sample_token: str) -> np.ndarray:
     """4x4 grid frame -> global (spec §2): the LIDAR_TOP ego pose, its rotation reduced to the heading."""
     lidar = dataset.channel_data(sample_token, LIDAR_CHANNEL)
     return rigid_transform(heading_only(lidar.ego_rotation), lidar.ego_translation)
+
+
+def global_from_grid_many(dataset, sample_tokens) -> np.ndarray:
+    """(B, 4, 4): :func:`global_from_grid` of several samples at once, the same numpy operations
+    on arrays (bit for bit the per-sample matrices; one call instead of B)."""
+    poses = [dataset.channel_data(token, LIDAR_CHANNEL) for token in sample_tokens]
+    mats = np.zeros((len(poses), 4, 4))
+    if not poses:
+        return mats
+    rot = quaternion_to_rotation(np.stack([p.ego_rotation for p in poses]))
+    half = np.arctan2(rot[:, 1, 0], rot[:, 0, 0]) / 2  # the heading (yaw_of_quaternion), halved
+    heading = np.zeros((len(poses), 4))
+    heading[:, 0], heading[:, 3] = np.cos(half), np.sin(half)  # quaternion_from_yaw
+    mats[:, :3, :3] = quaternion_to_rotation(heading)
+    mats[:, :3, 3] = np.stack([p.ego_translation for p in poses])
+    mats[:, 3, 3] = 1.0
+    return mats
 
 
 def camera_geometry(dataset, sample, preprocessing, cameras=None):

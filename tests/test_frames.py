@@ -89,3 +89,37 @@ def test_six_cameras_of_the_synthetic_world(synth_root):
         np.testing.assert_allclose(mats[k, :3, :3] @ mats[k, :3, :3].T, np.eye(3), atol=1e-12)  # rigid
     # The cameras sit on the car: within a few metres of the grid origin, above the ground.
     assert (np.abs(mats[:, :2, 3]) < 5).all() and ((mats[:, 2, 3] > 0.5) & (mats[:, 2, 3] < 3)).all()
+
+
+class _Poses:
+    """A stand-in dataset: channel_data(token, LIDAR_TOP) -> an object with the ego pose."""
+
+    def __init__(self, rotations, translations):
+        from types import SimpleNamespace
+
+        self._data = {f"s{k}": SimpleNamespace(ego_rotation=q, ego_translation=t)
+                      for k, (q, t) in enumerate(zip(rotations, translations, strict=True))}
+
+    def channel_data(self, token, channel):
+        assert channel == "LIDAR_TOP"
+        return self._data[token]
+
+
+def test_global_from_grid_many_equals_each_sample_bit_for_bit(dataset, synth_root):
+    """The batched grid frames (gen-gt) are the per-sample ones exactly: random poses with pitch and
+    roll, unnormalised quaternions, headings near +-pi; the handmade and the synthetic datasets."""
+    from laptnet_cli.frames import global_from_grid_many
+
+    rng = np.random.default_rng(11)
+    q = rng.normal(size=(300, 4)) * rng.uniform(0.5, 2.0, (300, 1))
+    yaws = np.pi - np.abs(rng.normal(0, 1e-9, 20))
+    q[:20] = np.stack([np.cos(yaws / 2), np.zeros(20), np.zeros(20), np.sin(yaws / 2)], axis=1)
+    poses = _Poses(q, rng.uniform(-5000, 5000, (300, 3)))
+    tokens = [f"s{k}" for k in range(300)]
+    np.testing.assert_array_equal(global_from_grid_many(poses, tokens),
+                                  np.stack([global_from_grid(poses, t) for t in tokens]))
+    for ds in (dataset, NuScenesDataset(synth_root, "v1.0-synth")):
+        tokens = [s.token for s in ds.samples()]
+        np.testing.assert_array_equal(global_from_grid_many(ds, tokens),
+                                      np.stack([global_from_grid(ds, t) for t in tokens]))
+    assert global_from_grid_many(poses, []).shape == (0, 4, 4)

@@ -8,8 +8,8 @@ import numpy as np
 import shapely
 
 from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
-from laptnet_cli.frames import global_from_grid
-from laptnet_cli.geometry import quaternion_to_rotation, transform_points, yaw_of_quaternion
+from laptnet_cli.frames import global_from_grid_many
+from laptnet_cli.geometry import quaternion_to_rotation, yaw_of_quaternion
 from laptnet_cli.gt import field
 from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed, unpack_layers
 
@@ -57,8 +57,11 @@ def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
     map's STRtree query: (B,) shapely Polygons, made in one call."""
     x0, x1, dx = grid.xbound
     y0, y1, dy = grid.ybound
-    corners = np.array([[x0 - dx, y0 - dy, 0], [x1 + dx, y0 - dy, 0], [x1 + dx, y1 + dy, 0], [x0 - dx, y1 + dy, 0]])
-    return shapely.polygons(np.stack([transform_points(f, corners)[:, :2] for f in frames]).reshape(-1, 4, 2))
+    corners = np.array([[x0 - dx, y0 - dy], [x1 + dx, y0 - dy], [x1 + dx, y1 + dy], [x0 - dx, y1 + dy]])
+    frames = np.asarray(frames, dtype=np.float64).reshape(-1, 4, 4)
+    # R[:2, :2] @ corner + t for each frame (the grid's plane is z = 0): (B, 4, 2)
+    moved = np.einsum("bij,kj->bki", frames[:, :2, :2], corners) + frames[:, None, :2, 3]
+    return shapely.polygons(moved)
 
 
 def _kept_boxes(dataset, samples, min_visibility: int) -> tuple:
@@ -119,7 +122,7 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
     the map polygons of all of them as one :class:`RingParts`, grid frame. Batched where the result
     per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
     and location."""
-    frames = [global_from_grid(dataset, s.token) for s in samples]
+    frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
     n_classes = len(classes)
     quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
     box_classes = [c for c in classes if c in BOX_CLASSES]
