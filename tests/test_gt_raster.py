@@ -288,6 +288,8 @@ def testflat_ranges_concatenate_the_ranges():
 
 
 def test_sorted_groups_equal_lexsort():
+    """Ordered by key; groups of more than two by u as well (lexsort's order); pairs hold the same
+    two values as lexsort's, in either order."""
     from laptnet_cli.gt.raster import _sorted_groups
 
     rng = np.random.default_rng(4)
@@ -297,10 +299,13 @@ def test_sorted_groups_equal_lexsort():
         order = np.lexsort((u, keys))
         got_keys, got_u, starts, count = _sorted_groups(keys.copy(), u.copy())
         np.testing.assert_array_equal(got_keys, keys[order])
-        np.testing.assert_array_equal(got_u, u[order])
         distinct, _, size = np.unique(keys, return_index=True, return_counts=True)
         np.testing.assert_array_equal(got_keys[starts], distinct)
         np.testing.assert_array_equal(count, size)
+        want = u[order]
+        for start, c in zip(starts, count, strict=True):
+            mine, theirs = got_u[start:start + c], want[start:start + c]
+            np.testing.assert_array_equal(np.sort(mine) if c == 2 else mine, theirs)
 
 
 def test_unique_equals_numpy_unique():

@@ -328,19 +328,16 @@ def _unique(a: np.ndarray) -> np.ndarray:
 
 
 def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
-    """``keys`` and ``u`` ordered by key, then by u within a key: ``np.lexsort((u, keys))``'s order
-    up to ties, and each key group's start and size. One stable sort of the keys (runs of them come
-    ordered already: edge by edge, row by row); most groups are pairs, ordered by a swap; the
-    larger ones get a lexsort of their own."""
+    """``keys`` and ``u`` ordered by key, and each key group's start and size. One stable sort of
+    the keys (runs of them come ordered already: edge by edge, row by row). Groups of more than two
+    are then ordered by u too (``np.lexsort((u, keys))``'s order, up to ties); pairs, most groups,
+    are left as they come: the fill takes the lesser and the greater of each."""
     order = np.argsort(keys, kind="stable")
     keys, u = keys[order], u[order]
     if not keys.size:
         return keys, u, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
     count = np.diff(np.append(starts, len(keys)))
-    first = starts[count == 2]
-    swap = first[u[first] > u[first + 1]]
-    u[swap], u[swap + 1] = u[swap + 1], u[swap].copy()
     big = count > 2
     if big.any():
         idx = flat_ranges(starts[big], starts[big] + count[big])
@@ -435,9 +432,10 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
 
     flat = out.reshape(-1)
     layer_bits = 8 * out.shape[1]  # bit k of layer c's grid is bit c * layer_bits + k of flat
-    # Fill the cells strictly inside each (sorted, paired) crossing interval, away from the band:
-    # O(cells filled / 8), no pass over the whole grid.
-    ua, ub, pkey = u[0::2], u[1::2], keys[0::2]
+    # Fill the cells strictly inside each crossing interval (consecutive crossings of a group, in
+    # order: pairs by their lesser and greater), away from the band: O(cells filled / 8), no pass
+    # over the whole grid.
+    ua, ub, pkey = np.minimum(u[0::2], u[1::2]), np.maximum(u[0::2], u[1::2]), keys[0::2]
     js = np.maximum(np.floor(ua + band) + 1, 0).astype(np.int64)
     je = np.minimum(np.ceil(ub - band) - 1, W - 1).astype(np.int64) + 1
     base = part_layer[pkey // H] * layer_bits + pkey % H * W
