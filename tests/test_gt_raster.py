@@ -422,3 +422,17 @@ def test_compact_equals_unique_with_inverse():
         want, want_inverse = np.unique(ids, return_inverse=True)
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(inverse, want_inverse)
+
+
+def test_or_bytes_equals_bitwise_or_at_with_repeated_indices():
+    from laptnet_cli.gt.raster import _or_bytes
+
+    rng = np.random.default_rng(12)
+    for n, size in ((0, 5), (1, 5), (300, 7), (5000, 4000)):  # (300, 7): every byte written many times
+        index = rng.integers(0, size, n)
+        mask = rng.integers(0, 256, n).astype(np.uint8)
+        start = rng.integers(0, 256, size).astype(np.uint8)
+        want, got = start.copy(), start.copy()
+        np.bitwise_or.at(want, index, mask)
+        _or_bytes(got, index, mask)
+        np.testing.assert_array_equal(got, want)
