@@ -145,9 +145,7 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
         for location, members in by_location.items():
             expansion = dataset.map(location)
             for c, name in map_classes:
-                # bounding boxes only: a polygon that misses the patch covers no centre of it,
-                # and the rasteriser is exact for any polygon (cheaper than GEOS's intersects here)
-                which, index = expansion.query_index_many(name, patches[members], predicate=None)
+                which, index = expansion.query_index_many(name, patches[members])
                 found.append((expansion.flat(name), c, np.asarray(members)[which], index))
     return quads, map_ring_parts(found, frames, n_classes)
 

@@ -134,12 +134,11 @@ class MapExpansion:
         bounds = np.searchsorted(which, np.arange(len(geometries) + 1))
         return [[polygons[i] for i in index[bounds[k]:bounds[k + 1]]] for k in range(len(geometries))]
 
-    def query_index_many(self, layer: str, geometries, predicate: str | None = "intersects") -> tuple:
+    def query_index_many(self, layer: str, geometries) -> tuple:
         """``(which, index)``: each (geometry, polygon) pair that intersects, as the geometry's position
-        and the polygon's index in :meth:`polygons`, ordered by geometry, then layer order.
-        ``predicate=None``: the pairs whose bounding boxes intersect (a superset, no GEOS test)."""
+        and the polygon's index in :meth:`polygons`, ordered by geometry, then layer order."""
         tree = self._layer(layer)[1]
-        which, index = tree.query(np.asarray(geometries, dtype=object).reshape(-1), predicate=predicate)
+        which, index = tree.query(np.asarray(geometries, dtype=object).reshape(-1), predicate="intersects")
         order = np.lexsort((index, which))
         return which[order], index[order]
 
