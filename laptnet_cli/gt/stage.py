@@ -59,9 +59,10 @@ class GroundTruthStage(ShardedStage):
         extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None
         return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra)
 
-    #: Samples rasterised together (see :func:`laptnet_cli.gt.targets.batch_grids`): measured best
-    #: at 16 (bench/bench_preprocess.py); the shards are the same for any value.
-    batch = 16
+    #: Samples rasterised together (see :func:`laptnet_cli.gt.targets.batch_grids`): per sample, in
+    #: process, 0.44 ms at 16, 0.39 at 32, 0.35 at 64, 0.34 at 120 (2026-12-18); the shards are the
+    #: same for any value.
+    batch = 64
 
     def compute(self, dataset, token: str) -> tuple:
         return self.compute_batch(dataset, [token])[0]
