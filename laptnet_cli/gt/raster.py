@@ -139,13 +139,17 @@ def _shapely_ring_parts(parts: np.ndarray, bounds: np.ndarray, layer: np.ndarray
     return RingParts(coords, coord_ring, ring_part[coord_ring], bounds, layer, lambda ids: parts[ids])
 
 
+def _quad_bounds(corners: np.ndarray) -> np.ndarray:
+    """(n, 4) xmin, ymin, xmax, ymax of (n, 4, 2) quads."""
+    qx, qy = corners[:, :, 0], corners[:, :, 1]
+    return np.stack([_min4(qx), _min4(qy), _max4(qx), _max4(qy)], axis=1)
+
+
 def _quad_ring_parts(corners: np.ndarray, layer: np.ndarray) -> RingParts:
     """Strictly convex (n, 4, 2) quads as :class:`RingParts`: four corners and the first again."""
     closed = np.concatenate([corners, corners[:, :1]], axis=1).reshape(-1, 2)
     label = np.repeat(np.arange(len(corners)), 5)
-    qx, qy = corners[:, :, 0], corners[:, :, 1]
-    bounds = np.stack([_min4(qx), _min4(qy), _max4(qx), _max4(qy)], axis=1)
-    return RingParts(closed, label, label, bounds, layer, lambda ids: shapely.polygons(corners[ids]))
+    return RingParts(closed, label, label, _quad_bounds(corners), layer, lambda ids: shapely.polygons(corners[ids]))
 
 
 def _holds_a_centre(bounds: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -174,12 +178,13 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     ``layers[c]``, as ``numpy.packbits`` of the row-major bool grid (spec §3's packing), written
     bit-packed directly (the runs of covered cells become whole bytes and two masks).
 
-    All layers go through one vectorised pass (the per-call overhead is paid once per sample).
-    ``valid[c]`` True: layer c's geometries are known to be valid, non-empty Polygons (no test,
-    no splitting). ``quads[c]`` (optional): more polygons of layer c as (n, 4, 2) corner arrays
-    (box footprints); those :func:`convex_quads` proves strictly convex skip shapely altogether
-    (their edges are their corners), the others are made shapely polygons and join ``layers[c]``.
-    ``rings`` (optional): more parts as :class:`RingParts` (their ``layer`` indexes ``layers``).
+    All layers go through one vectorised pass (its fixed cost is paid once per call: gen-gt passes
+    the layers of a whole batch of samples). ``valid[c]`` True: layer c's geometries are known to
+    be valid, non-empty Polygons (no test, no splitting). ``quads[c]`` (optional): more polygons of
+    layer c as (n, 4, 2) corner arrays (box footprints); those :func:`convex_quads` proves strictly
+    convex skip shapely altogether (their edges are their corners), the others are made shapely
+    polygons and join ``layers[c]``. ``rings`` (optional): more parts as :class:`RingParts` (their
+    ``layer`` indexes ``layers``).
     """
     H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
@@ -195,8 +200,7 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
         quad_layer = np.repeat(np.arange(len(corners)), [len(q) for q in corners])
         # A quad whose bounding box holds no cell centre cannot cover one, nor can the pieces that
         # make_valid makes of it (they lie in its convex hull): dropped first (exact comparisons).
-        qx, qy = quad_corners[:, :, 0], quad_corners[:, :, 1]
-        near = ((_max4(qx) >= xs[0]) & (_min4(qx) <= xs[-1]) & (_max4(qy) >= ys[0]) & (_min4(qy) <= ys[-1]))
+        near = _holds_a_centre(_quad_bounds(quad_corners), xs, ys)
         quad_corners, quad_layer = quad_corners[near], quad_layer[near]
         convex = convex_quads(quad_corners)
         if not convex.all():  # degenerate or not provably convex: the shapely way (make_valid and all)
