@@ -436,3 +436,21 @@ def test_or_bytes_equals_bitwise_or_at_with_repeated_indices():
         np.bitwise_or.at(want, index, mask)
         _or_bytes(got, index, mask)
         np.testing.assert_array_equal(got, want)
+
+
+def test_quads_with_a_layer_each_equal_quads_per_layer():
+    from laptnet_cli.gt.raster import rasterise_layers
+
+    rng = np.random.default_rng(13)
+    centres = rng.uniform(-50, 50, (40, 2))
+    angle = rng.uniform(0, np.pi, 40)
+    half = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * rng.uniform(0.3, 3, (40, 1, 2))
+    rot = np.stack([np.stack([np.cos(angle), -np.sin(angle)], 1), np.stack([np.sin(angle), np.cos(angle)], 1)], 1)
+    corners = centres[:, None] + np.einsum("nij,nkj->nki", rot, half)
+    layer = rng.integers(0, 3, 40)
+    got = rasterise_layers([(), (), ()], DEFAULT, quads=(corners, layer))
+    want = rasterise_layers([(), (), ()], DEFAULT, quads=[corners[layer == c] for c in range(3)])
+    np.testing.assert_array_equal(got, want)
+    assert got.any(axis=(1, 2)).all()
+    with pytest.raises(ValueError, match="layer indices"):
+        rasterise_layers([(), ()], DEFAULT, quads=(corners, np.full(40, 2)))

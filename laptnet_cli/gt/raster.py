@@ -181,9 +181,10 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     All layers go through one vectorised pass (its fixed cost is paid once per call: gen-gt passes
     the layers of a whole batch of samples). ``valid[c]`` True: layer c's geometries are known to
     be valid, non-empty Polygons (no test, no splitting). ``quads[c]`` (optional): more polygons of
-    layer c as (n, 4, 2) corner arrays (box footprints); those :func:`convex_quads` proves strictly
-    convex skip shapely altogether (their edges are their corners), the others are made shapely
-    polygons and join ``layers[c]``. ``rings`` (optional): more parts as :class:`RingParts` (their
+    layer c as (n, 4, 2) corner arrays (box footprints), or ``quads = (corners, layer)``: all
+    layers' at once, with the layer of each; those :func:`convex_quads` proves strictly convex skip
+    shapely altogether (their edges are their corners), the others are made shapely polygons and
+    join ``layers[c]``. ``rings`` (optional): more parts as :class:`RingParts` (their
     ``layer`` indexes ``layers``).
     """
     H, W = grid.H, grid.W
@@ -192,12 +193,19 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     valid = [False] * len(layers) if valid is None else list(valid)
     xs, ys = cell_centres(grid)
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
-    if quads is not None:
+    if isinstance(quads, tuple):  # (corners (n, 4, 2), layer of each (n,))
+        quad_corners = np.asarray(quads[0], dtype=np.float64).reshape(-1, 4, 2)
+        quad_layer = np.asarray(quads[1], dtype=np.int64).reshape(-1)
+        if len(quad_layer) != len(quad_corners) or (len(quad_layer) and not
+                                                    (0 <= quad_layer.min() <= quad_layer.max() < len(layers))):
+            raise ValueError(f"quads: {len(quad_corners)} corner sets need as many layer indices below {len(layers)}")
+    elif quads is not None:
         if len(quads) != len(layers):
             raise ValueError(f"{len(quads)} quad lists for {len(layers)} layers")
         corners = [np.asarray(q, dtype=np.float64).reshape(-1, 4, 2) for q in quads]
         quad_corners = np.concatenate(corners)
         quad_layer = np.repeat(np.arange(len(corners)), [len(q) for q in corners])
+    if len(quad_corners):
         # A quad whose bounding box holds no cell centre cannot cover one, nor can the pieces that
         # make_valid makes of it (they lie in its convex hull): dropped first (exact comparisons).
         near = _holds_a_centre(_quad_bounds(quad_corners), xs, ys)

@@ -118,23 +118,27 @@ def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int
 
 
 def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
-    """Per sample and class (sample-major, B * C layers): its box footprints (corner arrays), and
-    the map polygons of all of them as one :class:`RingParts`, grid frame. Batched where the result
+    """The batch's box footprints (corner arrays, and the layer ``sample * C + class`` of each) and
+    its map polygons as one :class:`RingParts`, grid frame. Batched where the result
     per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
     and location."""
     frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
     n_classes = len(classes)
-    quads = [np.zeros((0, 4, 2))] * (len(samples) * n_classes)
-    box_classes = [c for c in classes if c in BOX_CLASSES]
-    if box_classes:
+    quads = (np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64))
+    if any(c in BOX_CLASSES for c in classes):
         translation, size, rotation, box_class, counts = _kept_boxes(dataset, samples, min_visibility)
-        corners = box_footprints(translation, size, rotation, frames, counts)
-        stops = np.cumsum(counts)
-        for b, (stop, count) in enumerate(zip(stops, counts, strict=True)):
-            mine, codes = corners[stop - count:stop], box_class[stop - count:stop]
-            for c, name in enumerate(classes):
-                if name in BOX_CLASSES:  # corner arrays: the rasteriser needs no shapely for them
-                    quads[b * n_classes + c] = mine[codes == BOX_CODES[name]]
+        # each box's layer: its sample's, at its class's place in `classes` (-1: a class not asked for)
+        column = np.full(len(BOX_CODES), -1)
+        for c, name in enumerate(classes):
+            if name in BOX_CLASSES:
+                column[BOX_CODES[name]] = c
+        place = np.where(box_class >= 0, column[box_class], -1)
+        wanted = place >= 0
+        sample = np.repeat(np.arange(len(samples)), counts)
+        # corner arrays for the rasteriser (no shapely for them), only of the boxes wanted
+        corners = box_footprints(translation[wanted], size[wanted], rotation[wanted], frames,
+                                 np.bincount(sample[wanted], minlength=len(samples)))
+        quads = (corners, sample[wanted] * n_classes + place[wanted])
     map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
     found = []  # (flat layer, class, sample per candidate, polygon index per candidate)
     if map_classes:
