@@ -93,10 +93,10 @@ def test_moved_coordinates_are_the_float64_transform(tmp_path):
 
 def test_map_ring_parts_rasterise_like_brute_force(tmp_path):
     """Identity and half-turn frames keep the lattice: vertices and edges lie on cell centres, so the
-    exact path (the parts' shapes) decides rows; every layer equals brute force, also where parts
-    that hold no centre were dropped (and the others renumbered) first."""
+    exact path (the parts' shapes) decides rows; every layer equals brute force, parts whose box
+    holds no centre (far off, between two centre rows) included."""
     rng = np.random.default_rng(2)
-    # with polygons whose boxes hold no cell centre (far off; between two centre rows): dropped first
+    # with polygons whose boxes hold no cell centre (far off; between two centre rows)
     polys = [box(200, 0, 210, 10)] + _polygons(rng, True) + [box(0.3, -5, 0.7, 5), box(-80, -80, -70, -70)]
     m = _map(tmp_path, polys)
     flat = m.flat("walkway")

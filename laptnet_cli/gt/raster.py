@@ -158,15 +158,6 @@ def _holds_a_centre(bounds: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.nd
     return (bounds[:, 2] >= xs[0]) & (bounds[:, 0] <= xs[-1]) & (bounds[:, 3] >= ys[0]) & (bounds[:, 1] <= ys[-1])
 
 
-def _near_ring_parts(rings: RingParts, near: np.ndarray) -> RingParts:
-    """The parts ``near`` of ``rings`` only, renumbered (their vertices and rings as they were)."""
-    kept = np.flatnonzero(near)
-    renumber = np.cumsum(near) - 1
-    vertex = near[rings.part]
-    return RingParts(rings.vertices[vertex], rings.ring[vertex], renumber[rings.part[vertex]], rings.bounds[kept],
-                     rings.layer[kept], lambda ids: rings.shapes(kept[ids]))
-
-
 def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``
     (:func:`rasterise_layers_packed`, unpacked)."""
@@ -234,8 +225,8 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     parts = np.concatenate(pieces) if pieces else np.zeros(0, dtype=object)
     part_layer = np.concatenate(piece_layer) if piece_layer else np.zeros(0, dtype=np.int64)
 
-    # The parts whose bounding box holds a cell centre (exact comparisons): the shapely ones, the
-    # quads (near ones only, see above) and the given ring parts.
+    # The shapely parts whose bounding box holds a cell centre (exact comparisons), the quads (near
+    # ones only, see above) and the given ring parts.
     bounds = shapely.bounds(parts).reshape(-1, 4)
     near = _holds_a_centre(bounds, xs, ys)
     groups = []
@@ -244,11 +235,7 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     if len(quad_corners):
         groups.append(_quad_ring_parts(quad_corners, quad_layer))
     if rings is not None and len(rings.bounds):
-        near = _holds_a_centre(rings.bounds, xs, ys)
-        if near.all():
-            groups.append(rings)
-        elif near.any():
-            groups.append(_near_ring_parts(rings, near))
+        groups.append(rings)  # a part whose box holds no centre changes no cell (not worth a filter)
     if not groups:
         return out
 
