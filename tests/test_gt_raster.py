@@ -293,8 +293,9 @@ def test_sorted_groups_equal_lexsort():
     from laptnet_cli.gt.raster import _sorted_groups
 
     rng = np.random.default_rng(4)
-    for n, n_keys in ((0, 1), (1, 1), (2, 1), (500, 40), (3000, 1500), (3000, 3)):
-        keys = rng.integers(0, n_keys, n)
+    many_sizes = np.repeat(np.arange(40), np.arange(3, 43))  # 40 distinct group sizes: the lexsort path
+    for n, n_keys in ((0, 1), (1, 1), (2, 1), (500, 40), (3000, 1500), (3000, 3), (len(many_sizes), 0)):
+        keys = rng.integers(0, n_keys, n) if n_keys else rng.permutation(many_sizes)
         u = rng.choice([rng.uniform(-2, 300), 1.5, -2.0], n) if n else np.zeros(0)  # ties included
         order = np.lexsort((u, keys))
         got_keys, got_u, starts, count = _sorted_groups(keys.copy(), u.copy())

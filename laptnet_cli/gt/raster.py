@@ -340,18 +340,24 @@ def _unique(a: np.ndarray) -> np.ndarray:
 def _sorted_groups(keys: np.ndarray, u: np.ndarray) -> tuple:
     """``keys`` and ``u`` ordered by key, and each key group's start and size. One stable sort of
     the keys (runs of them come ordered already: edge by edge, row by row). Groups of more than two
-    are then ordered by u too (``np.lexsort((u, keys))``'s order, up to ties); pairs, most groups,
-    are left as they come: the fill takes the lesser and the greater of each."""
+    are then ordered by u too (``np.lexsort((u, keys))``'s order, up to ties), those of one size
+    at a time; pairs, most groups, are left as they come: the fill takes the lesser and the
+    greater of each."""
     order = np.argsort(keys, kind="stable")
     keys, u = keys[order], u[order]
     if not keys.size:
         return keys, u, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
     count = np.diff(np.append(starts, len(keys)))
-    big = count > 2
-    if big.any():
+    sizes = _unique(count[count > 2])
+    if len(sizes) > 32:  # many distinct sizes (polygons with many holes): one two-key sort
+        big = count > 2
         idx = flat_ranges(starts[big], starts[big] + count[big])
         u[idx] = u[idx][np.lexsort((u[idx], keys[idx]))]
+    else:  # the groups of each size as the rows of one array, sorted along them (5x a lexsort)
+        for size in sizes.tolist():
+            idx = (starts[count == size][:, None] + np.arange(size)).reshape(-1)
+            u[idx] = np.sort(u[idx].reshape(-1, size), axis=1).reshape(-1)
     return keys, u, starts, count
 
 
