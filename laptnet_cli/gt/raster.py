@@ -366,7 +366,7 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     """The even-odd scanline over the grid rows for parts given as closed rings of ``vertices``
     (V, 2) (ring and part of each; an edge joins consecutive vertices of one ring; bounds (P, 4),
     layer per part); ``exact(part, x, y)`` decides the cells within the error band. Sets the
-    covered cells of ``out`` (C, H, W)."""
+    covered cells' bits in ``out``, uint8 (C, ceil(H*W/8)) in ``numpy.packbits`` order."""
     H, W = grid.H, grid.W
     xs, ys = cell_centres(grid)
     y0, dy = grid.ybound[0], grid.ybound[2]
