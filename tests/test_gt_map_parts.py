@@ -7,7 +7,8 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from laptnet_cli.conventions import GridConfig
-from laptnet_cli.gt.raster import rasterise_layers, unpack_layers
+from laptnet_cli.gt.format import unpack_grids
+from laptnet_cli.gt.raster import rasterise_layers
 from laptnet_cli.gt.targets import map_ring_parts
 from laptnet_cli.nuscenes import MapExpansion
 from test_gt_raster import brute_fast
@@ -118,5 +119,5 @@ def test_no_map_parts_rasterise_to_nothing(tmp_path):
     assert len(parts.bounds) == 0
     flat = _map(tmp_path, [box(0, 0, 1, 1)]).flat("walkway")
     assert len(map_ring_parts([(flat, 1, none, none)], [np.eye(4)], n_classes=2).bounds) == 0
-    assert not unpack_layers(np.zeros((2, (GRID.H * GRID.W + 7) // 8), np.uint8), GRID).any()
+    assert not unpack_grids(np.zeros((2, (GRID.H * GRID.W + 7) // 8), np.uint8), GRID.H, GRID.W).any()
     assert not rasterise_layers([(), ()], GRID, rings=parts).any()

@@ -20,6 +20,7 @@ import numpy as np
 import shapely
 
 from laptnet_cli.conventions import GridConfig
+from laptnet_cli.gt.format import packed_bytes, unpack_grids
 
 _EPS = np.finfo(np.float64).eps
 _POLYGON = 3
@@ -79,12 +80,6 @@ def rasterise(geoms, grid: GridConfig) -> np.ndarray:
     ``geoms``: shapely geometries (Polygon, MultiPolygon, ...) in grid-frame metres, float64.
     """
     return rasterise_layers([geoms], grid)[0]
-
-
-def unpack_layers(packed: np.ndarray, grid: GridConfig) -> np.ndarray:
-    """Packed layers (C, ceil(H*W/8)) -> bool (C, H, W) (``numpy.packbits`` of each row-major grid)."""
-    flat = np.unpackbits(packed, axis=1, count=grid.H * grid.W)
-    return flat.reshape(len(packed), grid.H, grid.W).view(bool)
 
 
 def convex_quads(corners) -> np.ndarray:
@@ -161,7 +156,7 @@ def _holds_a_centre(bounds: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.nd
 def rasterise_layers(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
     """Bool (C, H, W): layer c's cells whose centre is covered by any geometry of ``layers[c]``
     (:func:`rasterise_layers_packed`, unpacked)."""
-    return unpack_layers(rasterise_layers_packed(layers, grid, valid, quads, rings), grid)
+    return unpack_grids(rasterise_layers_packed(layers, grid, valid, quads, rings), grid.H, grid.W)
 
 
 def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, rings=None) -> np.ndarray:
@@ -178,9 +173,8 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     join ``layers[c]``. ``rings`` (optional): more parts as :class:`RingParts` (their
     ``layer`` indexes ``layers``).
     """
-    H, W = grid.H, grid.W
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
-    out = np.zeros((len(layers), (H * W + 7) // 8), dtype=np.uint8)
+    out = np.zeros((len(layers), packed_bytes(grid)), dtype=np.uint8)
     valid = [False] * len(layers) if valid is None else list(valid)
     xs, ys = cell_centres(grid)
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)

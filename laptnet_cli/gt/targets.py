@@ -11,7 +11,8 @@ from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
 from laptnet_cli.frames import global_from_grid_many
 from laptnet_cli.geometry import quaternion_to_rotation, yaw_of_quaternion
 from laptnet_cli.gt import field
-from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed, unpack_layers
+from laptnet_cli.gt.format import unpack_grids
+from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed
 
 #: Signs of the bottom corners of a box in its own frame, along its length (x, its heading) and width.
 _ALONG = np.array([[1.0, -1.0, -1.0, 1.0]])
@@ -114,7 +115,7 @@ def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int
     out = rasterise_layers_packed([()] * (B * C), grid, None, quads, rings)  # (B * C, nbytes)
     if packed:
         return out.reshape(B, C, -1)
-    return unpack_layers(out, grid).reshape(B, C, grid.H, grid.W)
+    return unpack_grids(out, grid.H, grid.W).reshape(B, C, grid.H, grid.W)
 
 
 def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
@@ -202,7 +203,7 @@ def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
     """Global x-y (n, 2) -> grid frame of ``frames[sample[k]]`` for each row k: ``R^T (p - t)``
     with the frame's heading, float64, elementwise in a fixed order (no BLAS call, whose kernels
     may fuse the products differently from machine to machine)."""
-    mats = np.stack([np.asarray(m, dtype=np.float64) for m in frames])  # (B, 4, 4)
+    mats = np.asarray(frames, dtype=np.float64).reshape(-1, 4, 4)  # (B, 4, 4)
     r00, r01, r10, r11, tx, ty = (np.ascontiguousarray(mats[:, i, j])[sample]
                                   for i, j in ((0, 0), (0, 1), (1, 0), (1, 1), (0, 3), (1, 3)))
     dx, dy = xy[:, 0] - tx, xy[:, 1] - ty
