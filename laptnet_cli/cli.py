@@ -56,7 +56,8 @@ NUM_SHARDS_OPT = typer.Option(
     1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
 )
 OVERWRITE_OPT = typer.Option(
-    False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume)."
+    False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume); "
+    "only a folder this command wrote, never another stage's output or a folder of other files."
 )
 ON_ERROR_HELP = ("What a sample with bad data does: stop (the default: the run ends with its error) or skip (left "
                  "out, and listed with its reason")
@@ -228,12 +229,17 @@ def train(
         None, "--pretrained", help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / "
             "resnet18 key names)."
     ),
+    pretrained_partial: bool = typer.Option(
+        False, "--pretrained-partial", help="Train on when the --pretrained file fits the trunk only in part "
+            "(weights missing or of another shape; those stay random). Default: refuse such a file."
+    ),
     config: Path | None = typer.Option(None, "--config", help="TOML file of these options (keys as option names); "
         "flags override it."),
     on_error: str | None = typer.Option(None, "--on-error", help=ON_ERROR_HELP + " in RUN/skipped.jsonl): a "
         "corrupt or missing image; a training sample is replaced by the next of the epoch's order."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out (only a training "
+                                   "run: never a folder of other files)."),
 ):
     """Train LAPTNet or the LSS baseline from GT and depth shards and the camera images (docs/train.md)."""
     from laptnet_cli.train.loop import train as run
@@ -245,6 +251,7 @@ def train(
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, augment=augment, pretrained=str(pretrained) if pretrained else None, on_error=on_error,
+        pretrained_partial=pretrained_partial or None,
     )
     run(dataroot, version, gt, depth, out, flags, config_file=config, resume=resume, overwrite=overwrite)
 
@@ -281,6 +288,8 @@ def eval_(
     ),
     on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the report's 'skipped'): a "
                                  "corrupt or missing image; a skipped sample counts in no row."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of an earlier eval in "
+                                   "--save-predictions (never a folder of another kind)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.train.evaluate import evaluate
@@ -289,6 +298,7 @@ def eval_(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
+        overwrite=overwrite,
     )
 
 
@@ -303,7 +313,8 @@ def viz(
     sample: list[str] | None = typer.Option(None, "--sample", help="Sample token to draw (repeatable)."),
     scene: str | None = typer.Option(None, "--scene", help="Draw every sample of this scene (e.g. scene-0001)."),
     run: Path | None = typer.Option(None, "--run", help="A training run folder: plot its metrics.jsonl instead."),
-    out: Path = typer.Option(..., "--out", help="Folder for the PNG files (created)."),
+    out: Path | None = typer.Option(None, "--out", help="Folder for the PNG files: a new or empty folder, or one "
+                                    "viz wrote (needed to draw samples; --run: default RUN/metrics.png)."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (for --checkpoint)."),
 ):
     """PNG pictures: cameras with depth, the BEV ground truth and prediction (forward up), or training curves."""
@@ -315,8 +326,9 @@ def viz(
     if run is not None:
         console.print(f"wrote {pictures.draw_metrics(run, out)}")
         return
-    if dataroot is None or gt is None:
-        raise LaptnetError("--dataroot and --gt: needed to draw samples (or give --run RUN for training curves)")
+    if dataroot is None or gt is None or out is None:
+        raise LaptnetError("--dataroot, --gt and --out: needed to draw samples (or give --run RUN for training "
+                           "curves)")
     for path in pictures.draw_samples(dataroot, version, gt, out, depth, checkpoint, sample, scene, device):
         console.print(f"wrote {path}")
 
@@ -403,7 +415,8 @@ def synth(
         help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable; default: that cycle).",
     ),
     workers: int | None = WORKERS_OPT,
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the contents of a non-empty --out folder."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset that laptnet synth wrote in --out "
+                                   "(never a folder of other files)."),
 ):
     """Generate a synthetic nuScenes-format dataset (tables, maps, JPEGs, LiDAR) of a procedural town."""
     from rich.console import Console

@@ -60,6 +60,10 @@ QUICK = DemoSize(
 CLASSES = ("vehicle", "drivable_area")
 
 
+#: The kind of the demo's folder (spec §8), recorded in OUT/.laptnet/kind.json.
+DEMO_KIND = "laptnet-demo"
+
+
 def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None) -> dict:
     """Run (or resume) every stage; returns the eval report dict."""
     import torch
@@ -79,10 +83,12 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         if steps < 1:
             raise LaptnetError(f"--steps: must be >= 1, got {steps}")
         size = replace(size, steps=steps)
+    from laptnet_cli.outputs import check_output_folder, mark_folder
+
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise LaptnetError(f"--out: {out} exists and is not a folder")
+    check_output_folder(out, DEMO_KIND, "--out", command="demo")  # a new or empty folder, or an earlier demo's
     out.mkdir(parents=True, exist_ok=True)
+    mark_folder(out, DEMO_KIND)
     settings = {"seed": int(seed), "size": "quick" if quick else "default"}
     recorded = out / "demo.json"
     if recorded.exists():
@@ -250,7 +256,4 @@ def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool,
         if len(picks) == count:
             break
     for model, ckpt in checkpoints.items():
-        paths = draw_samples(data, VERSION, gt_dir, target / model, depth_dir, ckpt, picks)
-        for p in paths:
-            p.rename(target / f"{model}_{p.name}")
-        (target / model).rmdir()
+        draw_samples(data, VERSION, gt_dir, target, depth_dir, ckpt, picks, prefix=f"{model}_")

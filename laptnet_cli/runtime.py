@@ -278,9 +278,10 @@ class ShardedStage:
     stay in the parent's copy.
     """
 
-    #: Progress-bar label and the shards' file extension.
+    #: Progress-bar label, the shards' file extension, and the output's format (its kind, spec §8).
     label = "stage"
     extension = ".parquet"
+    kind = "laptnet-stage"
 
     def prepare(self, dataset, samples, splits) -> dict:
         """Check the inputs (before anything is written) and return the manifest header."""
@@ -386,10 +387,13 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
     ``compute`` raises LaptnetError is left out and recorded (manifest ``skipped``, summary).
     Returns the summary dict.
     """
+    from laptnet_cli.outputs import check_output_folder
     from laptnet_cli.shards import check_run_options, lock_output_folder
 
     check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
     check_on_error(on_error)
+    inputs = (("--dataroot", dataroot),)
+    check_output_folder(out, stage.kind, "--out", inputs, overwrite)  # before the tables are read
     start = time.perf_counter()
     from rich.console import Console
 
@@ -398,7 +402,9 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
     dataset = load_dataset(dataroot, version, console, progress)
     samples = dataset.selected_samples(splits)
     header = stage.prepare(dataset, samples, splits)
-    with lock_output_folder(out, shard_index, num_shards):
+    if header["format"] != stage.kind:
+        raise ValueError(f"{stage.label}: header format {header['format']} is not the stage's kind {stage.kind}")
+    with lock_output_folder(out, stage.kind, shard_index, num_shards, inputs=inputs, overwrite=overwrite):
         return _run_locked(stage, dataset, samples, header, out, start, workers, shard_size, shard_index, num_shards,
                            overwrite, progress, console, on_error)
 

@@ -109,26 +109,6 @@ def remove_stale_temporaries(folder: Path, pattern: str = ".*.tmp-*", everything
     return removed
 
 
-def check_output_path(path, option: str, folder: bool = True) -> Path:
-    """Refuse, before any work, an output that cannot be made: a file where a folder is wanted (or a
-    folder where a file is), a path under a regular file, or a place that is not writable."""
-    path = Path(path).expanduser()
-    if path.exists():
-        if folder and not path.is_dir():
-            raise LaptnetError(f"{option}: {path} exists and is not a folder")
-        if not folder and path.is_dir():
-            raise LaptnetError(f"{option}: {path} is a folder; give a file name")
-        return path
-    parent = path.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise LaptnetError(f"{option}: cannot create {path}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK):
-        raise LaptnetError(f"{option}: cannot create {path}: {parent} is not writable")
-    return path
-
-
 def owned_name(name: str) -> bool:
     """Whether a name inside an output folder is one a laptnet stage writes."""
     return name in (MANIFEST, STATE_DIR) or name.startswith("part-") or (name.startswith(".") and ".tmp-" in name)
@@ -142,8 +122,9 @@ def check_out_folder(out: Path) -> None:
         foreign = sorted(p.name for p in out.iterdir() if not owned_name(p.name))
         if foreign:
             raise LaptnetError(
-                f"{out}: not empty and not a laptnet output folder (holds {', '.join(foreign[:3])}); choose "
-                "another --out"
+                f"{out}: a laptnet output folder that also holds files no laptnet command wrote "
+                f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); move them out or choose another "
+                "--out (nothing was written)"
             )
 
 
@@ -250,16 +231,21 @@ class FolderLocks:
         self.release()
 
 
-def lock_output_folder(out, shard_index: int = 0, num_shards: int = 1, option: str = "--out") -> FolderLocks:
-    """Check that ``out`` (given as ``option``) can be a laptnet output folder, then lock it for this
-    run (see :class:`OutputLock`); use as ``with lock_output_folder(out): ...``."""
-    out = check_output_path(out, option).absolute()
+def lock_output_folder(out, kind: str, shard_index: int = 0, num_shards: int = 1, option: str = "--out",
+                       inputs=(), overwrite: bool = False) -> FolderLocks:
+    """Check that ``out`` (given as ``option``) may hold this run's ``kind`` of output and lies outside
+    its ``inputs`` (:func:`laptnet_cli.outputs.check_output_folder`), then lock it for this run (see
+    :class:`OutputLock`); use as ``with lock_output_folder(out, kind): ...``."""
+    from laptnet_cli.outputs import check_output_folder
+
+    out = check_output_folder(out, kind, option, inputs, overwrite)
     check_out_folder(out)
     return FolderLocks(out, shard_index, num_shards)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write a file under a temporary name, fsync it, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)  # an output's folders, checked before the work began
     tmp = _temp_name(path)
     try:
         with open(tmp, "wb") as f:
@@ -468,7 +454,10 @@ class ShardWriter:
                                f"({exc.strerror or exc})") from None
 
     def _prepare_folder(self, overwrite: bool) -> None:
+        from laptnet_cli.outputs import check_output_folder
+
         out = self.out_dir
+        check_output_folder(out, self.header["format"], overwrite=overwrite)  # never another kind's folder
         check_out_folder(out)
         if out.is_dir():
             header_path = self.state_dir / "header.json"
@@ -598,8 +587,9 @@ class ShardWriter:
             if tmp.exists():
                 tmp.unlink()
 
-    def finalize(self) -> Path | None:
-        """Write ``manifest.json`` atomically if every shard of the plan is done; else return None."""
+    def finalize(self, extra: dict | None = None) -> Path | None:
+        """Write ``manifest.json`` atomically if every shard of the plan is done; else return None.
+        ``extra``: keys added after ``"shards"`` (figures over all shards, e.g. coverage's ``"reached"``)."""
         records = []
         for i in range(len(self.plan)):
             if not self._is_done(i, verify=False):
@@ -611,6 +601,7 @@ class ShardWriter:
         skipped = [entry for r in records for entry in r.get("skipped") or []]
         if skipped:  # only then: the manifest of a run without errors keeps its exact bytes
             manifest["skipped"] = skipped
+        manifest.update(json.loads(json.dumps(extra or {})))  # plain JSON types
         data = (json.dumps(manifest, indent=2) + "\n").encode()
         path = self.out_dir / MANIFEST
         self.wrote_manifest = False
@@ -674,3 +665,10 @@ def verify_shards(out_dir, manifest: dict) -> None:
             raise LaptnetError(f"{path}: shard listed in the manifest is missing")
         if sha256_file(path) != shard["sha256"]:
             raise LaptnetError(f"{path}: checksum does not match the manifest (corrupt or changed shard)")
+
+
+def unlisted_shards(out_dir, manifest: dict) -> list:
+    """Shard files (``part-*`` at the folder's top) that the manifest does not list, sorted: laptnet's
+    readers skip them, but a glob over the folder (DuckDB, pandas) would read them as rows."""
+    listed = {shard["file"] for shard in manifest["shards"]}
+    return sorted(p for p in Path(out_dir).glob("part-*") if p.name not in listed)

@@ -52,7 +52,7 @@ def print_verification(out, console) -> bool:
 
 # --- sharded folders --------------------------------------------------------------------------
 def _verify_sharded(out: Path) -> tuple[list, str]:
-    from laptnet_cli.shards import read_manifest, sha256_file
+    from laptnet_cli.shards import read_manifest, sha256_file, unlisted_shards
 
     where = out / "manifest.json"
     try:
@@ -86,6 +86,9 @@ def _verify_sharded(out: Path) -> tuple[list, str]:
         if len(shard_tokens) != shard["rows"] // (len(manifest["cameras"]) if fmt == "laptnet-depth" else 1):
             problems.append(f"{path}: holds {len(shard_tokens)} samples, the manifest says {shard['rows']} rows")
         tokens += shard_tokens
+    for path in unlisted_shards(out, manifest):
+        problems.append(f"{path}: shard file not listed in {where} (a glob over the folder would read it as rows); "
+                        "remove it, or write the folder again")
     if len(set(tokens)) != len(tokens):
         problems.append(f"{where}: some samples appear in more than one row")
     skipped = manifest.get("skipped") or []

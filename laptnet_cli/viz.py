@@ -224,19 +224,27 @@ class Predictor:
         return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
 
 
+#: The kind of a folder of viz pictures (spec §8), recorded in OUT/.laptnet/kind.json.
+VIZ_KIND = "laptnet-viz"
+
+
 def draw_samples(
-    dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None, samples=None, scene=None, device="auto"
+    dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None, samples=None, scene=None, device="auto",
+    prefix: str = "",
 ) -> list:
-    """Write one PNG per sample (``samples`` tokens, or every sample of ``scene``); returns the paths."""
+    """Write one PNG per sample (``samples`` tokens, or every sample of ``scene``; file names start with
+    ``prefix``); returns the paths."""
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.nuscenes import NuScenesDataset
 
     if not samples and not scene:
         raise LaptnetError("--sample or --scene: say which sample(s) to draw")
-    from laptnet_cli.shards import check_output_path
+    from laptnet_cli.outputs import check_output_folder
 
-    check_output_path(out, "--out")
+    inputs = (("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir),
+              ("the run folder of --checkpoint", Path(checkpoint).absolute().parent if checkpoint else None))
+    check_output_folder(out, VIZ_KIND, "--out", inputs, command="viz")
     dataset = NuScenesDataset(dataroot, version)
     gt = GroundTruth.open(gt_dir)
     depth = DepthMaps.open(depth_dir) if depth_dir else None
@@ -273,8 +281,10 @@ def draw_samples(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None, prediction
         )
         sample = dataset.sample(token)
-        pictures.append((out / f"{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
-    out.mkdir(parents=True, exist_ok=True)
+        pictures.append((out / f"{prefix}{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
+    from laptnet_cli.outputs import mark_folder
+
+    mark_folder(out, VIZ_KIND)
     for path, image in pictures:
         write_png(path, image)
     return [path for path, _ in pictures]
@@ -341,16 +351,26 @@ def draw_metrics(run, out=None) -> Path:
     path = run / "metrics.jsonl"
     if not path.exists():
         raise LaptnetError(f"{path}: missing; is {run} a training run folder?")
-    try:
-        lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    except json.JSONDecodeError as exc:
-        raise LaptnetError(f"{path}: malformed line ({exc.msg})") from None
+    texts = [(n, text) for n, text in enumerate(path.read_text().splitlines(), 1) if text.strip()]
+    lines = []
+    for k, (n, text) in enumerate(texts):
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError as exc:
+            if k < len(texts) - 1:
+                raise LaptnetError(f"{path}: malformed line {n} ({exc.msg})") from None
+            import sys
+
+            # a run killed mid-write leaves a torn last line; --resume drops it too
+            print(f"{path}: skipped its torn last line {n} (a run killed mid-write?)", file=sys.stderr)
     if not lines:
         raise LaptnetError(f"{path}: no metrics yet")
-    target = Path(out) / "metrics.png" if out else run / "metrics.png"
-    from laptnet_cli.shards import check_output_path
+    target = run / "metrics.png"  # a file of the run's own layout (docs/train.md), beside metrics.jsonl
+    if out:
+        from laptnet_cli.outputs import check_output_folder, mark_folder
 
-    check_output_path(target.parent, "--out")
-    target.parent.mkdir(parents=True, exist_ok=True)
+        check_output_folder(out, VIZ_KIND, "--out", (("--run", run),), command="viz")
+        mark_folder(out, VIZ_KIND)
+        target = Path(out) / "metrics.png"
     write_png(target, metrics_picture(lines))
     return target

@@ -144,3 +144,81 @@ def test_coverage_counts_match_an_independent_float64_lift(train_inputs, tmp_pat
             assert not (differ & ~near_edge).any(), (token, d, int(differ.sum()))
             checked += int(expect.sum())
     assert checked > 1000
+
+
+def _reached_by_loop(out, gt_dir, bands=((0, 20), (20, 35), (35, 50))):
+    """GT cells and reached GT cells per class and region ("all", then each band), counted sample by
+    sample from the count shards (pyarrow) and the GT shards, with no einsum / matmul."""
+    import pyarrow.parquet as pq
+
+    from laptnet_cli.gt.format import GroundTruth
+
+    manifest = json.loads((out / "manifest.json").read_text())
+    gt = GroundTruth.open(gt_dir)
+    g = manifest["grid"]
+    (xmin, _, dx), (ymin, _, dy), h, w = g["xbound"], g["ybound"], g["H"], g["W"]
+    dist = np.array([[np.hypot(xmin + (i + 0.5) * dx, ymin + (j + 0.5) * dy) for j in range(w)] for i in range(h)])
+    regions = [np.ones((h, w), bool)] + [(dist >= lo) & (dist < hi) for lo, hi in bands]
+    totals = {c: [0] * len(regions) for c in gt.classes}
+    reached = {d: {c: [0] * len(regions) for c in gt.classes} for d in manifest["downsample"]}
+    rows = 0
+    for shard in manifest["shards"]:
+        table = pq.read_table(out / shard["file"]).to_pylist()
+        for row in table:
+            rows += 1
+            grids = gt.grids(row["sample_token"])
+            for c in gt.classes:
+                for k, region in enumerate(regions):
+                    totals[c][k] += int((grids[c] & region).sum())
+                    for d in manifest["downsample"]:
+                        count = np.frombuffer(row[f"count_{d}"], "<u2").reshape(h, w)
+                        reached[d][c][k] += int((grids[c] & region & (count > 0)).sum())
+    assert rows == manifest["rows"]
+    return manifest, totals, reached
+
+
+def test_coverage_reached_is_the_fraction_of_gt_cells_counted_sample_by_sample(train_inputs, tmp_path):
+    from laptnet_cli.train.coverage import coverage
+
+    out = tmp_path / "cov"
+    summary = coverage(train_inputs["root"], VERSION, train_inputs["depth"], train_inputs["gt"], out, shard_size=5,
+                       progress=False)
+    manifest, totals, reached = _reached_by_loop(out, train_inputs["gt"])
+    assert len(manifest["shards"]) == 3 and summary["counted"] == 12
+    expect = {c: {str(d): reached[d][c][0] / totals[c][0] for d in (16, 8)} for c in totals if totals[c][0]}
+    assert manifest["reached"] == expect  # exact: the same integer ratios
+    names = ["all", "0-20m", "20-35m", "35-50m"]
+    for d in (16, 8):
+        for c in totals:
+            got = summary["fractions"][d][c]
+            assert list(got) == names
+            for k, name in enumerate(names):
+                assert got[name] == (reached[d][c][k] / totals[c][k] if totals[c][k] else None), (d, c, name)
+    # Issue 23: a bool einsum gave the fraction of samples with any reached cell (100 % here).
+    vehicle = manifest["reached"]["vehicle"]
+    assert 0 < vehicle["16"] < 0.5 and 0 < vehicle["8"] < 0.5
+    assert all(0 <= f <= 1 for per_class in manifest["reached"].values() for f in per_class.values())
+
+
+def test_coverage_resumed_run_gives_the_full_dataset_fractions(train_inputs, tmp_path):
+    from laptnet_cli.train.coverage import coverage
+
+    out = tmp_path / "cov"
+
+    def run():
+        return coverage(train_inputs["root"], VERSION, train_inputs["depth"], train_inputs["gt"], out, shard_size=5,
+                        progress=False)
+
+    first = run()
+    data = (out / "manifest.json").read_bytes()
+    (out / "manifest.json").unlink()
+    (out / "part-00001.parquet").unlink()
+    resumed = run()
+    assert resumed["computed"] == 5 and resumed["counted"] == 12  # two shards kept, counted again from disk
+    assert (out / "manifest.json").read_bytes() == data
+    assert resumed["fractions"] == first["fractions"]
+    finished = run()  # a finished folder: nothing computed, the same figures, the manifest untouched
+    assert finished["computed"] == 0 and finished["fractions"] == first["fractions"]
+    assert (out / "manifest.json").read_bytes() == data and not finished["wrote_manifest"]
+    manifest, totals, reached = _reached_by_loop(out, train_inputs["gt"])
+    assert manifest["reached"]["vehicle"]["16"] == reached[16]["vehicle"][0] / totals["vehicle"][0]

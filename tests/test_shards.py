@@ -99,7 +99,7 @@ def test_other_settings_need_overwrite_and_foreign_folders_are_refused(tmp_path)
     assert w.pending() == [0, 1, 2] and not (tmp_path / "out" / "manifest.json").exists()
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "thesis.tex").write_text("x")
-    with pytest.raises(LaptnetError, match="not a laptnet output folder"):
+    with pytest.raises(LaptnetError, match="1 file that no laptnet command wrote"):
         ShardWriter(tmp_path / "mine", HEADER, ".parquet", plan, overwrite=True)
     assert (tmp_path / "mine" / "thesis.tex").exists()
 
@@ -143,7 +143,7 @@ def test_unwritable_out_and_overwrite_in_job_arrays_are_refused(tmp_path):
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    with pytest.raises(LaptnetError, match="cannot write the output folder"):
+    with pytest.raises(LaptnetError, match="cannot create .* is a file, not a folder"):
         ShardWriter(blocker / "out", HEADER, ".parquet", [["a"]])
     with pytest.raises(LaptnetError, match="--overwrite: not allowed with --num-shards > 1"):
         check_run_options(1, 10, 0, 2, overwrite=True)

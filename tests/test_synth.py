@@ -599,7 +599,7 @@ def test_refuses_non_empty_folder_and_bad_options(tmp_path, capsys):
         main(["synth", "--out", str(out), "--scenes", "1", "--samples-per-scene", "1"])
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: --out") and "not empty" in err and "\n" not in err
+    assert err.startswith("error: --out") and "1 file that no laptnet command wrote" in err and "\n" not in err
     assert (out / "keep.txt").read_text() == "x"
     for args, word in ((["--image-size", "12"], "--image-size"), (["--location", "paris"], "--location"),
                        (["--condition", "fog"], "--condition"), (["--scenes", "0"], "--scenes")):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
-from laptnet_cli.depth.format import manifest_header, shard_table
+from laptnet_cli.depth.format import FORMAT, manifest_header, shard_table
 from laptnet_cli.depth.sample import LidarSettings, sample_depth
 from laptnet_cli.frames import check_image_size
 from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
@@ -21,6 +21,7 @@ class DepthStage(ShardedStage):
     """precompute-depth for :func:`run_sharded_stage`: one sample -> its pooled maps and point counts."""
 
     label = "depth"
+    kind = FORMAT
 
     def __init__(self, factors, lidar: LidarSettings, final_dim=None, resize=None, crop=None):
         self.final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)

@@ -13,6 +13,7 @@ from laptnet_cli.conventions import DEFAULT_CLASSES, LIDAR_CHANNEL, RASTER_RULES
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt.field import check_grid
 from laptnet_cli.gt.format import (
+    GT_FORMAT,
     SHARD_FORMATS,
     encode_shard,
     manifest_header,
@@ -31,6 +32,7 @@ class GroundTruthStage(ShardedStage):
     """gen-gt for :func:`run_sharded_stage`: one sample -> its metadata row and packed grids."""
 
     label = "gen-gt"
+    kind = GT_FORMAT
 
     def __init__(self, classes, grid: GridConfig, min_visibility: int, fmt: str, shard_size: int,
                  raster_rule: str = "exact"):

@@ -14,6 +14,7 @@ from laptnet_cli.model.encoder import (
     ModelError,
     PretrainedReport,
     load_pretrained,
+    set_stochastic_generator,
 )
 from laptnet_cli.model.laptnet import MODEL_NAMES, LAPTNet, ModelConfig, build_model
 from laptnet_cli.model.lift import (
@@ -51,5 +52,6 @@ __all__ = [
     "lidar_lift_indices",
     "load_pretrained",
     "num_depth_bins",
+    "set_stochastic_generator",
     "splat",
 ]

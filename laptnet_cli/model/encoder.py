@@ -81,8 +81,13 @@ class MBConv(nn.Module):
     """Inverted residual: [1x1 expand] -> depthwise kxk -> SE -> 1x1 project (+ input).
 
     Stochastic depth ("row" mode: a whole sample's residual branch dropped with probability p,
-    the survivors scaled by 1/(1-p)) acts in training only; it has no weights.
+    the survivors scaled by 1/(1-p)) acts in training only; it has no weights. Its masks are drawn
+    from ``generator`` (set by :func:`set_stochastic_generator`; the training loop seeds it from
+    (seed, step), so a resumed run draws what an uninterrupted one did) or, when None, from
+    torch's global generator.
     """
+
+    generator: torch.Generator | None = None
 
     def __init__(self, cin: int, cout: int, expand: int, kernel: int, stride: int, drop_prob: float):
         super().__init__()
@@ -105,9 +110,20 @@ class MBConv(nn.Module):
             return y
         if self.training and self.drop_prob > 0:
             keep = 1.0 - self.drop_prob
-            mask = torch.empty((y.shape[0], 1, 1, 1), device=y.device, dtype=y.dtype).bernoulli_(keep)  # (B,1,1,1)
+            mask = torch.empty((y.shape[0], 1, 1, 1), device=y.device, dtype=y.dtype)
+            mask.bernoulli_(keep, generator=self.generator)  # (B, 1, 1, 1)
             y = y * mask / keep
         return y + x
+
+
+def set_stochastic_generator(module: nn.Module, generator: torch.Generator | None) -> int:
+    """Make every random draw of ``module``'s layers in training (stochastic depth) come from
+    ``generator`` (on the module's device; None: torch's global generator again). Returns the number
+    of layers that draw. The model itself holds no seed: its caller decides what a draw depends on."""
+    layers = [m for m in module.modules() if isinstance(m, MBConv)]
+    for m in layers:
+        m.generator = generator
+    return len(layers)
 
 
 class EfficientNetB0Trunk(nn.Module):
@@ -317,6 +333,9 @@ class PretrainedReport:
     loaded: keys copied from the file. missing: trunk keys not loaded (absent from the file, or
     in ``mismatched``). mismatched: ``"key: file (shape) vs model (shape)"``. unexpected: file keys
     the trunk does not have. ignored: the ImageNet classifier head, which the encoder never uses.
+
+    The counts a person reads are of *weights*: BatchNorm ``num_batches_tracked`` counters are
+    copied when the file has them but are neither loaded weights nor missing ones.
     """
 
     path: str
@@ -325,13 +344,44 @@ class PretrainedReport:
     mismatched: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)
+    trunk_weights: int = 0  # the trunk's tensors that are weights (not BN counters)
+
+    @property
+    def weights_loaded(self) -> list[str]:
+        """Loaded keys that are weights (not BatchNorm counters)."""
+        return [k for k in self.loaded if not _is_counter(k)]
+
+    @property
+    def absent(self) -> list[str]:
+        """Trunk weights the file does not have at all."""
+        wrong = {m.split(":", 1)[0] for m in self.mismatched}
+        return [k for k in self.missing if k not in wrong and not _is_counter(k)]
+
+    @property
+    def unused(self) -> list[str]:
+        """File tensors not copied: of another shape, unknown to the trunk, or the classifier head."""
+        return [m.split(":", 1)[0] for m in self.mismatched] + self.unexpected + self.ignored
+
+    @property
+    def fits(self) -> bool:
+        """Every trunk weight was loaded (none absent, none of another shape)."""
+        return not self.absent and not self.mismatched
 
     def summary(self) -> str:
+        def some(keys: list[str]) -> str:
+            return f" ({', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''})" if keys else ""
+
         return (
-            f"{self.path}: loaded {len(self.loaded)} tensors, missing {len(self.missing)}, "
-            f"shape mismatches {len(self.mismatched)}, unexpected {len(self.unexpected)}, "
-            f"ignored {len(self.ignored)} (classifier head)"
+            f"{len(self.weights_loaded)} of the trunk's {self.trunk_weights} weights loaded, "
+            f"{len(self.absent)} not in the file{some(self.absent)}, "
+            f"{len(self.mismatched)} of another shape{some(self.mismatched)}; "
+            f"{len(self.unused)} file tensors not used{some(self.unexpected)}"
+            + (f", {len(self.ignored)} of them the ImageNet classifier head" if self.ignored else "")
         )
+
+
+def _is_counter(key: str) -> bool:
+    return key.endswith("num_batches_tracked")
 
 
 #: torchvision keys of the classification head that the encoder drops on purpose.
@@ -381,4 +431,5 @@ def load_pretrained(encoder: CameraEncoder, path: str | os.PathLike) -> Pretrain
     encoder.trunk.load_state_dict(matched, strict=False)
     report.loaded = [k for k in own if k in matched]
     report.missing = [k for k in own if k not in matched]
+    report.trunk_weights = sum(not _is_counter(k) for k in own)
     return report

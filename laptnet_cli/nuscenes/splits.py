@@ -28,15 +28,26 @@ def load_splits_file(path: Path) -> dict[str, list[str]]:
     return data
 
 
-def split_lists(version_dir: Path, version: str) -> dict[str, tuple[str, ...]]:
+def split_lists(version_dir: Path, version: str, scene_names=None) -> dict[str, tuple[str, ...]]:
     """The split lists that apply to a version folder, in the order that decides ties.
 
     ``splits.json`` when the folder has one; otherwise mini_train/mini_val for a version whose name
-    ends in ``mini``, and train/val/test for any other version.
+    ends in ``mini``, and train/val/test for any other version. With ``scene_names`` (the scene
+    table's), a ``splits.json`` naming a scene the table does not hold is refused (its samples would
+    silently vanish from that split); the official lists (of the full dataset) are not checked.
     """
     custom = Path(version_dir) / "splits.json"
     if custom.exists():
-        return {name: tuple(scenes) for name, scenes in load_splits_file(custom).items()}
+        lists = {name: tuple(scenes) for name, scenes in load_splits_file(custom).items()}
+        if scene_names is not None:
+            known = set(scene_names)
+            for name, scenes in lists.items():
+                unknown = [s for s in scenes if s not in known]
+                if unknown:
+                    more = f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""
+                    raise LaptnetError(f"{custom}: split '{name}' names scene '{unknown[0]}'{more}, which "
+                                       f"{Path(version_dir) / 'scene.json'} does not hold")
+        return lists
     official = official_splits()
     names = ("mini_train", "mini_val") if version.endswith("mini") else ("train", "val", "test")
     return {name: official[name] for name in names}

@@ -396,7 +396,8 @@ class NuScenesDataset:
 
     def _index_scenes_and_samples(self) -> None:
         path, scenes = self._table("scene", ("token", "name", "log_token"))
-        splits = assign_splits([s["name"] for s in scenes], split_lists(self.version_dir, self.version))
+        names = [s["name"] for s in scenes]
+        splits = assign_splits(names, split_lists(self.version_dir, self.version, names))
         self._scenes = {}
         for rec in scenes:
             if rec["log_token"] not in self._log_location:

@@ -9,6 +9,7 @@ sorted and keyed by deterministic tokens, so the output bytes depend on the conf
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -289,13 +290,33 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
     return t
 
 
+#: The kind of the folder synth writes (spec §8), recorded in DATAROOT/.laptnet/kind.json.
+SYNTH_KIND = "laptnet-synth"
+
+
 def _check_out_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise LaptnetError(f"--out {out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise LaptnetError(f"--out {out}: folder is not empty (use --overwrite to replace it)")
+    """A new or empty folder, or (with ``overwrite``) a dataset that synth wrote; never anything else."""
+    from laptnet_cli.outputs import check_output_folder, is_empty
+
+    check_output_folder(out, SYNTH_KIND, "--out", overwrite=overwrite, command="synth")
+    if out.is_dir() and not is_empty(out) and not overwrite:
+        raise LaptnetError(f"--out {out}: holds a synthetic dataset written by laptnet synth; pass --overwrite to "
+                           "replace it or choose a new folder (nothing was written)")
     if not out.parent.exists():
         raise LaptnetError(f"--out {out}: parent folder {out.parent} does not exist")
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """Delete the temporary folders ``.<name>.tmp-PID`` beside ``out`` that killed synth runs left (their
+    pid is gone); only names of this exact shape, which nothing but synth writes."""
+    from laptnet_cli.shards import pid_alive
+
+    prefix = f".{out.name}.tmp-"
+    for path in out.parent.glob(f"{glob.escape(prefix)}*"):
+        pid = path.name[len(prefix):]
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid)) and path.is_dir() and \
+                time.time() - path.stat().st_mtime > 60:  # another machine's run on shared storage: not stale yet
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int | None = None,
@@ -304,6 +325,7 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
     start = time.perf_counter()
     out = Path(out_dir).expanduser().absolute()
     _check_out_dir(out, overwrite)
+    _remove_stale_temporaries(out)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -352,6 +374,9 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
         n_bytes += _dump(table_dir / "splits.json", splits)
         n_files += len(tables) + 1  # the tables and splits.json
 
+        from laptnet_cli.outputs import mark_folder
+
+        mark_folder(tmp, SYNTH_KIND)
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)

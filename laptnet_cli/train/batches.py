@@ -17,7 +17,8 @@ Augmentations (training only, spec §6) keep the precomputed depth valid: a hori
 mirrors the image, its depth maps and K' together (each feature cell keeps its 3D point), and a
 BEV rotation about z and flip of y is applied to ``grid_from_cam`` and to the ground-truth grid
 together. Every random draw comes from a generator seeded by (seed, epoch, position in the
-epoch), so the data of a step does not depend on the number of loader workers or on a resume.
+epoch), so the data of a step does not depend on the number of loader workers or on a resume;
+the torch generators of the training loop are seeded by :func:`torch_seed` of (seed, step).
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ _REDUCED_FLAGS = {1: None, 2: "IMREAD_REDUCED_COLOR_2", 4: "IMREAD_REDUCED_COLOR
 
 def read_image(path, flag=None) -> np.ndarray:
     """BGR uint8 (H, W, 3) of the image file at ``path`` (``flag``: a ``cv2.IMREAD_*`` flag, colour by
-    default); LaptnetError naming the file when it is missing, truncated or not decodable.
+    default, always with ``IMREAD_IGNORE_ORIENTATION``: the stored pixels, whatever the EXIF
+    Orientation tag says); LaptnetError naming the file when it is missing, truncated or not decodable.
 
     Why not ``cv2.imread`` alone: libjpeg decodes a truncated JPEG "successfully", greying out the
     missing rows with only a warning on stderr. A JPEG must end with its end-of-image marker.
@@ -91,7 +93,8 @@ def read_image(path, flag=None) -> np.ndarray:
         raise LaptnetError(f"{path}: empty image file (0 bytes)")
     if data[:2].tobytes() == b"\xff\xd8" and not data[-64:].tobytes().rstrip(b"\x00\r\n\t ").endswith(b"\xff\xd9"):
         raise LaptnetError(f"{path}: truncated JPEG (no end-of-image marker)")
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR if flag is None else flag)
+    # The stored pixels, as PIL and the devkit read them: never rotated by an EXIF Orientation tag.
+    image = cv2.imdecode(data, (cv2.IMREAD_COLOR if flag is None else flag) | cv2.IMREAD_IGNORE_ORIENTATION)
     if image is None:
         raise LaptnetError(f"{path}: not a readable image (corrupt?)")
     return image
@@ -294,6 +297,22 @@ class EpochOrder:
 def sample_rng(seed: int, epoch: int, position: int) -> np.random.Generator:
     """The augmentation generator of one sample of one epoch (independent of workers and resumes)."""
     return np.random.default_rng([int(seed), int(epoch), int(position)])
+
+
+#: The streams of :func:`torch_seed`: what a torch.Generator seeded with it draws.
+STOCHASTIC_DEPTH_STREAM, TRAIN_LOADER_STREAM, VAL_LOADER_STREAM = 0x5D, 0x71, 0x7A
+
+
+def torch_seed(seed: int, step: int, rank: int, stream: int) -> int:
+    """A seed (63 bits) for a torch.Generator, a pure function of (seed, step, rank, stream).
+
+    The training loop seeds the model's stochastic-depth generator with it before every step and
+    the DataLoaders' own generators (what an iterator draws its workers' base seed from) with the
+    step it starts at, so no draw depends on torch's global generator, on a resume or on the
+    number of loader workers. (The loading code itself draws only from :func:`sample_rng`.)
+    """
+    state = np.random.SeedSequence([int(seed), int(step), int(rank), int(stream)]).generate_state(1, np.uint64)
+    return int(state[0] >> np.uint64(1))
 
 
 class TrainBatches:

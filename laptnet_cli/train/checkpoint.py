@@ -23,15 +23,35 @@ def save_checkpoint(path, payload: dict) -> None:
     from laptnet_cli import __version__
     from laptnet_cli.shards import atomic_write_bytes
 
+    path = Path(path)
     buffer = io.BytesIO()
     torch.save({"format": FORMAT, "format_version": FORMAT_VERSION, "tool_version": __version__, **payload}, buffer)
-    atomic_write_bytes(Path(path), buffer.getvalue())
+    try:
+        atomic_write_bytes(path, buffer.getvalue())
+    except OSError as exc:  # disk full, quota, read-only: the temporary is gone, the file there is untouched
+        raise LaptnetError(f"{path}: cannot write the checkpoint of step {payload.get('step')} "
+                           f"({exc.strerror or exc}); {_kept_checkpoints(path.parent)}") from None
 
 
-def load_checkpoint(path) -> dict:
-    """The dict of a checkpoint file; LaptnetError naming the file when it is missing or corrupt."""
-    import pickle
+def _kept_checkpoints(run: Path) -> str:
+    """What a run folder still holds after a failed checkpoint write, read back from the files."""
+    steps = {}
+    for name in ("last.pt", "best.pt"):
+        try:
+            steps[name] = int(load_checkpoint(run / name, check_weights=False)["step"])
+        except (LaptnetError, TypeError, ValueError):
+            steps[name] = None
+    there = " and ".join(f"{name} of step {step}" for name, step in steps.items() if step is not None)
+    if steps["last.pt"] is None:
+        return (f"{run} holds {there or 'no checkpoint'}; free some space, then --resume starts again at step 0")
+    return (f"the checkpoints in {run} are intact ({there}); free some space, then --resume goes on from step "
+            f"{steps['last.pt']}")
 
+
+def load_checkpoint(path, check_weights: bool = True) -> dict:
+    """The dict of a checkpoint file; LaptnetError naming the file when it is missing, corrupt, holds
+    objects that are not tensors, or (``check_weights``) weights that are not finite or do not fit
+    its model_config: eval, viz, verify and --resume all refuse such a file before using it."""
     import torch
 
     path = Path(path)
@@ -39,9 +59,10 @@ def load_checkpoint(path) -> dict:
         raise LaptnetError(f"{path}: no such checkpoint file")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, ValueError, OSError) as exc:
-        reason = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
-        raise LaptnetError(f"{path}: not a readable checkpoint (truncated or corrupt?): {reason}") from None
+    except OSError as exc:
+        raise LaptnetError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except Exception as exc:  # noqa: BLE001 - whatever an unreadable file makes torch raise
+        raise LaptnetError(f"{path}: {_load_failure(exc)}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise LaptnetError(
             f"{path}: not a laptnet checkpoint (format {data.get('format') if isinstance(data, dict) else None!r})"
@@ -51,7 +72,117 @@ def load_checkpoint(path) -> dict:
     for key in ("model_config", "state_dict", "classes", "grid", "preprocessing", "downsample", "step"):
         if key not in data:
             raise LaptnetError(f"{path}: checkpoint lacks '{key}'")
+    _check_contents(data, path, check_weights)
     return data
+
+
+def _load_failure(exc: Exception) -> str:
+    """The reason ``torch.load(weights_only=True)`` failed, in one line: refused objects apart from
+    a file that is cut off or not a checkpoint at all."""
+    import pickle
+    import re
+
+    text = str(exc)
+    found = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if found:
+        return (f"holds objects that are not tensors ({found.group(1)}; refused for safety: loading it could run "
+                "code); use a checkpoint written by laptnet train")
+    if isinstance(exc, EOFError):
+        reason = "the file is empty or ends early"
+    elif isinstance(exc, pickle.UnpicklingError) and "WeightsUnpickler" in text:
+        reason = "its bytes are not a torch.save archive"
+    else:  # torch's first sentence, whole (e.g. "PytorchStreamReader failed reading zip archive: ...")
+        reason = re.split(r"(?<=\.)\s|\n", text.strip(), maxsplit=1)[0].rstrip(".:") or type(exc).__name__
+    return f"not a readable checkpoint (truncated or corrupt?): {reason}; copy or write it again"
+
+
+def _check_contents(data: dict, path: Path, check_weights: bool) -> None:
+    """The keys the commands use: valid model_config (and train_config), weights all tensors; with
+    ``check_weights`` also finite and fitting the model the config builds."""
+    import torch
+
+    from laptnet_cli.model import ModelConfig
+    from laptnet_cli.train.config import TrainConfig
+
+    try:
+        mcfg = ModelConfig.from_dict(data["model_config"])
+    except (LaptnetError, TypeError, ValueError, AttributeError) as exc:
+        raise LaptnetError(f"{path}: model_config: {exc}; not a checkpoint this tool can build") from None
+    if data.get("model", mcfg.model) != mcfg.model:
+        raise LaptnetError(f"{path}: model '{data.get('model')}' differs from its model_config's '{mcfg.model}'")
+    if data.get("train_config") is not None:
+        try:
+            TrainConfig.from_dict(data["train_config"])
+        except (LaptnetError, TypeError, ValueError, AttributeError) as exc:
+            raise LaptnetError(f"{path}: train_config: {exc}") from None
+    weights = data["state_dict"]
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        raise LaptnetError(f"{path}: 'state_dict' is not a mapping of tensor names to tensors")
+    if isinstance(data["step"], bool) or not isinstance(data["step"], int) or data["step"] < 0:
+        raise LaptnetError(f"{path}: 'step' must be a whole number >= 0, got {data['step']!r}")
+    if not check_weights:
+        return
+    bad = non_finite_tensors(weights)
+    if bad:
+        raise LaptnetError(f"{path}: weights are not finite: {_holds_inf(bad)} (a diverged run?); use an earlier "
+                           "checkpoint or train again with a lower --lr")
+    mismatch = weight_mismatch(mcfg, weights)
+    if mismatch:
+        raise LaptnetError(f"{path}: weights do not fit its model_config ({mismatch}); the file was edited or mixed "
+                           "up: use the checkpoint as laptnet train wrote it")
+
+
+def non_finite_tensors(weights: dict) -> list:
+    """Names of the floating-point tensors of a state dict holding inf or NaN, in order."""
+    import torch
+
+    return [name for name, value in weights.items()
+            if (value.is_floating_point() or value.is_complex()) and not bool(torch.isfinite(value).all())]
+
+
+def _tensor_list(names: list) -> str:
+    return names[0] + (f" (and {len(names) - 1} more tensor(s))" if len(names) > 1 else "")
+
+
+def _holds_inf(names: list) -> str:
+    """``a.weight holds inf or NaN`` / ``a.weight and 3 more tensor(s) hold inf or NaN``."""
+    return names[0] + (f" and {len(names) - 1} more tensor(s) hold" if len(names) > 1 else " holds") + " inf or NaN"
+
+
+def weight_mismatch(mcfg, weights: dict) -> str:
+    """'' when ``weights`` fit the model ``mcfg`` builds (same names, same shapes); else the first
+    mismatches, e.g. ``decoder.conv1.weight is (8, 16, 3, 3) in the file, the model's is (8, 24, 3, 3)``."""
+    import torch
+
+    from laptnet_cli.model import build_model
+
+    with torch.random.fork_rng(devices=[]), torch.no_grad():  # the build's random init leaves the RNG as it was
+        want = {k: tuple(v.shape) for k, v in build_model(mcfg).state_dict().items()}
+    have = {k: tuple(v.shape) for k, v in weights.items()}
+    shapes = [f"{k} is {have[k]} in the file, the model's is {want[k]}"
+              for k in want if k in have and have[k] != want[k]]
+    missing = [k for k in want if k not in have]
+    unexpected = [k for k in have if k not in want]
+    parts = []
+    if shapes:
+        more = f" (+{len(shapes) - 2} more)" if len(shapes) > 2 else ""
+        parts.append("size mismatch: " + "; ".join(shapes[:2]) + more)
+    if missing:
+        parts.append(f"missing: {_tensor_list(missing)}")
+    if unexpected:
+        parts.append(f"not in the model: {_tensor_list(unexpected)}")
+    return "; ".join(parts)
+
+
+def check_finite_weights(model, step: int, out) -> None:
+    """Training, right before a checkpoint: stop (LaptnetError naming the step and the first
+    non-finite tensor) rather than write weights holding inf or NaN; the files there are kept."""
+    bad = non_finite_tensors(model.state_dict())
+    if bad:
+        kept = (f"{Path(out) / 'last.pt'} and best.pt of an earlier step are kept" if (Path(out) / "last.pt").exists()
+                else "no checkpoint was written")
+        raise LaptnetError(f"training diverged at step {step}: {_holds_inf(bad)}; stopped before checkpointing them "
+                           f"({kept}); train again with a lower --lr")
 
 
 def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
@@ -99,7 +230,12 @@ def model_from_checkpoint(ckpt: dict, device, channels_last: bool = True):
     from laptnet_cli.model import ModelConfig, build_model
 
     model = build_model(ModelConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["state_dict"])
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:  # load_checkpoint refuses such a file first; a dict built another way lands here
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        reason = lines[1] if len(lines) > 1 else str(exc)
+        raise LaptnetError(f"checkpoint: weights do not fit its model_config ({reason})") from None
     model = model.to(device)
     if channels_last:
         model = model.to(memory_format=torch.channels_last)

@@ -49,6 +49,7 @@ class TrainConfig:
     val_every: int = 500
     augment: bool = True
     pretrained: str | None = None
+    pretrained_partial: bool = False  # load a --pretrained file that fits the trunk only in part
     on_error: str = "stop"
     extra: dict = field(default_factory=dict)  # never set by users; keeps from_dict forward-compatible
 
@@ -64,6 +65,8 @@ class TrainConfig:
             raise LaptnetError(f"--precision: '{self.precision}' is not one of {', '.join(PRECISIONS)}")
         if self.device not in DEVICES:
             raise LaptnetError(f"--device: '{self.device}' is not one of {', '.join(DEVICES)}")
+        if not isinstance(self.pretrained_partial, bool):
+            raise LaptnetError(f"--pretrained-partial: must be true or false, got {self.pretrained_partial!r}")
         if self.on_error not in ("stop", "skip"):
             raise LaptnetError(f"--on-error: '{self.on_error}' is not 'stop' or 'skip'")
         for name in ("channels", "encoder_width", "decoder_width", "batch_size", "val_every"):

@@ -60,11 +60,14 @@ def coverage(
 
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.outputs import check_output_folder
     from laptnet_cli.runtime import load_dataset
     from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards, stage_header
     from laptnet_cli.train.batches import SampleReader
     from laptnet_cli.train.evaluate import parse_bands
 
+    inputs = (("--dataroot", dataroot), ("--depth", depth_dir), ("--gt", gt_dir))
+    check_output_folder(out, FORMAT, "--out", inputs, overwrite)  # before anything is read or written
     console = console or Console(stderr=True)
     zbound = tuple(float(z) for z in zbound)
     if len(zbound) != 2 or not zbound[0] < zbound[1]:
@@ -97,7 +100,7 @@ def coverage(
         "columns": ["sample_token"] + [f"count_{d}" for d in factors],
     }
     plan = plan_shards(tokens, shard_size)
-    with lock_output_folder(out):
+    with lock_output_folder(out, FORMAT, inputs=inputs, overwrite=overwrite):
         writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
         return _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, progress)
 
@@ -111,38 +114,45 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     from laptnet_cli.train.evaluate import band_masks, band_name
 
     tokens = [t for keys in plan for t in keys]
-    masks = band_masks(grid, band_list)  # (n_bands, H, W)
-    n_cls = len(gt.classes)
-    reached = {d: np.zeros((n_cls, 1 + len(band_list)), np.int64) for d in factors}
-    positives = np.zeros((n_cls, 1 + len(band_list)), np.int64)
+    # (1 + bands, H*W) int64: the whole grid, then each range band. int64, not bool: np.einsum and
+    # matmul on bool operands return a logical "any", not a count (issue 23).
+    regions = np.concatenate([np.ones((1, grid.H, grid.W), bool), band_masks(grid, band_list)])
+    regions = regions.reshape(len(regions), -1).astype(np.int64)
+    sums = {}  # shard id -> (positives (n, 1 + bands), {d: reached (n, 1 + bands)}), int64
     start = time.perf_counter()
     done = 0
     with progress_bar("coverage", console, progress) as bar:
         task = bar.add_task("coverage", total=len(tokens), rate="")
         for i in writer.pending():
             counts = {d: [] for d in factors}
+            sums[i] = _zero_sums(len(gt.classes), len(regions), factors)
             for token in plan[i]:
                 inputs, _, _ = reader.lift_inputs(token)
                 grids = gt.grids(token)
-                truth = np.stack([grids[c] for c in gt.classes])  # (n, H, W)
-                regions = np.concatenate([np.ones((1,) + truth.shape[1:], bool), masks])  # (1 + bands, H, W)
-                positives += np.einsum("nhw,khw->nk", truth, regions)
                 for d in factors:
-                    c = lifted_counts(inputs, d, grid, zbound)
-                    counts[d].append(c.reshape(-1))
-                    reached[d] += np.einsum("nhw,khw->nk", truth & (c > 0), regions)
+                    counts[d].append(lifted_counts(inputs, d, grid, zbound).reshape(-1))
+                _add_sums(sums[i], np.stack([grids[c] for c in gt.classes]), {d: counts[d][-1] for d in factors},
+                          regions)
                 done += 1
                 bar.update(task, advance=1, rate=f"{done / max(time.perf_counter() - start, 1e-9):.1f} samples/s")
             table = {"sample_token": string_column(plan[i])}
             for d in factors:
                 table[f"count_{d}"] = fixed_binary_column(np.stack(counts[d]).astype("<u2"))
             writer.write_table(i, pa.table(table))
-    manifest = writer.finalize()
+    # Shards kept from an earlier run: counted again from their files, so the figures (the manifest's
+    # "reached" and the table) always cover every sample of the dataset.
+    for i in range(len(plan)):
+        if i not in sums and (writer.out_dir / writer.shard_name(i)).exists():
+            sums[i] = _shard_sums(writer.out_dir / writer.shard_name(i), gt, factors, grid, regions)
+    n_cls, n_reg = len(gt.classes), len(regions)
+    positives = sum((s[0] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64))
+    reached = {d: sum((s[1][d] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64)) for d in factors}
+    manifest = writer.finalize({"reached": reached_manifest(gt.classes, factors, positives, reached)})
     names = ["all"] + [band_name(b) for b in band_list]
     fractions = {
         d: {
             c: {
-                names[k]: (float(reached[d][j, k]) / positives[j, k] if positives[j, k] else None)
+                names[k]: (int(reached[d][j, k]) / int(positives[j, k]) if positives[j, k] else None)
                 for k in range(len(names))
             }
             for j, c in enumerate(gt.classes)
@@ -151,6 +161,7 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     }
     summary = {
         "samples": len(tokens),
+        "counted": sum(len(plan[i]) for i in sums),
         "computed": done,
         "manifest": str(manifest) if manifest else None,
         "wrote_manifest": bool(manifest) and writer.wrote_manifest,
@@ -163,11 +174,52 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     return summary
 
 
+def _zero_sums(n_cls: int, n_regions: int, factors) -> tuple:
+    return np.zeros((n_cls, n_regions), np.int64), {d: np.zeros((n_cls, n_regions), np.int64) for d in factors}
+
+
+def _add_sums(sums: tuple, truth: np.ndarray, counts: dict, regions: np.ndarray) -> None:
+    """Add one sample to ``sums`` = ``(positives (n, R), {d: reached (n, R)})``, int64.
+
+    ``truth`` bool (n, H, W); ``counts`` ``{d: (H*W,)}``; ``regions`` int64 (R, H*W) of 0/1.
+    positives[j, k]: GT cells of class j in region k; reached[d][j, k]: those whose count_<d> is > 0.
+    The operands are int64: on bool operands einsum / matmul give a logical "any", not a count."""
+    t = truth.reshape(len(truth), -1).astype(np.int64)  # (n, H*W)
+    sums[0][...] += t @ regions.T
+    for d, c in counts.items():
+        sums[1][d][...] += (t * (np.asarray(c) > 0)) @ regions.T
+
+
+def _shard_sums(path, gt, factors, grid, regions) -> tuple:
+    """The sums of :func:`_add_sums` over a finished count shard (one kept from an earlier run)."""
+    from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
+
+    table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in factors])
+    cells = grid.H * grid.W
+    counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * cells, path, f"count_{d}").view("<u2")
+              for d in factors}
+    sums = _zero_sums(len(gt.classes), len(regions), factors)
+    for r, token in enumerate(table.column("sample_token").to_pylist()):
+        grids = gt.grids(token)
+        _add_sums(sums, np.stack([grids[c] for c in gt.classes]), {d: counts[d][r] for d in factors}, regions)
+    return sums
+
+
+def reached_manifest(classes, factors, positives, reached) -> dict:
+    """The manifest's ``"reached"`` (spec §6): ``{class: {"<d>": fraction}}`` over the whole grid
+    (column 0 of the sums); a class with no GT cell is left out."""
+    return {
+        c: {str(d): int(reached[d][j, 0]) / int(positives[j, 0]) for d in factors}
+        for j, c in enumerate(classes)
+        if positives[j, 0] > 0
+    }
+
+
 def _print(summary, names, console) -> None:
     from rich.table import Table
 
-    if summary["computed"]:
-        table = Table(title="GT cells reached by at least one lifted feature (samples computed in this run)")
+    if summary["counted"]:
+        table = Table(title=f"GT cells reached by at least one lifted feature ({summary['counted']} samples)")
         table.add_column("factor")
         table.add_column("class")
         for name in names:

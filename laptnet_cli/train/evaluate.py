@@ -97,6 +97,7 @@ def evaluate(
     progress: bool = True,
     console=None,
     on_error: str = "stop",
+    overwrite: bool = False,
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
 
@@ -108,20 +109,20 @@ def evaluate(
     with ExitStack() as locks:
         return _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
                          device, precision, report, csv_path, save_predictions, distance_bands, progress, console,
-                         on_error, locks)
+                         on_error, overwrite, locks)
 
 
 def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers, device,
               precision, report, csv_path, save_predictions, distance_bands, progress, console, on_error,
-              locks) -> dict:
+              overwrite, locks) -> dict:
     import torch
     from rich.console import Console
 
     from laptnet_cli.conditions import matches_condition
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.outputs import check_output_file
     from laptnet_cli.runtime import check_on_error, load_dataset, print_skipped, progress_bar
-    from laptnet_cli.shards import check_output_path
     from laptnet_cli.train.batches import EvalSamples, SampleReader, batch_problems, collate_eval
     from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint, model_from_checkpoint
     from laptnet_cli.train.loop import (
@@ -141,11 +142,15 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
     check_on_error(on_error)
     if not checkpoints:
         raise LaptnetError("--checkpoint: at least one checkpoint is needed")
-    for option, target in (("--report", report), ("--csv", csv_path)):
-        if target is not None:
-            check_output_path(target, option, folder=False)
+    inputs = (("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir),
+              *(("the run folder of --checkpoint", Path(p).expanduser().absolute().parent) for p in checkpoints))
     if save_predictions is not None:
-        check_output_path(save_predictions, "--save-predictions")
+        _check_prediction_folder(save_predictions, len(checkpoints), inputs, overwrite)
+    written = (*inputs, ("--save-predictions", save_predictions))
+    for option, target, kind in (("--report", report, "laptnet-eval"), ("--csv", csv_path, "laptnet-eval-csv")):
+        if target is not None:
+            check_output_file(target, kind, option, written)
+            written = (*written, (option, target))
     if isinstance(batch_size, bool) or int(batch_size) < 1:
         raise LaptnetError(f"--batch-size: must be >= 1, got {batch_size}")
     conditions = [c.strip().lower() for c in (conditions or ["all"])]
@@ -182,11 +187,19 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
     member = member[evaluated]
 
     if save_predictions is not None:  # one writing run per predictions folder (see OutputLock)
+        from laptnet_cli.gt.format import PRED_FORMAT
         from laptnet_cli.shards import lock_output_folder
 
+        if len(ckpts) > 1:
+            from laptnet_cli.outputs import mark_folder
+            from laptnet_cli.shards import OutputLock
+
+            locks.enter_context(OutputLock(save_predictions))  # checked above; its sub-folders are checked below
+            mark_folder(save_predictions, PRED_SET_KIND)
         for k, (_, ckpt) in enumerate(ckpts):
             target = _prediction_folder(save_predictions, len(ckpts), k, ckpt)
-            locks.enter_context(lock_output_folder(target, option="--save-predictions"))
+            locks.enter_context(lock_output_folder(target, PRED_FORMAT, option="--save-predictions", inputs=inputs,
+                                                   overwrite=overwrite))
     dev = resolve_device(device, Dist())
     dropped = np.zeros(len(samples), bool)  # samples whose images failed to load (--on-error skip)
     masks = torch.from_numpy(band_masks(gt.grid, bands)).to(dev)  # (n_bands, H, W)
@@ -301,6 +314,27 @@ def _evaluate(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditio
         print_table(result, console)
         print_skipped(skipped, console, "the report" if report else "the report (--report)")
     return result
+
+
+#: The kind of a --save-predictions folder that holds one sub-folder per checkpoint (spec §8).
+PRED_SET_KIND = "laptnet-pred-set"
+
+
+def _check_prediction_folder(out, n_ckpts: int, inputs, overwrite: bool) -> None:
+    """``--save-predictions``: a new or empty folder, or (with ``--overwrite``) predictions of an earlier
+    eval of as many checkpoints; never an input, never a folder of another kind."""
+    from laptnet_cli.gt.format import PRED_FORMAT
+    from laptnet_cli.outputs import check_output_folder
+
+    kind = PRED_FORMAT if n_ckpts == 1 else PRED_SET_KIND
+    path = check_output_folder(out, kind, "--save-predictions", inputs, overwrite, command="eval")
+    subs = [] if kind == PRED_FORMAT or not path.is_dir() else sorted(p for p in path.iterdir() if p.name != ".laptnet")
+    for sub in subs:
+        check_output_folder(sub, PRED_FORMAT, "--save-predictions", inputs, overwrite, command="eval")
+    finished = [p for p in ([path] if kind == PRED_FORMAT else subs) if (p / "manifest.json").exists()]
+    if finished and not overwrite:  # an interrupted eval's folder holds nothing finished: replaced as it is
+        raise LaptnetError(f"--save-predictions {out}: holds the predictions of an earlier eval; pass --overwrite "
+                           "to replace them or choose a new folder (nothing was written)")
 
 
 def _prediction_folder(out, n_ckpts: int, k: int, ckpt: dict) -> Path:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,7 +182,10 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
 
     gt_tokens = set(gt.tokens)
 
-    def tokens_of(split: str, role: str) -> list:
+    def tokens_of(split: str, role: str, option: str) -> list:
+        known = dataset.split_names
+        if split not in known:  # named by its own option: --split or --val-split
+            raise LaptnetError(f"{option}: unknown split '{split}' for {version} (known: {', '.join(sorted(known))})")
         samples = dataset.samples([split])
         tokens = [s.token for s in samples]
         absent_gt = [t for t in tokens if t not in gt_tokens]
@@ -195,10 +198,13 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=
         skipped.extend({**entry, "split": split} for entry in left_out)
         return kept
 
-    train_tokens = tokens_of(cfg.split, "training")
+    train_tokens = tokens_of(cfg.split, "training", "--split")
     if not train_tokens:
         raise LaptnetError(f"--split: split '{cfg.split}' of {version} holds no samples")
-    val_tokens = tokens_of(cfg.val_split, "validation") if cfg.val_split else []
+    if cfg.batch_size > len(train_tokens):  # one step would repeat samples within its batch
+        raise LaptnetError(f"--batch-size: {cfg.batch_size} is larger than the {len(train_tokens)} training samples "
+                           f"of split '{cfg.split}'; give at most {len(train_tokens)}")
+    val_tokens = tokens_of(cfg.val_split, "validation", "--val-split") if cfg.val_split else []
     for token in train_tokens + val_tokens:  # every camera the loader will read, before the first step
         sample = dataset.sample(token)
         for channel in CAMERA_CHANNELS:
@@ -330,11 +336,12 @@ def train(
     """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options."""
     import torch
 
-    from laptnet_cli.shards import check_output_path
+    from laptnet_cli.outputs import check_output_folder
     from laptnet_cli.train.config import build_config
 
-    out = check_output_path(out, "--out")
     cfg = build_config(flags, config_file)
+    inputs = (("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir), ("--pretrained", cfg.pretrained))
+    out = check_output_folder(out, RUN_KIND, "--out", inputs, overwrite, command="train")
     ckpt = None
     last = out / "last.pt"
     started_over = False
@@ -368,12 +375,14 @@ def train(
 
     from laptnet_cli.model import build_model
     from laptnet_cli.train.batches import (
+        TRAIN_LOADER_STREAM,
         Augment,
         EpochOrder,
         EvalSamples,
         SampleReader,
         TrainBatches,
         collate_eval,
+        torch_seed,
     )
 
     torch.manual_seed(cfg.seed)
@@ -382,6 +391,11 @@ def train(
         from laptnet_cli.model import load_pretrained
 
         report = load_pretrained(model.encoder, cfg.pretrained)
+        if not report.fits and not cfg.pretrained_partial:
+            raise LaptnetError(f"--pretrained: {cfg.pretrained} does not fit the {cfg.encoder} trunk"
+                               f"{f' of width {cfg.encoder_width}' if cfg.encoder == 'resnet18' else ''}: "
+                               f"{_pretrained_summary(report)}; pass --pretrained-partial to train on with the "
+                               "rest random")
         if show:
             console.print(f"--pretrained {cfg.pretrained}: {_pretrained_summary(report)}")
     channels_last = True
@@ -407,7 +421,13 @@ def train(
 
     order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
-    if start_step >= total_steps:
+    if ckpt is not None and start_step == total_steps:  # a --resume retry of a finished run: nothing to do
+        if show:
+            console.print(f"{out}: finished at step {start_step} of {total_steps}; nothing to do", markup=False,
+                          highlight=False, soft_wrap=True)
+        return {"out": str(out), "steps": start_step, "best": best, "last": ckpt.get("val"), "precision": precision,
+                "device": str(device), "skipped": []}
+    if start_step > total_steps:
         raise LaptnetError(
             f"{last}: already at step {start_step} of {total_steps}; give a larger --steps/--epochs to go on"
         )
@@ -416,10 +436,17 @@ def train(
     )
     augment = Augment() if cfg.augment else Augment.off()
     loader_opts = _loader_options(workers, device)
+    if loader_opts.get("worker_init_fn") is not None:  # SIGTERM to the process group: the trainer's (_stop_says)
+        from functools import partial
+
+        loader_opts["worker_init_fn"] = partial(_worker_ignores_sigterm, loader_opts["worker_init_fn"])
+    # Each DataLoader has its own generator (an iterator draws its workers' base seed from it, from
+    # torch's global generator without one), seeded from (seed, step): see torch_seed.
     train_loader = torch.utils.data.DataLoader(
         TrainBatches(reader, inputs.train_tokens, order, start_step, total_steps, augment, dist.rank, cfg.on_error),
         batch_size=None,
         shuffle=False,
+        generator=torch.Generator().manual_seed(torch_seed(cfg.seed, start_step, dist.rank, TRAIN_LOADER_STREAM)),
         **loader_opts,
     )
     val_loader = None
@@ -429,6 +456,7 @@ def train(
             batch_size=cfg.batch_size,
             shuffle=False,
             collate_fn=collate_eval,
+            generator=torch.Generator(),  # seeded before each validation (_train_steps)
             **loader_opts,
         )
     pos_weight = torch.full((len(cfg.classes), 1, 1), float(cfg.pos_weight), device=device)
@@ -466,7 +494,10 @@ def _prepare_run_folder(out: Path, ckpt, start_step: int, replace: bool) -> None
     cut a resumed one back to its checkpoint."""
     if ckpt is None and not replace and _holds_run(out):
         raise LaptnetError(f"{out}: holds a training run; --resume to continue it or --overwrite to start again")
+    from laptnet_cli.outputs import mark_folder
     from laptnet_cli.shards import remove_stale_temporaries
+
+    mark_folder(out, RUN_KIND)
 
     remove_stale_temporaries(out, ".*.tmp-*", everything=True)  # torn writes of a killed run (we hold the lock)
     if ckpt is None:
@@ -498,6 +529,10 @@ def _write_run_info(out, cfg, mcfg, precision, device, dist, dataroot, version, 
     atomic_write_bytes(out / "config.json", (json.dumps(run_info, indent=2) + "\n").encode())
 
 
+#: The kind of a run folder (spec §8): its marker in RUN/.laptnet/kind.json.
+RUN_KIND = "laptnet-run"
+
+
 def _holds_run(out: Path) -> bool:
     return out.is_dir() and ((out / "last.pt").exists() or (out / "metrics.jsonl").exists())
 
@@ -507,22 +542,29 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
     """The loop of :func:`train`: steps, validation, checkpoints, skipped-sample records."""
     import torch
 
+    from laptnet_cli.model import set_stochastic_generator
     from laptnet_cli.runtime import progress_bar
-    from laptnet_cli.train.batches import batch_problems
+    from laptnet_cli.train.batches import STOCHASTIC_DEPTH_STREAM, VAL_LOADER_STREAM, batch_problems, torch_seed
 
     net.train()
+    # The model's random draws (EfficientNet's stochastic depth) come from this generator, seeded
+    # from (seed, step) before every step: a resumed run draws exactly what an uninterrupted one did.
+    draws = torch.Generator(device=device)
+    set_stochastic_generator(model, draws)
+    where = {"step": start_step, "saved": start_step or None}  # for the message of a stop (_stop_says)
     losses, window_start, window_samples = [], time.perf_counter(), 0
     step = start_step
     last_val = None
     skipped_all = list(inputs.skipped) if start_step == 0 else []
     pending_skips = [{"step": 0, **entry} for entry in skipped_all]
-    with progress_bar("train", console, show) as bar:
+    with _stop_says(where, console, dist.main), progress_bar("train", console, show) as bar:
         task = bar.add_task("train", total=total_steps, completed=start_step, rate="")
         for batch in train_loader:
             problems = batch_problems(batch)
             pending_skips += [{"step": step + 1, "split": cfg.split, **entry} for entry in problems]
             skipped_all += problems
             batch = to_device(batch, device, channels_last)
+            draws.manual_seed(torch_seed(cfg.seed, step + 1, dist.rank, STOCHASTIC_DEPTH_STREAM))
             with autocast(device, precision):
                 logits = forward(net, batch, cfg.downsample)
                 loss = loss_fn(logits.float(), batch["target"])
@@ -533,6 +575,7 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
             scaler.step(optimizer)
             scaler.update()
             step += 1
+            where["step"] = step
             value = float(loss.detach())
             if not np.isfinite(value):
                 raise LaptnetError(f"training diverged at step {step}: loss is {value} (lower --lr?)")
@@ -549,6 +592,7 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
                 }
                 if val_loader is not None:
                     val_skipped = []
+                    val_loader.generator.manual_seed(torch_seed(cfg.seed, step, dist.rank, VAL_LOADER_STREAM))
                     acc = evaluate_iou(
                         net, val_loader, device, precision, cfg.downsample, cfg.classes, dist, channels_last,
                         val_skipped,
@@ -562,6 +606,9 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
                         best = {"step": step, "mean_iou": acc.mean_iou()}
                 if pending_skips:
                     line["skipped"] = len(pending_skips)
+                from laptnet_cli.train.checkpoint import check_finite_weights
+
+                check_finite_weights(model, step, out)  # every rank (same weights): no checkpoint of inf/NaN weights
                 if dist.main:
                     payload = _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line)
                     from laptnet_cli.train.checkpoint import save_checkpoint
@@ -570,6 +617,7 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
                     if best["step"] == step or not (out / "best.pt").exists():
                         save_checkpoint(out / "best.pt", payload)
                     save_checkpoint(out / "last.pt", payload)
+                    where["saved"] = step
                     _append_lines(out / "metrics.jsonl", [line])
                     if show:
                         bar.console.print(_line_text(line))
@@ -592,6 +640,60 @@ def _train_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loade
         "device": str(device),
         "skipped": skipped_all,
     }
+
+
+class _Terminated(BaseException):
+    """SIGTERM in the training process (raised by the handler of :func:`_stop_says`)."""
+
+
+@contextmanager
+def _stop_says(where: dict, console, say: bool):
+    """While training, SIGTERM (what a batch scheduler sends first) and Ctrl-C end the run with one
+    line saying where it stands ("terminated at step N; last checkpoint at step M, --resume to go
+    on") and exit status 143 or 130 (a SystemExit). ``where``: {"step", "saved"}, kept up to date
+    by the loop. The SIGTERM handler is installed only for the loop (main thread only), then the
+    one before it is put back; a loader worker forked meanwhile ignores SIGTERM (it dies with its
+    parent)."""
+    import signal
+    import threading
+
+    owner = os.getpid()
+
+    def on_sigterm(signum, frame):
+        if os.getpid() != owner:
+            return
+        where["terminated"] = True
+        raise _Terminated
+
+    installed = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, on_sigterm) if installed else None
+    try:
+        yield
+    except (KeyboardInterrupt, _Terminated, RuntimeError) as exc:
+        # a loader worker killed by the same SIGTERM can surface first, as torch's RuntimeError
+        if isinstance(exc, RuntimeError) and not where.get("terminated"):
+            raise
+        what, status = ("interrupted", 130) if isinstance(exc, KeyboardInterrupt) else ("terminated", 143)
+        saved = where["saved"]
+        after = (f"last checkpoint at step {saved}, --resume to go on" if saved is not None
+                 else "no checkpoint yet (--resume starts again at step 0)")
+        if say:
+            console.print(f"{what} at step {where['step']}; {after}", markup=False, highlight=False, soft_wrap=True)
+        raise SystemExit(status) from None
+    finally:
+        if installed:
+            signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
+
+
+def _worker_ignores_sigterm(init, worker_id: int) -> None:
+    """``worker_init_fn`` of the training DataLoaders: a SIGTERM sent to the whole process group (a
+    batch scheduler) is for the training process to handle (:func:`_stop_says`); a worker that died
+    of it first would end the run with torch's "worker killed" error instead. Workers still die
+    with their parent (``init``: :func:`laptnet_cli.runtime.loader_worker_init`)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    init(worker_id)
 
 
 def _append_lines(path: Path, lines: list) -> None:
@@ -717,8 +819,8 @@ def _truncate_metrics(path: Path, step: int, restore: dict | None = None) -> Non
 
 
 def _pretrained_summary(report) -> str:
-    loaded, missing, unexpected = (len(getattr(report, k, [])) for k in ("loaded", "missing", "unexpected"))
-    return f"{loaded} tensors loaded, {missing} of the model not in the file, {unexpected} of the file not used"
+    """Weights loaded / not in the file / of another shape, file tensors not used; the first keys of each."""
+    return report.summary()
 
 
 def _line_text(line: dict) -> str:

@@ -67,12 +67,13 @@ def test_jobs_of_an_array_share_a_folder_but_not_an_index(synth_root, tmp_path, 
     from laptnet_cli.shards import lock_output_folder
 
     out = tmp_path / "gt"
-    with lock_output_folder(out, 0, 2), lock_output_folder(out, 1, 2):  # two jobs of one array: both may write
+    gt = "laptnet-gt"
+    with lock_output_folder(out, gt, 0, 2), lock_output_folder(out, gt, 1, 2):  # two jobs of one array: both write
         with pytest.raises(Exception, match="another laptnet run"):
-            lock_output_folder(out, 0, 2).acquire()  # the same job twice: refused
+            lock_output_folder(out, gt, 0, 2).acquire()  # the same job twice: refused
         with pytest.raises(Exception, match="another laptnet run"):
-            lock_output_folder(out).acquire()  # a whole-folder run meanwhile: refused
-    with lock_output_folder(out):  # all released
+            lock_output_folder(out, gt).acquire()  # a whole-folder run meanwhile: refused
+    with lock_output_folder(out, gt):  # all released
         pass
 
 
