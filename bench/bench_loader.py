@@ -32,12 +32,13 @@ def main() -> None:
     import cv2
     from PIL import Image
 
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.conventions import CAMERA_CHANNELS, GridConfig
     from laptnet_cli.depth.stage import precompute_depth
     from laptnet_cli.gt.stage import generate_gt
     from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.nuscenes.images import load_image, reduced_decode_factor
     from laptnet_cli.synth import generate_dataset
-    from laptnet_cli.train.batches import SampleReader, load_image, reduced_decode_factor
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"

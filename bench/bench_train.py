@@ -29,9 +29,9 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
     """samples/s of the LSS recipe's step (fp32, NCHW, QuickCumsum) on an in-memory batch."""
     import torch
 
+    from laptnet_cli.batches.collate import collate, to_device
+    from laptnet_cli.eval.predict import forward
     from laptnet_cli.model import ModelConfig, build_model
-    from laptnet_cli.train.batches import collate
-    from laptnet_cli.train.loop import forward, to_device
 
     batch = to_device(collate([reader.read(t) for t in tokens[: size["batch"]]]), torch.device("cpu"), False)
     cfg = ModelConfig(
@@ -84,13 +84,13 @@ def main() -> None:
     args = parser.parse_args()
 
     from laptnet_cli import demo
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.depth.stage import precompute_depth
     from laptnet_cli.gt.stage import generate_gt
     from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.synth import generate_dataset
-    from laptnet_cli.train.batches import SampleReader
 
     sizes = {
         "paper": dict(image=(1600, 900), final_dim=(128, 352), grid=(-50.0, 50.0, 0.5), batch=4, channels=64, width=64),

@@ -242,7 +242,7 @@ def train(
                                    "run: never a folder of other files)."),
 ):
     """Train LAPTNet or the LSS baseline from GT and depth shards and the camera images (docs/train.md)."""
-    from laptnet_cli.train.loop import train as run
+    from laptnet_cli.train.stage import train as run
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     flags = dict(
@@ -292,7 +292,7 @@ def eval_(
                                    "--save-predictions (never a folder of another kind)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
-    from laptnet_cli.train.evaluate import evaluate
+    from laptnet_cli.eval.stage import evaluate
 
     evaluate(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
@@ -350,7 +350,7 @@ def coverage(
     overwrite: bool = OVERWRITE_OPT,
 ):
     """Lifted feature cells per grid cell (spec section 6), and the fraction of GT cells they reach."""
-    from laptnet_cli.train.coverage import coverage as run
+    from laptnet_cli.coverage.stage import coverage as run
 
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
         overwrite=overwrite)

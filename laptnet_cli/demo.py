@@ -71,11 +71,11 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.depth.stage import precompute_depth
+    from laptnet_cli.eval.stage import evaluate
     from laptnet_cli.gt.stage import generate_gt
     from laptnet_cli.runtime import default_workers
     from laptnet_cli.synth import generate_dataset
-    from laptnet_cli.train.evaluate import evaluate
-    from laptnet_cli.train.loop import train
+    from laptnet_cli.train.stage import train
 
     console = console or Console(stderr=True)
     size = QUICK if quick else DEFAULT
@@ -218,7 +218,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         viz.draw_metrics(out / "runs" / model)
     result = json.loads(report.read_text())
     _draw_examples(out, data, gt_dir, depth_dir, checkpoints, fresh="eval" in ran)
-    from laptnet_cli.train.evaluate import print_table
+    from laptnet_cli.eval.report import print_table
 
     print_table(result, console)
     console.print(

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.eval.predict import Predictor
 
 #: BGR colours per class (map layers under boxes); other layers get a grey.
 COLOURS = {
@@ -92,7 +93,7 @@ def camera_panel(dataset, token: str, depth_sample=None, preprocessing=None, wid
     """The six images in two rows (front row, then back row), with pooled depth cells overlaid when given."""
     import cv2
 
-    from laptnet_cli.train.batches import read_image
+    from laptnet_cli.nuscenes.images import read_image
 
     rows = []
     for names in CAMERA_LAYOUT:
@@ -199,31 +200,6 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_bytes(Path(path), data.tobytes())
 
 
-class Predictor:
-    """{class: bool (H, W)} per sample from a checkpoint (logit > 0); the model is built once."""
-
-    def __init__(self, ckpt: dict, dataset, gt, depth, device):
-        from laptnet_cli.train.batches import SampleReader
-        from laptnet_cli.train.checkpoint import model_from_checkpoint
-
-        self.classes = list(ckpt["classes"])
-        self.factors = tuple(int(d) for d in ckpt["downsample"])
-        self.device = device
-        self.model = model_from_checkpoint(ckpt, device, channels_last=False)
-        self.reader = SampleReader(dataset, gt.out, depth.out, self.classes, self.factors, depth.preprocessing, gt.grid)
-
-    def __call__(self, token: str) -> dict:
-        import torch
-
-        from laptnet_cli.train.batches import collate
-        from laptnet_cli.train.loop import forward, to_device
-
-        batch = to_device(collate([self.reader.read(token)]), self.device, False)
-        with torch.no_grad():
-            logits = forward(self.model, batch, self.factors)[0].float().cpu().numpy()
-        return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
-
-
 #: The kind of a folder of viz pictures (spec §8), recorded in OUT/.laptnet/kind.json.
 VIZ_KIND = "laptnet-viz"
 
@@ -270,7 +246,7 @@ def draw_samples(
             raise LaptnetError(f"{Path(gt_dir) / 'manifest.json'}: no ground truth for sample {token}")
     predict = None
     if ckpt is not None:
-        from laptnet_cli.train.loop import Dist, resolve_device
+        from laptnet_cli.device import Dist, resolve_device
 
         predict = Predictor(ckpt, dataset, gt, depth, resolve_device(device, Dist()))
     out = Path(out)

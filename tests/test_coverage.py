@@ -25,12 +25,13 @@ def _coverage(train_inputs, out):
 
 
 def test_coverage_counts_are_the_models_pooled_point_indices(train_inputs, tmp_path, monkeypatch):
+    from laptnet_cli.batches.collate import collate
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.model import ModelConfig, build_model
     from laptnet_cli.model import laptnet as laptnet_module
     from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.train.batches import SampleReader, collate
 
     manifest, table = _coverage(train_inputs, tmp_path / "cov")
     assert manifest["format"] == "laptnet-coverage" and manifest["downsample"] == [16, 8]
@@ -178,7 +179,7 @@ def _reached_by_loop(out, gt_dir, bands=((0, 20), (20, 35), (35, 50))):
 
 
 def test_coverage_reached_is_the_fraction_of_gt_cells_counted_sample_by_sample(train_inputs, tmp_path):
-    from laptnet_cli.train.coverage import coverage
+    from laptnet_cli.coverage.stage import coverage
 
     out = tmp_path / "cov"
     summary = coverage(train_inputs["root"], VERSION, train_inputs["depth"], train_inputs["gt"], out, shard_size=5,
@@ -201,7 +202,7 @@ def test_coverage_reached_is_the_fraction_of_gt_cells_counted_sample_by_sample(t
 
 
 def test_coverage_resumed_run_gives_the_full_dataset_fractions(train_inputs, tmp_path):
-    from laptnet_cli.train.coverage import coverage
+    from laptnet_cli.coverage.stage import coverage
 
     out = tmp_path / "cov"
 

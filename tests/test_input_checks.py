@@ -55,7 +55,7 @@ def test_exif_orientation_is_ignored_as_pil_and_the_devkit_do(rotated_jpeg, k):
     import cv2
     from PIL import Image
 
-    from laptnet_cli.train.batches import read_image
+    from laptnet_cli.nuscenes.images import read_image
 
     flag = None if k == 1 else getattr(cv2, f"IMREAD_REDUCED_COLOR_{k}")
     decoded = read_image(rotated_jpeg, flag)
@@ -68,8 +68,8 @@ def test_exif_orientation_is_ignored_as_pil_and_the_devkit_do(rotated_jpeg, k):
 
 
 def test_load_image_accepts_an_exif_rotated_camera_jpeg(rotated_jpeg):
+    from laptnet_cli.nuscenes.images import load_image
     from laptnet_cli.preprocessing import ImagePreprocessing
-    from laptnet_cli.train.batches import load_image
 
     pre = ImagePreprocessing.lss_eval((400, 225), (64, 176))
     assert load_image(rotated_jpeg, pre).shape == (64, 176, 3)

@@ -101,10 +101,10 @@ def test_lifted_cells_of_visible_boxes_fall_in_or_next_to_their_footprints(train
     the raw tables with pyquaternion) lift into vehicle GT cells or their 8 neighbours."""
     import json
 
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.conventions import CAMERA_CHANNELS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.train.batches import SampleReader
 
     root = train_inputs["root"] / "v1.0-synth"
     tables = {

@@ -179,3 +179,104 @@ def test_shard_files_are_byte_identical(outputs, run):
     got = outputs[run]["files"]
     assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
     assert got == RECORDED[run]["files"], f"{run}: output bytes changed; now {json.dumps(got, indent=1)}"
+
+
+# --- coverage, predictions and a short training run (issue 21: pinned before Layout II's moves) ----
+#: Training and prediction digests depend on the CPU's float kernels (torch picks AVX2 or AVX-512
+#: code), so they are recorded per ``torch.backends.cpu.get_cpu_capability()`` and compared only
+#: there; coverage is numpy-only and compared everywhere, like gen-gt and depth.
+RECORDED_MODEL: dict = {
+    "AVX2": {  # recorded with commit 62f53d6 (before the moves) on a 2-core AVX2 AMD EPYC, torch 2.13.0+cpu
+        "run": {
+            "weights": "4dda761cb2461d3e0fd53204213890186c535c6f29b2b97092420b7d1e6a85d0",
+            "optimizer": "0d8fe2464692654b2a900bfdae336eb7fe3a88aeff33ef15c8bdd4e73cdb37ca",
+            "metrics": "0af22dd521c7b072084af23bf4deee57f9cd9a21a34cf72b76d8b18231e957cd",
+            "step": 6,
+        },
+        "predictions": {
+            "part-00000.parquet": "44157383b217682cff0820ac3db9ee22e380aa8bc3545a38a4f9b8eed338d1e2",
+            "manifest.json": "9f66e8861af0df3a0a644d3a4054ad7529c2d157d1a30cb2333988324646f7a8",
+        },
+    },
+}
+RECORDED_COVERAGE: dict = {  # recorded with commit 62f53d6
+    "part-00000.parquet": "2b15359b96f3d2e4665cd668a43e7737d83f672e89a45618c267f59b25c6e1a4",
+    "part-00001.parquet": "d2b8caa9a1f0518d442aaeb7f668c598832691cb41f4e20d12b0cebbad954cc0",
+    "part-00002.parquet": "cc2ed3c57884951861fe1cedac00175f5743c57c8edef1083b281746146187fe",
+    "manifest.json": "3ccd1dafe47bf20f990ac85b90dbbbb4f05593749af52f084a58934912b35415",
+}
+
+VOLATILE_MANIFEST_KEYS = ("gt", "depth", "checkpoint")  # absolute paths of this test session
+
+
+def _content_only_manifest(path: Path) -> str:
+    manifest = json.loads(path.read_text())
+    manifest["dataset"].pop("dataroot")
+    for key in VOLATILE_MANIFEST_KEYS:
+        manifest.pop(key, None)
+    for shard in manifest["shards"]:
+        shard.pop("sha256")
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True).encode()).hexdigest()
+
+
+def _folder_content(out: Path) -> dict:
+    got = {p.name: hashlib.sha256(_parquet_content(p)).hexdigest() for p in sorted(out.glob("part-*.parquet"))}
+    got["manifest.json"] = _content_only_manifest(out / "manifest.json")
+    return got
+
+
+def _run_content(run: Path) -> dict:
+    """The tensors of last.pt (weights, optimiser state) and metrics.jsonl without its timings."""
+    import torch
+
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    weights = hashlib.sha256()
+    for name, value in sorted(ckpt["state_dict"].items()):
+        weights.update(name.encode() + value.numpy().tobytes())
+    optim = hashlib.sha256()
+    for key, state in sorted(ckpt["optimizer"]["state"].items()):
+        for name, value in sorted(state.items()):
+            optim.update(f"{key}.{name}".encode() + value.numpy().tobytes())
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    for line in lines:
+        line.pop("samples_per_second", None)
+    metrics = hashlib.sha256(json.dumps(lines, sort_keys=True).encode()).hexdigest()
+    return {"weights": weights.hexdigest(), "optimizer": optim.hexdigest(), "metrics": metrics,
+            "step": int(ckpt["step"])}
+
+
+@pytest.fixture(scope="module")
+def model_outputs(train_inputs, tmp_path_factory):
+    """coverage of the session's GT and depth; a 6-step training run; its predictions."""
+    from laptnet_cli.cli import main
+
+    base = tmp_path_factory.mktemp("identity-model")
+    common = ["--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt", str(train_inputs["gt"]),
+              "--depth", str(train_inputs["depth"])]
+    main(["coverage", *common, "--out", str(base / "coverage"), "--shard-size", "5"])
+    main(["train", *common, "--out", str(base / "run"), "--encoder", "resnet18", "--encoder-width", "8",
+          "--channels", "16", "--decoder-width", "8", "--downsample", "16", "--downsample", "8", "--steps", "6",
+          "--val-every", "3", "--batch-size", "2", "--lr", "3e-3", "--workers", "0", "--precision", "fp32",
+          "--seed", "3"])
+    main(["eval", "--checkpoint", str(base / "run" / "last.pt"), *common, "--save-predictions", str(base / "pred"),
+          "--workers", "0", "--precision", "fp32", "--split", "all"])
+    return {"coverage": _folder_content(base / "coverage"), "run": _run_content(base / "run"),
+            "predictions": _folder_content(base / "pred")}
+
+
+def test_coverage_is_unchanged(model_outputs):
+    got = model_outputs["coverage"]
+    assert RECORDED_COVERAGE, f"no recorded coverage digests; got {json.dumps(got, indent=1)}"
+    assert got == RECORDED_COVERAGE, f"coverage output changed; now {json.dumps(got, indent=1)}"
+
+
+@pytest.mark.parametrize("what", ["run", "predictions"])
+def test_training_and_predictions_are_unchanged(model_outputs, what):
+    import torch
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    got = model_outputs[what]
+    if capability not in RECORDED_MODEL:
+        pytest.skip(f"recorded on {sorted(RECORDED_MODEL)} only, this CPU runs {capability}; got "
+                    f"{json.dumps(got, indent=1)}")
+    assert got == RECORDED_MODEL[capability][what], f"{what} changed; now {json.dumps(got, indent=1)}"

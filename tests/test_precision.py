@@ -4,8 +4,8 @@ conv step 20x slower than fp32 on an AVX2-only AMD EPYC; on AMX it was 2-5x fast
 import pytest
 import torch
 
+from laptnet_cli import device
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.train import loop
 
 
 @pytest.mark.parametrize(("flags", "expected"), [
@@ -17,19 +17,19 @@ from laptnet_cli.train import loop
 def test_fast_bf16_is_read_from_the_cpu_flags(tmp_path, flags, expected):
     info = tmp_path / "cpuinfo"
     info.write_text(f"processor\t: 0\nmodel name\t: some cpu\nflags\t\t: {flags}\n\nprocessor\t: 1\n")
-    assert loop.cpu_has_fast_bf16(str(info)) is expected
+    assert device.cpu_has_fast_bf16(str(info)) is expected
 
 
 def test_no_cpuinfo_means_no_fast_bf16(tmp_path):
-    assert loop.cpu_has_fast_bf16(str(tmp_path / "missing")) is False
+    assert device.cpu_has_fast_bf16(str(tmp_path / "missing")) is False
 
 
 @pytest.mark.parametrize(("fast", "expected"), [(True, "bf16"), (False, "fp32")])
 def test_auto_precision_on_cpu_follows_the_cpu(monkeypatch, fast, expected):
-    monkeypatch.setattr(loop, "cpu_has_fast_bf16", lambda: fast)
+    monkeypatch.setattr(device, "cpu_has_fast_bf16", lambda: fast)
     cpu = torch.device("cpu")
-    assert loop.resolve_precision("auto", cpu) == expected
-    assert loop.resolve_precision("bf16", cpu) == "bf16"  # asked for: given, fast or not
-    assert loop.resolve_precision("fp32", cpu) == "fp32"
+    assert device.resolve_precision("auto", cpu) == expected
+    assert device.resolve_precision("bf16", cpu) == "bf16"  # asked for: given, fast or not
+    assert device.resolve_precision("fp32", cpu) == "fp32"
     with pytest.raises(LaptnetError, match="fp16 needs CUDA"):
-        loop.resolve_precision("fp16", cpu)
+        device.resolve_precision("fp16", cpu)

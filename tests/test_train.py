@@ -215,7 +215,7 @@ def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path):
 
 
 def test_epoch_order_is_a_function_of_seed_and_epoch_and_splits_ranks():
-    from laptnet_cli.train.batches import EpochOrder
+    from laptnet_cli.batches.order import EpochOrder
 
     shard_of = [0] * 5 + [1] * 4
     one = EpochOrder(shard_of, seed=1, batch_size=2)

@@ -1,6 +1,2 @@
-"""Stage 5: training, evaluation and coverage on the outputs of gen-gt and precompute-depth.
-
-``batches`` (what the model gets of a sample, augmentations, data order), ``config`` (TrainConfig),
-``loop`` (``laptnet train``), ``checkpoint`` (spec §7), ``metrics`` (dataset-level IoU, spec §5),
-``evaluate`` (``laptnet eval``), ``coverage`` (``laptnet coverage``).
-"""
+"""(7) ``laptnet train`` only: stage.py (the command: options, resume, the run folder's lock),
+loop.py (steps, validation, checkpoints), checkpoint.py (spec §7), config.py (TrainConfig)."""

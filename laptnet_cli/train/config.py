@@ -146,3 +146,24 @@ def build_config(flags: dict, config_file=None) -> TrainConfig:
     values = read_config_file(config_file) if config_file else {}
     values.update({k: v for k, v in flags.items() if v is not None})
     return TrainConfig(**values)
+
+
+# --- the model --------------------------------------------------------------------------------------
+def model_config(cfg: TrainConfig, grid, n_classes: int):
+    from laptnet_cli.model import ModelConfig, ModelError
+
+    try:
+        return ModelConfig(
+            model=cfg.model,
+            encoder=cfg.encoder,
+            channels=cfg.channels,
+            factors=tuple(cfg.downsample),
+            encoder_base_width=cfg.encoder_width,
+            decoder_width=cfg.decoder_width,
+            n_classes=n_classes,
+            xbound=tuple(grid.xbound),
+            ybound=tuple(grid.ybound),
+            zbound=tuple(cfg.zbound),
+        )
+    except ModelError as exc:
+        raise LaptnetError(f"model: {exc}") from None

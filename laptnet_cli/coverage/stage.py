@@ -17,29 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from laptnet_cli.coverage.counts import add_sums, lifted_counts, reached_manifest, shard_sums, zero_sums
+from laptnet_cli.coverage.format import FORMAT
 from laptnet_cli.errors import LaptnetError
-
-FORMAT = "laptnet-coverage"
-
-
-def lifted_counts(inputs: dict, factor: int, grid, zbound) -> np.ndarray:
-    """uint16 (H, W): lifted feature cells per grid cell, from one sample's lift inputs."""
-    import torch
-
-    from laptnet_cli.model.lift import lidar_lift_indices
-
-    depth = torch.from_numpy(inputs[f"depth_{factor}"])[None]  # (1, N, fH/d, fW/d)
-    lift = lidar_lift_indices(
-        depth,
-        torch.from_numpy(inputs["inv_intrinsics"])[None],
-        torch.from_numpy(inputs["grid_from_cam"])[None],
-        factor,
-        grid.xbound,
-        grid.ybound,
-        zbound,
-    )
-    counts = torch.bincount(lift.bev_index, minlength=grid.H * grid.W).numpy()
-    return np.minimum(counts, np.iinfo(np.uint16).max).astype("<u2").reshape(grid.H, grid.W)
 
 
 def coverage(
@@ -58,13 +38,13 @@ def coverage(
     """Write the count shards and manifest; print and return the covered fractions."""
     from rich.console import Console
 
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.outputs import check_output_folder
     from laptnet_cli.runtime import load_dataset
     from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards, stage_header
-    from laptnet_cli.train.batches import SampleReader
-    from laptnet_cli.train.evaluate import parse_bands
 
     inputs = (("--dataroot", dataroot), ("--depth", depth_dir), ("--gt", gt_dir))
     check_output_folder(out, FORMAT, "--out", inputs, overwrite)  # before anything is read or written
@@ -74,7 +54,7 @@ def coverage(
         raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(zbound)}")
     band_list = parse_bands(bands)
     gt, depth = GroundTruth.open(gt_dir), DepthMaps.open(depth_dir)
-    from laptnet_cli.train.loop import check_same_dataset
+    from laptnet_cli.batches.inputs import check_same_dataset
 
     check_same_dataset(gt, depth)
     factors = tuple(int(d) for d in depth.manifest["downsample"])
@@ -109,9 +89,9 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     """The counting loop of :func:`coverage` (under the folder's lock)."""
     import pyarrow as pa
 
+    from laptnet_cli.eval.regions import band_masks, band_name
     from laptnet_cli.runtime import progress_bar
     from laptnet_cli.shards import fixed_binary_column, string_column
-    from laptnet_cli.train.evaluate import band_masks, band_name
 
     tokens = [t for keys in plan for t in keys]
     # (1 + bands, H*W) int64: the whole grid, then each range band. int64, not bool: np.einsum and
@@ -125,13 +105,13 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
         task = bar.add_task("coverage", total=len(tokens), rate="")
         for i in writer.pending():
             counts = {d: [] for d in factors}
-            sums[i] = _zero_sums(len(gt.classes), len(regions), factors)
+            sums[i] = zero_sums(len(gt.classes), len(regions), factors)
             for token in plan[i]:
                 inputs, _, _ = reader.lift_inputs(token)
                 grids = gt.grids(token)
                 for d in factors:
                     counts[d].append(lifted_counts(inputs, d, grid, zbound).reshape(-1))
-                _add_sums(sums[i], np.stack([grids[c] for c in gt.classes]), {d: counts[d][-1] for d in factors},
+                add_sums(sums[i], np.stack([grids[c] for c in gt.classes]), {d: counts[d][-1] for d in factors},
                           regions)
                 done += 1
                 bar.update(task, advance=1, rate=f"{done / max(time.perf_counter() - start, 1e-9):.1f} samples/s")
@@ -143,7 +123,7 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     # "reached" and the table) always cover every sample of the dataset.
     for i in range(len(plan)):
         if i not in sums and (writer.out_dir / writer.shard_name(i)).exists():
-            sums[i] = _shard_sums(writer.out_dir / writer.shard_name(i), gt, factors, grid, regions)
+            sums[i] = shard_sums(writer.out_dir / writer.shard_name(i), gt, factors, grid, regions)
     n_cls, n_reg = len(gt.classes), len(regions)
     positives = sum((s[0] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64))
     reached = {d: sum((s[1][d] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64)) for d in factors}
@@ -172,47 +152,6 @@ def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, 
     if progress:
         _print(summary, names, console)
     return summary
-
-
-def _zero_sums(n_cls: int, n_regions: int, factors) -> tuple:
-    return np.zeros((n_cls, n_regions), np.int64), {d: np.zeros((n_cls, n_regions), np.int64) for d in factors}
-
-
-def _add_sums(sums: tuple, truth: np.ndarray, counts: dict, regions: np.ndarray) -> None:
-    """Add one sample to ``sums`` = ``(positives (n, R), {d: reached (n, R)})``, int64.
-
-    ``truth`` bool (n, H, W); ``counts`` ``{d: (H*W,)}``; ``regions`` int64 (R, H*W) of 0/1.
-    positives[j, k]: GT cells of class j in region k; reached[d][j, k]: those whose count_<d> is > 0.
-    The operands are int64: on bool operands einsum / matmul give a logical "any", not a count."""
-    t = truth.reshape(len(truth), -1).astype(np.int64)  # (n, H*W)
-    sums[0][...] += t @ regions.T
-    for d, c in counts.items():
-        sums[1][d][...] += (t * (np.asarray(c) > 0)) @ regions.T
-
-
-def _shard_sums(path, gt, factors, grid, regions) -> tuple:
-    """The sums of :func:`_add_sums` over a finished count shard (one kept from an earlier run)."""
-    from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
-
-    table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in factors])
-    cells = grid.H * grid.W
-    counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * cells, path, f"count_{d}").view("<u2")
-              for d in factors}
-    sums = _zero_sums(len(gt.classes), len(regions), factors)
-    for r, token in enumerate(table.column("sample_token").to_pylist()):
-        grids = gt.grids(token)
-        _add_sums(sums, np.stack([grids[c] for c in gt.classes]), {d: counts[d][r] for d in factors}, regions)
-    return sums
-
-
-def reached_manifest(classes, factors, positives, reached) -> dict:
-    """The manifest's ``"reached"`` (spec §6): ``{class: {"<d>": fraction}}`` over the whole grid
-    (column 0 of the sums); a class with no GT cell is left out."""
-    return {
-        c: {str(d): int(reached[d][j, 0]) / int(positives[j, 0]) for d in factors}
-        for j, c in enumerate(classes)
-        if positives[j, 0] > 0
-    }
 
 
 def _print(summary, names, console) -> None:

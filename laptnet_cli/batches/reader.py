@@ -1,0 +1,151 @@
+"""Training and evaluation batches: what the model needs of one sample, read from the stage outputs.
+
+One sample gives (N = 6 cameras, d a downsample factor, n the classes):
+
+    images         uint8   (N, 3, fH, fW)   preprocessed exactly as the depth maps were (spec §4)
+    depth_<d>      float32 (N, fH/d, fW/d)  pooled closest-point depth, 0 where no point (spec §4)
+    inv_intrinsics float32 (N, 3, 3)        inv(K') of the preprocessed image
+    grid_from_cam  float32 (N, 4, 4)        camera -> grid frame (spec §6), composed in float64
+    target         float32 (n, H, W)        ground truth in the grid frame (spec §3)
+
+The 4x4 transforms are composed in float64 from the dataset's tables and only then rounded to
+float32, so the model applies a matrix whose translation is tens of metres, never thousands.
+Images stay uint8 until they reach the device (4x less to copy from loader workers); see
+:func:`normalise_images`.
+
+Augmentations (training only, spec §6) keep the precomputed depth valid: a horizontal image flip
+mirrors the image, its depth maps and K' together (each feature cell keeps its 3D point), and a
+BEV rotation about z and flip of y is applied to ``grid_from_cam`` and to the ground-truth grid
+together. Every random draw comes from a generator seeded by (seed, epoch, position in the
+epoch), so the data of a step does not depend on the number of loader workers or on a resume;
+the torch generators of the training loop are seeded by :func:`torch_seed` of (seed, step).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.batches.augment import Augment, bev_augmentation, image_flip_matrix, warp_grid
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.nuscenes.images import load_image
+
+
+# --- one sample ---------------------------------------------------------------------------------------
+class SampleReader:
+    """Builds the model inputs of one sample from the dataset index, the GT and the depth folders.
+
+    Picklable and lazy: DataLoader workers inherit it through fork (the dataset index is shared
+    copy-on-write) and each opens its own GT/depth readers on first use, which then keep one shard
+    in memory at a time (samples are visited shard by shard, see :class:`EpochOrder`).
+    """
+
+    def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None):
+        from laptnet_cli.conventions import CAMERA_CHANNELS
+
+        self.dataset = dataset
+        self.gt_dir, self.depth_dir = Path(gt_dir), Path(depth_dir)
+        self.classes = tuple(classes)
+        self.factors = tuple(factors)
+        self.preprocessing = preprocessing
+        self.grid = grid
+        self.cameras = tuple(CAMERA_CHANNELS if cameras is None else cameras)
+        self._gt = self._depth = None
+
+    def _readers(self):
+        if self._gt is None:  # opened per process; the parent verified the checksums already
+            from laptnet_cli.depth.format import DepthMaps
+            from laptnet_cli.gt.format import GroundTruth
+
+            self._gt = GroundTruth.open(self.gt_dir, verify=False)
+            self._depth = DepthMaps.open(
+                self.depth_dir, preprocessing=self.preprocessing, factors=self.factors, verify=False
+            )
+        return self._gt, self._depth
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_gt"] = state["_depth"] = None  # readers hold open shards: each process opens its own
+        return state
+
+    def geometry(self, token: str) -> tuple:
+        """K' (N, 3, 3) and grid_from_cam (N, 4, 4), both float64, and the depth maps
+        {d: float32 (N, fH/d, fW/d)} of a sample."""
+        from laptnet_cli.frames import camera_geometry, grid_from_cam
+
+        _, depth = self._readers()
+        sample = self.dataset.sample(token)
+        _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
+        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras), depth.get(token).maps
+
+    def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None):
+        """What the lift takes, exactly as the model gets it (float32, after any augmentation):
+        ``({inv_intrinsics, grid_from_cam, depth_<d>}, flip_image, bev_aug or None)``.
+        Training and ``laptnet coverage`` both build their lift inputs here."""
+        intrinsics, to_grid, maps = self.geometry(token)
+        flip_image, aug = False, None
+        if rng is not None and augment is not None and augment.enabled:
+            flip_image = bool(rng.random() < augment.image_flip)
+            angle = rng.uniform(-augment.bev_rotation, augment.bev_rotation) if augment.bev_rotation else 0.0
+            flip_y = bool(rng.random() < augment.bev_flip)
+            if flip_image:
+                maps = {d: m[:, :, ::-1] for d, m in maps.items()}
+                intrinsics = image_flip_matrix(self.preprocessing.final_dim) @ intrinsics
+            if angle or flip_y:
+                aug = bev_augmentation(angle, flip_y)
+                to_grid = aug @ to_grid
+        out = {
+            "inv_intrinsics": np.linalg.inv(intrinsics).astype(np.float32),  # (N, 3, 3)
+            "grid_from_cam": to_grid.astype(np.float32),  # (N, 4, 4)
+        }
+        for d in self.factors:
+            out[f"depth_{d}"] = np.ascontiguousarray(maps[d], dtype=np.float32)  # (N, fH/d, fW/d)
+        return out, flip_image, aug
+
+    def read(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None) -> dict:
+        """The numpy arrays of one sample (see the module docstring), augmented when ``rng`` is given."""
+        gt, _ = self._readers()
+        out, flip_image, aug = self.lift_inputs(token, rng, augment)
+        images = np.stack(
+            [
+                load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename, self.preprocessing)
+                for cam in self.cameras
+            ]
+        )  # (N, fH, fW, 3) uint8
+        if flip_image:
+            images = images[:, :, ::-1]
+        grids = gt.grids(token)
+        target = np.stack([grids[name] for name in self.classes]).astype(np.float32)  # (n, H, W)
+        if aug is not None:
+            target = warp_grid(target, aug, self.grid)
+        out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
+        out["target"] = np.ascontiguousarray(target)  # (n, H, W)
+        return out
+
+
+
+
+class EvalSamples:
+    """A map-style torch dataset of single samples in a fixed order, unaugmented (validation, eval).
+
+    A sample that cannot be read gives ``{"error": message}`` (``on_error="stop"``) or, with
+    ``"skip"``, ``{"skipped": reason}``; :func:`collate_eval` sorts them out of the batch.
+    """
+
+    def __init__(self, reader: SampleReader, tokens: list, on_error: str = "stop"):
+        self.reader, self.tokens, self.on_error = reader, list(tokens), on_error
+
+    def __len__(self) -> int:
+        return len(self.tokens)
+
+    def __getitem__(self, k: int) -> dict:
+        try:
+            item = self.reader.read(self.tokens[k])
+        except LaptnetError as exc:
+            key = "skipped" if self.on_error == "skip" else "error"
+            return {key: str(exc), "sample_token": self.tokens[k], "index": k}
+        item["index"] = np.int64(k)
+        return item
+
+
