@@ -37,10 +37,27 @@ def forward_up(grid: np.ndarray) -> np.ndarray:
 
 
 def _label(img, text, org, scale=0.5, colour=(255, 255, 255)):
+    """``text`` at ``org`` (its baseline's left end) in ``colour`` with a black outline.
+
+    The outline is the thin text's own glyphs grown by one pixel, not a second, thicker putText:
+    OpenCV 5 advances thick text further per character than thin text, so a thick outline drawn
+    under thin text drifted away from it along the line (every label of every picture garbled)."""
     import cv2
 
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (w, h), baseline = cv2.getTextSize(text, font, scale, 1)
+    x0, y0 = max(org[0] - 2, 0), max(org[1] - h - 2, 0)
+    x1, y1 = min(org[0] + w + 3, img.shape[1]), min(org[1] + baseline + 3, img.shape[0])
+    if x1 <= x0 or y1 <= y0:
+        return
+    glyphs = np.zeros((y1 - y0, x1 - x0), np.uint8)  # (h', w') coverage of the thin text, 0..255
+    cv2.putText(glyphs, text, (org[0] - x0, org[1] - y0), font, scale, 255, 1, cv2.LINE_AA)
+    outline = cv2.dilate(glyphs, np.ones((3, 3), np.uint8))
+    roi = img[y0:y1, x0:x1].astype(np.float32)
+    for alpha, value in ((outline, (0, 0, 0)), (glyphs, colour)):
+        a = (alpha.astype(np.float32) / 255.0)[..., None]  # (h', w', 1)
+        roi = roi * (1 - a) + np.asarray(value, np.float32) * a
+    img[y0:y1, x0:x1] = np.round(roi).astype(img.dtype)
 
 
 def bev_picture(grids: dict, grid, size: int) -> np.ndarray:
