@@ -225,7 +225,8 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         f"report: {report}\ncsv: {csv_path}\nmetrics plots: {out / 'runs' / 'laptnet' / 'metrics.png'}, "
         f"{out / 'runs' / 'lss' / 'metrics.png'}\npictures: {out / 'viz'}"
     )
-    console.print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
+    times = (f"{k} {f'{v:.0f} s' if k in ran else 'kept'}" for k, v in timings.items())
+    console.print("stage times: " + ", ".join(times))
     return result
 
 

@@ -284,6 +284,16 @@ def draw_samples(
 
 
 # --- training curves ------------------------------------------------------------------------------
+def step_ticks(lo: float, hi: float, most: int = 6) -> list:
+    """Whole steps in [lo, hi] at a round spacing (1, 2 or 5 x 10^k), at most ``most`` of them: the
+    step axis once read "3 4 4" (a 3-step run) and "125 312 500" (fractions of the range, rounded)."""
+    first, last = int(np.ceil(lo)), int(np.floor(hi))
+    span = max(last - first, 1)
+    spacing = next(m * 10**k for k in range(20) for m in (1, 2, 5) if span / (m * 10**k) < most)
+    start = -(-first // spacing) * spacing
+    return list(range(start, last + 1, spacing))
+
+
 def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndarray:
     """Loss (left panel) and validation IoU per class (right panel) against step, drawn with cv2."""
     import cv2
@@ -312,16 +322,10 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
             cv2.putText(
                 img, f"{lo + frac * (hi - lo):.3g}", (x0 - 55, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1
             )
-            x = int(x0 + frac * (x1 - x0))
-            cv2.putText(
-                img,
-                f"{s_lo + frac * (s_hi - s_lo):.0f}",
-                (x - 10, y1 + 16),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.4,
-                (0, 0, 0),
-                1,
-            )
+        for tick in step_ticks(s_lo, s_hi):
+            x = int(round(x0 + (tick - s_lo) / (s_hi - s_lo) * (x1 - x0)))
+            cv2.line(img, (x, y1), (x, y1 + 4), (0, 0, 0), 1)
+            cv2.putText(img, str(tick), (x - 4 * len(str(tick)), y1 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         cv2.putText(img, "step", ((x0 + x1) // 2 - 15, y1 + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         for k, (name, ys) in enumerate(series.items()):
             colour = COLOURS.get(name, (0, 0, 0))

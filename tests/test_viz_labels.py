@@ -27,3 +27,16 @@ def test_label_at_the_edge_is_clipped():
     img = np.zeros((10, 10, 3), np.uint8)
     _label(img, "a long label", (5, 8))  # mostly outside: drawn where it fits, no error
     _label(img, "x", (50, 50))  # wholly outside: nothing drawn
+
+
+@pytest.mark.parametrize(("lo", "hi", "ticks"), [
+    (3, 4, [3, 4]),  # a 3-step run's axis (steps 3 .. 3 + 1): once "3 4 4"
+    (125, 500, [200, 300, 400, 500]),  # once "125 312 500"
+    (1, 20, [5, 10, 15, 20]),
+    (0, 7, [0, 2, 4, 6]),
+    (500, 10000, [2000, 4000, 6000, 8000, 10000]),
+])
+def test_step_ticks_are_whole_round_and_distinct(lo, hi, ticks):
+    from laptnet_cli.viz import step_ticks
+
+    assert step_ticks(lo, hi) == ticks
