@@ -29,7 +29,13 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
     conditions = {}
     for cond in SUMMARY_CONDITIONS:
         hit = [s for s in scenes if matches_condition(s.description, cond)]
-        conditions[cond] = {"scenes": len(hit), "samples": sum(per_scene[s.token] for s in hit)}
+        by_split = Counter()
+        for s in hit:
+            by_split[s.split or "(none)"] += per_scene[s.token]
+        conditions[cond] = {"scenes": len(hit), "samples": sum(per_scene[s.token] for s in hit),
+                            "samples_by_split": {name: by_split[name] for name in splits}}
+    scene_rows = [{"name": s.name, "split": s.split or "(none)", "description": s.description,
+                   "samples": per_scene[s.token]} for s in sorted(scenes, key=lambda s: s.name)]
     boxes = Counter()
     for s in samples:
         for name in ds.annotations(s.token).category:
@@ -59,6 +65,7 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
         "locations": dict(Counter(s.location for s in scenes)),
         "splits": splits,
         "conditions": conditions,
+        "scene_list": scene_rows,
         "boxes": dict(boxes),
         "maps": maps,
         "files_checked": checked,
@@ -66,7 +73,13 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
     }
 
 
-def print_dataset_info(dataroot, version: str, check_files: bool = True, console: Console | None = None) -> dict:
+#: ``info`` lists the scenes of a dataset of at most this many without being asked (v1.0-mini: 10).
+LIST_SCENES_UP_TO = 40
+
+
+def print_dataset_info(dataroot, version: str, check_files: bool = True, console: Console | None = None,
+                       list_scenes: bool | None = None) -> dict:
+    """Print the summary; ``list_scenes`` None: the scene table only for a small dataset."""
     console = console or Console()
     ds = load_dataset(dataroot, version, console)
     summary = dataset_summary(ds, check_files=check_files)
@@ -74,15 +87,30 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
     console.print(f"scenes {summary['scenes']}   samples {summary['samples']}")
     console.print("locations: " + ", ".join(f"{loc} ({n} scenes)" for loc, n in sorted(summary["locations"].items())))
 
-    table = Table(title="splits and conditions")
+    split_names = list(summary["splits"])
+    table = Table(title="splits and conditions (samples per split)")
     table.add_column("group")
     table.add_column("scenes", justify="right")
     table.add_column("samples", justify="right")
+    for name in split_names:
+        table.add_column(name, justify="right")
     for name, entry in summary["splits"].items():
-        table.add_row(f"split {name}", str(entry["scenes"]), str(entry["samples"]))
+        table.add_row(f"split {name}", str(entry["scenes"]), str(entry["samples"]),
+                      *(str(entry["samples"]) if other == name else "" for other in split_names))
     for name, entry in summary["conditions"].items():
-        table.add_row(f"condition {name}", str(entry["scenes"]), str(entry["samples"]))
+        table.add_row(f"condition {name}", str(entry["scenes"]), str(entry["samples"]),
+                      *(str(entry["samples_by_split"][other]) for other in split_names))
     console.print(table)
+    rows = summary["scene_list"]
+    if list_scenes or (list_scenes is None and len(rows) <= LIST_SCENES_UP_TO):
+        scenes = Table(title="scenes")
+        for column in ("scene", "split", "samples", "description"):
+            scenes.add_column(column, justify="right" if column == "samples" else "left")
+        for row in rows:
+            scenes.add_row(row["name"], row["split"], str(row["samples"]), row["description"])
+        console.print(scenes)
+    elif list_scenes is None:
+        console.print(f"{len(rows)} scenes (--scenes lists them: name, split, samples, description)")
 
     console.print("boxes: " + (", ".join(f"{k} {v}" for k, v in sorted(summary["boxes"].items())) or "none"))
     layers = Table(title="map layers (polygons)")

@@ -181,8 +181,12 @@ def test_info_reports_counts_and_missing_files(root):
 
     summary = dataset_summary(NuScenesDataset(root, VERSION))
     assert summary["scenes"] == 2 and summary["samples"] == 4
-    assert summary["conditions"]["night"] == {"scenes": 1, "samples": 2}
-    assert summary["conditions"]["dry"] == {"scenes": 1, "samples": 2}
+    for condition in ("night", "dry"):
+        entry = summary["conditions"][condition]
+        assert (entry["scenes"], entry["samples"]) == (1, 2)
+        assert sum(entry["samples_by_split"].values()) == 2 and set(entry["samples_by_split"]) == set(summary["splits"])
+    assert [row["samples"] for row in summary["scene_list"]] == [2, 2]
+    assert [row["name"] for row in summary["scene_list"]] == sorted(row["name"] for row in summary["scene_list"])
     assert summary["boxes"] == {"vehicle": 1, "human": 1, "movable_object": 1}
     assert summary["files_checked"] == 8 and len(summary["missing_files"]) == 8
     assert "map expansion file missing" in summary["maps"]["singapore-onenorth"]["error"]

@@ -389,6 +389,7 @@ def generate(cfg: SynthConfig, out_dir, *, progress: bool = True, workers: int |
         "samples": len(tables["sample"]), "sample_data": len(tables["sample_data"]),
         "annotations": len(tables["sample_annotation"]), "instances": len(tables["instance"]),
         "locations": locations, "descriptions": [w.description for w in worlds],
+        "scene_list": [{"name": w.name, "split": w.split, "description": w.description} for w in worlds],
         "splits": {k: len(v) for k, v in splits.items()}, "files": n_files, "bytes": n_bytes,
         "seconds": round(seconds, 2), "workers": workers, "image_size": list(cfg.image_size),
     }
