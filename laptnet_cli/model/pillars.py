@@ -1,0 +1,108 @@
+"""The PointPillars pillar encoder (Lang et al., 2019) on the GT grid: LiDAR points -> a BEV pseudo-image.
+
+One pillar per grid cell (spec §6's cell rule: ``i = floor((x - xmin) / dx)``, ``j = floor((y - ymin)
+/ dy)``, kept when ``0 <= i < H``, ``0 <= j < W`` and ``zmin <= z < zmax``), so the pseudo-image lies on
+the grid the camera features are pooled into and the decoder predicts. Each point (x, y, z,
+intensity, grid frame) is decorated with its offsets from the mean of its pillar's points (3) and
+from the pillar centre (2): 9 features. A PFN layer (Linear without bias, BatchNorm1d over the
+points, ReLU) maps them to C channels; a pillar's feature is the max over its points; empty pillars
+are 0. Everything is vectorised over the points of a whole batch: the per-pillar mean is a
+``scatter_add``, the per-pillar max a ``scatter_reduce``, no padding of pillars to a fixed point
+count and no Python loop over samples or pillars.
+
+``max_points`` caps the points of a pillar (the paper's N = 32 per pillar): a pillar keeps its
+first ``max_points`` points in the order they are given (the sweep's own order), so the choice is
+deterministic and the same on every device.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+#: Point features the encoder reads: x, y, z (grid frame, metres) and intensity.
+POINT_FEATURES = 4
+#: Decorated features per point: x, y, z, intensity, offsets from the pillar mean (3), from its centre (2).
+DECORATED_FEATURES = POINT_FEATURES + 5
+
+
+def pillar_index(points: Tensor, batch: Tensor, xbound, ybound, zbound) -> tuple[Tensor, Tensor, Tensor]:
+    """Grid cell of every point. points (P, >=3) grid frame, batch (P,) int64 sample of each point
+    -> (keep (P,) bool, i (P,) int64, j (P,) int64). The cell is computed in float64, so a point on
+    a cell edge falls in the cell above it exactly as spec §6 says (``x = xmin + i dx`` is in cell i)."""
+    xmin, xmax, dx = (float(v) for v in xbound)
+    ymin, ymax, dy = (float(v) for v in ybound)
+    h, w = round((xmax - xmin) / dx), round((ymax - ymin) / dy)
+    p = points[:, :3].double()  # (P, 3)
+    i = torch.floor((p[:, 0] - xmin) / dx)
+    j = torch.floor((p[:, 1] - ymin) / dy)
+    keep = (i >= 0) & (i < h) & (j >= 0) & (j < w) & (p[:, 2] >= float(zbound[0])) & (p[:, 2] < float(zbound[1]))
+    keep &= batch >= 0
+    return keep, i.long(), j.long()
+
+
+def capped_order(cell: Tensor, max_points: int) -> Tensor:
+    """Indices of the points kept when each cell keeps its first ``max_points`` points (in the given
+    order): cell (P,) int64 -> kept indices (P',) int64 in ascending order."""
+    order = torch.sort(cell, stable=True).indices  # (P,) points grouped by cell, each group in input order
+    sorted_cell = cell[order]
+    first = torch.ones_like(sorted_cell, dtype=torch.bool)
+    first[1:] = sorted_cell[1:] != sorted_cell[:-1]
+    starts = torch.nonzero(first).squeeze(1)  # (U,) start of each group in the sorted list
+    group = torch.cumsum(first.long(), 0) - 1  # (P,) group of each sorted point
+    rank = torch.arange(len(cell), device=cell.device) - starts[group]  # (P,) position within its cell
+    return torch.sort(order[rank < max_points]).values
+
+
+class PillarEncoder(nn.Module):
+    """LiDAR points of a batch -> the (B, C, H, W) pillar pseudo-image on the grid.
+
+    forward(points (P, 4) float: x, y, z, intensity in the grid frame; batch (P,) int64 in [0, B);
+    batch_size B) -> (B, C, H, W). Points outside the grid or zbound are ignored.
+    """
+
+    def __init__(self, channels: int, xbound, ybound, zbound, max_points: int = 32):
+        super().__init__()
+        if channels < 1 or max_points < 1:
+            raise ValueError(f"channels and max_points must be >= 1, got {channels}, {max_points}")
+        self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
+        self.H = round((self.xbound[1] - self.xbound[0]) / self.xbound[2])
+        self.W = round((self.ybound[1] - self.ybound[0]) / self.ybound[2])
+        self.channels, self.max_points = int(channels), int(max_points)
+        self.linear = nn.Linear(DECORATED_FEATURES, channels, bias=False)
+        self.norm = nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)  # the PointPillars PFN's BatchNorm
+
+    def decorate(self, points: Tensor, batch: Tensor) -> tuple[Tensor, Tensor]:
+        """The kept points' 9 features and their pillar: -> (features (P', 9), pillar (P',) int64 in
+        [0, B * H * W), row-major (b, i, j))."""
+        keep, i, j = pillar_index(points, batch, self.xbound, self.ybound, self.zbound)
+        pillar = (batch * self.H + i) * self.W + j  # (P,) int64; meaningless where not kept
+        kept = torch.nonzero(keep).squeeze(1)
+        kept = kept[capped_order(pillar[kept], self.max_points)]  # (P',) the first max_points of each pillar
+        pts, pillar, i, j = points[kept].to(self.linear.weight.dtype), pillar[kept], i[kept], j[kept]
+        cells, inverse = torch.unique(pillar, return_inverse=True)  # (U,), (P',)
+        count = pts.new_zeros(len(cells)).index_add_(0, inverse, torch.ones_like(pts[:, 0]))
+        total = pts.new_zeros((len(cells), 3)).index_add_(0, inverse, pts[:, :3])  # (U, 3)
+        mean = total / count[:, None]  # (U, 3) the pillar's point mean
+        centre_x = self.xbound[0] + (i.to(pts.dtype) + 0.5) * self.xbound[2]  # (P',) the pillar centre
+        centre_y = self.ybound[0] + (j.to(pts.dtype) + 0.5) * self.ybound[2]
+        features = torch.cat([
+            pts[:, :4],  # x, y, z, intensity
+            pts[:, :3] - mean[inverse],  # offsets from the pillar's mean
+            (pts[:, 0] - centre_x)[:, None], (pts[:, 1] - centre_y)[:, None],  # offsets from its centre
+        ], dim=1)  # (P', 9)
+        return features, pillar
+
+    def forward(self, points: Tensor, batch: Tensor, batch_size: int) -> Tensor:
+        features, pillar = self.decorate(points, batch)  # (P', 9), (P',)
+        y = self.linear(features)  # (P', C)
+        if self.training and len(y) < 2:  # batch statistics need two values: normalise with the running ones
+            n = self.norm
+            y = nn.functional.batch_norm(y, n.running_mean, n.running_var, n.weight, n.bias, False, 0.0, n.eps)
+        else:
+            y = self.norm(y)
+        x = torch.relu(y)  # (P', C)
+        canvas = x.new_zeros((batch_size * self.H * self.W, self.channels))  # (B*H*W, C), empty pillars 0
+        index = pillar[:, None].expand(-1, self.channels)  # (P', C)
+        canvas = canvas.scatter_reduce(0, index, x, "amax", include_self=True)  # ReLU >= 0: max with 0 changes nothing
+        return canvas.view(batch_size, self.H, self.W, self.channels).permute(0, 3, 1, 2)  # (B, C, H, W)
