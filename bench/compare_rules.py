@@ -31,14 +31,16 @@ COLOURS = {"drivable_area": (200, 200, 200), "walkway": (140, 190, 140), "vehicl
 
 
 def compare(exact: GroundTruth, field: GroundTruth) -> dict:
-    """Per class: intersection, union, IoU and the positive cells of each rule, over all samples."""
-    stats = {name: np.zeros(4, dtype=np.int64) for name in exact.classes}
-    for a, b in zip(exact, field, strict=True):
-        assert a.token == b.token
-        for name in exact.classes:
-            ga, gb = a.grids[name], b.grids[name]
-            stats[name] += [(ga & gb).sum(), (ga | gb).sum(), ga.sum(), gb.sum()]
-    return stats
+    """Per class: intersection, union, IoU and the positive cells of each rule, over all samples: the
+    IoUCounts of ``laptnet score`` (field scored against exact); field's cells = union + intersection - exact's."""
+    from laptnet_cli.eval.score import count_pairs
+
+    assert exact.tokens == field.tokens
+    whole = np.ones((1, exact.grid.H, exact.grid.W), bool)
+    counts = count_pairs(exact, field, exact.classes, {t: [1] for t in exact.tokens}, whole)
+    inter, union, positives = (a[0, 0] for a in (counts.inter, counts.union, counts.positives))
+    return {name: np.array([inter[j], union[j], positives[j], union[j] + inter[j] - positives[j]], dtype=np.int64)
+            for j, name in enumerate(exact.classes)}
 
 
 def paint(grids: dict, cell_px: int, window=None) -> np.ndarray:
@@ -62,15 +64,15 @@ def picture(exact: GroundTruth, field: GroundTruth, path: Path, token: str | Non
     grid = exact.grid
     n = int(round(20.0 / grid.xbound[2]))  # a 20 m window
     best = None
-    for sample in exact:  # the sample and window with most small-object cells, unless a token is given
-        if token is not None and sample.token != token:
+    for tok, grids in exact:  # the sample and window with most small-object cells, unless a token is given
+        if token is not None and tok != token:
             continue
-        small = sum(sample.grids[c].astype(np.int64) for c in ("human", "movable_object") if c in sample.grids)
+        small = sum(grids[c].astype(np.int64) for c in ("human", "movable_object") if c in grids)
         csum = np.pad(np.cumsum(np.cumsum(small, 0), 1), ((1, 0), (1, 0)))
         counts = csum[n:, n:] - csum[:-n, n:] - csum[n:, :-n] + csum[:-n, :-n]
         i0, j0 = np.unravel_index(np.argmax(counts), counts.shape)
         if best is None or counts[i0, j0] > best[0]:
-            best = (counts[i0, j0], sample.token, (int(i0), int(j0), n))
+            best = (counts[i0, j0], tok, (int(i0), int(j0), n))
     _, token, window = best
     full_px, zoom_px = 2, max(1, (grid.H * 2) // n)
     panels = []

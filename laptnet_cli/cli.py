@@ -13,8 +13,10 @@ from pathlib import Path
 import typer
 
 from laptnet_cli import __version__
+from laptnet_cli.conventions import DEFAULT_ZBOUND
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.runtime import default_workers
+from laptnet_cli.train.config import TrainConfig
 
 app = typer.Typer(
     name="laptnet",
@@ -73,11 +75,15 @@ def info(
     check_files: bool = typer.Option(
         True, "--check-files/--no-check-files", help="Look for missing image and LiDAR files of key frames."
     ),
+    scenes: bool | None = typer.Option(
+        None, "--scenes/--no-scenes", help="List every scene (name, split, samples, description). Default: only "
+        "for a dataset of at most 40 scenes."
+    ),
 ):
     """Summarise a dataset: scenes, samples, locations, splits, conditions, map layers, missing files."""
     from laptnet_cli.info import print_dataset_info
 
-    print_dataset_info(dataroot, version, check_files=check_files)
+    print_dataset_info(dataroot, version, check_files=check_files, list_scenes=scenes)
 
 
 # --- gen-gt ---------------------------------------------------------------------------------
@@ -173,6 +179,25 @@ def precompute_depth(
 
 
 # --- train ----------------------------------------------------------------------------------
+#: The defaults ``laptnet train --help`` states: TrainConfig's own (config.py), never retyped here.
+TRAIN_DEFAULTS = TrainConfig()
+
+
+def _train_default(name: str) -> str:
+    """``Default 4.`` / ``Default -10 10.``: a TrainConfig field's default, as help text."""
+    value = getattr(TRAIN_DEFAULTS, name)
+    values = value if isinstance(value, tuple) else (value,)
+    return "Default " + " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
+
+
+#: ``laptnet train --help``'s "Default ..." sentence of each option, from :data:`TRAIN_DEFAULTS`.
+TRAIN_DEFAULT_TEXT = {name: _train_default(name) for name in (
+    "model", "encoder", "downsample", "batch_size", "lr", "weight_decay", "grad_clip", "pos_weight", "channels",
+    "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every")}
+TRAIN_DEFAULT_TEXT["classes"] = f"Default: {','.join(TRAIN_DEFAULTS.classes)} in one model."
+TRAIN_DEFAULT_TEXT["augment"] = f"Default {'on' if TRAIN_DEFAULTS.augment else 'off'}."
+
+
 @app.command()
 def train(
     dataroot: Path = DATAROOT_OPT,
@@ -181,34 +206,37 @@ def train(
     depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder made with the same dataset."),
     out: Path = typer.Option(..., "--out", help="Run folder: config.json, metrics.jsonl, last.pt, best.pt."),
     model: str | None = typer.Option(None, "--model", help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot "
-        "baseline). Default laptnet."),
-    encoder: str | None = typer.Option(None, "--encoder", help="Image trunk: efficientnet-b0 (default, the "
-        "paper's) or resnet18."),
+        "baseline). " + TRAIN_DEFAULT_TEXT["model"]),
+    encoder: str | None = typer.Option(None, "--encoder", help="Image trunk: efficientnet-b0 (the paper's) or "
+        "resnet18. " + TRAIN_DEFAULT_TEXT["encoder"]),
     classes: list[str] | None = typer.Option(
         None, "--class", help="Class to predict (repeatable or comma-separated; one output channel each). "
-        "Default: the GT folder's five default classes in one model; --class vehicle alone is the paper's setting."
+        + TRAIN_DEFAULT_TEXT["classes"] + " --class vehicle alone is the paper's setting."
     ),
     downsample: list[int] | None = typer.Option(
         None, "--downsample", help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
-            "(multi-scale). Default 16."
+            "(multi-scale). " + TRAIN_DEFAULT_TEXT["downsample"]
     ),
     steps: int | None = typer.Option(None, "--steps", help="Optimiser steps in all (one of --steps/--epochs; "
         "default 1 epoch)."),
     epochs: int | None = typer.Option(None, "--epochs", help="Passes over the training split."),
     batch_size: int | None = typer.Option(None, "--batch-size", help="Samples (of six images) per step and rank. "
-        "Default 4."),
-    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate. Default 1e-3."),
-    weight_decay: float | None = typer.Option(None, "--weight-decay", help="Adam weight decay. Default 1e-7."),
-    grad_clip: float | None = typer.Option(None, "--grad-clip", help="Gradient norm clip. Default 5.0."),
-    pos_weight: float | None = typer.Option(None, "--pos-weight", help="BCE positive-class weight. Default 2.13 "
-        "(the paper's)."),
-    channels: int | None = typer.Option(None, "--channels", help="Image feature channels C lifted to BEV. Default 64."),
+        + TRAIN_DEFAULT_TEXT["batch_size"]),
+    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
+    weight_decay: float | None = typer.Option(None, "--weight-decay", help="Adam weight decay. "
+        + TRAIN_DEFAULT_TEXT["weight_decay"]),
+    grad_clip: float | None = typer.Option(None, "--grad-clip", help="Gradient norm clip. "
+        + TRAIN_DEFAULT_TEXT["grad_clip"]),
+    pos_weight: float | None = typer.Option(None, "--pos-weight", help="BCE positive-class weight (the "
+        "default is the paper's). " + TRAIN_DEFAULT_TEXT["pos_weight"]),
+    channels: int | None = typer.Option(None, "--channels", help="Image feature channels C lifted to BEV. "
+        + TRAIN_DEFAULT_TEXT["channels"]),
     encoder_width: int | None = typer.Option(None, "--encoder-width", help="Base width of the resnet18 trunk (64 = "
-        "torchvision's). Default 64."),
+        "torchvision's). " + TRAIN_DEFAULT_TEXT["encoder_width"]),
     decoder_width: int | None = typer.Option(None, "--decoder-width", help="Base width of the ResNet-18 BEV "
-        "decoder. Default 64."),
+        "decoder. " + TRAIN_DEFAULT_TEXT["decoder_width"]),
     zbound: tuple[float, float] | None = typer.Option(None, "--zbound", help="Height range kept in the lift, MIN "
-        "MAX metres. Default -10 10."),
+        "MAX metres. " + TRAIN_DEFAULT_TEXT["zbound"]),
     precision: str | None = typer.Option(
         None, "--precision", help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
         "supported, else fp16), fp32, bf16, fp16 (CUDA)."
@@ -217,13 +245,15 @@ def train(
     workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training "
         "process). Default 2 on a CPU, the cores of the job (at most 8) on a GPU."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the weights, the data order and the "
-        "augmentations. Default 0."),
-    split: str | None = typer.Option(None, "--split", help="Training split. Default train."),
-    val_split: str | None = typer.Option(None, "--val-split", help="Validation split (empty: none). Default val."),
+        "augmentations. " + TRAIN_DEFAULT_TEXT["seed"]),
+    split: str | None = typer.Option(None, "--split", help="Training split. " + TRAIN_DEFAULT_TEXT["split"]),
+    val_split: str | None = typer.Option(None, "--val-split", help="Validation split (empty: none). "
+                                     + TRAIN_DEFAULT_TEXT["val_split"]),
     val_every: int | None = typer.Option(None, "--val-every", help="Validate and checkpoint every N steps (and at "
-        "the end). Default 500."),
+        "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
     augment: bool | None = typer.Option(
-        None, "--augment/--no-augment", help="Image flip and BEV rotation/flip augmentations (default on)."
+        None, "--augment/--no-augment", help="Image flip and BEV rotation/flip augmentations. "
+        + TRAIN_DEFAULT_TEXT["augment"]
     ),
     pretrained: Path | None = typer.Option(
         None, "--pretrained", help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / "
@@ -302,6 +332,30 @@ def eval_(
     )
 
 
+# --- score ----------------------------------------------------------------------------------
+@app.command()
+def score(
+    gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder: the ground truth."),
+    pred: Path = typer.Option(..., "--pred", help="The grids to score, in the GT format: eval --save-predictions "
+        "(laptnet-pred) or a GT folder of another rule (laptnet-gt)."),
+    dataroot: Path = DATAROOT_OPT,
+    version: str = VERSION_OPT,
+    split: str = typer.Option("all", "--split", help="Only PRED's samples of this split (default: all of them)."),
+    condition: list[str] | None = typer.Option(None, "--condition", help="Scene condition (repeatable), as eval's. "
+        "Default: all."),
+    distance_bands: str | None = typer.Option(
+        None, "--distance-bands", help="Also IoU per range band from the ego, e.g. 0,20,35,50 (metres)."
+    ),
+    report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
+    csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
+):
+    """IoU per class of grids in the GT format against a GT folder, by scene condition (no model; docs/eval.md)."""
+    from laptnet_cli.eval.score import score as run
+
+    run(gt, pred, dataroot, version, split=split, conditions=condition or ["all"], distance_bands=distance_bands,
+        report=report, csv_path=csv_path)
+
+
 # --- viz ------------------------------------------------------------------------------------
 @app.command()
 def viz(
@@ -342,18 +396,24 @@ def coverage(
         "counted)."),
     gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder of the same samples (its grid is used)."),
     out: Path = typer.Option(..., "--out", help="Output folder for manifest.json and the count shards (created)."),
-    zbound: tuple[float, float] = typer.Option((-10.0, 10.0), "--zbound", help="Height range kept, MIN MAX metres "
+    zbound: tuple[float, float] = typer.Option(DEFAULT_ZBOUND, "--zbound", help="Height range kept, MIN MAX metres "
         "(as in training)."),
     distance_bands: str = typer.Option("0,20,35,50", "--distance-bands", help="Range bands of the table, metres "
         "from the ego."),
     shard_size: int = typer.Option(1000, "--shard-size", help="Samples (rows) per shard."),
+    workers: int | None = WORKERS_OPT,
+    shard_index: int = SHARD_INDEX_OPT,
+    num_shards: int = NUM_SHARDS_OPT,
     overwrite: bool = OVERWRITE_OPT,
+    on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the manifest's 'skipped'): a "
+                                 "sample whose depth maps, ground truth or camera geometry cannot be read."),
 ):
     """Lifted feature cells per grid cell (spec section 6), and the fraction of GT cells they reach."""
     from laptnet_cli.coverage.stage import coverage as run
 
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
-        overwrite=overwrite)
+        workers=default_workers(workers), shard_index=shard_index, num_shards=num_shards, overwrite=overwrite,
+        on_error=on_error)
 
 
 # --- verify ---------------------------------------------------------------------------------
@@ -434,8 +494,8 @@ def synth(
         f"{summary['samples']} samples, {summary['sample_data']} sample_data, {summary['annotations']} annotations, "
         f"{summary['files']} files, {summary['bytes'] / 1e6:.1f} MB in {summary['seconds']:.1f} s"
     )
-    for name, text in enumerate(summary["descriptions"]):
-        console.print(f"  scene {name}: {text}")
+    for scene in summary["scene_list"]:
+        console.print(f"  {scene['name']} ({scene['split']}): {scene['description']}", markup=False, highlight=False)
 
 
 def main(argv: list[str] | None = None) -> None:

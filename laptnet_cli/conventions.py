@@ -39,6 +39,8 @@ MAP_POLYGON_LAYERS = (
     "carpark_area",
 )
 DEFAULT_CLASSES = ("vehicle", "human", "movable_object", "drivable_area", "walkway")
+#: Heights kept by the lift, metres in the grid frame (``--zbound`` of train and coverage).
+DEFAULT_ZBOUND = (-10.0, 10.0)
 #: How gen-gt draws the grids (``--raster-rule``): the cell-centre rule of spec §2, or the field's labels.
 RASTER_RULES = ("exact", "field")
 
@@ -78,6 +80,14 @@ class GridConfig:
     @property
     def W(self) -> int:
         return int(round((self.ybound[1] - self.ybound[0]) / self.ybound[2]))
+
+    def cell_centres(self):
+        """Cell-centre coordinates ``(xs (H,), ys (W,))`` in the grid frame, float64 (spec §2):
+        ``xs[i] = xmin + (i + 0.5) * dx``, ``ys[j] = ymin + (j + 0.5) * dy``."""
+        import numpy as np
+
+        (x0, _, dx), (y0, _, dy) = self.xbound, self.ybound
+        return x0 + (np.arange(self.H) + 0.5) * dx, y0 + (np.arange(self.W) + 0.5) * dy
 
     def to_dict(self) -> dict:
         return {"xbound": list(self.xbound), "ybound": list(self.ybound), "H": self.H, "W": self.W}

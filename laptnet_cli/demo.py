@@ -75,6 +75,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.gt.stage import generate_gt
     from laptnet_cli.runtime import default_workers
     from laptnet_cli.synth import generate_dataset
+    from laptnet_cli.train.run_folder import RunFolder
     from laptnet_cli.train.stage import train
 
     console = console or Console(stderr=True)
@@ -167,20 +168,20 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     )
     checkpoints = {}
     for model in ("laptnet", "lss"):
-        run = out / "runs" / model
-        checkpoints[model] = run / "best.pt"
+        run = RunFolder(out / "runs" / model)
+        checkpoints[model] = run.best
 
         def finished(run=run):
-            return _run_step(run / "last.pt") >= size.steps
+            return _run_step(run.last) >= size.steps
 
         def fit(run=run, model=model):
-            resume = (run / "last.pt").exists()
+            resume = run.last.exists()
             train(
                 data,
                 VERSION,
                 gt_dir,
                 depth_dir,
-                run,
+                run.path,
                 dict(common, model=model),
                 resume=resume,
                 overwrite=not resume,
@@ -221,10 +222,8 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.eval.report import print_table
 
     print_table(result, console)
-    console.print(
-        f"report: {report}\ncsv: {csv_path}\nmetrics plots: {out / 'runs' / 'laptnet' / 'metrics.png'}, "
-        f"{out / 'runs' / 'lss' / 'metrics.png'}\npictures: {out / 'viz'}"
-    )
+    plots = [RunFolder(out / "runs" / model).metrics_png for model in ("laptnet", "lss")]
+    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {plots[0]}, {plots[1]}\npictures: {out / 'viz'}")
     times = (f"{k} {f'{v:.0f} s' if k in ran else 'kept'}" for k, v in timings.items())
     console.print("stage times: " + ", ".join(times))
     return result
@@ -233,7 +232,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 def _run_step(path: Path) -> int:
     if not path.exists():
         return 0
-    from laptnet_cli.train.checkpoint import load_checkpoint
+    from laptnet_cli.checkpoint import load_checkpoint
 
     return int(load_checkpoint(path)["step"])
 

@@ -282,6 +282,13 @@ class ShardedStage:
     label = "stage"
     extension = ".parquet"
     kind = "laptnet-stage"
+    #: The stage's inputs besides ``--dataroot``, as ``(option, path)`` pairs: ``--out`` may not be,
+    #: hold or lie inside any of them (the write rule, :func:`laptnet_cli.outputs.check_output_folder`).
+    inputs: tuple = ()
+
+    def select(self, dataset, splits) -> list:
+        """The samples to run on, in shard order (default: those of ``splits``, in dataset order)."""
+        return dataset.selected_samples(splits)
 
     def prepare(self, dataset, samples, splits) -> dict:
         """Check the inputs (before anything is written) and return the manifest header."""
@@ -310,6 +317,12 @@ class ShardedStage:
 
     def count_kept(self, writer, i: int) -> None:
         """Parent side: add a shard kept from an earlier run to the statistics (read it if needed)."""
+
+    def manifest_extra(self, writer) -> dict | None:
+        """Parent side, once every shard of the plan is finished (by this job or others of an array):
+        keys the manifest adds after ``"shards"``, figures over all shards (read those this job did
+        not compute from their files); default none."""
+        return None
 
     def summary(self, run: dict) -> dict:
         """The stage's own summary entries (``run``: the common ones)."""
@@ -392,7 +405,7 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
 
     check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
     check_on_error(on_error)
-    inputs = (("--dataroot", dataroot),)
+    inputs = (("--dataroot", dataroot),) + tuple(stage.inputs)
     check_output_folder(out, stage.kind, "--out", inputs, overwrite)  # before the tables are read
     start = time.perf_counter()
     from rich.console import Console
@@ -400,7 +413,7 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
     console = console or Console(stderr=True)
     keep_freed_memory()
     dataset = load_dataset(dataroot, version, console, progress)
-    samples = dataset.selected_samples(splits)
+    samples = stage.select(dataset, splits)
     header = stage.prepare(dataset, samples, splits)
     if header["format"] != stage.kind:
         raise ValueError(f"{stage.label}: header format {header['format']} is not the stage's kind {stage.kind}")
@@ -462,7 +475,10 @@ def _run_locked(stage, dataset, samples, header, out, start, workers, shard_size
         raise LaptnetError(worker_died(writer.out_dir)) from None
     finally:
         _STAGE.clear()
-    manifest = writer.finalize()
+    # The manifest when every shard is finished. Checked before the extra keys are computed: a job of
+    # an array that saw another's shard missing writes no manifest (that job writes it, with figures
+    # over all shards), never one whose figures miss a shard finished in between.
+    manifest = writer.finalize(stage.manifest_extra(writer)) if writer.all_done else None
     summary = {
         "samples": len(samples),
         "job_samples": sum(len(plan[i]) for i in mine),

@@ -514,6 +514,11 @@ class ShardWriter:
         """True when the folder already held this finished run: nothing to do."""
         return not self._pending_all and (self.out_dir / MANIFEST).exists()
 
+    @property
+    def all_done(self) -> bool:
+        """Whether every shard of the plan is finished now, by any job (what :meth:`finalize` needs)."""
+        return all(self._is_done(i, verify=False) for i in range(len(self.plan)))
+
     def pending(self, shard_index: int = 0, num_shards: int = 1) -> list:
         """The shard ids of this job (``i % num_shards == shard_index``) that are not finished."""
         mine = set(job_shards(len(self.plan), shard_index, num_shards))
@@ -657,14 +662,19 @@ def _is_shard_entry(entry) -> bool:
         entry["sha256"], str)
 
 
+def check_shard(out_dir, shard: dict) -> None:
+    """One shard entry of a manifest: the file exists and has its recorded sha256 (else LaptnetError)."""
+    path = Path(out_dir) / shard["file"]
+    if not path.is_file():
+        raise LaptnetError(f"{path}: shard listed in the manifest is missing")
+    if sha256_file(path) != shard["sha256"]:
+        raise LaptnetError(f"{path}: checksum does not match the manifest (corrupt or changed shard)")
+
+
 def verify_shards(out_dir, manifest: dict) -> None:
     """Check that every shard of the manifest exists and has its recorded sha256."""
     for shard in manifest["shards"]:
-        path = Path(out_dir) / shard["file"]
-        if not path.exists():
-            raise LaptnetError(f"{path}: shard listed in the manifest is missing")
-        if sha256_file(path) != shard["sha256"]:
-            raise LaptnetError(f"{path}: checksum does not match the manifest (corrupt or changed shard)")
+        check_shard(out_dir, shard)
 
 
 def unlisted_shards(out_dir, manifest: dict) -> list:
@@ -672,3 +682,147 @@ def unlisted_shards(out_dir, manifest: dict) -> list:
     readers skip them, but a glob over the folder (DuckDB, pandas) would read them as rows."""
     listed = {shard["file"] for shard in manifest["shards"]}
     return sorted(p for p in Path(out_dir).glob("part-*") if p.name not in listed)
+
+
+class ShardedReader:
+    """The reading side of a finished sharded folder, one vocabulary for every format (gen-gt's and
+    eval's :class:`~laptnet_cli.gt.format.GroundTruth`, :class:`~laptnet_cli.depth.format.DepthMaps`,
+    :class:`~laptnet_cli.coverage.format.CoverageCounts`)::
+
+        reader = Reader.open(out)      # LaptnetError: unfinished, of another kind or corrupt (verify=False: no sha256)
+        reader.out, reader.manifest, reader.tokens   # sample tokens in row order
+        reader.get(token)              # the data of one sample; token in reader; len(reader)
+        for token, data in reader:     # row order, shard by shard: one shard in memory at a time
+            ...
+        reader.problems()              # every problem of the folder, one line each (laptnet verify)
+
+    A format says which ``FORMATS`` it reads, ``WHAT`` a sample holds (for messages), and how to read
+    shard k: :meth:`_shard_tokens` (the token column only), :meth:`_load` (whole and decoded:
+    ``(tokens, payload)``) and :meth:`_row` (one sample's data out of the payload).
+    ``rows_per_sample``: rows of a shard per sample (depth: one per camera).
+    """
+
+    FORMATS: tuple = ()
+    WHAT = "data"
+
+    def __init__(self, out, manifest: dict):
+        self.out = Path(out)
+        self.manifest = manifest
+        self.format = manifest.get("format")
+        self.rows_per_sample = 1
+        self._tokens = self._index = None
+        self._cached = (None, None)  # (shard number, (tokens, payload))
+
+    @classmethod
+    def format_name(cls, expected_format: str | None) -> str:
+        """``expected_format`` (one of ``FORMATS``), or the reader's first format when None."""
+        if expected_format is None:
+            return cls.FORMATS[0]
+        if expected_format not in cls.FORMATS:
+            raise ValueError(f"format name must be one of {', '.join(cls.FORMATS)}, got {expected_format!r}")
+        return expected_format
+
+    @classmethod
+    def open(cls, out, verify: bool = True, expected_format: str | None = None):
+        """Open a finished folder: read the manifest, check its keys and (by default) every shard's sha256."""
+        manifest = read_manifest(out, cls.format_name(expected_format))
+        reader = cls(out, manifest)
+        if verify:
+            verify_shards(out, manifest)
+        return reader
+
+    # -- what a format provides ---------------------------------------------------------------
+    def _shard_tokens(self, k: int) -> list:
+        """The sample tokens of shard k, in row order (reading as little of it as possible)."""
+        raise NotImplementedError
+
+    def _load(self, k: int) -> tuple:
+        """Shard k read whole and decoded: ``(sample tokens, payload)``; LaptnetError if it does not decode."""
+        raise NotImplementedError
+
+    def _row(self, payload, r: int):
+        """The data of sample r of a shard's payload."""
+        raise NotImplementedError
+
+    # -- the vocabulary -----------------------------------------------------------------------
+    def _path(self, k: int) -> Path:
+        return self.out / self.manifest["shards"][k]["file"]
+
+    def _check_count(self, k: int, tokens: list) -> list:
+        rows = self.manifest["shards"][k]["rows"]
+        if len(tokens) * self.rows_per_sample != rows:
+            raise LaptnetError(f"{self._path(k)}: holds {len(tokens)} samples, the manifest says {rows} rows")
+        return tokens
+
+    def _read(self, k: int) -> tuple:
+        tokens, payload = self._load(k)
+        return self._check_count(k, tokens), payload
+
+    def _shard(self, k: int) -> tuple:
+        if self._cached[0] != k:
+            self._cached = (None, None)  # the old shard is released before the next is read
+            self._cached = (k, self._read(k))
+        return self._cached[1]
+
+    def _build_index(self) -> None:
+        tokens, index = [], {}
+        for k in range(len(self.manifest["shards"])):
+            shard_tokens = self._check_count(k, self._shard_tokens(k))
+            index.update((token, (k, r)) for r, token in enumerate(shard_tokens))
+            tokens.extend(shard_tokens)
+        self._tokens, self._index = tokens, index
+
+    def _locate(self, token: str) -> tuple:
+        if self._index is None:
+            self._build_index()
+        try:
+            return self._index[token]
+        except KeyError:
+            raise LaptnetError(f"{self.out}: no {self.WHAT} for sample {token}") from None
+
+    @property
+    def tokens(self) -> list:
+        """Sample tokens in row order (reads only the token column of each shard, once)."""
+        if self._tokens is None:
+            self._build_index()
+        return list(self._tokens)
+
+    def __len__(self) -> int:
+        return int(self.manifest["rows"]) // self.rows_per_sample
+
+    def __contains__(self, token) -> bool:
+        if self._index is None:
+            self._build_index()
+        return token in self._index
+
+    def get(self, token: str):
+        """The data of one sample; its shard is read whole and kept until another is needed."""
+        k, r = self._locate(token)
+        return self._row(self._shard(k)[1], r)
+
+    def __iter__(self):
+        """``(token, data)`` of every sample in row order, one shard in memory at a time."""
+        for k in range(len(self.manifest["shards"])):
+            tokens, payload = self._read(k)
+            for r, token in enumerate(tokens):
+                yield token, self._row(payload, r)
+
+    def problems(self) -> list:
+        """Every problem of the folder, one line each naming its file (empty: whole). Every listed
+        shard exists, has its sha256, decodes whole and holds the rows the manifest says; no
+        ``part-*`` file is left out of the manifest; no sample is in two rows. (The manifest's own
+        keys were checked by :meth:`open`.)"""
+        problems, seen = [], []
+        for k, shard in enumerate(self.manifest["shards"]):
+            try:
+                check_shard(self.out, shard)
+                seen += self._read(k)[0]
+            except LaptnetError as exc:
+                problems.append(str(exc))
+        where = self.out / MANIFEST
+        for path in unlisted_shards(self.out, self.manifest):
+            problems.append(f"{path}: shard file not listed in {where} (a glob over the folder would read it as "
+                            "rows); remove it, or write the folder again")
+        if len(set(seen)) != len(seen):
+            problems.append(f"{where}: some samples appear in more than one row")
+        return problems

@@ -7,7 +7,6 @@ the white triangle at the grid origin, pointing forward.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -243,7 +242,7 @@ def draw_samples(
     depth = DepthMaps.open(depth_dir) if depth_dir else None
     ckpt = None
     if checkpoint:
-        from laptnet_cli.train.checkpoint import check_inputs_match, load_checkpoint
+        from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
 
         if depth is None:
             raise LaptnetError("--checkpoint: a prediction needs --depth too")
@@ -344,30 +343,21 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
 
 def draw_metrics(run, out=None) -> Path:
     """RUN/metrics.jsonl -> a PNG (default RUN/metrics.png)."""
-    run = Path(run)
-    path = run / "metrics.jsonl"
-    if not path.exists():
-        raise LaptnetError(f"{path}: missing; is {run} a training run folder?")
-    texts = [(n, text) for n, text in enumerate(path.read_text().splitlines(), 1) if text.strip()]
-    lines = []
-    for k, (n, text) in enumerate(texts):
-        try:
-            lines.append(json.loads(text))
-        except json.JSONDecodeError as exc:
-            if k < len(texts) - 1:
-                raise LaptnetError(f"{path}: malformed line {n} ({exc.msg})") from None
-            import sys
+    import sys
 
-            # a run killed mid-write leaves a torn last line; --resume drops it too
-            print(f"{path}: skipped its torn last line {n} (a run killed mid-write?)", file=sys.stderr)
+    from laptnet_cli.train.run_folder import RunFolder
+
+    folder = RunFolder(run)
+    # a run killed mid-write leaves a torn last line; --resume drops it too
+    lines = folder.metrics_lines(tolerate_torn_last=True, warn=lambda text: print(text, file=sys.stderr))
     if not lines:
-        raise LaptnetError(f"{path}: no metrics yet")
-    target = run / "metrics.png"  # a file of the run's own layout (docs/train.md), beside metrics.jsonl
+        raise LaptnetError(f"{folder.metrics}: no metrics yet")
+    target = folder.metrics_png  # a file of the run's own layout (docs/train.md), beside metrics.jsonl
     if out:
         from laptnet_cli.outputs import check_output_folder, mark_folder
 
-        check_output_folder(out, VIZ_KIND, "--out", (("--run", run),), command="viz")
+        check_output_folder(out, VIZ_KIND, "--out", (("--run", folder.path),), command="viz")
         mark_folder(out, VIZ_KIND)
-        target = Path(out) / "metrics.png"
+        target = Path(out) / RunFolder.METRICS_PNG
     write_png(target, metrics_picture(lines))
     return target

@@ -8,10 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 import torch
 from pyquaternion import Quaternion
 
 from laptnet_cli.cli import main
+from laptnet_cli.errors import LaptnetError
 from stage_args import stage_args
 
 VERSION = "v1.0-synth"
@@ -223,3 +225,58 @@ def test_coverage_resumed_run_gives_the_full_dataset_fractions(train_inputs, tmp
     assert (out / "manifest.json").read_bytes() == data and not finished["wrote_manifest"]
     manifest, totals, reached = _reached_by_loop(out, train_inputs["gt"])
     assert manifest["reached"]["vehicle"]["16"] == reached[16]["vehicle"][0] / totals["vehicle"][0]
+
+
+# --- the sharded-stage runner: workers, job arrays, --on-error (issue 21) ------------------------------
+def _files(out):
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+
+
+def test_coverage_workers_and_job_arrays_write_the_same_bytes(train_inputs, tmp_path, capsys):
+    def run(out, *extra):
+        main(stage_args("coverage", train_inputs, "--out", str(out), "--shard-size", "5", *extra))
+        return " ".join(capsys.readouterr().err.split())  # rich wraps its lines
+
+    run(tmp_path / "one", "--workers", "1")
+    one = _files(tmp_path / "one")
+    assert sorted(one) == ["manifest.json", "part-00000.parquet", "part-00001.parquet", "part-00002.parquet"]
+    run(tmp_path / "two", "--workers", "2")
+    assert _files(tmp_path / "two") == one
+    first = run(tmp_path / "array", "--shard-index", "0", "--num-shards", "2", "--workers", "1")
+    assert "shards of other jobs are still missing" in first and not (tmp_path / "array" / "manifest.json").exists()
+    last = run(tmp_path / "array", "--shard-index", "1", "--num-shards", "2", "--workers", "2")
+    assert "wrote" in last and "(12 samples)" in last  # the last job's table covers the other job's shards too
+    assert _files(tmp_path / "array") == one  # its "reached" too: counted from every shard
+
+
+def test_coverage_on_error_skip_leaves_out_an_unreadable_sample(train_inputs, tmp_path, monkeypatch, capsys):
+    from laptnet_cli.coverage.stage import coverage
+    from laptnet_cli.depth.format import DepthMaps
+
+    clean = tmp_path / "clean"
+    coverage(train_inputs["root"], VERSION, train_inputs["depth"], train_inputs["gt"], clean, shard_size=5,
+             progress=False)
+    bad = json.loads((clean / "manifest.json").read_text())["shards"]
+    bad = pd.read_parquet(clean / bad[1]["file"])["sample_token"][2]
+    real = DepthMaps.get
+
+    def get(self, token):
+        if token == bad:
+            raise LaptnetError(f"{self.out}/part-00000.parquet: cannot read shard (damaged row)")
+        return real(self, token)
+
+    monkeypatch.setattr(DepthMaps, "get", get)
+    out, args = tmp_path / "cov", stage_args("coverage", train_inputs, "--out", str(tmp_path / "cov"),
+                                             "--shard-size", "5", "--workers", "1")
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2 and "damaged row" in " ".join(capsys.readouterr().err.split())
+    main([*args, "--on-error", "skip"])
+    assert f"{bad}: " in " ".join(capsys.readouterr().err.split())
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["rows"] == 11 and [e["sample_token"] for e in manifest["skipped"]] == [bad]
+    _, totals, reached = _reached_by_loop(out, train_inputs["gt"])  # over the 11 samples written
+    assert manifest["reached"]["vehicle"]["16"] == reached[16]["vehicle"][0] / totals["vehicle"][0]
+    monkeypatch.undo()
+    main(args)  # a run that may not skip computes the shard again: the folder of a clean run
+    assert _files(out) == _files(clean)

@@ -14,9 +14,9 @@ def test_quick_demo_end_to_end_then_resumes(tmp_path, capsys):
     for stage, fmt in (("gt", "laptnet-gt"), ("depth", "laptnet-depth")):
         manifest = json.loads((out / stage / "manifest.json").read_text())
         assert manifest["format"] == fmt and manifest["rows"] > 0
+    from laptnet_cli.checkpoint import load_checkpoint
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.train.checkpoint import load_checkpoint
 
     GroundTruth.open(out / "gt")  # checksums verified
     DepthMaps.open(out / "depth")

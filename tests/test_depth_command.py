@@ -97,7 +97,7 @@ def test_reader_returns_float_arrays_and_streams_in_order(reference_run):
     depth = DepthMaps.open(reference_run, preprocessing=prep, verify=True)
     assert len(depth) == 6 and depth.factors == (16, 8)
     samples = list(depth)
-    assert [s.sample_token for s in samples] == depth.sample_tokens()
+    assert [token for token, _ in samples] == depth.tokens and all(s.token == t for t, s in samples)
     s = depth.get("scene-0002_k1")
     assert s.maps[16].shape == (6, 8, 22) and s.maps[16].dtype == np.float32 and s.maps[8].shape == (6, 16, 44)
     raw = pq.read_table(reference_run / "part-00002.parquet").to_pylist()
@@ -185,7 +185,7 @@ def test_cli_rerun_with_other_settings_needs_overwrite(world, tmp_path, capsys):
     assert code == 2 and "holds a run with other settings (differs in: columns, downsample)" in err
     main(base + ["--downsample", "8", "--overwrite"])
     assert json.loads((out / "manifest.json").read_text())["downsample"] == [8]
-    assert DepthMaps.open(out).sample_tokens() == ["scene-0002_k0", "scene-0002_k1", "scene-0002_k2"]
+    assert DepthMaps.open(out).tokens == ["scene-0002_k0", "scene-0002_k1", "scene-0002_k2"]
 
 
 def test_cameras_of_another_size_are_refused(tmp_path):

@@ -118,9 +118,9 @@ def test_car_depth_is_its_near_face(synth_root, synth_depth):
 
 def test_more_sweeps_raise_coverage_and_static_cars_stay_put(synth_root, synth_depth):
     one, three = synth_depth(1), synth_depth(3)
-    assert one.sample_tokens() == three.sample_tokens()
+    assert one.tokens == three.tokens
     cells1 = cells3 = 0
-    for a, b in zip(one, three, strict=True):
+    for (_, a), (_, b) in zip(one, three, strict=True):
         for d in (16, 8):
             # The key-frame points are a subset of the three sweeps: never deeper, never emptier.
             assert ((b.maps[d] <= a.maps[d]) | (a.maps[d] == 0)).all()

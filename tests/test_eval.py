@@ -14,14 +14,14 @@ import torch
 
 from laptnet_cli.cli import main
 from laptnet_cli.conditions import matches_condition
-from laptnet_cli.eval.metrics import IoUAccumulator
+from laptnet_cli.eval.metrics import IoUCounts
 from stage_args import stage_args
 
 VERSION = "v1.0-synth"
 
 
 def test_iou_is_accumulated_then_divided_not_a_mean_of_samples():
-    acc = IoUAccumulator(["a", "b", "c"])
+    acc = IoUCounts(2, 1, 3)
     # sample 1: class a has I=1, U=2; sample 2: I=9, U=10. Class b is empty in both; c never predicted.
     logits = torch.full((2, 3, 4, 4), -1.0)
     target = torch.zeros((2, 3, 4, 4))
@@ -30,16 +30,13 @@ def test_iou_is_accumulated_then_divided_not_a_mean_of_samples():
     logits[1, 0].view(-1)[:10] = 1.0
     target[1, 0].view(-1)[:9] = 1.0  # I 9, U 10
     target[1, 2, 3, 3] = 1.0  # c: I 0, U 1
-    acc.update(logits, target)
-    assert acc.intersection.tolist() == [10, 0, 0] and acc.union.tolist() == [12, 0, 1]
-    iou = acc.iou()
-    assert iou["a"] == pytest.approx(10 / 12) and iou["a"] != pytest.approx((0.5 + 0.9) / 2)
-    assert iou["b"] is None and iou["c"] == 0.0
+    acc.add(logits > 0, target > 0.5, rows_of=torch.tensor([[1, 1], [1, 0]]))  # row 1: sample 1 only
+    assert acc.inter[0, 0].tolist() == [10, 0, 0] and acc.union[0, 0].tolist() == [12, 0, 1]
+    iou = acc.iou()[0, 0]
+    assert iou[0] == pytest.approx(10 / 12) and iou[0] != pytest.approx((0.5 + 0.9) / 2)
+    assert np.isnan(iou[1]) and iou[2] == 0.0
     assert acc.mean_iou() == pytest.approx((10 / 12 + 0.0) / 2)
-    # weights drop a padded sample
-    acc2 = IoUAccumulator(["a", "b", "c"])
-    acc2.update(logits, target, weights=torch.tensor([1, 0]))
-    assert acc2.intersection.tolist() == [1, 0, 0] and acc2.samples == 1
+    assert acc.inter[1, 0].tolist() == [1, 0, 0] and acc.union[1, 0].tolist() == [2, 0, 0]
 
 
 @pytest.mark.parametrize(

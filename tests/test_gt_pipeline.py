@@ -185,10 +185,10 @@ def test_parquet_with_plain_pyarrow_and_npz_agree(world, tmp_path):
                 np.testing.assert_array_equal(npz[name][r_idx], raw)
     a, b = GroundTruth.open(tmp_path / "pq"), GroundTruth.open(tmp_path / "npz")
     assert a.tokens == b.tokens
-    for sa, sb in zip(a, b, strict=True):
-        assert sa.token == sb.token and sa.meta == sb.meta
+    for (ta, ga), (tb, gb) in zip(a, b, strict=True):
+        assert ta == tb and a.meta(ta) == b.meta(tb)
         for name in CLASSES:
-            np.testing.assert_array_equal(sa.grids[name], sb.grids[name])
+            np.testing.assert_array_equal(ga[name], gb[name])
 
 
 def _shard_bytes(out):
@@ -385,8 +385,8 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
         GroundTruth.open(tmp_path / "pred")
     pred = GroundTruth.open(tmp_path / "pred", expected_format=PRED_FORMAT)
     assert pred.format == "laptnet-pred" and pred.tokens == gt.tokens and pred.classes == gt.classes
-    for a, b in zip(pred, gt, strict=True):
-        assert a.meta == b.meta and all(np.array_equal(a.grids[c], b.grids[c]) for c in CLASSES)
+    for (ta, a), (tb, b) in zip(pred, gt, strict=True):
+        assert pred.meta(ta) == gt.meta(tb) and all(np.array_equal(a[c], b[c]) for c in CLASSES)
     with pytest.raises(LaptnetError, match="expected format 'laptnet-pred', found 'laptnet-gt'"):
         GroundTruth.open(tmp_path / "gt", expected_format=PRED_FORMAT)
 

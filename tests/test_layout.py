@@ -110,3 +110,61 @@ def test_the_top_level_reads_as_the_pipeline():
     assert not {"gt.py", "gt_reader.py", "depth.py"} & entries
     assert {"cli.py", "errors.py", "conventions.py", "geometry.py", "frames.py", "preprocessing.py", "shards.py",
             "runtime.py"} <= entries
+
+
+# --- allowed imports (design-notes: "allowed imports go downwards only") -------------------------
+#: What a stage folder may import besides itself: model/ is torch code only (no module that reads or
+#: writes files); batches/, coverage/ and eval/ feed or score models and never import train/.
+FORBIDDEN = {
+    "model": {"shards", "outputs", "runtime", "nuscenes", "synth", "gt", "depth", "coverage", "batches", "train",
+              "eval", "viz", "demo", "verify", "info", "cli", "checkpoint", "device"},
+    "batches": {"train", "eval", "cli", "demo", "viz", "verify"},
+    "coverage": {"train", "cli", "demo", "viz", "verify"},
+    "eval": {"train", "cli", "demo", "viz", "verify"},
+}
+
+
+def _part(module: str) -> str:
+    """laptnet_cli.eval.stage -> 'eval'; laptnet_cli.device -> 'device'."""
+    return module.split(".")[1] if "." in module else module
+
+
+def forbidden_imports(graph: dict) -> list:
+    """(module, imported module) pairs that break :data:`FORBIDDEN`."""
+    return sorted((m, e) for m, edges in graph.items() for e in edges
+                  if _part(e) in FORBIDDEN.get(_part(m), ()) and _part(e) != _part(m))
+
+
+def private_imports(package: Path = PACKAGE) -> list:
+    """``from laptnet_cli.x import _name``: a module leaning on another's private name."""
+    found = []
+    for path in sorted(package.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("laptnet_cli"):
+                found += [f"{path.relative_to(package.parent)}: {node.module}.{a.name}" for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__")]
+    return found
+
+
+def test_imports_go_downwards_only():
+    bad = forbidden_imports(import_graph())
+    assert not bad, "imports that the layout forbids: " + ", ".join(f"{m} -> {e}" for m, e in bad)
+
+
+def test_no_module_imports_another_modules_private_name():
+    assert private_imports() == []
+
+
+def test_the_import_rules_see_a_bad_import(tmp_path):
+    """A deliberate bad import fails both rules (the rules are not vacuous)."""
+    pkg = tmp_path / "laptnet_cli"
+    for sub in ("model", "train", "eval"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "train" / "loop.py").write_text("def _step():\n    pass\n")
+    (pkg / "model" / "net.py").write_text("def f():\n    from laptnet_cli.train.loop import _step\n")
+    (pkg / "eval" / "stage.py").write_text("import laptnet_cli.train.loop\n")
+    assert forbidden_imports(import_graph(pkg)) == [("laptnet_cli.eval.stage", "laptnet_cli.train.loop"),
+                                                    ("laptnet_cli.model.net", "laptnet_cli.train.loop")]
+    assert private_imports(pkg) == ["laptnet_cli/model/net.py: laptnet_cli.train.loop._step"]

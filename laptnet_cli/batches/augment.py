@@ -50,8 +50,7 @@ def warp_grid(grids: np.ndarray, aug: np.ndarray, grid) -> np.ndarray:
     """
     (xmin, _, dx), (ymin, _, dy) = grid.xbound, grid.ybound
     h, w = grids.shape[-2:]
-    x = xmin + (np.arange(h) + 0.5) * dx
-    y = ymin + (np.arange(w) + 0.5) * dy
+    x, y = grid.cell_centres()  # (h,), (w,): the grids are of this grid
     xx, yy = np.meshgrid(x, y, indexing="ij")  # (H, W) centres
     inv = np.linalg.inv(aug)
     sx = inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 3]

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.train.config import TrainConfig
 
 
 # --- inputs -----------------------------------------------------------------------------------------
@@ -27,9 +26,11 @@ class Inputs:
     skipped: list  # [{"sample_token", "reason", "split"}]: samples left out before training (--on-error skip)
 
 
-def open_inputs(dataroot, version, gt_dir, depth_dir, cfg: TrainConfig, console=None, progress=False) -> Inputs:
+def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progress=False) -> Inputs:
     """Open GT and depth (checksums verified), check they agree with each other, the config and
-    the images; select the train and validation samples."""
+    the images; select the train and validation samples. ``cfg``: what of a run's configuration
+    this reads (a TrainConfig: classes, downsample, split, val_split, batch_size, on_error); batches/
+    does not import train/, whose config it is."""
     from laptnet_cli.conventions import CAMERA_CHANNELS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.frames import check_image_size
@@ -111,7 +112,7 @@ def samples_with_depth(depth, tokens, on_error: str, what: str) -> tuple[list, l
     """``tokens`` that the depth folder has maps for, and the ``[{"sample_token", "reason"}]`` of those
     it lacks because precompute-depth skipped them (``--on-error skip`` there). With ``on_error``
     "stop" any missing sample is an error; with "skip" only a sample the depth folder never had is."""
-    known = set(depth.sample_tokens())
+    known = set(depth.tokens)
     absent = [t for t in tokens if t not in known]
     if not absent:
         return list(tokens), []

@@ -1,4 +1,5 @@
-"""Training and evaluation batches: what the model needs of one sample, read from the stage outputs.
+"""One sample as a model sees it, read from the stage outputs (:class:`SampleReader`), and the
+evaluation samples of a split (:class:`EvalSamples`).
 
 One sample gives (N = 6 cameras, d a downsample factor, n the classes):
 
@@ -11,14 +12,15 @@ One sample gives (N = 6 cameras, d a downsample factor, n the classes):
 The 4x4 transforms are composed in float64 from the dataset's tables and only then rounded to
 float32, so the model applies a matrix whose translation is tens of metres, never thousands.
 Images stay uint8 until they reach the device (4x less to copy from loader workers); see
-:func:`normalise_images`.
+:func:`laptnet_cli.batches.collate.normalise_images`.
 
 Augmentations (training only, spec §6) keep the precomputed depth valid: a horizontal image flip
 mirrors the image, its depth maps and K' together (each feature cell keeps its 3D point), and a
 BEV rotation about z and flip of y is applied to ``grid_from_cam`` and to the ground-truth grid
 together. Every random draw comes from a generator seeded by (seed, epoch, position in the
 epoch), so the data of a step does not depend on the number of loader workers or on a resume;
-the torch generators of the training loop are seeded by :func:`torch_seed` of (seed, step).
+the torch generators of the training loop are seeded by
+:func:`laptnet_cli.batches.order.torch_seed` of (seed, step).
 """
 
 from __future__ import annotations

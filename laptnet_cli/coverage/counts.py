@@ -25,35 +25,52 @@ def lifted_counts(inputs: dict, factor: int, grid, zbound) -> np.ndarray:
     return np.minimum(counts, np.iinfo(np.uint16).max).astype("<u2").reshape(grid.H, grid.W)
 
 
-def zero_sums(n_cls: int, n_regions: int, factors) -> tuple:
-    return np.zeros((n_cls, n_regions), np.int64), {d: np.zeros((n_cls, n_regions), np.int64) for d in factors}
+def reached_counts(n_classes: int, n_regions: int, factors) -> dict:
+    """Per factor d an empty :class:`~laptnet_cli.eval.metrics.IoUCounts` (one row, the regions, the
+    classes) of pred = ``count_<d> > 0`` and true = the GT: its ``inter`` is the GT cells reached, its
+    ``positives`` the GT cells, int64 (exact over any number of samples)."""
+    from laptnet_cli.eval.metrics import IoUCounts
+
+    return {d: IoUCounts(1, n_regions, n_classes) for d in factors}
 
 
-def add_sums(sums: tuple, truth: np.ndarray, counts: dict, regions: np.ndarray) -> None:
-    """Add one sample to ``sums`` = ``(positives (n, R), {d: reached (n, R)})``, int64.
-
-    ``truth`` bool (n, H, W); ``counts`` ``{d: (H*W,)}``; ``regions`` int64 (R, H*W) of 0/1.
-    positives[j, k]: GT cells of class j in region k; reached[d][j, k]: those whose count_<d> is > 0.
-    The operands are int64: on bool operands einsum / matmul give a logical "any", not a count."""
-    t = truth.reshape(len(truth), -1).astype(np.int64)  # (n, H*W)
-    sums[0][...] += t @ regions.T
+def add_sample(acc: dict, truth: np.ndarray, counts: dict, regions: np.ndarray) -> None:
+    """Add one sample to ``acc`` (:func:`reached_counts`): ``truth`` bool (n, H, W), ``counts``
+    ``{d: (H*W,) or (H, W)}``, ``regions`` bool (R, H, W), region 0 the whole grid."""
+    true = np.asarray(truth, bool)[None]  # (1, n, H, W)
     for d, c in counts.items():
-        sums[1][d][...] += (t * (np.asarray(c) > 0)) @ regions.T
+        reached = (np.asarray(c) > 0).reshape(1, 1, *true.shape[2:])
+        acc[d].add(np.broadcast_to(reached, true.shape), true, regions=regions)
+
+
+def merged(parts, n_classes: int, n_regions: int, factors) -> dict:
+    """The sum of several :func:`reached_counts` (none: zero counts)."""
+    total = reached_counts(n_classes, n_regions, factors)
+    for part in parts:
+        total = {d: total[d].merge(part[d]) for d in factors}
+    return total
+
+
+def positives_and_reached(acc: dict, factors) -> tuple:
+    """``(positives (n, R), {d: reached (n, R)})``, int64: GT cells of class j in region k, and those
+    of them whose ``count_<d>`` is > 0."""
+    return acc[factors[0]].positives[0].T, {d: acc[d].inter[0].T for d in factors}
 
 
 def shard_sums(path, gt, factors, grid, regions) -> tuple:
-    """The sums of :func:`add_sums` over a finished count shard (one kept from an earlier run)."""
+    """``(counts, samples)``: the :func:`reached_counts` of a finished count shard (one kept from an
+    earlier run, or written by another job of an array), and its number of samples."""
     from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
 
     table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in factors])
     cells = grid.H * grid.W
     counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * cells, path, f"count_{d}").view("<u2")
               for d in factors}
-    sums = zero_sums(len(gt.classes), len(regions), factors)
+    acc = reached_counts(len(gt.classes), len(regions), factors)
     for r, token in enumerate(table.column("sample_token").to_pylist()):
         grids = gt.grids(token)
-        add_sums(sums, np.stack([grids[c] for c in gt.classes]), {d: counts[d][r] for d in factors}, regions)
-    return sums
+        add_sample(acc, np.stack([grids[c] for c in gt.classes]), {d: counts[d][r] for d in factors}, regions)
+    return acc, table.num_rows
 
 
 def reached_manifest(classes, factors, positives, reached) -> dict:

@@ -7,19 +7,175 @@ A GT cell no feature reaches can only be predicted by the decoder's spatial cont
 an upper bound on what the lift itself sees.
 
 The lift is :func:`laptnet_cli.model.lift.lidar_lift_indices` on the inputs of
-:meth:`SampleReader.lift_inputs`: the very function and inputs the model uses in training.
+:meth:`SampleReader.lift_inputs`: the very function and inputs the model uses in training. Per
+sample :mod:`laptnet_cli.coverage.counts` (in a worker); the run itself (options, resume, workers,
+job arrays, progress, manifest) is :func:`laptnet_cli.runtime.run_sharded_stage`.
 """
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
-
 import numpy as np
 
-from laptnet_cli.coverage.counts import add_sums, lifted_counts, reached_manifest, shard_sums, zero_sums
+from laptnet_cli.conventions import DEFAULT_ZBOUND
+from laptnet_cli.coverage.counts import (
+    add_sample,
+    lifted_counts,
+    merged,
+    positives_and_reached,
+    reached_counts,
+    reached_manifest,
+    shard_sums,
+)
 from laptnet_cli.coverage.format import FORMAT
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+
+
+class CoverageStage(ShardedStage):
+    """coverage for :func:`run_sharded_stage`: one sample of the depth folder -> its counts per factor
+    and its GT cells (reached or not) per region and class, an IoUCounts per factor, summed per shard.
+
+    Call :meth:`open_inputs` before the run (:func:`coverage` does, after the write rule's check)."""
+
+    label = "coverage"
+    kind = FORMAT
+
+    def __init__(self, depth_dir, gt_dir, zbound=DEFAULT_ZBOUND, bands="0,20,35,50"):
+        from laptnet_cli.eval.regions import parse_bands
+
+        self.zbound = tuple(float(z) for z in zbound)
+        if len(self.zbound) != 2 or not self.zbound[0] < self.zbound[1]:
+            raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(self.zbound)}")
+        self.bands = parse_bands(bands)
+        self.inputs = (("--depth", depth_dir), ("--gt", gt_dir))
+        self.depth_dir, self.gt_dir = depth_dir, gt_dir
+        self.tokens = None  # set by open_inputs
+        self._gt = self._reader = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_gt"] = state["_reader"] = None  # readers hold open shards: each process opens its own
+        return state
+
+    def open_inputs(self) -> None:
+        """Open GT and depth (checksums verified) and check they fit together: before the dataset loads."""
+        from laptnet_cli.batches.inputs import check_same_dataset
+        from laptnet_cli.depth.format import DepthMaps
+        from laptnet_cli.gt.format import GroundTruth
+
+        gt, depth = GroundTruth.open(self.gt_dir), DepthMaps.open(self.depth_dir)
+        check_same_dataset(gt, depth)
+        self.tokens = depth.tokens
+        known = set(gt.tokens)
+        absent = [t for t in self.tokens if t not in known]
+        if absent:
+            raise LaptnetError(f"{gt.out / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}")
+        self.factors = tuple(int(d) for d in depth.manifest["downsample"])
+        self.classes, self.grid, self.preprocessing = gt.classes, gt.grid, depth.preprocessing
+        self.gt_out, self.depth_out = gt.out, depth.out
+        self.depth_blocks = {key: depth.manifest[key] for key in ("preprocessing", "lidar")}
+        self._gt = gt
+
+    def select(self, dataset, splits) -> list:
+        if self.tokens is None:
+            self.open_inputs()
+        return [dataset.sample(token) for token in self.tokens]  # the depth folder's samples, in its order
+
+    def prepare(self, dataset, samples, splits) -> dict:
+        import laptnet_cli.model.lift  # noqa: F401  torch (4 s): imported once, before the clock and before workers fork
+        from laptnet_cli.eval.regions import band_masks
+        from laptnet_cli.shards import stage_header
+
+        grid = self.grid
+        # bool (1 + bands, H, W): the whole grid, then each range band
+        self.regions = np.concatenate([np.ones((1, grid.H, grid.W), bool), band_masks(grid, self.bands)])
+        self.sums = {}  # shard id -> ({d: IoUCounts of pred = count_<d> > 0, true = GT}, samples)
+        return {
+            **stage_header(FORMAT, dataset, None),
+            "grid": {**grid.to_dict(), "zbound": list(self.zbound)},
+            "downsample": list(self.factors),
+            **self.depth_blocks,
+            "gt": str(self.gt_out),
+            "depth": str(self.depth_out),
+            "dtype": "uint16-le",
+            "columns": ["sample_token"] + [f"count_{d}" for d in self.factors],
+        }
+
+    def _ground_truth(self):
+        """This process's GT reader (the parent's verified one; a worker's own, opened on first use)."""
+        from laptnet_cli.gt.format import GroundTruth
+
+        if self._gt is None:
+            self._gt = GroundTruth.open(self.gt_out, verify=False)
+        return self._gt
+
+    def _sample_reader(self, dataset):
+        from laptnet_cli.batches.reader import SampleReader
+
+        if self._reader is None or self._reader.dataset is not dataset:
+            self._reader = SampleReader(dataset, self.gt_out, self.depth_out, self.classes, self.factors,
+                                        self.preprocessing, self.grid)
+        return self._reader
+
+    def compute(self, dataset, token: str) -> tuple:
+        """``({d: uint16 (H*W,)} counts, {d: IoUCounts} of this sample)``."""
+        inputs, _, _ = self._sample_reader(dataset).lift_inputs(token)
+        counts = {d: lifted_counts(inputs, d, self.grid, self.zbound).reshape(-1) for d in self.factors}
+        grids = self._ground_truth().grids(token)
+        acc = reached_counts(len(self.classes), len(self.regions), self.factors)
+        add_sample(acc, np.stack([grids[c] for c in self.classes]), counts, self.regions)
+        return counts, acc
+
+    def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
+        import pyarrow as pa
+
+        from laptnet_cli.shards import fixed_binary_column, string_column
+
+        cells = self.grid.H * self.grid.W
+        table = {"sample_token": string_column(tokens)}
+        for d in self.factors:
+            rows = np.stack([c[d] for c, _ in results]) if results else np.zeros((0, cells), "<u2")
+            table[f"count_{d}"] = fixed_binary_column(rows.astype("<u2"))
+        writer.write_table(i, pa.table(table), **({"skipped": skipped} if skipped else {}))
+        self.sums[i] = (self._merged(acc for _, acc in results), len(results))
+
+    def _count_file(self, writer, i: int) -> None:
+        self.sums[i] = shard_sums(writer.out_dir / writer.shard_name(i), self._ground_truth(), self.factors,
+                                  self.grid, self.regions)
+
+    def count_kept(self, writer, i: int) -> None:
+        self._count_file(writer, i)  # kept shards are counted again from their files
+
+    def manifest_extra(self, writer) -> dict:
+        # Every shard is finished: those of other jobs (and earlier runs) are counted from their files,
+        # so "reached" (and the table) cover every sample of the folder.
+        for i in range(len(writer.plan)):
+            if i not in self.sums:
+                self._count_file(writer, i)
+        positives, reached = positives_and_reached(self._merged(acc for acc, _ in self.sums.values()), self.factors)
+        return {"reached": reached_manifest(self.classes, self.factors, positives, reached)}
+
+    def _merged(self, parts) -> dict:
+        return merged(parts, len(self.classes), len(self.regions), self.factors)
+
+    def summary(self, run: dict) -> dict:
+        """``fractions[d][class][region]``: over the shards counted (every shard once the manifest is written)."""
+        from laptnet_cli.eval.regions import band_name
+
+        positives, reached = positives_and_reached(self._merged(acc for acc, _ in self.sums.values()), self.factors)
+        names = ["all"] + [band_name(b) for b in self.bands]
+        fractions = {
+            d: {
+                c: {names[k]: (int(reached[d][j, k]) / int(positives[j, k]) if positives[j, k] else None)
+                    for k in range(len(names))}
+                for j, c in enumerate(self.classes)
+            }
+            for d in self.factors
+        }
+        return {"counted": sum(n for _, n in self.sums.values()), "regions": names, "fractions": fractions}
+
+    def print_details(self, summary: dict, console) -> None:
+        print_table(summary, console)
 
 
 def coverage(
@@ -28,147 +184,48 @@ def coverage(
     depth_dir,
     gt_dir,
     out,
-    zbound=(-10.0, 10.0),
+    zbound=DEFAULT_ZBOUND,
     bands="0,20,35,50",
     shard_size: int = 1000,
+    workers: int = 1,
+    shard_index: int = 0,
+    num_shards: int = 1,
     overwrite: bool = False,
     progress: bool = True,
     console=None,
+    on_error: str = "stop",
 ) -> dict:
-    """Write the count shards and manifest; print and return the covered fractions."""
-    from rich.console import Console
+    """Write the count shards and, when all are done, the manifest; print and return the covered fractions.
 
-    from laptnet_cli.batches.reader import SampleReader
-    from laptnet_cli.depth.format import DepthMaps
-    from laptnet_cli.eval.regions import parse_bands
-    from laptnet_cli.gt.format import GroundTruth
+    Resumable, and splits across a job array like gen-gt. ``on_error="skip"`` leaves out a sample
+    whose depth maps, GT or camera geometry cannot be read (its row is absent; the manifest's
+    ``skipped`` names it). Returns a summary dict (samples, computed, kept, counted, fractions, ...).
+    """
     from laptnet_cli.outputs import check_output_folder
-    from laptnet_cli.runtime import load_dataset
-    from laptnet_cli.shards import ShardWriter, lock_output_folder, plan_shards, stage_header
+    from laptnet_cli.runtime import check_on_error
+    from laptnet_cli.shards import check_run_options
 
-    inputs = (("--dataroot", dataroot), ("--depth", depth_dir), ("--gt", gt_dir))
-    check_output_folder(out, FORMAT, "--out", inputs, overwrite)  # before anything is read or written
-    console = console or Console(stderr=True)
-    zbound = tuple(float(z) for z in zbound)
-    if len(zbound) != 2 or not zbound[0] < zbound[1]:
-        raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(zbound)}")
-    band_list = parse_bands(bands)
-    gt, depth = GroundTruth.open(gt_dir), DepthMaps.open(depth_dir)
-    from laptnet_cli.batches.inputs import check_same_dataset
-
-    check_same_dataset(gt, depth)
-    factors = tuple(int(d) for d in depth.manifest["downsample"])
-    tokens = depth.sample_tokens()
-    known = set(gt.tokens)
-    absent = [t for t in tokens if t not in known]
-    if absent:
-        raise LaptnetError(
-            f"{Path(gt_dir) / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}"
-        )
-    dataset = load_dataset(dataroot, version, console, progress)
-    reader = SampleReader(dataset, gt.out, depth.out, gt.classes, factors, depth.preprocessing, gt.grid)
-    grid = gt.grid
-    header = {
-        **stage_header(FORMAT, dataset, None),
-        "grid": {**grid.to_dict(), "zbound": list(zbound)},
-        "downsample": list(factors),
-        "preprocessing": depth.manifest["preprocessing"],
-        "lidar": depth.manifest["lidar"],
-        "gt": str(gt.out),
-        "depth": str(depth.out),
-        "dtype": "uint16-le",
-        "columns": ["sample_token"] + [f"count_{d}" for d in factors],
-    }
-    plan = plan_shards(tokens, shard_size)
-    with lock_output_folder(out, FORMAT, inputs=inputs, overwrite=overwrite):
-        writer = ShardWriter(out, header, ".parquet", plan, overwrite=overwrite)
-        return _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, progress)
+    stage = CoverageStage(depth_dir, gt_dir, zbound, bands)
+    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
+    check_on_error(on_error)
+    check_output_folder(out, FORMAT, "--out", (("--dataroot", dataroot),) + stage.inputs, overwrite)
+    stage.open_inputs()  # after the write rule, before the tables load
+    return run_sharded_stage(stage, dataroot, version, out, workers=workers, shard_size=shard_size,
+                             shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
+                             console=console, on_error=on_error)
 
 
-def _count(writer, plan, reader, gt, factors, grid, zbound, band_list, console, progress) -> dict:
-    """The counting loop of :func:`coverage` (under the folder's lock)."""
-    import pyarrow as pa
-
-    from laptnet_cli.eval.regions import band_masks, band_name
-    from laptnet_cli.runtime import progress_bar
-    from laptnet_cli.shards import fixed_binary_column, string_column
-
-    tokens = [t for keys in plan for t in keys]
-    # (1 + bands, H*W) int64: the whole grid, then each range band. int64, not bool: np.einsum and
-    # matmul on bool operands return a logical "any", not a count (issue 23).
-    regions = np.concatenate([np.ones((1, grid.H, grid.W), bool), band_masks(grid, band_list)])
-    regions = regions.reshape(len(regions), -1).astype(np.int64)
-    sums = {}  # shard id -> (positives (n, 1 + bands), {d: reached (n, 1 + bands)}), int64
-    start = time.perf_counter()
-    done = 0
-    with progress_bar("coverage", console, progress) as bar:
-        task = bar.add_task("coverage", total=len(tokens), rate="")
-        for i in writer.pending():
-            counts = {d: [] for d in factors}
-            sums[i] = zero_sums(len(gt.classes), len(regions), factors)
-            for token in plan[i]:
-                inputs, _, _ = reader.lift_inputs(token)
-                grids = gt.grids(token)
-                for d in factors:
-                    counts[d].append(lifted_counts(inputs, d, grid, zbound).reshape(-1))
-                add_sums(sums[i], np.stack([grids[c] for c in gt.classes]), {d: counts[d][-1] for d in factors},
-                          regions)
-                done += 1
-                bar.update(task, advance=1, rate=f"{done / max(time.perf_counter() - start, 1e-9):.1f} samples/s")
-            table = {"sample_token": string_column(plan[i])}
-            for d in factors:
-                table[f"count_{d}"] = fixed_binary_column(np.stack(counts[d]).astype("<u2"))
-            writer.write_table(i, pa.table(table))
-    # Shards kept from an earlier run: counted again from their files, so the figures (the manifest's
-    # "reached" and the table) always cover every sample of the dataset.
-    for i in range(len(plan)):
-        if i not in sums and (writer.out_dir / writer.shard_name(i)).exists():
-            sums[i] = shard_sums(writer.out_dir / writer.shard_name(i), gt, factors, grid, regions)
-    n_cls, n_reg = len(gt.classes), len(regions)
-    positives = sum((s[0] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64))
-    reached = {d: sum((s[1][d] for s in sums.values()), np.zeros((n_cls, n_reg), np.int64)) for d in factors}
-    manifest = writer.finalize({"reached": reached_manifest(gt.classes, factors, positives, reached)})
-    names = ["all"] + [band_name(b) for b in band_list]
-    fractions = {
-        d: {
-            c: {
-                names[k]: (int(reached[d][j, k]) / int(positives[j, k]) if positives[j, k] else None)
-                for k in range(len(names))
-            }
-            for j, c in enumerate(gt.classes)
-        }
-        for d in factors
-    }
-    summary = {
-        "samples": len(tokens),
-        "counted": sum(len(plan[i]) for i in sums),
-        "computed": done,
-        "manifest": str(manifest) if manifest else None,
-        "wrote_manifest": bool(manifest) and writer.wrote_manifest,
-        "out": str(writer.out_dir),
-        "fractions": fractions,
-        "seconds": time.perf_counter() - start,
-    }
-    if progress:
-        _print(summary, names, console)
-    return summary
-
-
-def _print(summary, names, console) -> None:
+def print_table(summary, console) -> None:
+    """Per factor and class, the GT cells reached over all GT cells, whole grid and range bands."""
     from rich.table import Table
 
     if summary["counted"]:
         table = Table(title=f"GT cells reached by at least one lifted feature ({summary['counted']} samples)")
         table.add_column("factor")
         table.add_column("class")
-        for name in names:
+        for name in summary["regions"]:
             table.add_column(name, justify="right")
         for d, per_class in summary["fractions"].items():
             for c, values in per_class.items():
                 table.add_row(str(d), c, *["-" if v is None else f"{100 * v:.1f} %" for v in values.values()])
         console.print(table)
-    console.print(
-        f"{summary['samples']} samples, {summary['computed']} computed in {summary['seconds']:.1f} s"
-        + (f"; wrote {summary['manifest']}" if summary["wrote_manifest"] else
-           f"; {summary['out']} was already finished, nothing written" if summary["manifest"] else "")
-    )

@@ -5,7 +5,7 @@ order and CAMERA_CHANNELS order: ``sample_token``, ``camera``, ``n_points``, and
 ``depth_<d>``: the float16 (fH/d, fW/d) map, row-major, little-endian ``binary``::
 
     depth = DepthMaps.open("out/depth", preprocessing=prep)   # refuses another preprocessing
-    for s in depth:                                           # DepthSample(sample_token, maps, n_points)
+    for token, s in depth:                                    # DepthSample(token, maps, n_points)
         s.maps[16]                                            # (6, fH/16, fW/16) float32
 """
 
@@ -20,6 +20,7 @@ from laptnet_cli.conventions import CAMERA_CHANNELS
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.preprocessing import ImagePreprocessing, check_factors
 from laptnet_cli.shards import (
+    ShardedReader,
     fixed_binary_column,
     fixed_binary_values,
     int64_column,
@@ -70,34 +71,37 @@ def shard_table(tokens, maps_per_sample, n_points_per_sample, factors, cameras):
 class DepthSample:
     """The depth maps of one sample: ``maps[d]`` is (cameras, fH/d, fW/d), cameras in manifest order."""
 
-    sample_token: str
+    token: str
     maps: dict
     n_points: np.ndarray
 
 
-class DepthMaps:
+class DepthMaps(ShardedReader):
     """Reader of a ``precompute-depth`` folder, checked against the caller's preprocessing.
 
     ``DepthMaps.open(out, preprocessing=prep)`` refuses (LaptnetError) a folder whose recorded
-    preprocessing differs from ``prep``; iterate for samples in GT order, shard by shard (one shard
-    in memory at a time), or ``get(token)`` for one sample.
+    preprocessing differs from ``prep``; iterate for ``(token, DepthSample)`` in GT order, shard by
+    shard (one shard in memory at a time), or ``get(token)`` for one sample (the vocabulary of
+    :class:`~laptnet_cli.shards.ShardedReader`).
     """
 
-    def __init__(self, out, manifest: dict, factors, dtype):
-        self.out = Path(out)
-        self.manifest = manifest
+    FORMATS = (FORMAT,)
+    WHAT = "depth maps"
+
+    def __init__(self, out, manifest: dict, factors=None, dtype=np.float32):
+        super().__init__(out, manifest)
         self.preprocessing = _recorded_preprocessing(self.out, manifest)
         self.cameras = tuple(manifest["cameras"])
-        self.factors = tuple(factors)
+        self.rows_per_sample = len(self.cameras)
+        self.factors = tuple(int(d) for d in manifest["downsample"]) if factors is None else tuple(factors)
         self.dtype = np.dtype(dtype)
-        self._index = None
-        self._cached = (None, None)
 
     @classmethod
-    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = True) -> DepthMaps:
+    def open(cls, out, preprocessing=None, factors=None, dtype=np.float32, verify: bool = True,
+             expected_format: str | None = None) -> DepthMaps:
         """Open a finished folder: read the manifest, compare its preprocessing with ``preprocessing``
         (when given) and (by default) check every shard's sha256. ``factors`` None: all recorded."""
-        manifest = read_manifest(out, FORMAT)
+        manifest = read_manifest(out, cls.format_name(expected_format))
         where = Path(out) / "manifest.json"
         for key in ("preprocessing", "downsample", "cameras", "dtype"):
             if key not in manifest:
@@ -128,21 +132,19 @@ class DepthMaps:
             verify_shards(out, manifest)
         return cls(out, manifest, factors, dtype)
 
-    def __len__(self) -> int:
-        return int(self.manifest["rows"]) // len(self.cameras)
-
     def shape(self, factor: int) -> tuple[int, int, int]:
         f_h, f_w = self.preprocessing.final_dim
         return (len(self.cameras), f_h // factor, f_w // factor)
 
-    def _read_shard(self, k: int) -> list:
-        shard = self.manifest["shards"][k]
-        path = self.out / shard["file"]
+    def _shard_tokens(self, k: int) -> list:
+        return read_parquet_columns(self._path(k), ["sample_token"]).column("sample_token").to_pylist()[
+            :: len(self.cameras)]
+
+    def _load(self, k: int) -> tuple:
+        path = self._path(k)
         columns = ["sample_token", "camera", "n_points"] + [f"depth_{d}" for d in self.factors]
         table = read_parquet_columns(path, columns)
         n_cams = len(self.cameras)
-        if table.num_rows != shard["rows"] or table.num_rows % n_cams:
-            raise LaptnetError(f"{path}: {table.num_rows} rows, the manifest says {shard['rows']}")
         tokens = table.column("sample_token").to_pylist()[::n_cams]
         cams = table.column("camera").to_pylist()
         if cams != list(self.cameras) * len(tokens):
@@ -154,37 +156,11 @@ class DepthMaps:
             .reshape((-1,) + self.shape(d))
             for d in self.factors
         }
-        return [
-            DepthSample(tok, {d: maps[d][i] for d in self.factors}, counts[i]) for i, tok in enumerate(tokens)
-        ]
+        return tokens, [DepthSample(tok, {d: maps[d][i] for d in self.factors}, counts[i]) for i, tok in
+                        enumerate(tokens)]
 
-    def _shard(self, k: int) -> list:
-        if self._cached[0] != k:
-            self._cached = (k, self._read_shard(k))
-        return self._cached[1]
-
-    def __iter__(self):
-        for k in range(len(self.manifest["shards"])):
-            yield from self._read_shard(k)
-
-    def sample_tokens(self) -> list:
-        """All sample tokens in row order (reads only the token column of each shard)."""
-        return [tok for k in range(len(self.manifest["shards"])) for tok in self._tokens_of(k)]
-
-    def _tokens_of(self, k: int) -> list:
-        path = self.out / self.manifest["shards"][k]["file"]
-        return read_parquet_columns(path, ["sample_token"]).column("sample_token").to_pylist()[:: len(self.cameras)]
-
-    def get(self, sample_token: str) -> DepthSample:
-        """The maps of one sample; its shard is read (and kept) whole."""
-        if self._index is None:
-            self._index = {
-                tok: (k, i) for k in range(len(self.manifest["shards"])) for i, tok in enumerate(self._tokens_of(k))
-            }
-        if sample_token not in self._index:
-            raise LaptnetError(f"{self.out}: no depth maps for sample {sample_token}")
-        k, i = self._index[sample_token]
-        return self._shard(k)[i]
+    def _row(self, samples: list, r: int) -> DepthSample:
+        return samples[r]
 
 
 def _recorded_preprocessing(out, manifest):

@@ -1,4 +1,5 @@
-"""What a model predicts for a batch or a sample: the one forward pass eval, viz and validation share."""
+"""What a model predicts for a batch or a sample: the one forward pass eval, viz and validation share, and
+eval's pass of one checkpoint over its samples (:func:`count_checkpoint`)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ class Predictor:
 
     def __init__(self, ckpt: dict, dataset, gt, depth, device):
         from laptnet_cli.batches.reader import SampleReader
-        from laptnet_cli.train.checkpoint import model_from_checkpoint
+        from laptnet_cli.checkpoint import model_from_checkpoint
 
         self.classes = list(ckpt["classes"])
         self.factors = tuple(int(d) for d in ckpt["downsample"])
@@ -32,3 +33,59 @@ class Predictor:
         with torch.no_grad():
             logits = forward(self.model, batch, self.factors)[0].float().cpu().numpy()
         return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
+
+
+def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console):
+    """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`):
+    the :class:`~laptnet_cli.eval.metrics.IoUCounts` of every (condition, region) row, regions being the whole
+    grid then the range bands; predictions are written as they come (``--save-predictions``). A sample whose
+    images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``."""
+    import numpy as np
+    import torch
+
+    from laptnet_cli.batches.collate import batch_problems, collate_eval, to_device
+    from laptnet_cli.batches.reader import EvalSamples, SampleReader
+    from laptnet_cli.checkpoint import model_from_checkpoint
+    from laptnet_cli.device import autocast, default_loader_workers, loader_options, resolve_precision
+    from laptnet_cli.eval.metrics import IoUCounts
+    from laptnet_cli.eval.predictions import PredictionWriter
+    from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.runtime import progress_bar
+
+    gt, depth = inp.gt, inp.depth
+    classes = tuple(ckpt["classes"])
+    prec = resolve_precision(opts.precision, dev)
+    model = model_from_checkpoint(ckpt, dev)
+    factors = tuple(int(d) for d in ckpt["downsample"])
+    reader = SampleReader(inp.dataset, gt.out, depth.out, classes, factors, depth.preprocessing, gt.grid)
+    masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
+    regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
+    counts = IoUCounts(len(inp.conditions), len(regions), len(classes))
+    preds_writer = PredictionWriter(opts.save_predictions, len(inp.ckpts), k, ckpt, path, gt, inp.conditions,
+                                    inp.samples, inp.dataset, opts.split)
+    workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
+    loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
+                                         batch_size=opts.batch_size, shuffle=False, collate_fn=collate_eval,
+                                         **loader_options(workers, dev))
+    with progress_bar(f"eval {path.name}", console, opts.progress) as bar, torch.no_grad():
+        task = bar.add_task("eval", total=len(inp.samples), rate="")
+        for batch in loader:
+            problems = batch_problems(batch)
+            for entry in problems:
+                if not dropped[entry["index"]]:
+                    dropped[entry["index"]] = True
+                    inp.skipped.append({"sample_token": entry["sample_token"], "reason": entry["reason"]})
+            preds_writer.skip([entry["index"] for entry in problems])
+            bar.update(task, advance=len(problems))
+            if "target" not in batch:
+                continue
+            idx = batch["index"].numpy()
+            batch = to_device(batch, dev, True)
+            with autocast(dev, prec):
+                logits = forward(model, batch, factors)
+            pred = logits.float() > 0  # (B, n, H, W)
+            counts.add(pred, batch["target"] > 0.5, inp.member[idx].astype(np.int64), regions)
+            preds_writer.add(idx, pred.cpu().numpy())
+            bar.update(task, advance=len(idx))
+    preds_writer.finish()
+    return counts

@@ -30,9 +30,7 @@ def parse_bands(text: str | None) -> list:
 
 def band_masks(grid, bands) -> np.ndarray:
     """bool (n_bands, H, W): cells whose centre's distance from the ego lies in [lo, hi)."""
-    (xmin, _, dx), (ymin, _, dy) = grid.xbound, grid.ybound
-    x = xmin + (np.arange(grid.H) + 0.5) * dx
-    y = ymin + (np.arange(grid.W) + 0.5) * dy
+    x, y = grid.cell_centres()
     dist = np.hypot(x[:, None], y[None, :])
     return np.stack([(dist >= lo) & (dist < hi) for lo, hi in bands]) if bands else np.zeros((0, grid.H, grid.W), bool)
 

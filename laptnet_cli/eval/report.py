@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -13,54 +12,81 @@ from laptnet_cli.eval.regions import band_name
 FORMAT = "laptnet-eval"
 
 
-@dataclass
-class Row:
-    """The counts of one (checkpoint, condition) row: (n_classes,) and per band (n_bands, n_classes)."""
-
-    checkpoint: str
-    model: str
-    condition: str
-    classes: tuple
-    intersection: np.ndarray
-    union: np.ndarray
-    band_intersection: np.ndarray
-    band_union: np.ndarray
-    samples: int = 0
-    scenes: frozenset = frozenset()
-
-    def classes_dict(self, inter=None, union=None) -> dict:
-        inter = self.intersection if inter is None else inter
-        union = self.union if union is None else union
-        return {
-            name: {"intersection": int(i), "union": int(u), "iou": (int(i) / int(u) if u else None)}
-            for name, i, u in zip(self.classes, inter.tolist(), union.tolist(), strict=True)
-        }
-
-
-def repeat_per_condition(ckpts, times):
-    for _, ckpt in ckpts:
-        for _ in range(times):
-            yield ckpt
-
-
-def row_json(row: Row, bands, ckpt) -> dict:
-    out = {
-        "checkpoint": row.checkpoint,
-        "model": row.model,
-        "condition": row.condition,
-        "scenes": len(row.scenes),
-        "samples": row.samples,
-        "step": int(ckpt["step"]),
-        "encoder": ckpt["model_config"].get("encoder"),
-        "downsample": list(ckpt["downsample"]),
-        "classes": row.classes_dict(),
+def classes_json(classes, counts, row: int, region: int) -> dict:
+    """``{class: {"intersection", "union", "iou"}}`` of one (row, region) of an IoUCounts (spec §7)."""
+    inter, union = counts.inter[row, region].tolist(), counts.union[row, region].tolist()
+    return {
+        name: {"intersection": int(i), "union": int(u), "iou": (int(i) / int(u) if u else None)}
+        for name, i, u in zip(classes, inter, union, strict=True)
     }
-    if bands:
-        out["bands"] = {
-            band_name(b): row.classes_dict(row.band_intersection[k], row.band_union[k]) for k, b in enumerate(bands)
-        }
-    return out
 
+
+def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
+    """(samples, scenes) per row from each sample's scene name and the bool (samples, rows) it counts in."""
+    samples = [int(n) for n in in_rows.sum(axis=0)]
+    scenes = [len({s for s, m in zip(scene_names, in_rows[:, r], strict=True) if m}) for r in range(in_rows.shape[1])]
+    return samples, scenes
+
+
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands) -> list:
+    """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
+    "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
+    "classes" and "bands" from ``counts`` (rows: the conditions; regions: the whole grid, then the bands).
+    ``sizes``: the (samples, scenes) of :func:`row_sizes`."""
+    samples, scenes = sizes
+    rows = []
+    for r, condition in enumerate(conditions):
+        row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
+               "classes": classes_json(classes, counts, r, 0)}
+        if bands:
+            row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1) for k, b in enumerate(bands)}
+        rows.append(row)
+    return rows
+
+
+def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
+    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells."""
+    return {
+        condition: {name: (int(counts.positives[r, 0, j]) / (samples[r] * cells) if samples[r] else None)
+                    for j, name in enumerate(classes)}
+        for r, condition in enumerate(conditions)
+    }
+
+
+def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None) -> dict:
+    """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
+    bands, rows and all-positive reference; ``skipped`` only when a sample was."""
+    from laptnet_cli import __version__
+
+    result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
+              "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if skipped:  # only then: a report without errors keeps its keys
+        result["skipped"] = skipped
+    return result
+
+
+def check_report_files(report, csv_path, inputs) -> None:
+    """``--report`` and ``--csv`` through the write rule (spec §8), before anything is computed: they replace
+    only a report/CSV laptnet wrote and are none of the ``inputs`` ((option, path) pairs), nor each other."""
+    from laptnet_cli.outputs import check_output_file
+
+    written = tuple(inputs)
+    for option, target, kind in (("--report", report, FORMAT), ("--csv", csv_path, "laptnet-eval-csv")):
+        if target is not None:
+            check_output_file(target, kind, option, written)
+            written = (*written, (option, target))
+
+
+def write_report(result: dict, report=None, csv_path=None) -> None:
+    """Write the JSON report and the CSV asked for (each atomically)."""
+    if report:
+        import json
+
+        from laptnet_cli.shards import atomic_write_bytes
+
+        atomic_write_bytes(Path(report), (json.dumps(result, indent=2) + "\n").encode())
+    if csv_path:
+        write_csv(csv_path, result)
 
 
 def write_csv(path, result: dict) -> None:

@@ -5,6 +5,6 @@ frame), ``format`` (the shards, their writer and the reader :class:`GroundTruth`
 predictions), ``stage`` (the command).
 """
 
-from laptnet_cli.gt.format import GroundTruth, GTSample, unpack_grids
+from laptnet_cli.gt.format import GroundTruth, unpack_grids
 
-__all__ = ["GroundTruth", "GTSample", "unpack_grids"]
+__all__ = ["GroundTruth", "unpack_grids"]

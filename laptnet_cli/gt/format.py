@@ -9,17 +9,18 @@ the reading side :class:`GroundTruth`::
 
     gt = GroundTruth.open("out/gt")          # LaptnetError if unfinished, corrupt or not a GT folder
     gt.classes, gt.grid, len(gt), gt.tokens
-    grids = gt.grids(token)                   # {class: bool (H, W)}
-    for sample in gt:                         # GTSample(token, meta, grids), in row order
+    grids = gt.get(token)                     # {class: bool (H, W)} (also gt.grids(token)); gt.meta(token)
+    for token, grids in gt:                   # in row order
         ...
     pred = GroundTruth.open("out/pred", expected_format=PRED_FORMAT)
 
-Iteration streams shard by shard; at most one shard is held in memory.
+Iteration streams shard by shard; at most one shard is held in memory. The vocabulary (open,
+tokens, get, iteration, problems) is :class:`laptnet_cli.shards.ShardedReader`'s, as for depth
+and coverage.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +28,13 @@ import numpy as np
 from laptnet_cli.conventions import RASTER_RULES, GridConfig
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.shards import (
+    ShardedReader,
     fixed_binary_column,
     fixed_binary_values,
     int64_column,
-    read_manifest,
     read_parquet_columns,
     stage_header,
     string_column,
-    verify_shards,
 )
 
 GT_FORMAT = "laptnet-gt"
@@ -220,22 +220,15 @@ def shard_positives(path, classes, nbytes: int) -> np.ndarray:
     return np.array([int(packed_positives(packed[name]).sum()) for name in classes], dtype=np.int64)
 
 
-@dataclass(frozen=True)
-class GTSample:
-    """One row: its token, metadata columns and decoded grids."""
+class GroundTruth(ShardedReader):
+    """A finished gen-gt (or predictions) output folder, verified on open (the vocabulary of
+    :class:`~laptnet_cli.shards.ShardedReader`; ``get(token)`` / ``grids(token)``: ``{class: bool (H, W)}``)."""
 
-    token: str
-    meta: dict
-    grids: dict
-
-
-class GroundTruth:
-    """A finished gen-gt (or predictions) output folder, verified on open."""
+    FORMATS = FORMATS
+    WHAT = "grids"
 
     def __init__(self, out, manifest: dict):
-        self.out = Path(out)
-        self.manifest = manifest
-        self.format = manifest.get("format", GT_FORMAT)
+        super().__init__(out, manifest)
         where = self.out / "manifest.json"
         self.grid = GridConfig.from_dict(manifest.get("grid"), str(where))
         classes = manifest.get("classes")
@@ -255,11 +248,6 @@ class GroundTruth:
                                f"{PACKING})")
         self.H, self.W = self.grid.H, self.grid.W
         self.nbytes = packed_bytes(self.grid)
-        self.files = [self.out / s["file"] for s in manifest["shards"]]
-        self._rows = [int(s["rows"]) for s in manifest["shards"]]
-        self._index = None  # token -> (shard, row), built on first use
-        self._tokens = None
-        self._cached = (None, None)  # (shard number, read_shard result)
 
     @classmethod
     def open(cls, out, verify: bool = True, expected_format: str = GT_FORMAT) -> GroundTruth:
@@ -267,75 +255,30 @@ class GroundTruth:
 
         ``expected_format``: :data:`GT_FORMAT` (gen-gt) or :data:`PRED_FORMAT` (eval's predictions).
         """
-        _check_format_name(expected_format)
-        manifest = read_manifest(out, expected_format)
-        if verify:
-            verify_shards(out, manifest)
-        return cls(out, manifest)
+        return super().open(out, verify, expected_format)
 
-    def __len__(self) -> int:
-        return sum(self._rows)
+    def _shard_tokens(self, k: int) -> list:
+        return read_shard(self._path(k), self.classes, self.nbytes, columns=["sample_token"])["meta"]["sample_token"]
 
-    def _build_index(self) -> None:
-        tokens, index = [], {}
-        for k, path in enumerate(self.files):
-            shard_tokens = read_shard(path, self.classes, self.nbytes, columns=["sample_token"])["meta"]["sample_token"]
-            if len(shard_tokens) != self._rows[k]:
-                raise LaptnetError(f"{path}: holds {len(shard_tokens)} rows, the manifest says {self._rows[k]}")
-            for r, token in enumerate(shard_tokens):
-                index[token] = (k, r)
-            tokens.extend(shard_tokens)
-        self._tokens, self._index = tokens, index
+    def _load(self, k: int) -> tuple:
+        shard = read_shard(self._path(k), self.classes, self.nbytes)
+        return shard["meta"]["sample_token"], shard
 
-    @property
-    def tokens(self) -> list:
-        """Sample tokens in row order (scene name, then timestamp)."""
-        if self._tokens is None:
-            self._build_index()
-        return list(self._tokens)
-
-    def __contains__(self, token) -> bool:
-        if self._index is None:
-            self._build_index()
-        return token in self._index
-
-    def _shard(self, k: int) -> dict:
-        if self._cached[0] != k:
-            shard = read_shard(self.files[k], self.classes, self.nbytes)
-            rows = len(shard["meta"]["sample_token"])
-            if rows != self._rows[k]:
-                raise LaptnetError(f"{self.files[k]}: holds {rows} rows, the manifest says {self._rows[k]}")
-            self._cached = (k, shard)
-        return self._cached[1]
-
-    def _locate(self, token: str) -> tuple:
-        if self._index is None:
-            self._build_index()
-        try:
-            return self._index[token]
-        except KeyError:
-            raise LaptnetError(f"{self.out}: no sample {token}") from None
+    def _row(self, shard: dict, r: int) -> dict:
+        return {name: unpack_grids(shard["packed"][name][r : r + 1], self.H, self.W)[0] for name in self.classes}
 
     def grids(self, token: str) -> dict:
-        """``{class: bool (H, W)}`` of one sample (grid[i, j]: i forward, j left)."""
-        k, r = self._locate(token)
-        packed = self._shard(k)["packed"]
-        return {name: unpack_grids(packed[name][r : r + 1], self.H, self.W)[0] for name in self.classes}
+        """``{class: bool (H, W)}`` of one sample (grid[i, j]: i forward, j left): :meth:`get`."""
+        return self.get(token)
 
     def meta(self, token: str) -> dict:
         """The metadata columns of one sample (scene, location, timestamp, split, ...)."""
         k, r = self._locate(token)
-        meta = self._shard(k)["meta"]
+        meta = self._shard(k)[1]["meta"]
         return {name: (int(meta[name][r]) if name == "timestamp" else meta[name][r]) for name in META_COLUMNS}
 
     def iter_shards(self):
         """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order."""
-        for k in range(len(self.files)):
-            shard = self._shard(k)
+        for k in range(len(self.manifest["shards"])):
+            shard = self._read(k)[1]
             yield shard["meta"], {name: unpack_grids(shard["packed"][name], self.H, self.W) for name in self.classes}
-
-    def __iter__(self):
-        for meta, grids in self.iter_shards():
-            for r, token in enumerate(meta["sample_token"]):
-                row = {name: (int(meta[name][r]) if name == "timestamp" else meta[name][r]) for name in META_COLUMNS}
-                yield GTSample(token, row, {name: grids[name][r] for name in self.classes})

@@ -29,9 +29,7 @@ _MULTI_TYPES = (4, 5, 6, 7)  # MultiPoint, MultiLineString, MultiPolygon, Geomet
 
 def cell_centres(grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
     """Cell-centre coordinates ``(xs (H,), ys (W,))`` in the grid frame, float64 (spec §2)."""
-    x0, _, dx = grid.xbound
-    y0, _, dy = grid.ybound
-    return x0 + (np.arange(grid.H) + 0.5) * dx, y0 + (np.arange(grid.W) + 0.5) * dy
+    return grid.cell_centres()
 
 
 def flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from laptnet_cli.model.encoder import ModelError, Up, _init_convs, resnet_layer
+from laptnet_cli.model.encoder import ModelError, Up, init_convs, resnet_layer
 
 
 class BevDecoder(nn.Module):
@@ -34,7 +34,7 @@ class BevDecoder(nn.Module):
             nn.ReLU(inplace=True),
             nn.Conv2d(2 * w, n_classes, 1),
         )
-        _init_convs(self, zero_init_residual=True)
+        init_convs(self, zero_init_residual=True)
 
     def forward(self, bev: Tensor) -> Tensor:
         H, W = bev.shape[-2:]

@@ -152,7 +152,7 @@ class EfficientNetB0Trunk(nn.Module):
                 cin, block_id = cout, block_id + 1
             layers.append(nn.Sequential(*stage))
         self.features = nn.Sequential(*layers)
-        _init_convs(self)
+        init_convs(self)
 
     def forward(self, x: Tensor) -> dict[int, Tensor]:
         taps = {index: factor for factor, index in self.TAPS.items()}
@@ -205,7 +205,7 @@ class ResNet18Trunk(nn.Module):
         self.layer3 = resnet_layer(2 * w, 4 * w, 2)
         self.layer4 = resnet_layer(4 * w, 8 * w, 2)
         self.channels = {4: w, 8: 2 * w, 16: 4 * w, 32: 8 * w}
-        _init_convs(self)
+        init_convs(self)
 
     def forward(self, x: Tensor) -> dict[int, Tensor]:
         x = F.relu(self.bn1(self.conv1(x)), inplace=True)  # (B, w, H/2, W/2)
@@ -216,7 +216,7 @@ class ResNet18Trunk(nn.Module):
         return {4: x4, 8: x8, 16: x16, 32: x32}
 
 
-def _init_convs(module: nn.Module, zero_init_residual: bool = False) -> None:
+def init_convs(module: nn.Module, zero_init_residual: bool = False) -> None:
     """He init (fan_out) for convs, BN at identity; optionally each block's last BN at 0 so that
     every residual block starts as the identity (LSS's BEV trunk does this)."""
     for m in module.modules():
@@ -302,7 +302,7 @@ class CameraEncoder(nn.Module):
             if d in factors:
                 self.out[str(d)] = nn.Conv2d(width, out_channels, 1)
             deep = width
-        _init_convs(self.up)
+        init_convs(self.up)
 
     def forward(self, images: Tensor) -> dict[int, Tensor]:
         fH, fW = images.shape[-2:]

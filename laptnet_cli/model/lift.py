@@ -30,9 +30,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from laptnet_cli.conventions import DEFAULT_ZBOUND
+
 #: LSS depth bins: (min, max, step) in metres -> depths 4, 5, ..., 44 (41 bins, as ``arange``).
 DEFAULT_DEPTH_BINS = (4.0, 45.0, 1.0)
-DEFAULT_ZBOUND = (-10.0, 10.0)
 
 
 @dataclass(frozen=True)

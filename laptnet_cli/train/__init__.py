@@ -1,2 +1,3 @@
 """(7) ``laptnet train`` only: stage.py (the command: options, resume, the run folder's lock),
-loop.py (steps, validation, checkpoints), checkpoint.py (spec §7), config.py (TrainConfig)."""
+state.py (TrainState, RunContext), loop.py (steps, validation, checkpoints), config.py
+(TrainConfig), run_folder.py (the names of RUN/)."""

@@ -10,7 +10,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from laptnet_cli.conventions import DEFAULT_CLASSES
+from laptnet_cli.conventions import DEFAULT_CLASSES, DEFAULT_ZBOUND
 from laptnet_cli.errors import LaptnetError
 
 MODELS = ("laptnet", "lss")
@@ -32,7 +32,7 @@ class TrainConfig:
     channels: int = 64
     encoder_width: int = 64
     decoder_width: int = 64
-    zbound: tuple = (-10.0, 10.0)
+    zbound: tuple = DEFAULT_ZBOUND
     steps: int | None = None
     epochs: int | None = None
     batch_size: int = 4

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from contextlib import contextmanager
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,17 +14,20 @@ from laptnet_cli.device import Dist, autocast
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.predict import forward
 
+if TYPE_CHECKING:
+    from laptnet_cli.train.state import RunContext, TrainState
+
 
 def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: Dist, channels_last: bool,
                  skipped: list | None = None):
-    """IoUAccumulator over a loader of EvalSamples (each rank its share, summed across ranks).
-    Samples the loader skipped (``--on-error skip``) are appended to ``skipped``."""
+    """(IoUCounts of one row and region, samples counted) over a loader of EvalSamples (each rank its
+    share, summed across ranks). Samples the loader skipped (``--on-error skip``) are appended to ``skipped``."""
     import torch
 
     from laptnet_cli.batches.collate import batch_problems
-    from laptnet_cli.eval.metrics import IoUAccumulator
+    from laptnet_cli.eval.metrics import IoUCounts, reduce_sum
 
-    acc = IoUAccumulator(classes)
+    counts, samples = IoUCounts(1, 1, len(classes)), 0
     was_training = model.training
     model.eval()
     with torch.no_grad():
@@ -39,124 +41,157 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
             batch = to_device(batch, device, channels_last)
             with autocast(device, precision):
                 logits = forward(model, batch, factors)
-            acc.update(logits.float(), batch["target"])
+            counts.add(logits.float() > 0, batch["target"] > 0.5)
+            samples += int(batch["target"].shape[0])
     model.train(was_training)
     if dist.world > 1:
-        import torch.distributed as tdist
-
-        counts = torch.tensor(np.concatenate([acc.intersection, acc.union, [acc.samples]]), dtype=torch.int64)
-        tdist.all_reduce(counts)
-        n = len(classes)
-        merged = IoUAccumulator(classes)
-        merged.add_counts(counts[:n].numpy(), counts[n : 2 * n].numpy(), int(counts[-1]))
-        return merged
-    return acc
+        counts.all_reduce()
+        samples = int(reduce_sum([samples])[0])
+    return counts, samples
 
 
-def run_steps(net, model, optimizer, scaler, loss_fn, train_loader, val_loader, cfg, mcfg, inputs, order, dist,
-                 device, precision, channels_last, start_step, total_steps, best, out, console, show) -> dict:
-    """The loop of :func:`train`: steps, validation, checkpoints, skipped-sample records."""
+def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> dict:
+    """The loop of :func:`laptnet_cli.train.stage.train`: steps from ``state.step`` to
+    ``run.total_steps``, validation and checkpoints every ``--val-every``, skipped-sample records."""
     import torch
 
-    from laptnet_cli.batches.collate import batch_problems
-    from laptnet_cli.batches.order import STOCHASTIC_DEPTH_STREAM, VAL_LOADER_STREAM, torch_seed
     from laptnet_cli.model import set_stochastic_generator
     from laptnet_cli.runtime import progress_bar
 
-    net.train()
+    state.net.train()
     # The model's random draws (EfficientNet's stochastic depth) come from this generator, seeded
     # from (seed, step) before every step: a resumed run draws exactly what an uninterrupted one did.
-    draws = torch.Generator(device=device)
-    set_stochastic_generator(model, draws)
-    where = {"step": start_step, "saved": start_step or None}  # for the message of a stop (_stop_says)
-    losses, window_start, window_samples = [], time.perf_counter(), 0
-    step = start_step
-    last_val = None
-    skipped_all = list(inputs.skipped) if start_step == 0 else []
-    pending_skips = [{"step": 0, **entry} for entry in skipped_all]
-    with _stop_says(where, console, dist.main), progress_bar("train", console, show) as bar:
-        task = bar.add_task("train", total=total_steps, completed=start_step, rate="")
+    draws = torch.Generator(device=run.device)
+    set_stochastic_generator(state.model, draws)
+    where = {"step": state.step, "saved": state.step or None}  # for the message of a stop (_stop_says)
+    tally = _Tally.begin(run, state.step)
+    with _stop_says(where, run.console, run.dist.main), progress_bar("train", run.console, run.show) as bar:
+        task = bar.add_task("train", total=run.total_steps, completed=state.step, rate="")
         for batch in train_loader:
-            problems = batch_problems(batch)
-            pending_skips += [{"step": step + 1, "split": cfg.split, **entry} for entry in problems]
-            skipped_all += problems
-            batch = to_device(batch, device, channels_last)
-            draws.manual_seed(torch_seed(cfg.seed, step + 1, dist.rank, STOCHASTIC_DEPTH_STREAM))
-            with autocast(device, precision):
-                logits = forward(net, batch, cfg.downsample)
-                loss = loss_fn(logits.float(), batch["target"])
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            step += 1
-            where["step"] = step
-            value = float(loss.detach())
+            value, samples = _train_step(state, run, batch, draws, tally)
+            where["step"] = state.step
             if not np.isfinite(value):
-                raise LaptnetError(f"training diverged at step {step}: loss is {value} (lower --lr?)")
-            losses.append(value)
-            window_samples += batch["target"].shape[0] * dist.world
-            rate = window_samples / max(time.perf_counter() - window_start, 1e-9)
-            bar.update(task, completed=step, rate=f"loss {value:.4f}  {rate:.2f} samples/s")
-            if step % cfg.val_every == 0 or step == total_steps:
-                line = {
-                    "step": step,
-                    "epoch": step / order.steps_per_epoch,
-                    "loss": float(np.mean(losses)),
-                    "samples_per_second": rate,
-                }
-                if val_loader is not None:
-                    val_skipped = []
-                    val_loader.generator.manual_seed(torch_seed(cfg.seed, step, dist.rank, VAL_LOADER_STREAM))
-                    acc = evaluate_iou(
-                        net, val_loader, device, precision, cfg.downsample, cfg.classes, dist, channels_last,
-                        val_skipped,
-                    )
-                    line.update(iou=acc.iou(), mean_iou=acc.mean_iou(), val_samples=acc.samples)
-                    pending_skips += [{"step": step, "split": cfg.val_split, "sample_token": e["sample_token"],
-                                       "reason": e["reason"]} for e in val_skipped]
-                    skipped_all += val_skipped
-                    last_val = line
-                    if acc.mean_iou() is not None and (best["mean_iou"] is None or acc.mean_iou() > best["mean_iou"]):
-                        best = {"step": step, "mean_iou": acc.mean_iou()}
-                if pending_skips:
-                    line["skipped"] = len(pending_skips)
-                from laptnet_cli.train.checkpoint import check_finite_weights
+                raise LaptnetError(f"training diverged at step {state.step}: loss is {value} (lower --lr?)")
+            rate = tally.add(value, samples * run.dist.world)
+            bar.update(task, completed=state.step, rate=f"loss {value:.4f}  {rate:.2f} samples/s")
+            if state.step % run.cfg.val_every == 0 or state.step == run.total_steps:
+                _checkpoint(state, run, val_loader, tally, where, bar)
+                tally.new_window()
+    if run.dist.world > 1:
+        _record_rank_weights(state.model, run)
+    _say_skipped(run, tally.skipped)
+    return run.summary(state.step, state.best, state.last_val, tally.skipped)
 
-                check_finite_weights(model, step, out)  # every rank (same weights): no checkpoint of inf/NaN weights
-                if dist.main:
-                    payload = _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line)
-                    from laptnet_cli.train.checkpoint import save_checkpoint
 
-                    _append_lines(out / "skipped.jsonl", pending_skips)  # before the checkpoint that covers them
-                    if best["step"] == step or not (out / "best.pt").exists():
-                        save_checkpoint(out / "best.pt", payload)
-                    save_checkpoint(out / "last.pt", payload)
-                    where["saved"] = step
-                    _append_lines(out / "metrics.jsonl", [line])
-                    if show:
-                        bar.console.print(_line_text(line))
-                pending_skips = []
-                losses, window_start, window_samples = [], time.perf_counter(), 0
-    if dist.world > 1:
-        _record_rank_weights(model, dist, out)
-    if show and skipped_all:
-        distinct = sorted({e["sample_token"]: e["reason"] for e in skipped_all}.items())
-        console.print(f"skipped {len(skipped_all)} sample load(s), {len(distinct)} distinct sample(s), after data "
-                      f"errors (--on-error skip; one line each in {out / 'skipped.jsonl'}):")
-        for token, reason in distinct[:10]:
-            console.print(f"  {token}: {reason}", markup=False, highlight=False)
-    return {
-        "out": str(out),
-        "steps": step,
-        "best": best,
-        "last": last_val,
-        "precision": precision,
-        "device": str(device),
-        "skipped": skipped_all,
+class _Tally:
+    """The loop's running records: skipped samples (all of this run, and those not yet written to
+    RUN/skipped.jsonl) and the losses and samples/s of the window since the last checkpoint."""
+
+    def __init__(self, skipped: list, pending: list):
+        self.skipped, self.pending = skipped, pending
+        self.new_window()
+
+    @classmethod
+    def begin(cls, run: RunContext, start_step: int) -> _Tally:
+        """A run from step 0 starts with the samples open_inputs left out; a resumed one wrote them."""
+        skipped = list(run.inputs.skipped) if start_step == 0 else []
+        return cls(skipped, [{"step": 0, **entry} for entry in skipped])
+
+    def new_window(self) -> None:
+        self.losses, self.window_start, self.window_samples, self.rate = [], time.perf_counter(), 0, 0.0
+
+    def add(self, loss: float, samples: int) -> float:
+        """One step's loss and samples (all ranks); returns the window's samples/s."""
+        self.losses.append(loss)
+        self.window_samples += samples
+        self.rate = self.window_samples / max(time.perf_counter() - self.window_start, 1e-9)
+        return self.rate
+
+    def skips(self, problems: list, **fields) -> None:
+        self.pending += [{**fields, **entry} for entry in problems]
+        self.skipped += problems
+
+
+def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _Tally) -> tuple[float, int]:
+    """One optimiser step on ``batch``; returns (its loss, its samples)."""
+    import torch
+
+    from laptnet_cli.batches.collate import batch_problems
+    from laptnet_cli.batches.order import STOCHASTIC_DEPTH_STREAM, torch_seed
+
+    cfg = run.cfg
+    tally.skips(batch_problems(batch), step=state.step + 1, split=cfg.split)
+    batch = to_device(batch, run.device, run.channels_last)
+    draws.manual_seed(torch_seed(cfg.seed, state.step + 1, run.dist.rank, STOCHASTIC_DEPTH_STREAM))
+    with autocast(run.device, run.precision):
+        logits = forward(state.net, batch, cfg.downsample)
+        loss = state.loss_fn(logits.float(), batch["target"])
+    state.optimizer.zero_grad(set_to_none=True)
+    state.scaler.scale(loss).backward()
+    state.scaler.unscale_(state.optimizer)
+    torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)
+    state.scaler.step(state.optimizer)
+    state.scaler.update()
+    state.step += 1
+    return float(loss.detach()), batch["target"].shape[0]
+
+
+def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, where: dict, bar) -> None:
+    """Validate (when there is a validation split), then on rank 0 write skipped.jsonl's new lines,
+    best.pt (a new best, or none yet), last.pt and the metrics line, in that order."""
+    from laptnet_cli.checkpoint import check_finite_weights
+
+    step, folder = state.step, run.folder
+    line = {
+        "step": step,
+        "epoch": step / run.order.steps_per_epoch,
+        "loss": float(np.mean(tally.losses)),
+        "samples_per_second": tally.rate,
     }
+    if val_loader is not None:
+        line.update(_validate(state, run, val_loader, tally))
+        state.last_val = line
+    if tally.pending:
+        line["skipped"] = len(tally.pending)
+    check_finite_weights(state.model, step, folder)  # every rank (same weights): no checkpoint of inf/NaN weights
+    if run.dist.main:
+        payload = state.payload(run, line)
+        folder.append_skipped(tally.pending)  # before the checkpoint that covers them
+        if state.best["step"] == step or not folder.best.exists():
+            folder.save_checkpoint(folder.best, payload)
+        folder.save_checkpoint(folder.last, payload)
+        where["saved"] = step
+        folder.append_metrics(line)
+        if run.show:
+            bar.console.print(_line_text(line))
+    tally.pending = []
+
+
+def _validate(state: TrainState, run: RunContext, val_loader, tally: _Tally) -> dict:
+    """IoU on the validation split (its loader seeded from the step); a new best is kept in ``state``."""
+    from laptnet_cli.batches.order import VAL_LOADER_STREAM, torch_seed
+
+    cfg, step, val_skipped = run.cfg, state.step, []
+    val_loader.generator.manual_seed(torch_seed(cfg.seed, step, run.dist.rank, VAL_LOADER_STREAM))
+    counts, samples = evaluate_iou(state.net, val_loader, run.device, run.precision, cfg.downsample, cfg.classes,
+                                   run.dist, run.channels_last, val_skipped)
+    tally.pending += [{"step": step, "split": cfg.val_split, "sample_token": e["sample_token"], "reason": e["reason"]}
+                      for e in val_skipped]
+    tally.skipped += val_skipped
+    mean = counts.mean_iou()
+    if mean is not None and (state.best["mean_iou"] is None or mean > state.best["mean_iou"]):
+        state.best = {"step": step, "mean_iou": mean}
+    return {"iou": counts.by_class(cfg.classes), "mean_iou": mean, "val_samples": samples}
+
+
+def _say_skipped(run: RunContext, skipped: list) -> None:
+    if not (run.show and skipped):
+        return
+    distinct = sorted({e["sample_token"]: e["reason"] for e in skipped}.items())
+    run.console.print(f"skipped {len(skipped)} sample load(s), {len(distinct)} distinct sample(s), after data errors "
+                      f"(--on-error skip; one line each in {run.folder.skipped}):")
+    for token, reason in distinct[:10]:
+        run.console.print(f"  {token}: {reason}", markup=False, highlight=False)
 
 
 class _Terminated(BaseException):
@@ -202,17 +237,7 @@ def _stop_says(where: dict, console, say: bool):
             signal.signal(signal.SIGTERM, old if old is not None else signal.SIG_DFL)
 
 
-def _append_lines(path: Path, lines: list) -> None:
-    """Append JSON lines, flushed to disk (a torn last line of a killed run is dropped on resume)."""
-    if not lines:
-        return
-    with open(path, "a") as f:
-        f.write("".join(json.dumps(line) + "\n" for line in lines))
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _record_rank_weights(model, dist: Dist, out: Path) -> None:
+def _record_rank_weights(model, run: RunContext) -> None:
     """Gather a sha256 of every rank's weights; rank 0 writes RUN/distributed.json. Ranks of one
     DistributedDataParallel run must hold identical weights: this makes that checkable."""
     import hashlib
@@ -223,40 +248,12 @@ def _record_rank_weights(model, dist: Dist, out: Path) -> None:
     for key, value in sorted(model.state_dict().items()):
         digest.update(key.encode())
         digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-    hashes = [None] * dist.world
+    hashes = [None] * run.dist.world
     tdist.all_gather_object(hashes, digest.hexdigest())
-    if dist.main:
-        from laptnet_cli.shards import atomic_write_bytes
-
-        info = {"world_size": dist.world, "weights_sha256": hashes, "identical": len(set(hashes)) == 1}
-        atomic_write_bytes(out / "distributed.json", (json.dumps(info, indent=2) + "\n").encode())
+    if run.dist.main:
+        run.folder.write_distributed({"world_size": run.dist.world, "weights_sha256": hashes,
+                                      "identical": len(set(hashes)) == 1})
     tdist.barrier()
-
-
-def _payload(model, optimizer, scaler, cfg, mcfg, inputs, step, order, best, line) -> dict:
-    import torch
-
-    grid = inputs.gt.grid
-    return {
-        "model": cfg.model,
-        "model_config": mcfg.to_dict(),
-        "train_config": cfg.to_dict(),
-        "classes": list(cfg.classes),
-        "grid": {**grid.to_dict(), "zbound": list(cfg.zbound)},
-        "preprocessing": inputs.preprocessing.to_dict(),
-        "downsample": list(cfg.downsample),
-        "lidar": inputs.depth.manifest.get("lidar"),
-        "raster_rule": inputs.gt.manifest.get("raster_rule", "exact"),
-        "dataset": inputs.gt.manifest.get("dataset"),
-        "step": int(step),
-        "epoch": step / order.steps_per_epoch,
-        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-        "optimizer": optimizer.state_dict(),
-        "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-        "torch_rng": torch.get_rng_state(),
-        "best": dict(best),
-        "val": line,
-    }
 
 
 def _line_text(line: dict) -> str:

@@ -16,8 +16,9 @@ FORMAT = "laptnet-checkpoint"
 FORMAT_VERSION = 1
 
 
-def save_checkpoint(path, payload: dict) -> None:
-    """Write ``payload`` (plus format keys) atomically to ``path``."""
+def save_checkpoint(path, payload: dict, kept=None) -> None:
+    """Write ``payload`` (plus format keys) atomically to ``path``. ``kept``: a function saying what
+    the folder still holds, added to the error of a failed write (:meth:`RunFolder.kept_checkpoints`)."""
     import torch
 
     from laptnet_cli import __version__
@@ -30,22 +31,7 @@ def save_checkpoint(path, payload: dict) -> None:
         atomic_write_bytes(path, buffer.getvalue())
     except OSError as exc:  # disk full, quota, read-only: the temporary is gone, the file there is untouched
         raise LaptnetError(f"{path}: cannot write the checkpoint of step {payload.get('step')} "
-                           f"({exc.strerror or exc}); {_kept_checkpoints(path.parent)}") from None
-
-
-def _kept_checkpoints(run: Path) -> str:
-    """What a run folder still holds after a failed checkpoint write, read back from the files."""
-    steps = {}
-    for name in ("last.pt", "best.pt"):
-        try:
-            steps[name] = int(load_checkpoint(run / name, check_weights=False)["step"])
-        except (LaptnetError, TypeError, ValueError):
-            steps[name] = None
-    there = " and ".join(f"{name} of step {step}" for name, step in steps.items() if step is not None)
-    if steps["last.pt"] is None:
-        return (f"{run} holds {there or 'no checkpoint'}; free some space, then --resume starts again at step 0")
-    return (f"the checkpoints in {run} are intact ({there}); free some space, then --resume goes on from step "
-            f"{steps['last.pt']}")
+                           f"({exc.strerror or exc}){f'; {kept()}' if kept is not None else ''}") from None
 
 
 def load_checkpoint(path, check_weights: bool = True) -> dict:
@@ -174,12 +160,13 @@ def weight_mismatch(mcfg, weights: dict) -> str:
     return "; ".join(parts)
 
 
-def check_finite_weights(model, step: int, out) -> None:
+def check_finite_weights(model, step: int, run) -> None:
     """Training, right before a checkpoint: stop (LaptnetError naming the step and the first
-    non-finite tensor) rather than write weights holding inf or NaN; the files there are kept."""
+    non-finite tensor) rather than write weights holding inf or NaN; the files of ``run`` (a
+    :class:`~laptnet_cli.train.run_folder.RunFolder`) are kept."""
     bad = non_finite_tensors(model.state_dict())
     if bad:
-        kept = (f"{Path(out) / 'last.pt'} and best.pt of an earlier step are kept" if (Path(out) / "last.pt").exists()
+        kept = (f"{run.last} and {run.best.name} of an earlier step are kept" if run.last.exists()
                 else "no checkpoint was written")
         raise LaptnetError(f"training diverged at step {step}: {_holds_inf(bad)}; stopped before checkpointing them "
                            f"({kept}); train again with a lower --lr")

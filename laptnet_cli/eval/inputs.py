@@ -1,0 +1,126 @@
+"""What ``laptnet eval`` works on, checked before any sample is read: its options, and the checkpoints,
+GT, depth and samples they name; the condition rows shared with ``laptnet score``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+
+
+@dataclass
+class EvalOptions:
+    """The options of :func:`laptnet_cli.eval.stage.evaluate` (see there)."""
+
+    checkpoints: list
+    dataroot: Path
+    version: str
+    gt_dir: Path
+    depth_dir: Path
+    split: str = "val"
+    conditions: tuple = ("all",)
+    batch_size: int = 4
+    workers: int | None = None
+    device: str = "auto"
+    precision: str = "auto"
+    report: Path | None = None
+    csv_path: Path | None = None
+    save_predictions: Path | None = None
+    distance_bands: str | None = None
+    progress: bool = True
+    on_error: str = "stop"
+    overwrite: bool = False
+
+
+@dataclass
+class EvalInputs:
+    """The checked inputs: ``samples`` are those evaluated (in at least one condition), ``member`` their
+    bool (samples, conditions) rows, ``skipped`` the samples left out so far (``--on-error skip``)."""
+
+    inputs: tuple  # (option, path) of every input, for the write rule (spec §8)
+    ckpts: list  # (Path, checkpoint dict)
+    gt: object
+    depth: object
+    dataset: object
+    conditions: list
+    bands: list
+    samples: list
+    member: np.ndarray
+    skipped: list
+
+
+def check_conditions(conditions) -> list:
+    """``--condition`` words, lower-cased; an unknown form or a duplicate is refused."""
+    from laptnet_cli.conditions import matches_condition
+
+    conditions = [c.strip().lower() for c in (conditions or ["all"])]
+    for c in conditions:
+        matches_condition("", c)  # validates the word
+    if len(set(conditions)) != len(conditions):
+        raise LaptnetError(f"--condition: duplicate in {', '.join(conditions)}")
+    return conditions
+
+
+def condition_members(samples, conditions) -> np.ndarray:
+    """bool (samples, conditions): whether each sample's scene matches each condition (spec §5)."""
+    from laptnet_cli.conditions import matches_condition
+
+    return np.array([[matches_condition(s.scene_description, c) for c in conditions] for s in samples],
+                    bool).reshape(len(samples), len(conditions))
+
+
+def open_inputs(opts: EvalOptions, console) -> EvalInputs:
+    """Check the options and open the inputs (one-line LaptnetError for anything wrong); the outputs are
+    checked against the write rule here too, before anything is read."""
+    from laptnet_cli.batches.inputs import check_same_dataset, samples_with_depth
+    from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
+    from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.eval.predictions import check_prediction_folder
+    from laptnet_cli.eval.regions import parse_bands
+    from laptnet_cli.eval.report import check_report_files
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.runtime import check_on_error, load_dataset
+
+    check_on_error(opts.on_error)
+    if not opts.checkpoints:
+        raise LaptnetError("--checkpoint: at least one checkpoint is needed")
+    inputs = (("--dataroot", opts.dataroot), ("--gt", opts.gt_dir), ("--depth", opts.depth_dir),
+              *(("the run folder of --checkpoint", Path(p).expanduser().absolute().parent) for p in opts.checkpoints))
+    if opts.save_predictions is not None:
+        check_prediction_folder(opts.save_predictions, len(opts.checkpoints), inputs, opts.overwrite)
+    check_report_files(opts.report, opts.csv_path, (*inputs, ("--save-predictions", opts.save_predictions)))
+    if isinstance(opts.batch_size, bool) or int(opts.batch_size) < 1:
+        raise LaptnetError(f"--batch-size: must be >= 1, got {opts.batch_size}")
+    conditions = check_conditions(opts.conditions)
+    bands = parse_bands(opts.distance_bands)
+    ckpts = [(Path(p), load_checkpoint(p)) for p in opts.checkpoints]
+    gt = GroundTruth.open(opts.gt_dir)
+    depth = DepthMaps.open(opts.depth_dir)
+    check_same_dataset(gt, depth)
+    for path, ckpt in ckpts:
+        check_inputs_match(ckpt, str(path), gt, depth)
+    first = ckpts[0][1]
+    for path, ckpt in ckpts[1:]:
+        if ckpt["grid"] != first["grid"] or ckpt["preprocessing"] != first["preprocessing"]:
+            raise LaptnetError(f"{path}: grid/preprocessing differ from {ckpts[0][0]}'s; evaluate them separately")
+
+    split, version = opts.split, opts.version
+    dataset = load_dataset(opts.dataroot, version, console, opts.progress)
+    samples = dataset.samples(None if split == "all" else [split])
+    if not samples:
+        raise LaptnetError(f"--split: split '{split}' of {version} holds no samples")
+    gt_tokens = set(gt.tokens)
+    absent = [s.token for s in samples if s.token not in gt_tokens]
+    if absent:
+        raise LaptnetError(f"{gt.out}: no ground truth for {len(absent)} of the {len(samples)} samples of split "
+                           f"'{split}'")
+    kept, skipped = samples_with_depth(depth, [s.token for s in samples], opts.on_error, f"samples of split '{split}'")
+    kept = set(kept)
+    samples = [s for s in samples if s.token in kept]
+    member = condition_members(samples, conditions)  # (S, R)
+    evaluated = member.any(axis=1)
+    samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
+    return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped)

@@ -1,0 +1,173 @@
+"""``laptnet score``: the eval report (spec §7) of two folders in the GT format, without a model.
+
+``--gt`` is a gen-gt folder (``laptnet-gt``); ``--pred`` the predictions of ``eval --save-predictions``
+(``laptnet-pred``), a GT folder of another rule (``gen-gt --raster-rule field``) or grids another tool
+wrote in that format. Every sample of PRED (of ``--split`` when given) is scored against its GT row:
+one row per ``--condition`` as eval, intersections and unions per class and range band counted in one
+:class:`~laptnet_cli.eval.metrics.IoUCounts`. On eval's own predictions the rows' counts equal eval's.
+
+Streams: one PRED shard (packed) and one GT shard are held at a time, and grids are unpacked
+:data:`CHUNK` samples at a time. Imports no torch.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from laptnet_cli.errors import LaptnetError
+
+#: Samples unpacked and counted at a time.
+CHUNK = 64
+
+
+def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditions=("all",),
+          distance_bands: str | None = None, report=None, csv_path=None, progress: bool = True, console=None) -> dict:
+    """Score ``pred_dir`` against ``gt_dir`` per condition (and band); write the report/CSV asked for."""
+    from rich.console import Console
+
+    from laptnet_cli.eval.inputs import check_conditions, condition_members
+    from laptnet_cli.eval.regions import band_masks, parse_bands
+    from laptnet_cli.eval.report import (
+        all_positive_iou,
+        build_report,
+        check_report_files,
+        print_table,
+        report_rows,
+        row_sizes,
+        write_report,
+    )
+    from laptnet_cli.runtime import load_dataset, progress_bar
+
+    console = console or Console(stderr=True)
+    check_report_files(report, csv_path, (("--gt", gt_dir), ("--pred", pred_dir), ("--dataroot", dataroot)))
+    conditions = check_conditions(conditions)
+    bands = parse_bands(distance_bands)
+    gt, pred, classes = open_pair(gt_dir, pred_dir)
+    dataset = load_dataset(dataroot, version, console, progress)
+    samples = scored_samples(dataset, gt, pred, split)
+    member = condition_members(samples, conditions)
+    regions = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, bands)])
+    with progress_bar("score", console, progress) as bar:
+        task = bar.add_task("score", total=len(samples), rate="")
+        counts = count_pairs(gt, pred, classes, {s.token: m for s, m in zip(samples, member, strict=True)}, regions,
+                             lambda n: bar.update(task, advance=n))
+    sizes = row_sizes([s.scene_name for s in samples], member)
+    manifest = pred.manifest
+    head = {"checkpoint": str(manifest.get("checkpoint") or pred.out.resolve()),
+            "model": str(manifest.get("model") or "predictions")}
+    tail = {"step": manifest["step"]} if isinstance(manifest.get("step"), int) else {}
+    header = {
+        "dataset": {"dataroot": str(Path(dataroot).resolve()), "version": version},
+        "gt": str(gt.out.resolve()),
+        "pred": str(pred.out.resolve()),
+        "pred_format": pred.format,
+        "raster_rule": gt.raster_rule,
+        "pred_raster_rule": pred.raster_rule,
+        "grid": gt.grid.to_dict(),
+    }
+    rows = report_rows(head, tail, classes, conditions, counts, sizes, bands)
+    cells = gt.grid.H * gt.grid.W
+    result = build_report(split, header, bands, rows, all_positive_iou(classes, conditions, counts, sizes[0], cells))
+    write_report(result, report, csv_path)
+    if progress:
+        print_table(result, console)
+    return result
+
+
+def open_pair(gt_dir, pred_dir) -> tuple:
+    """``(gt, pred, classes)``: both folders opened and verified; the classes scored are PRED's, each of
+    which GT must hold, on the same grid. Anything else is a one-line LaptnetError."""
+    from laptnet_cli.gt.format import FORMATS, GT_FORMAT, PRED_FORMAT, GroundTruth
+
+    gt = GroundTruth.open(gt_dir, expected_format=GT_FORMAT)
+    where = Path(pred_dir) / "manifest.json"
+    try:
+        found = json.loads(where.read_bytes()).get("format") if where.is_file() else PRED_FORMAT
+    except (ValueError, OSError, AttributeError):
+        found = PRED_FORMAT  # GroundTruth.open says what is wrong with it
+    if found not in FORMATS:
+        raise LaptnetError(f"--pred {pred_dir}: a '{found}' folder; expected predictions ({PRED_FORMAT}, "
+                           f"eval --save-predictions) or ground truth ({GT_FORMAT})")
+    pred = GroundTruth.open(pred_dir, expected_format=found)
+    if pred.grid.to_dict() != gt.grid.to_dict():
+        raise LaptnetError(f"--pred {pred_dir}: grid {pred.grid.to_dict()} differs from --gt {gt_dir}'s "
+                           f"{gt.grid.to_dict()}")
+    missing = [c for c in pred.classes if c not in gt.classes]
+    if missing:
+        raise LaptnetError(f"--pred {pred_dir}: class(es) {', '.join(missing)} not in --gt {gt_dir} (it holds "
+                           f"{', '.join(gt.classes)})")
+    for key in ("version", "dataroot"):
+        mine, theirs = (m.get("dataset") or {} for m in (pred.manifest, gt.manifest))
+        if mine.get(key) and theirs.get(key) and mine[key] != theirs[key]:
+            raise LaptnetError(f"--pred {pred_dir}: made from dataset {key} '{mine[key]}', --gt {gt_dir} from "
+                               f"'{theirs[key]}'")
+    return gt, pred, tuple(pred.classes)
+
+
+def scored_samples(dataset, gt, pred, split: str) -> list:
+    """The dataset's samples that PRED holds (of ``split`` unless "all"), in dataset order; PRED's samples
+    must be unique, in GT and in the dataset."""
+    tokens = pred.tokens
+    if not tokens:
+        raise LaptnetError(f"--pred {pred.out}: holds no samples")
+    if len(set(tokens)) != len(tokens):
+        raise LaptnetError(f"--pred {pred.out}: {len(tokens) - len(set(tokens))} sample(s) appear in more than "
+                           "one row")
+    for other, what in ((set(gt.tokens), f"ground truth in --gt {gt.out}"),
+                        ({s.token for s in dataset.samples()}, f"sample in the dataset {dataset.version}")):
+        absent = [t for t in tokens if t not in other]
+        if absent:
+            raise LaptnetError(f"--pred {pred.out}: {len(absent)} of its {len(tokens)} samples have no {what} "
+                               f"(first: {absent[0]})")
+    held = set(tokens)
+    samples = [s for s in dataset.samples(None if split == "all" else [split]) if s.token in held]
+    if not samples:
+        raise LaptnetError(f"--split: none of the {len(tokens)} samples of --pred {pred.out} is in split '{split}'")
+    return samples
+
+
+def _shard_tokens(folder, k: int) -> list:
+    from laptnet_cli.gt.format import read_shard
+
+    path = folder.out / folder.manifest["shards"][k]["file"]
+    return read_shard(path, folder.classes, folder.nbytes, columns=["sample_token"])["meta"]["sample_token"]
+
+
+def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None):
+    """IoUCounts (rows, regions, classes) of PRED against GT over the samples of ``rows_of`` (token ->
+    0/1 row membership), PRED shard by shard; ``advance(n)`` after each chunk of n samples."""
+    from laptnet_cli.eval.metrics import IoUCounts
+    from laptnet_cli.gt.format import read_shard, unpack_grids
+
+    where = {}  # GT token -> (shard, row), from the token columns alone
+    for k in range(len(gt.manifest["shards"])):
+        where.update((t, (k, r)) for r, t in enumerate(_shard_tokens(gt, k)))
+    rows = len(next(iter(rows_of.values()))) if rows_of else 1
+    counts = IoUCounts(rows, len(regions), len(classes))
+    h, w = gt.grid.H, gt.grid.W
+    held = [None, None]  # the GT shard in memory: (number, packed grids)
+
+    def gt_packed(token):
+        k, r = where[token]
+        if held[0] != k:
+            held[:] = [None, None]
+            held[:] = [k, read_shard(gt.out / gt.manifest["shards"][k]["file"], classes, gt.nbytes)["packed"]]
+        return [held[1][c][r] for c in classes]
+
+    for shard in pred.manifest["shards"]:
+        data = read_shard(pred.out / shard["file"], classes, pred.nbytes)
+        wanted = [r for r, t in enumerate(data["meta"]["sample_token"]) if t in rows_of]
+        for lo in range(0, len(wanted), CHUNK):
+            chunk = wanted[lo : lo + CHUNK]
+            tokens = [data["meta"]["sample_token"][r] for r in chunk]
+            p = np.stack([unpack_grids(data["packed"][c][chunk], h, w) for c in classes], axis=1)  # (B, C, H, W)
+            rows_gt = [gt_packed(t) for t in tokens]
+            true = np.stack([unpack_grids(np.stack([g[j] for g in rows_gt]), h, w) for j in range(len(classes))],
+                            axis=1)
+            counts.add(p, true, np.array([rows_of[token] for token in tokens], np.int64), regions)
+            if advance is not None:
+                advance(len(chunk))
+    return counts
