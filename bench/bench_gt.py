@@ -34,7 +34,6 @@ import shapely
 
 from laptnet_cli.conventions import BOX_CLASSES, DEFAULT_CLASSES, GridConfig
 from laptnet_cli.frames import global_from_grid
-from laptnet_cli.gt.raster import cell_centres
 from laptnet_cli.gt.stage import GroundTruthStage, generate_gt
 from laptnet_cli.gt.targets import batch_grids, box_footprints, sample_grids
 
@@ -44,7 +43,7 @@ def baseline_grids(ds, sample, classes, grid, layer_polygons):
     from laptnet_cli.geometry import transform_points
 
     global_from_bev = global_from_grid(ds, sample.token)
-    xs, ys = cell_centres(grid)
+    xs, ys = grid.cell_centres()
     centres = shapely.points(*np.meshgrid(xs, ys, indexing="ij"))
     out = {}
     boxes = ds.annotations(sample.token)

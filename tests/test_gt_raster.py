@@ -403,11 +403,11 @@ def test_packed_layers_on_a_grid_whose_rows_are_not_whole_bytes():
 def test_rank_equals_searchsorted():
     """The arithmetic rank of the row centres equals searchsorted: random values, the centres
     themselves and their float64 neighbours, values far outside, infinities, NaN."""
-    from laptnet_cli.gt.raster import _rank, cell_centres
+    from laptnet_cli.gt.raster import _rank
 
     rng = np.random.default_rng(9)
     for grid in (DEFAULT, GridConfig((-30.0, 45.0, 0.3), (-20.0, 40.0, 0.25)), GridConfig((-1e4, 1e4, 0.1), (0, 1, 1))):
-        xs, _ = cell_centres(grid)
+        xs, _ = grid.cell_centres()
         v = np.concatenate([rng.uniform(xs[0] - 5, xs[-1] + 5, 3000), xs, np.nextafter(xs, np.inf),
                             np.nextafter(xs, -np.inf), [-1e300, 1e300, np.inf, -np.inf, np.nan, 0.0, -0.0]])
         np.testing.assert_array_equal(_rank(xs, v, grid.xbound[0], grid.xbound[2]), np.searchsorted(xs, v, "left"))

@@ -27,11 +27,6 @@ _POLYGON = 3
 _MULTI_TYPES = (4, 5, 6, 7)  # MultiPoint, MultiLineString, MultiPolygon, GeometryCollection
 
 
-def cell_centres(grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Cell-centre coordinates ``(xs (H,), ys (W,))`` in the grid frame, float64 (spec §2)."""
-    return grid.cell_centres()
-
-
 def flat_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The integers of every range ``[lo, hi)`` (empty where ``hi <= lo``), concatenated, in three
     passes (a repeat of each range's offset, an arange, their sum)."""
@@ -174,7 +169,7 @@ def rasterise_layers_packed(layers, grid: GridConfig, valid=None, quads=None, ri
     layers = [np.asarray(g, dtype=object).reshape(-1) for g in layers]
     out = np.zeros((len(layers), packed_bytes(grid)), dtype=np.uint8)
     valid = [False] * len(layers) if valid is None else list(valid)
-    xs, ys = cell_centres(grid)
+    xs, ys = grid.cell_centres()
     quad_corners, quad_layer = np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64)
     if isinstance(quads, tuple):  # (corners (n, 4, 2), layer of each (n,))
         quad_corners = np.asarray(quads[0], dtype=np.float64).reshape(-1, 4, 2)
@@ -267,7 +262,7 @@ def _max4(a: np.ndarray) -> np.ndarray:
 
 def _rank(xs: np.ndarray, v: np.ndarray, x0: float, dx: float) -> np.ndarray:
     """``np.searchsorted(xs, v, "left")`` (the centres ``xs[i] < v``) for the evenly spaced cell
-    centres ``xs = x0 + (i + 0.5) dx`` of :func:`cell_centres`: an estimate by arithmetic, then
+    centres ``xs = x0 + (i + 0.5) dx`` of :meth:`GridConfig.cell_centres`: an estimate by arithmetic, then
     exact comparisons with the neighbouring centres put it right (the estimate is off by far less
     than one index). NaN counts as above every centre, as in searchsorted."""
     n = len(xs)
@@ -360,7 +355,7 @@ def _scanline(out, vertices, vertex_part, vertex_ring, bounds, part_layer, exten
     layer per part); ``exact(part, x, y)`` decides the cells within the error band. Sets the
     covered cells' bits in ``out``, uint8 (C, ceil(H*W/8)) in ``numpy.packbits`` order."""
     H, W = grid.H, grid.W
-    xs, ys = cell_centres(grid)
+    xs, ys = grid.cell_centres()
     y0, dy = grid.ybound[0], grid.ybound[2]
 
     # Error bound (metres) of a computed crossing y and of the centre/index arithmetic. A crossing
