@@ -163,7 +163,7 @@ def weight_mismatch(mcfg, weights: dict) -> str:
 def check_finite_weights(model, step: int, run) -> None:
     """Training, right before a checkpoint: stop (LaptnetError naming the step and the first
     non-finite tensor) rather than write weights holding inf or NaN; the files of ``run`` (a
-    :class:`~laptnet_cli.train.run_folder.RunFolder`) are kept."""
+    :class:`~laptnet_cli.run_folder.RunFolder`) are kept."""
     bad = non_finite_tensors(model.state_dict())
     if bad:
         kept = (f"{run.last} and {run.best.name} of an earlier step are kept" if run.last.exists()

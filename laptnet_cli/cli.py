@@ -193,82 +193,126 @@ def _train_default(name: str) -> str:
 #: ``laptnet train --help``'s "Default ..." sentence of each option, from :data:`TRAIN_DEFAULTS`.
 TRAIN_DEFAULT_TEXT = {name: _train_default(name) for name in (
     "model", "encoder", "downsample", "batch_size", "lr", "weight_decay", "grad_clip", "pos_weight", "channels",
-    "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every")}
+    "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every", "log_every",
+    "save_every")}
 TRAIN_DEFAULT_TEXT["classes"] = f"Default: {','.join(TRAIN_DEFAULTS.classes)} in one model."
 TRAIN_DEFAULT_TEXT["augment"] = f"Default {'on' if TRAIN_DEFAULTS.augment else 'off'}."
 
 
+#: The help panels of ``laptnet train --help``.
+DATA_PANEL, MODEL_PANEL, OPTIMISATION_PANEL = "Data", "Model", "Optimisation"
+SCHEDULE_PANEL, HARDWARE_PANEL, RUN_PANEL = "Schedule", "Hardware", "Run"
+
+
 @app.command()
 def train(
-    dataroot: Path = DATAROOT_OPT,
-    version: str = VERSION_OPT,
-    gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder (its manifest.json; checksums are verified)."),
-    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder made with the same dataset."),
-    out: Path = typer.Option(..., "--out", help="Run folder: config.json, metrics.jsonl, last.pt, best.pt."),
-    model: str | None = typer.Option(None, "--model", help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot "
+    dataroot: Path = typer.Option(..., "--dataroot", help=DATAROOT_OPT.help, rich_help_panel=DATA_PANEL),
+    version: str = typer.Option(VERSION_OPT.default, "--version", help=VERSION_OPT.help, rich_help_panel=DATA_PANEL),
+    gt: Path = typer.Option(..., "--gt", rich_help_panel=DATA_PANEL,
+        help="A gen-gt output folder (its manifest.json; checksums are verified)."),
+    depth: Path = typer.Option(..., "--depth", rich_help_panel=DATA_PANEL,
+        help="A precompute-depth output folder made with the same dataset."),
+    model: str | None = typer.Option(None, "--model", rich_help_panel=MODEL_PANEL,
+        help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot "
         "baseline). " + TRAIN_DEFAULT_TEXT["model"]),
-    encoder: str | None = typer.Option(None, "--encoder", help="Image trunk: efficientnet-b0 (the paper's) or "
+    encoder: str | None = typer.Option(None, "--encoder", rich_help_panel=MODEL_PANEL,
+        help="Image trunk: efficientnet-b0 (the paper's) or "
         "resnet18. " + TRAIN_DEFAULT_TEXT["encoder"]),
     classes: list[str] | None = typer.Option(
-        None, "--class", help="Class to predict (repeatable or comma-separated; one output channel each). "
+        None, "--class", rich_help_panel=DATA_PANEL,
+        help="Class to predict (repeatable or comma-separated; one output channel each). "
         + TRAIN_DEFAULT_TEXT["classes"] + " --class vehicle alone is the paper's setting."
     ),
     downsample: list[int] | None = typer.Option(
-        None, "--downsample", help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
+        None, "--downsample", rich_help_panel=MODEL_PANEL,
+        help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
             "(multi-scale). " + TRAIN_DEFAULT_TEXT["downsample"]
     ),
-    steps: int | None = typer.Option(None, "--steps", help="Optimiser steps in all (one of --steps/--epochs; "
-        "default 1 epoch)."),
-    epochs: int | None = typer.Option(None, "--epochs", help="Passes over the training split."),
-    batch_size: int | None = typer.Option(None, "--batch-size", help="Samples (of six images) per step and rank. "
+    batch_size: int | None = typer.Option(None, "--batch-size", rich_help_panel=OPTIMISATION_PANEL,
+        help="Samples (of six images) per step and rank. "
         + TRAIN_DEFAULT_TEXT["batch_size"]),
-    lr: float | None = typer.Option(None, "--lr", help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
-    weight_decay: float | None = typer.Option(None, "--weight-decay", help="Adam weight decay. "
+    lr: float | None = typer.Option(None, "--lr", rich_help_panel=OPTIMISATION_PANEL,
+        help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
+    weight_decay: float | None = typer.Option(None, "--weight-decay", rich_help_panel=OPTIMISATION_PANEL,
+        help="Adam weight decay. "
         + TRAIN_DEFAULT_TEXT["weight_decay"]),
-    grad_clip: float | None = typer.Option(None, "--grad-clip", help="Gradient norm clip. "
+    grad_clip: float | None = typer.Option(None, "--grad-clip", rich_help_panel=OPTIMISATION_PANEL,
+        help="Gradient norm clip. "
         + TRAIN_DEFAULT_TEXT["grad_clip"]),
-    pos_weight: float | None = typer.Option(None, "--pos-weight", help="BCE positive-class weight (the "
+    pos_weight: float | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
+        help="BCE positive-class weight (the "
         "default is the paper's). " + TRAIN_DEFAULT_TEXT["pos_weight"]),
-    channels: int | None = typer.Option(None, "--channels", help="Image feature channels C lifted to BEV. "
+    channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
+        help="Image feature channels C lifted to BEV. "
         + TRAIN_DEFAULT_TEXT["channels"]),
-    encoder_width: int | None = typer.Option(None, "--encoder-width", help="Base width of the resnet18 trunk (64 = "
+    encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
+        help="Base width of the resnet18 trunk (64 = "
         "torchvision's). " + TRAIN_DEFAULT_TEXT["encoder_width"]),
-    decoder_width: int | None = typer.Option(None, "--decoder-width", help="Base width of the ResNet-18 BEV "
+    decoder_width: int | None = typer.Option(None, "--decoder-width", rich_help_panel=MODEL_PANEL,
+        help="Base width of the ResNet-18 BEV "
         "decoder. " + TRAIN_DEFAULT_TEXT["decoder_width"]),
-    zbound: tuple[float, float] | None = typer.Option(None, "--zbound", help="Height range kept in the lift, MIN "
+    zbound: tuple[float, float] | None = typer.Option(None, "--zbound", rich_help_panel=MODEL_PANEL,
+        help="Height range kept in the lift, MIN "
         "MAX metres. " + TRAIN_DEFAULT_TEXT["zbound"]),
+    seed: int | None = typer.Option(None, "--seed", rich_help_panel=OPTIMISATION_PANEL,
+        help="Seed of the weights, the data order and the "
+        "augmentations. " + TRAIN_DEFAULT_TEXT["seed"]),
+    split: str | None = typer.Option(None, "--split", rich_help_panel=DATA_PANEL,
+        help="Training split. " + TRAIN_DEFAULT_TEXT["split"]),
+    val_split: str | None = typer.Option(None, "--val-split", rich_help_panel=DATA_PANEL,
+        help="Validation split (empty: none). "
+                                     + TRAIN_DEFAULT_TEXT["val_split"]),
+    steps: int | None = typer.Option(None, "--steps", rich_help_panel=SCHEDULE_PANEL,
+        help="Optimiser steps in all (one of --steps/--epochs; "
+        "default 1 epoch)."),
+    epochs: int | None = typer.Option(None, "--epochs", rich_help_panel=SCHEDULE_PANEL,
+        help="Passes over the training split."),
+    val_every: int | None = typer.Option(None, "--val-every", rich_help_panel=SCHEDULE_PANEL,
+        help="Validate and checkpoint every N steps (and at "
+        "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
+    log_every: int | None = typer.Option(None, "--log-every", rich_help_panel=SCHEDULE_PANEL, help="Every N steps "
+        "a loss line in RUN/metrics.jsonl and, when the output is not a terminal (a scheduler's log), one plain "
+        "progress line (0: none). " + TRAIN_DEFAULT_TEXT["log_every"]),
+    save_every: int | None = typer.Option(None, "--save-every", rich_help_panel=SCHEDULE_PANEL, help="Also keep the "
+        "checkpoint of every N-th step as RUN/step-000500.pt (a checkpoint step: validated, as --val-every's; 0: "
+        "none). " + TRAIN_DEFAULT_TEXT["save_every"]),
     precision: str | None = typer.Option(
-        None, "--precision", help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
+        None, "--precision", rich_help_panel=HARDWARE_PANEL,
+        help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
         "supported, else fp16), fp32, bf16, fp16 (CUDA)."
     ),
-    device: str | None = typer.Option(None, "--device", help="auto (CUDA when present), cpu or cuda."),
-    workers: int | None = typer.Option(None, "--workers", help="Data-loader processes (0: load in the training "
+    device: str | None = typer.Option(None, "--device", rich_help_panel=HARDWARE_PANEL,
+        help="auto (CUDA when present), cpu or cuda."),
+    workers: int | None = typer.Option(None, "--workers", rich_help_panel=HARDWARE_PANEL,
+        help="Data-loader processes (0: load in the training "
         "process). Default 2 on a CPU, the cores of the job (at most 8) on a GPU."),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of the weights, the data order and the "
-        "augmentations. " + TRAIN_DEFAULT_TEXT["seed"]),
-    split: str | None = typer.Option(None, "--split", help="Training split. " + TRAIN_DEFAULT_TEXT["split"]),
-    val_split: str | None = typer.Option(None, "--val-split", help="Validation split (empty: none). "
-                                     + TRAIN_DEFAULT_TEXT["val_split"]),
-    val_every: int | None = typer.Option(None, "--val-every", help="Validate and checkpoint every N steps (and at "
-        "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
     augment: bool | None = typer.Option(
-        None, "--augment/--no-augment", help="Image flip and BEV rotation/flip augmentations. "
+        None, "--augment/--no-augment", rich_help_panel=DATA_PANEL,
+        help="Image flip and BEV rotation/flip augmentations. "
         + TRAIN_DEFAULT_TEXT["augment"]
     ),
     pretrained: Path | None = typer.Option(
-        None, "--pretrained", help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / "
+        None, "--pretrained", rich_help_panel=MODEL_PANEL,
+        help="Local torchvision ImageNet state dict for the trunk (efficientnet_b0 / "
             "resnet18 key names)."
     ),
     pretrained_partial: bool = typer.Option(
-        False, "--pretrained-partial", help="Train on when the --pretrained file fits the trunk only in part "
+        False, "--pretrained-partial", rich_help_panel=MODEL_PANEL,
+        help="Train on when the --pretrained file fits the trunk only in part "
             "(weights missing or of another shape; those stay random). Default: refuse such a file."
     ),
-    config: Path | None = typer.Option(None, "--config", help="TOML file of these options (keys as option names); "
+    out: Path = typer.Option(..., "--out", rich_help_panel=RUN_PANEL,
+        help="Run folder: config.json, metrics.jsonl, last.pt, best.pt."),
+    config: Path | None = typer.Option(None, "--config", rich_help_panel=RUN_PANEL,
+        help="TOML file of these options (keys as option names); "
         "flags override it."),
-    on_error: str | None = typer.Option(None, "--on-error", help=ON_ERROR_HELP + " in RUN/skipped.jsonl): a "
+    on_error: str | None = typer.Option(None, "--on-error", rich_help_panel=DATA_PANEL,
+        help=ON_ERROR_HELP + " in RUN/skipped.jsonl): a "
         "corrupt or missing image; a training sample is replaced by the next of the epoch's order."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a run already in --out (only a training "
+    resume: bool = typer.Option(False, "--resume", rich_help_panel=RUN_PANEL,
+        help="Continue the run in --out from its last.pt."),
+    overwrite: bool = typer.Option(False, "--overwrite", rich_help_panel=RUN_PANEL,
+        help="Replace a run already in --out (only a training "
                                    "run: never a folder of other files)."),
 ):
     """Train LAPTNet or the LSS baseline from GT and depth shards and the camera images (docs/train.md)."""
@@ -280,7 +324,8 @@ def train(
         batch_size=batch_size, lr=lr, weight_decay=weight_decay, grad_clip=grad_clip, pos_weight=pos_weight,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
-        val_every=val_every, augment=augment, pretrained=str(pretrained) if pretrained else None, on_error=on_error,
+        val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
+        pretrained=str(pretrained) if pretrained else None, on_error=on_error,
         pretrained_partial=pretrained_partial or None,
     )
     run(dataroot, version, gt, depth, out, flags, config_file=config, resume=resume, overwrite=overwrite)
@@ -363,9 +408,15 @@ def viz(
     version: str = VERSION_OPT,
     gt: Path | None = typer.Option(None, "--gt", help="A gen-gt output folder (for samples)."),
     depth: Path | None = typer.Option(None, "--depth", help="Overlay these pooled depth maps on the images."),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="Draw this model's prediction beside the GT."),
+    checkpoint: list[Path] | None = typer.Option(None, "--checkpoint", help="Draw this model's prediction and "
+        "per-class errors (repeatable: one row of panels per checkpoint, in the same picture)."),
     sample: list[str] | None = typer.Option(None, "--sample", help="Sample token to draw (repeatable)."),
     scene: str | None = typer.Option(None, "--scene", help="Draw every sample of this scene (e.g. scene-0001)."),
+    split: str | None = typer.Option(None, "--split", help="Draw the samples of this split (train, val, ... or "
+        "all), in dataset order; with --scene, that scene's samples of the split."),
+    condition: str | None = typer.Option(None, "--condition", help="With --split/--scene: only scenes matching "
+        "this condition (night, rain, day, dry, or any word of the scene descriptions; whole word, any case)."),
+    limit: int | None = typer.Option(None, "--limit", help="With --split/--scene: only the first N samples."),
     run: Path | None = typer.Option(None, "--run", help="A training run folder: plot its metrics.jsonl instead."),
     out: Path | None = typer.Option(None, "--out", help="Folder for the PNG files: a new or empty folder, or one "
                                     "viz wrote (needed to draw samples; --run: default RUN/metrics.png)."),
@@ -383,7 +434,8 @@ def viz(
     if dataroot is None or gt is None or out is None:
         raise LaptnetError("--dataroot, --gt and --out: needed to draw samples (or give --run RUN for training "
                            "curves)")
-    for path in pictures.draw_samples(dataroot, version, gt, out, depth, checkpoint, sample, scene, device):
+    for path in pictures.draw_samples(dataroot, version, gt, out, depth, checkpoint or None, sample, scene, device,
+                                      split=split, condition=condition, limit=limit):
         console.print(f"wrote {path}")
 
 

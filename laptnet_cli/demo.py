@@ -73,9 +73,9 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.depth.stage import precompute_depth
     from laptnet_cli.eval.stage import evaluate
     from laptnet_cli.gt.stage import generate_gt
+    from laptnet_cli.run_folder import RunFolder
     from laptnet_cli.runtime import default_workers
     from laptnet_cli.synth import generate_dataset
-    from laptnet_cli.train.run_folder import RunFolder
     from laptnet_cli.train.stage import train
 
     console = console or Console(stderr=True)
@@ -106,7 +106,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     gpu = torch.cuda.is_available()
     console.print(
         f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
-        f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found)'}"
+        f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found), ' + _cpu_precision_note(quick)}"
     )
     timings, ran = {}, set()
 
@@ -204,6 +204,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
             csv_path=csv_path,
             console=console,
             distance_bands="0,10,20,32",
+            summary=False,  # the table is printed once, below, whether eval ran now or earlier
         )
 
     def evaluated() -> bool:  # the report exists and was made from the current checkpoints
@@ -229,6 +230,23 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     return result
 
 
+#: Wall times of the whole demo measured per CPU class (docs/demo.md#measured): (quick, default).
+MEASURED_MINUTES = {"bf16": ("about 2 minutes", "about 7 minutes"),
+                    "fp32": ("about 9 minutes", "several times the quick demo's time (not measured yet)")}
+
+
+def _cpu_precision_note(quick: bool) -> str:
+    """What the demo trains in on this CPU and why, with the time measured on such a CPU."""
+    from laptnet_cli.device import cpu_has_fast_bf16
+
+    if cpu_has_fast_bf16():
+        precision, why = "bf16", "this CPU computes bf16 natively (AMX / AVX512-BF16)"
+    else:
+        precision, why = "fp32", "no native bf16 on this CPU (no AMX / AVX512-BF16)"
+    minutes = MEASURED_MINUTES[precision][0 if quick else 1]
+    return f"{precision}: {why}; {minutes} on 2 such cores"
+
+
 def _run_step(path: Path) -> int:
     if not path.exists():
         return 0
@@ -238,8 +256,8 @@ def _run_step(path: Path) -> int:
 
 
 def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool, count: int = 2) -> None:
-    """The first samples of the first val scenes, with each model's prediction (redrawn when the
-    evaluation ran again)."""
+    """The first samples of the first val scenes, one picture each with every model's prediction
+    (redrawn when the evaluation ran again)."""
     from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.viz import draw_samples
 
@@ -255,5 +273,5 @@ def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool,
             picks.append(s.token)
         if len(picks) == count:
             break
-    for model, ckpt in checkpoints.items():
-        draw_samples(data, VERSION, gt_dir, target, depth_dir, ckpt, picks, prefix=f"{model}_")
+    # one picture per sample with both models' rows (the cameras and GT drawn once)
+    draw_samples(data, VERSION, gt_dir, target, depth_dir, list(checkpoints.values()), picks)

@@ -37,7 +37,7 @@ def verify_output(out) -> tuple[list, str]:
         return _verify_checkpoint_file(out)
     if (out / "manifest.json").exists():
         return _verify_sharded(out)
-    from laptnet_cli.train.run_folder import RunFolder
+    from laptnet_cli.run_folder import RunFolder
 
     run = RunFolder(out)
     if (out / ".laptnet" / "header.json").exists() and not run.config.exists():
@@ -96,13 +96,13 @@ def _unfinished_sharded(out: Path) -> list:
 # --- training runs ----------------------------------------------------------------------------
 def _verify_run(run: Path) -> tuple[list, str]:
     """What :meth:`RunFolder.report` finds: config, metrics, checkpoints and their agreement."""
-    from laptnet_cli.train.run_folder import RunFolder
+    from laptnet_cli.run_folder import RunFolder
 
     return RunFolder(run).report()
 
 
 def _verify_checkpoint_file(path: Path) -> tuple[list, str]:
-    from laptnet_cli.train.run_folder import load_or_note
+    from laptnet_cli.run_folder import load_or_note
 
     problems = []
     ckpt = load_or_note(path, problems)

@@ -28,6 +28,10 @@ DRAW_ORDER = ("drivable_area", "carpark_area", "walkway", "ped_crossing", "movab
 TP, FP, FN = (60, 200, 60), (40, 40, 230), (0, 165, 255)  # BGR: green, red, orange
 CAMERA_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 BG = (30, 30, 30)
+GAP = 4  # px between panels
+MAX_TILE = 600  # px: the widest a prediction row's tile grows
+DEPTH_FAR = 50.0  # m: depth dots at and beyond this are blue
+DOT_RADIUS = 2  # px: the depth dots on the camera images
 
 
 def forward_up(grid: np.ndarray) -> np.ndarray:
@@ -127,9 +131,19 @@ def camera_panel(dataset, token: str, depth_sample=None, preprocessing=None, wid
     return np.vstack(rows)
 
 
+def _depth_colours(metres: np.ndarray) -> np.ndarray:
+    """(n,) depths in metres -> (n, 3) BGR: red near, blue at ``DEPTH_FAR`` m and beyond (JET)."""
+    import cv2
+
+    hue = np.clip(np.asarray(metres, np.float32) / DEPTH_FAR, 0, 1)
+    return cv2.applyColorMap(np.uint8(np.round(255 * (1 - hue))).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+
+
 def _overlay_depth(tile, depth_sample, camera, preprocessing, scale) -> None:
-    """A dot at the centre of every feature cell (finest factor) with a depth, coloured by that
-    depth (near red, 50 m and beyond blue): what the lift places in 3D."""
+    """A small dot (radius ``DOT_RADIUS`` px, with a dark rim) at the centre of every feature cell (finest
+    factor) with a depth, coloured by that depth (near red, 50 m and beyond blue): what the lift places in
+    3D. The dots are small so that the image stays readable under them (once 12-14 px discs on every
+    cell hid it)."""
     import cv2
 
     from laptnet_cli.conventions import CAMERA_CHANNELS
@@ -139,23 +153,59 @@ def _overlay_depth(tile, depth_sample, camera, preprocessing, scale) -> None:
     depth = depth_sample.maps[d][k]
     rows, cols = np.nonzero(depth > 0)
     r, (x0, y0) = preprocessing.resize, preprocessing.crop[:2]
-    hue = np.clip(depth[rows, cols] / 50.0, 0, 1)
-    colours = cv2.applyColorMap(np.uint8(255 * (1 - hue)).reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
-    radius = max(1, int(round(d / r * scale / 4)))
+    colours = _depth_colours(depth[rows, cols])
     for rr, cc, colour in zip(rows, cols, colours, strict=True):
         u, v = ((cc + 0.5) * d + x0) / r * scale, ((rr + 0.5) * d + y0) / r * scale
-        cv2.circle(tile, (int(u), int(v)), radius, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
+        cv2.circle(tile, (int(u), int(v)), DOT_RADIUS + 1, (0, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(tile, (int(u), int(v)), DOT_RADIUS, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
 
 
-def _legend(width: int, classes) -> np.ndarray:
-    img = np.full((26, width, 3), BG, np.uint8)
-    x = 8
+def _scale_bar(img, grid) -> None:
+    """A metre scale bar at the bottom left of a BEV panel: a round length (1, 2, 5 x 10^k m) near a
+    fifth of the panel's forward extent."""
     import cv2
 
+    extent = grid.xbound[1] - grid.xbound[0]
+    px_per_m = img.shape[0] / extent
+    metres = min((m * 10**k for k in range(-1, 4) for m in (1, 2, 5)), key=lambda v: abs(v - extent / 5))
+    length = int(round(metres * px_per_m))
+    x0, y = 10, img.shape[0] - 10
+    for colour, thick in (((0, 0, 0), 4), ((255, 255, 255), 2)):
+        cv2.line(img, (x0, y), (x0 + length, y), colour, thick)
+        for x in (x0, x0 + length):
+            cv2.line(img, (x, y - 5), (x, y + 3), colour, thick)
+    _label(img, f"{metres:g} m", (x0 + 2, y - 8), 0.45)
+
+
+def _legend(width: int, classes, depth: bool = False, errors: bool = False) -> np.ndarray:
+    """One strip: the class colours; with ``depth`` the depth colour bar (metres); with ``errors`` the
+    TP/FP/FN key."""
+    import cv2
+
+    img = np.full((30, width, 3), BG, np.uint8)
+    x = 8
     for name in classes:
-        cv2.rectangle(img, (x, 7), (x + 14, 21), COLOURS.get(name, (150, 150, 150)), -1)
-        _label(img, name, (x + 18, 19), 0.45)
-        x += 24 + 9 * len(name)
+        cv2.rectangle(img, (x, 8), (x + 14, 22), COLOURS.get(name, (150, 150, 150)), -1)
+        _label(img, name, (x + 18, 20), 0.45)
+        x += 28 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
+    if errors:
+        x += 12
+        for text, colour in (("true positive", TP), ("false positive", FP), ("false negative", FN)):
+            cv2.rectangle(img, (x, 8), (x + 14, 22), colour, -1)
+            _label(img, text, (x + 18, 20), 0.45)
+            x += 28 + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
+    if depth:
+        x += 12
+        _label(img, "depth:", (x, 20), 0.45)
+        x += 58
+        bar_w = 200
+        colours = _depth_colours(np.linspace(0, DEPTH_FAR, bar_w))  # (bar_w, 3)
+        img[5:15, x:x + bar_w] = colours[None]
+        for metres in range(0, int(DEPTH_FAR) + 1, 10):
+            tx = x + int(round(metres / DEPTH_FAR * (bar_w - 1)))
+            cv2.line(img, (tx, 15), (tx, 18), (255, 255, 255), 1)
+            text = f"{metres}+ m" if metres == DEPTH_FAR else str(metres)
+            _label(img, text, (max(tx - 6, 0), 28), 0.33)
     return img
 
 
@@ -166,43 +216,78 @@ def _pad_to(img, width):
     return np.hstack([img, pad])
 
 
-def sample_picture(
-    dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=400
-) -> np.ndarray:
-    """One PNG-ready BGR image of a sample: cameras, GT BEV, and with ``prediction`` ({class: bool})
-    the predicted BEV beside it and a TP/FP/FN panel per class."""
-    grids = gt.grids(token)
-    cams = camera_panel(dataset, token, depth_sample, preprocessing)
-    gt_img = bev_picture(grids, gt.grid, bev_size)
-    _label(gt_img, "ground truth (forward up)", (6, 18))
-    panels = [gt_img]
-    if prediction is not None:
-        pred_img = bev_picture(prediction, gt.grid, bev_size)
-        _label(pred_img, "prediction", (6, 18))
-        panels.append(pred_img)
-    bev_row = np.hstack(
-        [p if i == 0 else np.hstack([np.full((p.shape[0], 8, 3), BG, np.uint8), p]) for i, p in enumerate(panels)]
-    )
-    parts = [cams, _legend(cams.shape[1], list(grids)), bev_row]
-    if prediction is not None:
-        size = max(120, min(bev_size // 2, cams.shape[1] // max(1, len(prediction)) - 8))
-        tiles = []
-        for name, pred in prediction.items():
-            tile = error_picture(pred, grids[name], gt.grid, size)
-            _label(tile, name, (4, 14), 0.4)
-            tiles += [tile, np.full((tile.shape[0], 8, 3), BG, np.uint8)]
-        strip = np.hstack(tiles)
-        parts.append(np.full((6, strip.shape[1], 3), BG, np.uint8))
-        parts.append(strip)
-        key = np.full((22, cams.shape[1], 3), BG, np.uint8)
-        for i, (text, colour) in enumerate((("true positive", TP), ("false positive", FP), ("false negative", FN))):
-            import cv2
+def _gap(height: int, width: int = GAP) -> np.ndarray:
+    return np.full((height, width, 3), BG, np.uint8)
 
-            cv2.rectangle(key, (8 + 160 * i, 5), (22 + 160 * i, 19), colour, -1)
-            _label(key, text, (26 + 160 * i, 17), 0.45)
-        parts.append(key)
+
+def _fit_label(img, text, org, scale, colour=(255, 255, 255)) -> None:
+    """``_label`` with the scale shrunk (down to 0.3) until the text fits the image's width."""
+    import cv2
+
+    while scale > 0.3 and org[0] + cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > img.shape[1] - 4:
+        scale -= 0.05
+    _label(img, text, org, scale, colour)
+
+
+def _iou_text(pred: np.ndarray, true: np.ndarray) -> str:
+    union = int((pred | true).sum())
+    return f"IoU {100 * int((pred & true).sum()) / union:.1f} %" if union else "IoU - (empty)"
+
+
+def sample_picture(
+    dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=None, predictions=None,
+    title=None,
+) -> np.ndarray:
+    """One PNG-ready BGR image of a sample.
+
+    Laid out to fill its width: a title line (``title``); the six cameras with the BEV ground truth beside
+    them (as tall as the two camera rows); one key strip (class colours, the depth colour bar with a depth
+    sample, the TP/FP/FN key with predictions); then per prediction one row: its label, the predicted BEV
+    and a TP/FP/FN panel per class (with the class's IoU), the tiles sized to fill the row. ``predictions``:
+    [(label, {class: bool (H, W)})]; ``prediction`` is one unlabelled prediction. ``bev_size``: the GT
+    panel's longer side (default: the cameras' height). BEV panels carry a metre scale bar."""
+    preds = list(predictions or [])
+    if prediction is not None:
+        preds.append(("prediction", prediction))
+    grids = gt.grids(token)
+    grid = gt.grid
+    cams = camera_panel(dataset, token, depth_sample, preprocessing)
+    gt_img = bev_picture(grids, grid, bev_size or cams.shape[0] * max(grid.H, grid.W) // grid.H)
+    _label(gt_img, "ground truth (forward up)", (6, 18))
+    _scale_bar(gt_img, grid)
+    height = max(cams.shape[0], gt_img.shape[0])
+    top = np.hstack([_pad_to_height(cams, height), _gap(height), _pad_to_height(gt_img, height)])
+    width = top.shape[1]
+    parts = []
+    if title:
+        bar = np.full((30, width, 3), BG, np.uint8)
+        _fit_label(bar, title, (8, 21), 0.6)
+        parts.append(bar)
+    parts += [top, _legend(width, list(grids), depth=depth_sample is not None, errors=bool(preds))]
+    for label, pred_grids in preds:
+        n = 1 + len(pred_grids)
+        tile_w = min((width - GAP * (n - 1)) // n, MAX_TILE)
+        size = tile_w * max(grid.H, grid.W) // grid.W  # bev_picture's ``size`` is the longer side
+        pred_img = bev_picture(pred_grids, grid, size)
+        _label(pred_img, "prediction", (6, 18))
+        _scale_bar(pred_img, grid)
+        tiles = [pred_img]
+        for name, pred in pred_grids.items():
+            tile = error_picture(pred, grids[name], grid, size)
+            _fit_label(tile, f"{name}  {_iou_text(pred, grids[name])}", (6, 18), 0.5)
+            tiles.append(tile)
+        head = np.full((26, width, 3), BG, np.uint8)
+        _fit_label(head, label, (8, 19), 0.55, (140, 230, 255))
+        row = np.hstack([t if i == 0 else np.hstack([_gap(t.shape[0]), t]) for i, t in enumerate(tiles)])
+        parts += [head, row]
     width = max(p.shape[1] for p in parts)
     return np.vstack([_pad_to(p, width) for p in parts])
+
+
+def _pad_to_height(img, height):
+    if img.shape[0] >= height:
+        return img
+    return np.vstack([img, np.full((height - img.shape[0], img.shape[1], 3), BG, np.uint8)])
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -220,59 +305,106 @@ def write_png(path: Path, image: np.ndarray) -> None:
 VIZ_KIND = "laptnet-viz"
 
 
+def select_samples(dataset, samples=None, scene=None, split=None, condition=None, limit=None) -> list:
+    """The tokens to draw: the ``samples`` tokens, then the samples of ``scene`` and/or ``split`` ("all":
+    every split) in dataset order, of the scenes matching ``condition`` (spec §5) when set, the first
+    ``limit`` of them when set."""
+    from laptnet_cli.conditions import matches_condition
+
+    if not samples and not scene and not split:
+        raise LaptnetError("--sample, --scene or --split: say which sample(s) to draw")
+    if (condition or limit is not None) and not (scene or split):
+        raise LaptnetError("--condition and --limit: pick among the samples of --split or --scene")
+    if limit is not None and limit < 1:
+        raise LaptnetError(f"--limit: {limit} is not a positive number of samples")
+    if condition:
+        matches_condition("", condition)  # LaptnetError for a condition that is not a single word
+    tokens = list(samples or [])
+    if scene or split:
+        if scene:
+            names = {s.name for s in dataset.scenes}
+            if scene not in names:
+                raise LaptnetError(
+                    f"--scene: no scene '{scene}' in {dataset.version} (scenes: {', '.join(sorted(names)[:10])} ...)"
+                )
+        picks = [
+            s for s in dataset.samples(None if split in (None, "all") else [split])
+            if (not scene or s.scene_name == scene) and (not condition or matches_condition(s.scene_description,
+                                                                                          condition))
+        ]
+        if not picks:
+            what = " and ".join(t for t in (f"scene '{scene}'" if scene else "", f"split '{split}'" if split else "",
+                                             f"condition '{condition}'" if condition else "") if t)
+            raise LaptnetError(f"no sample of {dataset.version} matches {what}")
+        tokens += [s.token for s in picks[:limit]]
+    return tokens
+
+
+def _checkpoint_label(path: Path, ckpt: dict) -> str:
+    """``laptnet (run laptnet/best.pt, step 800)``: the model, its run folder and file, its step."""
+    model = ckpt.get("model") or ckpt["model_config"].get("model", "model")
+    path = Path(path).absolute()
+    return f"{model} (run {path.parent.name}/{path.name}, step {ckpt['step']})"
+
+
 def draw_samples(
     dataroot, version, gt_dir, out, depth_dir=None, checkpoint=None, samples=None, scene=None, device="auto",
-    prefix: str = "",
+    prefix: str = "", split=None, condition=None, limit=None,
 ) -> list:
-    """Write one PNG per sample (``samples`` tokens, or every sample of ``scene``; file names start with
-    ``prefix``); returns the paths."""
+    """Write one PNG per sample (``samples`` tokens, and/or the samples of ``scene`` / ``split``, see
+    :func:`select_samples`; file names start with ``prefix``); returns the paths. ``checkpoint``: one path
+    or a list of them; each one's prediction gets its own row of panels in the same picture."""
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.nuscenes import NuScenesDataset
-
-    if not samples and not scene:
-        raise LaptnetError("--sample or --scene: say which sample(s) to draw")
     from laptnet_cli.outputs import check_output_folder
 
-    inputs = (("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir),
-              ("the run folder of --checkpoint", Path(checkpoint).absolute().parent if checkpoint else None))
-    check_output_folder(out, VIZ_KIND, "--out", inputs, command="viz")
+    if checkpoint is None:
+        checkpoints = []
+    elif isinstance(checkpoint, str | Path):
+        checkpoints = [Path(checkpoint)]
+    else:
+        checkpoints = [Path(c) for c in checkpoint]
+    if not samples and not scene and not split:
+        raise LaptnetError("--sample, --scene or --split: say which sample(s) to draw")
+    inputs = [("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir)]
+    inputs += [("the run folder of --checkpoint", c.absolute().parent) for c in checkpoints]
+    check_output_folder(out, VIZ_KIND, "--out", tuple(inputs), command="viz")
     dataset = NuScenesDataset(dataroot, version)
     gt = GroundTruth.open(gt_dir)
     depth = DepthMaps.open(depth_dir) if depth_dir else None
-    ckpt = None
-    if checkpoint:
+    ckpts = []
+    if checkpoints:
         from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
 
         if depth is None:
             raise LaptnetError("--checkpoint: a prediction needs --depth too")
-        ckpt = load_checkpoint(checkpoint)
-        check_inputs_match(ckpt, str(checkpoint), gt, depth)
-    tokens = list(samples or [])
-    if scene:
-        names = {s.name for s in dataset.scenes}
-        if scene not in names:
-            raise LaptnetError(
-                f"--scene: no scene '{scene}' in {version} (scenes: {', '.join(sorted(names)[:10])} ...)"
-            )
-        tokens += [s.token for s in dataset.samples() if s.scene_name == scene]
+        for path in checkpoints:
+            ckpt = load_checkpoint(path)
+            check_inputs_match(ckpt, str(path), gt, depth)
+            ckpts.append((path, ckpt))
+    tokens = select_samples(dataset, samples, scene, split, condition, limit)
     for token in tokens:
         dataset.sample(token)  # LaptnetError for an unknown token
         if token not in gt:
             raise LaptnetError(f"{Path(gt_dir) / 'manifest.json'}: no ground truth for sample {token}")
-    predict = None
-    if ckpt is not None:
+    predictors = []
+    if ckpts:
         from laptnet_cli.device import Dist, resolve_device
 
-        predict = Predictor(ckpt, dataset, gt, depth, resolve_device(device, Dist()))
+        dev = resolve_device(device, Dist())
+        predictors = [(_checkpoint_label(path, ckpt), Predictor(ckpt, dataset, gt, depth, dev)) for path, ckpt in ckpts]
+    models = ", ".join(label for label, _ in predictors)
     out = Path(out)
     pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
-        prediction = predict(token) if predict is not None else None
-        image = sample_picture(
-            dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None, prediction
-        )
         sample = dataset.sample(token)
+        title = f"{sample.scene_name} ({sample.scene_description}) | sample {token[:8]}"
+        image = sample_picture(
+            dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None,
+            predictions=[(label, predict(token)) for label, predict in predictors],
+            title=f"{title} | {models}" if models else title,
+        )
         pictures.append((out / f"{prefix}{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
     from laptnet_cli.outputs import mark_folder
 
@@ -294,22 +426,25 @@ def step_ticks(lo: float, hi: float, most: int = 6) -> list:
 
 
 def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndarray:
-    """Loss (left panel) and validation IoU per class (right panel) against step, drawn with cv2."""
+    """Loss (left panel: every line, the --log-every ones too) and validation IoU per class (right
+    panel: the lines with "iou") against step, drawn with cv2."""
     import cv2
 
     img = np.full((height, width, 3), 255, np.uint8)
-    steps = np.array([m["step"] for m in lines], float)
-    panels = [("training loss", {"loss": np.array([m["loss"] for m in lines], float)})]
-    classes = list(lines[-1].get("iou", {}))
+    panels = [("training loss", np.array([m["step"] for m in lines], float),
+               {"loss": np.array([m["loss"] for m in lines], float)})]
+    validated = [m for m in lines if m.get("iou")]
+    classes = list(validated[-1]["iou"]) if validated else []
     if classes:
         panels.append(
             (
                 "validation IoU %",
-                {c: np.array([100 * (m.get("iou", {}).get(c) or 0.0) for m in lines], float) for c in classes},
+                np.array([m["step"] for m in validated], float),
+                {c: np.array([100 * (m["iou"].get(c) or 0.0) for m in validated], float) for c in classes},
             )
         )
     pw = width // len(panels)
-    for p, (title, series) in enumerate(panels):
+    for p, (title, steps, series) in enumerate(panels):
         x0, x1, y0, y1 = p * pw + 60, (p + 1) * pw - 20, 30, height - 40
         cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
         cv2.putText(img, title, (x0, y0 - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
@@ -332,7 +467,7 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
             yy = y1 - (ys - lo) / (hi - lo) * (y1 - y0)
             pts = np.stack([xs, yy], 1).round().astype(np.int32)
             cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
-            for pt in pts:
+            for pt in pts if len(pts) <= 50 else ():  # a dot per point while they stay apart
                 cv2.circle(img, tuple(int(v) for v in pt), 3, colour, -1)
             if len(series) > 1:
                 cv2.putText(
@@ -345,7 +480,7 @@ def draw_metrics(run, out=None) -> Path:
     """RUN/metrics.jsonl -> a PNG (default RUN/metrics.png)."""
     import sys
 
-    from laptnet_cli.train.run_folder import RunFolder
+    from laptnet_cli.run_folder import RunFolder
 
     folder = RunFolder(run)
     # a run killed mid-write leaves a torn last line; --resume drops it too

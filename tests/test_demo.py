@@ -30,7 +30,7 @@ def test_quick_demo_end_to_end_then_resumes(tmp_path, capsys):
     assert rows == {(m, c) for m in ("laptnet", "lss") for c in ("all", "night", "rain")}
     for row in report["rows"]:
         assert row["samples"] > 0 and set(row["classes"]) == {"vehicle", "drivable_area"}
-    assert len(list((out / "viz").glob("*.png"))) == 4
+    assert len(list((out / "viz").glob("*.png"))) == 2  # one picture per sample, both models in it
     assert (out / "report.csv").exists()
     capsys.readouterr()
     before = (out / "report.json").stat().st_mtime_ns

@@ -7,7 +7,7 @@ import pytest
 
 from laptnet_cli.conventions import DEFAULT_ZBOUND, GridConfig
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.train.run_folder import RUN_KIND, RunFolder
+from laptnet_cli.run_folder import RUN_KIND, RunFolder
 
 
 def test_run_folder_names_the_files_of_a_run(tmp_path):

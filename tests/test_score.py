@@ -81,6 +81,21 @@ def test_a_gt_folder_against_itself_scores_one_where_the_union_is_not_empty(trai
             assert v["iou"] == (1.0 if v["union"] else None)
 
 
+def test_an_unmatched_condition_warns_in_one_line_and_keeps_its_row(train_inputs, tmp_path, capsys):
+    report = tmp_path / "fog.json"
+    capsys.readouterr()
+    main(_score_args(train_inputs, train_inputs["gt"], "--split", "val", "--condition", "all", "--condition", "fog",
+                     "--report", str(report)))
+    err = capsys.readouterr().err.splitlines()
+    assert [line for line in err if line.startswith("warning:")] == [
+        "warning: --condition fog matches no scene of --pred's samples of split 'val'; its rows have 0 samples and "
+        "empty IoUs"]
+    assert f"wrote the report: {report.resolve()}" in err
+    rows = {r["condition"]: r for r in json.loads(report.read_text())["rows"]}
+    assert rows["fog"]["samples"] == 0 and all(v["iou"] is None for v in rows["fog"]["classes"].values())
+    assert rows["all"]["mean_iou"] == 1.0  # GT against itself
+
+
 def test_bad_inputs_are_one_line_errors(train_inputs, evaluated, tmp_path, capsys):
     root = str(train_inputs["root"])
     gen = ["gen-gt", "--dataroot", root, "--version", VERSION, "--workers", "1"]

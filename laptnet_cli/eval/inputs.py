@@ -72,6 +72,26 @@ def condition_members(samples, conditions) -> np.ndarray:
                     bool).reshape(len(samples), len(conditions))
 
 
+def checkpoint_file(path, console=None) -> Path:
+    """A ``--checkpoint``: a checkpoint file as given, or a training run folder (RUN/), whose best.pt
+    is used (said in one line to ``console``)."""
+    from laptnet_cli.run_folder import RunFolder
+
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    folder = RunFolder(path)
+    if not folder.looks_like_run():
+        raise LaptnetError(f"--checkpoint: {path} is a folder, not a checkpoint file or a training run folder")
+    if not folder.best.is_file():
+        raise LaptnetError(f"--checkpoint: {path} is a training run folder without {folder.BEST} yet (no checkpoint "
+                           "written); give a checkpoint file")
+    if console is not None:
+        console.print(f"--checkpoint {path}: a run folder; using {folder.best}", markup=False, highlight=False,
+                      soft_wrap=True)
+    return folder.best
+
+
 def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     """Check the options and open the inputs (one-line LaptnetError for anything wrong); the outputs are
     checked against the write rule here too, before anything is read."""
@@ -87,6 +107,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     check_on_error(opts.on_error)
     if not opts.checkpoints:
         raise LaptnetError("--checkpoint: at least one checkpoint is needed")
+    opts.checkpoints = [checkpoint_file(p, console if opts.progress else None) for p in opts.checkpoints]
     inputs = (("--dataroot", opts.dataroot), ("--gt", opts.gt_dir), ("--depth", opts.depth_dir),
               *(("the run folder of --checkpoint", Path(p).expanduser().absolute().parent) for p in opts.checkpoints))
     if opts.save_predictions is not None:

@@ -21,6 +21,12 @@ def classes_json(classes, counts, row: int, region: int) -> dict:
     }
 
 
+def mean_iou(classes: dict):
+    """The mean of a row's class IoUs over the classes with a defined IoU (a non-empty union); None if none is."""
+    ious = [v["iou"] for v in classes.values() if v["iou"] is not None]
+    return sum(ious) / len(ious) if ious else None
+
+
 def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     """(samples, scenes) per row from each sample's scene name and the bool (samples, rows) it counts in."""
     samples = [int(n) for n in in_rows.sum(axis=0)]
@@ -31,13 +37,14 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
 def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
     "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
-    "classes" and "bands" from ``counts`` (rows: the conditions; regions: the whole grid, then the bands).
-    ``sizes``: the (samples, scenes) of :func:`row_sizes`."""
+    "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
+    whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`."""
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
         row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
                "classes": classes_json(classes, counts, r, 0)}
+        row["mean_iou"] = mean_iou(row["classes"])
         if bands:
             row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1) for k, b in enumerate(bands)}
         rows.append(row)
@@ -122,37 +129,82 @@ def write_csv(path, result: dict) -> None:
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
 
 
+def checkpoint_labels(paths) -> dict:
+    """A short label per checkpoint path: its run folder and file (``laptnet/best.pt``), or, where that
+    names two of ``paths`` alike, the shortest longer suffix that tells them all apart."""
+    import os
+
+    parts = {p: Path(os.path.abspath(os.path.expanduser(p))).parts for p in dict.fromkeys(paths)}
+    longest = max((len(v) for v in parts.values()), default=1)
+    for n in range(2, longest + 1):
+        labels = {p: "/".join(v[-n:]) for p, v in parts.items()}
+        if len(set(labels.values())) == len(labels):
+            return labels
+    return {p: str(p) for p in parts}
+
+
+def _pct(v):
+    return "-" if v is None else f"{100 * v:.1f}"
+
+
+def _mean(values):
+    values = [v for v in values if v is not None]
+    return sum(values) / len(values) if values else None
+
+
 def print_table(result: dict, console) -> None:
-    """A row per (checkpoint, condition), a column per class (IoU %), with the all-positive reference."""
+    """A row per (checkpoint, condition), a column per class (IoU %) and the mean IoU, with the all-positive
+    reference; then, with range bands, one table of a row per (checkpoint, condition, band)."""
     from rich.table import Table
 
+    rows = result["rows"]
     classes = []
-    for row in result["rows"]:
+    for row in rows:
         classes += [c for c in row["classes"] if c not in classes]
+    labels = checkpoint_labels(row["checkpoint"] for row in rows)
     table = Table(title=f"IoU % on split '{result['split']}' ({result['raster_rule']} labels)")
     for name in ("model", "checkpoint", "condition", "scenes", "samples"):
         table.add_column(name, justify="right" if name in ("scenes", "samples") else "left")
-    for name in classes:
+    for name in (*classes, "mean IoU"):
         table.add_column(name, justify="right")
 
-    def pct(v):
-        return "-" if v is None else f"{100 * v:.1f}"
+    def ious(values: dict) -> list:
+        cells = [_pct(values[c]["iou"]) if c in values else "" for c in classes]
+        return [*cells, _pct(mean_iou(values))]
 
-    for row in result["rows"]:
-        table.add_row(
-            row["model"],
-            Path(row["checkpoint"]).name,
-            row["condition"],
-            str(row["scenes"]),
-            str(row["samples"]),
-            *[pct(row["classes"][c]["iou"]) if c in row["classes"] else "" for c in classes],
-        )
-    for condition, ious in (result.get("all_positive_iou") or {}).items():
-        table.add_row("[dim]all-positive[/]", "", condition, "", "", *[pct(ious.get(c)) for c in classes])
+    for row in rows:
+        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], str(row["scenes"]),
+                      str(row["samples"]), *ious(row["classes"]))
+    for condition, reference in (result.get("all_positive_iou") or {}).items():
+        values = [reference.get(c) for c in classes]
+        table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
     console.print(table)
-    for row in result["rows"]:
-        for band, values in row.get("bands", {}).items():
-            console.print(
-                f"  {row['model']} {row['condition']} {band}: "
-                + "  ".join(f"{c} {pct(v['iou'])}" for c, v in values.items())
-            )
+    if not any(row.get("bands") for row in rows):
+        return
+    bands = Table(title=f"IoU % by range band (distance from the ego) on split '{result['split']}'")
+    for name in ("model", "checkpoint", "condition", "band", "samples"):
+        bands.add_column(name, justify="right" if name == "samples" else "left")
+    for name in (*classes, "mean IoU"):
+        bands.add_column(name, justify="right")
+    for row in rows:
+        items = list(row.get("bands", {}).items())
+        for k, (band, values) in enumerate(items):
+            bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
+                          *ious(values), end_section=k == len(items) - 1)
+    console.print(bands)
+
+
+def print_written(console, report=None, csv_path=None, predictions=None) -> None:
+    """One line per output written: where the report, the CSV and the predictions are."""
+    for what, path in (("report", report), ("CSV", csv_path), ("predictions", predictions)):
+        if path is not None:
+            console.print(f"wrote the {what}: {Path(path).resolve()}", markup=False, highlight=False, soft_wrap=True)
+
+
+def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
+    """A one-line warning per condition that no sample of ``member`` (bool (samples, conditions)) matches:
+    its rows stay, with 0 samples and empty IoUs. ``where``: the samples, e.g. "split 'val'"."""
+    for condition, hit in zip(conditions, np.asarray(member, bool).any(axis=0), strict=True):
+        if not hit:
+            console.print(f"warning: --condition {condition} matches no scene of {where}; its rows have 0 "
+                          "samples and empty IoUs", markup=False, highlight=False, soft_wrap=True)

@@ -35,8 +35,10 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         build_report,
         check_report_files,
         print_table,
+        print_written,
         report_rows,
         row_sizes,
+        warn_unmatched_conditions,
         write_report,
     )
     from laptnet_cli.runtime import load_dataset, progress_bar
@@ -49,6 +51,7 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     dataset = load_dataset(dataroot, version, console, progress)
     samples = scored_samples(dataset, gt, pred, split)
     member = condition_members(samples, conditions)
+    warn_unmatched_conditions(conditions, member, f"--pred's samples of split '{split}'", console)
     regions = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, bands)])
     with progress_bar("score", console, progress) as bar:
         task = bar.add_task("score", total=len(samples), rate="")
@@ -74,6 +77,7 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     write_report(result, report, csv_path)
     if progress:
         print_table(result, console)
+        print_written(console, report, csv_path)
     return result
 
 

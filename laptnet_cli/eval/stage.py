@@ -14,10 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.eval.inputs import EvalInputs, EvalOptions, open_inputs
+from laptnet_cli.eval.inputs import EvalInputs, EvalOptions, condition_members, open_inputs
 from laptnet_cli.eval.predict import count_checkpoint
 from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
-from laptnet_cli.eval.report import all_positive_iou, build_report, print_table, report_rows, row_sizes, write_report
+from laptnet_cli.eval.report import (
+    all_positive_iou,
+    build_report,
+    print_table,
+    print_written,
+    report_rows,
+    row_sizes,
+    warn_unmatched_conditions,
+    write_report,
+)
 
 
 def evaluate(
@@ -40,11 +49,13 @@ def evaluate(
     console=None,
     on_error: str = "stop",
     overwrite: bool = False,
+    summary: bool = True,
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
 
     ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
     predictions) and listed in the report's ``skipped``; the default stops with its error.
+    ``summary=False``: no table and no lines naming the outputs at the end (the demo prints its own).
     """
     from rich.console import Console
 
@@ -57,6 +68,9 @@ def evaluate(
                        overwrite)
     with ExitStack() as locks:
         inp = open_inputs(opts, console)
+        in_split = inp.dataset.samples(None if split == "all" else [split])
+        warn_unmatched_conditions(inp.conditions, condition_members(in_split, inp.conditions), f"split '{split}'",
+                                  console)
         _lock_predictions(opts, inp, locks)
         dev = resolve_device(device, Dist())
         dropped = np.zeros(len(inp.samples), bool)  # samples whose images failed to load (--on-error skip)
@@ -75,8 +89,10 @@ def evaluate(
                 all_positive = all_positive_iou(classes, inp.conditions, counts, sizes[0], cells)
         result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped)
         write_report(result, report, csv_path)
-    if progress:
+    if progress and summary:
         print_table(result, console)
+        print_written(console, report, csv_path, save_predictions)
+    if progress:
         print_skipped(inp.skipped, console, "the report" if report else "the report (--report)")
     return result
 

@@ -18,7 +18,8 @@ ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
 #: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
-RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "workers", "device", "precision", "on_error"}
+RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "log_every", "save_every", "workers", "device", "precision",
+                     "on_error"}
 
 
 @dataclass
@@ -47,6 +48,8 @@ class TrainConfig:
     split: str = "train"
     val_split: str = "val"
     val_every: int = 500
+    log_every: int = 50  # a loss line (metrics.jsonl; printed when the console is not a terminal); 0: none
+    save_every: int = 0  # keep the checkpoint of every N-th step as RUN/step-000500.pt; 0: none
     augment: bool = True
     pretrained: str | None = None
     pretrained_partial: bool = False  # load a --pretrained file that fits the trunk only in part
@@ -73,11 +76,11 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
-        for name in ("steps", "epochs", "workers"):
+        for name in ("steps", "epochs", "workers", "log_every", "save_every"):
             value = getattr(self, name)
-            low = 0 if name == "workers" else 1
+            low = 0 if name in ("workers", "log_every", "save_every") else 1
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
-                raise LaptnetError(f"--{name}: must be a whole number >= {low}, got {value!r}")
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= {low}, got {value!r}")
         if self.steps is not None and self.epochs is not None:
             raise LaptnetError("--steps and --epochs: give one of them, not both")
         for name in ("lr", "weight_decay", "grad_clip", "pos_weight"):

@@ -52,7 +52,8 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
 
 def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> dict:
     """The loop of :func:`laptnet_cli.train.stage.train`: steps from ``state.step`` to
-    ``run.total_steps``, validation and checkpoints every ``--val-every``, skipped-sample records."""
+    ``run.total_steps``, validation and checkpoints every ``--val-every`` (and ``--save-every``),
+    loss lines every ``--log-every``, skipped-sample records, and a last line naming the checkpoints."""
     import torch
 
     from laptnet_cli.model import set_stochastic_generator
@@ -68,19 +69,79 @@ def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> d
     with _stop_says(where, run.console, run.dist.main), progress_bar("train", run.console, run.show) as bar:
         task = bar.add_task("train", total=run.total_steps, completed=state.step, rate="")
         for batch in train_loader:
+            if where.get("terminated"):  # SIGTERM came while the batch loaded: stop before the step
+                raise _Terminated
             value, samples = _train_step(state, run, batch, draws, tally)
             where["step"] = state.step
             if not np.isfinite(value):
                 raise LaptnetError(f"training diverged at step {state.step}: loss is {value} (lower --lr?)")
             rate = tally.add(value, samples * run.dist.world)
             bar.update(task, completed=state.step, rate=f"loss {value:.4f}  {rate:.2f} samples/s")
-            if state.step % run.cfg.val_every == 0 or state.step == run.total_steps:
+            if _is_checkpoint_step(state.step, run):
                 _checkpoint(state, run, val_loader, tally, where, bar)
-                tally.new_window()
+                tally.new_window()  # and the log window: a resumed run's log lines are the same
+            elif run.cfg.log_every and state.step % run.cfg.log_every == 0:
+                _log_line(state, run, tally)
+                tally.new_log_window()
+            if where.get("terminated") and state.step < run.total_steps:
+                raise _Terminated
     if run.dist.world > 1:
         _record_rank_weights(state.model, run)
     _say_skipped(run, tally.skipped)
+    _say_where_it_ends(state, run, val_loader is not None)
     return run.summary(state.step, state.best, state.last_val, tally.skipped)
+
+
+def _is_checkpoint_step(step: int, run: RunContext) -> bool:
+    """Validate and checkpoint every --val-every steps, every --save-every steps (kept as step-N.pt),
+    and at the end."""
+    cfg = run.cfg
+    return step % cfg.val_every == 0 or step == run.total_steps or bool(cfg.save_every and step % cfg.save_every == 0)
+
+
+def _log_line(state: TrainState, run: RunContext, tally: _Tally) -> None:
+    """Every --log-every steps (not a checkpoint step, which has its own line): the mean loss and
+    samples/s since the last log or checkpoint line, appended to metrics.jsonl (no "iou": readers
+    tell the two apart by it) and, when the console is not a terminal (a scheduler's log, ``> log``;
+    a terminal has the progress bar), printed as one plain line with the time left."""
+    step = state.step
+    rate = tally.log_samples / max(time.perf_counter() - tally.log_start, 1e-9)
+    line = {"step": step, "epoch": step / run.order.steps_per_epoch, "loss": float(np.mean(tally.log_losses)),
+            "samples_per_second": rate}
+    if not run.dist.main:
+        return
+    run.folder.append_metrics(line)
+    if run.show and not run.console.is_terminal:
+        steps_per_second = len(tally.log_losses) / max(time.perf_counter() - tally.log_start, 1e-9)
+        eta = _duration((run.total_steps - step) / max(steps_per_second, 1e-9))
+        run.console.print(f"step {step}/{run.total_steps}  loss {line['loss']:.4f}  {rate:.2f} samples/s  ETA {eta}",
+                          markup=False, highlight=False, soft_wrap=True)
+
+
+def _duration(seconds: float) -> str:
+    """``0:04:05`` (hours:minutes:seconds), ``2d 3:04:05`` past a day."""
+    seconds = int(round(min(seconds, 1e9)))
+    days, rest = divmod(seconds, 86400)
+    hours, rest = divmod(rest, 3600)
+    text = f"{hours}:{rest // 60:02d}:{rest % 60:02d}"
+    return f"{days}d {text}" if days else text
+
+
+def _say_where_it_ends(state: TrainState, run: RunContext, validated: bool) -> None:
+    """The last line of a finished run: which checkpoint is best and where the files are."""
+    if not run.show:
+        return
+    if not validated:
+        text = f"no validation split: last.pt at step {state.step} in {run.out}"
+    else:
+        best_step, mean = state.best["step"], state.best["mean_iou"]
+        if best_step is None:  # no mean IoU yet (no class has a positive cell): best.pt is the first checkpoint
+            from laptnet_cli.checkpoint import load_checkpoint
+
+            best_step = int(load_checkpoint(run.folder.best, check_weights=False)["step"])
+        iou = f"mean IoU {mean:.3f}" if mean is not None else "no mean IoU"
+        text = f"best.pt at step {best_step} ({iou}) in {run.out}; last.pt at step {state.step}"
+    run.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
 class _Tally:
@@ -99,11 +160,18 @@ class _Tally:
 
     def new_window(self) -> None:
         self.losses, self.window_start, self.window_samples, self.rate = [], time.perf_counter(), 0, 0.0
+        self.new_log_window()
+
+    def new_log_window(self) -> None:
+        """The window of a --log-every line: since the last log or checkpoint line."""
+        self.log_losses, self.log_start, self.log_samples = [], time.perf_counter(), 0
 
     def add(self, loss: float, samples: int) -> float:
         """One step's loss and samples (all ranks); returns the window's samples/s."""
         self.losses.append(loss)
+        self.log_losses.append(loss)
         self.window_samples += samples
+        self.log_samples += samples
         self.rate = self.window_samples / max(time.perf_counter() - self.window_start, 1e-9)
         return self.rate
 
@@ -138,7 +206,8 @@ def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _
 
 def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, where: dict, bar) -> None:
     """Validate (when there is a validation split), then on rank 0 write skipped.jsonl's new lines,
-    best.pt (a new best, or none yet), last.pt and the metrics line, in that order."""
+    best.pt (a new best, or none yet), the step checkpoint (--save-every), last.pt and the metrics
+    line, in that order."""
     from laptnet_cli.checkpoint import check_finite_weights
 
     step, folder = state.step, run.folder
@@ -159,11 +228,13 @@ def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, w
         folder.append_skipped(tally.pending)  # before the checkpoint that covers them
         if state.best["step"] == step or not folder.best.exists():
             folder.save_checkpoint(folder.best, payload)
+        if run.cfg.save_every and step % run.cfg.save_every == 0:
+            folder.save_checkpoint(folder.step_checkpoint(step), payload)
         folder.save_checkpoint(folder.last, payload)
         where["saved"] = step
         folder.append_metrics(line)
         if run.show:
-            bar.console.print(_line_text(line))
+            bar.console.print(_line_text(line), soft_wrap=True)  # one line of a log file, not cut at 80 columns
     tally.pending = []
 
 
@@ -205,17 +276,17 @@ def _stop_says(where: dict, console, say: bool):
     on") and exit status 143 or 130 (a SystemExit). ``where``: {"step", "saved"}, kept up to date
     by the loop. The SIGTERM handler is installed only for the loop (main thread only), then the
     one before it is put back; a loader worker forked meanwhile ignores SIGTERM (it dies with its
-    parent)."""
+    parent). The handler only marks ``where``: the loop stops at the next step boundary, never in
+    the middle of receiving a batch from a worker (cut there, the worker's fd-passing thread
+    printed a traceback after the message)."""
     import signal
     import threading
 
     owner = os.getpid()
 
     def on_sigterm(signum, frame):
-        if os.getpid() != owner:
-            return
-        where["terminated"] = True
-        raise _Terminated
+        if os.getpid() == owner:
+            where["terminated"] = True
 
     installed = threading.current_thread() is threading.main_thread()
     old = signal.signal(signal.SIGTERM, on_sigterm) if installed else None

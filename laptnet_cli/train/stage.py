@@ -1,7 +1,7 @@
 """``laptnet train``: fit LAPTNet (or the LSS baseline) on GT and depth shards, validate, checkpoint.
 
 The run folder's files (config.json, metrics.jsonl, last.pt, best.pt, skipped.jsonl, the lock) are
-named and read by :class:`~laptnet_cli.train.run_folder.RunFolder`; its docstring shows the shape.
+named and read by :class:`~laptnet_cli.run_folder.RunFolder`; its docstring shows the shape.
 
 At each checkpoint best.pt is written first, then last.pt, then the metrics line: a run killed
 anywhere resumes from a last.pt whose best.pt and metrics are at least as new, and the metrics
@@ -33,9 +33,9 @@ from laptnet_cli.device import (
     resolve_precision,
 )
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.run_folder import RUN_KIND, RunFolder
 from laptnet_cli.train.config import RESUMABLE_CHANGES, TrainConfig, model_config
 from laptnet_cli.train.loop import run_steps
-from laptnet_cli.train.run_folder import RUN_KIND, RunFolder
 from laptnet_cli.train.state import RunContext, TrainState
 
 __all__ = ["RUN_KIND", "train"]
@@ -237,7 +237,7 @@ def _run_locked(state: TrainState, run: RunContext, loaders: tuple, sources: dic
                 f"training {cfg.model} ({cfg.encoder}, C={cfg.channels}, factors {list(cfg.downsample)}) on "
                 f"{len(run.inputs.train_tokens)} samples, {run.order.steps_per_epoch} steps/epoch x batch "
                 f"{cfg.batch_size}{f' x {run.dist.world} ranks' if run.dist.world > 1 else ''}; device {run.device}, "
-                f"{run.precision}; steps {state.step} -> {run.total_steps}"
+                f"{run.precision}; steps {state.step} -> {run.total_steps}", soft_wrap=True
             )
         return run_steps(state, run, *loaders)
     finally:

@@ -12,8 +12,8 @@ if TYPE_CHECKING:
     from laptnet_cli.batches.order import EpochOrder
     from laptnet_cli.device import Dist
     from laptnet_cli.model import ModelConfig
+    from laptnet_cli.run_folder import RunFolder
     from laptnet_cli.train.config import TrainConfig
-    from laptnet_cli.train.run_folder import RunFolder
 
 
 @dataclass

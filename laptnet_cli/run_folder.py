@@ -3,9 +3,11 @@
 Shape of a run folder::
 
     RUN/config.json       the resolved TrainConfig and the inputs (written at the start)
-    RUN/metrics.jsonl     one line per validation: step, epoch, loss, IoU per class, samples/s
+    RUN/metrics.jsonl     one line per checkpoint (step, epoch, loss, IoU per class, samples/s) and,
+                          between them, one per --log-every steps (step, epoch, loss, samples/s: no "iou")
     RUN/last.pt           the latest checkpoint (spec §7), written atomically
     RUN/best.pt           the checkpoint of the best mean validation IoU so far
+    RUN/step-000500.pt    only with --save-every: the checkpoint of that step, kept (as last.pt)
     RUN/skipped.jsonl     only with --on-error skip and a sample that failed to load: one line per skip
     RUN/metrics.png       the training curves (``laptnet viz --run RUN``, the demo)
     RUN/distributed.json  only under torchrun: a sha256 of every rank's final weights
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -41,6 +44,7 @@ class RunFolder:
     METRICS_PNG = "metrics.png"
     DISTRIBUTED = "distributed.json"
     LOCK = "lock"
+    STEP_NAME = re.compile(r"step-(\d{6,})\.pt")
 
     def __init__(self, path):
         self.path = Path(path)
@@ -67,6 +71,17 @@ class RunFolder:
     @property
     def best(self) -> Path:
         return self.path / self.BEST
+
+    def step_checkpoint(self, step: int) -> Path:
+        """RUN/step-000500.pt: the checkpoint of ``step`` that --save-every keeps."""
+        return self.path / f"step-{int(step):06d}.pt"
+
+    def step_checkpoints(self) -> list:
+        """``[(step, path)]`` of the kept step checkpoints, by step."""
+        if not self.path.is_dir():
+            return []
+        found = ((self.STEP_NAME.fullmatch(p.name), p) for p in self.path.iterdir())
+        return sorted((int(m.group(1)), p) for m, p in found if m)
 
     @property
     def skipped(self) -> Path:
@@ -139,6 +154,9 @@ class RunFolder:
         else:
             _truncate_lines(self.metrics, step, restore)
             _truncate_lines(self.skipped, step)
+        for kept, path in self.step_checkpoints():
+            if restart or kept > step:  # of the run being replaced, or written after the resumed checkpoint
+                path.unlink()
 
     def write_config(self, info: dict) -> None:
         _write_json(self.config, info)
@@ -153,7 +171,7 @@ class RunFolder:
         _append_lines(self.skipped, lines)
 
     def save_checkpoint(self, path: Path, payload: dict) -> None:
-        """Write ``payload`` to ``path`` (:attr:`last` or :attr:`best`); a failed write says what the
+        """Write ``payload`` to ``path`` (:attr:`last`, :attr:`best`, a step checkpoint); a failed write says what the
         folder still holds."""
         from laptnet_cli.checkpoint import save_checkpoint
 
@@ -192,6 +210,7 @@ class RunFolder:
         if steps != sorted(set(steps)):
             problems.append(f"{self.metrics}: steps are not increasing ({steps})")
         last, best = self._checkpoints(info, problems)
+        kept = self._step_checkpoints(info, last, problems)
         total = info.get("total_steps") if info else None
         if last is not None:
             step = int(last["step"])
@@ -209,6 +228,8 @@ class RunFolder:
             if best is not None:
                 mean = (best.get("best") or {}).get("mean_iou")
                 summary += f", best.pt at step {best['step']}" + (f" (mean IoU {mean:.4f})" if mean is not None else "")
+        if kept:
+            summary += f", {len(kept)} step checkpoint(s) (step-*.pt)"
         summary += f", {len(metrics)} metrics line(s)"
         if skipped:
             summary += f", {len(skipped)} skipped sample load(s) in skipped.jsonl"
@@ -248,6 +269,23 @@ class RunFolder:
             if int(best["step"]) > int(last["step"]):
                 problems.append(f"{self.best}: at step {best['step']}, after last.pt's {last['step']}")
         return last, best
+
+    def _step_checkpoints(self, info: dict | None, last: dict | None, problems: list) -> list:
+        """The kept step checkpoints (--save-every): each loads, agrees with config.json, holds the
+        step of its name, and is not after last.pt."""
+        kept = []
+        for step, path in self.step_checkpoints():
+            ckpt = load_or_note(path, problems)
+            if ckpt is None:
+                continue
+            kept.append(path)
+            if info is not None:
+                problems += against_config(path, ckpt, info)
+            if int(ckpt["step"]) != step:
+                problems.append(f"{path}: holds step {ckpt['step']}, not the step of its name")
+            if last is not None and step > int(last["step"]):
+                problems.append(f"{path}: at step {step}, after last.pt's {last['step']}")
+        return kept
 
 
 def load_or_note(path: Path, problems: list):
