@@ -232,7 +232,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
 #: Wall times of the whole demo measured per CPU class (docs/demo.md#measured): (quick, default).
 MEASURED_MINUTES = {"bf16": ("about 2 minutes", "about 7 minutes"),
-                    "fp32": ("about 9 minutes", "several times the quick demo's time (not measured yet)")}
+                    "fp32": ("about 5 minutes", "several times the quick demo's time (not measured yet)")}
 
 
 def _cpu_precision_note(quick: bool) -> str:
