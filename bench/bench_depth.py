@@ -13,7 +13,11 @@ nuScenes-like calibrations at 1600 x 900, and the default preprocessing (128 x 3
   each pixel into a full-size depth image, then a min-pool (the paper's definition, written plainly).
 - ``lexsort``: our projection with a sort-based segment-min instead of ``np.minimum.at``.
 
-Usage: ``python bench/bench_depth.py [--samples 20] [--nsweeps 1] [--downsample 16 ...]``
+``--cloud nulike`` (the default) takes its sweeps from bench/nuscenes_like.py instead (HDL-32E
+interleaved laser order, walls and boxes, ~34.5k points of which ~23k land in the images);
+``--cloud rings`` is the ground-and-wall sweep above, ring by ring.
+
+Usage: ``python bench/bench_depth.py [--samples 20] [--nsweeps 1] [--downsample 16 ...] [--cloud nulike|rings]``
 and optionally ``--dataroot D --version V`` to time the whole command end to end on a dataset
 (shards, LiDAR reading and all; one worker).
 """
@@ -27,6 +31,7 @@ import time
 
 import numpy as np
 
+from laptnet_cli.depth.blas import use_single_blas_thread
 from laptnet_cli.depth.pooling import Projected, depth_maps, pool_min_depth, project_points, project_points_fast
 from laptnet_cli.geometry import compose, invert_transform, quaternion_from_yaw, rigid_transform
 from laptnet_cli.preprocessing import ImagePreprocessing
@@ -132,17 +137,29 @@ def main():
     parser.add_argument("--downsample", type=int, action="append", help="factor(s); default 16")
     parser.add_argument("--dataroot", help="also time the whole command on this dataset")
     parser.add_argument("--version", default="v1.0-mini")
+    parser.add_argument("--cloud", choices=("nulike", "rings"), default="nulike", help="generated sweeps")
     args = parser.parse_args()
     factors = tuple(args.downsample or [16])
     prep = ImagePreprocessing.lss_eval((1600, 900))
     cam_from_global, Ks, global_from_lidar = rig(prep)
     rng = np.random.default_rng(0)
-    samples = [[(lidar_sweep(rng), global_from_lidar) for _ in range(args.nsweeps)] for _ in range(args.samples)]
+    if args.cloud == "nulike":
+        import sys
+        from pathlib import Path
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from nuscenes_like import lidar_points
+
+        sweep = lidar_points
+    else:
+        sweep = lidar_sweep
+    samples = [[(sweep(rng), global_from_lidar) for _ in range(args.nsweeps)] for _ in range(args.samples)]
     n_points = np.mean([sum(len(p) for p, _ in s) for s in samples])
     print(f"input: {args.samples} samples x {args.nsweeps} sweep(s), {n_points:.0f} points/sample, six cameras, "
           f"final {prep.final_dim[0]}x{prep.final_dim[1]}, factors {list(factors)}")
 
     inputs = [(s, cam_from_global, Ks, prep.final_dim, factors) for s in samples]
+    use_single_blas_thread()  # as precompute-depth runs (laptnet_cli.depth.blas), for the whole bench
     t_ours, ours = timed(depth_maps, inputs, repeat=3)
     t_old, old = timed(lambda *a: depth_maps(*a, project=project_points), inputs, repeat=3)
     t_lex, lex = timed(lexsort_variant, inputs, repeat=3)

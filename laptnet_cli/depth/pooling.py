@@ -94,9 +94,14 @@ def exact_uvz(pts, rows) -> np.ndarray:
 _CULL_REL = 1e-4
 #: Beyond this float32 products could overflow: such sweeps take the float64 reference.
 _CULL_MAX = 1e30
-#: Points per block of the float32 cull: its (4C, chunk) product then stays in cache (measured
-#: ~20 % faster than one product over the whole sweep; 4096 and 8192 alike).
-_CULL_CHUNK = 4096
+#: Points per block of the float32 cull: one product for a whole nuScenes sweep (~35k points),
+#: blocks only for larger clouds (bounded temporaries). On an AVX2 AMD EPYC with numpy's OpenBLAS
+#: (one thread) one (24, 35k) product took 0.21 ms and nine (24, 4096) blocks 0.48 ms: OpenBLAS's
+#: cost per call and per strided block outweighs the cache (the 4096 of 2026-12-17 was measured
+#: ~20 % faster on an AVX-512 Xeon; here the whole projection is 1.10 ms vs 1.34 with 4096).
+#: Products of this size are split over the cores by OpenBLAS (those of 4096 points were not):
+#: callers set one BLAS thread (laptnet_cli.depth.blas), per run, not per call.
+_CULL_CHUNK = 1 << 16
 
 
 def _down(value: np.ndarray) -> np.ndarray:
@@ -111,9 +116,11 @@ def project_points_fast(points, cam_from_points, intrinsics, final_dim, min_dept
 
     1. A float32 cull: per camera the four planes ``U >= 0``, ``fW z - U > 0``, ``V >= 0``,
        ``fH z - V > 0`` through its centre, widened by ``_CULL_REL`` of the largest sum of
-       absolute terms, so that no point the reference keeps is lost; float32 products
-       ``(4C, 4) @ (4, chunk)`` for all cameras, block by block. About one (point, camera) pair
-       in ten survives.
+       absolute terms, so that no point the reference keeps is lost; one float32 product
+       ``(4C, 4) @ (4, N)`` for all cameras (blocks of ``_CULL_CHUNK`` points for larger
+       clouds). About one (point, camera) pair in ten survives. Run it on one BLAS thread
+       (:func:`laptnet_cli.depth.blas.single_blas_thread` around a whole run, as
+       precompute-depth does): OpenBLAS would split a product this size over every core.
     2. The survivors through :func:`exact_uvz`'s very operations in float64, camera by camera
        (its coefficients as (3, 1) columns: U, V and z in one pass), then the reference's tests
        on all of them at once.
@@ -141,7 +148,7 @@ def project_points_fast(points, cam_from_points, intrinsics, final_dim, min_dept
         return Projected(p.cam[order], p.row[order], p.col[order], p.z[order])
 
     # 1. cull: plane . [p 1] >= 0, with the plane's bias raised by the margin (and rounded up);
-    # chunk by chunk, so that the (4C, chunk) product stays in cache
+    # one product for a sweep, blocks of _CULL_CHUNK points beyond
     u_row, v_row, z_row = rows[:, 0], rows[:, 1], rows[:, 2]
     planes = np.stack([u_row, f_w * z_row - u_row, v_row, f_h * z_row - v_row], axis=1)  # (C, 4, 4)
     m_u = _CULL_REL * (s_max[:, 0] + f_w * s_max[:, 2])

@@ -47,3 +47,15 @@ def sample_depth(dataset, sample, preprocessing, factors, lidar: LidarSettings):
         [(points, global_from_lidar) for points, global_from_lidar, _ in sweeps],
         cam_from_global, intrinsics, preprocessing.final_dim, factors, lidar.min_depth,
     )
+
+
+def lidar_files(dataset, sample, nsweeps: int) -> list:
+    """Paths of the LiDAR files :func:`sample_depth` reads for ``sample`` (key frame and the
+    sweeps before it, as far as the index has them); for read-ahead, so never an error."""
+    token = sample.data.get(LIDAR_CHANNEL)
+    out = []
+    while token and len(out) < nsweeps and dataset.has_sample_data(token):
+        sd = dataset.sample_data(token)
+        out.append(dataset.dataroot / sd.filename)
+        token = sd.prev
+    return out

@@ -7,11 +7,14 @@ Per sample :func:`laptnet_cli.depth.sample.sample_depth` (in a worker), per shar
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
+from laptnet_cli.depth.blas import single_blas_thread, use_single_blas_thread
 from laptnet_cli.depth.format import FORMAT, manifest_header, shard_table
-from laptnet_cli.depth.sample import LidarSettings, sample_depth
+from laptnet_cli.depth.sample import LidarSettings, lidar_files, sample_depth
 from laptnet_cli.frames import check_image_size
 from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
 from laptnet_cli.runtime import ShardedStage, run_sharded_stage
@@ -22,6 +25,9 @@ class DepthStage(ShardedStage):
 
     label = "depth"
     kind = FORMAT
+    #: Samples per :meth:`compute_batch`: the LiDAR files of a batch and of the next one are
+    #: announced to the kernel together (:func:`read_ahead`).
+    batch = 16
 
     def __init__(self, factors, lidar: LidarSettings, final_dim=None, resize=None, crop=None):
         self.final_dim = tuple(DEFAULT_FINAL_DIM if final_dim is None else final_dim)
@@ -37,12 +43,32 @@ class DepthStage(ShardedStage):
         for sample in samples:  # every camera of every sample, before anything is written
             for channel in CAMERA_CHANNELS:
                 check_image_size(dataset.channel_data(sample.token, channel), sample, self.preprocessing.image_size)
+        self._tokens = [s.token for s in samples]  # for compute_batch's read-ahead
+        self._order = {token: i for i, token in enumerate(self._tokens)}
+        self._advised = 0  # samples before this index had their files announced (this process)
         self.covered = {d: np.zeros(len(CAMERA_CHANNELS), np.int64) for d in self.factors}
         self.points = np.zeros(len(CAMERA_CHANNELS), np.int64)
         return manifest_header(dataset, self.preprocessing, self.factors, self.lidar, splits)
 
     def compute(self, dataset, token: str) -> tuple:
         return sample_depth(dataset, dataset.sample(token), self.preprocessing, self.factors, self.lidar)
+
+    def compute_batch(self, dataset, tokens: list) -> list:
+        """:meth:`compute` of each token, after asking the kernel to read the LiDAR files of this
+        batch and of the same number of samples after it (GT order) in the background (each
+        sample's files once per process)."""
+        order = self.__dict__.get("_order")
+        if order is not None and tokens:
+            first = order.get(tokens[0], 0)
+            start, stop = max(first, self._advised), order.get(tokens[-1], first) + 1 + len(tokens)
+            if first < self._advised - 2 * len(tokens):  # back to an earlier part of the plan
+                start = first
+            if stop > start:
+                read_ahead([path for token in self._tokens[start:stop]
+                            for path in lidar_files(dataset, dataset.sample(token), self.lidar.nsweeps)])
+                self._advised = stop
+        use_single_blas_thread()  # set by precompute_depth already, but not in a spawned worker
+        return [self.compute(dataset, token) for token in tokens]
 
     def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
         maps, counts = [m for m, _ in results], [c for _, c in results]
@@ -69,6 +95,28 @@ class DepthStage(ShardedStage):
 
     def print_details(self, summary: dict, console) -> None:
         print_summary(summary, self.factors, console)
+
+
+def read_ahead(paths) -> None:
+    """``posix_fadvise(WILLNEED)`` on each file: the kernel starts reading it into the page cache
+    and the call returns at once. On a dataset read for the first time (files not yet cached) the
+    LiDAR reads then overlap the computation of the samples before them instead of stalling each
+    sample. Best effort: files that cannot be opened are left to the read that reports them; a
+    no-op where the platform has no ``posix_fadvise``."""
+    advise = getattr(os, "posix_fadvise", None)
+    if advise is None:
+        return
+    for path in paths:
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            advise(fd, 0, 0, os.POSIX_FADV_WILLNEED)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
 
 
 def precompute_depth(
@@ -98,9 +146,10 @@ def precompute_depth(
     coverage per factor and camera, skipped, manifest path or None).
     """
     stage = DepthStage(factors, lidar, final_dim, resize, crop)
-    return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
-                             shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
-                             console=console, on_error=on_error)
+    with single_blas_thread():  # the projection's products (laptnet_cli.depth.blas); forked workers inherit it
+        return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers,
+                                 shard_size=shard_size, shard_index=shard_index, num_shards=num_shards,
+                                 overwrite=overwrite, progress=progress, console=console, on_error=on_error)
 
 
 def print_summary(summary: dict, factors, console) -> None:
