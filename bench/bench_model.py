@@ -8,8 +8,10 @@ top of the one before, so that every ratio says what one change buys:
 - ``lss-recipe`` (baseline): float32, NCHW everywhere, QuickCumsum pooling (what the LSS code does);
 - ``+index_add``: index_add_ pooling;
 - ``+bf16``: ``torch.autocast(dtype=bfloat16)`` (pooling still accumulates in float32);
-- ``+bev_cl`` (the model's default layout): the pooled BEV map handed to the decoder as the
-  channels_last view that pooling produces, instead of an NCHW copy; weights stay NCHW;
+- ``+bev_cl``: the pooled BEV map handed to the decoder as the channels_last view that pooling
+  produces, instead of an NCHW copy; weights stay NCHW (since issue 24 an NCHW decoder copies the
+  view to NCHW by default, ``BevDecoder.follow_weights_layout``: NCHW fp32 is the default only
+  where bf16 is not native, see docs/train.md);
 - ``+channels_last``: the whole model (weights) and the images in channels_last as well.
 
 Sizes: ``paper`` (batch 4, 6 cameras, 128 x 352, 200 x 200 grid, C 64, ResNet widths 64),
@@ -85,6 +87,8 @@ def make_step(args, size, recipe, device):
     if not bev_cl:  # an NCHW copy of the pooled map, as LSS's code hands it over
         decode = model.decoder.forward
         model.decoder.forward = lambda bev: decode(bev.contiguous())
+    else:  # the channels_last view itself, also into NCHW weights (the decoder copies it by default)
+        model.decoder.follow_weights_layout = False
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     images, depth, inv_k, poses = inputs(size, config.factors, device)
     H = round((size["grid"][1] - size["grid"][0]) / size["grid"][2])

@@ -26,18 +26,40 @@ class Dist:
         return self.rank == 0
 
 
+def parse_device_name(name: str) -> tuple[str, int | None]:
+    """``auto``, ``cpu``, ``cuda`` or ``cuda:N`` -> (kind, index or None); LaptnetError otherwise.
+    For option checks (``--device``) as well as :func:`resolve_device`."""
+    text = str(name).strip().lower()
+    if text in ("auto", "cpu", "cuda"):
+        return text, None
+    kind, _, index = text.partition(":")
+    if kind == "cuda" and index.isdigit():
+        return "cuda", int(index)
+    raise LaptnetError(f"--device: '{name}' is not auto, cpu, cuda or cuda:N")
+
+
 def resolve_device(name: str, dist: Dist):
-    """``auto`` is CUDA when available; under torchrun each rank takes GPU ``LOCAL_RANK``."""
+    """``auto`` is CUDA when available; ``cuda`` is GPU 0, or under torchrun GPU ``LOCAL_RANK`` of
+    each rank; ``cuda:N`` is GPU N (one process only: under torchrun each rank takes its own)."""
     import torch
 
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise LaptnetError("--device: cuda was asked for but torch sees no CUDA device")
-        torch.cuda.set_device(dist.local_rank)
-        return torch.device("cuda", dist.local_rank)
-    return torch.device("cpu")
+    kind, index = parse_device_name(name)
+    if kind == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cpu":
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise LaptnetError(f"--device: {name} was asked for but torch sees no CUDA device")
+    if index is None:
+        index = dist.local_rank
+    elif dist.world > 1:
+        raise LaptnetError(f"--device {name}: under torchrun each rank takes GPU LOCAL_RANK; give --device cuda "
+                           "(and CUDA_VISIBLE_DEVICES to choose the GPUs)")
+    elif index >= torch.cuda.device_count():
+        raise LaptnetError(f"--device {name}: torch sees {torch.cuda.device_count()} CUDA device(s), "
+                           f"0 to {torch.cuda.device_count() - 1}")
+    torch.cuda.set_device(index)
+    return torch.device("cuda", index)
 
 
 def init_distributed(device_name: str) -> Dist:
@@ -49,7 +71,8 @@ def init_distributed(device_name: str) -> Dist:
     import torch.distributed as tdist
 
     dist = Dist(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-    cuda = device_name == "cuda" or (device_name == "auto" and torch.cuda.is_available())
+    kind, _ = parse_device_name(device_name)
+    cuda = kind == "cuda" or (kind == "auto" and torch.cuda.is_available())
     if not tdist.is_initialized():
         tdist.init_process_group("nccl" if cuda else "gloo")
     return dist
@@ -96,13 +119,105 @@ def autocast(device, precision: str):
     return torch.autocast(device.type, dtype=dtype)
 
 
+# --- per-CPU speed defaults (issue 24; figures in docs/train.md, "Speed on CPUs without bf16") -------
+def available_cores() -> int:
+    """Physical cores this process may run on: the CPUs of its affinity (a cluster job's allocation,
+    not the whole node) counted once per core (hyperthread siblings share one); at least 1."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+    cores = set()
+    for cpu in cpus:
+        try:
+            with open(f"/sys/devices/system/cpu/cpu{cpu}/topology/thread_siblings_list", encoding="ascii") as f:
+                cores.add(f.read().strip())
+        except OSError:
+            cores.add(str(cpu))
+    return max(1, len(cores))
+
+
+def set_threads(n: int | None = None) -> int:
+    """Intra-op threads of this process's torch ops (and cv2's, in the training process), ``n``
+    or :func:`available_cores`; returns the number set. More threads than free cores never pays:
+    two OpenMP threads sharing a core with a third busy thread (a loader worker, another job) wait
+    for each other at every op (a quick-demo step measured 5-8x slower than one thread so on a busy
+    2-core machine, docs/train.md)."""
+    import torch
+
+    n = available_cores() if n is None else int(n)
+    if n < 1:
+        raise LaptnetError(f"--threads: must be a whole number >= 1, got {n}")
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    try:
+        import cv2
+
+        cv2.setNumThreads(n)
+    except ImportError:  # pragma: no cover - cv2 is a dependency
+        pass
+    return n
+
+
+def channels_last_pays(device, precision: str) -> bool:
+    """Whether the model and images go channels_last. Yes on CUDA and wherever bf16 is native on
+    the CPU (oneDNN's bf16 kernels there, measured 1.1-1.7x faster than NCHW: bench_model.py);
+    no in fp32 on a CPU without native bf16, where NCHW was 1.1x faster per step at the paper's
+    size and the BEV decoder 1.2-1.4x at the demo and paper sizes, the quick demo's step within 10 %
+    either way (2-core AVX2 AMD EPYC, docs/train.md)."""
+    if device.type != "cpu":
+        return True
+    return precision == "bf16" or cpu_has_fast_bf16()
+
+
+def adam_options(device) -> dict:
+    """Keyword options of ``torch.optim.Adam`` for parameters on ``device``: the fused kernel (one op
+    per step for all tensors; torch's default on a CPU is one op per tensor and update term, ~12
+    per tensor, which two OpenMP threads pay a wait for each). Same update up to float rounding
+    (last-bit differences of the fp32 sums)."""
+    return {"fused": True} if device.type in ("cpu", "cuda") else {}
+
+
 def default_loader_workers(device) -> int:
-    """Loader processes when --workers is not given: 2 on a CPU (measured: loading a sample is ~20 ms
-    against a step of seconds, and more workers take cores from the step), and on a GPU every core
-    of this job's allocation (at most 8), where loading is what keeps the device busy."""
+    """Loader processes when --workers is not given. On a GPU every core of this job's allocation
+    (at most 8), where loading is what keeps the device busy. On a CPU a worker gets a core of its
+    own, taken from the step's threads (:func:`step_threads`): none up to 4 cores (the batch is
+    read between steps), then one per 8 cores, at most 2. A worker that shares a core with the
+    step's OpenMP threads makes every op of the step wait for it, the more the larger its share of
+    the step: on 2 cores at load ~2.5 the quick demo trained at 9.2 samples/s with no worker and 2
+    threads, 13.2 with 1 worker and 1 thread (``--workers 1``), 2.8 with 2 workers and 2 threads
+    (the default before); the demo size at 3.8, 3.2 and 4.8 (docs/train.md, "Speed on CPUs
+    without bf16"). Where bf16 is native (AMX, AVX512-BF16) the defaults measured there are kept:
+    up to 2 workers beside torch's default threads."""
     from laptnet_cli.runtime import default_workers
 
-    return default_workers() if device.type == "cuda" else min(2, default_workers())
+    if device.type == "cuda":
+        return default_workers()
+    if cpu_has_fast_bf16():  # as measured there before issue 24 (docs/train.md, "Measured"): kept
+        return min(2, default_workers())
+    cores = available_cores()
+    return 0 if cores <= 4 else min(2, max(1, cores // 8))
+
+
+def step_threads(device, workers: int) -> int:
+    """Intra-op threads of the training and evaluation steps: on a CPU the cores that its loader
+    workers leave (at least 1); elsewhere every core (they only feed the GPU)."""
+    cores = available_cores()
+    return max(1, cores - int(workers or 0)) if device.type == "cpu" else cores
+
+
+def threads_for_step(device, workers: int, threads: int | None = None) -> int:
+    """Set the intra-op threads of a training or evaluation run and return them: ``threads`` when
+    given (a --threads option); else at most :func:`step_threads` (fewer where the process was set
+    to fewer before: a caller's, or the test suite's, ``torch.set_num_threads`` is kept)."""
+    import torch
+
+    if threads is not None:
+        return set_threads(threads)
+    if device.type == "cpu" and cpu_has_fast_bf16():  # kept as measured there (default_loader_workers)
+        return torch.get_num_threads()
+    limit = step_threads(device, workers)
+    return set_threads(limit) if torch.get_num_threads() > limit else torch.get_num_threads()
 
 
 def loader_options(workers: int | None, device) -> dict:

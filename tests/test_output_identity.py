@@ -186,15 +186,20 @@ def test_shard_files_are_byte_identical(outputs, run):
 #: code), so they are recorded per ``torch.backends.cpu.get_cpu_capability()`` and compared only
 #: there; coverage is numpy-only and compared everywhere, like gen-gt and depth.
 RECORDED_MODEL: dict = {
-    "AVX2": {  # recorded with commit 62f53d6 (before the moves) on a 2-core AVX2 AMD EPYC, torch 2.13.0+cpu
+    # Re-recorded for issue 24 on a 2-core AVX2 AMD EPYC, torch 2.13.0+cpu: fp32 on such a CPU now trains
+    # NCHW (channels_last only where bf16 is native) with the fused Adam, which round the float sums
+    # differently (step-6 loss 0.86798 -> 0.86272). With those two defaults patched back (channels_last,
+    # torch's default Adam) the tree reproduced the digests recorded with commit 62f53d6 exactly
+    # (4dda761c..., 0d8fe246..., 0af22dd5...; predictions 44157383...): nothing else moved.
+    "AVX2": {
         "run": {
-            "weights": "4dda761cb2461d3e0fd53204213890186c535c6f29b2b97092420b7d1e6a85d0",
-            "optimizer": "0d8fe2464692654b2a900bfdae336eb7fe3a88aeff33ef15c8bdd4e73cdb37ca",
-            "metrics": "0af22dd521c7b072084af23bf4deee57f9cd9a21a34cf72b76d8b18231e957cd",
+            "weights": "2dd5877d11129193cfca93e1ceec8ed52d3c0df0b47fc826697bb6ccab683f52",
+            "optimizer": "0d292e721b05c8c0de09796171a86ded886c32235ffbe1aaac3ea50030c8bb99",
+            "metrics": "1094978525641d3bb40cfb1f62c76f35c2f6079eb4b065e6b95be61ed656b3ea",
             "step": 6,
         },
         "predictions": {
-            "part-00000.parquet": "44157383b217682cff0820ac3db9ee22e380aa8bc3545a38a4f9b8eed338d1e2",
+            "part-00000.parquet": "c681bc94d3beb576154f6141486e32afef386f18fc7903040a3f676e5dcafd8c",
             "manifest.json": "9f66e8861af0df3a0a644d3a4054ad7529c2d157d1a30cb2333988324646f7a8",
         },
     },

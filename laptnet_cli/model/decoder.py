@@ -15,7 +15,10 @@ from laptnet_cli.model.encoder import ModelError, Up, init_convs, resnet_layer
 
 class BevDecoder(nn.Module):
     """(B, in_channels, H, W) -> logits (B, n_classes, H, W); ``width`` is the ResNet base width
-    (64 as LSS; 16 or 32 for CPU demos)."""
+    (64 as LSS; 16 or 32 for CPU demos). An NCHW decoder makes a channels_last input NCHW first
+    (``follow_weights_layout``; bench/bench_model.py turns it off to measure the view itself)."""
+
+    follow_weights_layout = True
 
     def __init__(self, in_channels: int, n_classes: int, width: int = 64):
         super().__init__()
@@ -40,6 +43,11 @@ class BevDecoder(nn.Module):
         H, W = bev.shape[-2:]
         if H % 8 or W % 8:
             raise ValueError(f"bev: grid {H}x{W} must have H and W divisible by 8")
+        if self.follow_weights_layout and self.conv1.weight.is_contiguous() and not bev.is_contiguous():
+            # An NCHW model (fp32 on a CPU without native bf16: laptnet_cli.device.channels_last_pays)
+            # takes an NCHW map: the channels_last view that pooling gives would run the whole
+            # decoder channels_last (measured 1.2-1.4x slower there at the demo and paper sizes).
+            bev = bev.contiguous()
         x = F.relu(self.bn1(self.conv1(bev)), inplace=True)  # (B, w, H/2, W/2)
         x1 = self.layer1(x)  # (B, w, H/2, W/2)
         x = self.layer3(self.layer2(x1))  # (B, 4w, H/8, W/8)
