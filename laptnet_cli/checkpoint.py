@@ -175,9 +175,19 @@ def check_finite_weights(model, step: int, run) -> None:
 def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
     """Refuse GT or depth folders that disagree with a checkpoint, naming both values (spec §7).
 
-    ``gt`` is a GroundTruth, ``depth`` a DepthMaps (opened without a preprocessing to compare).
+    ``gt`` is a GroundTruth, ``depth`` a DepthMaps (opened without a preprocessing to compare) or
+    None; a model that reads depth maps (laptnet, laptnet-pp) needs one. The depth folder's
+    preprocessing must be the checkpoint's whenever one is given to a model that reads images; its
+    factors and LiDAR settings matter only to a model that reads its maps.
     """
+    from laptnet_cli.model import MODEL_READS
     from laptnet_cli.preprocessing import ImagePreprocessing
+
+    reads = MODEL_READS.get(ckpt.get("model_config", {}).get("model", "laptnet"), ("images", "depth"))
+    reads_depth = "depth" in reads
+    if depth is None and reads_depth:
+        raise LaptnetError(f"{where}: a {ckpt['model_config'].get('model')} checkpoint reads depth maps: give --depth "
+                           "(a precompute-depth folder)")
 
     grid = ckpt["grid"]
     for key in ("xbound", "ybound"):
@@ -194,8 +204,12 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
     rule, gt_rule = ckpt.get("raster_rule", "exact"), gt.manifest.get("raster_rule", "exact")
     if rule != gt_rule:
         raise LaptnetError(f"{where}: trained on '{rule}' labels but {gt.out / 'manifest.json'} has '{gt_rule}'")
+    if depth is None or "images" not in reads:  # a LiDAR-only model preprocesses no image
+        return
     recorded = ImagePreprocessing.from_dict(ckpt["preprocessing"], where)
     recorded.ensure_same(depth.preprocessing, str(depth.out / "manifest.json"))
+    if not reads_depth:
+        return
     have = [int(d) for d in depth.manifest["downsample"]]
     lacking = [int(d) for d in ckpt["downsample"] if int(d) not in have]
     if lacking:

@@ -5,11 +5,13 @@ Output folder (fixed, documented in docs/demo.md)::
     DIR/data/            the synthetic nuScenes-format dataset (DATAROOT, version v1.0-synth)
     DIR/gt/              gen-gt output
     DIR/depth/           precompute-depth output
-    DIR/runs/laptnet/    training run of LAPTNet   (config.json, metrics.jsonl, last.pt, best.pt, metrics.png)
-    DIR/runs/lss/        training run of the LSS baseline, same budget
-    DIR/report.json      eval report (spec §7): a row per model and condition (all, night, rain)
-    DIR/report.csv       the same as CSV
-    DIR/viz/             a few sample pictures (cameras with depth, GT and both predictions)
+    DIR/runs/laptnet/       training run of LAPTNet   (config.json, metrics.jsonl, last.pt, best.pt, metrics.png)
+    DIR/runs/lss/           training run of the LSS baseline (camera only), same budget
+    DIR/runs/pointpillars/  training run of the LiDAR-only baseline, same budget
+    DIR/runs/laptnet-pp/    with ``--models ...,laptnet-pp``: LAPTNet plus the pillar branch
+    DIR/report.json         eval report (spec §7): a row per model and condition (all, night, rain)
+    DIR/report.csv          the same as CSV
+    DIR/viz/                a few sample pictures (cameras with depth, GT and every model's prediction)
 
 A second run with the same DIR resumes: finished stages (a manifest, a run at its last step, a
 report) are kept.
@@ -58,14 +60,31 @@ QUICK = DemoSize(
 #: heads in one tiny model on 2 CPU cores learnt vehicles far worse in the same budget (measured:
 #: vehicle IoU 3-4 % after 300 quick steps with five classes, 10 % with these two).
 CLASSES = ("vehicle", "drivable_area")
+#: The models the demo trains by default: LAPTNet, the camera-only and the LiDAR-only baselines
+#: (how much the LiDAR adds as depth, how much the cameras add over the LiDAR). ``--models`` picks others.
+DEFAULT_MODELS = ("laptnet", "lss", "pointpillars")
 
 
 #: The kind of the demo's folder (spec §8), recorded in OUT/.laptnet/kind.json.
 DEMO_KIND = "laptnet-demo"
 
 
-def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None) -> dict:
-    """Run (or resume) every stage; returns the eval report dict."""
+def check_models(models) -> tuple:
+    """The ``--models`` list: known names, each once, in the order given."""
+    from laptnet_cli.model import MODEL_NAMES
+
+    models = tuple(models)
+    unknown = [m for m in models if m not in MODEL_NAMES]
+    if not models or unknown:
+        raise LaptnetError(f"--models: {', '.join(unknown) or 'none given'}: expected some of {', '.join(MODEL_NAMES)}")
+    if len(set(models)) != len(models):
+        raise LaptnetError(f"--models: {', '.join(models)} names a model twice")
+    return models
+
+
+def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None,
+             models=DEFAULT_MODELS) -> dict:
+    """Run (or resume) every stage; returns the eval report dict. ``models``: those trained and compared."""
     import torch
     from rich.console import Console
 
@@ -79,6 +98,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.train.stage import train
 
     console = console or Console(stderr=True)
+    models = check_models(models)
     size = QUICK if quick else DEFAULT
     if steps is not None:
         if steps < 1:
@@ -167,7 +187,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         lr=2e-3,
     )
     checkpoints = {}
-    for model in ("laptnet", "lss"):
+    for model in models:
         run = RunFolder(out / "runs" / model)
         checkpoints[model] = run.best
 
@@ -193,7 +213,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
     def run_eval():
         evaluate(
-            [checkpoints["laptnet"], checkpoints["lss"]],
+            list(checkpoints.values()),
             data,
             VERSION,
             gt_dir,
@@ -210,21 +230,22 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     def evaluated() -> bool:  # the report exists and was made from the current checkpoints
         if not report.exists():
             return False
-        steps = {r["model"]: r["step"] for r in json.loads(report.read_text())["rows"]}
-        return all(steps.get(m) == _run_step(p) for m, p in checkpoints.items())
+        rows = [r for r in json.loads(report.read_text())["rows"] if r.get("checkpoint")]
+        steps = {r["model"]: r["step"] for r in rows}
+        return set(steps) == set(checkpoints) and all(steps[m] == _run_step(p) for m, p in checkpoints.items())
 
     stage("eval", evaluated, run_eval)
     from laptnet_cli import viz
 
-    for model in ("laptnet", "lss"):
+    for model in models:
         viz.draw_metrics(out / "runs" / model)
     result = json.loads(report.read_text())
     _draw_examples(out, data, gt_dir, depth_dir, checkpoints, fresh="eval" in ran)
     from laptnet_cli.eval.report import print_table
 
     print_table(result, console)
-    plots = [RunFolder(out / "runs" / model).metrics_png for model in ("laptnet", "lss")]
-    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {plots[0]}, {plots[1]}\npictures: {out / 'viz'}")
+    plots = [str(RunFolder(out / "runs" / model).metrics_png) for model in models]
+    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {', '.join(plots)}\npictures: {out / 'viz'}")
     times = (f"{k} {f'{v:.0f} s' if k in ran else 'kept'}" for k, v in timings.items())
     console.print("stage times: " + ", ".join(times))
     return result

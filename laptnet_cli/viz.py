@@ -77,6 +77,26 @@ def bev_picture(grids: dict, grid, size: int) -> np.ndarray:
     return img
 
 
+def pillar_picture(points: np.ndarray, grid, size: int) -> np.ndarray:
+    """The pillar occupancy the LiDAR models see: the points (P, >=2, grid frame) per grid cell, brighter
+    for more (log scale), forward up, ego marked."""
+    import cv2
+
+    h, w = grid.H, grid.W
+    (xmin, _, dx), (ymin, _, dy) = grid.xbound, grid.ybound
+    i = np.floor((points[:, 0].astype(np.float64) - xmin) / dx).astype(np.int64)
+    j = np.floor((points[:, 1].astype(np.float64) - ymin) / dy).astype(np.int64)
+    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    counts = np.bincount(i[inside] * w + j[inside], minlength=h * w).reshape(h, w)
+    level = np.log1p(counts) / max(np.log1p(counts.max()), 1e-9)  # (H, W) in [0, 1]
+    img = np.full((h, w, 3), 40, np.uint8)
+    occupied = counts > 0
+    img[occupied] = (90 + 165 * level[occupied])[:, None].astype(np.uint8)  # grey to white
+    img = cv2.resize(forward_up(img), (size * w // max(h, w), size * h // max(h, w)), interpolation=cv2.INTER_NEAREST)
+    _draw_ego(img, grid)
+    return img
+
+
 def error_picture(pred: np.ndarray, true: np.ndarray, grid, size: int) -> np.ndarray:
     """True positives green, false positives red, false negatives orange."""
     import cv2
@@ -236,7 +256,7 @@ def _iou_text(pred: np.ndarray, true: np.ndarray) -> str:
 
 def sample_picture(
     dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=None, predictions=None,
-    title=None,
+    title=None, points=None,
 ) -> np.ndarray:
     """One PNG-ready BGR image of a sample.
 
@@ -245,7 +265,8 @@ def sample_picture(
     sample, the TP/FP/FN key with predictions); then per prediction one row: its label, the predicted BEV
     and a TP/FP/FN panel per class (with the class's IoU), the tiles sized to fill the row. ``predictions``:
     [(label, {class: bool (H, W)})]; ``prediction`` is one unlabelled prediction. ``bev_size``: the GT
-    panel's longer side (default: the cameras' height). BEV panels carry a metre scale bar."""
+    panel's longer side (default: the cameras' height). BEV panels carry a metre scale bar. ``points``: the
+    LiDAR points (P, 4) a point model sees, drawn as their pillar occupancy beside the ground truth."""
     preds = list(predictions or [])
     if prediction is not None:
         preds.append(("prediction", prediction))
@@ -257,6 +278,11 @@ def sample_picture(
     _scale_bar(gt_img, grid)
     height = max(cams.shape[0], gt_img.shape[0])
     top = np.hstack([_pad_to_height(cams, height), _gap(height), _pad_to_height(gt_img, height)])
+    if points is not None:
+        occupancy = pillar_picture(points, grid, gt_img.shape[0] * max(grid.H, grid.W) // grid.H)
+        _label(occupancy, f"LiDAR pillars ({len(points)} points)", (6, 18))
+        _scale_bar(occupancy, grid)
+        top = np.hstack([top, _gap(height), _pad_to_height(occupancy, height)])
     width = top.shape[1]
     parts = []
     if title:
@@ -377,9 +403,7 @@ def draw_samples(
     if checkpoints:
         from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
 
-        if depth is None:
-            raise LaptnetError("--checkpoint: a prediction needs --depth too")
-        for path in checkpoints:
+        for path in checkpoints:  # check_inputs_match: --depth for a model that reads depth maps
             ckpt = load_checkpoint(path)
             check_inputs_match(ckpt, str(path), gt, depth)
             ckpts.append((path, ckpt))
@@ -395,6 +419,7 @@ def draw_samples(
         dev = resolve_device(device, Dist())
         predictors = [(_checkpoint_label(path, ckpt), Predictor(ckpt, dataset, gt, depth, dev)) for path, ckpt in ckpts]
     models = ", ".join(label for label, _ in predictors)
+    lidar = next(((p.reader.lidar, p.reader.zbound) for _, p in predictors if "points" in p.reader.reads), None)
     out = Path(out)
     pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
@@ -404,6 +429,7 @@ def draw_samples(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None,
             predictions=[(label, predict(token)) for label, predict in predictors],
             title=f"{title} | {models}" if models else title,
+            points=None if lidar is None else _sample_points(dataset, token, gt.grid, *lidar),
         )
         pictures.append((out / f"{prefix}{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
     from laptnet_cli.outputs import mark_folder
@@ -412,6 +438,12 @@ def draw_samples(
     for path, image in pictures:
         write_png(path, image)
     return [path for path, _ in pictures]
+
+
+def _sample_points(dataset, token, grid, lidar: dict, zbound):
+    from laptnet_cli.batches.points import grid_points
+
+    return grid_points(dataset, token, lidar["nsweeps"], lidar["min_distance"], grid, zbound)
 
 
 # --- training curves ------------------------------------------------------------------------------

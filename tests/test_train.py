@@ -124,12 +124,15 @@ def test_lss_trains_through_the_same_path(train_inputs, tmp_path):
     assert set(_metrics(run)[-1]["iou"]) == {"vehicle", "human", "movable_object", "drivable_area", "walkway"}
 
 
-def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_path):
+@pytest.mark.parametrize("model", ["laptnet", "laptnet-pp"])  # laptnet-pp: the LiDAR points under DDP too
+def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_path, model):
     run = tmp_path / "ddp"
     args = _train_args(
         train_inputs,
         run,
         *TINY,
+        "--model",
+        model,
         "--steps",
         "3",
         "--val-every",

@@ -25,10 +25,18 @@ def normalise_images(images):
 
 
 def collate(samples: list) -> dict:
-    """Stack a list of :meth:`SampleReader.read` dicts into torch tensors with a batch axis B."""
+    """Stack a list of :meth:`SampleReader.read` dicts into torch tensors with a batch axis B. The
+    LiDAR points, of a different count per sample, are concatenated instead: ``points`` (P, 4) and
+    ``points_batch`` (P,) int64, the sample of each point."""
     import torch
 
-    return {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in samples[0]}
+    out = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in samples[0] if key != "points"}
+    if "points" in samples[0]:
+        out["points"] = torch.from_numpy(np.concatenate([s["points"] for s in samples]))  # (P, 4)
+        out["points_batch"] = torch.from_numpy(
+            np.repeat(np.arange(len(samples), dtype=np.int64), [len(s["points"]) for s in samples])
+        )  # (P,)
+    return out
 
 
 def collate_eval(samples: list) -> dict:
@@ -66,6 +74,8 @@ def to_device(batch: dict, device, channels_last: bool) -> dict:
 
     non_blocking = device.type == "cuda"
     out = {k: v.to(device, non_blocking=non_blocking) for k, v in batch.items()}
+    if "images" not in out:  # the LiDAR-only model reads no image
+        return out
     images = normalise_images(out["images"])  # (B, N, 3, fH, fW) float32
     if channels_last:
         b, n = images.shape[:2]

@@ -29,33 +29,49 @@ class Inputs:
 def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progress=False) -> Inputs:
     """Open GT and depth (checksums verified), check they agree with each other, the config and
     the images; select the train and validation samples. ``cfg``: what of a run's configuration
-    this reads (a TrainConfig: classes, downsample, split, val_split, batch_size, on_error); batches/
-    does not import train/, whose config it is."""
+    this reads (a TrainConfig: model, classes, downsample, final_dim, split, val_split, batch_size,
+    on_error); batches/ does not import train/, whose config it is.
+
+    ``depth_dir`` may be None for a model that reads no depth map (lss, pointpillars): the image
+    preprocessing is then the LSS evaluation transform of the dataset's image size to
+    ``cfg.final_dim`` (spec §4's default), the one precompute-depth would record."""
     from laptnet_cli.conventions import CAMERA_CHANNELS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.frames import check_image_size
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.model import MODEL_READS
     from laptnet_cli.runtime import load_dataset
 
+    reads = MODEL_READS[cfg.model]
+    if depth_dir is None and "depth" in reads:
+        raise LaptnetError(f"--depth: --model {cfg.model} lifts the image features at the pooled LiDAR depth; give "
+                           "a precompute-depth output folder")
     gt = GroundTruth.open(gt_dir)
-    depth = DepthMaps.open(depth_dir)
-    gt_where, depth_where = Path(gt_dir) / "manifest.json", Path(depth_dir) / "manifest.json"
+    depth = DepthMaps.open(depth_dir) if depth_dir is not None else None
+    gt_where = Path(gt_dir) / "manifest.json"
     missing = [c for c in cfg.classes if c not in gt.classes]
     if missing:
-        raise LaptnetError(f"--class: {', '.join(missing)} not in {gt_where} (it has {', '.join(gt.classes)})")
-    have = [int(d) for d in depth.manifest["downsample"]]
-    lacking = [d for d in cfg.downsample if d not in have]
-    if lacking:
-        raise LaptnetError(
-            f"--downsample: {', '.join(map(str, lacking))} not in {depth_where} (it has {', '.join(map(str, have))})"
-        )
-    check_same_dataset(gt, depth)
+        raise LaptnetError(f"--classes: {', '.join(missing)} not in {gt_where} (it has {', '.join(gt.classes)})")
+    if depth is not None:
+        depth_where = Path(depth_dir) / "manifest.json"
+        have = [int(d) for d in depth.manifest["downsample"]]
+        lacking = [d for d in cfg.downsample if d not in have]
+        if lacking and "depth" in reads:
+            raise LaptnetError(
+                f"--downsample: {', '.join(map(str, lacking))} not in {depth_where} (it has "
+                f"{', '.join(map(str, have))})"
+            )
+        check_same_dataset(gt, depth)
+        final_dim = getattr(cfg, "final_dim", None)
+        if final_dim is not None and tuple(final_dim) != tuple(depth.preprocessing.final_dim):
+            raise LaptnetError(f"--final-dim: {list(final_dim)} but {depth_where} holds images preprocessed to "
+                               f"{list(depth.preprocessing.final_dim)}; leave --final-dim out with --depth")
     gt_version = gt.manifest.get("dataset", {}).get("version")
     if gt_version != version:
         raise LaptnetError(f"--version: '{version}' but {gt_where} was made from '{gt_version}'")
 
     dataset = load_dataset(dataroot, version, console, progress and console is not None)
-    preprocessing = depth.preprocessing
+    preprocessing = depth.preprocessing if depth is not None else _preprocessing_without_depth(dataset, gt, cfg)
     skipped = []
 
     gt_tokens = set(gt.tokens)
@@ -72,6 +88,8 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progres
                 f"{gt_where}: no ground truth for {len(absent_gt)} of the {len(tokens)} {role} samples (split "
                 f"'{split}'), e.g. {absent_gt[0]}; run gen-gt with that split"
             )
+        if depth is None or "depth" not in reads:  # the model reads no depth map: none is needed
+            return tokens
         kept, left_out = samples_with_depth(depth, tokens, cfg.on_error, f"{role} samples (split '{split}')")
         skipped.extend({**entry, "split": split} for entry in left_out)
         return kept
@@ -83,7 +101,7 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progres
         raise LaptnetError(f"--batch-size: {cfg.batch_size} is larger than the {len(train_tokens)} training samples "
                            f"of split '{cfg.split}'; give at most {len(train_tokens)}")
     val_tokens = tokens_of(cfg.val_split, "validation", "--val-split") if cfg.val_split else []
-    for token in train_tokens + val_tokens:  # every camera the loader will read, before the first step
+    for token in train_tokens + val_tokens if "images" in reads else ():  # every camera the loader will read
         sample = dataset.sample(token)
         for channel in CAMERA_CHANNELS:
             check_image_size(dataset.channel_data(token, channel), sample, preprocessing.image_size)
@@ -93,6 +111,19 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progres
     bounds = np.cumsum([int(s["rows"]) for s in gt.manifest["shards"]])
     shard_of = [int(np.searchsorted(bounds, position[t], side="right")) for t in train_tokens]
     return Inputs(dataset, gt, depth, preprocessing, train_tokens, val_tokens, shard_of, skipped)
+
+
+def _preprocessing_without_depth(dataset, gt, cfg):
+    """The LSS evaluation transform of the dataset's camera image size (its first GT sample's
+    CAM_FRONT) to ``cfg.final_dim`` (default 128 x 352): what a run without --depth preprocesses
+    its images with, and records in its checkpoints."""
+    from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing
+
+    final_dim = tuple(getattr(cfg, "final_dim", None) or DEFAULT_FINAL_DIM)
+    camera = dataset.channel_data(gt.tokens[0], "CAM_FRONT")
+    preprocessing = ImagePreprocessing.lss_eval((camera.width, camera.height), final_dim)
+    preprocessing.check_factors((16,), "--final-dim")
+    return preprocessing
 
 
 def check_same_dataset(gt, depth) -> None:

@@ -7,7 +7,11 @@ One sample gives (N = 6 cameras, d a downsample factor, n the classes):
     depth_<d>      float32 (N, fH/d, fW/d)  pooled closest-point depth, 0 where no point (spec §4)
     inv_intrinsics float32 (N, 3, 3)        inv(K') of the preprocessed image
     grid_from_cam  float32 (N, 4, 4)        camera -> grid frame (spec §6), composed in float64
+    points         float32 (P, 4)           LiDAR x, y, z (grid frame), intensity (spec §7; point models)
     target         float32 (n, H, W)        ground truth in the grid frame (spec §3)
+
+A reader reads only what its model takes (``reads``, laptnet_cli.model.MODEL_READS): the LiDAR-only
+model reads no image, no camera geometry and no depth map; LSS no depth map.
 
 The 4x4 transforms are composed in float64 from the dataset's tables and only then rounded to
 float32, so the model applies a matrix whose translation is tens of metres, never thousands.
@@ -17,7 +21,7 @@ Images stay uint8 until they reach the device (4x less to copy from loader worke
 Augmentations (training only, spec §6) keep the precomputed depth valid: a horizontal image flip
 mirrors the image, its depth maps and K' together (each feature cell keeps its 3D point), and a
 BEV rotation about z and flip of y is applied to ``grid_from_cam`` and to the ground-truth grid
-together. Every random draw comes from a generator seeded by (seed, epoch, position in the
+together, and to the LiDAR points. Every random draw comes from a generator seeded by (seed, epoch, position in the
 epoch), so the data of a step does not depend on the number of loader workers or on a resume;
 the torch generators of the training loop are seeded by
 :func:`laptnet_cli.batches.order.torch_seed` of (seed, step).
@@ -43,16 +47,25 @@ class SampleReader:
     in memory at a time (samples are visited shard by shard, see :class:`EpochOrder`).
     """
 
-    def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None):
-        from laptnet_cli.conventions import CAMERA_CHANNELS
+    def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None,
+                 reads=("images", "depth"), lidar=None, zbound=None):
+        """``reads``: what the model takes (images, depth, points); ``lidar``: the point models'
+        settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's."""
+        from laptnet_cli.conventions import CAMERA_CHANNELS, DEFAULT_ZBOUND
 
         self.dataset = dataset
-        self.gt_dir, self.depth_dir = Path(gt_dir), Path(depth_dir)
+        self.reads = tuple(reads)
+        self.gt_dir = Path(gt_dir)
+        self.depth_dir = Path(depth_dir) if depth_dir is not None and "depth" in self.reads else None
         self.classes = tuple(classes)
-        self.factors = tuple(factors)
+        self.factors = tuple(factors) if "depth" in self.reads else ()
         self.preprocessing = preprocessing
         self.grid = grid
         self.cameras = tuple(CAMERA_CHANNELS if cameras is None else cameras)
+        if "points" in self.reads and lidar is None:
+            raise ValueError("SampleReader: a model that reads points needs its lidar settings")
+        self.lidar = dict(lidar) if lidar is not None else None
+        self.zbound = tuple(zbound if zbound is not None else DEFAULT_ZBOUND)
         self._gt = self._depth = None
 
     def _readers(self):
@@ -61,9 +74,10 @@ class SampleReader:
             from laptnet_cli.gt.format import GroundTruth
 
             self._gt = GroundTruth.open(self.gt_dir, verify=False)
-            self._depth = DepthMaps.open(
-                self.depth_dir, preprocessing=self.preprocessing, factors=self.factors, verify=False
-            )
+            if self.depth_dir is not None:
+                self._depth = DepthMaps.open(
+                    self.depth_dir, preprocessing=self.preprocessing, factors=self.factors, verify=False
+                )
         return self._gt, self._depth
 
     def __getstate__(self):
@@ -79,24 +93,29 @@ class SampleReader:
         _, depth = self._readers()
         sample = self.dataset.sample(token)
         _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
-        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras), depth.get(token).maps
+        maps = depth.get(token).maps if depth is not None else {}
+        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras), maps
 
     def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None):
         """What the lift takes, exactly as the model gets it (float32, after any augmentation):
         ``({inv_intrinsics, grid_from_cam, depth_<d>}, flip_image, bev_aug or None)``.
-        Training and ``laptnet coverage`` both build their lift inputs here."""
-        intrinsics, to_grid, maps = self.geometry(token)
+        Training and ``laptnet coverage`` both build their lift inputs here. A reader of points
+        alone returns no lift inputs (``{}``), only the draws."""
         flip_image, aug = False, None
-        if rng is not None and augment is not None and augment.enabled:
+        if rng is not None and augment is not None and augment.enabled:  # the same draws whatever is read
             flip_image = bool(rng.random() < augment.image_flip)
             angle = rng.uniform(-augment.bev_rotation, augment.bev_rotation) if augment.bev_rotation else 0.0
             flip_y = bool(rng.random() < augment.bev_flip)
-            if flip_image:
-                maps = {d: m[:, :, ::-1] for d, m in maps.items()}
-                intrinsics = image_flip_matrix(self.preprocessing.final_dim) @ intrinsics
             if angle or flip_y:
                 aug = bev_augmentation(angle, flip_y)
-                to_grid = aug @ to_grid
+        if "images" not in self.reads and "depth" not in self.reads:
+            return {}, False, aug
+        intrinsics, to_grid, maps = self.geometry(token)
+        if flip_image:
+            maps = {d: m[:, :, ::-1] for d, m in maps.items()}
+            intrinsics = image_flip_matrix(self.preprocessing.final_dim) @ intrinsics
+        if aug is not None:
+            to_grid = aug @ to_grid
         out = {
             "inv_intrinsics": np.linalg.inv(intrinsics).astype(np.float32),  # (N, 3, 3)
             "grid_from_cam": to_grid.astype(np.float32),  # (N, 4, 4)
@@ -109,21 +128,34 @@ class SampleReader:
         """The numpy arrays of one sample (see the module docstring), augmented when ``rng`` is given."""
         gt, _ = self._readers()
         out, flip_image, aug = self.lift_inputs(token, rng, augment)
-        images = np.stack(
-            [
-                load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename, self.preprocessing)
-                for cam in self.cameras
-            ]
-        )  # (N, fH, fW, 3) uint8
-        if flip_image:
-            images = images[:, :, ::-1]
+        if "images" in self.reads:
+            images = np.stack(
+                [
+                    load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename,
+                               self.preprocessing)
+                    for cam in self.cameras
+                ]
+            )  # (N, fH, fW, 3) uint8
+            if flip_image:
+                images = images[:, :, ::-1]
+            out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
+        if "points" in self.reads:
+            from laptnet_cli.batches.points import grid_points
+
+            out["points"] = grid_points(self.dataset, token, self.lidar["nsweeps"], self.lidar["min_distance"],
+                                        self.grid, self.zbound, aug)  # (P, 4) float32
         grids = gt.grids(token)
         target = np.stack([grids[name] for name in self.classes]).astype(np.float32)  # (n, H, W)
         if aug is not None:
             target = warp_grid(target, aug, self.grid)
-        out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
         out["target"] = np.ascontiguousarray(target)  # (n, H, W)
         return out
+
+    @classmethod
+    def for_model(cls, mcfg, dataset, gt_dir, depth_dir, classes, preprocessing, grid) -> SampleReader:
+        """The reader of what a model (its ModelConfig) takes: its reads, depth factors, LiDAR settings."""
+        return cls(dataset, gt_dir, depth_dir, classes, mcfg.factors, preprocessing, grid, reads=mcfg.reads,
+                   lidar=mcfg.lidar, zbound=mcfg.zbound)
 
 
 

@@ -33,6 +33,7 @@ class EvalOptions:
     progress: bool = True
     on_error: str = "stop"
     overwrite: bool = False
+    threads: int | None = None  # intra-op CPU threads; None: the cores the loader workers leave
 
 
 @dataclass
@@ -102,6 +103,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.eval.report import check_report_files
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.model import MODEL_READS
     from laptnet_cli.runtime import check_on_error, load_dataset
 
     check_on_error(opts.on_error)
@@ -119,14 +121,20 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     bands = parse_bands(opts.distance_bands)
     ckpts = [(Path(p), load_checkpoint(p)) for p in opts.checkpoints]
     gt = GroundTruth.open(opts.gt_dir)
-    depth = DepthMaps.open(opts.depth_dir)
-    check_same_dataset(gt, depth)
+    depth = DepthMaps.open(opts.depth_dir) if opts.depth_dir is not None else None  # lss / pointpillars need none
+    if depth is not None:
+        check_same_dataset(gt, depth)
     for path, ckpt in ckpts:
         check_inputs_match(ckpt, str(path), gt, depth)
     first = ckpts[0][1]
     for path, ckpt in ckpts[1:]:
-        if ckpt["grid"] != first["grid"] or ckpt["preprocessing"] != first["preprocessing"]:
-            raise LaptnetError(f"{path}: grid/preprocessing differ from {ckpts[0][0]}'s; evaluate them separately")
+        if ckpt["grid"] != first["grid"]:
+            raise LaptnetError(f"{path}: grid differs from {ckpts[0][0]}'s; evaluate them separately")
+    cameras = [(path, ckpt) for path, ckpt in ckpts if "images" in MODEL_READS[ckpt["model_config"]["model"]]]
+    for path, ckpt in cameras[1:]:  # the image preprocessing matters to the models that read images
+        if ckpt["preprocessing"] != cameras[0][1]["preprocessing"]:
+            raise LaptnetError(f"{path}: image preprocessing differs from {cameras[0][0]}'s; evaluate them "
+                               "separately")
 
     split, version = opts.split, opts.version
     dataset = load_dataset(opts.dataroot, version, console, opts.progress)
@@ -138,7 +146,12 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     if absent:
         raise LaptnetError(f"{gt.out}: no ground truth for {len(absent)} of the {len(samples)} samples of split "
                            f"'{split}'")
-    kept, skipped = samples_with_depth(depth, [s.token for s in samples], opts.on_error, f"samples of split '{split}'")
+    reads_depth = any("depth" in MODEL_READS[ckpt["model_config"]["model"]] for _, ckpt in ckpts)
+    if reads_depth:
+        kept, skipped = samples_with_depth(depth, [s.token for s in samples], opts.on_error,
+                                           f"samples of split '{split}'")
+    else:
+        kept, skipped = [s.token for s in samples], []
     kept = set(kept)
     samples = [s for s in samples if s.token in kept]
     member = condition_members(samples, conditions)  # (S, R)

@@ -5,9 +5,15 @@ from __future__ import annotations
 
 
 def forward(model, batch: dict, factors) -> torch.Tensor:  # noqa: F821
-    """logits (B, n, H, W) of a device batch."""
-    depth = {d: batch[f"depth_{d}"] for d in factors}  # {d: (B, N, fH/d, fW/d)}
-    return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"])
+    """logits (B, n, H, W) of a device batch, given to the model as its ``reads`` say (images and
+    camera geometry, depth maps, LiDAR points: laptnet_cli.model.MODEL_READS). ``model`` may be a
+    DistributedDataParallel wrapper."""
+    reads = getattr(model, "module", model).reads
+    if reads == ("points",):  # the LiDAR-only model
+        return model(batch["points"], batch["points_batch"], batch["target"].shape[0])
+    depth = {d: batch[f"depth_{d}"] for d in factors} if "depth" in reads else None  # {d: (B, N, fH/d, fW/d)}
+    extra = {"points": batch["points"], "points_batch": batch["points_batch"]} if "points" in reads else {}
+    return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"], **extra)
 
 
 class Predictor:
@@ -16,12 +22,17 @@ class Predictor:
     def __init__(self, ckpt: dict, dataset, gt, depth, device):
         from laptnet_cli.batches.reader import SampleReader
         from laptnet_cli.checkpoint import model_from_checkpoint
+        from laptnet_cli.model import ModelConfig
+        from laptnet_cli.preprocessing import ImagePreprocessing
 
         self.classes = list(ckpt["classes"])
         self.factors = tuple(int(d) for d in ckpt["downsample"])
         self.device = device
         self.model = model_from_checkpoint(ckpt, device, channels_last=False)
-        self.reader = SampleReader(dataset, gt.out, depth.out, self.classes, self.factors, depth.preprocessing, gt.grid)
+        preprocessing = ImagePreprocessing.from_dict(ckpt["preprocessing"])  # the depth folder's, when given (checked)
+        self.reader = SampleReader.for_model(ModelConfig.from_dict(ckpt["model_config"]), dataset, gt.out,
+                                             depth.out if depth is not None else None, self.classes, preprocessing,
+                                             gt.grid)
 
     def __call__(self, token: str) -> dict:
         import torch
@@ -46,10 +57,17 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     from laptnet_cli.batches.collate import batch_problems, collate_eval, to_device
     from laptnet_cli.batches.reader import EvalSamples, SampleReader
     from laptnet_cli.checkpoint import model_from_checkpoint
-    from laptnet_cli.device import autocast, default_loader_workers, loader_options, resolve_precision
+    from laptnet_cli.device import (
+        autocast,
+        default_loader_workers,
+        loader_options,
+        resolve_precision,
+        threads_for_step,
+    )
     from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.eval.predictions import PredictionWriter
     from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.model import ModelConfig
     from laptnet_cli.runtime import progress_bar
 
     gt, depth = inp.gt, inp.depth
@@ -57,13 +75,18 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     prec = resolve_precision(opts.precision, dev)
     model = model_from_checkpoint(ckpt, dev)
     factors = tuple(int(d) for d in ckpt["downsample"])
-    reader = SampleReader(inp.dataset, gt.out, depth.out, classes, factors, depth.preprocessing, gt.grid)
+    from laptnet_cli.preprocessing import ImagePreprocessing
+
+    preprocessing = ImagePreprocessing.from_dict(ckpt["preprocessing"], str(path))  # the depth folder's, checked
+    reader = SampleReader.for_model(ModelConfig.from_dict(ckpt["model_config"]), inp.dataset, gt.out,
+                                    depth.out if depth is not None else None, classes, preprocessing, gt.grid)
     masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
     regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
     counts = IoUCounts(len(inp.conditions), len(regions), len(classes))
     preds_writer = PredictionWriter(opts.save_predictions, len(inp.ckpts), k, ckpt, path, gt, inp.conditions,
                                     inp.samples, inp.dataset, opts.split)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
+    threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
                                          batch_size=opts.batch_size, shuffle=False, collate_fn=collate_eval,
                                          **loader_options(workers, dev))

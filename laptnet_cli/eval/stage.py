@@ -50,6 +50,7 @@ def evaluate(
     on_error: str = "stop",
     overwrite: bool = False,
     summary: bool = True,
+    threads: int | None = None,
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
 
@@ -65,7 +66,7 @@ def evaluate(
     console = console or Console(stderr=True)
     opts = EvalOptions(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
                        device, precision, report, csv_path, save_predictions, distance_bands, progress, on_error,
-                       overwrite)
+                       overwrite, threads)
     with ExitStack() as locks:
         inp = open_inputs(opts, console)
         in_split = inp.dataset.samples(None if split == "all" else [split])
@@ -122,7 +123,7 @@ def _header(opts: EvalOptions, inp: EvalInputs) -> dict:
     return {
         "dataset": {"dataroot": str(Path(opts.dataroot).resolve()), "version": opts.version},
         "gt": str(inp.gt.out.resolve()),
-        "depth": str(inp.depth.out.resolve()),
+        "depth": str(inp.depth.out.resolve()) if inp.depth is not None else None,
         "raster_rule": inp.gt.manifest.get("raster_rule", "exact"),
         "grid": first["grid"],
         "preprocessing": first["preprocessing"],

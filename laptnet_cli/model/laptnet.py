@@ -19,17 +19,36 @@ from laptnet_cli.conventions import DEFAULT_CLASSES, GridConfig
 from laptnet_cli.model.bev_pool import POOL_METHODS, splat
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import ENCODER_FACTORS, ENCODER_NAMES, CameraEncoder, ModelError
-from laptnet_cli.model.lift import DEFAULT_DEPTH_BINS, DEFAULT_ZBOUND, lidar_lift_indices, num_depth_bins
+from laptnet_cli.model.laptnet_pp import FUSIONS, LAPTNetPP, PointPillarsNet
+from laptnet_cli.model.lift import (
+    DEFAULT_DEPTH_BINS,
+    DEFAULT_ZBOUND,
+    FRUSTUM_PIXELS,
+    lidar_lift_indices,
+    num_depth_bins,
+)
 from laptnet_cli.model.lss import FACTOR as LSS_FACTOR
 from laptnet_cli.model.lss import LSS
 
-MODEL_NAMES = ("laptnet", "lss")
+MODEL_NAMES = ("laptnet", "lss", "laptnet-pp", "pointpillars")
+#: What each model takes of a batch: camera images, pooled depth maps, LiDAR points (grid frame).
+#: The loaders read only these (pointpillars reads no image at all).
+MODEL_READS = {
+    "laptnet": ("images", "depth"),
+    "lss": ("images",),
+    "laptnet-pp": ("images", "depth", "points"),
+    "pointpillars": ("points",),
+}
+#: LiDAR-point settings of the point models and their defaults (spec §4's sweep rule; PointPillars' N = 32).
+POINT_DEFAULTS = {"nsweeps": 1, "min_distance": 0.0, "max_points": 32}
 
 
 class LAPTNet(nn.Module):
     """forward(images (B, N, 3, fH, fW), depth {d: (B, N, fH/d, fW/d)} pooled LiDAR depth,
     inv_intrinsics (B, N, 3, 3) = inv(K'), grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None)
     -> logits (B, n_classes, H, W), float32."""
+
+    reads = ("images", "depth")  # what the model takes of a batch (laptnet_cli.eval.predict.forward)
 
     def __init__(
         self,
@@ -59,6 +78,18 @@ class LAPTNet(nn.Module):
         grid_from_cam: Tensor,
         bev_aug: Tensor | None = None,
     ) -> Tensor:
+        bev = self.camera_bev(images, depth, inv_intrinsics, grid_from_cam, bev_aug)  # (B, C, H, W)
+        return self.decoder(bev).float()  # (B, n_classes, H, W)
+
+    def camera_bev(
+        self,
+        images: Tensor,
+        depth: Mapping[int, Tensor],
+        inv_intrinsics: Tensor,
+        grid_from_cam: Tensor,
+        bev_aug: Tensor | None = None,
+    ) -> Tensor:
+        """The lifted and sum-pooled camera features, before the decoder: (B, C, H, W)."""
         B, N = images.shape[:2]
         features = self.encoder(images.flatten(0, 1))  # {d: (B*N, C, fH/d, fW/d)}
         values, bev_index = [], []
@@ -74,20 +105,25 @@ class LAPTNet(nn.Module):
             values.append(cells[lift.feature_index])  # (P_d, C)
             bev_index.append(lift.bev_index)  # (P_d,)
         # Multi-scale: the factors' points pooled together, i.e. the sum of their BEV maps.
-        bev = splat(torch.cat(values), torch.cat(bev_index), (B, lift.H, lift.W), self.pool)  # (B, C, H, W)
-        return self.decoder(bev).float()  # (B, n_classes, H, W)
+        return splat(torch.cat(values), torch.cat(bev_index), (B, lift.H, lift.W), self.pool)  # (B, C, H, W)
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """Everything that fixes a model's architecture and geometry; stored in checkpoints.
 
-    model: ``laptnet`` or ``lss``; encoder: ``efficientnet-b0`` or ``resnet18``; channels: C of
-    the lifted features; factors: LAPTNet's depth factors (LSS: 16 only); decoder_width and
-    encoder_base_width: ResNet base widths (64 = the papers'; smaller for CPU demos);
-    head_channels: the encoder head width (None: 512, or 8 x base width for resnet18);
-    depth_bins: LSS's (min, max, step); pool: ``index_add``, ``scatter_add`` or ``cumsum``
-    (same sums, a speed choice only).
+    model: one of MODEL_NAMES; encoder: ``efficientnet-b0`` or ``resnet18``; channels: C of
+    the lifted features (and of the pillar features); factors: LAPTNet's depth factors (LSS: 16
+    only); decoder_width and encoder_base_width: ResNet base widths (64 = the papers'; smaller
+    for CPU demos); head_channels: the encoder head width (None: 512, or 8 x base width for
+    resnet18); depth_bins: LSS's (min, max, step); pool: ``index_add``, ``scatter_add`` or
+    ``cumsum`` (same sums, a speed choice only).
+
+    Per model (None where the model has no such setting; None given means the default):
+    frustum (lss): ``lss`` (its paper's linspace pixels, the default) or ``centres``;
+    fusion (laptnet-pp): ``add`` (the default) or ``concat``; nsweeps, min_distance, max_points
+    (laptnet-pp, pointpillars): the LiDAR sweeps the points come from (spec §4's rule) and the
+    points kept per pillar (POINT_DEFAULTS).
     """
 
     model: str = "laptnet"
@@ -103,13 +139,17 @@ class ModelConfig:
     ybound: tuple[float, float, float] = GridConfig().ybound
     zbound: tuple[float, float] = DEFAULT_ZBOUND
     pool: str = "index_add"
+    frustum: str | None = None
+    fusion: str | None = None
+    nsweeps: int | None = None
+    min_distance: float | None = None
+    max_points: int | None = None
 
     def __post_init__(self):
+        self._resolve_model_settings()
         for name in ("factors", "depth_bins", "xbound", "ybound", "zbound"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         object.__setattr__(self, "factors", tuple(int(f) for f in self.factors))
-        if self.model not in MODEL_NAMES:
-            raise ModelError(f"model: expected one of {', '.join(MODEL_NAMES)}, got '{self.model}'")
         if self.encoder not in ENCODER_NAMES:
             raise ModelError(f"encoder: expected one of {', '.join(ENCODER_NAMES)}, got '{self.encoder}'")
         if self.pool not in POOL_METHODS:
@@ -136,6 +176,42 @@ class ModelConfig:
         except ValueError as exc:
             raise ModelError(str(exc)) from exc
 
+    def _resolve_model_settings(self) -> None:
+        """Each model's own settings: defaults filled in, refused on a model that has no such setting."""
+        if self.model not in MODEL_NAMES:
+            raise ModelError(f"model: expected one of {', '.join(MODEL_NAMES)}, got '{self.model}'")
+        own = {"frustum": self.model == "lss", "fusion": self.model == "laptnet-pp"}
+        own.update({name: "points" in MODEL_READS[self.model] for name in POINT_DEFAULTS})
+        defaults = {"frustum": "lss", "fusion": "add", **POINT_DEFAULTS}
+        for name, applies in own.items():
+            value = getattr(self, name)
+            if not applies and value is not None:
+                users = {"frustum": "lss", "fusion": "laptnet-pp"}.get(name, "laptnet-pp and pointpillars")
+                raise ModelError(f"{name}: a setting of {users} only, not of {self.model}")
+            if applies and value is None:
+                object.__setattr__(self, name, defaults[name])
+        if self.frustum is not None and self.frustum not in FRUSTUM_PIXELS:
+            raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{self.frustum}'")
+        if self.fusion is not None and self.fusion not in FUSIONS:
+            raise ModelError(f"fusion: expected one of {', '.join(FUSIONS)}, got '{self.fusion}'")
+        if self.nsweeps is not None:
+            object.__setattr__(self, "nsweeps", int(self.nsweeps))
+            object.__setattr__(self, "max_points", int(self.max_points))
+            object.__setattr__(self, "min_distance", float(self.min_distance))
+            if self.nsweeps < 1 or self.max_points < 1 or not self.min_distance >= 0:
+                raise ModelError(f"lidar: need nsweeps >= 1, max_points >= 1 and min_distance >= 0, got "
+                                 f"{self.nsweeps}, {self.max_points}, {self.min_distance}")
+
+    @property
+    def reads(self) -> tuple:
+        """What the model takes of a batch (MODEL_READS)."""
+        return MODEL_READS[self.model]
+
+    @property
+    def lidar(self) -> dict | None:
+        """The point models' LiDAR settings (nsweeps, min_distance, max_points); None for the others."""
+        return {name: getattr(self, name) for name in POINT_DEFAULTS} if self.nsweeps is not None else None
+
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
@@ -145,7 +221,10 @@ class ModelConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ModelError(f"model config: unknown keys {', '.join(unknown)}")
-        return cls(**dict(data))
+        data = dict(data)
+        if data.get("model") == "lss" and "frustum" not in data:
+            data["frustum"] = "centres"  # written before --frustum existed: LSS then sampled the cell centres
+        return cls(**data)
 
 
 def build_model(config: ModelConfig) -> nn.Module:
@@ -163,5 +242,12 @@ def build_model(config: ModelConfig) -> nn.Module:
         "pool": config.pool,
     }
     if config.model == "lss":
-        return LSS(depth_bins=config.depth_bins, **common)
-    return LAPTNet(factors=config.factors, **common)
+        return LSS(depth_bins=config.depth_bins, frustum=config.frustum, **common)
+    if config.model == "pointpillars":
+        return PointPillarsNet(config.n_classes, config.xbound, config.ybound, config.zbound, config.channels,
+                               config.decoder_width, config.max_points)
+    camera = LAPTNet(factors=config.factors, **common)
+    if config.model == "laptnet-pp":
+        return LAPTNetPP(camera, config.n_classes, config.channels, config.decoder_width, config.max_points,
+                         config.fusion)
+    return camera

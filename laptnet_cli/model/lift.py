@@ -6,7 +6,9 @@ One function per way of placing points, both returning the same :class:`LiftInde
   depth, dropped where that depth is 0. Training, evaluation and ``laptnet coverage`` all use it,
   so what the model sees and what coverage counts cannot drift apart.
 - :func:`frustum_lift_indices` (LSS): one point per feature cell and depth bin, at the bin's
-  depth, with no LiDAR.
+  depth, with no LiDAR. Its rays go through the cell centres (``frustum="centres"``, the same rays
+  as the LiDAR lift) or through LSS's own pixels (``frustum="lss"``: ``linspace(0, fW - 1, w)`` by
+  ``linspace(0, fH - 1, h)``, Philion & Fidler's ``create_frustum``), up to d/2 pixels from them.
 
 A feature cell (r, c) at factor d is the pixel rectangle ``[c*d, (c+1)*d) x [r*d, (r+1)*d)``; its
 ray goes through the centre ``((c+0.5)*d, (r+0.5)*d)``: ``p_cam = depth * inv(K') @ (u, v, 1)``,
@@ -88,12 +90,32 @@ def _geometry_dtype(*tensors: Tensor | None) -> torch.dtype:
     return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
-def _cell_rays(inv_intrinsics: Tensor, factor: int, h: int, w: int) -> Tensor:
-    """Rays through the feature-cell centres at unit camera depth: (B, N, h*w, 3)."""
-    rows = torch.arange(h, device=inv_intrinsics.device, dtype=inv_intrinsics.dtype)
-    cols = torch.arange(w, device=inv_intrinsics.device, dtype=inv_intrinsics.dtype)
-    r, c = torch.meshgrid(rows, cols, indexing="ij")  # (h, w) each
-    pix = torch.stack([(c + 0.5) * factor, (r + 0.5) * factor, torch.ones_like(r)], -1)  # (h, w, 3)
+#: Where a frustum's rays go through the image: the feature-cell centres, or LSS's linspace pixels.
+FRUSTUM_PIXELS = ("centres", "lss")
+
+
+def frustum_pixels(factor: int, h: int, w: int, frustum: str = "centres", device=None,
+                   dtype=torch.float32) -> tuple[Tensor, Tensor]:
+    """Pixel coordinates (u (w,), v (h,)) of the rays of a (h, w) feature map at ``factor``.
+
+    ``centres``: ``(c + 0.5) * d`` and ``(r + 0.5) * d`` (spec §6); ``lss``: ``linspace(0, fW - 1, w)``
+    and ``linspace(0, fH - 1, h)`` with ``fW = w * d``, ``fH = h * d``, as LSS's ``create_frustum``.
+    """
+    if frustum == "lss":
+        return (torch.linspace(0, w * factor - 1, w, device=device, dtype=dtype),
+                torch.linspace(0, h * factor - 1, h, device=device, dtype=dtype))
+    if frustum != "centres":
+        raise ValueError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{frustum}'")
+    cols = torch.arange(w, device=device, dtype=dtype)
+    rows = torch.arange(h, device=device, dtype=dtype)
+    return (cols + 0.5) * factor, (rows + 0.5) * factor
+
+
+def _cell_rays(inv_intrinsics: Tensor, factor: int, h: int, w: int, frustum: str = "centres") -> Tensor:
+    """Rays through the feature cells' pixels (:func:`frustum_pixels`) at unit camera depth: (B, N, h*w, 3)."""
+    u, v = frustum_pixels(factor, h, w, frustum, inv_intrinsics.device, inv_intrinsics.dtype)  # (w,), (h,)
+    vv, uu = torch.meshgrid(v, u, indexing="ij")  # (h, w) each
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], -1)  # (h, w, 3)
     return pix.reshape(h * w, 3) @ inv_intrinsics.transpose(-1, -2)  # (B, N, h*w, 3)
 
 
@@ -172,9 +194,11 @@ def frustum_lift_indices(
     zbound: Sequence[float] = DEFAULT_ZBOUND,
     depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
     bev_aug: Tensor | None = None,
+    frustum: str = "centres",
 ) -> LiftIndex:
     """The LSS lift: for every feature cell (h, w) and depth bin, the point at the bin's depth on
-    the cell's ray, same frames and binning as :func:`lidar_lift_indices`.
+    the cell's ray, same frames and binning as :func:`lidar_lift_indices`. ``frustum``: the rays
+    through the cell centres or through LSS's pixels (:func:`frustum_pixels`).
 
     feature_index points into the flattened (B*N*D*h*w) frustum (depth bins before rows).
     """
@@ -184,7 +208,7 @@ def frustum_lift_indices(
     dtype = _geometry_dtype(inv_intrinsics, grid_from_cam, bev_aug)
     with torch.autocast(inv_intrinsics.device.type, enabled=False):
         depths = depth_bin_values(depth_bins, inv_intrinsics.device, dtype)  # (D,)
-        rays = _cell_rays(inv_intrinsics.to(dtype), factor, h, w)  # (B, N, h*w, 3)
+        rays = _cell_rays(inv_intrinsics.to(dtype), factor, h, w, frustum)  # (B, N, h*w, 3)
         p_cam = depths[:, None, None] * rays[:, :, None]  # (B, N, D, h*w, 3)
         m = _grid_transform(grid_from_cam.to(dtype), bev_aug)[:, :, None]  # (B, N, 1, 4, 4)
         p_grid = p_cam @ m[..., :3, :3].transpose(-1, -2) + m[..., None, :3, 3]  # (B, N, D, h*w, 3)

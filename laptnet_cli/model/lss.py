@@ -4,6 +4,11 @@ Per feature cell the encoder predicts D depth logits and C context features; the
 of bin k is ``softmax(logits)[k] * context``, placed at depth k on the cell's ray (the frustum
 lift of :mod:`laptnet_cli.model.lift`, same frames as LAPTNet) and sum-pooled into the grid,
 then decoded by the same BEV decoder. Single scale (factor 16), as in the paper.
+
+``frustum``: ``lss`` (the default of ``--model lss``) samples the rays at LSS's own pixels,
+``linspace(0, fW - 1, w)`` by ``linspace(0, fH - 1, h)``, so the baseline is the published one;
+``centres`` puts them through the feature-cell centres, the rays LAPTNet's LiDAR lift uses (the
+same-rays comparison).
 """
 
 from __future__ import annotations
@@ -14,8 +19,14 @@ from torch import Tensor, nn
 
 from laptnet_cli.model.bev_pool import splat
 from laptnet_cli.model.decoder import BevDecoder
-from laptnet_cli.model.encoder import CameraEncoder
-from laptnet_cli.model.lift import DEFAULT_DEPTH_BINS, DEFAULT_ZBOUND, frustum_lift_indices, num_depth_bins
+from laptnet_cli.model.encoder import CameraEncoder, ModelError
+from laptnet_cli.model.lift import (
+    DEFAULT_DEPTH_BINS,
+    DEFAULT_ZBOUND,
+    FRUSTUM_PIXELS,
+    frustum_lift_indices,
+    num_depth_bins,
+)
 
 FACTOR = 16
 
@@ -23,6 +34,8 @@ FACTOR = 16
 class LSS(nn.Module):
     """forward(images (B, N, 3, fH, fW), depth (ignored: LSS sees no LiDAR), inv_intrinsics
     (B, N, 3, 3), grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None) -> logits (B, n_classes, H, W)."""
+
+    reads = ("images",)  # what the model takes of a batch (laptnet_cli.eval.predict.forward)
 
     def __init__(
         self,
@@ -37,9 +50,13 @@ class LSS(nn.Module):
         encoder_base_width: int = 64,
         head_channels: int | None = None,
         pool: str = "index_add",
+        frustum: str = "lss",
     ):
         super().__init__()
+        if frustum not in FRUSTUM_PIXELS:
+            raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{frustum}'")
         self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
+        self.frustum = frustum
         self.depth_bins = tuple(depth_bins)
         self.D, self.C, self.pool = num_depth_bins(depth_bins), channels, pool
         self.encoder = CameraEncoder(encoder, self.D + channels, (FACTOR,), encoder_base_width, head_channels)
@@ -69,6 +86,7 @@ class LSS(nn.Module):
             self.zbound,
             self.depth_bins,
             bev_aug,
+            self.frustum,
         )
         points = frustum.reshape(B * N * self.D * h * w, self.C)[lift.feature_index]  # (P, C)
         bev = splat(points, lift.bev_index, (B, lift.H, lift.W), self.pool)  # (B, C, H, W)

@@ -13,13 +13,16 @@ from pathlib import Path
 from laptnet_cli.conventions import DEFAULT_CLASSES, DEFAULT_ZBOUND
 from laptnet_cli.errors import LaptnetError
 
-MODELS = ("laptnet", "lss")
+MODELS = ("laptnet", "lss", "laptnet-pp", "pointpillars")
+FRUSTUMS = ("lss", "centres")
+FUSIONS = ("add", "concat")
 ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
 #: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
+#: (``threads`` too: a different count only rounds the float sums differently.)
 RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "log_every", "save_every", "workers", "device", "precision",
-                     "on_error"}
+                     "on_error", "threads"}
 
 
 @dataclass
@@ -44,6 +47,7 @@ class TrainConfig:
     precision: str = "auto"
     device: str = "auto"
     workers: int | None = None
+    threads: int | None = None  # intra-op CPU threads of the step; None: the cores the loader workers leave
     seed: int = 0
     split: str = "train"
     val_split: str = "val"
@@ -54,29 +58,43 @@ class TrainConfig:
     pretrained: str | None = None
     pretrained_partial: bool = False  # load a --pretrained file that fits the trunk only in part
     on_error: str = "stop"
+    # Per model (None: the model's default, or not a setting of the model; see ModelConfig):
+    frustum: str | None = None  # lss: lss (its paper's pixels) or centres
+    fusion: str | None = None  # laptnet-pp: add or concat
+    nsweeps: int | None = None  # laptnet-pp, pointpillars: LiDAR sweeps per sample (spec §4's rule)
+    min_distance: float | None = None  # laptnet-pp, pointpillars: points nearer the LiDAR dropped (m)
+    max_points: int | None = None  # laptnet-pp, pointpillars: points kept per pillar
+    final_dim: tuple | None = None  # without --depth (lss, pointpillars): the network image size; default 128 x 352
     extra: dict = field(default_factory=dict)  # never set by users; keeps from_dict forward-compatible
 
     def __post_init__(self):
         self.classes = tuple(self.classes)
         self.downsample = tuple(int(d) for d in self.downsample)
         self.zbound = tuple(float(z) for z in self.zbound)
+        if self.final_dim is not None:
+            if len(tuple(self.final_dim)) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 16
+                                                      for v in self.final_dim):
+                raise LaptnetError(f"--final-dim: expected H W, whole numbers >= 16, got {self.final_dim!r}")
+            self.final_dim = tuple(self.final_dim)
         if self.model not in MODELS:
             raise LaptnetError(f"--model: '{self.model}' is not one of {', '.join(MODELS)}")
         if self.encoder not in ENCODERS:
             raise LaptnetError(f"--encoder: '{self.encoder}' is not one of {', '.join(ENCODERS)}")
         if self.precision not in PRECISIONS:
             raise LaptnetError(f"--precision: '{self.precision}' is not one of {', '.join(PRECISIONS)}")
-        if self.device not in DEVICES:
-            raise LaptnetError(f"--device: '{self.device}' is not one of {', '.join(DEVICES)}")
+        from laptnet_cli.device import parse_device_name
+
+        parse_device_name(self.device)  # auto, cpu, cuda or cuda:N
         if not isinstance(self.pretrained_partial, bool):
             raise LaptnetError(f"--pretrained-partial: must be true or false, got {self.pretrained_partial!r}")
         if self.on_error not in ("stop", "skip"):
             raise LaptnetError(f"--on-error: '{self.on_error}' is not 'stop' or 'skip'")
+        self._check_model_settings()
         for name in ("channels", "encoder_width", "decoder_width", "batch_size", "val_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
-        for name in ("steps", "epochs", "workers", "log_every", "save_every"):
+        for name in ("steps", "epochs", "workers", "log_every", "save_every", "threads"):
             value = getattr(self, name)
             low = 0 if name in ("workers", "log_every", "save_every") else 1
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
@@ -96,13 +114,38 @@ class TrainConfig:
         if len(self.zbound) != 2 or not self.zbound[0] < self.zbound[1]:
             raise LaptnetError(f"--zbound: expected MIN MAX with MIN < MAX, got {list(self.zbound)}")
         if not self.classes:
-            raise LaptnetError("--class: at least one class is needed")
+            raise LaptnetError("--classes: at least one class is needed")
         if len(set(self.classes)) != len(self.classes):
-            raise LaptnetError(f"--class: duplicate class in {', '.join(self.classes)}")
+            raise LaptnetError(f"--classes: duplicate class in {', '.join(self.classes)}")
         if not self.downsample or len(set(self.downsample)) != len(self.downsample):
             raise LaptnetError(f"--downsample: need distinct factors, got {list(self.downsample)}")
         if self.model == "lss" and self.downsample != (16,):
             raise LaptnetError(f"--downsample: the lss baseline runs at factor 16 only, got {list(self.downsample)}")
+
+    def _check_model_settings(self) -> None:
+        """The per-model options: known values, and given only to a model that has them."""
+        if self.frustum is not None and self.frustum not in FRUSTUMS:
+            raise LaptnetError(f"--frustum: '{self.frustum}' is not one of {', '.join(FRUSTUMS)}")
+        if self.fusion is not None and self.fusion not in FUSIONS:
+            raise LaptnetError(f"--fusion: '{self.fusion}' is not one of {', '.join(FUSIONS)}")
+        points = self.model in ("laptnet-pp", "pointpillars")
+        owners = {"frustum": (self.model == "lss", "--model lss"),
+                  "fusion": (self.model == "laptnet-pp", "--model laptnet-pp"),
+                  "nsweeps": (points, "--model laptnet-pp or pointpillars"),
+                  "min_distance": (points, "--model laptnet-pp or pointpillars"),
+                  "max_points": (points, "--model laptnet-pp or pointpillars")}
+        for name, (applies, owner) in owners.items():
+            if getattr(self, name) is not None and not applies:
+                raise LaptnetError(f"--{name.replace('_', '-')}: a setting of {owner}, not of --model {self.model}")
+        for name in ("nsweeps", "max_points"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
+        if self.min_distance is not None and (isinstance(self.min_distance, bool) or not isinstance(
+                self.min_distance, (int, float)) or not math.isfinite(self.min_distance) or self.min_distance < 0):
+            raise LaptnetError(f"--min-distance: must be a finite number >= 0, got {self.min_distance!r}")
+        if self.pretrained and self.model == "pointpillars":
+            raise LaptnetError("--pretrained: pointpillars has no camera trunk to load weights into")
 
     def to_dict(self) -> dict:
         data = asdict(self)
@@ -111,6 +154,7 @@ class TrainConfig:
             list(self.downsample),
             list(self.zbound),
         )
+        data["final_dim"] = list(self.final_dim) if self.final_dim is not None else None
         data.pop("extra")
         return data
 
@@ -167,6 +211,11 @@ def model_config(cfg: TrainConfig, grid, n_classes: int):
             xbound=tuple(grid.xbound),
             ybound=tuple(grid.ybound),
             zbound=tuple(cfg.zbound),
+            frustum=cfg.frustum,
+            fusion=cfg.fusion,
+            nsweeps=cfg.nsweeps,
+            min_distance=cfg.min_distance,
+            max_points=cfg.max_points,
         )
     except ModelError as exc:
         raise LaptnetError(f"model: {exc}") from None

@@ -26,6 +26,8 @@ from pathlib import Path
 
 from laptnet_cli.batches.inputs import open_inputs
 from laptnet_cli.device import (
+    adam_options,
+    channels_last_pays,
     default_loader_workers,
     init_distributed,
     loader_options,
@@ -122,7 +124,7 @@ def _open_run(cfg: TrainConfig, folder: RunFolder, sources: dict, ckpt, progress
     order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
     return RunContext(cfg=cfg, mcfg=mcfg, inputs=inputs, order=order, dist=dist, device=device, precision=precision,
-                      channels_last=True, folder=folder, console=console, show=show, total_steps=total_steps,
+                      channels_last=channels_last_pays(device, precision), folder=folder, console=console, show=show, total_steps=total_steps,
                       workers=workers)
 
 
@@ -141,7 +143,8 @@ def _build_state(run: RunContext, ckpt) -> TrainState:
     model = model.to(run.device)
     if run.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                                 **adam_options(run.device))  # fused: one op per step (docs/train.md)
     scaler = torch.amp.GradScaler("cuda", enabled=run.precision == "fp16")
     state = TrainState(model=model, net=model, optimizer=optimizer, scaler=scaler, loss_fn=None)
     if ckpt is not None:
@@ -185,12 +188,15 @@ def _loaders(run: RunContext, start_step: int) -> tuple:
     from laptnet_cli.batches.collate import collate_eval
     from laptnet_cli.batches.order import TRAIN_LOADER_STREAM, TrainBatches, torch_seed
     from laptnet_cli.batches.reader import EvalSamples, SampleReader
+    from laptnet_cli.device import threads_for_step
 
     cfg, inputs, dist = run.cfg, run.inputs, run.dist
-    reader = SampleReader(
-        inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes, cfg.downsample, inputs.preprocessing,
-        inputs.gt.grid,
-    )
+    # The step's intra-op threads: no more than the cores its loader workers leave, so that neither
+    # waits for the other (docs/train.md, "Speed on CPUs without bf16").
+    threads_for_step(run.device, run.workers, cfg.threads)
+    reader = SampleReader.for_model(run.mcfg, inputs.dataset, inputs.gt.out,
+                                    inputs.depth.out if inputs.depth is not None else None, cfg.classes,
+                                    inputs.preprocessing, inputs.gt.grid)
     augment = Augment() if cfg.augment else Augment.off()
     loader_opts = loader_options(run.workers, run.device)
     if loader_opts.get("worker_init_fn") is not None:  # SIGTERM to the process group: the trainer's (_stop_says)
@@ -234,7 +240,7 @@ def _run_locked(state: TrainState, run: RunContext, loaders: tuple, sources: dic
             folder.write_config(_run_info(run, sources))
         if run.show:
             run.console.print(
-                f"training {cfg.model} ({cfg.encoder}, C={cfg.channels}, factors {list(cfg.downsample)}) on "
+                f"training {cfg.model} ({describe_model(run.mcfg)}) on "
                 f"{len(run.inputs.train_tokens)} samples, {run.order.steps_per_epoch} steps/epoch x batch "
                 f"{cfg.batch_size}{f' x {run.dist.world} ranks' if run.dist.world > 1 else ''}; device {run.device}, "
                 f"{run.precision}; steps {state.step} -> {run.total_steps}", soft_wrap=True
@@ -243,6 +249,23 @@ def _run_locked(state: TrainState, run: RunContext, loaders: tuple, sources: dic
     finally:
         if lock is not None:
             lock.release()
+
+
+def describe_model(mcfg) -> str:
+    """The header's words for a model: ``resnet18, C=16, factors [16]``, with its own settings
+    (``frustum lss``, ``fusion add``, ``1 sweep, <= 32 points/pillar``); no trunk for pointpillars."""
+    parts = [] if "images" not in mcfg.reads else [mcfg.encoder]
+    parts.append(f"C={mcfg.channels}")
+    if "depth" in mcfg.reads:
+        parts.append(f"factors {list(mcfg.factors)}")
+    if mcfg.frustum:
+        parts.append(f"frustum {mcfg.frustum}")
+    if mcfg.fusion:
+        parts.append(f"fusion {mcfg.fusion}")
+    if mcfg.lidar:
+        sweeps = mcfg.nsweeps
+        parts.append(f"{sweeps} sweep{'s' if sweeps > 1 else ''}, <= {mcfg.max_points} points/pillar")
+    return ", ".join(parts)
 
 
 def _prepare_run_folder(folder: RunFolder, ckpt, start_step: int, replace: bool) -> None:
@@ -263,7 +286,7 @@ def _run_info(run: RunContext, sources: dict) -> dict:
         "world_size": run.dist.world,
         "dataset": {"dataroot": str(Path(sources["dataroot"]).resolve()), "version": sources["version"]},
         "gt": str(Path(sources["gt"]).resolve()),
-        "depth": str(Path(sources["depth"]).resolve()),
+        "depth": str(Path(sources["depth"]).resolve()) if sources["depth"] is not None else None,
         "train_samples": len(run.inputs.train_tokens),
         "val_samples": len(run.inputs.val_tokens),
         "steps_per_epoch": run.order.steps_per_epoch,

@@ -75,7 +75,7 @@ class TrainState:
             "grid": {**inputs.gt.grid.to_dict(), "zbound": list(cfg.zbound)},
             "preprocessing": inputs.preprocessing.to_dict(),
             "downsample": list(cfg.downsample),
-            "lidar": inputs.depth.manifest.get("lidar"),
+            "lidar": inputs.depth.manifest.get("lidar") if inputs.depth is not None else None,
             "raster_rule": inputs.gt.manifest.get("raster_rule", "exact"),
             "dataset": inputs.gt.manifest.get("dataset"),
             "step": int(self.step),
