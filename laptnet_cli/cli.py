@@ -7,16 +7,72 @@ Each function parses and validates its options, then calls a stage module. Stage
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
 import typer
+from typer.core import TyperCommand, TyperGroup
 
 from laptnet_cli import __version__
-from laptnet_cli.conventions import DEFAULT_ZBOUND
+from laptnet_cli.conventions import DEFAULT_ZBOUND, RASTER_RULES
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.runtime import default_workers
-from laptnet_cli.train.config import TrainConfig
+from laptnet_cli.runtime import ON_ERROR, default_workers
+from laptnet_cli.train.config import ENCODERS, MODELS, PRECISIONS, TrainConfig
+
+
+class _HelpFlagMixin:
+    """``--help`` without a value placeholder (typer 0.29 shows ``<bool>`` for every flag)."""
+
+    def get_help_option(self, ctx):
+        option = super().get_help_option(ctx)
+        if option is not None:
+            option.metavar = ""
+        return option
+
+
+class LaptnetGroup(_HelpFlagMixin, TyperGroup):
+    """The ``laptnet`` group."""
+
+
+class LaptnetCommand(_HelpFlagMixin, TyperCommand):
+    """A laptnet subcommand: its ``--help`` flag without a placeholder, and the old spellings of renamed
+    options (:data:`OPTION_ALIASES`) read as the new ones, unlisted in ``--help``."""
+
+    def parse_args(self, ctx, args):
+        names = {name for param in self.params for name in (*param.opts, *param.secondary_opts)}
+        spelled = []
+        for k, arg in enumerate(args):
+            if arg == "--":  # what follows are values, whatever they look like
+                spelled += args[k:]
+                break
+            name, eq, value = arg.partition("=")
+            new = OPTION_ALIASES.get(name)
+            if new is not None and new in names and name not in names:
+                arg = new + eq + value
+            spelled.append(arg)
+        return super().parse_args(ctx, spelled)
+
+    def invoke(self, ctx):
+        """Run the command, or with ``laptnet --print-config`` print its resolved options instead."""
+        if not ctx.find_root().meta.get("laptnet_print_config"):
+            return super().invoke(ctx)
+        from laptnet_cli.experiment import config_text
+
+        kinds = {"COMMANDLINE": "flag", "DEFAULT_MAP": "file", "ENVIRONMENT": "environment"}
+        sources = {name: kinds.get(getattr(ctx.get_parameter_source(name), "name", ""), "default")
+                   for name in ctx.params}
+        later = {n: getattr(TRAIN_DEFAULTS, n) for n in ctx.params if hasattr(TRAIN_DEFAULTS, n)} \
+            if ctx.info_name == "train" else {}
+        typer.echo(config_text(ctx.info_name, ctx.params, sources, later))
+        return None
+
+    def collect_usage_pieces(self, ctx):
+        """``laptnet verify [OPTIONS] OUT``: a required argument by its name, as --help's table shows it
+        (typer 0.29 wraps it in braces: ``{OUT}``)."""
+        pieces = super().collect_usage_pieces(ctx)
+        return [p[1:-1] if p.startswith("{") and p.endswith("}") else p for p in pieces]
+
 
 app = typer.Typer(
     name="laptnet",
@@ -24,6 +80,7 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    cls=LaptnetGroup,
 )
 
 def _version_callback(value: bool):
@@ -34,13 +91,26 @@ def _version_callback(value: bool):
 
 @app.callback()
 def _root(
+    ctx: typer.Context,
     debug: bool = typer.Option(False, "--debug", help="Show full tracebacks instead of one-line errors."),
     version: bool = typer.Option(
         False, "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
     ),
+    config: Path | None = typer.Option(None, "--config", metavar="FILE", help="An experiment's TOML file for every "
+        "command, given before the command (laptnet --config exp.toml train): top-level keys (dataroot, gt, "
+        "depth, ...) go to every command that has such an option, a [train] / [eval] / [gen-gt] ... table to "
+        "that command; flags override the file (docs/config.md)."),
+    print_config: bool = typer.Option(False, "--print-config", help="Print the options the command would run "
+        "with (file, flags and defaults resolved) as a TOML table, and run nothing."),
 ):
     """LiDAR-aided BEV semantic grids (LAPTNet) on nuScenes-format datasets."""
     # --debug is acted on by main(), which must know it before any command runs.
+    if config is not None:
+        from laptnet_cli.experiment import read_experiment
+
+        commands = {name: {p.name for p in cmd.params} for name, cmd in ctx.command.commands.items()}
+        ctx.default_map = read_experiment(config, commands)  # the sub-command's context takes its table
+    ctx.meta["laptnet_print_config"] = print_config
 
 
 DATAROOT_OPT = typer.Option(..., "--dataroot", help="Root folder of the nuScenes-format dataset.")
@@ -49,8 +119,15 @@ VERSION_OPT = typer.Option(
 )
 # Options every sharded stage (gen-gt, precompute-depth) takes, with one meaning.
 SPLIT_OPT = typer.Option(
-    None, "--split", help="Only samples of this split (repeatable: train, val, mini_train, ...). Default: all."
+    None, "--split", help="Only the samples of this split: train, val, mini_train, ... or all (given twice: both). "
+    "Default: all."
 )
+
+
+def _splits(split: list | None) -> list | None:
+    """The splits a sharded stage selects: None (every sample) for none given or ``all``."""
+    return None if not split or "all" in split else list(split)
+
 WORKERS_OPT = typer.Option(None, "--workers", help="Worker processes. Default: the CPU cores available to this "
                                                    "process (its job allocation), at most 8.")
 SHARD_INDEX_OPT = typer.Option(0, "--shard-index", help="This job's index in a job array (0-based).")
@@ -58,11 +135,11 @@ NUM_SHARDS_OPT = typer.Option(
     1, "--num-shards", help="Jobs in the array; this job does the shards i with i % num_shards == shard_index."
 )
 OVERWRITE_OPT = typer.Option(
-    False, "--overwrite", help="Replace a finished run or one with other settings in --out (default: resume); "
-    "only a folder this command wrote, never another stage's output or a folder of other files."
+    False, "--overwrite", help="Replace a finished run or one with other settings in --out (without it: resume "
+    "the run); only a folder this command wrote, never another stage's output or a folder of other files."
 )
-ON_ERROR_HELP = ("What a sample with bad data does: stop (the default: the run ends with its error) or skip (left "
-                 "out, and listed with its reason")
+ON_ERROR_HELP = ("What a sample with bad data does: stop (the run ends with its error) or skip (left out, and "
+                 "listed with its reason")
 
 
 
@@ -127,7 +204,7 @@ def gen_gt(
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     generate_gt(
-        dataroot, version, out, splits=split or None, classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
+        dataroot, version, out, splits=_splits(split), classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
         min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=default_workers(workers),
         shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, raster_rule=raster_rule,
     )
@@ -171,7 +248,7 @@ def precompute_depth(
     from laptnet_cli.depth.stage import precompute_depth as run
 
     run(
-        dataroot, version, out, splits=split or None, factors=downsample,
+        dataroot, version, out, splits=_splits(split), factors=downsample,
         lidar=LidarSettings(nsweeps=nsweeps, min_distance=min_distance), final_dim=final_dim,
         resize=resize, crop=crop, workers=default_workers(workers), shard_size=shard_size, shard_index=shard_index,
         num_shards=num_shards, overwrite=overwrite, on_error=on_error,
@@ -184,7 +261,8 @@ TRAIN_DEFAULTS = TrainConfig()
 
 
 def _train_default(name: str) -> str:
-    """``Default 4.`` / ``Default -10 10.``: a TrainConfig field's default, as help text."""
+    """``Default 4.`` / ``Default -10 10.``: a TrainConfig field's default, as help text (--help shows it as
+    ``Default: 4.``, the one style: :func:`tidy_options`)."""
     value = getattr(TRAIN_DEFAULTS, name)
     values = value if isinstance(value, tuple) else (value,)
     return "Default " + " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
@@ -210,18 +288,39 @@ def train(
     version: str = typer.Option(VERSION_OPT.default, "--version", help=VERSION_OPT.help, rich_help_panel=DATA_PANEL),
     gt: Path = typer.Option(..., "--gt", rich_help_panel=DATA_PANEL,
         help="A gen-gt output folder (its manifest.json; checksums are verified)."),
-    depth: Path = typer.Option(..., "--depth", rich_help_panel=DATA_PANEL,
-        help="A precompute-depth output folder made with the same dataset."),
+    depth: Path | None = typer.Option(None, "--depth", rich_help_panel=DATA_PANEL,
+        help="A precompute-depth output folder made with the same dataset: the pooled LiDAR depth and the image "
+        "preprocessing. Needed by laptnet and laptnet-pp; lss and pointpillars train without it (images "
+        "preprocessed to --final-dim)."),
+    final_dim: tuple[int, int] | None = typer.Option(None, "--final-dim", rich_help_panel=DATA_PANEL,
+        metavar="FH FW", help="Without --depth: the network's image size (the LSS evaluation crop of the dataset's "
+        "images). With --depth it is the depth folder's. Default 128 352."),
     model: str | None = typer.Option(None, "--model", rich_help_panel=MODEL_PANEL,
-        help="laptnet (LiDAR-aided lift) or lss (Lift-Splat-Shoot "
-        "baseline). " + TRAIN_DEFAULT_TEXT["model"]),
+        metavar="MODEL",
+        help="laptnet (LiDAR-aided lift), lss (Lift-Splat-Shoot baseline, camera only), laptnet-pp (LAPTNet plus a "
+        "PointPillars branch of the LiDAR points) or pointpillars (the LiDAR points alone: no image is read). "
+        + TRAIN_DEFAULT_TEXT["model"]),
+    frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
+        help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
+        "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
+    fusion: str | None = typer.Option(None, "--fusion", rich_help_panel=MODEL_PANEL, metavar="[add|concat]",
+        help="laptnet-pp only: how the camera and pillar BEV maps join: add (the authors') or concat (doubles the "
+        "decoder's input channels). Default add."),
+    nsweeps: int | None = typer.Option(None, "--nsweeps", rich_help_panel=MODEL_PANEL,
+        help="laptnet-pp and pointpillars: LiDAR sweeps per sample, the key frame and the N-1 before it, moved "
+        "into the grid frame (precompute-depth's rule). Default 1."),
+    min_distance: float | None = typer.Option(None, "--min-distance", rich_help_panel=MODEL_PANEL,
+        help="laptnet-pp and pointpillars: drop points nearer the LiDAR than this, metres. Default 0."),
+    max_points: int | None = typer.Option(None, "--max-points", rich_help_panel=MODEL_PANEL,
+        help="laptnet-pp and pointpillars: points kept per pillar (one pillar per grid cell; the first N in the "
+        "sweeps' order, key frame first). Default 32, the PointPillars paper's."),
     encoder: str | None = typer.Option(None, "--encoder", rich_help_panel=MODEL_PANEL,
         help="Image trunk: efficientnet-b0 (the paper's) or "
         "resnet18. " + TRAIN_DEFAULT_TEXT["encoder"]),
     classes: list[str] | None = typer.Option(
-        None, "--class", rich_help_panel=DATA_PANEL,
+        None, "--classes", rich_help_panel=DATA_PANEL,
         help="Class to predict (repeatable or comma-separated; one output channel each). "
-        + TRAIN_DEFAULT_TEXT["classes"] + " --class vehicle alone is the paper's setting."
+        + TRAIN_DEFAULT_TEXT["classes"] + " --classes vehicle alone is the paper's setting."
     ),
     downsample: list[int] | None = typer.Option(
         None, "--downsample", rich_help_panel=MODEL_PANEL,
@@ -263,10 +362,9 @@ def train(
         help="Validation split (empty: none). "
                                      + TRAIN_DEFAULT_TEXT["val_split"]),
     steps: int | None = typer.Option(None, "--steps", rich_help_panel=SCHEDULE_PANEL,
-        help="Optimiser steps in all (one of --steps/--epochs; "
-        "default 1 epoch)."),
+        help="Optimiser steps in all (one of --steps/--epochs). Default: 1 epoch."),
     epochs: int | None = typer.Option(None, "--epochs", rich_help_panel=SCHEDULE_PANEL,
-        help="Passes over the training split."),
+        help="Passes over the training split (one of --steps/--epochs)."),
     val_every: int | None = typer.Option(None, "--val-every", rich_help_panel=SCHEDULE_PANEL,
         help="Validate and checkpoint every N steps (and at "
         "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
@@ -282,10 +380,14 @@ def train(
         "supported, else fp16), fp32, bf16, fp16 (CUDA)."
     ),
     device: str | None = typer.Option(None, "--device", rich_help_panel=HARDWARE_PANEL,
-        help="auto (CUDA when present), cpu or cuda."),
+        help="auto (CUDA when present), cpu, cuda or cuda:N (GPU N; under torchrun each rank takes its own)."),
     workers: int | None = typer.Option(None, "--workers", rich_help_panel=HARDWARE_PANEL,
-        help="Data-loader processes (0: load in the training "
-        "process). Default 2 on a CPU, the cores of the job (at most 8) on a GPU."),
+        help="Data-loader processes (0: load in the training process). Default: on a CPU without native bf16 "
+        "none up to 4 cores (a worker beside the step's threads makes both wait), then 1 per 8 cores, at most 2; on a GPU the cores of "
+        "the job (at most 8)."),
+    threads: int | None = typer.Option(None, "--threads", rich_help_panel=HARDWARE_PANEL,
+        help="Intra-op CPU threads of the step. Default: the cores the loader workers leave (on a machine shared "
+        "with other work fewer, e.g. 1, can be several times faster; docs/train.md)."),
     augment: bool | None = typer.Option(
         None, "--augment/--no-augment", rich_help_panel=DATA_PANEL,
         help="Image flip and BEV rotation/flip augmentations. "
@@ -315,7 +417,8 @@ def train(
         help="Replace a run already in --out (only a training "
                                    "run: never a folder of other files)."),
 ):
-    """Train LAPTNet or the LSS baseline from GT and depth shards and the camera images (docs/train.md)."""
+    """Train LAPTNet, LSS, LAPT-PP or the LiDAR-only PointPillars model from GT and depth shards, the camera
+    images and the LiDAR sweeps (docs/train.md)."""
     from laptnet_cli.train.stage import train as run
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
@@ -326,7 +429,8 @@ def train(
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
-        pretrained_partial=pretrained_partial or None,
+        pretrained_partial=pretrained_partial or None, frustum=frustum, fusion=fusion, nsweeps=nsweeps,
+        min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
     )
     run(dataroot, version, gt, depth, out, flags, config_file=config, resume=resume, overwrite=overwrite)
 
@@ -339,8 +443,9 @@ def eval_(
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
     gt: Path = typer.Option(..., "--gt", help="A gen-gt output folder with the checkpoint's grid and classes."),
-    depth: Path = typer.Option(..., "--depth", help="A precompute-depth output folder with the checkpoint's "
-        "preprocessing."),
+    depth: Path | None = typer.Option(None, "--depth", help="A precompute-depth output folder with the "
+        "checkpoint's preprocessing: needed for laptnet and laptnet-pp checkpoints (their depth maps); lss and "
+        "pointpillars checkpoints evaluate without it."),
     split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, mini_val, ... or all)."),
     condition: list[str] | None = typer.Option(
         None, "--condition", help="Scene condition (repeatable): all, night, rain, day, dry, or any word of the "
@@ -351,8 +456,11 @@ def eval_(
     ),
     batch_size: int = typer.Option(4, "--batch-size", help="Samples per forward pass."),
     workers: int | None = typer.Option(None, "--workers",
-                                       help="Data-loader processes (0: in this process). Default as train."),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
+                                       help="Data-loader processes (0: in this process). Default: as train's (see "
+                                       "laptnet train --help)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
+        "loader workers leave."),
     precision: str = typer.Option("auto", "--precision", help="auto (as train: bf16 where the CPU or GPU "
         "computes it natively), fp32, bf16, fp16."),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
@@ -371,7 +479,7 @@ def eval_(
 
     evaluate(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
-        batch_size=batch_size, workers=workers, device=device, precision=precision, report=report,
+        batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite,
     )
@@ -385,7 +493,7 @@ def score(
         "(laptnet-pred) or a GT folder of another rule (laptnet-gt)."),
     dataroot: Path = DATAROOT_OPT,
     version: str = VERSION_OPT,
-    split: str = typer.Option("all", "--split", help="Only PRED's samples of this split (default: all of them)."),
+    split: str = typer.Option("all", "--split", help="Only PRED's samples of this split (train, val, ... or all)."),
     condition: list[str] | None = typer.Option(None, "--condition", help="Scene condition (repeatable), as eval's. "
         "Default: all."),
     distance_bands: str | None = typer.Option(
@@ -419,8 +527,9 @@ def viz(
     limit: int | None = typer.Option(None, "--limit", help="With --split/--scene: only the first N samples."),
     run: Path | None = typer.Option(None, "--run", help="A training run folder: plot its metrics.jsonl instead."),
     out: Path | None = typer.Option(None, "--out", help="Folder for the PNG files: a new or empty folder, or one "
-                                    "viz wrote (needed to draw samples; --run: default RUN/metrics.png)."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (for --checkpoint)."),
+                                    "viz wrote (needed to draw samples). With --run, a PNG file. Default: "
+                                    "RUN/metrics.png with --run."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda or cuda:N (for --checkpoint)."),
 ):
     """PNG pictures: cameras with depth, the BEV ground truth and prediction (forward up), or training curves."""
     from rich.console import Console
@@ -471,11 +580,13 @@ def coverage(
 # --- verify ---------------------------------------------------------------------------------
 @app.command()
 def verify(
-    out: Path = typer.Argument(..., help="An output folder: gen-gt, precompute-depth, coverage, eval "
-                               "--save-predictions, or a training run."),
+    out: Path = typer.Argument(..., metavar="OUT", help="An output: a gen-gt, precompute-depth, coverage or "
+                               "eval --save-predictions folder, a training run, a laptnet demo folder, an eval "
+                               "report (--report JSON or --csv) or a checkpoint file."),
 ):
-    """Check an output folder (manifest, every shard's checksum and rows, or a run's files); exit 1 if anything is
-    wrong."""
+    """Check an output: shards, a run, a report's sums, each part of a demo folder (docs/verify.md).
+
+    Exit status 1 if anything is wrong or still being written."""
     from rich.console import Console
 
     from laptnet_cli.verify import print_verification
@@ -492,12 +603,18 @@ def demo(
     quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: on 2 CPU cores about 5 "
         "minutes without native bf16 (fp32), about 2 with AMX (bf16)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic world and of training."),
-    steps: int | None = typer.Option(None, "--steps", help="Training steps per model (default: the size's budget)."),
+    steps: int | None = typer.Option(None, "--steps", help="Training steps per model. Default: the size's budget "
+        "(docs/demo.md)."),
+    models: list[str] | None = typer.Option(None, "--models", metavar="MODEL[,MODEL...]",
+        help="The models trained and compared, same budget each (repeatable or comma-separated): laptnet, lss, "
+        "laptnet-pp, pointpillars. Default: laptnet,lss,pointpillars."),
 ):
-    """The whole pipeline on the synthetic world: synth, gen-gt, precompute-depth, train LAPTNet and LSS, eval, viz."""
-    from laptnet_cli.demo import run_demo
+    """The whole pipeline on the synthetic world: synth, gen-gt, precompute-depth, train LAPTNet, the camera-only
+    LSS and the LiDAR-only PointPillars baselines, eval, viz."""
+    from laptnet_cli.demo import DEFAULT_MODELS, run_demo
 
-    run_demo(out, quick=quick, seed=seed, steps=steps)
+    names = tuple(m.strip() for item in models for m in item.split(",") if m.strip()) if models else DEFAULT_MODELS
+    run_demo(out, quick=quick, seed=seed, steps=steps, models=names)
 
 
 # --- synth ----------------------------------------------------------------------------------
@@ -520,11 +637,11 @@ def synth(
     samples_per_scene: int = typer.Option(8, "--samples-per-scene", help="Key frames per scene (2 Hz)."),
     image_size: str = typer.Option("1600x900", "--image-size", help="Camera image size WIDTHxHEIGHT (or 'W H')."),
     location: list[str] | None = typer.Option(
-        None, "--location", help="Location(s) cycled over the scenes (repeatable; default: all four real names)."
+        None, "--location", help="Location(s) cycled over the scenes (repeatable). Default: all four real names."
     ),
     condition: list[str] | None = typer.Option(
         None, "--condition",
-        help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable; default: that cycle).",
+        help="Conditions cycled over the scenes: day, night, rain, night+rain (repeatable). Default: that cycle.",
     ),
     workers: int | None = WORKERS_OPT,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset that laptnet synth wrote in --out "
@@ -548,6 +665,108 @@ def synth(
     )
     for scene in summary["scene_list"]:
         console.print(f"  {scene['name']} ({scene['split']}): {scene['description']}", markup=False, highlight=False)
+
+
+# --- one help style and one spelling for every command ----------------------------------------
+#: Renamed options: old spelling -> the one every command uses now. The old one still parses (scripts
+#: written before keep working) but is not listed in --help (:class:`LaptnetCommand`).
+OPTION_ALIASES = {"--class": "--classes"}
+#: gt.format.SHARD_FORMATS' names (not imported here: it loads pyarrow; tests check they agree).
+SHARD_FORMATS = ("parquet", "npz")
+#: The values of options that take one of a few words: --help lists them as ``[a|b|c]``.
+OPTION_CHOICES = {
+    "--format": SHARD_FORMATS,
+    "--raster-rule": RASTER_RULES,
+    "--on-error": ON_ERROR,
+    "--model": MODELS,
+    "--encoder": ENCODERS,
+    "--precision": PRECISIONS,
+    "--device": ("auto", "cpu", "cuda", "cuda:N"),
+}
+#: The widest ``[a|b|c]`` placeholder; options with longer lists name their words in the help sentence.
+CHOICES_WIDTH = 22
+#: Value placeholders where the type alone says too little (a tuple's parts, what a name names).
+OPTION_METAVARS = {
+    "--xbound": "MIN MAX STEP", "--ybound": "MIN MAX STEP", "--zbound": "MIN MAX", "--final-dim": "FH FW",
+    "--crop": "X0 Y0 X1 Y1", "--image-size": "WxH", "--distance-bands": "M,M,...", "--version": "VERSION",
+    "--split": "SPLIT", "--val-split": "SPLIT", "--classes": "CLASS", "--condition": "CONDITION",
+    "--sample": "TOKEN", "--scene": "SCENE", "--location": "LOCATION", "--downsample": "D",
+    "--dataroot": "DIR", "--gt": "DIR", "--depth": "DIR", "--out": "DIR", "--pred": "DIR", "--run": "DIR",
+    "--save-predictions": "DIR", "--report": "FILE", "--csv": "FILE", "--config": "FILE", "--pretrained": "FILE",
+}
+#: The placeholder of any other option, by its value type.
+TYPE_METAVARS = {Path: "PATH", str: "TEXT", int: "INT", float: "FLOAT"}
+#: Help sentences of the train and demo options that stated their default in prose: the same
+#: sentence in the one style of every command ("Default: X." where the default is resolved later).
+def _value_type(annotation):
+    """``(base type, is_list)`` of an option's annotation: ``list[str] | None`` -> ``(str, True)``."""
+    import types
+    import typing
+
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return _value_type(inner[0]) if len(inner) == 1 else (annotation, False)
+    if typing.get_origin(annotation) is list:
+        return args[0], True
+    return annotation, False
+
+
+def tidy_options(application: typer.Typer) -> None:
+    """Give every option of every command the one help style: flags without a value placeholder, choice
+    options their words (:data:`OPTION_CHOICES`), other values a placeholder (:data:`OPTION_METAVARS`,
+    :data:`TYPE_METAVARS`), the new spelling of renamed options (:data:`OPTION_ALIASES`); a default known
+    here is shown as ``[default: X]`` by typer, one resolved later says "Default: X." in its help.
+
+    It edits the typer.Option objects of the commands' signatures before typer builds its click
+    commands, so commands defined anywhere in this module get the same treatment."""
+    import inspect
+    import typing
+
+    from typer.models import ArgumentInfo, DefaultPlaceholder, OptionInfo
+
+    callbacks = [("", application.registered_callback.callback)] if application.registered_callback else []
+    for info in application.registered_commands:
+        if info.cls is None or info.cls is TyperCommand or isinstance(info.cls, DefaultPlaceholder):
+            info.cls = LaptnetCommand
+        callbacks.append((info.name or info.callback.__name__, info.callback))
+    for command, callback in callbacks:
+        hints = typing.get_type_hints(callback)
+        for name, param in inspect.signature(callback).parameters.items():
+            option = param.default
+            base, _ = _value_type(hints.get(name))
+            if isinstance(option, ArgumentInfo):
+                option.metavar = option.metavar or name.upper()
+                continue
+            if not isinstance(option, OptionInfo):
+                continue
+            decls = list(option.param_decls or ())
+            decls = [OPTION_ALIASES.get(d, d) for d in decls]
+            option.param_decls = tuple(decls)
+            if command == "train" and option.default is None and "Default" not in (option.help or ""):
+                later = getattr(TRAIN_DEFAULTS, name, None)  # resolved from TrainConfig when train runs
+                if later is not None and not isinstance(later, bool):
+                    option.help = (option.help or "").rstrip() + " " + _train_default(name)
+            if option.help:  # "Default 4." -> "Default: 4.", the one style
+                option.help = re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help)
+            if option.metavar is not None:
+                continue
+            flag = next((d.split("/")[0] for d in decls if d.startswith("--")), None)
+            if base is bool:
+                option.metavar = ""
+            elif flag in OPTION_CHOICES:
+                words = "[" + "|".join(OPTION_CHOICES[flag]) + "]"
+                # a long list would squeeze the help column: the help sentence lists the words instead
+                option.metavar = words if len(words) <= CHOICES_WIDTH else flag.lstrip("-").upper().replace("-", "_")
+            elif flag in OPTION_METAVARS:
+                option.metavar = OPTION_METAVARS[flag]
+            elif typing.get_origin(base) is tuple:
+                option.metavar = " ".join(TYPE_METAVARS.get(t, "VALUE") for t in typing.get_args(base))
+            else:
+                option.metavar = TYPE_METAVARS.get(base, "VALUE")
+
+
+tidy_options(app)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,0 +1,91 @@
+"""One TOML file per experiment, for every command: ``laptnet --config exp.toml COMMAND ...``.
+
+Top-level keys apply to every command that has an option of that name (``dataroot``, ``version``,
+``gt``, ``depth``, ...); a ``[command]`` table (``[train]``, ``[eval]``, ``[gen-gt]``, ...) to that
+command alone and over the top level; flags on the command line over both. Keys are option names
+without the dashes (``batch-size`` or ``batch_size``; ``class`` is ``classes``). An unknown key or
+table is an error naming the file and the key. ``laptnet --config exp.toml --print-config COMMAND
+...`` prints the options the command would run with, and where each comes from, and runs nothing.
+
+The values become the commands' option defaults (click's ``default_map``), so they are parsed and
+checked exactly like the same flags.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from laptnet_cli.errors import LaptnetError
+
+#: Spellings a file may use for an option whose parameter has another name.
+KEY_ALIASES = {"class": "classes"}
+
+
+def _name(key: str) -> str:
+    name = key.replace("-", "_")
+    return KEY_ALIASES.get(name, name)
+
+
+def read_experiment(path, commands: dict) -> dict:
+    """``{command: {parameter: value}}`` from the file. ``commands``: {command name: {parameter names}}."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise LaptnetError(f"--config: {path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LaptnetError(f"--config: {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise LaptnetError(f"--config: {path}: malformed TOML ({exc})") from None
+    shared = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    tables = {k: v for k, v in data.items() if isinstance(v, dict)}
+    every = set().union(*commands.values()) if commands else set()
+    for key in shared:
+        if _name(key) not in every:
+            raise LaptnetError(f"{path}: unknown key '{key}' (no command has an option --{key.replace('_', '-')})")
+    for table, keys in tables.items():
+        if table not in commands:
+            raise LaptnetError(f"{path}: unknown table [{table}] (commands: {', '.join(sorted(commands))})")
+        for key in keys:
+            if _name(key) not in commands[table]:
+                raise LaptnetError(f"{path}: [{table}] unknown key '{key}' (laptnet {table} has no option "
+                                   f"--{key.replace('_', '-')})")
+    out = {}
+    for command, names in commands.items():
+        values = {_name(k): v for k, v in shared.items() if _name(k) in names}
+        values.update({_name(k): v for k, v in tables.get(command, {}).items()})
+        if values:
+            out[command] = values
+    return out
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return json.dumps(str(value))  # a TOML basic string
+
+
+def config_text(command: str, params: dict, sources: dict, later: dict) -> str:
+    """The resolved options of ``command`` as a TOML table a ``--config`` file takes back.
+
+    ``params``: {name: value} as parsed; ``sources``: {name: "flag" | "file" | "default"};
+    ``later``: {name: value} for options the command resolves when it runs (train's None options
+    take TrainConfig's defaults), shown with that value."""
+    lines = [f"[{command}]"]
+    for name, value in params.items():
+        where = sources.get(name, "default")
+        unset = value is None or (isinstance(value, (list, tuple)) and not value)
+        if unset and later.get(name) is not None:
+            value, where = later[name], "default"
+        if value is None or (isinstance(value, (list, tuple)) and not value and where == "default"):
+            lines.append(f"# {name} = (not set)")
+            continue
+        lines.append(f"{name} = {_toml_value(value)}  # {where}")
+    return "\n".join(lines)
