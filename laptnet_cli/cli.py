@@ -383,7 +383,8 @@ def train(
         help="auto (CUDA when present), cpu, cuda or cuda:N (GPU N; under torchrun each rank takes its own)."),
     workers: int | None = typer.Option(None, "--workers", rich_help_panel=HARDWARE_PANEL,
         help="Data-loader processes (0: load in the training process). Default: on a CPU without native bf16 "
-        "none up to 4 cores (a worker beside the step's threads makes both wait), then 1 per 8 cores, at most 2; on a GPU the cores of "
+        "none up to 4 cores (a worker beside the step's threads makes both wait), then 1 per 8 cores, at most 2; "
+        "on a GPU the cores of "
         "the job (at most 8)."),
     threads: int | None = typer.Option(None, "--threads", rich_help_panel=HARDWARE_PANEL,
         help="Intra-op CPU threads of the step. Default: the cores the loader workers leave (on a machine shared "

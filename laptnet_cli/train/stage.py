@@ -124,8 +124,8 @@ def _open_run(cfg: TrainConfig, folder: RunFolder, sources: dict, ckpt, progress
     order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
     return RunContext(cfg=cfg, mcfg=mcfg, inputs=inputs, order=order, dist=dist, device=device, precision=precision,
-                      channels_last=channels_last_pays(device, precision), folder=folder, console=console, show=show, total_steps=total_steps,
-                      workers=workers)
+                      channels_last=channels_last_pays(device, precision), folder=folder, console=console, show=show,
+                      total_steps=total_steps, workers=workers)
 
 
 def _build_state(run: RunContext, ckpt) -> TrainState:
