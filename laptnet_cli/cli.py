@@ -601,8 +601,8 @@ def verify(
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, "
         "docs/demo.md)."),
-    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: on 2 CPU cores about 5 "
-        "minutes without native bf16 (fp32), about 2 with AMX (bf16)."),
+    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: on 2 CPU cores about 5.5 "
+        "minutes without native bf16 (fp32, measured), about 3 with AMX (bf16, estimated from two models)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic world and of training."),
     steps: int | None = typer.Option(None, "--steps", help="Training steps per model. Default: the size's budget "
         "(docs/demo.md)."),
