@@ -27,19 +27,25 @@ def _name(key: str) -> str:
     return KEY_ALIASES.get(name, name)
 
 
-def read_experiment(path, commands: dict) -> dict:
-    """``{command: {parameter: value}}`` from the file. ``commands``: {command name: {parameter names}}."""
+def read_toml(path) -> dict:
+    """The tables of a TOML file; LaptnetError naming the file when it is missing, unreadable or malformed."""
     import tomllib
 
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise LaptnetError(f"--config: {path}: no such file") from None
+        raise LaptnetError(f"{path}: no such config file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise LaptnetError(f"--config: {path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise LaptnetError(f"--config: {path}: malformed TOML ({exc})") from None
+        raise LaptnetError(f"{path}: malformed TOML ({exc})") from None
+
+
+def read_experiment(path, commands: dict) -> dict:
+    """``{command: {parameter: value}}`` from the file. ``commands``: {command name: {parameter names}}."""
+    path = Path(path)
+    data = read_toml(path)
     shared = {k: v for k, v in data.items() if not isinstance(v, dict)}
     tables = {k: v for k, v in data.items() if isinstance(v, dict)}
     every = set().union(*commands.values()) if commands else set()

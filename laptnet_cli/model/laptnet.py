@@ -70,16 +70,9 @@ class LAPTNet(nn.Module):
         self.encoder = CameraEncoder(encoder, channels, self.factors, encoder_base_width, head_channels)
         self.decoder = BevDecoder(channels, n_classes, decoder_width)
 
-    def forward(
-        self,
-        images: Tensor,
-        depth: Mapping[int, Tensor],
-        inv_intrinsics: Tensor,
-        grid_from_cam: Tensor,
-        bev_aug: Tensor | None = None,
-    ) -> Tensor:
-        bev = self.camera_bev(images, depth, inv_intrinsics, grid_from_cam, bev_aug)  # (B, C, H, W)
-        return self.decoder(bev).float()  # (B, n_classes, H, W)
+    def forward(self, *inputs: Tensor) -> Tensor:
+        """The inputs of :meth:`camera_bev` (the class docstring) -> logits (B, n_classes, H, W)."""
+        return self.decoder(self.camera_bev(*inputs)).float()  # (B, C, H, W) -> (B, n_classes, H, W)
 
     def camera_bev(
         self,

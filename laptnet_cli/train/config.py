@@ -166,17 +166,10 @@ class TrainConfig:
 
 def read_config_file(path) -> dict:
     """The keys of a TOML file as TrainConfig field names; LaptnetError naming the file and key."""
-    import tomllib
+    from laptnet_cli.experiment import read_toml
 
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise LaptnetError(f"{path}: no such config file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise LaptnetError(f"{path}: malformed TOML ({exc})") from None
+    data = read_toml(path)
     known = {f.name for f in fields(TrainConfig)} - {"extra"}
     out = {}
     for key, value in data.items():
