@@ -180,7 +180,7 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
     preprocessing must be the checkpoint's whenever one is given to a model that reads images; its
     factors and LiDAR settings matter only to a model that reads its maps.
     """
-    from laptnet_cli.model import MODEL_READS
+    from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.preprocessing import ImagePreprocessing
 
     reads = MODEL_READS.get(ckpt.get("model_config", {}).get("model", "laptnet"), ("images", "depth"))

@@ -21,6 +21,25 @@ CAMERA_CHANNELS = (
 )
 LIDAR_CHANNEL = "LIDAR_TOP"
 
+#: The models (spec §7) and what each takes of a batch: camera images, pooled depth maps, LiDAR
+#: points in the grid frame. The loaders read only these (pointpillars reads no image at all).
+MODEL_READS = {
+    "laptnet": ("images", "depth"),
+    "lss": ("images",),
+    "laptnet-pp": ("images", "depth", "points"),
+    "pointpillars": ("points",),
+}
+MODEL_NAMES = tuple(MODEL_READS)
+#: Each model's own settings, the models that have it and its default (None elsewhere):
+#: LSS's frustum pixels, LAPT-PP's fusion, the point models' LiDAR sweeps and pillar cap.
+MODEL_SETTINGS = {
+    "frustum": (("lss",), "lss"),
+    "fusion": (("laptnet-pp",), "add"),
+    "nsweeps": (("laptnet-pp", "pointpillars"), 1),
+    "min_distance": (("laptnet-pp", "pointpillars"), 0.0),
+    "max_points": (("laptnet-pp", "pointpillars"), 32),
+}
+
 #: Box classes: name -> nuScenes category prefix (spec §3).
 BOX_CLASSES = {
     "vehicle": "vehicle.",

@@ -35,11 +35,10 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progres
     ``depth_dir`` may be None for a model that reads no depth map (lss, pointpillars): the image
     preprocessing is then the LSS evaluation transform of the dataset's image size to
     ``cfg.final_dim`` (spec §4's default), the one precompute-depth would record."""
-    from laptnet_cli.conventions import CAMERA_CHANNELS
+    from laptnet_cli.conventions import CAMERA_CHANNELS, MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.frames import check_image_size
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.model import MODEL_READS
     from laptnet_cli.runtime import load_dataset
 
     reads = MODEL_READS[cfg.model]

@@ -6,9 +6,9 @@ by the chain of ``p_grid``: its LiDAR -> ego (its own time) -> global -> grid fr
 in float64 with the translations subtracted before the rotation (global coordinates are
 thousands of metres), then the whole-scene augmentation, then rounded to float32.
 
-Only points the pillar encoder keeps are returned (spec §6's cell rule and zbound, evaluated in
-float64 on the float32 coordinates, exactly as :func:`laptnet_cli.model.pillars.pillar_index`
-does): the rest would be dropped in the model anyway, and a sweep is mostly outside a 100 m grid
+Only points the pillar encoder keeps are returned (:func:`laptnet_cli.model.pillars.pillar_index`
+itself: spec §6's cell rule and zbound on the float32 coordinates): the rest would be dropped in
+the model anyway, and a sweep is mostly outside a 100 m grid
 or above it. The order is kept (key frame first, each sweep in its file's order), which is the
 order the pillar cap keeps points by.
 """
@@ -32,23 +32,14 @@ def grid_from_global_pose(global_from_grid: np.ndarray, global_from_lidar: np.nd
     return out
 
 
-def inside_grid(xyz: np.ndarray, xbound, ybound, zbound) -> np.ndarray:
-    """(P,) bool: the points (P, 3) float32 that fall in a grid cell and in zbound, by spec §6's rule
-    evaluated in float64 (a point on a cell's lower edge is in that cell)."""
-    p = xyz.astype(np.float64)
-    xmin, xmax, dx = (float(v) for v in xbound)
-    ymin, ymax, dy = (float(v) for v in ybound)
-    h, w = round((xmax - xmin) / dx), round((ymax - ymin) / dy)
-    i = np.floor((p[:, 0] - xmin) / dx)
-    j = np.floor((p[:, 1] - ymin) / dy)
-    return (i >= 0) & (i < h) & (j >= 0) & (j < w) & (p[:, 2] >= float(zbound[0])) & (p[:, 2] < float(zbound[1]))
-
-
 def grid_points(dataset, sample_token: str, nsweeps: int, min_distance: float, grid, zbound,
                 bev_aug: np.ndarray | None = None) -> np.ndarray:
     """(P, 4) float32 x, y, z (grid frame, after ``bev_aug``), intensity: the sample's points in the
     grid and zbound. LaptnetError (naming the file) for a missing or corrupt LiDAR file."""
+    import torch
+
     from laptnet_cli.frames import global_from_grid
+    from laptnet_cli.model.pillars import pillar_index
     from laptnet_cli.nuscenes.lidar import lidar_sweeps
 
     lidar_sd = dataset.channel_data(sample_token, LIDAR_CHANNEL)
@@ -59,6 +50,8 @@ def grid_points(dataset, sample_token: str, nsweeps: int, min_distance: float, g
         if bev_aug is not None:
             m = bev_aug @ m
         xyz = (points[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)  # (N, 3)
-        keep = inside_grid(xyz, grid.xbound, grid.ybound, zbound)
+        keep, _, _ = pillar_index(torch.from_numpy(xyz), torch.zeros(len(xyz), dtype=torch.int64), grid.xbound,
+                                  grid.ybound, zbound)
+        keep = keep.numpy()
         parts.append(np.concatenate([xyz[keep], points[keep, 3:4]], axis=1))  # (N', 4)
     return np.ascontiguousarray(np.concatenate(parts), dtype=np.float32) if parts else np.zeros((0, 4), np.float32)

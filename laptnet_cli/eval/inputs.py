@@ -98,12 +98,12 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     checked against the write rule here too, before anything is read."""
     from laptnet_cli.batches.inputs import check_same_dataset, samples_with_depth
     from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
+    from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.eval.predictions import check_prediction_folder
     from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.eval.report import check_report_files
     from laptnet_cli.gt.format import GroundTruth
-    from laptnet_cli.model import MODEL_READS
     from laptnet_cli.runtime import check_on_error, load_dataset
 
     check_on_error(opts.on_error)

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, GridConfig
+from laptnet_cli.conventions import DEFAULT_CLASSES, MODEL_NAMES, MODEL_READS, MODEL_SETTINGS, GridConfig
 from laptnet_cli.model.bev_pool import POOL_METHODS, splat
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import ENCODER_FACTORS, ENCODER_NAMES, CameraEncoder, ModelError
@@ -30,17 +30,8 @@ from laptnet_cli.model.lift import (
 from laptnet_cli.model.lss import FACTOR as LSS_FACTOR
 from laptnet_cli.model.lss import LSS
 
-MODEL_NAMES = ("laptnet", "lss", "laptnet-pp", "pointpillars")
-#: What each model takes of a batch: camera images, pooled depth maps, LiDAR points (grid frame).
-#: The loaders read only these (pointpillars reads no image at all).
-MODEL_READS = {
-    "laptnet": ("images", "depth"),
-    "lss": ("images",),
-    "laptnet-pp": ("images", "depth", "points"),
-    "pointpillars": ("points",),
-}
 #: LiDAR-point settings of the point models and their defaults (spec §4's sweep rule; PointPillars' N = 32).
-POINT_DEFAULTS = {"nsweeps": 1, "min_distance": 0.0, "max_points": 32}
+POINT_DEFAULTS = {name: MODEL_SETTINGS[name][1] for name in ("nsweeps", "min_distance", "max_points")}
 
 
 class LAPTNet(nn.Module):
@@ -173,16 +164,12 @@ class ModelConfig:
         """Each model's own settings: defaults filled in, refused on a model that has no such setting."""
         if self.model not in MODEL_NAMES:
             raise ModelError(f"model: expected one of {', '.join(MODEL_NAMES)}, got '{self.model}'")
-        own = {"frustum": self.model == "lss", "fusion": self.model == "laptnet-pp"}
-        own.update({name: "points" in MODEL_READS[self.model] for name in POINT_DEFAULTS})
-        defaults = {"frustum": "lss", "fusion": "add", **POINT_DEFAULTS}
-        for name, applies in own.items():
+        for name, (models, default) in MODEL_SETTINGS.items():
             value = getattr(self, name)
-            if not applies and value is not None:
-                users = {"frustum": "lss", "fusion": "laptnet-pp"}.get(name, "laptnet-pp and pointpillars")
-                raise ModelError(f"{name}: a setting of {users} only, not of {self.model}")
-            if applies and value is None:
-                object.__setattr__(self, name, defaults[name])
+            if self.model not in models and value is not None:
+                raise ModelError(f"{name}: a setting of {' and '.join(models)} only, not of {self.model}")
+            if self.model in models and value is None:
+                object.__setattr__(self, name, default)
         if self.frustum is not None and self.frustum not in FRUSTUM_PIXELS:
             raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{self.frustum}'")
         if self.fusion is not None and self.fusion not in FUSIONS:

@@ -10,10 +10,10 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, DEFAULT_ZBOUND
+from laptnet_cli.conventions import DEFAULT_CLASSES, DEFAULT_ZBOUND, MODEL_NAMES, MODEL_SETTINGS
 from laptnet_cli.errors import LaptnetError
 
-MODELS = ("laptnet", "lss", "laptnet-pp", "pointpillars")
+MODELS = MODEL_NAMES
 FRUSTUMS = ("lss", "centres")
 FUSIONS = ("add", "concat")
 ENCODERS = ("efficientnet-b0", "resnet18")
@@ -128,15 +128,10 @@ class TrainConfig:
             raise LaptnetError(f"--frustum: '{self.frustum}' is not one of {', '.join(FRUSTUMS)}")
         if self.fusion is not None and self.fusion not in FUSIONS:
             raise LaptnetError(f"--fusion: '{self.fusion}' is not one of {', '.join(FUSIONS)}")
-        points = self.model in ("laptnet-pp", "pointpillars")
-        owners = {"frustum": (self.model == "lss", "--model lss"),
-                  "fusion": (self.model == "laptnet-pp", "--model laptnet-pp"),
-                  "nsweeps": (points, "--model laptnet-pp or pointpillars"),
-                  "min_distance": (points, "--model laptnet-pp or pointpillars"),
-                  "max_points": (points, "--model laptnet-pp or pointpillars")}
-        for name, (applies, owner) in owners.items():
-            if getattr(self, name) is not None and not applies:
-                raise LaptnetError(f"--{name.replace('_', '-')}: a setting of {owner}, not of --model {self.model}")
+        for name, (models, _) in MODEL_SETTINGS.items():
+            if getattr(self, name) is not None and self.model not in models:
+                raise LaptnetError(f"--{name.replace('_', '-')}: a setting of --model {' or '.join(models)}, not of "
+                                   f"--model {self.model}")
         for name in ("nsweeps", "max_points"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
