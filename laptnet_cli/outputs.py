@@ -39,7 +39,9 @@ KINDS = {
 }
 
 #: The files of a kind that holds single files: what their first bytes must be.
-FILE_KINDS = {"laptnet-eval": "a laptnet eval JSON report", "laptnet-eval-csv": "a laptnet eval CSV"}
+#: The kinds of output files (eval's --report and --csv), as :func:`file_kind` names them.
+REPORT_KIND, CSV_KIND = "laptnet-eval", "laptnet-eval-csv"
+FILE_KINDS = {REPORT_KIND: "a laptnet eval JSON report", CSV_KIND: "a laptnet eval CSV"}
 CSV_HEADER = "checkpoint,model,condition,band,scenes,samples,class,intersection,union,iou"
 
 
@@ -204,10 +206,10 @@ def file_kind(path) -> str | None:
         return None
     text = head.decode("utf-8", errors="replace")
     if text.splitlines()[:1] == [CSV_HEADER]:
-        return "laptnet-eval-csv"
+        return CSV_KIND
     record = _read_json(path) if text.lstrip().startswith("{") else None
-    if isinstance(record, dict) and record.get("format") == "laptnet-eval":
-        return "laptnet-eval"
+    if isinstance(record, dict) and record.get("format") == REPORT_KIND:
+        return REPORT_KIND
     return None
 
 

@@ -25,16 +25,17 @@ from pathlib import Path
 
 from laptnet_cli.coverage.format import FORMAT as COVERAGE_FORMAT
 from laptnet_cli.coverage.format import CoverageCounts
+from laptnet_cli.demo import DEMO_KIND
 from laptnet_cli.depth.format import FORMAT as DEPTH_FORMAT
 from laptnet_cli.depth.format import DepthMaps
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt.format import GT_FORMAT, PRED_FORMAT, GroundTruth
-from laptnet_cli.outputs import CSV_HEADER, STATE_DIR, file_kind, folder_kind
+from laptnet_cli.outputs import CSV_HEADER, CSV_KIND, REPORT_KIND, STATE_DIR, file_kind, folder_kind
 
 #: Format name (a sharded folder's manifest ``"format"``) -> its reader, whose ``problems()`` is the check.
 READERS = {GT_FORMAT: GroundTruth, PRED_FORMAT: GroundTruth, DEPTH_FORMAT: DepthMaps, COVERAGE_FORMAT: CoverageCounts}
 #: The eval report's format (spec §7) and the version of it this tool writes.
-REPORT_FORMAT, REPORT_VERSION = "laptnet-eval", 1
+REPORT_FORMAT, REPORT_VERSION = REPORT_KIND, 1
 #: How far a stored IoU may be from intersection / union: JSON keeps a float exactly (a rounding slack
 #: only), the CSV six decimals.
 JSON_TOLERANCE, CSV_TOLERANCE = 1e-9, 5.1e-7
@@ -85,7 +86,7 @@ def _verify_parts(out: Path) -> list:
         return [([f"{out}: no such file or folder"], "")]
     if out.is_file():
         return [_verify_file(out)]
-    if folder_kind(out) == "laptnet-demo":
+    if folder_kind(out) == DEMO_KIND:
         return _verify_demo(out)
     return [_verify_folder(out)]
 
@@ -116,9 +117,9 @@ def _verify_folder(out: Path) -> tuple[list, str]:
 def _verify_file(path: Path) -> tuple[list, str]:
     """An eval report (JSON or CSV) by its first bytes, else a checkpoint."""
     kind = file_kind(path)
-    if kind == "laptnet-eval":
+    if kind == REPORT_KIND:
         return verify_report(path)
-    if kind == "laptnet-eval-csv":
+    if kind == CSV_KIND:
         return verify_report_csv(path)
     try:
         with open(path, "rb") as f:

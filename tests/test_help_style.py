@@ -71,7 +71,7 @@ def test_choice_options_list_their_words(helps):
     for command in ("precompute-depth", "coverage", "eval", "train"):
         assert "[stop|skip]" in _option_line(helps[command], "--on-error") and tuple(ON_ERROR) == ("stop", "skip")
     assert "[" + "|".join(PRECISIONS) + "]" in _option_line(helps["eval"], "--precision")
-    assert "[auto|cpu|cuda]" in _option_line(helps["viz"], "--device")
+    assert "[auto|cpu|cuda|cuda:N]" in _option_line(helps["viz"], "--device")
     encoder = helps["train"].split("--encoder", 1)[1].split("--downsample")[0]
     assert all(name in encoder for name in ENCODERS)  # a long list: named in the sentence
 

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.eval.regions import band_name
+from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
 
-FORMAT = "laptnet-eval"
+FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
 
 
 def classes_json(classes, counts, row: int, region: int) -> dict:
@@ -78,7 +79,7 @@ def check_report_files(report, csv_path, inputs) -> None:
     from laptnet_cli.outputs import check_output_file
 
     written = tuple(inputs)
-    for option, target, kind in (("--report", report, FORMAT), ("--csv", csv_path, "laptnet-eval-csv")):
+    for option, target, kind in (("--report", report, FORMAT), ("--csv", csv_path, CSV_KIND)):
         if target is not None:
             check_output_file(target, kind, option, written)
             written = (*written, (option, target))

@@ -120,5 +120,5 @@ def test_an_unfinished_training_run(trained_run, tmp_path, capsys):
 
 def test_not_an_output_folder(synth_root, tmp_path, capsys):
     assert _problems(verify(synth_root, capsys)) == [
-        f"{synth_root}: not a laptnet output folder (no manifest.json, no training run files)"]
+        f"{synth_root}: not a laptnet output folder (no manifest.json, no training run files, not a demo folder)"]
     assert _problems(verify(tmp_path / "nothing", capsys)) == [f"{tmp_path / 'nothing'}: no such file or folder"]
