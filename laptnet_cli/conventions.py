@@ -30,6 +30,10 @@ MODEL_READS = {
     "pointpillars": ("points",),
 }
 MODEL_NAMES = tuple(MODEL_READS)
+#: The values of the per-model choices: LSS's frustum pixels (its paper's linspace, or the
+#: feature-cell centres) and LAPT-PP's fusion of the camera and pillar maps.
+FRUSTUM_CHOICES = ("lss", "centres")
+FUSION_CHOICES = ("add", "concat")
 #: Each model's own settings, the models that have it and its default (None elsewhere):
 #: LSS's frustum pixels, LAPT-PP's fusion, the point models' LiDAR sweeps and pillar cap.
 MODEL_SETTINGS = {

@@ -21,13 +21,14 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from laptnet_cli.conventions import FUSION_CHOICES
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import ModelError
 from laptnet_cli.model.lift import DEFAULT_ZBOUND
 from laptnet_cli.model.pillars import PillarEncoder
 
 #: How LAPT-PP joins the camera and pillar BEV maps before the decoder.
-FUSIONS = ("add", "concat")
+FUSIONS = FUSION_CHOICES
 
 
 class PointPillarsNet(nn.Module):

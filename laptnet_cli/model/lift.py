@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from laptnet_cli.conventions import DEFAULT_ZBOUND
+from laptnet_cli.conventions import DEFAULT_ZBOUND, FRUSTUM_CHOICES
 
 #: LSS depth bins: (min, max, step) in metres -> depths 4, 5, ..., 44 (41 bins, as ``arange``).
 DEFAULT_DEPTH_BINS = (4.0, 45.0, 1.0)
@@ -91,7 +91,7 @@ def _geometry_dtype(*tensors: Tensor | None) -> torch.dtype:
 
 
 #: Where a frustum's rays go through the image: the feature-cell centres, or LSS's linspace pixels.
-FRUSTUM_PIXELS = ("centres", "lss")
+FRUSTUM_PIXELS = FRUSTUM_CHOICES
 
 
 def frustum_pixels(factor: int, h: int, w: int, frustum: str = "centres", device=None,

@@ -10,12 +10,19 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, DEFAULT_ZBOUND, MODEL_NAMES, MODEL_SETTINGS
+from laptnet_cli.conventions import (
+    DEFAULT_CLASSES,
+    DEFAULT_ZBOUND,
+    FRUSTUM_CHOICES,
+    FUSION_CHOICES,
+    MODEL_NAMES,
+    MODEL_SETTINGS,
+)
 from laptnet_cli.errors import LaptnetError
 
 MODELS = MODEL_NAMES
-FRUSTUMS = ("lss", "centres")
-FUSIONS = ("add", "concat")
+FRUSTUMS = FRUSTUM_CHOICES
+FUSIONS = FUSION_CHOICES
 ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
