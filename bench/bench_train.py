@@ -13,7 +13,7 @@ precompute-depth on it, then for each size:
   (the steady state: the first holds the start and warm-up), loading included;
 - ``before``: the same run with the defaults before issue 24 (``--baseline-defaults``, on by
   default: channels_last everywhere, torch's default Adam, two loader workers on a CPU, torch's
-  default threads), so that before/after come from one run on one machine;
+  default threads, no image cache), so that before/after come from one run on one machine;
 - ``eval``: samples/s of eval's forward (the checkpoint of the ``train`` run, eval's model layout,
   channels_last, and its precision for this CPU, its loader with the default workers) and of a
   plain fp32 NCHW forward of the same model with the same loader (``plain``); ``eval nchw``:
@@ -120,6 +120,8 @@ def train_rate(data, gt, depth, run, model: str, size, steps: int, legacy: bool,
             "--val-split", "", "--overwrite", "--precision", "auto"]
     if workers is not None:
         args += ["--workers", str(workers)]
+    if legacy:  # before issue 24 there was no image cache: every epoch decoded its JPEGs again
+        args += ["--image-cache", "0"]
     spec = json.dumps({"legacy": legacy, "threads": threads})
     subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", spec, "--", *args], check=True,
                    capture_output=True, cwd=ROOT)

@@ -270,9 +270,9 @@ def _train_default(name: str) -> str:
 
 #: ``laptnet train --help``'s "Default ..." sentence of each option, from :data:`TRAIN_DEFAULTS`.
 TRAIN_DEFAULT_TEXT = {name: _train_default(name) for name in (
-    "model", "encoder", "downsample", "batch_size", "lr", "weight_decay", "grad_clip", "pos_weight", "channels",
-    "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every", "log_every",
-    "save_every")}
+    "model", "encoder", "downsample", "batch_size", "lr", "lr_schedule", "weight_decay", "grad_clip", "pos_weight",
+    "channels", "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every", "log_every",
+    "save_every", "image_cache")}
 TRAIN_DEFAULT_TEXT["classes"] = f"Default: {','.join(TRAIN_DEFAULTS.classes)} in one model."
 TRAIN_DEFAULT_TEXT["augment"] = f"Default {'on' if TRAIN_DEFAULTS.augment else 'off'}."
 
@@ -332,6 +332,11 @@ def train(
         + TRAIN_DEFAULT_TEXT["batch_size"]),
     lr: float | None = typer.Option(None, "--lr", rich_help_panel=OPTIMISATION_PANEL,
         help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
+    lr_schedule: str | None = typer.Option(None, "--lr-schedule", rich_help_panel=OPTIMISATION_PANEL,
+        metavar="[constant|cosine]",
+        help="constant (--lr at every step, the LSS recipe) or cosine (a linear warm-up over the first 5 % of the "
+        "steps, then a half cosine down to near 0 at the last step: better at a small step budget). The schedule "
+        "spans --steps/--epochs; resuming with more steps stretches it. " + TRAIN_DEFAULT_TEXT["lr_schedule"]),
     weight_decay: float | None = typer.Option(None, "--weight-decay", rich_help_panel=OPTIMISATION_PANEL,
         help="Adam weight decay. "
         + TRAIN_DEFAULT_TEXT["weight_decay"]),
@@ -389,6 +394,10 @@ def train(
     threads: int | None = typer.Option(None, "--threads", rich_help_panel=HARDWARE_PANEL,
         help="Intra-op CPU threads of the step. Default: the cores the loader workers leave (on a machine shared "
         "with other work fewer, e.g. 1, can be several times faster; docs/train.md)."),
+    image_cache: int | None = typer.Option(None, "--image-cache", rich_help_panel=HARDWARE_PANEL, metavar="MIB",
+        help="MiB of decoded, preprocessed camera images kept in memory after their first read, so later epochs "
+        "skip JPEG decoding (the training and validation samples that fit; shared out among the loader processes; "
+        "0: off). Results are the same either way. " + TRAIN_DEFAULT_TEXT["image_cache"]),
     augment: bool | None = typer.Option(
         None, "--augment/--no-augment", rich_help_panel=DATA_PANEL,
         help="Image flip and BEV rotation/flip augmentations. "
@@ -425,13 +434,15 @@ def train(
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     flags = dict(
         model=model, encoder=encoder, classes=names, downsample=downsample or None, steps=steps, epochs=epochs,
-        batch_size=batch_size, lr=lr, weight_decay=weight_decay, grad_clip=grad_clip, pos_weight=pos_weight,
+        batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, grad_clip=grad_clip,
+        pos_weight=pos_weight,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
         pretrained_partial=pretrained_partial or None, frustum=frustum, fusion=fusion, nsweeps=nsweeps,
         min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
+        image_cache=image_cache,
     )
     run(dataroot, version, gt, depth, out, flags, config_file=config, resume=resume, overwrite=overwrite)
 

@@ -48,9 +48,11 @@ class SampleReader:
     """
 
     def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None,
-                 reads=("images", "depth"), lidar=None, zbound=None):
+                 reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0):
         """``reads``: what the model takes (images, depth, points); ``lidar``: the point models'
-        settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's."""
+        settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's;
+        ``image_cache``: bytes of decoded images to keep in memory (:class:`ImageCache`; 0: none)."""
+        from laptnet_cli.batches.image_cache import ImageCache
         from laptnet_cli.conventions import CAMERA_CHANNELS, DEFAULT_ZBOUND
 
         self.dataset = dataset
@@ -66,6 +68,7 @@ class SampleReader:
             raise ValueError("SampleReader: a model that reads points needs its lidar settings")
         self.lidar = dict(lidar) if lidar is not None else None
         self.zbound = tuple(zbound if zbound is not None else DEFAULT_ZBOUND)
+        self.images = ImageCache(image_cache) if image_cache > 0 and "images" in self.reads else None
         self._gt = self._depth = None
 
     def _readers(self):
@@ -129,13 +132,8 @@ class SampleReader:
         gt, _ = self._readers()
         out, flip_image, aug = self.lift_inputs(token, rng, augment)
         if "images" in self.reads:
-            images = np.stack(
-                [
-                    load_image(self.dataset.dataroot / self.dataset.channel_data(token, cam).filename,
-                               self.preprocessing)
-                    for cam in self.cameras
-                ]
-            )  # (N, fH, fW, 3) uint8
+            images = np.stack([self._image(self.dataset.channel_data(token, cam).filename)
+                               for cam in self.cameras])  # (N, fH, fW, 3) uint8
             if flip_image:
                 images = images[:, :, ::-1]
             out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
@@ -151,11 +149,19 @@ class SampleReader:
         out["target"] = np.ascontiguousarray(target)  # (n, H, W)
         return out
 
+    def _image(self, filename: str) -> np.ndarray:
+        """One camera image, preprocessed (fH, fW, 3) uint8: decoded, or from the image cache."""
+        def load():
+            return load_image(self.dataset.dataroot / filename, self.preprocessing)
+
+        return self.images.get(filename, load) if self.images is not None else load()
+
     @classmethod
-    def for_model(cls, mcfg, dataset, gt_dir, depth_dir, classes, preprocessing, grid) -> SampleReader:
+    def for_model(cls, mcfg, dataset, gt_dir, depth_dir, classes, preprocessing, grid,
+                  image_cache: int = 0) -> SampleReader:
         """The reader of what a model (its ModelConfig) takes: its reads, depth factors, LiDAR settings."""
         return cls(dataset, gt_dir, depth_dir, classes, mcfg.factors, preprocessing, grid, reads=mcfg.reads,
-                   lidar=mcfg.lidar, zbound=mcfg.zbound)
+                   lidar=mcfg.lidar, zbound=mcfg.zbound, image_cache=image_cache)
 
 
 

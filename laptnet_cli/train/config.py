@@ -26,10 +26,13 @@ FUSIONS = FUSION_CHOICES
 ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
+#: --lr-schedule: ``constant`` (the LSS recipe's) or ``cosine`` (a linear warm-up over the first
+#: WARMUP_FRACTION of the steps, then a half cosine to 0 at the last step; laptnet_cli/train/schedule.py).
+LR_SCHEDULES = ("constant", "cosine")
 #: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
 #: (``threads`` too: a different count only rounds the float sums differently.)
 RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "log_every", "save_every", "workers", "device", "precision",
-                     "on_error", "threads"}
+                     "on_error", "threads", "image_cache"}
 
 
 @dataclass
@@ -48,6 +51,7 @@ class TrainConfig:
     epochs: int | None = None
     batch_size: int = 4
     lr: float = 1e-3
+    lr_schedule: str = "constant"
     weight_decay: float = 1e-7
     grad_clip: float = 5.0
     pos_weight: float = 2.13
@@ -55,6 +59,7 @@ class TrainConfig:
     device: str = "auto"
     workers: int | None = None
     threads: int | None = None  # intra-op CPU threads of the step; None: the cores the loader workers leave
+    image_cache: int = 2048  # MiB of decoded images kept in memory, shared out among the loader processes; 0: none
     seed: int = 0
     split: str = "train"
     val_split: str = "val"
@@ -94,6 +99,8 @@ class TrainConfig:
         parse_device_name(self.device)  # auto, cpu, cuda or cuda:N
         if not isinstance(self.pretrained_partial, bool):
             raise LaptnetError(f"--pretrained-partial: must be true or false, got {self.pretrained_partial!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise LaptnetError(f"--lr-schedule: '{self.lr_schedule}' is not one of {', '.join(LR_SCHEDULES)}")
         if self.on_error not in ("stop", "skip"):
             raise LaptnetError(f"--on-error: '{self.on_error}' is not 'stop' or 'skip'")
         self._check_model_settings()
@@ -101,9 +108,9 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
-        for name in ("steps", "epochs", "workers", "log_every", "save_every", "threads"):
+        for name in ("steps", "epochs", "workers", "log_every", "save_every", "threads", "image_cache"):
             value = getattr(self, name)
-            low = 0 if name in ("workers", "log_every", "save_every") else 1
+            low = 0 if name in ("workers", "log_every", "save_every", "image_cache") else 1
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= {low}, got {value!r}")
         if self.steps is not None and self.epochs is not None:

@@ -13,6 +13,7 @@ from laptnet_cli.batches.collate import to_device
 from laptnet_cli.device import Dist, autocast
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.predict import forward
+from laptnet_cli.train.schedule import lr_factor
 
 if TYPE_CHECKING:
     from laptnet_cli.train.state import RunContext, TrainState
@@ -195,6 +196,9 @@ def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _
         logits = forward(state.net, batch, cfg.downsample)
         loss = state.loss_fn(logits.float(), batch["target"])
     state.optimizer.zero_grad(set_to_none=True)
+    lr = cfg.lr * lr_factor(cfg.lr_schedule, state.step, run.total_steps)
+    for group in state.optimizer.param_groups:
+        group["lr"] = lr
     state.scaler.scale(loss).backward()
     state.scaler.unscale_(state.optimizer)
     torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)

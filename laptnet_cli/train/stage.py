@@ -194,9 +194,11 @@ def _loaders(run: RunContext, start_step: int) -> tuple:
     # The step's intra-op threads: no more than the cores its loader workers leave, so that neither
     # waits for the other (docs/train.md, "Speed on CPUs without bf16").
     threads_for_step(run.device, run.workers, cfg.threads)
+    # --image-cache MiB shared out among the processes that read (each loader worker fills its own)
     reader = SampleReader.for_model(run.mcfg, inputs.dataset, inputs.gt.out,
                                     inputs.depth.out if inputs.depth is not None else None, cfg.classes,
-                                    inputs.preprocessing, inputs.gt.grid)
+                                    inputs.preprocessing, inputs.gt.grid,
+                                    image_cache=(cfg.image_cache << 20) // max(1, run.workers or 0))
     augment = Augment() if cfg.augment else Augment.off()
     loader_opts = loader_options(run.workers, run.device)
     if loader_opts.get("worker_init_fn") is not None:  # SIGTERM to the process group: the trainer's (_stop_says)
