@@ -1,7 +1,9 @@
 """Benchmark: ``laptnet train`` and eval samples/s (data loading included) against the
 Lift-Splat-Shoot recipe's bare training step and a plain fp32 NCHW forward, in one run.
 
-Measures only, asserts nothing. Builds a synthetic dataset per size, runs gen-gt and
+Measures only, asserts nothing. Also prints the arithmetic of a step (GFLOP, counted by
+torch.utils.flop_counter) against this CPU's fp32 matrix-product peak: how far any fp32 variant
+of the step can get. Builds a synthetic dataset per size, runs gen-gt and
 precompute-depth on it, then for each size:
 
 - ``recipe``: the LSS recipe's training step (baseline): LAPTNet with a ResNet-18 trunk, fp32,
@@ -107,6 +109,38 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
         if i:  # the first step warms up
             times.append(time.perf_counter() - t0)
     return size["batch"] / (sum(times) / len(times))
+
+
+def step_gflop(reader, tokens, size) -> float:
+    """GFLOP of one recipe step (forward + backward of convolutions and matrix products, counted by
+    torch.utils.flop_counter), the arithmetic every variant of the step has to do."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from laptnet_cli.eval.predict import forward
+    from laptnet_cli.model import ModelConfig, build_model
+
+    batch = build_batch(reader, tokens, size["batch"])
+    cfg = ModelConfig(encoder="resnet18", channels=size["channels"], encoder_base_width=size["width"],
+                      decoder_width=size["width"], n_classes=batch["target"].shape[1], xbound=size["grid"],
+                      ybound=size["grid"])
+    model = build_model(cfg)
+    with FlopCounterMode(display=False) as counter:
+        torch.nn.functional.binary_cross_entropy_with_logits(forward(model, batch, (16,)), batch["target"]).backward()
+    return counter.get_total_flops() / 1e9
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
+    """fp32 GFLOP/s of an n x n matrix product with torch's threads: this CPU's practical peak."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
 def train_rate(data, gt, depth, run, model: str, size, steps: int, legacy: bool, workers=None, threads=None) -> float:
@@ -238,6 +272,8 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, auto precision {resolve_precision('auto', torch.device('cpu'))}; "
           f"load {os.getloadavg()[0]:.2f}", flush=True)
     table = sizes()
+    peak = matmul_gflops()
+    print(f"fp32 matmul peak (2048 x 2048, {torch.get_num_threads()} threads): {peak:.0f} GFLOP/s", flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.sizes:
@@ -245,6 +281,7 @@ def main() -> None:
             data, reader, tokens = prepare(base, size)
             common = (data, base / "gt", base / "depth")
             row = {"size": name, "recipe": recipe_step_rate(reader, tokens, size, max(2, args.steps // 2))}
+            gflop = step_gflop(reader, tokens, size)
             row["train"] = train_rate(*common, base / "run", "laptnet", size, args.steps, False)
             if args.baseline_defaults:
                 row["before"] = train_rate(*common, base / "run_before", "laptnet", size, args.steps, True)
@@ -257,6 +294,11 @@ def main() -> None:
             rows.append(row)
             print(f"{name}: " + ", ".join(f"{k} {v:.2f}" for k, v in row.items() if k != "size")
                   + f" samples/s (load {os.getloadavg()[0]:.2f})", flush=True)
+            per_sample = gflop / size["batch"]
+            print(f"{name}: {gflop:.1f} GFLOP a step ({per_sample:.2f} a sample, forward + backward); the recipe "
+                  f"computes {per_sample * row['recipe']:.0f} GFLOP/s and train {per_sample * row['train']:.0f} "
+                  f"({per_sample * row['train'] / peak:.0%} of the matmul peak; at 100 % train would be "
+                  f"{peak / per_sample / row['recipe']:.1f}x the recipe)", flush=True)
     print()
     extra = [k for k in rows[0] if k.startswith(("lss", "workers"))]
     head = f"{'size':6s} {'image':>9s} {'grid':>8s} {'C/width':>8s} {'recipe':>8s} {'train':>7s} {'x':>5s}"
