@@ -253,9 +253,10 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
 #: Wall times of the whole demo measured per CPU class (docs/demo.md#measured): (quick, default).
 #: bf16: estimated from the two-model runs of 2026-12-15 (the third, LiDAR-only model trains fastest);
-#: fp32: the quick one measured 2026-12-22 with the default three models, the full one estimated.
+#: fp32: both measured from a fresh clone with the default three models (2026-12-22, 2-core AVX2 AMD EPYC:
+#: 4 min 43 s and 22 min 11 s).
 MEASURED_MINUTES = {"bf16": ("about 3 minutes", "about 9 minutes"),
-                    "fp32": ("about 5.5 minutes", "about half an hour (estimated: ~14 minutes a camera model)")}
+                    "fp32": ("about 5 minutes", "about 22 minutes")}
 
 
 def _cpu_precision_note(quick: bool) -> str:
