@@ -335,8 +335,8 @@ def train(
     lr_schedule: str | None = typer.Option(None, "--lr-schedule", rich_help_panel=OPTIMISATION_PANEL,
         metavar="[constant|cosine]",
         help="constant (--lr at every step, the LSS recipe) or cosine (a linear warm-up over the first 5 % of the "
-        "steps, then a half cosine down to near 0 at the last step: better at a small step budget). The schedule "
-        "spans --steps/--epochs; resuming with more steps stretches it. " + TRAIN_DEFAULT_TEXT["lr_schedule"]),
+        "steps, then a half cosine down to near 0 at the last step). The schedule spans --steps/--epochs; resuming "
+        "with more steps stretches it. " + TRAIN_DEFAULT_TEXT["lr_schedule"]),
     weight_decay: float | None = typer.Option(None, "--weight-decay", rich_help_panel=OPTIMISATION_PANEL,
         help="Adam weight decay. "
         + TRAIN_DEFAULT_TEXT["weight_decay"]),

@@ -27,7 +27,7 @@ ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
 #: --lr-schedule: ``constant`` (the LSS recipe's) or ``cosine`` (a linear warm-up over the first
-#: WARMUP_FRACTION of the steps, then a half cosine to 0 at the last step; laptnet_cli/train/schedule.py).
+#: WARMUP_FRACTION of the steps, then a half cosine to near 0 at the last step; laptnet_cli/train/schedule.py).
 LR_SCHEDULES = ("constant", "cosine")
 #: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
 #: (``threads`` too: a different count only rounds the float sums differently.)
