@@ -31,6 +31,7 @@ Usage: ``python bench/bench_train.py [--sizes quick demo paper] [--steps 6] [--n
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -84,9 +85,13 @@ def build_batch(reader, tokens, n):
     return to_device(collate([reader.read(t) for t in tokens[:n]]), torch.device("cpu"), False)
 
 
-def recipe_step_rate(reader, tokens, size, steps: int) -> float:
-    """samples/s of the LSS recipe's step (fp32, NCHW, QuickCumsum) on an in-memory batch."""
+def recipe_step(reader, tokens, size, steps: int) -> tuple[float, float]:
+    """(samples/s, GFLOP a step) of the LSS recipe's step (fp32, NCHW, QuickCumsum) on an in-memory
+    batch. The GFLOP (forward + backward of convolutions and matrix products, counted by
+    torch.utils.flop_counter on the untimed warm-up step) is the arithmetic every variant of the
+    step has to do."""
     import torch
+    from torch.utils.flop_counter import FlopCounterMode
 
     from laptnet_cli.eval.predict import forward
     from laptnet_cli.model import ModelConfig, build_model
@@ -99,35 +104,17 @@ def recipe_step_rate(reader, tokens, size, steps: int) -> float:
     model = build_model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     loss_fn = torch.nn.BCEWithLogitsLoss()
-    times = []
+    times, counter = [], FlopCounterMode(display=False)
     for i in range(steps + 1):
         t0 = time.perf_counter()
-        loss = loss_fn(forward(model, batch, (16,)), batch["target"])
-        opt.zero_grad()
-        loss.backward()
+        with counter if i == 0 else contextlib.nullcontext():  # the first step warms up, and is counted
+            loss = loss_fn(forward(model, batch, (16,)), batch["target"])
+            opt.zero_grad()
+            loss.backward()
         opt.step()
-        if i:  # the first step warms up
+        if i:
             times.append(time.perf_counter() - t0)
-    return size["batch"] / (sum(times) / len(times))
-
-
-def step_gflop(reader, tokens, size) -> float:
-    """GFLOP of one recipe step (forward + backward of convolutions and matrix products, counted by
-    torch.utils.flop_counter), the arithmetic every variant of the step has to do."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
-
-    from laptnet_cli.eval.predict import forward
-    from laptnet_cli.model import ModelConfig, build_model
-
-    batch = build_batch(reader, tokens, size["batch"])
-    cfg = ModelConfig(encoder="resnet18", channels=size["channels"], encoder_base_width=size["width"],
-                      decoder_width=size["width"], n_classes=batch["target"].shape[1], xbound=size["grid"],
-                      ybound=size["grid"])
-    model = build_model(cfg)
-    with FlopCounterMode(display=False) as counter:
-        torch.nn.functional.binary_cross_entropy_with_logits(forward(model, batch, (16,)), batch["target"]).backward()
-    return counter.get_total_flops() / 1e9
+    return size["batch"] / (sum(times) / len(times)), counter.get_total_flops() / 1e9
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 10) -> float:
@@ -280,8 +267,8 @@ def main() -> None:
             size, base = table[name], Path(tmp) / name
             data, reader, tokens = prepare(base, size)
             common = (data, base / "gt", base / "depth")
-            row = {"size": name, "recipe": recipe_step_rate(reader, tokens, size, max(2, args.steps // 2))}
-            gflop = step_gflop(reader, tokens, size)
+            recipe, gflop = recipe_step(reader, tokens, size, max(2, args.steps // 2))
+            row = {"size": name, "recipe": recipe}
             row["train"] = train_rate(*common, base / "run", "laptnet", size, args.steps, False)
             if args.baseline_defaults:
                 row["before"] = train_rate(*common, base / "run_before", "laptnet", size, args.steps, True)
