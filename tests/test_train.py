@@ -125,49 +125,101 @@ def test_lss_trains_through_the_same_path(train_inputs, tmp_path):
 
 
 @pytest.mark.parametrize("model", ["laptnet", "laptnet-pp"])  # laptnet-pp: the LiDAR points under DDP too
-def test_two_gloo_ranks_under_torchrun_hold_identical_weights(train_inputs, tmp_path, model):
+def test_two_gloo_ranks_under_torchrun_step_as_ddp_by_hand_and_validate_as_one_process(train_inputs, tmp_path, model):
+    """2 gloo ranks, batch 1 each, 2 steps: the ranks hold identical weights; after each step the weights,
+    BatchNorm buffers and Adam moments equal one process doing DDP by hand (each rank's micro-batch forward
+    and backward on its own replica, the gradients averaged, clipped, one optimiser step); the step-2
+    validation IoU (each rank half the val split, counts summed) equals a single-process eval of last.pt."""
     run = tmp_path / "ddp"
-    args = _train_args(
-        train_inputs,
-        run,
-        *TINY,
-        "--model",
-        model,
-        "--steps",
-        "3",
-        "--val-every",
-        "3",
-        "--batch-size",
-        "1",
-        "--device",
-        "cpu",
-        "--workers",
-        "0",
-        "--precision",
-        "fp32",
-    )
+    flags = dict(model=model, encoder="resnet18", encoder_width=8, channels=16, decoder_width=8, steps=2,
+                 val_every=2, save_every=1, batch_size=1, lr=3e-3, precision="fp32", device="cpu", workers=0)
+    args = _train_args(train_inputs, run, *TINY, "--model", model, "--steps", "2", "--val-every", "2", "--save-every",
+                       "1", "--batch-size", "1", "--lr", "3e-3", "--device", "cpu", "--workers", "0", "--threads",
+                       "1", "--precision", "fp32")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--standalone",
-            "--nproc_per_node",
-            "2",
-            "-m",
-            "laptnet_cli",
-            *args,
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=300,
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "laptnet_cli",
+         *args],
+        capture_output=True, text=True, env=env, timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     info = json.loads((run / "distributed.json").read_text())
     assert info["world_size"] == 2 and len(set(info["weights_sha256"])) == 1
-    assert _state(run / "last.pt")["step"] == 3
+    saved = [_state(run / "step-000001.pt"), _state(run / "last.pt")]
+    assert [s["step"] for s in saved] == [1, 2]
+
+    for step, (weights, moments) in enumerate(_ddp_by_hand(train_inputs, flags, world=2)):
+        ckpt = saved[step]
+        assert weights.keys() == ckpt["state_dict"].keys()
+        # Exactly: one thread per process on both sides, and a/2 + b/2 is what gloo sums. (Adam's first
+        # steps move a weight by ~lr whatever its gradient's size, so its moments are compared too.)
+        for key, value in weights.items():
+            assert torch.equal(ckpt["state_dict"][key], value), f"step {step + 1}: {key}"
+        state = ckpt["optimizer"]["state"]
+        assert len(state) == len(moments)
+        for k, (exp_avg, exp_avg_sq) in enumerate(moments):
+            assert torch.equal(state[k]["exp_avg"], exp_avg) and torch.equal(state[k]["exp_avg_sq"], exp_avg_sq), k
+
+    # validation under torchrun == eval of the same checkpoint in one process
+    report = tmp_path / "report.json"
+    main(stage_args("eval", train_inputs, "--checkpoint", str(run / "last.pt"), "--split", "val", "--report",
+                    str(report), "--workers", "0", "--precision", "fp32"))
+    row = {r["condition"]: r for r in json.loads(report.read_text())["rows"]}["all"]
+    val = _metrics(run)[-1]
+    assert val["step"] == 2 and val["val_samples"] == row["samples"] > 1
+    assert val["iou"] == {name: c["iou"] for name, c in row["classes"].items()}
+    assert val["mean_iou"] == pytest.approx(row["mean_iou"], rel=1e-12)
+
+
+def _ddp_by_hand(train_inputs, flags: dict, world: int):
+    """[(weights, [(exp_avg, exp_avg_sq) per parameter])] after each of ``flags["steps"]`` steps of
+    DistributedDataParallel written out in one process: every rank's replica (rank 0's buffers, as
+    DDP broadcasts them) runs its own batch of the epoch order forward and backward; the gradients are
+    averaged, clipped to ``grad_clip`` and given to the optimiser."""
+    import copy
+
+    from laptnet_cli.batches.augment import Augment
+    from laptnet_cli.batches.collate import to_device
+    from laptnet_cli.batches.inputs import open_inputs
+    from laptnet_cli.batches.order import EpochOrder, TrainBatches
+    from laptnet_cli.batches.reader import SampleReader
+    from laptnet_cli.eval.predict import forward
+    from laptnet_cli.model import build_model
+    from laptnet_cli.train.config import TrainConfig, model_config
+
+    cfg = TrainConfig(**flags)
+    inputs = open_inputs(train_inputs["root"], VERSION, train_inputs["gt"], train_inputs["depth"], cfg)
+    mcfg = model_config(cfg, inputs.gt.grid, len(cfg.classes))
+    order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, world)
+    reader = SampleReader.for_model(mcfg, inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes,
+                                    inputs.preprocessing, inputs.gt.grid)
+    ranks = [TrainBatches(reader, inputs.train_tokens, order, 0, cfg.steps, Augment(), rank) for rank in range(world)]
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg)
+    params = list(model.parameters())
+    # The loop's loss, clipping and (fused) Adam: their numerics are checked on their own in
+    # tests/test_train_numerics.py; here what DDP adds is, and exactly.
+    adam = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=torch.full((len(cfg.classes), 1, 1), cfg.pos_weight))
+    threads, after = torch.get_num_threads(), []
+    torch.set_num_threads(1)  # as each rank (--threads 1): the float sums of a step depend on the thread count
+    try:
+        for step in range(cfg.steps):
+            replicas = [copy.deepcopy(model).train() for _ in range(world)]
+            for rank, replica in enumerate(replicas):
+                batch = to_device(ranks[rank][step], torch.device("cpu"), False)
+                loss_fn(forward(replica, batch, cfg.downsample), batch["target"]).backward()  # logits (1, n, H, W)
+            for k, p in enumerate(params):  # DDP's all-reduce: each rank's gradient / world, summed
+                p.grad = sum(list(r.parameters())[k].grad / world for r in replicas)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            adam.step()
+            for mine, rank0 in zip(model.buffers(), replicas[0].buffers(), strict=True):
+                mine.copy_(rank0)
+            after.append(({k: v.detach().clone() for k, v in model.state_dict().items()},
+                          [(adam.state[p]["exp_avg"].clone(), adam.state[p]["exp_avg_sq"].clone()) for p in params]))
+    finally:
+        torch.set_num_threads(threads)
+    return after
 
 
 @pytest.mark.parametrize(
