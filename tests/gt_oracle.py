@@ -9,13 +9,11 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 import shapely
 from pyquaternion import Quaternion
 
 from handmade import VERSION as HANDMADE_VERSION
-
-DEVKIT_MISSING = "the nuscenes-devkit test oracle is not installed"
+from oracles import require
 
 
 def raw_tables(root, version):
@@ -54,7 +52,7 @@ def expected_grids(root, sample_token, grid, min_visibility=0, version=HANDMADE_
                 out |= shapely.covers(p, points)
         return out
 
-    data_classes = pytest.importorskip("nuscenes.utils.data_classes", reason=DEVKIT_MISSING)
+    data_classes = require("nuscenes.utils.data_classes")
 
     cat_name = {c["token"]: c["name"] for c in t["category"]}
     cat_of_instance = {i["token"]: cat_name[i["category_token"]] for i in t["instance"]}

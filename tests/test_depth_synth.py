@@ -14,6 +14,7 @@ import pytest
 
 from laptnet_cli.cli import main
 from laptnet_cli.depth import DepthMaps
+from oracles import require
 
 VERSION = "v1.0-synth"
 
@@ -141,7 +142,7 @@ def test_more_sweeps_raise_coverage_and_static_cars_stay_put(synth_root, synth_d
 @pytest.mark.oracle
 def test_synth_point_sets_match_the_devkit(synth_root):
     """The devkit's map_pointcloud_to_image on the synthetic dataset keeps the points our chain keeps."""
-    nuscenes = pytest.importorskip("nuscenes.nuscenes")
+    nuscenes = require("nuscenes.nuscenes")
     from laptnet_cli.frames import camera_geometry
     from laptnet_cli.nuscenes import NuScenesDataset, lidar_sweeps
     from laptnet_cli.preprocessing import ImagePreprocessing

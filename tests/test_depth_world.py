@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from depth_world import CAMS, PLATE_DEPTH, PLATE_SAMPLE, VERSION, make_world, raw_tables, reference_maps
+from oracles import require
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +105,7 @@ def test_more_sweeps_raise_coverage_and_static_depths_stay_put(run_world):
 @pytest.mark.oracle
 def test_point_sets_match_the_devkit(world):
     """Our chain (camera_geometry + lidar_sweeps + project) vs NuScenesExplorer.map_pointcloud_to_image."""
-    nuscenes = pytest.importorskip("nuscenes.nuscenes")
+    nuscenes = require("nuscenes.nuscenes")
     from laptnet_cli.depth.pooling import project_points
     from laptnet_cli.frames import camera_geometry
     from laptnet_cli.nuscenes import NuScenesDataset, lidar_sweeps

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from oracles import require
+
 pytestmark = pytest.mark.oracle
 
-nuscenes = pytest.importorskip("nuscenes", reason="the official nuscenes-devkit is not installed (pip install "
-                                                  "nuscenes-devkit)")
+nuscenes = require("nuscenes")
 
 
 @pytest.fixture(scope="module")

@@ -22,6 +22,7 @@ from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt import field
 from laptnet_cli.gt.targets import sample_grids
 from laptnet_cli.nuscenes import NuScenesDataset
+from oracles import require
 
 SYNTH = "v1.0-synth"
 
@@ -66,7 +67,7 @@ def devkit_field_grids(nusc, maps: dict, sample_token: str, classes, grid: GridC
 
 def assert_equal_to_devkit(root, version, classes, grid, min_positive=None) -> dict:
     """Compare every sample and class; returns the positive cells per class (both sides equal)."""
-    pytest.importorskip("nuscenes", reason="the official nuscenes-devkit is not installed")
+    require("nuscenes")
     from nuscenes.nuscenes import NuScenes
 
     nusc = NuScenes(version, str(root), verbose=False)

@@ -8,6 +8,7 @@ from pyquaternion import Quaternion
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.gt.raster import rasterise
 from laptnet_cli.gt.targets import box_footprints
+from oracles import require
 
 DEFAULT = GridConfig()
 
@@ -168,7 +169,7 @@ def test_random_boxes_equal_brute_force():
 
 @pytest.mark.oracle
 def test_box_footprints_match_devkit_box_with_pitch_and_roll():
-    data_classes = pytest.importorskip("nuscenes.utils.data_classes", reason="the nuscenes-devkit is not installed")
+    data_classes = require("nuscenes.utils.data_classes")
 
     rng = np.random.default_rng(3)
     ego_q = Quaternion(axis=[0.1, -0.05, 1.0], angle=0.7)

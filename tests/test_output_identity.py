@@ -7,8 +7,8 @@ fails here. Two levels:
 - ``files``: sha256 of every shard file and of each manifest (its volatile keys removed: the
   absolute dataroot; the manifests hold no timings or dates). Parquet and NPZ bytes also depend
   on the writing libraries (pyarrow stamps its version into every Parquet footer, zlib
-  compresses NPZ members), so these are compared only under the library versions they were
-  recorded with (``RECORDED_WITH``), and a newer pyarrow in a fresh CI venv does not fail here.
+  compresses NPZ members): pyproject's test extra pins the versions they were recorded with
+  (``RECORDED_WITH``), and under any other the test fails saying how to re-record.
 - ``content``: sha256 of what the shards hold (column names, types and values; NPZ member
   names, dtypes, shapes and bytes) and of the manifest without the shard checksums. These do
   not depend on the file writers and are always compared.
@@ -174,9 +174,12 @@ def test_shard_content_and_manifest_are_unchanged(outputs, run):
 
 @pytest.mark.parametrize("run", list(RUNS))
 def test_shard_files_are_byte_identical(outputs, run):
-    if _environment() != RECORDED_WITH:
-        pytest.skip(f"file bytes were recorded with {RECORDED_WITH}, this is {_environment()}; content is compared")
     got = outputs[run]["files"]
+    if _environment() != RECORDED_WITH:  # pyproject's test extra pins these: a move is a change to re-record
+        pytest.fail(f"file bytes were recorded with {RECORDED_WITH}, this is {_environment()}: install the test "
+                    "extra's versions (pyproject.toml), or, with the content digests passing, move the pins and "
+                    f"re-record RECORDED_WITH and RECORDED[{run!r}]['files'] as {json.dumps(got, indent=1)}",
+                    pytrace=False)
     assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
     assert got == RECORDED[run]["files"], f"{run}: output bytes changed; now {json.dumps(got, indent=1)}"
 
@@ -285,3 +288,12 @@ def test_training_and_predictions_are_unchanged(model_outputs, what):
         pytest.skip(f"recorded on {sorted(RECORDED_MODEL)} only, this CPU runs {capability}; got "
                     f"{json.dumps(got, indent=1)}")
     assert got == RECORDED_MODEL[capability][what], f"{what} changed; now {json.dumps(got, indent=1)}"
+
+
+def test_the_test_extra_pins_the_writers_the_bytes_were_recorded_with():
+    import tomllib
+
+    extra = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]["test"]
+    pins = dict(req.split("==") for req in extra if "==" in req)
+    assert {name: pins.get(name) for name in RECORDED_WITH} == RECORDED_WITH

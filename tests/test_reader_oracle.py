@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from laptnet_cli.nuscenes import NuScenesDataset, load_lidar_points
+from oracles import require
 
 pytestmark = pytest.mark.oracle
-nuscenes = pytest.importorskip("nuscenes", reason="the nuscenes-devkit test oracle is not installed")
+nuscenes = require("nuscenes")
 
 
 @pytest.fixture(scope="module")
