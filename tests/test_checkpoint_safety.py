@@ -180,7 +180,7 @@ def test_a_full_disk_names_the_checkpoint_and_what_is_kept(train_inputs, tmp_pat
                       "--lr", "3e-3")
     if failing == "best.pt":  # best.pt is written at a checkpoint only when the IoU improved: make it improve
         rising = itertools.count()
-        monkeypatch.setattr("laptnet_cli.eval.metrics.IoUCounts.mean_iou", lambda self: float(next(rising)))
+        monkeypatch.setattr("laptnet_cli.iou.IoUCounts.mean_iou", lambda self: float(next(rising)))
     code, _, err = _cli(argv, capsys)
     line = _one_line_error(err.strip().splitlines()[-1])
     assert code == 2

@@ -14,7 +14,7 @@ import torch
 
 from laptnet_cli.cli import main
 from laptnet_cli.conditions import matches_condition
-from laptnet_cli.eval.metrics import IoUCounts
+from laptnet_cli.iou import IoUCounts
 from stage_args import stage_args
 
 VERSION = "v1.0-synth"

@@ -1,4 +1,4 @@
-"""IoUCounts (eval/metrics.py), the one IoU accumulator: against a slow obvious loop over samples, rows,
+"""IoUCounts (iou.py), the one IoU accumulator: against a slow obvious loop over samples, rows,
 regions and classes; numpy and torch inputs; empty unions; merge; exactness beyond float32."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from laptnet_cli.eval.metrics import IoUCounts
+from laptnet_cli.iou import IoUCounts
 
 
 def _slow(pred, true, rows_of, regions):

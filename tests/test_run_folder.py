@@ -68,7 +68,7 @@ def test_cell_centres_of_a_hand_worked_grid():
     assert xs.dtype == np.float64 and ys.dtype == np.float64
     assert xs.tolist() == [-1.5, -0.5, 0.5, 1.5]
     assert ys.tolist() == [-0.75, -0.25, 0.25, 0.75, 1.25, 1.75]
-    from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.regions import band_masks
 
     near = band_masks(grid, [(0.0, 1.0)])[0]  # centres within 1 m of the ego: x +-0.5, y +-0.25 or +-0.75
     assert near.sum() == 8 and near[1:3, 0:4].all()

@@ -26,10 +26,10 @@ def lifted_counts(inputs: dict, factor: int, grid, zbound) -> np.ndarray:
 
 
 def reached_counts(n_classes: int, n_regions: int, factors) -> dict:
-    """Per factor d an empty :class:`~laptnet_cli.eval.metrics.IoUCounts` (one row, the regions, the
+    """Per factor d an empty :class:`~laptnet_cli.iou.IoUCounts` (one row, the regions, the
     classes) of pred = ``count_<d> > 0`` and true = the GT: its ``inter`` is the GT cells reached, its
     ``positives`` the GT cells, int64 (exact over any number of samples)."""
-    from laptnet_cli.eval.metrics import IoUCounts
+    from laptnet_cli.iou import IoUCounts
 
     return {d: IoUCounts(1, n_regions, n_classes) for d in factors}
 

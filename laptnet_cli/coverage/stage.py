@@ -41,7 +41,7 @@ class CoverageStage(ShardedStage):
     kind = FORMAT
 
     def __init__(self, depth_dir, gt_dir, zbound=DEFAULT_ZBOUND, bands="0,20,35,50"):
-        from laptnet_cli.eval.regions import parse_bands
+        from laptnet_cli.regions import parse_bands
 
         self.zbound = tuple(float(z) for z in zbound)
         if len(self.zbound) != 2 or not self.zbound[0] < self.zbound[1]:
@@ -83,7 +83,7 @@ class CoverageStage(ShardedStage):
 
     def prepare(self, dataset, samples, splits) -> dict:
         import laptnet_cli.model.lift  # noqa: F401  torch (4 s): imported once, before the clock and before workers fork
-        from laptnet_cli.eval.regions import band_masks
+        from laptnet_cli.regions import band_masks
         from laptnet_cli.shards import stage_header
 
         grid = self.grid
@@ -160,7 +160,7 @@ class CoverageStage(ShardedStage):
 
     def summary(self, run: dict) -> dict:
         """``fractions[d][class][region]``: over the shards counted (every shard once the manifest is written)."""
-        from laptnet_cli.eval.regions import band_name
+        from laptnet_cli.regions import band_name
 
         positives, reached = positives_and_reached(self._merged(acc for acc, _ in self.sums.values()), self.factors)
         names = ["all"] + [band_name(b) for b in self.bands]

@@ -101,9 +101,9 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.eval.predictions import check_prediction_folder
-    from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.eval.report import check_report_files
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.regions import parse_bands
     from laptnet_cli.runtime import check_on_error, load_dataset
 
     check_on_error(opts.on_error)

@@ -48,7 +48,7 @@ class Predictor:
 
 def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console):
     """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`):
-    the :class:`~laptnet_cli.eval.metrics.IoUCounts` of every (condition, region) row, regions being the whole
+    the :class:`~laptnet_cli.iou.IoUCounts` of every (condition, region) row, regions being the whole
     grid then the range bands; predictions are written as they come (``--save-predictions``). A sample whose
     images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``."""
     import numpy as np
@@ -64,10 +64,10 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
         resolve_precision,
         threads_for_step,
     )
-    from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.eval.predictions import PredictionWriter
-    from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.iou import IoUCounts
     from laptnet_cli.model import ModelConfig
+    from laptnet_cli.regions import band_masks
     from laptnet_cli.runtime import progress_bar
 
     gt, depth = inp.gt, inp.depth

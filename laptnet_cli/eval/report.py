@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.eval.regions import band_name
 from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
+from laptnet_cli.regions import band_name
 
 FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
 

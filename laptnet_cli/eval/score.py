@@ -4,7 +4,7 @@
 (``laptnet-pred``), a GT folder of another rule (``gen-gt --raster-rule field``) or grids another tool
 wrote in that format. Every sample of PRED (of ``--split`` when given) is scored against its GT row:
 one row per ``--condition`` as eval, intersections and unions per class and range band counted in one
-:class:`~laptnet_cli.eval.metrics.IoUCounts`. On eval's own predictions the rows' counts equal eval's.
+:class:`~laptnet_cli.iou.IoUCounts`. On eval's own predictions the rows' counts equal eval's.
 
 Streams: one PRED shard (packed) and one GT shard are held at a time, and grids are unpacked
 :data:`CHUNK` samples at a time. Imports no torch.
@@ -29,7 +29,6 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     from rich.console import Console
 
     from laptnet_cli.eval.inputs import check_conditions, condition_members
-    from laptnet_cli.eval.regions import band_masks, parse_bands
     from laptnet_cli.eval.report import (
         all_positive_iou,
         build_report,
@@ -41,6 +40,7 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         warn_unmatched_conditions,
         write_report,
     )
+    from laptnet_cli.regions import band_masks, parse_bands
     from laptnet_cli.runtime import load_dataset, progress_bar
 
     console = console or Console(stderr=True)
@@ -143,8 +143,8 @@ def _shard_tokens(folder, k: int) -> list:
 def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None):
     """IoUCounts (rows, regions, classes) of PRED against GT over the samples of ``rows_of`` (token ->
     0/1 row membership), PRED shard by shard; ``advance(n)`` after each chunk of n samples."""
-    from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.gt.format import read_shard, unpack_grids
+    from laptnet_cli.iou import IoUCounts
 
     where = {}  # GT token -> (shard, row), from the token columns alone
     for k in range(len(gt.manifest["shards"])):

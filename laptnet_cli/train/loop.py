@@ -26,7 +26,7 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
     import torch
 
     from laptnet_cli.batches.collate import batch_problems
-    from laptnet_cli.eval.metrics import IoUCounts, reduce_sum
+    from laptnet_cli.iou import IoUCounts, reduce_sum
 
     counts, samples = IoUCounts(1, 1, len(classes)), 0
     was_training = model.training
