@@ -93,7 +93,7 @@ def recipe_step(reader, tokens, size, steps: int) -> tuple[float, float]:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from laptnet_cli.eval.predict import forward
+    from laptnet_cli.batches.forward import forward
     from laptnet_cli.model import ModelConfig, build_model
 
     batch = build_batch(reader, tokens, size["batch"])
@@ -157,6 +157,7 @@ def eval_rates(reader, tokens, checkpoint, batches: int) -> dict:
     import torch
 
     from laptnet_cli.batches.collate import batch_problems, collate_eval, to_device
+    from laptnet_cli.batches.forward import forward
     from laptnet_cli.batches.reader import EvalSamples
     from laptnet_cli.checkpoint import load_checkpoint, model_from_checkpoint
     from laptnet_cli.device import (
@@ -167,7 +168,6 @@ def eval_rates(reader, tokens, checkpoint, batches: int) -> dict:
         resolve_precision,
         threads_for_step,
     )
-    from laptnet_cli.eval.predict import forward
 
     cpu = torch.device("cpu")
     ckpt = load_checkpoint(checkpoint)

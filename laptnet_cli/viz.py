@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from laptnet_cli.batches.forward import Predictor
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.predict import Predictor
 
 #: BGR colours per class (map layers under boxes); other layers get a grey.
 COLOURS = {

@@ -39,7 +39,7 @@ class LAPTNet(nn.Module):
     inv_intrinsics (B, N, 3, 3) = inv(K'), grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None)
     -> logits (B, n_classes, H, W), float32."""
 
-    reads = ("images", "depth")  # what the model takes of a batch (laptnet_cli.eval.predict.forward)
+    reads = ("images", "depth")  # what the model takes of a batch (laptnet_cli.batches.forward.forward)
 
     def __init__(
         self,

@@ -35,7 +35,7 @@ class PointPillarsNet(nn.Module):
     """forward(points (P, 4) x, y, z, intensity in the grid frame, points_batch (P,) int64 sample of
     each point, batch_size B) -> logits (B, n_classes, H, W), float32."""
 
-    reads = ("points",)  # what the model takes of a batch (laptnet_cli.eval.predict.forward)
+    reads = ("points",)  # what the model takes of a batch (laptnet_cli.batches.forward.forward)
 
     def __init__(self, n_classes: int, xbound: Sequence[float], ybound: Sequence[float],
                  zbound: Sequence[float] = DEFAULT_ZBOUND, channels: int = 64, decoder_width: int = 64,

@@ -35,7 +35,7 @@ class LSS(nn.Module):
     """forward(images (B, N, 3, fH, fW), depth (ignored: LSS sees no LiDAR), inv_intrinsics
     (B, N, 3, 3), grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None) -> logits (B, n_classes, H, W)."""
 
-    reads = ("images",)  # what the model takes of a batch (laptnet_cli.eval.predict.forward)
+    reads = ("images",)  # what the model takes of a batch (laptnet_cli.batches.forward.forward)
 
     def __init__(
         self,

@@ -10,9 +10,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from laptnet_cli.batches.collate import to_device
+from laptnet_cli.batches.forward import forward
 from laptnet_cli.device import Dist, autocast
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.predict import forward
 from laptnet_cli.train.schedule import lr_factor
 
 if TYPE_CHECKING:
