@@ -17,6 +17,7 @@ from typer.core import TyperCommand, TyperGroup
 from laptnet_cli import __version__
 from laptnet_cli.conventions import DEFAULT_ZBOUND, RASTER_RULES
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.eval.inputs import EvalOptions
 from laptnet_cli.runtime import ON_ERROR, default_workers
 from laptnet_cli.train.config import ENCODERS, MODELS, PRECISIONS, TrainConfig
 
@@ -458,7 +459,8 @@ def eval_(
     depth: Path | None = typer.Option(None, "--depth", help="A precompute-depth output folder with the "
         "checkpoint's preprocessing: needed for laptnet and laptnet-pp checkpoints (their depth maps); lss and "
         "pointpillars checkpoints evaluate without it."),
-    split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, mini_val, ... or all)."),
+    split: str = typer.Option(EvalOptions.split, "--split", help="Split to evaluate (train, val, mini_val, ... or "
+        "all)."),
     condition: list[str] | None = typer.Option(
         None, "--condition", help="Scene condition (repeatable): all, night, rain, day, dry, or any word of the "
         "scene descriptions (whole word, any case). Default: all."
@@ -466,35 +468,35 @@ def eval_(
     distance_bands: str | None = typer.Option(
         None, "--distance-bands", help="Also IoU per range band from the ego, e.g. 0,20,35,50 (metres)."
     ),
-    batch_size: int = typer.Option(4, "--batch-size", help="Samples per forward pass."),
+    batch_size: int = typer.Option(EvalOptions.batch_size, "--batch-size", help="Samples per forward pass."),
     workers: int | None = typer.Option(None, "--workers",
                                        help="Data-loader processes (0: in this process). Default: as train's (see "
                                        "laptnet train --help)."),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    device: str = typer.Option(EvalOptions.device, "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
         "loader workers leave."),
-    precision: str = typer.Option("auto", "--precision", help="auto (as train: bf16 where the CPU or GPU "
-        "computes it natively), fp32, bf16, fp16."),
+    precision: str = typer.Option(EvalOptions.precision, "--precision", help="auto (as train: bf16 where the CPU "
+        "or GPU computes it natively), fp32, bf16, fp16."),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
     save_predictions: Path | None = typer.Option(
         None, "--save-predictions", help="Write the predicted grids in the GT format here (several checkpoints: "
             "one sub-folder each)."
     ),
-    on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the report's 'skipped'): a "
-                                 "corrupt or missing image; a skipped sample counts in no row."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of an earlier eval in "
-                                   "--save-predictions (never a folder of another kind)."),
+    on_error: str = typer.Option(EvalOptions.on_error, "--on-error", help=ON_ERROR_HELP + " in the report's "
+                                 "'skipped'): a corrupt or missing image; a skipped sample counts in no row."),
+    overwrite: bool = typer.Option(EvalOptions.overwrite, "--overwrite", help="Replace the predictions of an "
+                                   "earlier eval in --save-predictions (never a folder of another kind)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
 
-    evaluate(
-        checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
+    evaluate(EvalOptions(
+        checkpoint, dataroot, version, gt, depth, split=split, conditions=tuple(condition or EvalOptions.conditions),
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite,
-    )
+    ))
 
 
 # --- score ----------------------------------------------------------------------------------

@@ -90,6 +90,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.depth.stage import precompute_depth
+    from laptnet_cli.eval.inputs import EvalOptions
     from laptnet_cli.eval.stage import evaluate
     from laptnet_cli.gt.stage import generate_gt
     from laptnet_cli.run_folder import RunFolder
@@ -213,17 +214,19 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
 
     def run_eval():
         evaluate(
-            list(checkpoints.values()),
-            data,
-            VERSION,
-            gt_dir,
-            depth_dir,
-            split="val",
-            conditions=["all", "night", "rain"],
-            report=report,
-            csv_path=csv_path,
+            EvalOptions(
+                list(checkpoints.values()),
+                data,
+                VERSION,
+                gt_dir,
+                depth_dir,
+                split="val",
+                conditions=("all", "night", "rain"),
+                report=report,
+                csv_path=csv_path,
+                distance_bands="0,10,20,32",
+            ),
             console=console,
-            distance_bands="0,10,20,32",
             summary=False,  # the table is printed once, below, whether eval ran now or earlier
         )
 

@@ -88,10 +88,12 @@ def test_eval_prints_the_run_warns_of_an_unmatched_condition_and_names_its_outpu
 
 
 def test_evaluate_without_summary_prints_no_table_for_the_demo_to_print_once(train_inputs, trained_run, tmp_path):
+    from laptnet_cli.eval.inputs import EvalOptions
     from laptnet_cli.eval.stage import evaluate
 
     console = Console(file=io.StringIO(), width=200)
-    result = evaluate([trained_run / "best.pt"], train_inputs["root"], "v1.0-synth", train_inputs["gt"],
-                      train_inputs["depth"], report=tmp_path / "r.json", workers=0, console=console, summary=False)
+    opts = EvalOptions([trained_run / "best.pt"], train_inputs["root"], "v1.0-synth", train_inputs["gt"],
+                       train_inputs["depth"], report=tmp_path / "r.json", workers=0)
+    result = evaluate(opts, console=console, summary=False)
     printed = console.file.getvalue()
     assert "IoU %" not in printed and "wrote the report" not in printed and result["rows"][0]["samples"] > 0

@@ -6,20 +6,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from laptnet_cli.errors import LaptnetError
 
 
 @dataclass
 class EvalOptions:
-    """The options of :func:`laptnet_cli.eval.stage.evaluate` (see there)."""
+    """What ``laptnet eval`` is asked to do, its defaults written here once (``laptnet eval``'s options take
+    theirs from this class; :func:`laptnet_cli.eval.stage.evaluate` runs it). The module imports no numpy
+    at the top, so that cli.py can read the defaults cheaply.
+
+    ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
+    predictions) and listed in the report's ``skipped``; the default stops with its error."""
 
     checkpoints: list
     dataroot: Path
     version: str
     gt_dir: Path
-    depth_dir: Path
+    depth_dir: Path | None = None  # lss / pointpillars checkpoints need none
     split: str = "val"
     conditions: tuple = ("all",)
     batch_size: int = 4
@@ -49,7 +52,7 @@ class EvalInputs:
     conditions: list
     bands: list
     samples: list
-    member: np.ndarray
+    member: np.ndarray  # noqa: F821 (numpy is imported where it is used)
     skipped: list
 
 
@@ -65,8 +68,10 @@ def check_conditions(conditions) -> list:
     return conditions
 
 
-def condition_members(samples, conditions) -> np.ndarray:
+def condition_members(samples, conditions):
     """bool (samples, conditions): whether each sample's scene matches each condition (spec §5)."""
+    import numpy as np
+
     from laptnet_cli.conditions import matches_condition
 
     return np.array([[matches_condition(s.scene_description, c) for c in conditions] for s in samples],

@@ -29,51 +29,24 @@ from laptnet_cli.eval.report import (
 )
 
 
-def evaluate(
-    checkpoints,
-    dataroot,
-    version: str,
-    gt_dir,
-    depth_dir,
-    split: str = "val",
-    conditions=("all",),
-    batch_size: int = 4,
-    workers: int | None = None,
-    device: str = "auto",
-    precision: str = "auto",
-    report=None,
-    csv_path=None,
-    save_predictions=None,
-    distance_bands: str | None = None,
-    progress: bool = True,
-    console=None,
-    on_error: str = "stop",
-    overwrite: bool = False,
-    summary: bool = True,
-    threads: int | None = None,
-) -> dict:
-    """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
-
-    ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
-    predictions) and listed in the report's ``skipped``; the default stops with its error.
-    ``summary=False``: no table and no lines naming the outputs at the end (the demo prints its own).
-    """
+def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
+    """Evaluate ``opts.checkpoints`` on ``opts.split`` under each condition; write the report/CSV/predictions
+    asked for (:class:`~laptnet_cli.eval.inputs.EvalOptions`). ``summary=False``: no table and no lines naming
+    the outputs at the end (the demo prints its own)."""
     from rich.console import Console
 
     from laptnet_cli.device import Dist, resolve_device
     from laptnet_cli.runtime import print_skipped
 
     console = console or Console(stderr=True)
-    opts = EvalOptions(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
-                       device, precision, report, csv_path, save_predictions, distance_bands, progress, on_error,
-                       overwrite, threads)
+    split, report, csv_path, progress = opts.split, opts.report, opts.csv_path, opts.progress
     with ExitStack() as locks:
         inp = open_inputs(opts, console)
         in_split = inp.dataset.samples(None if split == "all" else [split])
         warn_unmatched_conditions(inp.conditions, condition_members(in_split, inp.conditions), f"split '{split}'",
                                   console)
         _lock_predictions(opts, inp, locks)
-        dev = resolve_device(device, Dist())
+        dev = resolve_device(opts.device, Dist())
         dropped = np.zeros(len(inp.samples), bool)  # samples whose images failed to load (--on-error skip)
         cells = inp.gt.grid.H * inp.gt.grid.W
         scene_names = [s.scene_name for s in inp.samples]
@@ -92,7 +65,7 @@ def evaluate(
         write_report(result, report, csv_path)
     if progress and summary:
         print_table(result, console)
-        print_written(console, report, csv_path, save_predictions)
+        print_written(console, report, csv_path, opts.save_predictions)
     if progress:
         print_skipped(inp.skipped, console, "the report" if report else "the report (--report)")
     return result
