@@ -36,8 +36,10 @@ def save_checkpoint(path, payload: dict, kept=None) -> None:
 
 def load_checkpoint(path, check_weights: bool = True) -> dict:
     """The dict of a checkpoint file; LaptnetError naming the file when it is missing, corrupt, holds
-    objects that are not tensors, or (``check_weights``) weights that are not finite or do not fit
-    its model_config: eval, viz, verify and --resume all refuse such a file before using it."""
+    objects that are not tensors, lacks a key, has a model_config this tool cannot build or a step that is
+    not a count, or (``check_weights``) weights that are not finite or do not fit its model_config: eval, viz,
+    verify and --resume all refuse such a file before using it. Its ``train_config`` is not checked here:
+    only ``--resume`` reads it (train/stage.py), and ``laptnet verify`` checks it (verify.py)."""
     import torch
 
     path = Path(path)
@@ -83,12 +85,11 @@ def _load_failure(exc: Exception) -> str:
 
 
 def _check_contents(data: dict, path: Path, check_weights: bool) -> None:
-    """The keys the commands use: valid model_config (and train_config), weights all tensors; with
-    ``check_weights`` also finite and fitting the model the config builds."""
+    """The keys the commands use: valid model_config, weights all tensors, a step; with ``check_weights``
+    also finite and fitting the model the config builds."""
     import torch
 
     from laptnet_cli.model import ModelConfig
-    from laptnet_cli.train.config import TrainConfig
 
     try:
         mcfg = ModelConfig.from_dict(data["model_config"])
@@ -96,11 +97,6 @@ def _check_contents(data: dict, path: Path, check_weights: bool) -> None:
         raise LaptnetError(f"{path}: model_config: {exc}; not a checkpoint this tool can build") from None
     if data.get("model", mcfg.model) != mcfg.model:
         raise LaptnetError(f"{path}: model '{data.get('model')}' differs from its model_config's '{mcfg.model}'")
-    if data.get("train_config") is not None:
-        try:
-            TrainConfig.from_dict(data["train_config"])
-        except (LaptnetError, TypeError, ValueError, AttributeError) as exc:
-            raise LaptnetError(f"{path}: train_config: {exc}") from None
     weights = data["state_dict"]
     if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
         raise LaptnetError(f"{path}: 'state_dict' is not a mapping of tensor names to tensors")
@@ -116,6 +112,24 @@ def _check_contents(data: dict, path: Path, check_weights: bool) -> None:
     if mismatch:
         raise LaptnetError(f"{path}: weights do not fit its model_config ({mismatch}); the file was edited or mixed "
                            "up: use the checkpoint as laptnet train wrote it")
+
+
+def read_state_dict(path, option: str = "--pretrained") -> dict:
+    """``{name: tensor}`` of a torch state dict file (torchvision's ImageNet weights; a dict holding one under
+    ``"state_dict"`` gives that), loaded with ``weights_only=True``; a one-line LaptnetError naming ``option``
+    and the file when it cannot be read as one. The model takes the mapping (model/ reads no file)."""
+    import torch
+
+    try:
+        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - whatever an unreadable file makes torch raise
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise LaptnetError(f"{option}: {path}: cannot read a torch state dict ({reason})") from None
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise LaptnetError(f"{option}: {path}: not a state dict (expected a mapping of names to tensors)")
+    return state
 
 
 def non_finite_tensors(weights: dict) -> list:

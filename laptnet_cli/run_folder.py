@@ -199,18 +199,20 @@ class RunFolder:
         """Every problem of the run folder, one line each naming its file (``laptnet verify RUN``)."""
         return self.report()[0]
 
-    def report(self) -> tuple[list, str]:
+    def report(self, check: Callable[[Path, dict], list] | None = None) -> tuple[list, str]:
         """``(problems, summary)``: config.json readable, metrics lines JSON with increasing steps,
         checkpoints that load and agree with config.json and with each other, metrics in step with
-        last.pt, the run finished; ``summary`` the one line of what was checked."""
+        last.pt, the run finished; ``summary`` the one line of what was checked. ``check(path, ckpt)``: more
+        problems of each checkpoint that loads (verify's check of its train_config, which this basic module
+        cannot make: it imports no command)."""
         problems = []
         info = self._config_info(problems)
         metrics = read_step_lines(self.metrics, problems) if self.metrics.exists() else []
         steps = [m["step"] for m in metrics]
         if steps != sorted(set(steps)):
             problems.append(f"{self.metrics}: steps are not increasing ({steps})")
-        last, best = self._checkpoints(info, problems)
-        kept = self._step_checkpoints(info, last, problems)
+        last, best = self._checkpoints(info, problems, check)
+        kept = self._step_checkpoints(info, last, problems, check)
         total = info.get("total_steps") if info else None
         if last is not None:
             step = int(last["step"])
@@ -248,7 +250,7 @@ class RunFolder:
             return None
         return info
 
-    def _checkpoints(self, info: dict | None, problems: list) -> tuple:
+    def _checkpoints(self, info: dict | None, problems: list, check=None) -> tuple:
         """``(last, best)`` checkpoint dicts (None where missing or unreadable), each checked
         against config.json and best.pt against last.pt."""
         ckpts = {}
@@ -256,7 +258,7 @@ class RunFolder:
             if not path.exists():
                 problems.append(f"{path}: missing (no checkpoint written yet: the run stopped before its first)")
             else:
-                ckpts[path] = load_or_note(path, problems)
+                ckpts[path] = load_or_note(path, problems, check)
         for path, ckpt in ckpts.items():
             if ckpt is not None and info is not None:
                 problems += against_config(path, ckpt, info)
@@ -270,12 +272,12 @@ class RunFolder:
                 problems.append(f"{self.best}: at step {best['step']}, after last.pt's {last['step']}")
         return last, best
 
-    def _step_checkpoints(self, info: dict | None, last: dict | None, problems: list) -> list:
+    def _step_checkpoints(self, info: dict | None, last: dict | None, problems: list, check=None) -> list:
         """The kept step checkpoints (--save-every): each loads, agrees with config.json, holds the
         step of its name, and is not after last.pt."""
         kept = []
         for step, path in self.step_checkpoints():
-            ckpt = load_or_note(path, problems)
+            ckpt = load_or_note(path, problems, check)
             if ckpt is None:
                 continue
             kept.append(path)
@@ -288,15 +290,19 @@ class RunFolder:
         return kept
 
 
-def load_or_note(path: Path, problems: list):
-    """The checkpoint at ``path``, or None with the reason appended to ``problems``."""
+def load_or_note(path: Path, problems: list, check: Callable[[Path, dict], list] | None = None):
+    """The checkpoint at ``path``, or None with the reason appended to ``problems``; ``check(path, ckpt)``'s
+    problems of a checkpoint that loads are appended too."""
     from laptnet_cli.checkpoint import load_checkpoint
 
     try:
-        return load_checkpoint(path)
+        ckpt = load_checkpoint(path)
     except LaptnetError as exc:
         problems.append(str(exc))
         return None
+    if check is not None:
+        problems += check(path, ckpt)
+    return ckpt
 
 
 def against_config(path: Path, ckpt: dict, info: dict) -> list:

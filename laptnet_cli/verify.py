@@ -283,14 +283,29 @@ def _verify_run(run: Path) -> tuple[list, str]:
     """What :meth:`RunFolder.report` finds: config, metrics, checkpoints and their agreement."""
     from laptnet_cli.run_folder import RunFolder
 
-    return RunFolder(run).report()
+    return RunFolder(run).report(check=train_config_problems)
+
+
+def train_config_problems(path: Path, ckpt: dict) -> list:
+    """A checkpoint's ``train_config`` (what ``--resume`` reads) against today's TrainConfig; load_checkpoint
+    leaves it alone, so that eval and viz take a checkpoint whose training options this tool has since
+    changed."""
+    from laptnet_cli.train.config import TrainConfig
+
+    if ckpt.get("train_config") is None:
+        return []
+    try:
+        TrainConfig.from_dict(ckpt["train_config"])
+    except (LaptnetError, TypeError, ValueError, AttributeError) as exc:
+        return [f"{path}: train_config: {exc} (--resume refuses it; eval and viz take the checkpoint)"]
+    return []
 
 
 def _verify_checkpoint_file(path: Path) -> tuple[list, str]:
     from laptnet_cli.run_folder import load_or_note
 
     problems = []
-    ckpt = load_or_note(path, problems)
+    ckpt = load_or_note(path, problems, train_config_problems)
     if ckpt is None:
         return problems, ""
     grid = ckpt["grid"]

@@ -242,3 +242,33 @@ def test_verify_reports_a_stray_shard(train_inputs, tmp_path, capsys):
     code, stdout, _ = _cli(["verify", str(gt)], capsys)
     assert code == 1
     assert f"{gt / f'part-00009{first.suffix}'}: shard file not listed in {gt / 'manifest.json'}" in stdout
+
+
+def test_a_train_config_of_today_s_refusal_is_read_by_eval_and_refused_by_resume_and_verify(
+        trained_run, train_inputs, tmp_path, capsys):
+    """checkpoint.py imports no train/ (issue 31): eval takes a checkpoint whose train_config today's
+    TrainConfig refuses (it reads only model_config and the weights); --resume, which reads train_config,
+    refuses it in one line naming the file; verify names it too."""
+    def old_option(ckpt):
+        ckpt["train_config"]["lr_schedule"] = "warp"  # an option value this version does not know
+
+    path = _edited(trained_run, tmp_path, old_option)
+    code, _, err = _cli(stage_args("eval", train_inputs, "--checkpoint", str(path), "--workers", "0",
+                                   "--device", "cpu"), capsys)
+    assert code == 0, err
+    code, stdout, _ = _cli(["verify", str(path)], capsys)
+    assert code == 1
+    assert stdout.startswith(f"{path}: train_config: --lr-schedule: 'warp' is not one of constant, cosine"), stdout
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    old_option(ckpt)
+    torch.save(ckpt, run / "last.pt")
+    code, stdout, _ = _cli(["verify", str(run)], capsys)
+    assert code == 1 and f"{run / 'last.pt'}: train_config: --lr-schedule" in stdout, stdout
+    code, _, err = _cli(stage_args("train", train_inputs, "--out", str(run), "--resume", "--steps", "22",
+                                   "--workers", "0"), capsys)
+    assert code == 2
+    assert _one_line_error(err) == f"error: {run / 'last.pt'}: train_config: --lr-schedule: 'warp' is not one of " \
+        "constant, cosine"

@@ -101,12 +101,13 @@ def _torchvision_resnet18(width: int) -> dict:
 
 
 def test_pretrained_counts_weights_not_batchnorm_counters(tmp_path):
+    from laptnet_cli.checkpoint import read_state_dict
     from laptnet_cli.model import CameraEncoder, load_pretrained
     from laptnet_cli.model.encoder import EfficientNetB0Trunk
 
     path = tmp_path / "resnet18.pth"
-    torch.save(_torchvision_resnet18(16), path)
-    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), path)  # every weight of another shape
+    torch.save(_torchvision_resnet18(16), path)  # every weight of another shape
+    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), read_state_dict(path))
     assert report.weights_loaded == [] and report.absent == [] and not report.fits
     assert len(report.mismatched) == report.trunk_weights == 100
     assert len(report.unused) == 102 and report.ignored == ["fc.weight", "fc.bias"]
@@ -116,11 +117,11 @@ def test_pretrained_counts_weights_not_batchnorm_counters(tmp_path):
     assert "102 file tensors not used, 2 of them the ImageNet classifier head" in summary
 
     torch.save(_torchvision_resnet18(8), path)
-    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), path)
+    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), read_state_dict(path))
     assert report.fits and len(report.weights_loaded) == 100 and len(report.unused) == 2
 
     torch.save(EfficientNetB0Trunk().state_dict(), path)
-    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), path)
+    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8), read_state_dict(path))
     assert not report.fits and report.weights_loaded == [] and len(report.absent) == 100
     assert "0 of the trunk's 100 weights loaded, 100 not in the file (conv1.weight, bn1.weight, bn1.bias, ...)" in (
         report.summary())

@@ -33,6 +33,8 @@ def import_graph(package: Path = PACKAGE) -> dict:
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):
                 targets = [alias.name for alias in node.names]
+            elif _dynamic_import(node):  # importlib.import_module("laptnet_cli.x"): an import all the same
+                targets = [node.args[0].value]
             elif isinstance(node, ast.ImportFrom):
                 if node.level:  # relative: resolve against this module's package
                     base = name.split(".") if is_package else name.split(".")[:-1]
@@ -51,6 +53,15 @@ def import_graph(package: Path = PACKAGE) -> dict:
                     edges.add(target)
         graph[name] = edges
     return graph
+
+
+def _dynamic_import(node) -> bool:
+    """``importlib.import_module("laptnet_cli...")`` or ``__import__("laptnet_cli...")`` with a literal name."""
+    if not isinstance(node, ast.Call) or not node.args or not isinstance(node.args[0], ast.Constant):
+        return False
+    func = node.func
+    name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else ""
+    return name in ("import_module", "__import__") and str(node.args[0].value).startswith("laptnet_cli")
 
 
 def find_cycle(graph: dict):
@@ -168,3 +179,48 @@ def test_the_import_rules_see_a_bad_import(tmp_path):
     assert forbidden_imports(import_graph(pkg)) == [("laptnet_cli.eval.stage", "laptnet_cli.train.loop"),
                                                     ("laptnet_cli.model.net", "laptnet_cli.train.loop")]
     assert private_imports(pkg) == ["laptnet_cli/model/net.py: laptnet_cli.train.loop._step"]
+
+
+# --- the shared basics (design-notes "Layout III") ------------------------------------------------
+#: The modules and folders every command builds on. They import only each other (and the package's
+#: ``__init__``), never a command folder, not even inside a function: a basic that reached up into a
+#: command made eval, viz and verify refuse what only that command cares about (checkpoint.py once
+#: checked every checkpoint's train_config with train/config.py). iou and regions are what eval, train
+#: and coverage share.
+BASICS = {"laptnet_cli", "checkpoint", "run_folder", "shards", "outputs", "runtime", "device", "conventions",
+          "geometry", "frames", "preprocessing", "conditions", "experiment", "errors", "nuscenes", "model", "iou",
+          "regions"}
+
+
+def basics_importing_commands(graph: dict) -> list:
+    """(basic module, imported module) pairs where a basic imports anything but a basic."""
+    return sorted((m, e) for m, edges in graph.items() for e in edges if _part(m) in BASICS and _part(e) not in BASICS)
+
+
+def test_the_shared_basics_import_no_command():
+    graph = import_graph()
+    assert {"laptnet_cli.checkpoint", "laptnet_cli.model.encoder", "laptnet_cli.nuscenes.tables"} <= set(graph)
+    bad = basics_importing_commands(graph)
+    assert not bad, "basics that import a command: " + ", ".join(f"{m} -> {e}" for m, e in bad)
+
+
+def test_the_basics_rule_sees_deferred_and_dynamic_imports(tmp_path):
+    """checkpoint.py's old deferred import of train/config.py (inside a function, under a branch) and an
+    importlib call are each caught; an import of another basic is not."""
+    pkg = tmp_path / "laptnet_cli"
+    for sub in ("train", "nuscenes"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("")
+    (pkg / "train" / "config.py").write_text("class TrainConfig:\n    pass\n")
+    (pkg / "errors.py").write_text("class LaptnetError(Exception):\n    pass\n")
+    (pkg / "checkpoint.py").write_text(
+        "from laptnet_cli.errors import LaptnetError\n\n"
+        "def check(data):\n    if data:\n        from laptnet_cli.train.config import TrainConfig\n")
+    (pkg / "nuscenes" / "tables.py").write_text(
+        "import importlib\n\ndef load():\n    return importlib.import_module('laptnet_cli.train')\n")
+    assert basics_importing_commands(import_graph(pkg)) == [("laptnet_cli.checkpoint", "laptnet_cli.train.config"),
+                                                            ("laptnet_cli.nuscenes.tables", "laptnet_cli.train")]
+    (pkg / "checkpoint.py").write_text("def check(data):\n    from laptnet_cli.errors import LaptnetError\n")
+    (pkg / "nuscenes" / "tables.py").write_text("")
+    assert basics_importing_commands(import_graph(pkg)) == []

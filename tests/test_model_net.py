@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from laptnet_cli.checkpoint import read_state_dict
 from laptnet_cli.model import (
     LSS,
     BevDecoder,
@@ -135,7 +136,7 @@ def test_load_pretrained_reports_loaded_missing_unexpected(tmp_path):
     torch.save(state, path)
 
     target = CameraEncoder("resnet18", 16, base_width=8, head_channels=32)
-    report = load_pretrained(target, path)
+    report = load_pretrained(target, read_state_dict(path))
     assert set(report.missing) == {"layer3.0.conv1.weight", "layer1.0.conv1.weight"}
     assert report.mismatched == ["layer1.0.conv1.weight: file (3, 3, 3, 3) vs model (8, 8, 3, 3)"]
     assert report.unexpected == ["layer9.weight"] and report.ignored == ["fc.weight"]
@@ -145,7 +146,7 @@ def test_load_pretrained_reports_loaded_missing_unexpected(tmp_path):
 
     # A saved model (keys under encoder.trunk.) and a DDP prefix load the same way.
     torch.save({f"module.encoder.trunk.{k}": v for k, v in source.trunk.state_dict().items()}, path)
-    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8, head_channels=32), path)
+    report = load_pretrained(CameraEncoder("resnet18", 16, base_width=8, head_channels=32), read_state_dict(path))
     assert not report.missing and not report.unexpected
 
 
@@ -153,23 +154,31 @@ def test_load_pretrained_efficientnet_names_and_bare_features(tmp_path):
     own = EfficientNetB0Trunk().state_dict()
     full = dict(own, **{"features.8.0.weight": torch.zeros(1280, 320, 1, 1), "classifier.1.bias": torch.zeros(1000)})
     torch.save(full, tmp_path / "full.pth")
-    report = load_pretrained(CameraEncoder("efficientnet-b0", 16), tmp_path / "full.pth")
+    report = load_pretrained(CameraEncoder("efficientnet-b0", 16), read_state_dict(tmp_path / "full.pth"))
     assert not report.missing and not report.unexpected and len(report.ignored) == 2
     torch.save({k[len("features.") :]: v for k, v in own.items()}, tmp_path / "bare.pth")  # a saved .features
-    assert not load_pretrained(CameraEncoder("efficientnet-b0", 16), tmp_path / "bare.pth").missing
+    assert not load_pretrained(CameraEncoder("efficientnet-b0", 16), read_state_dict(tmp_path / "bare.pth")).missing
 
 
 def test_load_pretrained_unreadable_file(tmp_path):
+    """The file is read outside model/ (checkpoint.read_state_dict, a one-line error naming the option and
+    the file); load_pretrained refuses anything but a mapping of names to tensors."""
+    from laptnet_cli.errors import LaptnetError
+
     bad = tmp_path / "junk.pth"
     bad.write_bytes(b"not a torch file")
     enc = CameraEncoder("resnet18", 16, base_width=8)
-    with pytest.raises(ValueError, match="junk.pth: cannot read"):
-        load_pretrained(enc, bad)
-    with pytest.raises(ModelError, match="cannot read"):
-        load_pretrained(enc, tmp_path / "absent.pth")
+    with pytest.raises(LaptnetError, match="--pretrained: .*junk.pth: cannot read"):
+        read_state_dict(bad)
+    with pytest.raises(LaptnetError, match="absent.pth: cannot read"):
+        read_state_dict(tmp_path / "absent.pth")
     torch.save([1, 2], tmp_path / "list.pth")
+    with pytest.raises(LaptnetError, match="list.pth: not a state dict"):
+        read_state_dict(tmp_path / "list.pth")
     with pytest.raises(ModelError, match="not a state dict"):
-        load_pretrained(enc, tmp_path / "list.pth")
+        load_pretrained(enc, [1, 2])
+    with pytest.raises(ModelError, match="not a state dict"):
+        load_pretrained(enc, {"conv1.weight": 1.0})
 
 
 @pytest.mark.parametrize("name", ["laptnet", "lss"])

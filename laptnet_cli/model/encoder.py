@@ -26,7 +26,6 @@ torch.save(m.state_dict(), 'resnet18.pth')"
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -338,7 +337,7 @@ class PretrainedReport:
     copied when the file has them but are neither loaded weights nor missing ones.
     """
 
-    path: str
+    source: str  # where the state dict came from (its file)
     loaded: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     mismatched: list[str] = field(default_factory=list)
@@ -401,23 +400,16 @@ def _trunk_key(key: str, trunk_keys: set[str]) -> str:
     return key
 
 
-def load_pretrained(encoder: CameraEncoder, path: str | os.PathLike) -> PretrainedReport:
-    """Load a local torchvision state dict into ``encoder.trunk`` by name; never raises on a
-    partial match (the report says what happened), raises :class:`ModelError` (a ValueError)
-    when the file cannot be read as a state dict."""
-    path = os.fspath(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise ModelError(f"{path}: cannot read a torch state dict ({reason})") from exc
-    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
-        state = state["state_dict"]
+def load_pretrained(encoder: CameraEncoder, state: dict, source: str = "state dict") -> PretrainedReport:
+    """Load a torchvision state dict (``{name: tensor}``, read from its file by
+    :func:`laptnet_cli.checkpoint.read_state_dict`: model/ reads no file) into ``encoder.trunk`` by name;
+    never raises on a partial match (the report says what happened), raises :class:`ModelError` (a
+    ValueError) when ``state`` is not a mapping of names to tensors. ``source`` names it in the report."""
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
-        raise ModelError(f"{path}: not a state dict (expected a mapping of names to tensors)")
+        raise ModelError(f"{source}: not a state dict (expected a mapping of names to tensors)")
 
     own = encoder.trunk.state_dict()
-    report = PretrainedReport(path)
+    report = PretrainedReport(source)
     matched: dict[str, Tensor] = {}
     own_keys, head_prefixes = set(own), _HEAD_PREFIXES[encoder.name]
     for file_key, tensor in state.items():

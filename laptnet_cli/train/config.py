@@ -7,7 +7,7 @@ One dataclass, serialised into every checkpoint. Keys of the TOML file are the o
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from laptnet_cli.conventions import (
@@ -77,7 +77,6 @@ class TrainConfig:
     min_distance: float | None = None  # laptnet-pp, pointpillars: points nearer the LiDAR dropped (m)
     max_points: int | None = None  # laptnet-pp, pointpillars: points kept per pillar
     final_dim: tuple | None = None  # without --depth (lss, pointpillars): the network image size; default 128 x 352
-    extra: dict = field(default_factory=dict)  # never set by users; keeps from_dict forward-compatible
 
     def __post_init__(self):
         self.classes = tuple(self.classes)
@@ -164,12 +163,12 @@ class TrainConfig:
             list(self.zbound),
         )
         data["final_dim"] = list(self.final_dim) if self.final_dim is not None else None
-        data.pop("extra")
         return data
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
-        known = {f.name for f in fields(cls)} - {"extra"}
+        """A saved config; keys this version does not know are left out (forward-compatible)."""
+        known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
@@ -179,7 +178,7 @@ def read_config_file(path) -> dict:
 
     path = Path(path)
     data = read_toml(path)
-    known = {f.name for f in fields(TrainConfig)} - {"extra"}
+    known = {f.name for f in fields(TrainConfig)}
     out = {}
     for key, value in data.items():
         name = key.replace("-", "_")

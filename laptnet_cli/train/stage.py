@@ -166,17 +166,17 @@ def _build_state(run: RunContext, ckpt) -> TrainState:
 def _load_pretrained(model, run: RunContext) -> None:
     """--pretrained into the trunk; a file that leaves trunk weights unloaded is refused unless
     --pretrained-partial."""
+    from laptnet_cli.checkpoint import read_state_dict
     from laptnet_cli.model import load_pretrained
 
     cfg = run.cfg
-    report = load_pretrained(model.encoder, cfg.pretrained)
+    report = load_pretrained(model.encoder, read_state_dict(cfg.pretrained), str(cfg.pretrained))
     if not report.fits and not cfg.pretrained_partial:
         raise LaptnetError(f"--pretrained: {cfg.pretrained} does not fit the {cfg.encoder} trunk"
                            f"{f' of width {cfg.encoder_width}' if cfg.encoder == 'resnet18' else ''}: "
-                           f"{_pretrained_summary(report)}; pass --pretrained-partial to train on with the "
-                           "rest random")
+                           f"{report.summary()}; pass --pretrained-partial to train on with the rest random")
     if run.show:
-        run.console.print(f"--pretrained {cfg.pretrained}: {_pretrained_summary(report)}")
+        run.console.print(f"--pretrained {cfg.pretrained}: {report.summary()}")
 
 
 def _loaders(run: RunContext, start_step: int) -> tuple:
@@ -311,7 +311,12 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     """The checkpoint's config; explicit options may change only what a resume can change."""
     from laptnet_cli.train.config import read_config_file
 
-    saved = TrainConfig.from_dict(ckpt["train_config"])
+    if not isinstance(ckpt.get("train_config"), dict):
+        raise LaptnetError(f"{where}: no train_config (not written by laptnet train); cannot resume from it")
+    try:
+        saved = TrainConfig.from_dict(ckpt["train_config"])
+    except (LaptnetError, TypeError, ValueError, AttributeError) as exc:
+        raise LaptnetError(f"{where}: train_config: {exc}") from None
     given = dict(read_config_file(config_file)) if config_file else {}
     given.update({k: v for k, v in flags.items() if v is not None})
     data = saved.to_dict()
@@ -328,10 +333,3 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     if "epochs" in given and given["epochs"] is not None:
         data["steps"] = None
     return TrainConfig.from_dict(data)
-
-
-def _pretrained_summary(report) -> str:
-    """Weights loaded / not in the file / of another shape, file tensors not used; the first keys of each."""
-    return report.summary()
-
-
