@@ -37,7 +37,7 @@ def compare(exact: GroundTruth, field: GroundTruth) -> dict:
 
     assert exact.tokens == field.tokens
     whole = np.ones((1, exact.grid.H, exact.grid.W), bool)
-    counts = count_pairs(exact, field, exact.classes, {t: [1] for t in exact.tokens}, whole)
+    counts, _ = count_pairs(exact, field, exact.classes, {t: [1] for t in exact.tokens}, whole)
     inter, union, positives = (a[0, 0] for a in (counts.inter, counts.union, counts.positives))
     return {name: np.array([inter[j], union[j], positives[j], union[j] + inter[j] - positives[j]], dtype=np.int64)
             for j, name in enumerate(exact.classes)}

@@ -448,6 +448,11 @@ def train(
 
 
 # --- eval -----------------------------------------------------------------------------------
+THRESHOLDS_HELP = ("Also IoU at these probability thresholds, a list 0.35,0.4,0.45 or a range 0.35:0.65:0.05 (end "
+                   "included), positive iff q >= floor(255 t + 0.5), and iou_max over them (BEVFusion's iou@max: "
+                   "chosen on the evaluated split itself, not a held-out number; docs/eval.md).")
+
+
 @app.command("eval")
 def eval_(
     checkpoint: list[Path] = typer.Option(..., "--checkpoint", help="A checkpoint (RUN/best.pt); repeatable: one "
@@ -485,6 +490,10 @@ def eval_(
                                  "corrupt or missing image; a skipped sample counts in no row."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of an earlier eval in "
                                    "--save-predictions (never a folder of another kind)."),
+    thresholds: str | None = typer.Option(None, "--thresholds", help=THRESHOLDS_HELP),
+    probabilities: bool = typer.Option(False, "--probabilities", help="--save-predictions stores per class the "
+        "probability level q = floor(255 sigmoid(logit) + 0.5) as H*W uint8 bytes (127 at logit 0 exactly, so q >= "
+        "128 iff logit > 0), which score can threshold again; default: the logit > 0 bits."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
@@ -493,7 +502,7 @@ def eval_(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
-        overwrite=overwrite,
+        overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
     )
 
 
@@ -513,12 +522,14 @@ def score(
     ),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
+    thresholds: str | None = typer.Option(None, "--thresholds", help=THRESHOLDS_HELP + " Needs a probability "
+        "folder (eval --save-predictions DIR --probabilities)."),
 ):
     """IoU per class of grids in the GT format against a GT folder, by scene condition (no model; docs/eval.md)."""
     from laptnet_cli.eval.score import score as run
 
     run(gt, pred, dataroot, version, split=split, conditions=condition or ["all"], distance_bands=distance_bands,
-        report=report, csv_path=csv_path)
+        report=report, csv_path=csv_path, thresholds=thresholds)
 
 
 # --- viz ------------------------------------------------------------------------------------

@@ -43,6 +43,12 @@ KINDS = {
 REPORT_KIND, CSV_KIND = "laptnet-eval", "laptnet-eval-csv"
 FILE_KINDS = {REPORT_KIND: "a laptnet eval JSON report", CSV_KIND: "a laptnet eval CSV"}
 CSV_HEADER = "checkpoint,model,condition,band,scenes,samples,class,intersection,union,iou"
+#: The CSV's last columns when the report holds a threshold sweep (``--thresholds``): which decision a line counts
+#: (:data:`CSV_DECISIONS`) and its threshold.
+CSV_SWEEP_COLUMNS = "decision,threshold"
+#: ``decision`` of a sweep CSV's lines: the default (logit > 0), one threshold, the max over them (chosen on the
+#: evaluated split itself).
+CSV_DECISIONS = ("logit>0", "threshold", "max-on-evaluated-split")
 
 
 def _read_json(path: Path):
@@ -205,7 +211,7 @@ def file_kind(path) -> str | None:
     except OSError:
         return None
     text = head.decode("utf-8", errors="replace")
-    if text.splitlines()[:1] == [CSV_HEADER]:
+    if text.splitlines()[:1] == [CSV_HEADER] or text.startswith(CSV_HEADER + ","):  # more columns: the sweep's
         return CSV_KIND
     record = _read_json(path) if text.lstrip().startswith("{") else None
     if isinstance(record, dict) and record.get("format") == REPORT_KIND:

@@ -162,3 +162,32 @@ def test_score_imports_no_torch(train_inputs, tmp_path):
     run = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     assert json.loads((tmp_path / "r.json").read_text())["rows"][0]["samples"] == 12
+
+
+SWEEP = ["--thresholds", "0.3:0.7:0.1"]
+
+
+def test_score_of_a_probability_folder_equals_eval_to_the_integer(train_inputs, trained_run, evaluated, tmp_path):
+    """eval --probabilities --thresholds, then score on its folder: every row equal, threshold rows, iou_max and
+    threshold_max included; its logit > 0 rows (q >= 128) also equal those of eval's binary predictions."""
+    out = tmp_path / "eval"
+    main(stage_args("eval", train_inputs, "--checkpoint", str(trained_run / "best.pt"), *CONDITIONS, *BANDS, *SWEEP,
+                    "--report", str(out / "eval.json"), "--save-predictions", str(out / "prob"), "--probabilities",
+                    "--workers", "0"))
+    want = json.loads((out / "eval.json").read_text())
+    report = tmp_path / "score.json"
+    main(_score_args(train_inputs, out / "prob", *CONDITIONS, *BANDS, *SWEEP, "--report", str(report)))
+    got = json.loads(report.read_text())
+    assert got["pred_packing"] == "u8-probability-row-major" and got["thresholds"] == want["thresholds"]
+    assert got["threshold_selection"] == want["threshold_selection"]
+    for mine, theirs, binary in zip(got["rows"], want["rows"], evaluated["report"]["rows"], strict=True):
+        for key in ("condition", "samples", "classes", "bands", "mean_iou", "mean_iou_max"):
+            assert mine[key] == theirs[key], key
+        assert not mine["samples"] or any(v["thresholds"][0]["union"] for v in mine["classes"].values())
+        for name, v in mine["classes"].items():  # the default decision, from q alone, equals the binary run's
+            assert {k: v[k] for k in ("intersection", "union", "iou")} == binary["classes"][name]
+    # without --thresholds: the default rows alone, equal to the binary predictions' score
+    main(_score_args(train_inputs, out / "prob", *CONDITIONS, *BANDS, "--report", str(report)))
+    plain = json.loads(report.read_text())
+    assert "thresholds" not in plain and [r["classes"] for r in plain["rows"]] == [
+        r["classes"] for r in evaluated["report"]["rows"]]

@@ -34,6 +34,8 @@ class EvalOptions:
     on_error: str = "stop"
     overwrite: bool = False
     threads: int | None = None  # intra-op CPU threads; None: the cores the loader workers leave
+    thresholds: str | None = None  # --thresholds (the sweep; parsed into EvalInputs.thresholds)
+    probabilities: bool = False  # --save-predictions stores q (u8-probability-row-major), not bits
 
 
 @dataclass
@@ -51,6 +53,7 @@ class EvalInputs:
     samples: list
     member: np.ndarray
     skipped: list
+    thresholds: list = ()  # the sweep's thresholds, increasing (eval/thresholds.py)
 
 
 def check_conditions(conditions) -> list:
@@ -103,6 +106,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.eval.predictions import check_prediction_folder
     from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.eval.report import check_report_files
+    from laptnet_cli.eval.thresholds import parse_thresholds
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.runtime import check_on_error, load_dataset
 
@@ -119,6 +123,9 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
         raise LaptnetError(f"--batch-size: must be >= 1, got {opts.batch_size}")
     conditions = check_conditions(opts.conditions)
     bands = parse_bands(opts.distance_bands)
+    thresholds = parse_thresholds(opts.thresholds)
+    if opts.probabilities and opts.save_predictions is None:
+        raise LaptnetError("--probabilities: stores the probabilities of --save-predictions; give --save-predictions")
     ckpts = [(Path(p), load_checkpoint(p)) for p in opts.checkpoints]
     gt = GroundTruth.open(opts.gt_dir)
     depth = DepthMaps.open(opts.depth_dir) if opts.depth_dir is not None else None  # lss / pointpillars need none
@@ -157,4 +164,5 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     member = condition_members(samples, conditions)  # (S, R)
     evaluated = member.any(axis=1)
     samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
-    return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped)
+    return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped,
+                      thresholds)

@@ -50,7 +50,9 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`):
     the :class:`~laptnet_cli.eval.metrics.IoUCounts` of every (condition, region) row, regions being the whole
     grid then the range bands; predictions are written as they come (``--save-predictions``). A sample whose
-    images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``."""
+    images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``. Returns ``(counts,
+    tcounts)``: tcounts the :class:`~laptnet_cli.eval.thresholds.ThresholdCounts` of ``--thresholds`` (None
+    without)."""
     import numpy as np
     import torch
 
@@ -67,6 +69,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.eval.predictions import PredictionWriter
     from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.eval.thresholds import ThresholdCounts, probability_levels
     from laptnet_cli.model import ModelConfig
     from laptnet_cli.runtime import progress_bar
 
@@ -83,8 +86,9 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
     regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
     counts = IoUCounts(len(inp.conditions), len(regions), len(classes))
+    tcounts = ThresholdCounts(len(inp.conditions), len(regions), len(classes)) if inp.thresholds else None
     preds_writer = PredictionWriter(opts.save_predictions, len(inp.ckpts), k, ckpt, path, gt, inp.conditions,
-                                    inp.samples, inp.dataset, opts.split)
+                                    inp.samples, inp.dataset, opts.split, opts.probabilities)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
@@ -107,8 +111,12 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
             with autocast(dev, prec):
                 logits = forward(model, batch, factors)
             pred = logits.float() > 0  # (B, n, H, W)
-            counts.add(pred, batch["target"] > 0.5, inp.member[idx].astype(np.int64), regions)
-            preds_writer.add(idx, pred.cpu().numpy())
+            true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
+            counts.add(pred, true, rows_of, regions)
+            q = probability_levels(logits) if tcounts is not None or opts.probabilities else None  # uint8 (B, n, H, W)
+            if tcounts is not None:
+                tcounts.add(q, true, rows_of, regions)
+            preds_writer.add(idx, (q if opts.probabilities else pred).cpu().numpy())
             bar.update(task, advance=len(idx))
     preds_writer.finish()
-    return counts
+    return counts, tcounts

@@ -39,18 +39,23 @@ class PredictionWriter:
     streamed: a shard of :data:`SHARD_SIZE` samples is written as soon as its predictions are in
     (the loader yields samples in order), so memory stays flat in the number of samples.
 
-    One checkpoint writes DIR itself; several write DIR/<k>-<model>/ each.
+    One checkpoint writes DIR itself; several write DIR/<k>-<model>/ each. ``probabilities``
+    (``--probabilities``): ``add`` is given q uint8 (B, n, H, W) (eval/thresholds.py), stored as H*W bytes
+    row-major (packing ``u8-probability-row-major``), not bool grids.
     """
 
     SHARD_SIZE = 1000
 
-    def __init__(self, out, n_ckpts, k, ckpt, path, gt, conditions, samples, dataset=None, split=None):
+    def __init__(self, out, n_ckpts, k, ckpt, path, gt, conditions, samples, dataset=None, split=None,
+                 probabilities: bool = False):
         self.enabled = out is not None
         if not self.enabled:
             return
-        from laptnet_cli.gt.format import PRED_FORMAT, manifest_header
+        from laptnet_cli.eval.thresholds import PROBABILITY_RULE
+        from laptnet_cli.gt.format import PACKING, PRED_FORMAT, PROBABILITY_PACKING, manifest_header
         from laptnet_cli.shards import ShardWriter, plan_shards
 
+        self.probabilities = bool(probabilities)
         target = prediction_folder(out, n_ckpts, k, ckpt)
         self.classes = tuple(ckpt["classes"])
         self.samples = samples
@@ -69,7 +74,9 @@ class PredictionWriter:
                 "condition": ",".join(conditions),
                 "step": int(ckpt["step"]),
                 "raster_rule": gt.manifest.get("raster_rule", "exact"),
+                **({"probability": PROBABILITY_RULE} if self.probabilities else {}),
             },
+            packing=PROBABILITY_PACKING if self.probabilities else PACKING,
         )
         self.writer = ShardWriter(target, header, ".parquet", self.plan, overwrite=True)
         self.buffer = {}  # sample index -> (n, H, W) bool, or None for a skipped sample
@@ -99,17 +106,24 @@ class PredictionWriter:
             self.next_shard += 1
 
     def _write(self, k: int, rows) -> None:
-        from laptnet_cli.gt.format import build_shard, meta_columns, meta_row, write_shard
+        from laptnet_cli.gt.format import build_shard, encode_shard, meta_columns, meta_row, write_shard
 
         grids_of = {i: self.buffer.pop(i) for i in rows}
         kept = [i for i in rows if grids_of[i] is not None]
         skipped = [{"sample_token": self.samples[i].token, "reason": "its images failed to load (see the report)"}
                    for i in rows if grids_of[i] is None]
         h, w = self.grid.H, self.grid.W
-        stack = np.stack([grids_of[i] for i in kept]) if kept else np.zeros((0, len(self.classes), h, w), bool)
+        dtype = np.uint8 if self.probabilities else bool
+        stack = np.stack([grids_of[i] for i in kept]) if kept else np.zeros((0, len(self.classes), h, w), dtype)
         meta = meta_columns(meta_row(self.samples[i]) for i in kept)
-        grids = {name: stack[:, j] for j, name in enumerate(self.classes)}
-        write_shard(self.writer, k, build_shard(meta, grids, self.classes, "parquet"), "parquet", skipped=skipped)
+        if self.probabilities:  # q as H*W bytes, row-major
+            raw = {name: np.ascontiguousarray(stack[:, j], np.uint8).reshape(len(kept), h * w)
+                   for j, name in enumerate(self.classes)}
+            shard = encode_shard(meta, raw, self.classes, "parquet")
+        else:
+            shard = build_shard(meta, {name: stack[:, j] for j, name in enumerate(self.classes)}, self.classes,
+                                "parquet")
+        write_shard(self.writer, k, shard, "parquet", skipped=skipped)
 
     def finish(self) -> None:
         if self.enabled:

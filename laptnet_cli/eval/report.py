@@ -13,18 +13,28 @@ from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
 FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
 
 
-def classes_json(classes, counts, row: int, region: int) -> dict:
-    """``{class: {"intersection", "union", "iou"}}`` of one (row, region) of an IoUCounts (spec §7)."""
+def classes_json(classes, counts, row: int, region: int, sweep=None) -> dict:
+    """``{class: {"intersection", "union", "iou"}}`` of one (row, region) of an IoUCounts (spec §7); with
+    ``sweep`` (:func:`laptnet_cli.eval.thresholds.sweep`), each cell also holds ``thresholds``, ``iou_max``
+    and ``threshold_max``."""
     inter, union = counts.inter[row, region].tolist(), counts.union[row, region].tolist()
-    return {
+    out = {
         name: {"intersection": int(i), "union": int(u), "iou": (int(i) / int(u) if u else None)}
         for name, i, u in zip(classes, inter, union, strict=True)
     }
+    if sweep is not None:
+        from laptnet_cli.eval.thresholds import threshold_cells
+
+        thresholds, t_inter, t_union = sweep
+        for j, name in enumerate(classes):
+            out[name].update(threshold_cells(thresholds, t_inter[row, region, j], t_union[row, region, j]))
+    return out
 
 
-def mean_iou(classes: dict):
-    """The mean of a row's class IoUs over the classes with a defined IoU (a non-empty union); None if none is."""
-    ious = [v["iou"] for v in classes.values() if v["iou"] is not None]
+def mean_iou(classes: dict, key: str = "iou"):
+    """The mean of a row's class IoUs (``key``: or their iou_max) over the classes where it is defined (a
+    non-empty union); None if none is."""
+    ious = [v[key] for v in classes.values() if v[key] is not None]
     return sum(ious) / len(ious) if ious else None
 
 
@@ -35,19 +45,23 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     return samples, scenes
 
 
-def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands) -> list:
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
     "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
     "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
-    whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`."""
+    whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`. ``sweep``: the
+    threshold sweep's counts (:func:`laptnet_cli.eval.thresholds.sweep`) for every class cell, bands
+    included, and the row's ``mean_iou_max``."""
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
         row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
-               "classes": classes_json(classes, counts, r, 0)}
+               "classes": classes_json(classes, counts, r, 0, sweep)}
         row["mean_iou"] = mean_iou(row["classes"])
+        if sweep is not None:
+            row["mean_iou_max"] = mean_iou(row["classes"], "iou_max")
         if bands:
-            row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1) for k, b in enumerate(bands)}
+            row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1, sweep) for k, b in enumerate(bands)}
         rows.append(row)
     return rows
 
@@ -61,13 +75,19 @@ def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
     }
 
 
-def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None) -> dict:
+def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None,
+                 thresholds=None) -> dict:
     """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
-    bands, rows and all-positive reference; ``skipped`` only when a sample was."""
+    bands, rows and all-positive reference; ``skipped`` only when a sample was; with ``thresholds`` (the
+    sweep) their list and the note that the max was chosen on this split."""
     from laptnet_cli import __version__
+    from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
     result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if thresholds:
+        result["thresholds"] = [float(t) for t in thresholds]
+        result["threshold_selection"] = SELECTION_NOTE
     if skipped:  # only then: a report without errors keeps its keys
         result["skipped"] = skipped
     return result
@@ -97,36 +117,41 @@ def write_report(result: dict, report=None, csv_path=None) -> None:
         write_csv(csv_path, result)
 
 
+def csv_lines(v: dict, sweep: bool) -> list:
+    """``(decision, threshold, intersection, union, iou)`` of one class cell's CSV lines: the cell itself
+    (decision logit>0); with the sweep, each threshold's, then the max's (decision max-on-evaluated-split, the
+    counts of threshold_max; none when every union is 0)."""
+    from laptnet_cli.outputs import CSV_DECISIONS
+
+    lines = [(CSV_DECISIONS[0], "", v["intersection"], v["union"], v["iou"])]
+    if sweep:
+        best = [e for e in v["thresholds"] if v["threshold_max"] is not None and e["threshold"] == v["threshold_max"]]
+        for decision, entries in ((CSV_DECISIONS[1], v["thresholds"]), (CSV_DECISIONS[2], best[:1])):
+            lines += [(decision, repr(float(e["threshold"])), e["intersection"], e["union"], e["iou"]) for e in entries]
+    return lines
+
+
 def write_csv(path, result: dict) -> None:
-    """One line per (row, band, class): checkpoint, model, condition, band, scenes, samples, class, I, U, IoU."""
+    """One line per (row, band, class): checkpoint, model, condition, band, scenes, samples, class, I, U, IoU;
+    with a threshold sweep, the columns decision and threshold too, and a line per threshold and one of the max
+    (:func:`csv_lines`)."""
     import io
 
+    from laptnet_cli.outputs import CSV_HEADER, CSV_SWEEP_COLUMNS
     from laptnet_cli.shards import atomic_write_bytes
 
+    sweep = bool(result.get("thresholds"))
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(
-        ["checkpoint", "model", "condition", "band", "scenes", "samples", "class", "intersection", "union", "iou"]
-    )
+    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")).split(","))
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
         for band, classes in groups:
             for name, v in classes.items():
-                iou = "" if v["iou"] is None else f"{v['iou']:.6f}"
-                writer.writerow(
-                    [
-                        row["checkpoint"],
-                        row["model"],
-                        row["condition"],
-                        band,
-                        row["scenes"],
-                        row["samples"],
-                        name,
-                        v["intersection"],
-                        v["union"],
-                        iou,
-                    ]
-                )
+                for decision, threshold, inter, union, iou in csv_lines(v, sweep):
+                    line = [row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
+                            name, inter, union, "" if iou is None else f"{iou:.6f}"]
+                    writer.writerow(line + ([decision, threshold] if sweep else []))
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
 
 
@@ -180,6 +205,8 @@ def print_table(result: dict, console) -> None:
         values = [reference.get(c) for c in classes]
         table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
     console.print(table)
+    if result.get("thresholds"):
+        print_sweep_table(result, classes, labels, console)
     if not any(row.get("bands") for row in rows):
         return
     bands = Table(title=f"IoU % by range band (distance from the ego) on split '{result['split']}'")
@@ -193,6 +220,30 @@ def print_table(result: dict, console) -> None:
             bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
     console.print(bands)
+
+
+def print_sweep_table(result: dict, classes, labels: dict, console) -> None:
+    """The threshold sweep's table: per (checkpoint, condition) and class, iou_max % and its threshold, captioned
+    as chosen on the evaluated split itself."""
+    from rich.table import Table
+
+    thresholds = result["thresholds"]
+    span = f"{thresholds[0]:g}..{thresholds[-1]:g}" if len(thresholds) > 1 else f"{thresholds[0]:g}"
+    table = Table(title=f"iou_max % (at threshold) over {len(thresholds)} threshold(s) {span}, CHOSEN ON split "
+                        f"'{result['split']}' ITSELF (BEVFusion's iou@max: in-sample, not a held-out number)")
+    for name in ("model", "checkpoint", "condition"):
+        table.add_column(name)
+    for name in (*classes, "mean iou_max"):
+        table.add_column(name, justify="right")
+    for row in result["rows"]:
+        cells = []
+        for c in classes:
+            v = row["classes"].get(c)
+            cells.append("" if v is None else "-" if v["iou_max"] is None else
+                         f"{_pct(v['iou_max'])} @{v['threshold_max']:g}")
+        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], *cells,
+                      _pct(row.get("mean_iou_max")))
+    console.print(table)
 
 
 def print_written(console, report=None, csv_path=None, predictions=None) -> None:

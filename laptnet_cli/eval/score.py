@@ -24,8 +24,10 @@ CHUNK = 64
 
 
 def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditions=("all",),
-          distance_bands: str | None = None, report=None, csv_path=None, progress: bool = True, console=None) -> dict:
-    """Score ``pred_dir`` against ``gt_dir`` per condition (and band); write the report/CSV asked for."""
+          distance_bands: str | None = None, report=None, csv_path=None, progress: bool = True, console=None,
+          thresholds=None) -> dict:
+    """Score ``pred_dir`` against ``gt_dir`` per condition (and band); write the report/CSV asked for.
+    ``thresholds`` (``--thresholds``): the sweep, from a probability folder (``eval --probabilities``)."""
     from rich.console import Console
 
     from laptnet_cli.eval.inputs import check_conditions, condition_members
@@ -41,13 +43,18 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         warn_unmatched_conditions,
         write_report,
     )
+    from laptnet_cli.eval.thresholds import parse_thresholds, sweep
     from laptnet_cli.runtime import load_dataset, progress_bar
 
     console = console or Console(stderr=True)
     check_report_files(report, csv_path, (("--gt", gt_dir), ("--pred", pred_dir), ("--dataroot", dataroot)))
     conditions = check_conditions(conditions)
     bands = parse_bands(distance_bands)
+    thresholds = parse_thresholds(thresholds)
     gt, pred, classes = open_pair(gt_dir, pred_dir)
+    if thresholds and not pred.probabilities:
+        raise LaptnetError(f"--thresholds: --pred {pred_dir} holds binary grids ({pred.packing}); a threshold sweep "
+                           "needs probabilities (eval --save-predictions DIR --probabilities)")
     dataset = load_dataset(dataroot, version, console, progress)
     samples = scored_samples(dataset, gt, pred, split)
     member = condition_members(samples, conditions)
@@ -55,8 +62,8 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     regions = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, bands)])
     with progress_bar("score", console, progress) as bar:
         task = bar.add_task("score", total=len(samples), rate="")
-        counts = count_pairs(gt, pred, classes, {s.token: m for s, m in zip(samples, member, strict=True)}, regions,
-                             lambda n: bar.update(task, advance=n))
+        counts, tcounts = count_pairs(gt, pred, classes, {s.token: m for s, m in zip(samples, member, strict=True)},
+                                      regions, lambda n: bar.update(task, advance=n), bool(thresholds))
     sizes = row_sizes([s.scene_name for s in samples], member)
     manifest = pred.manifest
     head = {"checkpoint": str(manifest.get("checkpoint") or pred.out.resolve()),
@@ -67,13 +74,15 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         "gt": str(gt.out.resolve()),
         "pred": str(pred.out.resolve()),
         "pred_format": pred.format,
+        "pred_packing": pred.packing,
         "raster_rule": gt.raster_rule,
         "pred_raster_rule": pred.raster_rule,
         "grid": gt.grid.to_dict(),
     }
-    rows = report_rows(head, tail, classes, conditions, counts, sizes, bands)
+    rows = report_rows(head, tail, classes, conditions, counts, sizes, bands, sweep(thresholds, tcounts))
     cells = gt.grid.H * gt.grid.W
-    result = build_report(split, header, bands, rows, all_positive_iou(classes, conditions, counts, sizes[0], cells))
+    result = build_report(split, header, bands, rows, all_positive_iou(classes, conditions, counts, sizes[0], cells),
+                          thresholds=thresholds)
     write_report(result, report, csv_path)
     if progress:
         print_table(result, console)
@@ -140,10 +149,13 @@ def _shard_tokens(folder, k: int) -> list:
     return read_shard(path, folder.classes, folder.nbytes, columns=["sample_token"])["meta"]["sample_token"]
 
 
-def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None):
-    """IoUCounts (rows, regions, classes) of PRED against GT over the samples of ``rows_of`` (token ->
-    0/1 row membership), PRED shard by shard; ``advance(n)`` after each chunk of n samples."""
+def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None, levels: bool = False):
+    """``(counts, tcounts)``: IoUCounts (rows, regions, classes) of PRED against GT over the samples of
+    ``rows_of`` (token -> 0/1 row membership), PRED shard by shard, a probability folder's grids being its
+    default decision (q >= 128: logit > 0); with ``levels``, the ThresholdCounts of its q (else None).
+    ``advance(n)`` after each chunk of n samples."""
     from laptnet_cli.eval.metrics import IoUCounts
+    from laptnet_cli.eval.thresholds import ThresholdCounts
     from laptnet_cli.gt.format import read_shard, unpack_grids
 
     where = {}  # GT token -> (shard, row), from the token columns alone
@@ -151,6 +163,7 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
         where.update((t, (k, r)) for r, t in enumerate(_shard_tokens(gt, k)))
     rows = len(next(iter(rows_of.values()))) if rows_of else 1
     counts = IoUCounts(rows, len(regions), len(classes))
+    tcounts = ThresholdCounts(rows, len(regions), len(classes)) if levels else None
     h, w = gt.grid.H, gt.grid.W
     held = [None, None]  # the GT shard in memory: (number, packed grids)
 
@@ -167,11 +180,15 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
         for lo in range(0, len(wanted), CHUNK):
             chunk = wanted[lo : lo + CHUNK]
             tokens = [data["meta"]["sample_token"][r] for r in chunk]
-            p = np.stack([unpack_grids(data["packed"][c][chunk], h, w) for c in classes], axis=1)  # (B, C, H, W)
+            p = np.stack([pred.decode(data["packed"][c][chunk]) for c in classes], axis=1)  # bool (B, C, H, W)
             rows_gt = [gt_packed(t) for t in tokens]
             true = np.stack([unpack_grids(np.stack([g[j] for g in rows_gt]), h, w) for j in range(len(classes))],
                             axis=1)
-            counts.add(p, true, np.array([rows_of[token] for token in tokens], np.int64), regions)
+            member = np.array([rows_of[token] for token in tokens], np.int64)
+            counts.add(p, true, member, regions)
+            if tcounts is not None:
+                q = np.stack([pred.decode_levels(data["packed"][c][chunk]) for c in classes], axis=1)  # uint8
+                tcounts.add(q, true, member, regions)
             if advance is not None:
                 advance(len(chunk))
-    return counts
+    return counts, tcounts

@@ -27,6 +27,7 @@ from laptnet_cli.eval.report import (
     warn_unmatched_conditions,
     write_report,
 )
+from laptnet_cli.eval.thresholds import sweep
 
 
 def evaluate(
@@ -51,12 +52,16 @@ def evaluate(
     overwrite: bool = False,
     summary: bool = True,
     threads: int | None = None,
+    thresholds=None,
+    probabilities: bool = False,
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
 
     ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
     predictions) and listed in the report's ``skipped``; the default stops with its error.
     ``summary=False``: no table and no lines naming the outputs at the end (the demo prints its own).
+    ``thresholds``: the sweep (``--thresholds``, eval/thresholds.py); ``probabilities``: the saved predictions
+    hold q per cell (``--probabilities``).
     """
     from rich.console import Console
 
@@ -66,7 +71,7 @@ def evaluate(
     console = console or Console(stderr=True)
     opts = EvalOptions(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
                        device, precision, report, csv_path, save_predictions, distance_bands, progress, on_error,
-                       overwrite, threads)
+                       overwrite, threads, thresholds=thresholds, probabilities=probabilities)
     with ExitStack() as locks:
         inp = open_inputs(opts, console)
         in_split = inp.dataset.samples(None if split == "all" else [split])
@@ -79,16 +84,17 @@ def evaluate(
         scene_names = [s.scene_name for s in inp.samples]
         rows, all_positive = [], None
         for k, (path, ckpt) in enumerate(inp.ckpts):
-            counts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console)
+            counts, tcounts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console)
             classes = tuple(ckpt["classes"])
             sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
             head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
             tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
                     "downsample": list(ckpt["downsample"])}
-            rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands)
+            rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands,
+                                sweep(inp.thresholds, tcounts))
             if all_positive is None:
                 all_positive = all_positive_iou(classes, inp.conditions, counts, sizes[0], cells)
-        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped)
+        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped, inp.thresholds)
         write_report(result, report, csv_path)
     if progress and summary:
         print_table(result, console)

@@ -10,6 +10,7 @@ the reading side :class:`GroundTruth`::
     gt = GroundTruth.open("out/gt")          # LaptnetError if unfinished, corrupt or not a GT folder
     gt.classes, gt.grid, len(gt), gt.tokens
     grids = gt.get(token)                     # {class: bool (H, W)} (also gt.grids(token)); gt.meta(token)
+    pred.levels(token)                        # {class: uint8 q (H, W)} of a --probabilities folder
     for token, grids in gt:                   # in row order
         ...
     pred = GroundTruth.open("out/pred", expected_format=PRED_FORMAT)
@@ -42,6 +43,12 @@ PRED_FORMAT = "laptnet-pred"
 #: The format names of folders in this layout: ground truth, and predictions (spec §7).
 FORMATS = (GT_FORMAT, PRED_FORMAT)
 PACKING = "packbits-msb-row-major"
+#: Predictions saved with ``--probabilities``: per class q = floor(255 sigmoid(logit) + 0.5) (127 where the logit
+#: is exactly 0, so that q >= 128 iff logit > 0; eval/thresholds.py), H*W uint8 bytes row-major.
+PROBABILITY_PACKING = "u8-probability-row-major"
+PACKINGS = (PACKING, PROBABILITY_PACKING)
+#: q >= this iff logit > 0: a probability folder's default (logit > 0) grids.
+DECISION_LEVEL = 128
 META_COLUMNS = ("sample_token", "scene_token", "scene_name", "scene_description", "location", "timestamp", "split")
 #: Shard format (``--format``) -> file extension.
 SHARD_FORMATS = {"parquet": ".parquet", "npz": ".npz"}
@@ -60,9 +67,9 @@ def packed_positives(packed: np.ndarray) -> np.ndarray:
     return POPCOUNT[packed].sum(axis=-1, dtype=np.int64)
 
 
-def packed_bytes(grid: GridConfig) -> int:
-    """Bytes of one packed grid: ``ceil(H * W / 8)``."""
-    return (grid.H * grid.W + 7) // 8
+def packed_bytes(grid: GridConfig, packing: str = PACKING) -> int:
+    """Bytes of one grid: ``ceil(H * W / 8)`` packed, ``H * W`` for probabilities."""
+    return grid.H * grid.W if packing == PROBABILITY_PACKING else (grid.H * grid.W + 7) // 8
 
 
 def pack_grid(grid: np.ndarray) -> np.ndarray:
@@ -84,19 +91,22 @@ def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:
 
 
 def manifest_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, shard_format: str,
-                    format_name: str = GT_FORMAT, extra: dict | None = None) -> dict:
+                    format_name: str = GT_FORMAT, extra: dict | None = None, packing: str = PACKING) -> dict:
     """The manifest's fixed keys (spec §3); also what decides whether a folder can be resumed.
 
     ``format_name`` is :data:`GT_FORMAT` or :data:`PRED_FORMAT`; ``extra`` adds keys after the GT
-    ones (predictions: ``checkpoint`` and ``condition``).
+    ones (predictions: ``checkpoint`` and ``condition``); ``packing``: :data:`PROBABILITY_PACKING` for
+    predictions saved with ``--probabilities``.
     """
     _check_format_name(format_name)
+    if packing not in PACKINGS or (packing == PROBABILITY_PACKING and format_name != PRED_FORMAT):
+        raise ValueError(f"packing {packing!r} of a {format_name} folder")
     return {
         **stage_header(format_name, dataset, splits),
         "grid": grid.to_dict(),
         "classes": list(classes),
         "min_visibility": int(min_visibility),
-        "packing": PACKING,
+        "packing": packing,
         "shard_format": shard_format,
         "columns": list(META_COLUMNS) + list(classes),
         **(extra or {}),
@@ -243,11 +253,15 @@ class GroundTruth(ShardedReader):
         if self.raster_rule not in RASTER_RULES:
             raise LaptnetError(f"{where}: key 'raster_rule': unknown '{self.raster_rule}' (this tool draws "
                                f"{' or '.join(RASTER_RULES)})")
-        if manifest.get("packing", PACKING) != PACKING:
-            raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads "
-                               f"{PACKING})")
+        self.packing = manifest.get("packing", PACKING)
+        if self.packing not in PACKINGS:
+            raise LaptnetError(f"{where}: key 'packing': unsupported {self.packing!r} (this tool reads "
+                               f"{' or '.join(PACKINGS)})")
+        if self.packing == PROBABILITY_PACKING and self.format != PRED_FORMAT:
+            raise LaptnetError(f"{where}: key 'packing': {PROBABILITY_PACKING} is for predictions ({PRED_FORMAT}), "
+                               f"not a {self.format} folder")
         self.H, self.W = self.grid.H, self.grid.W
-        self.nbytes = packed_bytes(self.grid)
+        self.nbytes = packed_bytes(self.grid, self.packing)
 
     @classmethod
     def open(cls, out, verify: bool = True, expected_format: str = GT_FORMAT) -> GroundTruth:
@@ -265,11 +279,37 @@ class GroundTruth(ShardedReader):
         return shard["meta"]["sample_token"], shard
 
     def _row(self, shard: dict, r: int) -> dict:
-        return {name: unpack_grids(shard["packed"][name][r : r + 1], self.H, self.W)[0] for name in self.classes}
+        return {name: self.decode(shard["packed"][name][r : r + 1])[0] for name in self.classes}
+
+    @property
+    def probabilities(self) -> bool:
+        """Whether the folder holds probability levels q (``--probabilities``), not bits."""
+        return self.packing == PROBABILITY_PACKING
+
+    def decode(self, raw: np.ndarray) -> np.ndarray:
+        """Rows of stored bytes (N, nbytes) -> bool (N, H, W): the bits, or of a probability folder the default
+        decision q >= 128 (logit > 0)."""
+        if self.probabilities:
+            return self.decode_levels(raw) >= DECISION_LEVEL
+        return unpack_grids(raw, self.H, self.W)
+
+    def decode_levels(self, raw: np.ndarray) -> np.ndarray:
+        """Rows of a probability folder's bytes (N, H*W) -> uint8 q (N, H, W); LaptnetError for a binary folder."""
+        if not self.probabilities:
+            raise LaptnetError(f"{self.out}: holds binary grids ({self.packing}), not probabilities (eval "
+                               "--save-predictions DIR --probabilities)")
+        return np.asarray(raw, np.uint8).reshape(len(raw), self.H, self.W)
 
     def grids(self, token: str) -> dict:
-        """``{class: bool (H, W)}`` of one sample (grid[i, j]: i forward, j left): :meth:`get`."""
+        """``{class: bool (H, W)}`` of one sample (grid[i, j]: i forward, j left): :meth:`get`. A probability
+        folder gives its default decision (q >= 128, i.e. logit > 0); :meth:`levels` gives q."""
         return self.get(token)
+
+    def levels(self, token: str) -> dict:
+        """``{class: uint8 q (H, W)}`` of one sample of a probability folder (p ~ q / 255)."""
+        k, r = self._locate(token)
+        packed = self._shard(k)[1]["packed"]
+        return {name: self.decode_levels(packed[name][r : r + 1])[0] for name in self.classes}
 
     def meta(self, token: str) -> dict:
         """The metadata columns of one sample (scene, location, timestamp, split, ...)."""
@@ -278,7 +318,7 @@ class GroundTruth(ShardedReader):
         return {name: (int(meta[name][r]) if name == "timestamp" else meta[name][r]) for name in META_COLUMNS}
 
     def iter_shards(self):
-        """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order."""
+        """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order (:meth:`decode`)."""
         for k in range(len(self.manifest["shards"])):
             shard = self._read(k)[1]
-            yield shard["meta"], {name: unpack_grids(shard["packed"][name], self.H, self.W) for name in self.classes}
+            yield shard["meta"], {name: self.decode(shard["packed"][name]) for name in self.classes}

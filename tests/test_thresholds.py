@@ -1,0 +1,211 @@
+"""The threshold sweep (spec §7, ``--thresholds``) and probability folders (``--probabilities``).
+
+q against an 80-bit reference of floor(255 sigmoid(x) + 0.5) at random logits and at every boundary;
+the histogram counts against a plain loop; the range parser by hand; eval's threshold rows, iou_max and
+threshold_max against an independent recount from the saved probabilities and the GT shards (pandas and
+numpy, a loop over thresholds); the refusals as one-line errors.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from laptnet_cli.cli import main
+from laptnet_cli.eval.thresholds import ThresholdCounts, parse_thresholds, probability_levels
+from stage_args import stage_args
+
+
+def _reference_q(x: np.ndarray) -> np.ndarray:
+    """floor(255 / (1 + exp(-x)) + 0.5) in 60-digit arithmetic (mpmath, torch's own dependency through sympy),
+    127 where x == 0 (the documented exception)."""
+    import mpmath
+
+    mpmath.mp.dps = 60
+    q = [int(mpmath.floor(255 / (1 + mpmath.exp(-mpmath.mpf(float(v)))) + mpmath.mpf(0.5))) for v in x]
+    return np.where(x == 0, 127, np.array(q, np.int64))
+
+
+def _edge_logits() -> np.ndarray:
+    """Random float32 logits, the float32 values at and beside every boundary logit((k - 0.5) / 255), zeros,
+    signed tiny values and far tails."""
+    rng = np.random.default_rng(0)
+    k = np.arange(1, 256, dtype=np.float64)
+    bounds = np.log((k - 0.5) / (255.5 - k)).astype(np.float32)
+    near = np.concatenate([bounds, np.nextafter(bounds, np.float32(-np.inf)), np.nextafter(bounds, np.float32(np.inf))])
+    tiny = np.array([0.0, -0.0, 1e-30, -1e-30, 1e-8, -1e-8, 3e-8, -3e-8, 1e-45, -1e-45, 50, -50, 1e4, -1e4],
+                    np.float32)
+    return np.concatenate([rng.normal(0, 4, 3000).astype(np.float32), near, tiny])
+
+
+def test_q_equals_the_rounded_sigmoid_and_q_128_is_logit_above_0():
+    x = _edge_logits()
+    want = _reference_q(x)
+    for got in (probability_levels(x), probability_levels(torch.from_numpy(x)).numpy(),
+                probability_levels(torch.from_numpy(x).to(torch.bfloat16)).numpy()):
+        assert got.dtype == np.uint8
+    assert np.array_equal(probability_levels(x).astype(np.int64), want)
+    assert np.array_equal(probability_levels(torch.from_numpy(x)).numpy().astype(np.int64), want)
+    assert np.array_equal(probability_levels(x) >= 128, x > 0)
+    assert set(np.unique(want)) == set(range(256))
+    # the naive float32 route (sigmoid, then round) gives 128 at small negative logits: logit > 0 lost
+    naive = np.floor(255 * torch.sigmoid(torch.tensor([-1e-8])).numpy() + 0.5)
+    assert naive[0] == 128 and probability_levels(np.float32([-1e-8]))[0] == 127
+
+
+@pytest.mark.parametrize("as_torch", [False, True])
+def test_threshold_counts_equal_a_plain_loop(as_torch):
+    rng = np.random.default_rng(1)
+    b, c, h, w, rows = 3, 2, 5, 6, 2
+    q = rng.integers(0, 256, (b, c, h, w)).astype(np.uint8)
+    q[0, 0, 0, :3] = [0, 255, 128]
+    true = rng.random((b, c, h, w)) < 0.4
+    rows_of = np.array([[1, 1], [1, 0], [0, 1]])
+    band = np.zeros((h, w), bool)
+    band[1:3, 2:5] = True
+    regions = np.stack([np.ones((h, w), bool), band])
+    counts = ThresholdCounts(rows, 2, c)
+    if as_torch:
+        counts.add(torch.from_numpy(q), torch.from_numpy(true), rows_of, torch.from_numpy(regions))
+    else:
+        counts.add(q, true, rows_of, regions)
+    levels = [0, 1, 89, 128, 166, 255, 256]
+    inter, union = counts.counts(levels)
+    for r in range(rows):
+        for m in range(2):
+            for j in range(c):
+                for n, k in enumerate(levels):
+                    i = u = 0
+                    for s in range(b):
+                        if not rows_of[s, r]:
+                            continue
+                        for y in range(h):
+                            for x in range(w):
+                                if regions[m, y, x]:
+                                    p, t = q[s, j, y, x] >= k, true[s, j, y, x]
+                                    i += int(p and t)
+                                    u += int(p or t)
+                    assert (inter[r, m, j, n], union[r, m, j, n]) == (i, u), (r, m, j, k)
+
+
+def test_the_threshold_parser():
+    assert parse_thresholds("0.35:0.65:0.05") == [0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65]
+    assert parse_thresholds("0.1:0.3:0.1") == [0.1, 0.2, 0.3]  # (0.3 - 0.1) / 0.1 = 1.999...: end kept
+    assert parse_thresholds("0:1:0.25") == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert parse_thresholds("0.5, 0.4,0.35") == [0.35, 0.4, 0.5]
+    assert parse_thresholds("0.2,0.6:0.7:0.1") == [0.2, 0.6, 0.7]
+    assert parse_thresholds("0.3:0.3:0.1") == [0.3] and parse_thresholds(None) == [] and parse_thresholds("") == []
+    assert len(parse_thresholds("0:1:0.001")) == 1001
+    from laptnet_cli.errors import LaptnetError
+
+    for bad, words in [("0.5:0.4:0.1", "stop >= start"), ("0.1:0.5:0", "step > 0"), ("0.1:0.5", "start:stop:step"),
+                       ("x", "expected numbers"), ("1.5", "[0, 1]"), ("-0.1", "[0, 1]"), ("0.3,0.3", "twice"),
+                       ("0.3,0.2:0.4:0.1", "twice"), ("nan", "finite"), ("0:1:1e-6", "at most")]:
+        with pytest.raises(LaptnetError) as exc:
+            parse_thresholds(bad)
+        assert str(exc.value).startswith("--thresholds: ") and words in str(exc.value), (bad, str(exc.value))
+
+
+def _unpack(series, h, w):
+    packed = np.stack([np.frombuffer(b, np.uint8) for b in series])
+    return np.unpackbits(packed, axis=1, count=h * w).reshape(-1, h, w).astype(bool)
+
+
+THRESHOLDS = "0.35:0.65:0.05"
+
+
+@pytest.fixture(scope="module")
+def swept(train_inputs, trained_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep")
+    main(stage_args("eval", train_inputs, "--checkpoint", str(trained_run / "best.pt"), "--thresholds", THRESHOLDS,
+                    "--condition", "all", "--condition", "night", "--distance-bands", "0,10,100",
+                    "--save-predictions", str(out / "prob"), "--probabilities", "--report", str(out / "r.json"),
+                    "--csv", str(out / "r.csv"), "--workers", "0"))
+    return {"report": json.loads((out / "r.json").read_text()), "csv": out / "r.csv", "prob": out / "prob"}
+
+
+def test_threshold_rows_and_iou_max_equal_a_recount_from_the_saved_probabilities(train_inputs, swept):
+    result = swept["report"]
+    thresholds = [0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65]
+    assert result["thresholds"] == thresholds and "evaluated split itself" in result["threshold_selection"]
+    manifest = json.loads((swept["prob"] / "manifest.json").read_text())
+    assert manifest["packing"] == "u8-probability-row-major" and manifest["format"] == "laptnet-pred"
+    h, w = manifest["grid"]["H"], manifest["grid"]["W"]
+    pred = pd.concat([pd.read_parquet(swept["prob"] / s["file"]) for s in manifest["shards"]])
+    gt_manifest = json.loads((train_inputs["gt"] / "manifest.json").read_text())
+    gt = pd.concat([pd.read_parquet(train_inputs["gt"] / s["file"]) for s in gt_manifest["shards"]])
+    gt = gt.set_index("sample_token").loc[pred["sample_token"]]
+    night = (pred["scene_description"].str.lower().str.contains("night")).to_numpy()
+    xs, ys = (np.arange(-32, 32) + 0.5, np.arange(-32, 32) + 0.5)
+    near = np.hypot(xs[:, None], ys[None, :]) < 10  # band 0-10m
+    rows = {r["condition"]: r for r in result["rows"]}
+    checked = 0
+    for condition, keep in (("all", np.ones(len(pred), bool)), ("night", night)):
+        row = rows[condition]
+        assert row["samples"] == int(keep.sum())
+        for name, cell in row["classes"].items():
+            q = np.stack([np.frombuffer(b, np.uint8).reshape(h, w) for b in pred[name]])[keep]
+            t = _unpack(gt[name], h, w)[keep]
+            for region, where in (("all", np.ones((h, w), bool)), ("0-10m", near)):
+                target = cell if region == "all" else row["bands"][region][name]
+                # the default decision: logit > 0, which the folder holds as q >= 128
+                p = q >= 128
+                assert (target["intersection"], target["union"]) == (int((p & t)[:, where].sum()),
+                                                                     int((p | t)[:, where].sum()))
+                best_iou, best_t = None, None
+                assert [e["threshold"] for e in target["thresholds"]] == thresholds
+                for entry, th in zip(target["thresholds"], thresholds, strict=True):
+                    p = q >= math.floor(255 * th + 0.5)
+                    i, u = int((p & t)[:, where].sum()), int((p | t)[:, where].sum())
+                    assert (entry["intersection"], entry["union"]) == (i, u), (condition, name, region, th)
+                    assert entry["iou"] == (i / u if u else None)
+                    if u and (best_iou is None or i / u > best_iou):
+                        best_iou, best_t = i / u, th
+                    checked += 1
+                assert target["iou_max"] == best_iou and target["threshold_max"] == best_t
+        ious = [c["iou_max"] for c in row["classes"].values() if c["iou_max"] is not None]
+        assert row["mean_iou_max"] == pytest.approx(sum(ious) / len(ious))
+    assert checked == 2 * 5 * 2 * 7
+    # the sweep must not be constant: the model's probabilities spread over the thresholds
+    vehicle = rows["all"]["classes"]["drivable_area"]["thresholds"]
+    assert len({(e["intersection"], e["union"]) for e in vehicle}) > 1
+
+
+def test_the_csv_holds_every_threshold_and_names_the_max_as_chosen_on_the_split(swept):
+    lines = swept["csv"].read_text().splitlines()
+    assert lines[0] == ("checkpoint,model,condition,band,scenes,samples,class,intersection,union,iou,decision,"
+                        "threshold")
+    df = pd.read_csv(swept["csv"], keep_default_na=False)
+    cells = [v for row in swept["report"]["rows"] for group in [row["classes"], *row["bands"].values()]
+             for v in group.values()]
+    assert len(cells) == 2 * 3 * 5 and len(df) == sum(1 + 7 + (v["threshold_max"] is not None) for v in cells)
+    cell = swept["report"]["rows"][0]["classes"]["vehicle"]
+    mine = df[(df.condition == "all") & (df.band == "all") & (df["class"] == "vehicle")]
+    assert list(mine.decision) == ["logit>0"] + ["threshold"] * 7 + ["max-on-evaluated-split"]
+    best = mine[mine.decision == "max-on-evaluated-split"].iloc[0]
+    assert float(best.threshold) == cell["threshold_max"] and float(best.iou) == pytest.approx(cell["iou_max"],
+                                                                                                abs=1e-6)
+
+
+def test_refusals_are_one_line(train_inputs, trained_run, swept, tmp_path, capsys):
+    def refused(argv):
+        capsys.readouterr()
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err.strip()
+        assert exc.value.code == 2 and len(err.splitlines()) == 1, err
+        return err
+
+    ckpt = ["--checkpoint", str(trained_run / "best.pt")]
+    assert "--probabilities" in refused(stage_args("eval", train_inputs, *ckpt, "--probabilities"))
+    assert "--thresholds" in refused(stage_args("eval", train_inputs, *ckpt, "--thresholds", "0.2:0.1:0.1"))
+    score = ["score", "--gt", str(train_inputs["gt"]), "--dataroot", str(train_inputs["root"]), "--version",
+             "v1.0-synth", "--thresholds", "0.5"]
+    err = refused([*score, "--pred", str(train_inputs["gt"]), "--report", str(tmp_path / "r.json")])
+    assert "--thresholds" in err and "binary" in err and "--probabilities" in err
+    assert not (tmp_path / "r.json").exists()
