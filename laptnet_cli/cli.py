@@ -493,7 +493,7 @@ def eval_(
     thresholds: str | None = typer.Option(None, "--thresholds", help=THRESHOLDS_HELP),
     probabilities: bool = typer.Option(False, "--probabilities", help="--save-predictions stores per class the "
         "probability level q = floor(255 sigmoid(logit) + 0.5) as H*W uint8 bytes (127 at logit 0 exactly, so q >= "
-        "128 iff logit > 0), which score can threshold again; default: the logit > 0 bits."),
+        "128 iff logit > 0), which score can threshold again, instead of the logit > 0 bits."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate

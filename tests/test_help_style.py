@@ -91,7 +91,7 @@ def test_verify_usage_names_its_argument(helps):
 
 #: Options that, left out, mean "none" (an extra output, an optional input): no default to state.
 UNSET = {("train", "--epochs"), ("train", "--pretrained"), ("train", "--config"), ("train", "--depth"),
-         *((c, o) for c in ("eval", "score") for o in ("--distance-bands", "--report", "--csv")),
+         *((c, o) for c in ("eval", "score") for o in ("--distance-bands", "--report", "--csv", "--thresholds")),
          ("eval", "--save-predictions"), ("eval", "--depth"),
          *(("viz", o) for o in ("--dataroot", "--gt", "--depth", "--checkpoint", "--sample", "--scene", "--split",
                                 "--condition", "--limit", "--run"))}
