@@ -4,7 +4,7 @@
 (``laptnet-pred``), a GT folder of another rule (``gen-gt --raster-rule field``) or grids another tool
 wrote in that format. Every sample of PRED (of ``--split`` when given) is scored against its GT row:
 one row per ``--condition`` as eval, intersections and unions per class and range band counted in one
-:class:`~laptnet_cli.eval.metrics.IoUCounts`. On eval's own predictions the rows' counts equal eval's.
+:class:`~laptnet_cli.iou.IoUCounts`. On eval's own predictions the rows' counts equal eval's.
 
 Streams: one PRED shard (packed) and one GT shard are held at a time, and grids are unpacked
 :data:`CHUNK` samples at a time. Imports no torch.
@@ -31,7 +31,6 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     from rich.console import Console
 
     from laptnet_cli.eval.inputs import check_conditions, condition_members
-    from laptnet_cli.eval.regions import band_masks, parse_bands
     from laptnet_cli.eval.report import (
         all_positive_iou,
         build_report,
@@ -44,6 +43,7 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         write_report,
     )
     from laptnet_cli.eval.thresholds import parse_thresholds, sweep
+    from laptnet_cli.regions import band_masks, parse_bands
     from laptnet_cli.runtime import load_dataset, progress_bar
 
     console = console or Console(stderr=True)
@@ -154,9 +154,9 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
     ``rows_of`` (token -> 0/1 row membership), PRED shard by shard, a probability folder's grids being its
     default decision (q >= 128: logit > 0); with ``levels``, the ThresholdCounts of its q (else None).
     ``advance(n)`` after each chunk of n samples."""
-    from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.eval.thresholds import ThresholdCounts
     from laptnet_cli.gt.format import read_shard, unpack_grids
+    from laptnet_cli.iou import IoUCounts
 
     where = {}  # GT token -> (shard, row), from the token columns alone
     for k in range(len(gt.manifest["shards"])):
