@@ -102,7 +102,7 @@ def probability_levels(logits):
 class ThresholdCounts:
     """int64 histograms of q per (row, region, class, level): ``all`` over every cell, ``pos`` over the
     label-positive cells. ``add`` takes q uint8 (B, C, H, W) and labels bool (B, C, H, W), torch or numpy, with
-    :class:`~laptnet_cli.eval.metrics.IoUCounts`'s ``rows_of`` and ``regions``; :meth:`counts` gives every
+    :class:`~laptnet_cli.iou.IoUCounts`'s ``rows_of`` and ``regions``; :meth:`counts` gives every
     threshold's intersection and union."""
 
     def __init__(self, rows: int, regions: int, classes: int):
