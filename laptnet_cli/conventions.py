@@ -50,6 +50,14 @@ BOX_CLASSES = {
     "human": "human.",
     "movable_object": "movable_object.",
 }
+
+
+def is_box_class(name: str) -> bool:
+    """Whether a class is made of box categories (spec §3): the one test of it (visibility columns,
+    the ignore mask of ``--min-visibility``, the box/map split of gen-gt)."""
+    return name in BOX_CLASSES
+
+
 #: Map polygon layers of the map expansion (any of them is a valid map class).
 MAP_POLYGON_LAYERS = (
     "drivable_area",

@@ -161,8 +161,10 @@ def test_parquet_with_plain_pyarrow_and_npz_agree(world, tmp_path):
     assert manifest["dataset"] == {"dataroot": str(Path(world).resolve()), "version": VERSION}
     # plain pyarrow + numpy, following the spec only
     table = pq.read_table([tmp_path / "pq" / s["file"] for s in manifest["shards"]][0])
+    boxes = ["vehicle", "human", "movable_object"]
     assert table.column_names == ["sample_token", "scene_token", "scene_name", "scene_description", "location",
-                                  "timestamp", "split"] + CLASSES
+                                  "timestamp", "split"] + CLASSES + [f"visibility_{c}" for c in boxes]
+    assert manifest["visibility"] == {"classes": boxes, "packing": "u8-row-major"}
     assert str(table.schema.field("timestamp").type) == "int64"
     assert all(str(table.schema.field(c).type) == "binary" for c in CLASSES)
     rows = table.to_pylist()
@@ -372,10 +374,11 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
     gt = GroundTruth.open(tmp_path / "gt")
     dataset = NuScenesDataset(world, VERSION)
     extra = {"checkpoint": "ckpt/step-100.pt", "condition": "all"}
-    header = manifest_header(dataset, None, CLASSES, GRID, 0, "parquet", format_name=PRED_FORMAT, extra=extra)
+    header = manifest_header(dataset, None, CLASSES, GRID, 0, "parquet", format_name=PRED_FORMAT, extra=extra,
+                             visibility=gt.visibility_classes)
     writer = ShardWriter(tmp_path / "pred", header, ".parquet", plan_shards(gt.tokens, 3))
-    for i, (meta, grids) in enumerate(gt.iter_shards()):
-        write_shard(writer, i, build_shard(meta, grids, CLASSES, "parquet"), "parquet")
+    for i, (meta, grids, vis) in enumerate(gt.iter_shards(visibility=True)):
+        write_shard(writer, i, build_shard(meta, grids, CLASSES, "parquet", vis), "parquet")
     writer.finalize()
     assert _shard_bytes(tmp_path / "pred") == _shard_bytes(tmp_path / "gt")
     pred_manifest = json.loads((tmp_path / "pred" / "manifest.json").read_text())

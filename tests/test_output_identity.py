@@ -31,14 +31,15 @@ VERSION = "v1.0-synth"
 #: The library versions the ``files`` digests were recorded with.
 RECORDED_WITH = {"numpy": "2.4.6", "pyarrow": "26.0.1", "shapely": "2.2.0"}
 
-#: (stage, settings) -> {"files": {name: sha256}, "content": {name: sha256}}; see the module docstring.
+#: (stage, settings) -> {"files": {name: sha256}, "content": {name: sha256}}; see the module docstring. gen-gt's
+#: ``files`` re-recorded for issue 29 (the visibility columns); its ``content`` digests are those of 6f19994.
 RECORDED: dict = {
     "gen-gt parquet": {
         "files": {
-            "part-00000.parquet": "eba3ee1211b0b6c66b40b443c4c8b412956629862d0e8edd29c41d25c70d64a1",
-            "part-00001.parquet": "b4d0c0ad02c9226d759921c452e2b6c0e018b7fd4b4000eea0617a559d3d59c1",
-            "part-00002.parquet": "20548af32766b72d796cd519237f1ecebcb4c50adbfc46788576ee8e6ec5982e",
-            "manifest.json": "645a4875a77ddc734fc80da249f20b33932405bfa70e8959ea35b2359b48590e",
+            "part-00000.parquet": "4ccced5a2bacb5e3b8d4452b5c47e40889ac26147a416158461be2cdd96efdf3",
+            "part-00001.parquet": "1d97240f86842353b04b59e1a1182c94c41bd65c8115ff2ef85766077a143270",
+            "part-00002.parquet": "bba1bc7fb1e630e778b309f4e24b96558f0377aed2fb992222d6f8c5a2743e86",
+            "manifest.json": "700b697760b82f144f827be0760b190cde59f42a39a0dec632bf6c86af33460d",
         },
         "content": {
             "part-00000.parquet": "da650ab60451f4874dbb8427f6bc22c95fba21839cf53c104a3d3d05853de0b9",
@@ -46,19 +47,31 @@ RECORDED: dict = {
             "part-00002.parquet": "ea00a809c9a3c6450880552105fa61ccf760111e9736e201248f6eb45ea43b70",
             "manifest.json": "ccf7ba3d4908a0fecdb4351c60645b42177c5309e40c079db504b6db4995e16e",
         },
+        "visibility": {  # issue 29
+            "part-00000.parquet": "b3710edd7a6c76315ab0985115115849ab0b9cc50a1b9440d975320fbbcbc55a",
+            "part-00001.parquet": "3cc6085a58c822f82d1b75c86b8cd7686e7e92730e4b61f22166fd0018627c41",
+            "part-00002.parquet": "1e3bbdc23ba6b9fb2c6960f08a52707e56308af61e22f614f23f0636a178a106",
+            "manifest.json": "93e180a2567d85cfbb150ccf9c952917287f9ad603b744c5705b88cf68006735",
+        },
     },
     "gen-gt npz": {
         "files": {
-            "part-00000.npz": "121f925db7fa6c3065dbb33280a94251dddaf3c5cb7db669d65c593273ad7f5c",
-            "part-00001.npz": "9ca5178600f60dd6c5f059a26d1b759115425c28d1218e102d8defdc6c771858",
-            "part-00002.npz": "abdc38bb2dafbf7ec05442e1954a1a6e6119485109000c4a58b71f5f66715b88",
-            "manifest.json": "149d98990c0705e802519bcf850d69e5ff032414a6dacd7654f6160e741c7737",
+            "part-00000.npz": "fdae91595905a32d40c83517fe24d8dc31057ed50d8308a582e8dafe7a43cd8f",
+            "part-00001.npz": "b563e0e3b1077350a7164594056c0bff2c62bcbe7b08199209b45abfed2b3a19",
+            "part-00002.npz": "99bdc3a599682c7dc1d3b6d844cbe86b48017eda10b0e2d7513cdd1d58bb5840",
+            "manifest.json": "dced6b6791b27cd41c1c75b049b2d16cf83f3ed518b3f1e318450b8a7ac7caaa",
         },
         "content": {
             "part-00000.npz": "89c8976daa9270dc64e819f4b06744fa23e43f03801e65bf25443a6a79729f2d",
             "part-00001.npz": "1c44c707d82014d643abdbd8736f31765f8d1259f07b403aed84e6a56b593b48",
             "part-00002.npz": "e87c76c2e96fad79f48eb6c37d9de65e1e11f24b498da4c642420f5268791e5a",
             "manifest.json": "d476089ff50e32d69d68c595aed5cdeaabd12ea7c72dce7fe300e07ba7847462",
+        },
+        "visibility": {  # issue 29
+            "part-00000.npz": "105688ad2cb09b6bd8fd9c8ec379d638c24606e96968ddeecc028165bad70940",
+            "part-00001.npz": "dd8644f5fcd4ba79c0fef9f42dacf529e5ad8a5c7054adb2548b59b2b4cfa2de",
+            "part-00002.npz": "e800c149088af398676152447854fd655d430698360f4c3aa28f8cd114fdfdc7",
+            "manifest.json": "93e180a2567d85cfbb150ccf9c952917287f9ad603b744c5705b88cf68006735",
         },
     },
     "depth nsweeps 1": {
@@ -96,17 +109,30 @@ def _environment() -> dict:
     return {"numpy": np.__version__, "pyarrow": pyarrow.__version__, "shapely": shapely.__version__}
 
 
-def _manifest_without_volatile_keys(path: Path, drop_checksums: bool) -> bytes:
+#: The GT's visibility columns (issue 29), added after the ``content`` digests were recorded: ``content``
+#: leaves them out (so the grids and every other column are still pinned to commit 6f19994), ``visibility``
+#: pins them (their values and the manifest's ``visibility`` key) on their own.
+VIS = "visibility_"
+
+
+def _manifest_without_volatile_keys(path: Path, drop_checksums: bool, visibility: bool = True) -> bytes:
     manifest = json.loads(path.read_text())
     manifest["dataset"].pop("dataroot")  # an absolute path of this test session
     if drop_checksums:
         for shard in manifest["shards"]:
             shard.pop("sha256")
+    if not visibility:
+        manifest.pop("visibility", None)
+        manifest["columns"] = [c for c in manifest.get("columns", []) if not c.startswith(VIS)]
     return json.dumps(manifest, sort_keys=True).encode()
 
 
-def _parquet_content(path: Path) -> bytes:
+def _parquet_content(path: Path, visibility: bool | None = False) -> bytes:
+    """Digest of a shard's schema and values: ``visibility`` False without the visibility columns, True
+    of them alone, None of every column."""
     table = pq.read_table(path)
+    if visibility is not None:
+        table = table.select([c for c in table.column_names if c.startswith(VIS) == visibility])
     digest = hashlib.sha256()
     digest.update(str(table.schema).encode())
     for name in table.column_names:
@@ -116,10 +142,12 @@ def _parquet_content(path: Path) -> bytes:
     return digest.hexdigest().encode()
 
 
-def _npz_content(path: Path) -> bytes:
+def _npz_content(path: Path, visibility: bool = False) -> bytes:
     digest = hashlib.sha256()
     with np.load(path, allow_pickle=False) as npz:
         for name in npz.files:  # archive order: part of the format
+            if name.startswith(VIS) != visibility:
+                continue
             value = npz[name]
             digest.update(f"{name}|{value.dtype.str}|{value.shape}".encode())
             digest.update(np.ascontiguousarray(value).tobytes())
@@ -127,15 +155,22 @@ def _npz_content(path: Path) -> bytes:
 
 
 def digests(out: Path) -> dict:
-    """The two levels of digests of one output folder."""
-    files, content = {}, {}
+    """The levels of digests of one output folder (a ``visibility`` level for GT folders)."""
+    files, content, vis = {}, {}, {}
+    manifest = out / "manifest.json"
+    gt = json.loads(manifest.read_text()).get("format") == "laptnet-gt"
     for path in sorted(out.glob("part-*")):
         files[path.name] = hashlib.sha256(path.read_bytes()).hexdigest()
         reader = _parquet_content if path.suffix == ".parquet" else _npz_content
         content[path.name] = hashlib.sha256(reader(path)).hexdigest()
-    manifest = out / "manifest.json"
+        if gt:
+            vis[path.name] = hashlib.sha256(reader(path, visibility=True)).hexdigest()
     files["manifest.json"] = hashlib.sha256(_manifest_without_volatile_keys(manifest, False)).hexdigest()
-    content["manifest.json"] = hashlib.sha256(_manifest_without_volatile_keys(manifest, True)).hexdigest()
+    content["manifest.json"] = hashlib.sha256(_manifest_without_volatile_keys(manifest, True, False)).hexdigest()
+    if gt:
+        vis["manifest.json"] = hashlib.sha256(
+            json.dumps(json.loads(manifest.read_text())["visibility"], sort_keys=True).encode()).hexdigest()
+        return {"files": files, "content": content, "visibility": vis}
     return {"files": files, "content": content}
 
 
@@ -170,6 +205,9 @@ def test_shard_content_and_manifest_are_unchanged(outputs, run):
     got = outputs[run]["content"]
     assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
     assert got == RECORDED[run]["content"], f"{run}: output content changed; now {json.dumps(got, indent=1)}"
+    if "visibility" in outputs[run]:
+        got = outputs[run]["visibility"]
+        assert got == RECORDED[run].get("visibility"), f"{run}: visibility columns changed; now {json.dumps(got)}"
 
 
 @pytest.mark.parametrize("run", list(RUNS))

@@ -57,6 +57,18 @@ def box_grid(corners, grid: GridConfig) -> np.ndarray:
     return img.astype(bool)
 
 
+def box_visibility(corners, levels, grid: GridConfig) -> np.ndarray:
+    """uint8 (H, W): per cell the highest visibility level (``levels`` (N,), 0-4) of the boxes that
+    :func:`box_grid` fills it with, 0 where none (or only boxes of level 0): :func:`box_grid` of the
+    boxes of each level (the same fills, so the same cells), the highest level that sets the cell."""
+    corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    levels = np.asarray(levels, dtype=np.int64).reshape(-1)
+    img = np.zeros((grid.H, grid.W), dtype=np.uint8)
+    for level in np.unique(levels[levels > 0]):
+        img[box_grid(corners[levels == level], grid)] = level  # ascending: a higher level overwrites
+    return img
+
+
 def patch_of(ego_xy, yaw: float, grid: GridConfig) -> tuple[tuple, float]:
     """``(patch_box, patch_angle)`` of get_map_mask for an ego at ``ego_xy`` heading ``yaw`` (radians)."""
     patch_box = (float(ego_xy[0]), float(ego_xy[1]), grid.xbound[1] - grid.xbound[0], grid.ybound[1] - grid.ybound[0])

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.conventions import RASTER_RULES, GridConfig
+from laptnet_cli.conventions import RASTER_RULES, GridConfig, is_box_class
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.shards import (
     ShardedReader,
@@ -42,6 +42,10 @@ PRED_FORMAT = "laptnet-pred"
 #: The format names of folders in this layout: ground truth, and predictions (spec §7).
 FORMATS = (GT_FORMAT, PRED_FORMAT)
 PACKING = "packbits-msb-row-major"
+#: The visibility columns (spec §3 Visibility): ``visibility_<class>`` per box class, H*W uint8 bytes
+#: row-major, the highest visibility_token (1-4, 0 for an empty one) of the boxes that set the cell, 0 where none.
+VISIBILITY_PACKING = "u8-row-major"
+VISIBILITY_PREFIX = "visibility_"
 META_COLUMNS = ("sample_token", "scene_token", "scene_name", "scene_description", "location", "timestamp", "split")
 #: Shard format (``--format``) -> file extension.
 SHARD_FORMATS = {"parquet": ".parquet", "npz": ".npz"}
@@ -84,23 +88,27 @@ def unpack_grids(packed: np.ndarray, H: int, W: int) -> np.ndarray:
 
 
 def manifest_header(dataset, splits, classes, grid: GridConfig, min_visibility: int, shard_format: str,
-                    format_name: str = GT_FORMAT, extra: dict | None = None) -> dict:
+                    format_name: str = GT_FORMAT, extra: dict | None = None, visibility=None) -> dict:
     """The manifest's fixed keys (spec §3); also what decides whether a folder can be resumed.
 
     ``format_name`` is :data:`GT_FORMAT` or :data:`PRED_FORMAT`; ``extra`` adds keys after the GT
-    ones (predictions: ``checkpoint`` and ``condition``).
+    ones (predictions: ``checkpoint`` and ``condition``). ``visibility``: the box classes whose
+    visibility columns the shards hold (gen-gt: every box class; None: none, as predictions).
     """
     _check_format_name(format_name)
-    return {
+    vis = list(visibility or ())
+    header = {
         **stage_header(format_name, dataset, splits),
         "grid": grid.to_dict(),
         "classes": list(classes),
         "min_visibility": int(min_visibility),
         "packing": PACKING,
         "shard_format": shard_format,
-        "columns": list(META_COLUMNS) + list(classes),
-        **(extra or {}),
+        "columns": list(META_COLUMNS) + list(classes) + [VISIBILITY_PREFIX + c for c in vis],
     }
+    if visibility is not None:
+        header["visibility"] = {"classes": vis, "packing": VISIBILITY_PACKING}
+    return {**header, **(extra or {})}
 
 
 def meta_row(sample) -> dict:
@@ -116,8 +124,9 @@ def meta_columns(rows) -> dict:
     return meta
 
 
-def arrow_table(meta: dict, packed: dict, classes):
-    """The Parquet shard's table: metadata columns, then one ``binary`` column per class (spec §3)."""
+def arrow_table(meta: dict, packed: dict, classes, visibility: dict | None = None):
+    """The Parquet shard's table: metadata columns, one ``binary`` column per class, then one
+    ``binary`` column ``visibility_<class>`` per box class (spec §3)."""
     import pyarrow as pa
 
     columns = {
@@ -125,22 +134,28 @@ def arrow_table(meta: dict, packed: dict, classes):
     }
     for name in classes:
         columns[name] = fixed_binary_column(packed[name])
+    for name, values in (visibility or {}).items():
+        columns[VISIBILITY_PREFIX + name] = fixed_binary_column(values)
     return pa.table(columns)
 
 
-def npz_members(meta: dict, packed: dict, classes) -> dict:
-    """The NPZ shard's arrays: string columns as fixed-width unicode, ``timestamp`` int64, packed uint8."""
+def npz_members(meta: dict, packed: dict, classes, visibility: dict | None = None) -> dict:
+    """The NPZ shard's arrays: string columns as fixed-width unicode, ``timestamp`` int64, packed uint8,
+    visibility uint8 (N, H*W)."""
     members = {}
     for name in META_COLUMNS:
         members[name] = meta[name] if name == "timestamp" else np.asarray(meta[name], dtype=np.str_)
     for name in classes:
         members[name] = packed[name]
+    for name, values in (visibility or {}).items():
+        members[VISIBILITY_PREFIX + name] = values
     return members
 
 
-def encode_shard(meta: dict, packed: dict, classes, shard_format: str = "parquet"):
+def encode_shard(meta: dict, packed: dict, classes, shard_format: str = "parquet", visibility: dict | None = None):
     """One shard from metadata columns and packed grids (uint8 (N, ceil(H*W/8)) per class): the
-    pyarrow Table (``parquet``) or the dict of arrays (``npz``) that :func:`write_shard` writes."""
+    pyarrow Table (``parquet``) or the dict of arrays (``npz``) that :func:`write_shard` writes.
+    ``visibility``: ``{box class: uint8 (N, H*W)}`` (gen-gt), None for none (predictions)."""
     if shard_format not in SHARD_FORMATS:
         raise LaptnetError(f"--format: expected parquet or npz, got '{shard_format}'")
     meta = dict(meta)
@@ -152,17 +167,23 @@ def encode_shard(meta: dict, packed: dict, classes, shard_format: str = "parquet
     for name in classes:
         if packed[name].dtype != np.uint8 or packed[name].ndim != 2 or len(packed[name]) != rows:
             raise ValueError(f"packed grids of {name}: expected uint8 ({rows}, nbytes), got {packed[name].shape}")
-    return (arrow_table if shard_format == "parquet" else npz_members)(meta, packed, classes)
+    for name, values in (visibility or {}).items():
+        if values.dtype != np.uint8 or values.ndim != 2 or len(values) != rows:
+            raise ValueError(f"visibility of {name}: expected uint8 ({rows}, H*W), got {values.dtype} {values.shape}")
+    return (arrow_table if shard_format == "parquet" else npz_members)(meta, packed, classes, visibility)
 
 
-def build_shard(meta: dict, grids: dict, classes, shard_format: str = "parquet"):
+def build_shard(meta: dict, grids: dict, classes, shard_format: str = "parquet", visibility: dict | None = None):
     """One shard, exactly as gen-gt writes it, from metadata columns (``{column: N values}``, see
-    :data:`META_COLUMNS` and :func:`meta_columns`) and bool grids (``{class: (N, H, W)}``).
+    :data:`META_COLUMNS` and :func:`meta_columns`) and bool grids (``{class: (N, H, W)}``);
+    ``visibility``: ``{box class: uint8 (N, H, W)}`` (None: no visibility columns, as predictions).
 
     Write it with ``write_shard(writer, i, shard, shard_format)`` into a :class:`ShardWriter`
     whose header is :func:`manifest_header`: that is also how predictions are written (spec §7).
     """
-    return encode_shard(meta, {name: pack_grids(grids[name]) for name in classes}, classes, shard_format)
+    vis = None if visibility is None else {
+        name: np.ascontiguousarray(v, dtype=np.uint8).reshape(len(v), -1) for name, v in visibility.items()}
+    return encode_shard(meta, {name: pack_grids(grids[name]) for name in classes}, classes, shard_format, vis)
 
 
 def write_shard(writer, i: int, shard, shard_format: str = "parquet", skipped=None) -> dict:
@@ -177,41 +198,47 @@ def _check_format_name(format_name: str) -> None:
         raise ValueError(f"format name must be one of {', '.join(FORMATS)}, got {format_name!r}")
 
 
-def read_shard(path, classes, nbytes: int, columns=None) -> dict:
-    """One shard as ``{"meta": {column: list | int64 array}, "packed": {class: uint8 (N, nbytes)}}``.
+def read_shard(path, classes, nbytes: int, columns=None, visibility=(), cells: int = 0) -> dict:
+    """One shard as ``{"meta": {column: list | int64 array}, "packed": {class: uint8 (N, nbytes)},
+    "visibility": {box class: uint8 (N, cells)}}``.
 
     ``columns`` limits what is read (e.g. ``["sample_token"]``); classes not listed are skipped.
+    ``visibility``: the box classes whose ``visibility_<class>`` columns to read (each ``cells`` = H*W
+    bytes a row); those not listed in ``columns`` (when given, by their column name) are skipped.
     """
     path = Path(path)
     wanted_meta = [c for c in META_COLUMNS if columns is None or c in columns]
     wanted_classes = [c for c in classes if columns is None or c in columns]
-    meta, packed = {}, {}
+    wanted_vis = [c for c in visibility if columns is None or VISIBILITY_PREFIX + c in columns]
+    meta, packed, vis = {}, {}, {}
+    sizes = [(name, name, nbytes, packed) for name in wanted_classes]
+    sizes += [(name, VISIBILITY_PREFIX + name, cells, vis) for name in wanted_vis]
     try:
         if path.suffix == ".parquet":
-            table = read_parquet_columns(path, wanted_meta + wanted_classes)
+            table = read_parquet_columns(path, wanted_meta + [column for _, column, _, _ in sizes])
             for name in wanted_meta:
                 col = table.column(name)
                 meta[name] = np.asarray(col.to_numpy(), dtype=np.int64) if name == "timestamp" else col.to_pylist()
-            for name in wanted_classes:
-                packed[name] = fixed_binary_values(table.column(name), nbytes, path, name)
+            for name, column, width, into in sizes:
+                into[name] = fixed_binary_values(table.column(column), width, path, column)
         else:
             with np.load(path, allow_pickle=False) as npz:
                 for name in wanted_meta:
                     value = npz[name]
                     meta[name] = value.astype(np.int64) if name == "timestamp" else value.tolist()
-                for name in wanted_classes:
-                    value = npz[name]
-                    if value.dtype != np.uint8 or value.ndim != 2 or value.shape[1] != nbytes:
-                        raise LaptnetError(f"{path}: '{name}' must be uint8 (N, {nbytes}), got {value.dtype} "
+                for name, column, width, into in sizes:
+                    value = npz[column]
+                    if value.dtype != np.uint8 or value.ndim != 2 or value.shape[1] != width:
+                        raise LaptnetError(f"{path}: '{column}' must be uint8 (N, {width}), got {value.dtype} "
                                            f"{value.shape}")
-                    packed[name] = value
+                    into[name] = value
     except LaptnetError:
         raise
     except KeyError as exc:
         raise LaptnetError(f"{path}: missing column {exc}") from None
     except Exception as exc:  # pyarrow / zip errors on a damaged file
         raise LaptnetError(f"{path}: cannot read shard ({type(exc).__name__}: {exc})") from None
-    return {"meta": meta, "packed": packed}
+    return {"meta": meta, "packed": packed, "visibility": vis}
 
 
 def shard_positives(path, classes, nbytes: int) -> np.ndarray:
@@ -246,6 +273,7 @@ class GroundTruth(ShardedReader):
         if manifest.get("packing", PACKING) != PACKING:
             raise LaptnetError(f"{where}: key 'packing': unsupported '{manifest.get('packing')}' (this tool reads "
                                f"{PACKING})")
+        self.visibility_classes = _visibility_classes(manifest, self.classes, where)
         self.H, self.W = self.grid.H, self.grid.W
         self.nbytes = packed_bytes(self.grid)
 
@@ -261,7 +289,8 @@ class GroundTruth(ShardedReader):
         return read_shard(self._path(k), self.classes, self.nbytes, columns=["sample_token"])["meta"]["sample_token"]
 
     def _load(self, k: int) -> tuple:
-        shard = read_shard(self._path(k), self.classes, self.nbytes)
+        shard = read_shard(self._path(k), self.classes, self.nbytes, visibility=self.visibility_classes,
+                           cells=self.H * self.W)
         return shard["meta"]["sample_token"], shard
 
     def _row(self, shard: dict, r: int) -> dict:
@@ -271,14 +300,76 @@ class GroundTruth(ShardedReader):
         """``{class: bool (H, W)}`` of one sample (grid[i, j]: i forward, j left): :meth:`get`."""
         return self.get(token)
 
+    def require_visibility(self, option: str) -> None:
+        """LaptnetError unless the folder holds the visibility columns of every box class (spec §3): GT
+        written before they existed (or predictions) cannot give ``option`` its ignore mask."""
+        missing = [c for c in self.classes if is_box_class(c) and c not in self.visibility_classes]
+        if missing:
+            raise LaptnetError(f"{option}: {self.out} has no visibility columns for {', '.join(missing)} (written "
+                               "before gen-gt recorded them); rerun laptnet gen-gt to make them")
+
+    def visibility(self, token: str) -> dict:
+        """``{box class: uint8 (H, W)}`` of one sample: the highest visibility level (1-4, 0 for an empty
+        token) of the boxes that set each cell, 0 where none (spec §3); only the classes of
+        :attr:`visibility_classes` (none for a folder written without them)."""
+        k, r = self._locate(token)
+        vis = self._shard(k)[1]["visibility"]
+        return {name: vis[name][r].reshape(self.H, self.W) for name in self.visibility_classes}
+
     def meta(self, token: str) -> dict:
         """The metadata columns of one sample (scene, location, timestamp, split, ...)."""
         k, r = self._locate(token)
         meta = self._shard(k)[1]["meta"]
         return {name: (int(meta[name][r]) if name == "timestamp" else meta[name][r]) for name in META_COLUMNS}
 
-    def iter_shards(self):
-        """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order."""
+    def iter_shards(self, visibility: bool = False):
+        """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order; ``visibility``: ``(meta, grids,
+        {box class: uint8 (N, H, W)})``."""
         for k in range(len(self.manifest["shards"])):
             shard = self._read(k)[1]
-            yield shard["meta"], {name: unpack_grids(shard["packed"][name], self.H, self.W) for name in self.classes}
+            grids = {name: unpack_grids(shard["packed"][name], self.H, self.W) for name in self.classes}
+            if not visibility:
+                yield shard["meta"], grids
+                continue
+            yield shard["meta"], grids, {name: v.reshape(-1, self.H, self.W) for name, v in shard["visibility"].items()}
+
+    def problems(self) -> list:
+        """:meth:`ShardedReader.problems`, then the visibility columns (spec §3): one for every box class,
+        levels 0-4, and 0 wherever the class grid is 0 (a level > 0 comes from a box that sets the cell).
+        (A set cell of level 0 is a box with an empty visibility token, which only the dataset can tell.)"""
+        problems = super().problems()
+        if problems or self.visibility_classes == () and "visibility" not in self.manifest:
+            return problems  # a folder written before the columns existed (predictions, old GT) holds none
+        where = self.out / "manifest.json"
+        missing = [c for c in self.classes if is_box_class(c) and c not in self.visibility_classes]
+        if missing:
+            problems.append(f"{where}: key 'visibility': no visibility column for the box class(es) "
+                            f"{', '.join(missing)}")
+        for k in range(len(self.manifest["shards"])):
+            shard = self._read(k)[1]
+            for name in self.visibility_classes:
+                vis = shard["visibility"][name]
+                grid = unpack_grids(shard["packed"][name], self.H, self.W).reshape(len(vis), -1)
+                path = f"{self._path(k)}: column '{VISIBILITY_PREFIX}{name}'"
+                if vis.size and int(vis.max()) > 4:
+                    problems.append(f"{path}: levels up to {int(vis.max())}, expected 0-4")
+                stray = int(((vis > 0) & ~grid).sum())
+                if stray:
+                    problems.append(f"{path}: {stray} cell(s) with a visibility level where the class grid is 0")
+        return problems
+
+
+def _visibility_classes(manifest: dict, classes, where) -> tuple:
+    """The manifest's ``visibility.classes`` (spec §3), checked; () for a folder written without the key."""
+    block = manifest.get("visibility")
+    if block is None:
+        return ()
+    if not isinstance(block, dict) or block.get("packing") != VISIBILITY_PACKING or not isinstance(
+            block.get("classes"), list):
+        raise LaptnetError(f"{where}: key 'visibility' must be {{\"classes\": [...], \"packing\": "
+                           f"\"{VISIBILITY_PACKING}\"}}, got {block!r}")
+    names = block["classes"]
+    wrong = [c for c in names if c not in classes or not is_box_class(c)]
+    if wrong or len(set(names)) != len(names):
+        raise LaptnetError(f"{where}: key 'visibility.classes': {names!r} must be distinct box classes of 'classes'")
+    return tuple(names)

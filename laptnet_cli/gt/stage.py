@@ -24,7 +24,7 @@ from laptnet_cli.gt.format import (
     shard_positives,
     write_shard,
 )
-from laptnet_cli.gt.targets import batch_grids, prepare_map_layers
+from laptnet_cli.gt.targets import batch_grids, prepare_map_layers, visibility_classes
 from laptnet_cli.runtime import ShardedStage, run_sharded_stage
 
 
@@ -46,7 +46,9 @@ class GroundTruthStage(ShardedStage):
             raise LaptnetError(f"--format: expected parquet or npz, got '{fmt}'")
         if int(min_visibility) != min_visibility or min_visibility < 0:
             raise LaptnetError(f"--min-visibility: expected a whole number >= 0, got {min_visibility}")
-        if fmt == "parquet" and shard_size * packed_bytes(grid) >= 2**31:
+        self.visibility = visibility_classes(self.classes)  # a uint8 column per box class (spec §3)
+        row_bytes = grid.H * grid.W if self.visibility else packed_bytes(grid)
+        if fmt == "parquet" and shard_size * row_bytes >= 2**31:
             raise LaptnetError(f"--shard-size: {shard_size} rows of a {grid.H} x {grid.W} grid exceed 2 GiB per "
                                "Parquet binary column; use a smaller --shard-size")
         self.grid, self.min_visibility, self.fmt = grid, int(min_visibility), fmt
@@ -59,7 +61,8 @@ class GroundTruthStage(ShardedStage):
         self.positives = np.zeros(len(self.classes), dtype=np.int64)
         # The key only for the field rule: exact outputs stay byte-identical; readers take a missing key as exact.
         extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None
-        return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra)
+        return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra,
+                               visibility=self.visibility)
 
     #: Samples rasterised together (see :func:`laptnet_cli.gt.targets.batch_grids`): per sample, in
     #: process, 0.44 ms at 16, 0.39 at 32, 0.35 at 64, 0.34 at 120 (2026-12-18); the shards are the
@@ -70,19 +73,23 @@ class GroundTruthStage(ShardedStage):
         return self.compute_batch(dataset, [token])[0]
 
     def compute_batch(self, dataset, tokens: list) -> list:
-        """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
+        """Per sample: its metadata row, its packed grid per class, its positive cells per class and its
+        visibility levels per box class (uint8 H*W)."""
         samples = [dataset.sample(token) for token in tokens]
-        packed = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule,
-                             packed=True)  # (B, C, nbytes)
+        packed, vis = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule,
+                                  packed=True, visibility=True)  # (B, C, nbytes), (B, V, H, W)
         positives = packed_positives(packed)  # (B, C)
-        return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])
-                for k, sample in enumerate(samples)]
+        vis = vis.reshape(len(samples), len(self.visibility), -1)
+        return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k],
+                 dict(zip(self.visibility, vis[k], strict=True))) for k, sample in enumerate(samples)]
 
     def write_shard(self, writer, i: int, tokens: list, results: list, skipped=None) -> None:
-        meta = meta_columns(row for row, _, _ in results)
-        packed = {name: np.stack([grids[name] for _, grids, _ in results]) if results else
+        meta = meta_columns(row[0] for row in results)
+        packed = {name: np.stack([row[1][name] for row in results]) if results else
                   np.zeros((0, packed_bytes(self.grid)), dtype=np.uint8) for name in self.classes}
-        write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt), self.fmt, skipped=skipped)
+        vis = {name: np.stack([row[3][name] for row in results]) if results else
+               np.zeros((0, self.grid.H * self.grid.W), dtype=np.uint8) for name in self.visibility}
+        write_shard(writer, i, encode_shard(meta, packed, self.classes, self.fmt, vis), self.fmt, skipped=skipped)
 
     def count(self, result) -> None:
         self.positives += result[2]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
+from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig, is_box_class
 from laptnet_cli.frames import global_from_grid_many
 from laptnet_cli.geometry import quaternion_to_rotation, yaw_of_quaternion
 from laptnet_cli.gt import field
@@ -68,12 +68,16 @@ def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
 def _kept_boxes(dataset, samples, min_visibility: int) -> tuple:
     """The samples' boxes with ``visibility >= min_visibility``, in sample then annotation order:
     translation, size, rotation (arrays), the box class code of each (:data:`BOX_CODES`, -1 for
-    none) and the number kept per sample."""
+    none), the number kept per sample and the visibility level of each (0-4, 0: an empty token)."""
     translation, size, rotation, visibility, category, counts = dataset.box_columns_many([s.token for s in samples])
     keep = visibility >= min_visibility
     class_of = _box_class_codes(dataset.category_names())  # per distinct category name
     kept = np.bincount(np.repeat(np.arange(len(counts)), counts)[keep], minlength=len(counts))
-    return translation[keep], size[keep], rotation[keep], class_of[category[keep]], kept
+    return translation[keep], size[keep], rotation[keep], class_of[category[keep]], kept, visibility[keep]
+
+
+#: Visibility levels of a box (spec §3): 0 (an empty token), 1-4.
+LEVELS = 5
 
 
 #: A code per box class (-1: none), and the code of each category name seen so far.
@@ -97,25 +101,49 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
                     strict=True))
 
 
+def visibility_classes(classes) -> list:
+    """The classes that get a visibility column (spec §3): the box classes, in class order."""
+    return [name for name in classes if is_box_class(name)]
+
+
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
-                raster_rule: str = "exact", packed: bool = False) -> np.ndarray:
+                raster_rule: str = "exact", packed: bool = False, visibility: bool = False):
     """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W); ``packed``: uint8
     (B, C, ceil(H*W/8)), each grid as ``numpy.packbits`` of it (spec §3), as gen-gt writes them.
+    ``visibility``: ``(grids, vis)`` with vis uint8 (B, V, H, W) for the V classes of
+    :func:`visibility_classes`: per cell the highest visibility level of the boxes that set it, 0
+    where none (spec §3), by the same rule as the grid.
 
     Exact rule: the polygons of all the samples go through one :func:`rasterise_layers_packed`
     call (its fixed per-call cost, most of it for a single sample, is paid once per batch; cells do
-    not depend on the batch).
+    not depend on the batch). Each box is rasterised once, into the layer of its class and
+    visibility level; a box class's grid is the OR of its levels' (the same cells: a cell is set
+    iff some box covers its centre), its visibility the highest level set.
     """
     B, C = len(samples), len(classes)
+    H, W = grid.H, grid.W
+    vis_names = visibility_classes(classes)
     if raster_rule == "field":
-        grids = np.stack([np.stack([g[name] for name in classes]) for g in
-                          (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
-        return np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
+        made = [field_sample_grids(dataset, s, classes, grid, min_visibility, visibility=True) for s in samples]
+        grids = np.stack([np.stack([g[name] for name in classes]) for g, _ in made]).reshape(B, C, H, W)
+        vis = np.stack([np.stack([v[name] for name in vis_names]) if vis_names else np.zeros((0, H, W), np.uint8)
+                        for _, v in made]).reshape(B, len(vis_names), H, W)
+        out = np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
+        return (out, vis) if visibility else out
     quads, rings = _batch_inputs(dataset, samples, classes, grid, min_visibility)
-    out = rasterise_layers_packed([()] * (B * C), grid, None, quads, rings)  # (B * C, nbytes)
-    if packed:
-        return out.reshape(B, C, -1)
-    return unpack_grids(out, grid.H, grid.W).reshape(B, C, grid.H, grid.W)
+    n_layers = C + LEVELS * len(vis_names)
+    out = rasterise_layers_packed([()] * (B * n_layers), grid, None, quads, rings).reshape(B, n_layers, -1)
+    levels = out[:, C:].reshape(B, len(vis_names), LEVELS, -1)  # (B, V, levels, nbytes)
+    columns = [c for c, name in enumerate(classes) if is_box_class(name)]
+    out = out[:, :C]
+    out[:, columns] = np.bitwise_or.reduce(levels, axis=2)
+    vis = None
+    if visibility:
+        bits = unpack_grids(levels.reshape(-1, levels.shape[-1]), H, W).reshape(B, len(vis_names), LEVELS, H, W)
+        vis = (bits * np.arange(LEVELS, dtype=np.uint8)[:, None, None]).max(axis=2).astype(np.uint8)  # (B, V, H, W)
+    if not packed:
+        out = unpack_grids(out.reshape(B * C, -1), H, W).reshape(B, C, H, W)
+    return (out, vis) if visibility else out
 
 
 def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
@@ -124,23 +152,23 @@ def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: i
     per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
     and location."""
     frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
-    n_classes = len(classes)
+    vis_names = visibility_classes(classes)
+    n_classes = len(classes) + LEVELS * len(vis_names)  # layers per sample: the classes, then (box class, level)
     quads = (np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64))
-    if any(c in BOX_CLASSES for c in classes):
-        translation, size, rotation, box_class, counts = _kept_boxes(dataset, samples, min_visibility)
-        # each box's layer: its sample's, at its class's place in `classes` (-1: a class not asked for)
+    if vis_names:
+        translation, size, rotation, box_class, counts, level = _kept_boxes(dataset, samples, min_visibility)
+        # each box's layer: its sample's, at its class's and level's place (-1: a class not asked for)
         column = np.full(len(BOX_CODES), -1)
-        for c, name in enumerate(classes):
-            if name in BOX_CLASSES:
-                column[BOX_CODES[name]] = c
+        for v, name in enumerate(vis_names):
+            column[BOX_CODES[name]] = len(classes) + LEVELS * v
         place = np.where(box_class >= 0, column[box_class], -1)
         wanted = place >= 0
         sample = np.repeat(np.arange(len(samples)), counts)
         # corner arrays for the rasteriser (no shapely for them), only of the boxes wanted
         corners = box_footprints(translation[wanted], size[wanted], rotation[wanted], frames,
                                  np.bincount(sample[wanted], minlength=len(samples)))
-        quads = (corners, sample[wanted] * n_classes + place[wanted])
-    map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
+        quads = (corners, sample[wanted] * n_classes + place[wanted] + level[wanted])
+    map_classes = [(c, name) for c, name in enumerate(classes) if not is_box_class(name)]
     found = []  # (flat layer, class, sample per candidate, polygon index per candidate)
     if map_classes:
         patches = _grid_patches(grid, frames)
@@ -213,20 +241,25 @@ def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
     return out
 
 
-def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
+def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
+                       visibility: bool = False):
     """The field rule's grids of one sample (:mod:`laptnet_cli.gt.field`): boxes in the ego frame of the
-    LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading."""
+    LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading.
+    ``visibility``: ``(grids, {box class: uint8 (H, W)})``, the levels by :func:`field.box_visibility`."""
     lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
-    out = {}
-    if any(name in BOX_CLASSES for name in classes):
-        translation, size, rotation, box_class, _ = _kept_boxes(dataset, [sample], min_visibility)
+    out, vis = {}, {}
+    if any(is_box_class(name) for name in classes):
+        translation, size, rotation, box_class, _, level = _kept_boxes(dataset, [sample], min_visibility)
         corners = box_footprints(translation, size, rotation, lidar.global_from_ego())
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
     ego_xy = lidar.ego_translation[:2]
     patch = field.patch_polygon(*field.patch_of(ego_xy, yaw, grid))
     for name in classes:
-        if name in BOX_CLASSES:
-            out[name] = field.box_grid(corners[box_class == BOX_CODES[name]], grid)
+        if is_box_class(name):
+            mine = box_class == BOX_CODES[name]
+            out[name] = field.box_grid(corners[mine], grid)
+            if visibility:
+                vis[name] = field.box_visibility(corners[mine], level[mine], grid)
             continue
         # What the devkit iterates over: the whole layer in record order, the invalid polygons
         # skipped except in drivable_area; the STRtree only drops those that cannot meet the patch.
@@ -235,7 +268,7 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
         if name != "drivable_area":
             index = index[valid[index]]
         out[name] = field.map_grid(polygons[index], ego_xy, yaw, grid)
-    return out
+    return (out, vis) if visibility else out
 
 
 def prepare_map_layers(dataset, samples, classes, raster_rule: str = "exact") -> dict:
@@ -243,7 +276,7 @@ def prepare_map_layers(dataset, samples, classes, raster_rule: str = "exact") ->
     and layers are checked here, before anything is written. Returns the invalid polygons per layer
     (the exact rule repairs them; the field rule skips them, but in drivable_area)."""
     invalid = {}
-    map_classes = [c for c in classes if c not in BOX_CLASSES]
+    map_classes = [c for c in classes if not is_box_class(c)]
     for location in sorted({s.location for s in samples}) if map_classes else []:
         expansion = dataset.map(location)
         for layer in map_classes:
