@@ -27,6 +27,7 @@ from laptnet_cli.eval.report import (
     warn_unmatched_conditions,
     write_report,
 )
+from laptnet_cli.eval.thresholds import sweep
 
 
 def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
@@ -52,16 +53,17 @@ def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
         scene_names = [s.scene_name for s in inp.samples]
         rows, all_positive = [], None
         for k, (path, ckpt) in enumerate(inp.ckpts):
-            counts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console)
+            counts, tcounts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console)
             classes = tuple(ckpt["classes"])
             sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
             head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
             tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
                     "downsample": list(ckpt["downsample"])}
-            rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands)
+            rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands,
+                                sweep(inp.thresholds, tcounts))
             if all_positive is None:
                 all_positive = all_positive_iou(classes, inp.conditions, counts, sizes[0], cells)
-        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped)
+        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped, inp.thresholds)
         write_report(result, report, csv_path)
     if progress and summary:
         print_table(result, console)
