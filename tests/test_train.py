@@ -180,10 +180,10 @@ def _ddp_by_hand(train_inputs, flags: dict, world: int):
 
     from laptnet_cli.batches.augment import Augment
     from laptnet_cli.batches.collate import to_device
+    from laptnet_cli.batches.forward import forward
     from laptnet_cli.batches.inputs import open_inputs
     from laptnet_cli.batches.order import EpochOrder, TrainBatches
     from laptnet_cli.batches.reader import SampleReader
-    from laptnet_cli.eval.predict import forward
     from laptnet_cli.model import build_model
     from laptnet_cli.train.config import TrainConfig, model_config
 
