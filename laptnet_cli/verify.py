@@ -29,7 +29,7 @@ from laptnet_cli.demo import DEMO_KIND
 from laptnet_cli.depth.format import FORMAT as DEPTH_FORMAT
 from laptnet_cli.depth.format import DepthMaps
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.gt.format import GT_FORMAT, PRED_FORMAT, GroundTruth
+from laptnet_cli.gt.format import GT_FORMAT, PACKING, PRED_FORMAT, GroundTruth
 from laptnet_cli.outputs import CSV_HEADER, CSV_KIND, REPORT_KIND, STATE_DIR, file_kind, folder_kind
 
 #: Format name (a sharded folder's manifest ``"format"``) -> its reader, whose ``problems()`` is the check.
@@ -266,8 +266,9 @@ def _verify_sharded(out: Path) -> tuple[list, str]:
     problems, manifest = reader.problems(), reader.manifest
     skipped = manifest.get("skipped") or []
     note = f"; {len(skipped)} sample(s) skipped by --on-error skip (manifest 'skipped')" if skipped else ""
-    summary = (f"{out}: {fmt}, {manifest['rows']} rows in {len(manifest['shards'])} shard(s), checksums and row "
-               f"counts match{note}")
+    packing = f" ({reader.packing})" if getattr(reader, "packing", None) not in (None, PACKING) else ""
+    summary = (f"{out}: {fmt}{packing}, {manifest['rows']} rows in {len(manifest['shards'])} shard(s), checksums and "
+               f"row counts match{note}")
     return problems, summary
 
 
@@ -430,7 +431,9 @@ def report_problems(report, where) -> list:
     skipped = report.get("skipped")
     if skipped is not None and not isinstance(skipped, list):
         problems.append(f"{where}: 'skipped' must be a list")
-    return problems
+    from laptnet_cli.eval.report import sweep_problems
+
+    return problems + sweep_problems(report, where)
 
 
 def verify_report(path: Path) -> tuple[list, str]:
@@ -452,6 +455,8 @@ def verify_report(path: Path) -> tuple[list, str]:
     summary = (f"{path}: laptnet-eval report of split '{report['split']}', {len(rows)} row(s) ({len(ckpts)} "
                f"checkpoint(s) x {', '.join(conditions)})" + (f", {len(bands)} range band(s)" if bands else "")
                + (f", {len(skipped)} skipped sample(s)" if skipped else "")
+               + (f", {len(report['thresholds'])} threshold(s) (iou_max chosen on the split itself)"
+                  if report.get("thresholds") else "")
                + "; every IoU is its intersection / union")
     return problems, summary
 
@@ -462,10 +467,15 @@ def verify_report_csv(path: Path) -> tuple[list, str]:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
+    from laptnet_cli.outputs import CSV_DECISIONS, CSV_SWEEP_COLUMNS
+
     lines = list(csv.reader(io.StringIO(text)))
     header = CSV_HEADER.split(",")
+    if lines and lines[0] == header + CSV_SWEEP_COLUMNS.split(","):
+        header = lines[0]  # a threshold sweep's CSV: a line per decision
     if not lines or lines[0] != header:
-        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}')"], ""
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', or that and "
+                f"',{CSV_SWEEP_COLUMNS}')"], ""
     problems, seen = [], set()
     for n, fields in enumerate(lines[1:], start=2):
         if not fields:
@@ -496,10 +506,15 @@ def verify_report_csv(path: Path) -> tuple[list, str]:
             if not abs(iou - inter / union) <= CSV_TOLERANCE:
                 problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
                                 f"{inter / union:.6f}")
-        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"])
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"], rec.get("decision"),
+               rec.get("threshold"))
+        if "decision" in rec and (rec["decision"] not in CSV_DECISIONS or (rec["decision"] == CSV_DECISIONS[0])
+                                  != (rec["threshold"] == "")):
+            problems.append(f"{at}: decision '{rec['decision']}' with threshold '{rec['threshold']}' (expected "
+                            f"{CSV_DECISIONS[0]} without a threshold, or {' / '.join(CSV_DECISIONS[1:])} with one)")
         if key in seen:
             problems.append(f"{at}: a second line of checkpoint {key[0]}, condition {key[1]}, band {key[2]}, "
-                            f"class {key[3]}")
+                            f"class {key[3]}" + (f", {key[4]} {key[5]}".rstrip() if key[4] else ""))
         seen.add(key)
     if len(seen) == 0 and not problems:
         problems.append(f"{path}: no line after the header")
@@ -512,20 +527,31 @@ def _csv_against_report(csv_path: Path, report_path: Path) -> list:
     report = _read_json(report_path)
     if not isinstance(report, dict) or not isinstance(report.get("rows"), list):
         return []
-    expected = {}
+    from laptnet_cli.eval.report import csv_lines
+
+    expected, sweep = {}, bool(report.get("thresholds"))
     for row in report["rows"]:
         groups = [("all", row.get("classes") or {})] + list((row.get("bands") or {}).items())
         for band, classes in groups:
             for name, v in classes.items():
-                expected[(str(row.get("checkpoint")), str(row.get("condition")), band, name)] = (
-                    str(v.get("intersection")), str(v.get("union")))
+                try:
+                    lines = csv_lines(v, sweep)
+                except (KeyError, TypeError):  # the report's own checks name it
+                    lines = [("", "", v.get("intersection"), v.get("union"), None)]
+                for decision, threshold, inter, union, _ in lines:
+                    key = (str(row.get("checkpoint")), str(row.get("condition")), band, name,
+                           *((decision, threshold) if sweep else ()))
+                    expected[key] = (str(inter), str(union))
     got = {}
     for rec in csv.DictReader(io.StringIO(csv_path.read_text())):
-        got[(rec["checkpoint"], rec["condition"], rec["band"], rec["class"])] = (rec["intersection"], rec["union"])
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"],
+               *((rec.get("decision", ""), rec.get("threshold", "")) if sweep else ()))
+        got[key] = (rec["intersection"], rec["union"])
     problems = []
     for key in sorted(set(expected) | set(got)):
         if expected.get(key) != got.get(key):
-            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}: "
+            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}"
+                            + (f", {key[4]} {key[5]}".rstrip() if len(key) > 4 else "") + ": "
                             f"{'intersection, union ' + ', '.join(got[key]) if key in got else 'no line'} where "
                             f"{report_path.name} has {', '.join(expected[key]) if key in expected else 'no row'}")
     return problems

@@ -209,3 +209,124 @@ def test_refusals_are_one_line(train_inputs, trained_run, swept, tmp_path, capsy
     err = refused([*score, "--pred", str(train_inputs["gt"]), "--report", str(tmp_path / "r.json")])
     assert "--thresholds" in err and "binary" in err and "--probabilities" in err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_verify_passes_the_sweep_and_the_probability_folder(swept):
+    from laptnet_cli.verify import verify_output
+
+    problems, summary = verify_output(swept["prob"])
+    assert problems == [] and "laptnet-pred" in summary and "u8-probability-row-major" in summary
+    problems, summary = verify_output(swept["csv"])
+    assert problems == [], problems
+    report = swept["csv"].parent / "r.json"
+    problems, summary = verify_output(report)
+    assert problems == [] and "7 threshold(s) (iou_max chosen on the split itself)" in summary
+
+
+def _tamper(report: dict, edit) -> dict:
+    import copy
+
+    report = copy.deepcopy(report)
+    edit(report)
+    return report
+
+
+def _first_swept_cell(report):
+    """rows[0]'s first class whose sweep has a non-empty union, and its name."""
+    for name, cell in report["rows"][0]["classes"].items():
+        if cell["iou_max"] is not None and cell["thresholds"][0]["intersection"] > 0:
+            return name, cell
+    raise AssertionError("no class with a sweep")
+
+
+def _set(entry, **kw):
+    entry.update(kw)
+
+
+TAMPERED = [
+    ("a threshold's count, its iou kept", lambda c: _set(c["thresholds"][2], union=c["thresholds"][2]["union"] + 1),
+     "threshold 0.45: iou"),
+    ("iou_max not the max", lambda c: _set(c, iou_max=c["iou_max"] / 2), "is not the max of its threshold IoUs"),
+    ("threshold_max of another threshold", lambda c: _set(c, threshold_max=0.99 if c["threshold_max"] != 0.99 else 0.1),
+     "is not the (first) threshold of the max IoU"),
+    ("a growing intersection", lambda c: _set(c["thresholds"][-1], intersection=c["thresholds"][0]["intersection"] + 1,
+                                             union=c["thresholds"][0]["union"] + 10 ** 6,
+                                             iou=(c["thresholds"][0]["intersection"] + 1)
+                                             / (c["thresholds"][0]["union"] + 10 ** 6)),
+     "intersection grows from"),
+    ("a threshold left out", lambda c: c["thresholds"].pop(), "per threshold of the report (7)"),
+]
+
+
+@pytest.mark.parametrize("what, edit, message", TAMPERED, ids=[t[0] for t in TAMPERED])
+def test_verify_catches_a_tampered_threshold_row(swept, tmp_path, what, edit, message):
+    from laptnet_cli.verify import verify_output
+
+    report = _tamper(swept["report"], lambda r: edit(_first_swept_cell(r)[1]))
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(report))
+    problems, _ = verify_output(path)
+    assert any(message in p for p in problems), problems
+
+
+def test_verify_catches_a_missing_note_a_band_past_the_grid_and_a_wrong_mean(swept, tmp_path):
+    from laptnet_cli.verify import verify_output
+
+    def band_past(r):
+        name, cell = _first_swept_cell(r)
+        entry = r["rows"][0]["bands"]["10-100m"][name]["thresholds"][0]
+        entry.update(intersection=cell["thresholds"][0]["intersection"] + 1, union=cell["thresholds"][0]["union"] + 1)
+        entry["iou"] = entry["intersection"] / entry["union"]
+
+    cases = [(lambda r: r.pop("threshold_selection"), "'threshold_selection' must say"),
+             (lambda r: r.update(threshold_selection="best threshold"), "'threshold_selection' must say"),
+             (lambda r: r.pop("thresholds"), "no top-level 'thresholds'"),
+             (band_past, "its bands sum to more than the whole grid"),
+             (lambda r: r["rows"][1].update(mean_iou_max=2.0), "mean_iou_max 2.0 is not the mean")]
+    for edit, message in cases:
+        path = tmp_path / "r.json"
+        path.write_text(json.dumps(_tamper(swept["report"], edit)))
+        problems, _ = verify_output(path)
+        assert any(message in p for p in problems), (message, problems)
+
+
+def test_verify_catches_a_csv_line_that_disagrees(swept, tmp_path):
+    from laptnet_cli.verify import verify_output
+
+    lines = swept["csv"].read_text().splitlines()
+    k = next(n for n, line in enumerate(lines) if ",threshold,0.5" in line)
+    fields = lines[k].split(",")
+    fields[7], fields[8], fields[9] = "1", "3", "0.333333"  # a consistent line (I / U) with other counts
+    lines[k] = ",".join(fields)
+    path = tmp_path / "r.csv"
+    path.write_text("\n".join(lines) + "\n")
+    problems, _ = verify_output(path)
+    assert problems == []  # alone, a CSV only re-sums its own lines
+    bad = "\n".join(lines[:k] + [lines[k].replace(",threshold,0.5", ",best,0.5")] + lines[k + 1:]) + "\n"
+    path.write_text(bad)
+    assert any("decision 'best'" in p for p in verify_output(path)[0])
+
+
+def test_verify_and_the_reader_catch_a_probability_folder_that_claims_bits(swept, tmp_path):
+    """The manifest's packing decides the row width: q bytes (H*W) read as packed bits (H*W/8) are refused
+    shard by shard; a probability packing in a GT folder is refused on open; the reader gives q and the default
+    decision q >= 128."""
+    import shutil
+
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.verify import verify_output
+
+    reader = GroundTruth.open(swept["prob"], expected_format="laptnet-pred")
+    token = reader.tokens[0]
+    q, bits = reader.levels(token), reader.grids(token)
+    assert reader.probabilities and all(np.array_equal(bits[c], q[c] >= 128) for c in reader.classes)
+    assert q["drivable_area"].dtype == np.uint8 and q["drivable_area"].shape == (64, 64)
+    for packing, fmt, words in (("packbits-msb-row-major", "laptnet-pred", "not 512 bytes each"),
+                                ("u8-probability-row-major", "laptnet-gt", "is for predictions")):
+        copy = tmp_path / fmt
+        shutil.copytree(swept["prob"], copy)
+        manifest = json.loads((copy / "manifest.json").read_text())
+        manifest.update(packing=packing, format=fmt)
+        (copy / "manifest.json").write_text(json.dumps(manifest))
+        problems, _ = verify_output(copy)
+        assert any(words in p for p in problems), problems

@@ -260,3 +260,121 @@ def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
         if not hit:
             console.print(f"warning: --condition {condition} matches no scene of {where}; its rows have 0 "
                           "samples and empty IoUs", markup=False, highlight=False, soft_wrap=True)
+
+
+# --- checks of the threshold sweep (laptnet verify) --------------------------------------------------------
+SWEEP_TOLERANCE = 1e-9
+
+
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _number(v) -> bool:
+    import math
+
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def sweep_problems(report: dict, where) -> list:
+    """Every problem of an eval report's threshold sweep (spec §7, ``--thresholds``), one line each: the
+    top-level ``thresholds`` and ``threshold_selection``; in every class cell (bands included) each threshold's
+    counts and iou = I / U, intersections not growing with the threshold, ``iou_max`` the max of the IoUs and
+    ``threshold_max`` the smallest threshold reaching it; the bands' counts at each threshold within the whole
+    grid's; each row's ``mean_iou_max``. A report without a sweep has none of these keys."""
+    thresholds = report.get("thresholds")
+    rows = [r for r in report.get("rows") or [] if isinstance(r, dict)]
+    cells = any(isinstance(v, dict) and "thresholds" in v for r in rows for v in (r.get("classes") or {}).values())
+    if thresholds is None:
+        return [f"{where}: class cells hold 'thresholds' but the report has no top-level 'thresholds'"] if cells else []
+    if (not isinstance(thresholds, list) or not thresholds or not all(_number(t) and 0 <= t <= 1 for t in thresholds)
+            or any(b <= a for a, b in zip(thresholds, thresholds[1:], strict=False))):
+        return [f"{where}: 'thresholds' must be an increasing list of numbers in [0, 1] (got {thresholds!r})"]
+    problems = []
+    note = report.get("threshold_selection")
+    if not isinstance(note, str) or "evaluated split itself" not in note:
+        problems.append(f"{where}: 'threshold_selection' must say that iou_max was chosen on the evaluated split "
+                        f"itself (got {note!r})")
+    for k, row in enumerate(report.get("rows") or []):
+        if not isinstance(row, dict) or not isinstance(row.get("classes"), dict):
+            continue  # the row's own checks say so
+        at = f"{where}: rows[{k}] ({row.get('checkpoint')}, {row.get('condition')})"
+        problems += _row_sweep_problems(at, row, thresholds)
+    return problems
+
+
+def _row_sweep_problems(at: str, row: dict, thresholds: list) -> list:
+    problems, whole, bands = [], {}, {}
+    for name, cell in row["classes"].items():
+        found, whole[name] = _cell_sweep_problems(f"{at}, class '{name}'", cell, thresholds)
+        problems += found
+    for band, classes in (row.get("bands") or {}).items():
+        for name, cell in (classes.items() if isinstance(classes, dict) else ()):
+            found, counts = _cell_sweep_problems(f"{at}, band '{band}', class '{name}'", cell, thresholds)
+            problems += found
+            if counts is not None:
+                bands.setdefault(name, []).append(counts)
+    for name, parts in bands.items():  # bands are disjoint parts of the grid
+        if whole.get(name) is None:
+            continue
+        for n, (t, (i, u)) in enumerate(zip(thresholds, whole[name], strict=True)):
+            bi, bu = sum(p[n][0] for p in parts), sum(p[n][1] for p in parts)
+            if bi > i or bu > u:
+                problems.append(f"{at}, class '{name}', threshold {t:g}: its bands sum to more than the whole grid "
+                                f"(intersection {bi} > {i} or union {bu} > {u})")
+                break
+    if "mean_iou_max" not in row:
+        problems.append(f"{at}: no 'mean_iou_max' although the report sweeps thresholds")
+    else:
+        values = [v.get("iou_max") for v in row["classes"].values() if isinstance(v, dict)]
+        values = [v for v in values if _number(v)]
+        expected, got = (sum(values) / len(values) if values else None), row["mean_iou_max"]
+        if (expected is None) != (got is None) or expected is not None and (
+                not _number(got) or abs(got - expected) > SWEEP_TOLERANCE):
+            problems.append(f"{at}: mean_iou_max {got!r} is not the mean of its classes' iou_max ({expected!r})")
+    return problems
+
+
+def _cell_sweep_problems(at: str, cell, thresholds: list) -> tuple:
+    """(problems, [(I, U) per threshold] or None) of one class cell's sweep keys."""
+    if not isinstance(cell, dict):
+        return [], None  # the cell's own checks say so
+    entries = cell.get("thresholds")
+    if not isinstance(entries, list) or len(entries) != len(thresholds) or not all(isinstance(e, dict)
+                                                                                   for e in entries):
+        return [f"{at}: 'thresholds' must list one {{threshold, intersection, union, iou}} per threshold of the "
+                f"report ({len(thresholds)})"], None
+    problems, counts = [], []
+    for t, e in zip(thresholds, entries, strict=True):
+        i, u, iou = e.get("intersection"), e.get("union"), e.get("iou", "missing")
+        where = f"{at}, threshold {e.get('threshold')!r}"
+        if e.get("threshold") != t:
+            problems.append(f"{where}: expected threshold {t!r} (the report's thresholds, in order)")
+        if not _count(i) or not _count(u):
+            problems.append(f"{where}: intersection and union must be integers >= 0 (got {i!r}, {u!r})")
+            return problems, None
+        if i > u:
+            problems.append(f"{where}: intersection {i} exceeds union {u}")
+        if u == 0 and iou is not None:
+            problems.append(f"{where}: iou {iou!r} where union is 0 (must be null)")
+        elif u and (not _number(iou) or abs(iou - i / u) > SWEEP_TOLERANCE):
+            problems.append(f"{where}: iou {iou!r} is not intersection / union = {i}/{u} = {i / u:.6f}")
+        counts.append((i, u))
+    for n in range(1, len(counts)):
+        if counts[n][0] > counts[n - 1][0]:
+            problems.append(f"{at}: intersection grows from {counts[n - 1][0]} at threshold {thresholds[n - 1]:g} to "
+                            f"{counts[n][0]} at {thresholds[n]:g} (a higher threshold keeps a subset of the positive "
+                            "cells)")
+    ious = [(i / u, t) for t, (i, u) in zip(thresholds, counts, strict=True) if u]
+    best = max(ious, key=lambda p: p[0])[0] if ious else None
+    first = next(t for v, t in ious if v == best) if ious else None
+    got, got_t = cell.get("iou_max", "missing"), cell.get("threshold_max", "missing")
+    if best is None:
+        if got is not None or got_t is not None:
+            problems.append(f"{at}: iou_max {got!r} / threshold_max {got_t!r} where every union is 0 (must be null)")
+    else:
+        if not _number(got) or abs(got - best) > SWEEP_TOLERANCE:
+            problems.append(f"{at}: iou_max {got!r} is not the max of its threshold IoUs ({best:.6f})")
+        if got_t != first:
+            problems.append(f"{at}: threshold_max {got_t!r} is not the (first) threshold of the max IoU ({first!r})")
+    return problems, counts
