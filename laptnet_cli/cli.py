@@ -303,6 +303,15 @@ def train(
     frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
         help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
         "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
+    frames: str | None = typer.Option(None, "--frames", rich_help_panel=MODEL_PANEL, metavar="[laptnet|lss]",
+        help="lss only: how cameras are placed in the grid: laptnet (spec §6: the camera-time ego pose, the grid's "
+        "heading-only frame) or lss (the calibrated sensor alone, Lift-Splat-Shoot's; an imported LSS model "
+        "has it, docs/import.md). Default laptnet."),
+    trunk_style: str | None = typer.Option(None, "--trunk-style", rich_help_panel=MODEL_PANEL,
+        metavar="[torchvision|lss]",
+        help="efficientnet-b0 only: the trunk's numerics and weight names: torchvision (its EfficientNet-B0) or lss "
+        "(efficientnet-pytorch's, as Lift-Splat-Shoot runs it: static TF padding, BN eps 1e-3). "
+        "Default torchvision."),
     fusion: str | None = typer.Option(None, "--fusion", rich_help_panel=MODEL_PANEL, metavar="[add|concat]",
         help="laptnet-pp only: how the camera and pillar BEV maps join: add (the authors') or concat (doubles the "
         "decoder's input channels). Default add."),
@@ -440,7 +449,8 @@ def train(
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
-        pretrained_partial=pretrained_partial or None, frustum=frustum, fusion=fusion, nsweeps=nsweeps,
+        pretrained_partial=pretrained_partial or None, frustum=frustum, frames=frames, trunk_style=trunk_style,
+        fusion=fusion, nsweeps=nsweeps,
         min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
         image_cache=image_cache,
     )

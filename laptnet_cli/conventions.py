@@ -33,11 +33,20 @@ MODEL_NAMES = tuple(MODEL_READS)
 #: The values of the per-model choices: LSS's frustum pixels (its paper's linspace, or the
 #: feature-cell centres) and LAPT-PP's fusion of the camera and pillar maps.
 FRUSTUM_CHOICES = ("lss", "centres")
+#: The camera trunk's numerics and parameter names (the ``trunk_style`` of a model config):
+#: torchvision's EfficientNet-B0 / ResNet-18, or efficientnet-pytorch's EfficientNet-B0 as
+#: Lift-Splat-Shoot runs it (static TF padding, BN eps 1e-3; what an imported LSS model needs).
+TRUNK_STYLES = ("torchvision", "lss")
+#: How the cameras are placed in the grid frame (the ``frames`` of an LSS model): spec §6's
+#: grid_from_cam (camera-time ego pose, the grid's heading-only frame), or LSS's own: the
+#: calibrated sensor alone, i.e. the ego frame at LiDAR time (what LSS's released models were trained with).
+FRAMES_CHOICES = ("laptnet", "lss")
 FUSION_CHOICES = ("add", "concat")
 #: Each model's own settings, the models that have it and its default (None elsewhere):
 #: LSS's frustum pixels, LAPT-PP's fusion, the point models' LiDAR sweeps and pillar cap.
 MODEL_SETTINGS = {
     "frustum": (("lss",), "lss"),
+    "frames": (("lss",), "laptnet"),
     "fusion": (("laptnet-pp",), "add"),
     "nsweeps": (("laptnet-pp", "pointpillars"), 1),
     "min_distance": (("laptnet-pp", "pointpillars"), 0.0),

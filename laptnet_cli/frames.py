@@ -14,6 +14,7 @@ global at that reading's own timestamp):
     global_from_grid_many(dataset, tokens)             (B, 4, 4)  the same, several samples
     camera_geometry(dataset, sample, preprocessing)    (C, 4, 4)  global -> camera, and K' (C, 3, 3)
     grid_from_cam(dataset, sample)                     (C, 4, 4)  camera -> grid
+    grid_from_cam(dataset, sample, frames="lss")       (C, 4, 4)  camera -> LSS's ego frame (calibration alone)
 
 Everything is composed in float64: global coordinates are thousands of metres, and float32
 through the global frame moves far points by decimetres. Cameras default to CAMERA_CHANNELS,
@@ -96,7 +97,7 @@ def check_image_size(sd, sample, image_size) -> None:
         )
 
 
-def grid_from_cam(dataset, sample, cameras=None) -> np.ndarray:
+def grid_from_cam(dataset, sample, cameras=None, frames: str = "laptnet") -> np.ndarray:
     """(C, 4, 4) camera -> grid frame of a sample's cameras (spec §6), float64.
 
     ``grid_from_cam = inv(global_from_grid) @ global_from_ego(camera time) @ ego_from_cam``: the
@@ -104,8 +105,19 @@ def grid_from_cam(dataset, sample, cameras=None) -> np.ndarray:
     own key-frame sample_data, its calibration. So it holds the ego motion between the camera's
     and the LiDAR's timestamps and the pose's pitch and roll. ``sample``: a Sample or its token.
     LaptnetError when the sample has no LIDAR_TOP or one of the cameras.
+
+    ``frames="lss"``: Lift-Splat-Shoot's placement, ``ego_from_cam`` alone (the calibrated sensor
+    into the ego frame, read as the ego frame at LiDAR time): no ego motion between the camera's
+    and the LiDAR's timestamps, no pitch or roll. A model trained that way (LSS's released ones)
+    is evaluated with it (ModelConfig.frames), the ground truth staying spec §3's.
     """
     token = sample if isinstance(sample, str) else sample.token
+    if frames == "lss":
+        mats = [dataset.channel_data(token, channel).ego_from_sensor()
+                for channel in (CAMERA_CHANNELS if cameras is None else cameras)]
+        return np.stack(mats) if mats else np.zeros((0, 4, 4))
+    if frames != "laptnet":
+        raise ValueError(f"frames: expected 'laptnet' or 'lss', got {frames!r}")
     grid = global_from_grid(dataset, token)
     grid_rot_t, grid_origin = grid[:3, :3].T, grid[:3, 3]
     out = []

@@ -48,9 +48,10 @@ class SampleReader:
     """
 
     def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None,
-                 reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0):
+                 reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0, frames: str = "laptnet"):
         """``reads``: what the model takes (images, depth, points); ``lidar``: the point models'
         settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's;
+        ``frames``: how cameras are placed in the grid (frames.grid_from_cam; an LSS model's ModelConfig.frames);
         ``image_cache``: bytes of decoded images to keep in memory (:class:`ImageCache`; 0: none)."""
         from laptnet_cli.batches.image_cache import ImageCache
         from laptnet_cli.conventions import CAMERA_CHANNELS, DEFAULT_ZBOUND
@@ -69,6 +70,7 @@ class SampleReader:
         self.lidar = dict(lidar) if lidar is not None else None
         self.zbound = tuple(zbound if zbound is not None else DEFAULT_ZBOUND)
         self.images = ImageCache(image_cache) if image_cache > 0 and "images" in self.reads else None
+        self.frames = frames
         self._gt = self._depth = None
 
     def _readers(self):
@@ -97,7 +99,7 @@ class SampleReader:
         sample = self.dataset.sample(token)
         _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
         maps = depth.get(token).maps if depth is not None else {}
-        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras), maps
+        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras, self.frames), maps
 
     def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None):
         """What the lift takes, exactly as the model gets it (float32, after any augmentation):
@@ -161,7 +163,7 @@ class SampleReader:
                   image_cache: int = 0) -> SampleReader:
         """The reader of what a model (its ModelConfig) takes: its reads, depth factors, LiDAR settings."""
         return cls(dataset, gt_dir, depth_dir, classes, mcfg.factors, preprocessing, grid, reads=mcfg.reads,
-                   lidar=mcfg.lidar, zbound=mcfg.zbound, image_cache=image_cache)
+                   lidar=mcfg.lidar, zbound=mcfg.zbound, image_cache=image_cache, frames=mcfg.frames or "laptnet")
 
 
 

@@ -35,7 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from laptnet_cli.conventions import TRUNK_STYLES
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.model.lss_trunk import EfficientNetB0LSSTrunk, LSSMBConv
 
 ENCODER_NAMES = ("efficientnet-b0", "resnet18")
 #: Output factors the head can produce (the trunks have a stage at each of them).
@@ -120,7 +122,7 @@ def set_stochastic_generator(module: nn.Module, generator: torch.Generator | Non
     """Make every random draw of ``module``'s layers in training (stochastic depth) come from
     ``generator`` (on the module's device; None: torch's global generator again). Returns the number
     of layers that draw. The model itself holds no seed: its caller decides what a draw depends on."""
-    layers = [m for m in module.modules() if isinstance(m, MBConv)]
+    layers = [m for m in module.modules() if isinstance(m, (MBConv, LSSMBConv))]
     for m in layers:
         m.generator = generator
     return len(layers)
@@ -262,7 +264,9 @@ class CameraEncoder(nn.Module):
     name: ``efficientnet-b0`` or ``resnet18``; factors: a subset of (4, 8, 16); base_width:
     ResNet-18 base width (64 = torchvision; EfficientNet-B0 only has 64, i.e. its own widths);
     head_channels: width of the 1/16 head (LSS: 512; default 512 or 8 * base_width), halved
-    at each finer factor. forward (B*N, 3, fH, fW) -> {d: (B*N, out_channels, fH/d, fW/d)}.
+    at each finer factor; trunk_style (efficientnet-b0): ``torchvision`` (its names and numerics)
+    or ``lss`` (efficientnet-pytorch's, as Lift-Splat-Shoot runs it: :mod:`laptnet_cli.model.lss_trunk`).
+    forward (B*N, 3, fH, fW) -> {d: (B*N, out_channels, fH/d, fW/d)}.
     """
 
     def __init__(
@@ -272,15 +276,24 @@ class CameraEncoder(nn.Module):
         factors: Sequence[int] = (16,),
         base_width: int = 64,
         head_channels: int | None = None,
+        trunk_style: str = "torchvision",
     ):
         super().__init__()
         factors = tuple(sorted({int(f) for f in factors}, reverse=True))
         if not factors or any(f not in ENCODER_FACTORS for f in factors):
             raise ModelError(f"factors: expected a subset of {ENCODER_FACTORS}, got {factors}")
+        if trunk_style not in TRUNK_STYLES:
+            raise ModelError(f"trunk_style: expected one of {', '.join(TRUNK_STYLES)}, got '{trunk_style}'")
+        if trunk_style == "lss" and name != "efficientnet-b0":
+            raise ModelError(f"trunk_style: 'lss' is efficientnet-pytorch's efficientnet-b0, not {name}")
         if name == "efficientnet-b0":
             if base_width != 64:
                 raise ModelError(f"base_width: efficientnet-b0 has its own widths (64 only), got {base_width}")
-            self.trunk: nn.Module = EfficientNetB0Trunk()
+            if trunk_style == "lss":
+                self.trunk: nn.Module = EfficientNetB0LSSTrunk()
+                init_convs(self.trunk)
+            else:
+                self.trunk = EfficientNetB0Trunk()
             head = head_channels or 512
         elif name == "resnet18":
             if base_width < 1:
@@ -289,7 +302,7 @@ class CameraEncoder(nn.Module):
             head = head_channels or 8 * base_width
         else:
             raise ModelError(f"encoder: expected one of {', '.join(ENCODER_NAMES)}, got '{name}'")
-        self.name, self.factors, self.out_channels = name, factors, out_channels
+        self.name, self.factors, self.out_channels, self.trunk_style = name, factors, out_channels, trunk_style
         ch = self.trunk.channels
         # Top-down chain 32 -> 16 -> 8 -> 4, as far down as the finest requested factor.
         self.levels = tuple(d for d in ENCODER_FACTORS[::-1] if d >= factors[-1])  # e.g. (16, 8)
@@ -385,7 +398,8 @@ def _is_counter(key: str) -> bool:
 
 
 #: torchvision keys of the classification head that the encoder drops on purpose.
-_HEAD_PREFIXES = {"efficientnet-b0": ("features.8.", "classifier."), "resnet18": ("fc.",)}
+_HEAD_PREFIXES = {"efficientnet-b0": ("features.8.", "classifier."), "resnet18": ("fc.",),
+                  "efficientnet-b0/lss": ("_conv_head.", "_bn1.", "_fc.")}  # efficientnet-pytorch's names
 
 
 def _trunk_key(key: str, trunk_keys: set[str]) -> str:
@@ -419,7 +433,7 @@ def load_pretrained(encoder: CameraEncoder, path: str | os.PathLike) -> Pretrain
     own = encoder.trunk.state_dict()
     report = PretrainedReport(path)
     matched: dict[str, Tensor] = {}
-    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[encoder.name]
+    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[encoder.name if encoder.trunk_style == "torchvision" else f"{encoder.name}/lss"]
     for file_key, tensor in state.items():
         key = _trunk_key(str(file_key), own_keys)
         if key not in own:

@@ -15,7 +15,15 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import Tensor, nn
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, MODEL_NAMES, MODEL_READS, MODEL_SETTINGS, GridConfig
+from laptnet_cli.conventions import (
+    DEFAULT_CLASSES,
+    FRAMES_CHOICES,
+    MODEL_NAMES,
+    MODEL_READS,
+    MODEL_SETTINGS,
+    TRUNK_STYLES,
+    GridConfig,
+)
 from laptnet_cli.model.bev_pool import POOL_METHODS, splat
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import ENCODER_FACTORS, ENCODER_NAMES, CameraEncoder, ModelError
@@ -54,11 +62,12 @@ class LAPTNet(nn.Module):
         encoder_base_width: int = 64,
         head_channels: int | None = None,
         pool: str = "index_add",
+        trunk_style: str = "torchvision",
     ):
         super().__init__()
         self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
         self.factors, self.C, self.pool = tuple(factors), channels, pool
-        self.encoder = CameraEncoder(encoder, channels, self.factors, encoder_base_width, head_channels)
+        self.encoder = CameraEncoder(encoder, channels, self.factors, encoder_base_width, head_channels, trunk_style)
         self.decoder = BevDecoder(channels, n_classes, decoder_width)
 
     def forward(self, *inputs: Tensor) -> Tensor:
@@ -101,10 +110,14 @@ class ModelConfig:
     only); decoder_width and encoder_base_width: ResNet base widths (64 = the papers'; smaller
     for CPU demos); head_channels: the encoder head width (None: 512, or 8 x base width for
     resnet18); depth_bins: LSS's (min, max, step); pool: ``index_add``, ``scatter_add`` or
-    ``cumsum`` (same sums, a speed choice only).
+    ``cumsum`` (same sums, a speed choice only); trunk_style: the camera trunk's numerics and
+    names, ``torchvision`` or ``lss`` (efficientnet-pytorch's EfficientNet-B0 as Lift-Splat-Shoot
+    runs it; efficientnet-b0 only).
 
     Per model (None where the model has no such setting; None given means the default):
     frustum (lss): ``lss`` (its paper's linspace pixels, the default) or ``centres``;
+    frames (lss): ``laptnet`` (spec §6's grid_from_cam, the default) or ``lss`` (the calibrated
+    sensor alone: LSS's ego frame at LiDAR time; a model imported from LSS's train.py has it);
     fusion (laptnet-pp): ``add`` (the default) or ``concat``; nsweeps, min_distance, max_points
     (laptnet-pp, pointpillars): the LiDAR sweeps the points come from (spec §4's rule) and the
     points kept per pillar (POINT_DEFAULTS).
@@ -123,7 +136,9 @@ class ModelConfig:
     ybound: tuple[float, float, float] = GridConfig().ybound
     zbound: tuple[float, float] = DEFAULT_ZBOUND
     pool: str = "index_add"
+    trunk_style: str = "torchvision"
     frustum: str | None = None
+    frames: str | None = None
     fusion: str | None = None
     nsweeps: int | None = None
     min_distance: float | None = None
@@ -136,6 +151,11 @@ class ModelConfig:
         object.__setattr__(self, "factors", tuple(int(f) for f in self.factors))
         if self.encoder not in ENCODER_NAMES:
             raise ModelError(f"encoder: expected one of {', '.join(ENCODER_NAMES)}, got '{self.encoder}'")
+        if self.trunk_style not in TRUNK_STYLES:
+            raise ModelError(f"trunk_style: expected one of {', '.join(TRUNK_STYLES)}, got '{self.trunk_style}'")
+        if self.trunk_style == "lss" and (self.encoder != "efficientnet-b0" or self.model == "pointpillars"):
+            raise ModelError(f"trunk_style: 'lss' is an efficientnet-b0 camera trunk; {self.model} with "
+                             f"{self.encoder} has none")
         if self.pool not in POOL_METHODS:
             raise ModelError(f"pool: expected one of {', '.join(POOL_METHODS)}, got '{self.pool}'")
         if not self.factors or len(set(self.factors)) != len(self.factors):
@@ -172,6 +192,8 @@ class ModelConfig:
                 object.__setattr__(self, name, default)
         if self.frustum is not None and self.frustum not in FRUSTUM_PIXELS:
             raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{self.frustum}'")
+        if self.frames is not None and self.frames not in FRAMES_CHOICES:
+            raise ModelError(f"frames: expected one of {', '.join(FRAMES_CHOICES)}, got '{self.frames}'")
         if self.fusion is not None and self.fusion not in FUSIONS:
             raise ModelError(f"fusion: expected one of {', '.join(FUSIONS)}, got '{self.fusion}'")
         if self.nsweeps is not None:
@@ -220,6 +242,7 @@ def build_model(config: ModelConfig) -> nn.Module:
         "encoder_base_width": config.encoder_base_width,
         "head_channels": config.head_channels,
         "pool": config.pool,
+        "trunk_style": config.trunk_style,
     }
     if config.model == "lss":
         return LSS(depth_bins=config.depth_bins, frustum=config.frustum, **common)

@@ -51,6 +51,7 @@ class LSS(nn.Module):
         head_channels: int | None = None,
         pool: str = "index_add",
         frustum: str = "lss",
+        trunk_style: str = "torchvision",
     ):
         super().__init__()
         if frustum not in FRUSTUM_PIXELS:
@@ -59,7 +60,8 @@ class LSS(nn.Module):
         self.frustum = frustum
         self.depth_bins = tuple(depth_bins)
         self.D, self.C, self.pool = num_depth_bins(depth_bins), channels, pool
-        self.encoder = CameraEncoder(encoder, self.D + channels, (FACTOR,), encoder_base_width, head_channels)
+        self.encoder = CameraEncoder(encoder, self.D + channels, (FACTOR,), encoder_base_width, head_channels,
+                                     trunk_style)
         self.decoder = BevDecoder(channels, n_classes, decoder_width)
 
     def forward(

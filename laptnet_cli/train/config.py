@@ -13,10 +13,12 @@ from pathlib import Path
 from laptnet_cli.conventions import (
     DEFAULT_CLASSES,
     DEFAULT_ZBOUND,
+    FRAMES_CHOICES,
     FRUSTUM_CHOICES,
     FUSION_CHOICES,
     MODEL_NAMES,
     MODEL_SETTINGS,
+    TRUNK_STYLES,
 )
 from laptnet_cli.errors import LaptnetError
 
@@ -70,8 +72,10 @@ class TrainConfig:
     pretrained: str | None = None
     pretrained_partial: bool = False  # load a --pretrained file that fits the trunk only in part
     on_error: str = "stop"
+    trunk_style: str = "torchvision"  # efficientnet-b0: torchvision or lss (efficientnet-pytorch's numerics)
     # Per model (None: the model's default, or not a setting of the model; see ModelConfig):
     frustum: str | None = None  # lss: lss (its paper's pixels) or centres
+    frames: str | None = None  # lss: laptnet (spec §6) or lss (the calibrated sensor alone)
     fusion: str | None = None  # laptnet-pp: add or concat
     nsweeps: int | None = None  # laptnet-pp, pointpillars: LiDAR sweeps per sample (spec §4's rule)
     min_distance: float | None = None  # laptnet-pp, pointpillars: points nearer the LiDAR dropped (m)
@@ -140,6 +144,13 @@ class TrainConfig:
         """The per-model options: known values, and given only to a model that has them."""
         if self.frustum is not None and self.frustum not in FRUSTUMS:
             raise LaptnetError(f"--frustum: '{self.frustum}' is not one of {', '.join(FRUSTUMS)}")
+        if self.frames is not None and self.frames not in FRAMES_CHOICES:
+            raise LaptnetError(f"--frames: '{self.frames}' is not one of {', '.join(FRAMES_CHOICES)}")
+        if self.trunk_style not in TRUNK_STYLES:
+            raise LaptnetError(f"--trunk-style: '{self.trunk_style}' is not one of {', '.join(TRUNK_STYLES)}")
+        if self.trunk_style == "lss" and (self.encoder != "efficientnet-b0" or self.model == "pointpillars"):
+            raise LaptnetError("--trunk-style: lss is an efficientnet-b0 camera trunk (--encoder efficientnet-b0, "
+                               "a camera model)")
         if self.fusion is not None and self.fusion not in FUSIONS:
             raise LaptnetError(f"--fusion: '{self.fusion}' is not one of {', '.join(FUSIONS)}")
         for name, (models, _) in MODEL_SETTINGS.items():
@@ -214,6 +225,8 @@ def model_config(cfg: TrainConfig, grid, n_classes: int):
             ybound=tuple(grid.ybound),
             zbound=tuple(cfg.zbound),
             frustum=cfg.frustum,
+            frames=cfg.frames,
+            trunk_style=cfg.trunk_style,
             fusion=cfg.fusion,
             nsweeps=cfg.nsweeps,
             min_distance=cfg.min_distance,

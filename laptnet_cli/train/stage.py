@@ -260,8 +260,12 @@ def describe_model(mcfg) -> str:
     parts.append(f"C={mcfg.channels}")
     if "depth" in mcfg.reads:
         parts.append(f"factors {list(mcfg.factors)}")
+    if mcfg.trunk_style != "torchvision":
+        parts.append(f"trunk style {mcfg.trunk_style}")
     if mcfg.frustum:
         parts.append(f"frustum {mcfg.frustum}")
+    if mcfg.frames and mcfg.frames != "laptnet":
+        parts.append(f"frames {mcfg.frames}")
     if mcfg.fusion:
         parts.append(f"fusion {mcfg.fusion}")
     if mcfg.lidar:
