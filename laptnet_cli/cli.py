@@ -617,6 +617,40 @@ def verify(
         raise typer.Exit(1)
 
 
+# --- import-checkpoint ----------------------------------------------------------------------
+@app.command("import-checkpoint")
+def import_checkpoint(
+    source: str = typer.Argument(..., metavar="SOURCE", help="Whose file it is: lss (a state dict saved by "
+                                 "Lift-Splat-Shoot's train.py)."),
+    file: Path = typer.Argument(..., metavar="FILE", help="The state dict (torch.save(model.state_dict())), read "
+                                "with weights_only=True: no code in it runs."),
+    out: Path = typer.Option(..., "--out", metavar="CKPT", help="The checkpoint file to write (spec section 7): "
+                             "eval, viz and verify read it."),
+    classes: list[str] | None = typer.Option(None, "--classes", help="The classes the model predicts, in its "
+        "output order (repeatable or comma-separated). Default: vehicle (LSS's released model)."),
+    image_size: str = typer.Option("1600x900", "--image-size", help="The camera image size the model was trained "
+        "on, WIDTHxHEIGHT: its preprocessing is the LSS evaluation crop of it to the file's final_dim."),
+    raster_rule: str = typer.Option("field", "--raster-rule", help="The labels the model was trained on: field "
+        "(LSS's get_binimg, gen-gt --raster-rule field) or exact (spec section 2); eval scores it against GT of "
+        "that rule."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out when it is a laptnet checkpoint "
+                                   "(never another file)."),
+):
+    """Turn a Lift-Splat-Shoot state dict into a laptnet lss checkpoint, with LSS's trunk numerics and
+    frames (docs/import.md)."""
+    from rich.console import Console
+
+    from laptnet_cli.imports.stage import import_checkpoint as run
+
+    names = ["vehicle"] if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
+    done = run(source, file, out, names, _parse_image_size(image_size), raster_rule, overwrite)
+    m = done["model_config"]
+    Console(stderr=True, highlight=False).print(
+        f"{done['out']}: lss, trunk style lss, frames lss; grid x {m['xbound']} y {m['ybound']} z {m['zbound']}, "
+        f"depth bins {m['depth_bins']}, final_dim {list(done['preprocessing'].final_dim)}, C={m['channels']}; "
+        f"{done['weights']} tensors, {len(done['unused'])} unused (LSS's classifier head)", soft_wrap=True)
+
+
 # --- demo -----------------------------------------------------------------------------------
 @app.command()
 def demo(

@@ -433,7 +433,8 @@ def load_pretrained(encoder: CameraEncoder, path: str | os.PathLike) -> Pretrain
     own = encoder.trunk.state_dict()
     report = PretrainedReport(path)
     matched: dict[str, Tensor] = {}
-    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[encoder.name if encoder.trunk_style == "torchvision" else f"{encoder.name}/lss"]
+    style = encoder.name if encoder.trunk_style == "torchvision" else f"{encoder.name}/lss"
+    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[style]
     for file_key, tensor in state.items():
         key = _trunk_key(str(file_key), own_keys)
         if key not in own:

@@ -245,7 +245,7 @@ def build_model(config: ModelConfig) -> nn.Module:
         "trunk_style": config.trunk_style,
     }
     if config.model == "lss":
-        return LSS(depth_bins=config.depth_bins, frustum=config.frustum, **common)
+        return LSS(depth_bins=config.depth_bins, frustum=config.frustum, frames=config.frames, **common)
     if config.model == "pointpillars":
         return PointPillarsNet(config.n_classes, config.xbound, config.ybound, config.zbound, config.channels,
                                config.decoder_width, config.max_points)

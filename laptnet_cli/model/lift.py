@@ -128,17 +128,31 @@ def _grid_transform(grid_from_cam: Tensor, bev_aug: Tensor | None) -> Tensor:
     return bev_aug.to(grid_from_cam.dtype)[:, None] @ grid_from_cam  # (B, N, 4, 4)
 
 
-def _bin_points(points: Tensor, valid: Tensor, xbound, ybound, zbound) -> tuple[Tensor, Tensor, Tensor, int, int]:
+#: How a point's coordinate becomes a cell index: ``floor`` (spec §6) or ``trunc`` (LSS's
+#: ``voxel_pooling``: ``((p - (bx - dx/2)) / dx).long()``, rounding toward zero, so a point up to
+#: one cell below a lower bound lands in the first cell; with LSS's single z cell of 20 m that keeps
+#: z in (zmin - 20, zmax)).
+BINNINGS = ("floor", "trunc")
+
+
+def _bin_points(points: Tensor, valid: Tensor, xbound, ybound, zbound,
+                binning: str = "floor") -> tuple[Tensor, Tensor, Tensor, int, int]:
     """Points (B, ..., 3) in the grid frame, a (B, ...) mask of candidates -> kept flat point
     indices (P,), their flat BEV cells (P,), the kept points (P, 3), H, W."""
     xmin, _, dx = (float(v) for v in xbound[:3])
     ymin, _, dy = (float(v) for v in ybound[:3])
     zmin, zmax = (float(v) for v in zbound[:2])
     H, W = grid_size(xbound), grid_size(ybound)
-    fi = torch.floor((points[..., 0] - xmin) / dx)  # (B, ...) float: NaN and huge values compare False
-    fj = torch.floor((points[..., 1] - ymin) / dy)
+    index = torch.floor if binning == "floor" else torch.trunc
+    fi = index((points[..., 0] - xmin) / dx)  # (B, ...) float: NaN and huge values compare False
+    fj = index((points[..., 1] - ymin) / dy)
     z = points[..., 2]
-    keep = valid & (fi >= 0) & (fi < H) & (fj >= 0) & (fj < W) & (z >= zmin) & (z < zmax)  # (B, ...)
+    if binning == "floor":
+        in_z = (z >= zmin) & (z < zmax)
+    else:  # one z cell of zmax - zmin, index trunc((z - zmin) / dz) == 0
+        fz = torch.trunc((z - zmin) / (zmax - zmin))
+        in_z = fz == 0
+    keep = valid & (fi >= 0) & (fi < H) & (fj >= 0) & (fj < W) & in_z  # (B, ...)
     flat = torch.nonzero(keep.reshape(-1)).squeeze(1)  # (P,)
     per_sample = keep[0].numel()
     b = flat // per_sample  # (P,)
@@ -195,10 +209,12 @@ def frustum_lift_indices(
     depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
     bev_aug: Tensor | None = None,
     frustum: str = "centres",
+    binning: str = "floor",
 ) -> LiftIndex:
     """The LSS lift: for every feature cell (h, w) and depth bin, the point at the bin's depth on
     the cell's ray, same frames and binning as :func:`lidar_lift_indices`. ``frustum``: the rays
-    through the cell centres or through LSS's pixels (:func:`frustum_pixels`).
+    through the cell centres or through LSS's pixels (:func:`frustum_pixels`); ``binning``: spec
+    §6's ``floor`` or LSS's own ``trunc`` (:data:`BINNINGS`, a model with LSS's frames).
 
     feature_index points into the flattened (B*N*D*h*w) frustum (depth bins before rows).
     """
@@ -213,5 +229,5 @@ def frustum_lift_indices(
         m = _grid_transform(grid_from_cam.to(dtype), bev_aug)[:, :, None]  # (B, N, 1, 4, 4)
         p_grid = p_cam @ m[..., :3, :3].transpose(-1, -2) + m[..., None, :3, 3]  # (B, N, D, h*w, 3)
         valid = torch.ones(p_grid.shape[:-1], dtype=torch.bool, device=p_grid.device)  # (B, N, D, h*w)
-        flat, bev, points, H, W = _bin_points(p_grid, valid, xbound, ybound, zbound)
+        flat, bev, points, H, W = _bin_points(p_grid, valid, xbound, ybound, zbound, binning)
     return LiftIndex(flat, bev, points, B, H, W)

@@ -8,7 +8,9 @@ then decoded by the same BEV decoder. Single scale (factor 16), as in the paper.
 ``frustum``: ``lss`` (the default of ``--model lss``) samples the rays at LSS's own pixels,
 ``linspace(0, fW - 1, w)`` by ``linspace(0, fH - 1, h)``, so the baseline is the published one;
 ``centres`` puts them through the feature-cell centres, the rays LAPTNet's LiDAR lift uses (the
-same-rays comparison).
+same-rays comparison). ``frames="lss"`` (an imported LSS model): the reader places the cameras by
+their calibration alone (:func:`laptnet_cli.frames.grid_from_cam`) and the lift bins points with
+LSS's truncating index (:data:`laptnet_cli.model.lift.BINNINGS`), so the model sees LSS's geometry.
 """
 
 from __future__ import annotations
@@ -52,12 +54,15 @@ class LSS(nn.Module):
         pool: str = "index_add",
         frustum: str = "lss",
         trunk_style: str = "torchvision",
+        frames: str = "laptnet",
     ):
         super().__init__()
         if frustum not in FRUSTUM_PIXELS:
             raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{frustum}'")
         self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
         self.frustum = frustum
+        # LSS's frames come with LSS's voxel index rule (truncation), as its released models were trained.
+        self.binning = "trunc" if frames == "lss" else "floor"
         self.depth_bins = tuple(depth_bins)
         self.D, self.C, self.pool = num_depth_bins(depth_bins), channels, pool
         self.encoder = CameraEncoder(encoder, self.D + channels, (FACTOR,), encoder_base_width, head_channels,
@@ -89,6 +94,7 @@ class LSS(nn.Module):
             self.depth_bins,
             bev_aug,
             self.frustum,
+            self.binning,
         )
         points = frustum.reshape(B * N * self.D * h * w, self.C)[lift.feature_index]  # (P, C)
         bev = splat(points, lift.bev_index, (B, lift.H, lift.W), self.pool)  # (B, C, H, W)
