@@ -180,9 +180,9 @@ def _lss_modules(seed: int = 0):
     return parts.eval(), D
 
 
-def _lss_geometry(D):
-    """gen_dx_bx and create_frustum as LSS computes them."""
-    rows = (TINY["xbound"], TINY["ybound"], TINY["zbound"])
+def _lss_geometry(D, xybound=None):
+    """gen_dx_bx and create_frustum as LSS computes them (``xybound``: another x and y bound)."""
+    rows = (xybound or TINY["xbound"], xybound or TINY["ybound"], TINY["zbound"])
     dx = torch.tensor([r[2] for r in rows])
     bx = torch.tensor([r[0] + r[2] / 2.0 for r in rows])
     nx = torch.LongTensor([int((r[1] - r[0]) / r[2]) for r in rows])
@@ -194,9 +194,9 @@ def _lss_geometry(D):
     return dx, bx, nx, torch.stack((xs, ys, ds), -1)
 
 
-def lss_state_dict(parts, D) -> dict:
+def lss_state_dict(parts, D, xybound=None) -> dict:
     """What LSS's train.py saves: model.state_dict() of LiftSplatShoot, by LSS's names."""
-    dx, bx, nx, frustum = _lss_geometry(D)
+    dx, bx, nx, frustum = _lss_geometry(D, xybound)
     state = {"dx": dx, "bx": bx, "nx": nx, "frustum": frustum}
     state.update({f"camencode.trunk.{k}": v for k, v in parts["trunk"].state_dict().items()})
     state.update({f"camencode.up1.conv.{k}": v for k, v in parts["up1"].state_dict().items()})
@@ -373,3 +373,24 @@ def test_the_write_rule_holds_for_the_checkpoint(imported, tmp_path, capsys):
     assert "--overwrite" in err
     main(["import-checkpoint", "lss", str(folder / "model.pt"), "--out", str(folder / "lss.pt"), "--overwrite",
           "--raster-rule", "exact", "--image-size", "400x225"])
+
+
+def test_eval_scores_an_imported_model_by_condition(imported, train_inputs, tmp_path):
+    """The pipeline end to end: an LSS file on the session grid, imported, scored by eval per condition;
+    the report's rows are those of an lss model (random weights: the IoUs say nothing)."""
+    parts, D, _ = imported
+    torch.save(lss_state_dict(parts, D, xybound=(-32.0, 32.0, 1.0)), tmp_path / "model.pt")
+    ckpt = tmp_path / "imported" / "lss.pt"  # eval's report may not go into the checkpoint's folder
+    main(["import-checkpoint", "lss", str(tmp_path / "model.pt"), "--out", str(ckpt), "--raster-rule", "exact",
+          "--image-size", "400x225"])
+    main(["eval", "--checkpoint", str(ckpt), "--dataroot", str(train_inputs["root"]), "--version",
+          "v1.0-synth", "--gt", str(train_inputs["gt"]), "--split", "all", "--condition", "all", "--condition",
+          "day", "--condition", "night", "--condition", "rain", "--workers", "0", "--report",
+          str(tmp_path / "eval.json")])
+    report = json.loads((tmp_path / "eval.json").read_text())
+    rows = {row["condition"]: row for row in report["rows"]}
+    assert set(rows) == {"all", "day", "night", "rain"}
+    assert all(row["model"] == "lss" and list(row["classes"]) == ["vehicle"] for row in rows.values())
+    assert rows["all"]["samples"] == 12 == rows["day"]["samples"] + rows["night"]["samples"]  # day: not night
+    assert rows["rain"]["samples"] == 4
+    assert rows["all"]["classes"]["vehicle"]["union"] > 0
