@@ -18,6 +18,7 @@ import torch
 
 from laptnet_cli.cli import main
 from stage_args import stage_args
+from train_by_hand import logits_of, run_start
 
 VERSION = "v1.0-synth"
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
@@ -178,24 +179,8 @@ def _ddp_by_hand(train_inputs, flags: dict, world: int):
     averaged, clipped to ``grad_clip`` and given to the optimiser."""
     import copy
 
-    from laptnet_cli.batches.augment import Augment
-    from laptnet_cli.batches.collate import to_device
-    from laptnet_cli.batches.forward import forward
-    from laptnet_cli.batches.inputs import open_inputs
-    from laptnet_cli.batches.order import EpochOrder, TrainBatches
-    from laptnet_cli.batches.reader import SampleReader
-    from laptnet_cli.model import build_model
-    from laptnet_cli.train.config import TrainConfig, model_config
-
-    cfg = TrainConfig(**flags)
-    inputs = open_inputs(train_inputs["root"], VERSION, train_inputs["gt"], train_inputs["depth"], cfg)
-    mcfg = model_config(cfg, inputs.gt.grid, len(cfg.classes))
-    order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, world)
-    reader = SampleReader.for_model(mcfg, inputs.dataset, inputs.gt.out, inputs.depth.out, cfg.classes,
-                                    inputs.preprocessing, inputs.gt.grid)
-    ranks = [TrainBatches(reader, inputs.train_tokens, order, 0, cfg.steps, Augment(), rank) for rank in range(world)]
-    torch.manual_seed(cfg.seed)
-    model = build_model(mcfg)
+    start = run_start(train_inputs, flags, world)
+    cfg, model = start.cfg, start.model
     params = list(model.parameters())
     # The loop's loss, clipping and (fused) Adam: their numerics are checked on their own in
     # tests/test_train_numerics.py; here what DDP adds is, and exactly.
@@ -207,8 +192,8 @@ def _ddp_by_hand(train_inputs, flags: dict, world: int):
         for step in range(cfg.steps):
             replicas = [copy.deepcopy(model).train() for _ in range(world)]
             for rank, replica in enumerate(replicas):
-                batch = to_device(ranks[rank][step], torch.device("cpu"), False)
-                loss_fn(forward(replica, batch, cfg.downsample), batch["target"]).backward()  # logits (1, n, H, W)
+                batch = start.ranks[rank][step]
+                loss_fn(logits_of(replica, batch, cfg.downsample), batch["target"]).backward()  # (1, n, H, W)
             for k, p in enumerate(params):  # DDP's all-reduce: each rank's gradient / world, summed
                 p.grad = sum(list(r.parameters())[k].grad / world for r in replicas)
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
