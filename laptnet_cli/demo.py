@@ -302,3 +302,182 @@ def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool,
             break
     # one picture per sample with both models' rows (the cameras and GT drawn once)
     draw_samples(data, VERSION, gt_dir, target, depth_dir, list(checkpoints.values()), picks)
+
+
+# --- the demo folder: its layout and its check (laptnet verify DIR) --------------------------------------
+class DemoFolder:
+    """The one place that names the parts of a ``laptnet demo --out DIR`` folder (the module docstring,
+    docs/demo.md), in stage order, and checks them: :meth:`parts` is what ``laptnet verify DIR`` prints."""
+
+    DATA, GT, DEPTH, RUNS = "data", "gt", "depth", "runs"
+    REPORT, CSV, VIZ = "report.json", "report.csv", "viz"
+    SETTINGS = "demo.json"
+    COMPLETE = ".laptnet-demo-complete"  # in DATA: the synthetic dataset was written whole
+    PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    @property
+    def data(self) -> Path:
+        return self.path / self.DATA
+
+    @property
+    def gt(self) -> Path:
+        return self.path / self.GT
+
+    @property
+    def depth(self) -> Path:
+        return self.path / self.DEPTH
+
+    @property
+    def runs(self) -> Path:
+        return self.path / self.RUNS
+
+    def run(self, model: str) -> Path:
+        """The training run folder of ``model``."""
+        return self.runs / model
+
+    @property
+    def report(self) -> Path:
+        return self.path / self.REPORT
+
+    @property
+    def csv(self) -> Path:
+        return self.path / self.CSV
+
+    @property
+    def viz(self) -> Path:
+        return self.path / self.VIZ
+
+    @property
+    def settings(self) -> Path:
+        return self.path / self.SETTINGS
+
+    def parts(self, check) -> list:
+        """``[(problems, summary)]``: each part the folder holds, checked by ``check(path)`` (verify's check of
+        that output: a folder or a report), then the folder's own closing entry. A part not there is one
+        problem (the demo stopped before that stage: run it again to finish), unless an earlier part is being
+        written now (the demo is running: later parts come after it)."""
+        from laptnet_cli.eval.report import csv_against_report
+        from laptnet_cli.shards import is_live
+
+        again = f"run laptnet demo --out {self.path} again to finish it"
+        parts, live = [], False
+
+        def add(part):
+            nonlocal live
+            parts.append(part)
+            live = live or any(is_live(line) for line in part[0])
+            return part
+
+        def missing(path: Path, stage: str):
+            if not live:
+                add(([f"{path}: missing (the demo stopped before {stage}; {again})"], ""))
+
+        settings = _read_json(self.settings)
+        if not isinstance(settings, dict):
+            add(([f"{self.settings}: missing or not JSON (the demo's seed and size)"], ""))
+        if self.data.is_dir():
+            add(self._data_problems(again))
+        else:
+            missing(self.data, "synth")
+        for folder, stage in ((self.gt, "gen-gt"), (self.depth, "precompute-depth")):
+            if folder.is_dir():
+                add(check(folder))
+            else:
+                missing(folder, stage)
+        runs = sorted(p for p in self.runs.iterdir() if p.is_dir()) if self.runs.is_dir() else []
+        for run in runs:
+            add(check(run))
+        if not runs:
+            missing(self.runs, "training")
+        report_part = add(check(self.report)) if self.report.is_file() else missing(self.report, "eval")
+        table_part = add(check(self.csv)) if self.csv.is_file() else missing(self.csv, "eval")  # None: missing
+        if report_part and table_part and not report_part[0] and not table_part[0]:
+            add((csv_against_report(self.csv, self.report), f"{self.csv}: the same counts as {self.REPORT}"))
+        if report_part and not report_part[0] and not live:
+            add(self._report_against_runs(runs))
+        if self.viz.is_dir():
+            add(self._picture_problems(again))
+        else:
+            missing(self.viz, "its pictures")
+        checked = sum(1 for _, summary in parts if summary)
+        size = f" ({settings.get('size')} size, seed {settings.get('seed')})" if isinstance(settings, dict) else ""
+        parts.append(([], f"{self.path}: laptnet demo folder{size}, {checked} check(s) of its parts, all whole"))
+        return parts
+
+    def _data_problems(self, again: str) -> tuple[list, str]:
+        """The synthetic dataset: finished (its stamp) and its tables there; files are not re-read one by one."""
+        data = self.data
+        if not (data / self.COMPLETE).is_file():
+            return [f"{data}: the synthetic dataset is unfinished (no {self.COMPLETE} stamp; {again})"], ""
+        versions = [p for p in sorted(data.iterdir()) if p.is_dir() and (p / "scene.json").is_file()]
+        if not versions:
+            return [f"{data}: no table folder (a folder with scene.json) in the synthetic dataset"], ""
+        problems, counts = [], {}
+        for table in ("scene", "sample", "sample_data"):
+            where = versions[0] / f"{table}.json"
+            rows = _read_json(where)
+            if not isinstance(rows, list):
+                problems.append(f"{where}: missing or not a JSON list")
+            else:
+                counts[table] = len(rows)
+        summary = (f"{data}: synthetic dataset {versions[0].name}, {counts.get('scene')} scenes, "
+                   f"{counts.get('sample')} samples (tables read; images and LiDAR files not re-read)")
+        return problems, summary
+
+    def _report_against_runs(self, runs: list) -> tuple[list, str]:
+        """Each row's checkpoint is a run's best.pt there, of the step the row says (a report made from
+        the current checkpoints, as the demo keeps it)."""
+        from laptnet_cli.checkpoint import load_checkpoint
+        from laptnet_cli.eval.report import read_report
+        from laptnet_cli.run_folder import RunFolder
+
+        report = self.report
+        data = read_report(report)  # checked whole by the caller
+        steps = {}
+        for run in runs:
+            best = RunFolder(run).best
+            try:
+                steps[best] = int(load_checkpoint(best, check_weights=False)["step"])
+            except (LaptnetError, TypeError, ValueError, KeyError):
+                continue
+        problems = []
+        for k, row in enumerate(data["rows"]):
+            path = Path(row["checkpoint"])
+            # by path, else by runs/<model>/best.pt: a demo folder copied elsewhere keeps its reports
+            match = next((p for p in steps if p.resolve() == path.resolve()), None) or next(
+                (p for p in steps if p.parts[-3:] == path.parts[-3:]), None)
+            if match is None:
+                where = self.runs if runs else self.RUNS
+                problems.append(f"{report}: rows[{k}] is of {path}, not a best.pt of {where}")
+            elif isinstance(row.get("step"), int) and row["step"] != steps[match]:
+                problems.append(f"{report}: rows[{k}] is of step {row['step']} of {match}, which is now at step "
+                                f"{steps[match]} (stale: run laptnet demo again to re-evaluate)")
+        return problems, f"{report}: its rows are of the runs' current best.pt"
+
+    def _picture_problems(self, again: str) -> tuple[list, str]:
+        viz = self.viz
+        pictures = sorted(viz.glob("*.png"))
+        if not pictures:
+            return [f"{viz}: no picture (*.png) ({again})"], ""
+        problems = []
+        for path in pictures:
+            try:
+                with open(path, "rb") as f:
+                    head = f.read(len(self.PNG_SIGNATURE))
+            except OSError as exc:
+                problems.append(f"{path}: cannot read ({exc.strerror or exc})")
+                continue
+            if head != self.PNG_SIGNATURE or path.stat().st_size < 64:
+                problems.append(f"{path}: not a whole PNG file")
+        return problems, f"{viz}: {len(pictures)} PNG picture(s)"
+
+
+def _read_json(path: Path):
+    """A JSON file's value, or None when it cannot be read or parsed (the check says what is missing)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None

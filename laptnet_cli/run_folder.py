@@ -114,23 +114,33 @@ class RunFolder:
         return any(p.exists() for p in (self.config, self.last, self.metrics))
 
     def metrics_lines(self, tolerate_torn_last: bool = True, warn: Callable[[str], None] | None = None) -> list:
-        """The lines of RUN/metrics.jsonl; LaptnetError when it is missing or a line is not JSON,
-        except (``tolerate_torn_last``) a torn last line, which a run killed mid-write leaves
-        (--resume drops it too): it is left out, and said to ``warn``."""
+        """The lines of RUN/metrics.jsonl (:func:`step_lines`); LaptnetError when it is missing or a line is
+        not a JSON line of a step, except (``tolerate_torn_last``) a torn last line, which a run killed
+        mid-write leaves (--resume drops it too): it is left out, and said to ``warn``."""
         path = self.metrics
         if not path.exists():
             raise LaptnetError(f"{path}: missing; is {self.path} a training run folder?")
-        texts = [(n, text) for n, text in enumerate(path.read_text().splitlines(), 1) if text.strip()]
-        lines = []
-        for k, (n, text) in enumerate(texts):
-            try:
-                lines.append(json.loads(text))
-            except json.JSONDecodeError as exc:
-                if k < len(texts) - 1 or not tolerate_torn_last:
-                    raise LaptnetError(f"{path}: malformed line {n} ({exc.msg})") from None
-                if warn is not None:
-                    warn(f"{path}: skipped its torn last line {n} (a run killed mid-write?)")
+        lines, bad = step_lines(path)
+        for n, reason, last in bad:
+            if not (last and tolerate_torn_last and reason == NOT_JSON):
+                raise LaptnetError(f"{path}: malformed line {n} ({reason})")
+            if warn is not None:
+                warn(f"{path}: skipped its torn last line {n} (a run killed mid-write?)")
         return lines
+
+    def progress(self) -> str:
+        """``training run, step 120 of 500 in metrics.jsonl so far``: what a run being written has logged (its
+        lines read leniently: a torn line is the writer's, not a fault)."""
+        steps = [line["step"] for line in step_lines(self.metrics)[0]] if self.metrics.exists() else []
+        try:
+            info = json.loads(self.config.read_text())
+        except (OSError, ValueError, UnicodeDecodeError):
+            info = None
+        total = info.get("total_steps") if isinstance(info, dict) else None
+        if not steps:
+            return "training run, no metrics line yet"
+        return f"training run, step {max(steps)}" + (f" of {total}" if isinstance(total, int) else "") + \
+            " in metrics.jsonl so far"
 
     # --- writing (train, under the lock) ----------------------------------------------------------
     def acquire_lock(self):
@@ -320,22 +330,37 @@ def against_config(path: Path, ckpt: dict, info: dict) -> list:
     return problems
 
 
-def read_step_lines(path: Path, problems: list) -> list:
-    """The JSON lines of metrics.jsonl or skipped.jsonl that carry an integer ``step``; a line
-    that is not JSON or has none is a problem (one each)."""
-    lines = []
-    for n, text in enumerate(path.read_text(errors="replace").splitlines(), start=1):
-        if not text.strip():
-            continue
+#: The reason :func:`step_lines` gives for a line that is not JSON (one a kill cut off, if it is the last).
+NOT_JSON = "not JSON"
+
+
+def step_lines(path: Path) -> tuple[list, list]:
+    """The one reader of a run's JSON-lines files (metrics.jsonl, skipped.jsonl): ``(lines, bad)``, the lines
+    that are JSON objects with an integer ``step`` in file order, and ``(line number, reason, is the last
+    line)`` of every other non-blank line (reason :data:`NOT_JSON` or ``no integer 'step'``). Each caller
+    decides what a bad line means: a fault (verify), an error (viz), a line to drop (resume)."""
+    texts = [(n, text) for n, text in enumerate(Path(path).read_text(errors="replace").splitlines(), start=1)
+             if text.strip()]
+    lines, bad = [], []
+    for k, (n, text) in enumerate(texts):
         try:
             line = json.loads(text)
         except ValueError:
-            problems.append(f"{path}: line {n} is not JSON (cut off by a kill? --resume drops it)")
+            bad.append((n, NOT_JSON, k == len(texts) - 1))
             continue
         if not isinstance(line, dict) or not isinstance(line.get("step"), int):
-            problems.append(f"{path}: line {n} has no integer 'step'")
+            bad.append((n, "no integer 'step'", k == len(texts) - 1))
             continue
         lines.append(line)
+    return lines, bad
+
+
+def read_step_lines(path: Path, problems: list) -> list:
+    """:func:`step_lines`' lines; each bad line is a problem appended to ``problems`` (laptnet verify)."""
+    lines, bad = step_lines(path)
+    for n, reason, _ in bad:
+        problems.append(f"{path}: line {n} is not JSON (cut off by a kill? --resume drops it)" if reason == NOT_JSON
+                        else f"{path}: line {n} has no integer 'step'")
     return lines
 
 
@@ -344,14 +369,7 @@ def _truncate_lines(path: Path, step: int, restore: dict | None = None) -> None:
     torn last line; ``restore``: the checkpoint's own line, put back when the kill came before it."""
     if not path.exists() and restore is None:
         return
-    kept = []
-    for text in path.read_text().splitlines() if path.exists() else []:
-        try:
-            line = json.loads(text)
-        except ValueError:
-            continue  # cut off mid-write
-        if isinstance(line, dict) and isinstance(line.get("step"), int) and line["step"] <= step:
-            kept.append(line)
+    kept = [line for line in step_lines(path)[0] if line["step"] <= step] if path.exists() else []  # torn: dropped
     if restore is not None and not any(line["step"] == step for line in kept):
         kept.append(restore)
     from laptnet_cli.shards import atomic_write_bytes

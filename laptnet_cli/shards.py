@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import STATE_DIR
 
 MANIFEST = "manifest.json"
-STATE_DIR = ".laptnet"
 
 
 def sha256_file(path) -> str:
@@ -73,8 +73,10 @@ def pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
+    except PermissionError:  # another user's process: alive
         return True
+    except OSError:
+        return False
     return True
 
 
@@ -826,3 +828,104 @@ class ShardedReader:
         if len(set(seen)) != len(seen):
             problems.append(f"{where}: some samples appear in more than one row")
         return problems
+
+
+# --- live writers (laptnet verify) ---------------------------------------------------------------------
+#: What the line of an output in progress says after its path (:func:`being_written`).
+LIVE_MARK = ": being written by pid"
+
+
+def live_writers(folder) -> list:
+    """The pids of the live processes holding a lock of ``folder`` (``.laptnet/lock``, and in a job
+    array ``.laptnet/lock-job-I-of-N``, :class:`OutputLock`), from the pid each exclusive lock file holds.
+    A lock counts as held when the kernel lists it (``/proc/locks``); where that table cannot be read, when
+    the pid it names is alive. A lock file left by a process that ended (it is never deleted) names no
+    writer."""
+    state = Path(folder) / STATE_DIR
+    try:
+        locks = sorted(p for p in state.iterdir() if p.name.startswith("lock") and p.is_file())
+    except OSError:
+        return []
+    if not locks:
+        return []
+    table = _kernel_locks()
+    pids = []
+    for lock in locks:
+        try:
+            inode = lock.stat().st_ino
+            text = lock.read_text(errors="replace").strip()
+        except OSError:
+            continue
+        written = int(text) if text.isdigit() else None
+        if table is not None:
+            holders = table.get(inode, [])
+            if not holders:
+                continue
+            pid = written if written in holders else holders[0]
+        else:
+            if written is None or not pid_alive(written):
+                continue
+            pid = written
+        if pid not in pids:
+            pids.append(pid)
+    return pids
+
+
+def _kernel_locks() -> dict | None:
+    """``{inode: [pid, ...]}`` of the FLOCK locks the kernel lists (Linux ``/proc/locks``); None when
+    that table cannot be read (another system)."""
+    try:
+        text = Path("/proc/locks").read_text()
+    except OSError:
+        return None
+    table = {}
+    for line in text.splitlines():
+        fields = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 27157 fe:00:2146321 0 EOF" ("->" marks a waiter: not a holder)
+        if len(fields) < 6 or fields[1] != "FLOCK" or "->" in fields[:2]:
+            continue
+        try:
+            pid, inode = int(fields[4]), int(fields[5].rsplit(":", 1)[1])
+        except (ValueError, IndexError):
+            continue
+        table.setdefault(inode, []).append(pid)
+    return table
+
+
+def being_written(out, pids: list, progress: str) -> str:
+    """The one line ``laptnet verify`` says of an output that live ``pids`` are writing (not a fault)."""
+    who = ", ".join(str(p) for p in pids)
+    return (f"{out}{LIVE_MARK}{'s' if len(pids) > 1 else ''} {who} ({progress}); not checked: run laptnet "
+            "verify again when it has ended")
+
+
+def is_live(line: str) -> bool:
+    """A line of :func:`being_written` (a part in progress, not a fault)."""
+    return LIVE_MARK in line
+
+
+def shard_progress(out) -> str:
+    """What a sharded run in progress has done so far, from its state folder: its format, shards recorded."""
+    state = Path(out) / STATE_DIR
+    try:
+        header = json.loads((state / "header.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        header = None
+    fmt = header.get("format") if isinstance(header, dict) else None
+    done = len(list(state.glob("part-*.json")))
+    return f"{fmt or 'sharded output'}, {done} shard(s) recorded done so far"
+
+
+def is_unfinished(out) -> bool:
+    """A sharded folder that a run began (its state header) and did not finish (no manifest)."""
+    out = Path(out)
+    return (out / STATE_DIR / "header.json").exists() and not (out / MANIFEST).exists()
+
+
+def unfinished_problems(out) -> list:
+    """The one problem of an unfinished sharded folder: its manifest is missing, and how far it got."""
+    out = Path(out)
+    records = sorted((out / STATE_DIR).glob("part-*.json"))
+    shards = sorted(out.glob("part-*"))
+    return [f"{out / MANIFEST}: missing; the folder is unfinished ({len(records)} shard(s) recorded done, "
+            f"{len(shards)} shard file(s)); run the same command again to finish it"]

@@ -12,7 +12,8 @@ import textwrap
 
 import pytest
 
-from laptnet_cli.verify import live_writers, verify_output
+from laptnet_cli.shards import live_writers
+from laptnet_cli.verify import verify_output
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="flock locks")
 

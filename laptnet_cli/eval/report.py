@@ -1,16 +1,23 @@
-"""The eval report (spec §7): rows of intersections and unions, as JSON, CSV and a table."""
+"""The eval report (spec §7): rows of intersections and unions, as JSON, CSV and a table; the one reader of
+the JSON report and the checks of both files (laptnet verify)."""
 
 from __future__ import annotations
 
 import csv
+import io
+import math
 from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import CSV_HEADER, CSV_KIND, REPORT_KIND
 from laptnet_cli.regions import band_name
 
-FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
+FORMAT, FORMAT_VERSION = REPORT_KIND, 1  # spec §7's "format" of the JSON report, and the version this tool writes
+#: How far a stored IoU may be from intersection / union (:func:`verify_report`, :func:`verify_csv`): JSON
+#: keeps a float exactly (a rounding slack only), the CSV six decimals.
+JSON_TOLERANCE, CSV_TOLERANCE = 1e-9, 5.1e-7
 
 
 def classes_json(classes, counts, row: int, region: int, sweep=None) -> dict:
@@ -83,7 +90,7 @@ def build_report(split: str, header: dict, bands, rows: list, all_positive: dict
     from laptnet_cli import __version__
     from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
-    result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
+    result = {"format": FORMAT, "format_version": FORMAT_VERSION, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
     if thresholds:
         result["thresholds"] = [float(t) for t in thresholds]
@@ -260,3 +267,253 @@ def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
         if not hit:
             console.print(f"warning: --condition {condition} matches no scene of {where}; its rows have 0 "
                           "samples and empty IoUs", markup=False, highlight=False, soft_wrap=True)
+
+
+# --- reading and checking a report (laptnet verify, the demo) -----------------------------------------
+def _is_count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _class_problems(where: str, classes, tolerance: float = JSON_TOLERANCE) -> list:
+    """One ``{class: {"intersection", "union", "iou"}}`` block (spec §7): counts, and iou = I / U
+    (null when U is 0)."""
+    if not isinstance(classes, dict) or not classes:
+        return [f"{where}: 'classes' must be a non-empty object of class -> counts"]
+    problems = []
+    for name, v in classes.items():
+        at = f"{where}, class '{name}'"
+        if not isinstance(v, dict):
+            problems.append(f"{at}: not an object of intersection, union, iou")
+            continue
+        inter, union, iou = v.get("intersection"), v.get("union"), v.get("iou", "missing")
+        if not _is_count(inter) or not _is_count(union):
+            problems.append(f"{at}: intersection and union must be integers >= 0 (got {inter!r}, {union!r})")
+            continue
+        if inter > union:
+            problems.append(f"{at}: intersection {inter} exceeds union {union}")
+        if union == 0:
+            if iou is not None:
+                problems.append(f"{at}: iou {iou!r} where union is 0 (must be null)")
+        elif not _is_number(iou):
+            problems.append(f"{at}: iou {iou!r} is not a number (intersection {inter}, union {union})")
+        elif abs(iou - inter / union) > tolerance:
+            problems.append(f"{at}: iou {iou} is not intersection / union = {inter}/{union} = {inter / union:.6f}")
+    return problems
+
+
+def _row_problems(where: str, row, bands, top: str) -> list:
+    problems = []
+    for key in ("checkpoint", "model", "condition"):
+        if not isinstance(row.get(key), str):
+            problems.append(f"{where}: '{key}' must be a string (got {row.get(key)!r})")
+    for key in ("scenes", "samples"):
+        if not _is_count(row.get(key)):
+            problems.append(f"{where}: '{key}' must be an integer >= 0 (got {row.get(key)!r})")
+    classes = row.get("classes")
+    found = _class_problems(where, classes)
+    problems += found
+    if found:
+        return problems
+    if row.get("samples") == 0 and any(v["union"] for v in classes.values()):
+        problems.append(f"{where}: 0 samples but a non-zero union")
+    if "mean_iou" in row:
+        ious = [v["iou"] for v in classes.values() if v["iou"] is not None]
+        expected = sum(ious) / len(ious) if ious else None
+        got = row["mean_iou"]
+        if expected is None and got is not None or expected is not None and (
+                not _is_number(got) or abs(got - expected) > JSON_TOLERANCE):
+            problems.append(f"{where}: mean_iou {got!r} is not the mean of its class IoUs ({expected!r})")
+    row_bands = row.get("bands")
+    if bands and row_bands is None:
+        problems.append(f"{where}: no 'bands' although the report's distance_bands are {bands}")
+    if row_bands is None:
+        return problems
+    if not isinstance(row_bands, dict):
+        return problems + [f"{where}: 'bands' must be an object of band -> classes"]
+    if bands is not None and list(row_bands) != list(bands):
+        problems.append(f"{where}: bands {list(row_bands)} differ from the report's distance_bands {bands} ({top})")
+    sums = {name: [0, 0] for name in classes}
+    for band, band_classes in row_bands.items():
+        at = f"{where}, band '{band}'"
+        found = _class_problems(at, band_classes)
+        problems += found
+        if found:
+            continue
+        if set(band_classes) != set(classes):
+            problems.append(f"{at}: classes {sorted(band_classes)} differ from the row's {sorted(classes)}")
+            continue
+        for name, v in band_classes.items():
+            sums[name][0] += v["intersection"]
+            sums[name][1] += v["union"]
+    for name, (inter, union) in sums.items():  # bands are disjoint parts of the grid
+        if inter > classes[name]["intersection"] or union > classes[name]["union"]:
+            problems.append(f"{where}, class '{name}': its bands sum to more than the whole grid (intersection "
+                            f"{inter} > {classes[name]['intersection']} or union {union} > {classes[name]['union']})")
+    return problems
+
+
+def report_problems(report, where) -> list:
+    """Every problem of an eval report's JSON (spec §7), one line each starting with ``where``."""
+    if not isinstance(report, dict):
+        return [f"{where}: not a JSON object (an eval report is one)"]
+    if report.get("format") != FORMAT:
+        return [f"{where}: not a laptnet eval report (format {report.get('format')!r}, expected '{FORMAT}')"]
+    problems = []
+    if report.get("format_version") != FORMAT_VERSION:
+        problems.append(f"{where}: format_version {report.get('format_version')!r}, expected {FORMAT_VERSION}")
+    for key in ("tool_version", "split"):
+        if not isinstance(report.get(key), str):
+            problems.append(f"{where}: '{key}' must be a string (got {report.get(key)!r})")
+    bands = report.get("distance_bands")
+    if bands is not None and not (isinstance(bands, list) and all(isinstance(b, str) for b in bands)):
+        problems.append(f"{where}: 'distance_bands' must be a list of band names (got {bands!r})")
+        bands = None
+    rows = report.get("rows")
+    if not isinstance(rows, list) or not rows:
+        return problems + [f"{where}: 'rows' must be a non-empty list (got {type(rows).__name__})"]
+    seen = set()
+    for k, row in enumerate(rows):
+        at = f"{where}: rows[{k}]"
+        if not isinstance(row, dict):
+            problems.append(f"{at}: not an object")
+            continue
+        at += f" ({row.get('checkpoint')}, {row.get('condition')})"
+        problems += _row_problems(at, row, bands, "distance_bands")
+        key = (row.get("checkpoint"), row.get("condition"))
+        if key in seen:
+            problems.append(f"{at}: a second row of the same checkpoint and condition")
+        seen.add(key)
+    positive = report.get("all_positive_iou")
+    if positive is not None:
+        if not isinstance(positive, dict):
+            problems.append(f"{where}: 'all_positive_iou' must be an object of condition -> class -> IoU")
+        else:
+            for condition, per_class in positive.items():
+                values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
+                for name, v in values:
+                    if v is not None and not (_is_number(v) and 0 <= v <= 1):
+                        problems.append(f"{where}: all_positive_iou '{condition}', class '{name}': {v!r} is not "
+                                        "a fraction in [0, 1] or null")
+    skipped = report.get("skipped")
+    if skipped is not None and not isinstance(skipped, list):
+        problems.append(f"{where}: 'skipped' must be a list")
+    return problems
+
+
+def read_report(path) -> dict:
+    """The JSON of an eval report file, read here for every reader (verify, the demo); a one-line LaptnetError
+    naming the file when it cannot be read or is not JSON. What it holds is :func:`report_problems`' to check."""
+    import json
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    except ValueError as exc:
+        raise LaptnetError(f"{path}: not valid JSON ({exc}); cut off or not an eval report") from None
+
+
+def verify_report(path: Path) -> tuple[list, str]:
+    """``laptnet verify`` of an eval report (``--report``, spec §7): its keys, and every IoU against its
+    intersection and union; ``(problems, summary)``."""
+    try:
+        report = read_report(path)
+    except LaptnetError as exc:
+        return [str(exc)], ""
+    problems = report_problems(report, path)
+    if problems:
+        return problems, ""
+    rows = report["rows"]
+    ckpts = list(dict.fromkeys(r["checkpoint"] for r in rows))
+    conditions = list(dict.fromkeys(r["condition"] for r in rows))
+    bands = report.get("distance_bands") or []
+    skipped = report.get("skipped") or []
+    summary = (f"{path}: laptnet-eval report of split '{report['split']}', {len(rows)} row(s) ({len(ckpts)} "
+               f"checkpoint(s) x {', '.join(conditions)})" + (f", {len(bands)} range band(s)" if bands else "")
+               + (f", {len(skipped)} skipped sample(s)" if skipped else "")
+               + "; every IoU is its intersection / union")
+    return problems, summary
+
+
+def verify_csv(path: Path) -> tuple[list, str]:
+    """``laptnet verify`` of an eval CSV (``--csv``): its header, and every line's IoU against its intersection
+    and union; ``(problems, summary)``."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
+    lines = list(csv.reader(io.StringIO(text)))
+    header = CSV_HEADER.split(",")
+    if not lines or lines[0] != header:
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}')"], ""
+    problems, seen = [], set()
+    for n, fields in enumerate(lines[1:], start=2):
+        if not fields:
+            continue
+        at = f"{path}: line {n}"
+        if len(fields) != len(header):
+            problems.append(f"{at}: {len(fields)} fields, expected {len(header)}")
+            continue
+        rec = dict(zip(header, fields, strict=True))
+        try:
+            counts = {k: int(rec[k]) for k in ("scenes", "samples", "intersection", "union")}
+            if min(counts.values()) < 0:
+                raise ValueError
+        except ValueError:
+            problems.append(f"{at}: scenes, samples, intersection and union must be integers >= 0")
+            continue
+        inter, union = counts["intersection"], counts["union"]
+        if inter > union:
+            problems.append(f"{at}: intersection {inter} exceeds union {union}")
+        if union == 0:
+            if rec["iou"] != "":
+                problems.append(f"{at}: iou '{rec['iou']}' where union is 0 (must be empty)")
+        else:
+            try:
+                iou = float(rec["iou"])
+            except ValueError:
+                iou = math.nan
+            if not abs(iou - inter / union) <= CSV_TOLERANCE:
+                problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
+                                f"{inter / union:.6f}")
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"])
+        if key in seen:
+            problems.append(f"{at}: a second line of checkpoint {key[0]}, condition {key[1]}, band {key[2]}, "
+                            f"class {key[3]}")
+        seen.add(key)
+    if len(seen) == 0 and not problems:
+        problems.append(f"{path}: no line after the header")
+    summary = f"{path}: laptnet eval CSV, {len(seen)} line(s); every IoU is its intersection / union"
+    return problems, summary
+
+
+def csv_against_report(csv_path: Path, report_path: Path) -> list:
+    """The CSV's lines carry the same counts as the report's rows (the demo writes both from one result)."""
+    try:
+        report = read_report(report_path)
+    except LaptnetError:
+        return []
+    if not isinstance(report, dict) or not isinstance(report.get("rows"), list):
+        return []
+    expected = {}
+    for row in report["rows"]:
+        groups = [("all", row.get("classes") or {})] + list((row.get("bands") or {}).items())
+        for band, classes in groups:
+            for name, v in classes.items():
+                expected[(str(row.get("checkpoint")), str(row.get("condition")), band, name)] = (
+                    str(v.get("intersection")), str(v.get("union")))
+    got = {}
+    for rec in csv.DictReader(io.StringIO(csv_path.read_text())):
+        got[(rec["checkpoint"], rec["condition"], rec["band"], rec["class"])] = (rec["intersection"], rec["union"])
+    problems = []
+    for key in sorted(set(expected) | set(got)):
+        if expected.get(key) != got.get(key):
+            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}: "
+                            f"{'intersection, union ' + ', '.join(got[key]) if key in got else 'no line'} where "
+                            f"{report_path.name} has {', '.join(expected[key]) if key in expected else 'no row'}")
+    return problems
