@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from laptnet_cli.cli import main
-from laptnet_cli.eval.thresholds import ThresholdCounts, parse_thresholds, probability_levels
+from laptnet_cli.eval.thresholds import ThresholdCounts, _levels_torch, parse_thresholds, probability_levels
 from stage_args import stage_args
 
 
@@ -51,6 +51,9 @@ def test_q_equals_the_rounded_sigmoid_and_q_128_is_logit_above_0():
         assert got.dtype == np.uint8
     assert np.array_equal(probability_levels(x).astype(np.int64), want)
     assert np.array_equal(probability_levels(torch.from_numpy(x)).numpy().astype(np.int64), want)
+    assert np.array_equal(_levels_torch(torch.from_numpy(x)).numpy().astype(np.int64), want)  # the CUDA route
+    if torch.cuda.is_available():
+        assert np.array_equal(probability_levels(torch.from_numpy(x).cuda()).cpu().numpy().astype(np.int64), want)
     assert np.array_equal(probability_levels(x) >= 128, x > 0)
     assert set(np.unique(want)) == set(range(256))
     # the naive float32 route (sigmoid, then round) gives 128 at small negative logits: logit > 0 lost

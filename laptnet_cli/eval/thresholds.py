@@ -3,10 +3,10 @@
 A cell's probability level is q = floor(255 p + 0.5), p = sigmoid(logit), an integer 0..255 (what
 ``--save-predictions --probabilities`` stores); at threshold t a cell is positive iff q >= floor(255 t + 0.5).
 q is computed from the logit without rounding p: q >= k iff logit >= log((k - 0.5) / (255.5 - k)), so q is the
-number of those 255 boundaries the logit reaches (one bucketize), exact up to float64's rounding of the
-boundaries, which no float32 or bf16 logit lies that close to. One exception, so that q >= 128 iff logit > 0
-(the default decision, which q alone could not otherwise reproduce): a logit of exactly 0 (p = 0.5, which
-rounds to 128) is stored as 127.
+number of those 255 boundaries the logit reaches (a float64 sigmoid, then the two boundaries beside its level
+compared), exact up to float64's rounding of the boundaries, which no float32 or bf16 logit lies that close
+to. One exception, so that q >= 128 iff logit > 0 (the default decision, which q alone could not otherwise
+reproduce): a logit of exactly 0 (p = 0.5, which rounds to 128) is stored as 127.
 
 :class:`ThresholdCounts` keeps, per (row, region, class), a histogram of q over all cells and over the
 label-positive cells; every threshold's intersection and union follow from cumulative sums of the two, so
@@ -36,6 +36,8 @@ def _boundaries() -> np.ndarray:
 
 
 BOUNDARIES = _boundaries()
+#: L_k for k = 0..256: -inf, the 255 boundaries, +inf (q = k iff L_k <= logit < L_(k+1), logit 0 aside).
+EXTENDED = np.concatenate([[-np.inf], BOUNDARIES, [np.inf]])
 
 
 def parse_thresholds(text, option: str = "--thresholds") -> list:
@@ -86,17 +88,33 @@ def threshold_level(t: float) -> int:
 
 
 def probability_levels(logits):
-    """uint8 q of ``logits`` (torch, any device and float dtype, or numpy): see the module docstring."""
-    if type(logits).__module__.startswith("torch"):
-        import torch
+    """uint8 q of ``logits`` (torch, any device and float dtype, or numpy): see the module docstring.
 
-        x = logits.detach().to(torch.float64).contiguous()
-        bounds = torch.from_numpy(BOUNDARIES).to(x.device)
-        q = torch.bucketize(x, bounds, right=True) - (x == 0).to(torch.int64)  # boundaries <= x; logit 0 -> 127
-        return q.to(torch.uint8)
+    q0 = floor(255 sigmoid(x) + 0.5) in float64 is off by at most one level, and only within float64 rounding
+    of a boundary; comparing x with the boundaries beside q0 (two lookups) makes it exact: L_q <= x < L_(q+1).
+    (A binary search over the 255 boundaries gives the same q at 8x the time.)"""
+    if type(logits).__module__.startswith("torch"):
+        if logits.device.type == "cpu":  # numpy's float64 passes are twice as fast here (measured)
+            import torch
+
+            return torch.from_numpy(probability_levels(logits.detach().float().numpy()))
+        return _levels_torch(logits)
     x = np.asarray(logits, dtype=np.float64)
-    q = np.searchsorted(BOUNDARIES, x, side="right") - (x == 0)
+    with np.errstate(over="ignore"):
+        q0 = np.clip(np.floor(255 / (1 + np.exp(-x)) + 0.5), 0, LEVELS - 1).astype(np.int64)
+    q = q0 + (x >= EXTENDED[q0 + 1]) - (x < EXTENDED[q0]) - (x == 0)
     return q.astype(np.uint8)
+
+
+def _levels_torch(logits):
+    """:func:`probability_levels` on the logits' own device (CUDA: no copy to the host)."""
+    import torch
+
+    x = logits.detach().to(torch.float64)
+    bounds = torch.from_numpy(EXTENDED).to(x.device)
+    q0 = torch.floor(255 * torch.sigmoid(x) + 0.5).to(torch.int64).clamp_(0, LEVELS - 1)
+    q = q0 + (x >= torch.take(bounds, q0 + 1)).to(torch.int64) - (x < torch.take(bounds, q0)).to(torch.int64)
+    return (q - (x == 0).to(torch.int64)).to(torch.uint8)  # logit 0 -> 127 (q >= 128 iff logit > 0)
 
 
 class ThresholdCounts:
