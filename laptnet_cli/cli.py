@@ -304,6 +304,15 @@ def train(
     frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
         help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
         "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
+    frames: str | None = typer.Option(None, "--frames", rich_help_panel=MODEL_PANEL, metavar="[laptnet|lss]",
+        help="lss only: how cameras are placed in the grid: laptnet (spec §6: the camera-time ego pose, the grid's "
+        "heading-only frame) or lss (the calibrated sensor alone, Lift-Splat-Shoot's; an imported LSS model "
+        "has it, docs/import.md). Default laptnet."),
+    trunk_style: str | None = typer.Option(None, "--trunk-style", rich_help_panel=MODEL_PANEL,
+        metavar="[torchvision|lss]",
+        help="efficientnet-b0 only: the trunk's numerics and weight names: torchvision (its EfficientNet-B0) or lss "
+        "(efficientnet-pytorch's, as Lift-Splat-Shoot runs it: static TF padding, BN eps 1e-3). "
+        "Default torchvision."),
     fusion: str | None = typer.Option(None, "--fusion", rich_help_panel=MODEL_PANEL, metavar="[add|concat]",
         help="laptnet-pp only: how the camera and pillar BEV maps join: add (the authors') or concat (doubles the "
         "decoder's input channels). Default add."),
@@ -441,7 +450,8 @@ def train(
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
-        pretrained_partial=pretrained_partial or None, frustum=frustum, fusion=fusion, nsweeps=nsweeps,
+        pretrained_partial=pretrained_partial or None, frustum=frustum, frames=frames, trunk_style=trunk_style,
+        fusion=fusion, nsweeps=nsweeps,
         min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
         image_cache=image_cache,
     )
@@ -619,6 +629,40 @@ def verify(
 
     if not print_verification(out, Console(stderr=False, highlight=False)):
         raise typer.Exit(1)
+
+
+# --- import-checkpoint ----------------------------------------------------------------------
+@app.command("import-checkpoint")
+def import_checkpoint(
+    source: str = typer.Argument(..., metavar="SOURCE", help="Whose file it is: lss (a state dict saved by "
+                                 "Lift-Splat-Shoot's train.py)."),
+    file: Path = typer.Argument(..., metavar="FILE", help="The state dict (torch.save(model.state_dict())), read "
+                                "with weights_only=True: no code in it runs."),
+    out: Path = typer.Option(..., "--out", metavar="CKPT", help="The checkpoint file to write (spec section 7): "
+                             "eval, viz and verify read it."),
+    classes: list[str] | None = typer.Option(None, "--classes", help="The classes the model predicts, in its "
+        "output order (repeatable or comma-separated). Default: vehicle (LSS's released model)."),
+    image_size: str = typer.Option("1600x900", "--image-size", help="The camera image size the model was trained "
+        "on, WIDTHxHEIGHT: its preprocessing is the LSS evaluation crop of it to the file's final_dim."),
+    raster_rule: str = typer.Option("field", "--raster-rule", help="The labels the model was trained on: field "
+        "(LSS's get_binimg, gen-gt --raster-rule field) or exact (spec section 2); eval scores it against GT of "
+        "that rule."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out when it is a laptnet checkpoint "
+                                   "(never another file)."),
+):
+    """Turn a Lift-Splat-Shoot state dict into a laptnet lss checkpoint, with LSS's trunk numerics and
+    frames (docs/import.md)."""
+    from rich.console import Console
+
+    from laptnet_cli.imports.stage import import_checkpoint as run
+
+    names = ["vehicle"] if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
+    done = run(source, file, out, names, _parse_image_size(image_size), raster_rule, overwrite)
+    m = done["model_config"]
+    Console(stderr=True, highlight=False).print(
+        f"{done['out']}: lss, trunk style lss, frames lss; grid x {m['xbound']} y {m['ybound']} z {m['zbound']}, "
+        f"depth bins {m['depth_bins']}, final_dim {list(done['preprocessing'].final_dim)}, C={m['channels']}; "
+        f"{done['weights']} tensors, {len(done['unused'])} unused (LSS's classifier head)", soft_wrap=True)
 
 
 # --- demo -----------------------------------------------------------------------------------

@@ -30,7 +30,7 @@ from laptnet_cli.depth.format import FORMAT as DEPTH_FORMAT
 from laptnet_cli.depth.format import DepthMaps
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.report import verify_csv, verify_report
-from laptnet_cli.gt.format import GT_FORMAT, PRED_FORMAT, GroundTruth
+from laptnet_cli.gt.format import GT_FORMAT, PACKING, PRED_FORMAT, GroundTruth
 from laptnet_cli.outputs import CSV_KIND, REPORT_KIND, file_kind, folder_kind
 from laptnet_cli.shards import (
     MANIFEST,
@@ -160,8 +160,9 @@ def _verify_sharded(out: Path) -> tuple[list, str]:
     problems, manifest = reader.problems(), reader.manifest
     skipped = manifest.get("skipped") or []
     note = f"; {len(skipped)} sample(s) skipped by --on-error skip (manifest 'skipped')" if skipped else ""
-    summary = (f"{out}: {fmt}, {manifest['rows']} rows in {len(manifest['shards'])} shard(s), checksums and row "
-               f"counts match{note}")
+    packing = f" ({reader.packing})" if getattr(reader, "packing", None) not in (None, PACKING) else ""
+    summary = (f"{out}: {fmt}{packing}, {manifest['rows']} rows in {len(manifest['shards'])} shard(s), checksums and "
+               f"row counts match{note}")
     return problems, summary
 
 

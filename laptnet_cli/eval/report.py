@@ -401,7 +401,7 @@ def report_problems(report, where) -> list:
     skipped = report.get("skipped")
     if skipped is not None and not isinstance(skipped, list):
         problems.append(f"{where}: 'skipped' must be a list")
-    return problems
+    return problems + sweep_problems(report, where)
 
 
 def read_report(path) -> dict:
@@ -436,6 +436,8 @@ def verify_report(path: Path) -> tuple[list, str]:
     summary = (f"{path}: laptnet-eval report of split '{report['split']}', {len(rows)} row(s) ({len(ckpts)} "
                f"checkpoint(s) x {', '.join(conditions)})" + (f", {len(bands)} range band(s)" if bands else "")
                + (f", {len(skipped)} skipped sample(s)" if skipped else "")
+               + (f", {len(report['thresholds'])} threshold(s) (iou_max chosen on the split itself)"
+                  if report.get("thresholds") else "")
                + "; every IoU is its intersection / union")
     return problems, summary
 
@@ -447,10 +449,15 @@ def verify_csv(path: Path) -> tuple[list, str]:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
+    from laptnet_cli.outputs import CSV_DECISIONS, CSV_SWEEP_COLUMNS
+
     lines = list(csv.reader(io.StringIO(text)))
     header = CSV_HEADER.split(",")
+    if lines and lines[0] == header + CSV_SWEEP_COLUMNS.split(","):
+        header = lines[0]  # a threshold sweep's CSV: a line per decision
     if not lines or lines[0] != header:
-        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}')"], ""
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', or that and "
+                f"',{CSV_SWEEP_COLUMNS}')"], ""
     problems, seen = [], set()
     for n, fields in enumerate(lines[1:], start=2):
         if not fields:
@@ -481,10 +488,15 @@ def verify_csv(path: Path) -> tuple[list, str]:
             if not abs(iou - inter / union) <= CSV_TOLERANCE:
                 problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
                                 f"{inter / union:.6f}")
-        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"])
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"], rec.get("decision"),
+               rec.get("threshold"))
+        if "decision" in rec and (rec["decision"] not in CSV_DECISIONS or (rec["decision"] == CSV_DECISIONS[0])
+                                  != (rec["threshold"] == "")):
+            problems.append(f"{at}: decision '{rec['decision']}' with threshold '{rec['threshold']}' (expected "
+                            f"{CSV_DECISIONS[0]} without a threshold, or {' / '.join(CSV_DECISIONS[1:])} with one)")
         if key in seen:
             problems.append(f"{at}: a second line of checkpoint {key[0]}, condition {key[1]}, band {key[2]}, "
-                            f"class {key[3]}")
+                            f"class {key[3]}" + (f", {key[4]} {key[5]}".rstrip() if key[4] else ""))
         seen.add(key)
     if len(seen) == 0 and not problems:
         problems.append(f"{path}: no line after the header")
@@ -500,20 +512,137 @@ def csv_against_report(csv_path: Path, report_path: Path) -> list:
         return []
     if not isinstance(report, dict) or not isinstance(report.get("rows"), list):
         return []
-    expected = {}
+    expected, sweep = {}, bool(report.get("thresholds"))
     for row in report["rows"]:
         groups = [("all", row.get("classes") or {})] + list((row.get("bands") or {}).items())
         for band, classes in groups:
             for name, v in classes.items():
-                expected[(str(row.get("checkpoint")), str(row.get("condition")), band, name)] = (
-                    str(v.get("intersection")), str(v.get("union")))
+                try:
+                    lines = csv_lines(v, sweep)
+                except (KeyError, TypeError):  # the report's own checks name it
+                    lines = [("", "", v.get("intersection"), v.get("union"), None)]
+                for decision, threshold, inter, union, _ in lines:
+                    key = (str(row.get("checkpoint")), str(row.get("condition")), band, name,
+                           *((decision, threshold) if sweep else ()))
+                    expected[key] = (str(inter), str(union))
     got = {}
     for rec in csv.DictReader(io.StringIO(csv_path.read_text())):
-        got[(rec["checkpoint"], rec["condition"], rec["band"], rec["class"])] = (rec["intersection"], rec["union"])
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"],
+               *((rec.get("decision", ""), rec.get("threshold", "")) if sweep else ()))
+        got[key] = (rec["intersection"], rec["union"])
     problems = []
     for key in sorted(set(expected) | set(got)):
         if expected.get(key) != got.get(key):
-            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}: "
+            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}"
+                            + (f", {key[4]} {key[5]}".rstrip() if len(key) > 4 else "") + ": "
                             f"{'intersection, union ' + ', '.join(got[key]) if key in got else 'no line'} where "
                             f"{report_path.name} has {', '.join(expected[key]) if key in expected else 'no row'}")
     return problems
+
+
+# --- checks of the threshold sweep (laptnet verify) --------------------------------------------------------
+SWEEP_TOLERANCE = JSON_TOLERANCE  # the sweep's IoUs are stored as floats in the JSON too
+
+
+def sweep_problems(report: dict, where) -> list:
+    """Every problem of an eval report's threshold sweep (spec §7, ``--thresholds``), one line each: the
+    top-level ``thresholds`` and ``threshold_selection``; in every class cell (bands included) each threshold's
+    counts and iou = I / U, intersections not growing with the threshold, ``iou_max`` the max of the IoUs and
+    ``threshold_max`` the smallest threshold reaching it; the bands' counts at each threshold within the whole
+    grid's; each row's ``mean_iou_max``. A report without a sweep has none of these keys."""
+    thresholds = report.get("thresholds")
+    rows = [r for r in report.get("rows") or [] if isinstance(r, dict)]
+    cells = any(isinstance(v, dict) and "thresholds" in v for r in rows for v in (r.get("classes") or {}).values())
+    if thresholds is None:
+        return [f"{where}: class cells hold 'thresholds' but the report has no top-level 'thresholds'"] if cells else []
+    if (not isinstance(thresholds, list) or not thresholds or not all(_is_number(t) and 0 <= t <= 1 for t in thresholds)
+            or any(b <= a for a, b in zip(thresholds, thresholds[1:], strict=False))):
+        return [f"{where}: 'thresholds' must be an increasing list of numbers in [0, 1] (got {thresholds!r})"]
+    problems = []
+    note = report.get("threshold_selection")
+    if not isinstance(note, str) or "evaluated split itself" not in note:
+        problems.append(f"{where}: 'threshold_selection' must say that iou_max was chosen on the evaluated split "
+                        f"itself (got {note!r})")
+    for k, row in enumerate(report.get("rows") or []):
+        if not isinstance(row, dict) or not isinstance(row.get("classes"), dict):
+            continue  # the row's own checks say so
+        at = f"{where}: rows[{k}] ({row.get('checkpoint')}, {row.get('condition')})"
+        problems += _row_sweep_problems(at, row, thresholds)
+    return problems
+
+
+def _row_sweep_problems(at: str, row: dict, thresholds: list) -> list:
+    problems, whole, bands = [], {}, {}
+    for name, cell in row["classes"].items():
+        found, whole[name] = _cell_sweep_problems(f"{at}, class '{name}'", cell, thresholds)
+        problems += found
+    for band, classes in (row.get("bands") or {}).items():
+        for name, cell in (classes.items() if isinstance(classes, dict) else ()):
+            found, counts = _cell_sweep_problems(f"{at}, band '{band}', class '{name}'", cell, thresholds)
+            problems += found
+            if counts is not None:
+                bands.setdefault(name, []).append(counts)
+    for name, parts in bands.items():  # bands are disjoint parts of the grid
+        if whole.get(name) is None:
+            continue
+        for n, (t, (i, u)) in enumerate(zip(thresholds, whole[name], strict=True)):
+            bi, bu = sum(p[n][0] for p in parts), sum(p[n][1] for p in parts)
+            if bi > i or bu > u:
+                problems.append(f"{at}, class '{name}', threshold {t:g}: its bands sum to more than the whole grid "
+                                f"(intersection {bi} > {i} or union {bu} > {u})")
+                break
+    if "mean_iou_max" not in row:
+        problems.append(f"{at}: no 'mean_iou_max' although the report sweeps thresholds")
+    else:
+        values = [v.get("iou_max") for v in row["classes"].values() if isinstance(v, dict)]
+        values = [v for v in values if _is_number(v)]
+        expected, got = (sum(values) / len(values) if values else None), row["mean_iou_max"]
+        if (expected is None) != (got is None) or expected is not None and (
+                not _is_number(got) or abs(got - expected) > SWEEP_TOLERANCE):
+            problems.append(f"{at}: mean_iou_max {got!r} is not the mean of its classes' iou_max ({expected!r})")
+    return problems
+
+
+def _cell_sweep_problems(at: str, cell, thresholds: list) -> tuple:
+    """(problems, [(I, U) per threshold] or None) of one class cell's sweep keys."""
+    if not isinstance(cell, dict):
+        return [], None  # the cell's own checks say so
+    entries = cell.get("thresholds")
+    if not isinstance(entries, list) or len(entries) != len(thresholds) or not all(isinstance(e, dict)
+                                                                                   for e in entries):
+        return [f"{at}: 'thresholds' must list one {{threshold, intersection, union, iou}} per threshold of the "
+                f"report ({len(thresholds)})"], None
+    problems, counts = [], []
+    for t, e in zip(thresholds, entries, strict=True):
+        i, u, iou = e.get("intersection"), e.get("union"), e.get("iou", "missing")
+        where = f"{at}, threshold {e.get('threshold')!r}"
+        if e.get("threshold") != t:
+            problems.append(f"{where}: expected threshold {t!r} (the report's thresholds, in order)")
+        if not _is_count(i) or not _is_count(u):
+            problems.append(f"{where}: intersection and union must be integers >= 0 (got {i!r}, {u!r})")
+            return problems, None
+        if i > u:
+            problems.append(f"{where}: intersection {i} exceeds union {u}")
+        if u == 0 and iou is not None:
+            problems.append(f"{where}: iou {iou!r} where union is 0 (must be null)")
+        elif u and (not _is_number(iou) or abs(iou - i / u) > SWEEP_TOLERANCE):
+            problems.append(f"{where}: iou {iou!r} is not intersection / union = {i}/{u} = {i / u:.6f}")
+        counts.append((i, u))
+    for n in range(1, len(counts)):
+        if counts[n][0] > counts[n - 1][0]:
+            problems.append(f"{at}: intersection grows from {counts[n - 1][0]} at threshold {thresholds[n - 1]:g} to "
+                            f"{counts[n][0]} at {thresholds[n]:g} (a higher threshold keeps a subset of the positive "
+                            "cells)")
+    ious = [(i / u, t) for t, (i, u) in zip(thresholds, counts, strict=True) if u]
+    best = max(ious, key=lambda p: p[0])[0] if ious else None
+    first = next(t for v, t in ious if v == best) if ious else None
+    got, got_t = cell.get("iou_max", "missing"), cell.get("threshold_max", "missing")
+    if best is None:
+        if got is not None or got_t is not None:
+            problems.append(f"{at}: iou_max {got!r} / threshold_max {got_t!r} where every union is 0 (must be null)")
+    else:
+        if not _is_number(got) or abs(got - best) > SWEEP_TOLERANCE:
+            problems.append(f"{at}: iou_max {got!r} is not the max of its threshold IoUs ({best:.6f})")
+        if got_t != first:
+            problems.append(f"{at}: threshold_max {got_t!r} is not the (first) threshold of the max IoU ({first!r})")
+    return problems, counts
