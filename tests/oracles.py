@@ -37,3 +37,25 @@ def require(module: str):
             pytest.fail(f"{what}; CI is set, where every oracle must be installed (README's test command)",
                         pytrace=False)
         pytest.skip(what, allow_module_level=True)
+
+
+def require_torchvision():
+    """torchvision's Python models beside this project's CPU torch: its two C++ op schemas
+    (``torchvision::nms``, ``torchvision::qnms``) are declared first, which its import looks for; then
+    :func:`require`. Declared once per process (the Library object is kept: dropping it undeclares them)."""
+    import sys
+
+    import torch
+
+    if "torchvision" not in sys.modules and not _TORCHVISION_SCHEMAS:
+        try:
+            lib = torch.library.Library("torchvision", "DEF")
+            lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+            lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+            _TORCHVISION_SCHEMAS.append(lib)
+        except RuntimeError:  # declared already (torchvision's own C++ ops, or another declaration)
+            pass
+    return require("torchvision")
+
+
+_TORCHVISION_SCHEMAS: list = []

@@ -4,6 +4,7 @@ recomputation from --save-predictions and the GT shards (read with pandas and nu
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -77,6 +78,14 @@ def _scene_counts(root):
     return counts
 
 
+def _sample_words(root) -> dict:
+    """{sample token: the words of its scene's description} from the raw tables."""
+    vdir = Path(root) / VERSION
+    scenes = {s["token"]: s for s in json.loads((vdir / "scene.json").read_text())}
+    return {sample["token"]: set(re.findall(r"[a-z0-9]+", scenes[sample["scene_token"]]["description"].lower()))
+            for sample in json.loads((vdir / "sample.json").read_text())}
+
+
 def _eval_args(inputs, *extra):
     return stage_args("eval", inputs, *extra)
 
@@ -108,7 +117,7 @@ def test_report_rows_counts_and_ious_match_an_independent_recomputation(train_in
             "--save-predictions",
             str(preds),
             "--distance-bands",
-            "0,10,20,100",
+            "0,10,20,30",  # beyond 30 m (the grid's corners reach 45 m) no band
         )
     )
     result = json.loads(report.read_text())
@@ -133,9 +142,30 @@ def test_report_rows_counts_and_ious_match_an_independent_recomputation(train_in
         assert counts["intersection"] == int((p & t).sum()) and counts["union"] == int((p | t).sum())
         if counts["union"]:
             assert counts["iou"] == pytest.approx(counts["intersection"] / counts["union"])
-        # bands cover every cell here (up to 100 m > the grid's half diagonal): they sum to the total
+        # each band by hand: the cells whose centre (xmin + (i + 0.5) dx, ymin + (j + 0.5) dy) lies lo <= r < hi
         bands = rows["all"]["bands"]
-        assert sum(bands[b][name]["union"] for b in bands) == counts["union"]
+        assert list(bands) == ["0-10m", "10-20m", "20-30m"]
+        (x0, _, dx), (y0, _, dy) = pred_manifest["grid"]["xbound"], pred_manifest["grid"]["ybound"]
+        for band, (lo, hi) in zip(bands, [(0, 10), (10, 20), (20, 30)], strict=True):
+            inside = np.zeros((h, w), bool)
+            for i in range(h):
+                for j in range(w):
+                    inside[i, j] = lo <= math.sqrt((x0 + (i + 0.5) * dx) ** 2 + (y0 + (j + 0.5) * dy) ** 2) < hi
+            got = bands[band][name]
+            assert got["intersection"] == int((p & t & inside).sum()), (band, name)
+            assert got["union"] == int(((p | t) & inside).sum()), (band, name)
+            assert got["iou"] == (got["intersection"] / got["union"] if got["union"] else None)
+        assert sum(bands[b][name]["union"] for b in bands) <= counts["union"]
+    # the all-positive reference of each condition: the positive share of the GT cells of its samples
+    words = _sample_words(train_inputs["root"])
+    for cond in ("all", "night", "rain", "fog"):
+        tokens = [tok for tok in pred["sample_token"] if cond == "all" or cond in words[tok]]
+        for name in rows["all"]["classes"]:
+            got = result["all_positive_iou"][cond][name]
+            if not tokens:
+                assert got is None, (cond, name)
+                continue
+            assert got == pytest.approx(_unpack(gt.loc[tokens][name], h, w).mean(), rel=1e-12), (cond, name)
     lines = csv_path.read_text().splitlines()
     assert lines[0].startswith("checkpoint,model,condition,band") and len(lines) == 1 + 4 * 4 * 5
 

@@ -421,22 +421,28 @@ def test_a_bad_manifest_names_its_file_and_key_not_an_option(world, tmp_path, ke
 
 def test_workers_share_the_samples_of_one_shard(world, tmp_path, monkeypatch):
     """Workers take samples, not shards: one shard (v1.0-mini's 404 samples in a 1000-sample shard)
-    still uses every worker, and the bytes are those of a one-worker run."""
+    still uses every worker, and the bytes are those of a one-worker run. Deterministic: each worker's
+    first batch waits at a 2-party barrier, which only a second worker holding a batch of the same
+    shard opens (one worker with every sample would time out), whatever the scheduling."""
     import os
-    import time
 
     import laptnet_cli.gt.stage as stage
+    from laptnet_cli.runtime import worker_context
 
     run(world, tmp_path / "one", workers=1)
     real, log = stage.batch_grids, tmp_path / "pids.txt"
+    both_hold_a_batch = worker_context().Barrier(2, timeout=60)
+    waited = []  # per process (each forked worker has its own copy)
 
-    def slow_and_logged(dataset, samples, *args, **kwargs):
+    def met_and_logged(dataset, samples, *args, **kwargs):
         with open(log, "a") as f:
             f.write(f"{os.getpid()}\n")
-        time.sleep(0.3)  # long enough that one worker cannot take every sample
+        if not waited:
+            waited.append(True)
+            both_hold_a_batch.wait()  # BrokenBarrierError after the timeout: no second worker took a batch
         return real(dataset, samples, *args, **kwargs)
 
-    monkeypatch.setattr(stage, "batch_grids", slow_and_logged)  # forked workers inherit the patch
+    monkeypatch.setattr(stage, "batch_grids", met_and_logged)  # forked workers inherit the patch
     summary = run(world, tmp_path / "two", workers=2)
     assert summary["shards_written"] == 1 and summary["computed"] == 4
     pids = set(log.read_text().split())
