@@ -452,6 +452,10 @@ def train(
 THRESHOLDS_HELP = ("Also IoU at these probability thresholds, a list 0.35,0.4,0.45 or a range 0.35:0.65:0.05 (end "
                    "included), positive iff q >= floor(255 t + 0.5), and iou_max over them (BEVFusion's iou@max: "
                    "chosen on the evaluated split itself, not a held-out number; docs/eval.md).")
+MIN_VISIBILITY_HELP = ("Leave out of IoU, for prediction and label alike, the cells of box classes that only boxes of "
+                       "visibility below K (1-4) set: the ignore mask of CVT (K = 2) and simple_bev; repeatable, one "
+                       "set of rows per K (0: no mask). Needs GT with visibility columns (gen-gt since issue 29). "
+                       "Default: 0. gen-gt --min-visibility instead deletes such boxes (docs/eval.md).")
 
 
 @app.command("eval")
@@ -497,6 +501,10 @@ def eval_(
         "stores per class the probability level q = floor(255 sigmoid(logit) + 0.5) as H*W uint8 bytes (127 at "
         "logit 0 exactly, so q >= 128 iff logit > 0), which score can threshold again, instead of the logit > 0 "
         "bits."),
+    min_visibility: list[str] | None = typer.Option(None, "--min-visibility", help=MIN_VISIBILITY_HELP),
+    drop_cameras: list[str] | None = typer.Option(None, "--drop-cameras", help="Evaluate as if these cameras had "
+        "failed, e.g. CAM_FRONT,CAM_BACK: their images black and their depth maps empty (LiDAR points untouched); "
+        "repeatable, one pass and set of rows per value ('none': no camera dropped). Default: none."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
@@ -506,6 +514,8 @@ def eval_(
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
+        min_visibility=tuple(min_visibility or EvalOptions.min_visibility),
+        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras),
     ))
 
 
@@ -527,12 +537,13 @@ def score(
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
     thresholds: str | None = typer.Option(None, "--thresholds", help=THRESHOLDS_HELP + " Needs a probability "
         "folder (eval --save-predictions DIR --probabilities)."),
+    min_visibility: list[str] | None = typer.Option(None, "--min-visibility", help=MIN_VISIBILITY_HELP),
 ):
     """IoU per class of grids in the GT format against a GT folder, by scene condition (no model; docs/eval.md)."""
     from laptnet_cli.eval.score import score as run
 
     run(gt, pred, dataroot, version, split=split, conditions=condition or ["all"], distance_bands=distance_bands,
-        report=report, csv_path=csv_path, thresholds=thresholds)
+        report=report, csv_path=csv_path, thresholds=thresholds, min_visibility=tuple(min_visibility or (0,)))
 
 
 # --- viz ------------------------------------------------------------------------------------

@@ -51,20 +51,25 @@ class IoUCounts:
         self.inter = np.zeros(shape, np.int64)
         self.union = np.zeros(shape, np.int64)
         self.positives = np.zeros(shape, np.int64)
+        self.ignored = np.zeros(shape, np.int64)  # cells left out by an ignore mask (``add(..., ignore)``)
 
     @property
     def shape(self) -> tuple:
         return self.inter.shape
 
-    def add(self, pred, true, rows_of=None, regions=None) -> None:
+    def add(self, pred, true, rows_of=None, regions=None, ignore=None) -> None:
+        """``ignore`` (optional, bool like ``pred``): cells left out of every count, for prediction and label
+        alike (``eval --min-visibility``'s mask); they are counted in :attr:`ignored`."""
         rows, n_regions, classes = self.shape
-        if _is_torch(pred) or _is_torch(true):
+        if _is_torch(pred) or _is_torch(true) or _is_torch(ignore):
             import torch
 
-            device = pred.device if _is_torch(pred) else true.device
+            device = next(x.device for x in (pred, true, ignore) if _is_torch(x))
             pred, true = (torch.as_tensor(x, device=device) for x in (pred, true))
             if regions is not None:
                 regions = torch.as_tensor(regions, device=device)
+            if ignore is not None:
+                ignore = torch.as_tensor(ignore, device=device)
         if pred.dtype != true.dtype or str(pred.dtype) not in ("bool", "torch.bool"):
             raise ValueError(f"IoUCounts.add: pred and true must be bool, got {pred.dtype} and {true.dtype}")
         if pred.ndim != 4 or tuple(pred.shape) != tuple(true.shape) or pred.shape[1] != classes:
@@ -87,7 +92,15 @@ class IoUCounts:
         if rows_of.shape != (batch, rows) or not np.isin(rows_of, (0, 1)).all():
             raise ValueError(f"IoUCounts.add: rows_of must be 0/1 of shape ({batch}, {rows}), got {rows_of.shape}")
         rows_of = rows_of.astype(np.int64)
-        for total, cells in ((self.inter, pred & true), (self.union, pred | true), (self.positives, true)):
+        parts = []
+        if ignore is not None:
+            if tuple(ignore.shape) != tuple(pred.shape) or str(ignore.dtype) not in ("bool", "torch.bool"):
+                raise ValueError(f"IoUCounts.add: ignore must be bool {tuple(pred.shape)}, got {ignore.dtype} "
+                                 f"{tuple(ignore.shape)}")
+            pred, true = pred & ~ignore, true & ~ignore
+            parts.append((self.ignored, ignore))
+        parts += [(self.inter, pred & true), (self.union, pred | true), (self.positives, true)]
+        for total, cells in parts:
             total += np.einsum("br,bkc->rkc", rows_of, _region_counts(cells, regions))  # int64 x int64: exact
 
     def merge(self, other: IoUCounts) -> IoUCounts:
@@ -95,14 +108,14 @@ class IoUCounts:
         if other.shape != self.shape:
             raise ValueError(f"IoUCounts.merge: shapes {self.shape} and {other.shape} differ")
         out = IoUCounts(*self.shape)
-        for name in ("inter", "union", "positives"):
+        for name in ("inter", "union", "positives", "ignored"):
             setattr(out, name, getattr(self, name) + getattr(other, name))
         return out
 
     def all_reduce(self) -> IoUCounts:
         """Sum the counts of every rank in place (torch.distributed SUM when initialised, else a no-op); self."""
-        total = reduce_sum(np.stack([self.inter, self.union, self.positives]))
-        self.inter, self.union, self.positives = (np.ascontiguousarray(a) for a in total)
+        total = reduce_sum(np.stack([self.inter, self.union, self.positives, self.ignored]))
+        self.inter, self.union, self.positives, self.ignored = (np.ascontiguousarray(a) for a in total)
         return self
 
     def iou(self) -> np.ndarray:

@@ -46,6 +46,9 @@ CSV_HEADER = "checkpoint,model,condition,band,scenes,samples,class,intersection,
 #: The CSV's last columns when the report holds a threshold sweep (``--thresholds``): which decision a line counts
 #: (:data:`CSV_DECISIONS`) and its threshold.
 CSV_SWEEP_COLUMNS = "decision,threshold"
+#: The CSV's last columns when a row has ``--min-visibility`` K > 0 or dropped cameras (spec §5's row keys): K, and
+#: the dropped cameras comma-separated ("" for none).
+CSV_PROTOCOL_COLUMNS = "min_visibility,dropped_cameras"
 #: ``decision`` of a sweep CSV's lines: the default (logit > 0), one threshold, the max over them (chosen on the
 #: evaluated split itself).
 CSV_DECISIONS = ("logit>0", "threshold", "max-on-evaluated-split")

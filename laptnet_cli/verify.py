@@ -385,6 +385,22 @@ def _row_problems(where: str, row, bands, top: str) -> list:
     return problems
 
 
+def _protocol_problems(at: str, row: dict) -> list:
+    """A row's protocol keys (spec §5), when present: ``min_visibility`` a whole number 0-4, ``dropped_cameras``
+    a list of distinct camera channels."""
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    problems = []
+    k = row.get("min_visibility", 0)
+    if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= 4:
+        problems.append(f"{at}: 'min_visibility' must be a whole number 0-4 (got {k!r})")
+    cams = row.get("dropped_cameras", [])
+    if not isinstance(cams, list) or len(set(map(str, cams))) != len(cams) or any(
+            c not in CAMERA_CHANNELS for c in cams):
+        problems.append(f"{at}: 'dropped_cameras' must be a list of distinct camera channels (got {cams!r})")
+    return problems
+
+
 def report_problems(report, where) -> list:
     """Every problem of an eval report's JSON (spec §7), one line each starting with ``where``."""
     if not isinstance(report, dict):
@@ -412,21 +428,34 @@ def report_problems(report, where) -> list:
             continue
         at += f" ({row.get('checkpoint')}, {row.get('condition')})"
         problems += _row_problems(at, row, bands, "distance_bands")
-        key = (row.get("checkpoint"), row.get("condition"))
+        problems += _protocol_problems(at, row)
+        # spec §5: a row per (checkpoint, condition, min_visibility, dropped cameras)
+        key = (row.get("checkpoint"), row.get("condition"), row.get("min_visibility", 0),
+               tuple(row.get("dropped_cameras") or ()))
         if key in seen:
-            problems.append(f"{at}: a second row of the same checkpoint and condition")
+            problems.append(f"{at}: a second row of the same checkpoint, condition, min_visibility and dropped "
+                            "cameras")
         seen.add(key)
-    positive = report.get("all_positive_iou")
-    if positive is not None:
+    masked = report.get("all_positive_iou_min_visibility")
+    references = [("all_positive_iou", report.get("all_positive_iou"))]
+    if masked is not None and not (isinstance(masked, dict) and all(
+            str(k).isdigit() and 1 <= int(k) <= 4 for k in masked)):
+        problems.append(f"{where}: 'all_positive_iou_min_visibility' must be an object of K (1-4) -> condition -> "
+                        "class -> IoU")
+    elif masked is not None:
+        references += [(f"all_positive_iou_min_visibility '{k}'", v) for k, v in masked.items()]
+    for label, positive in references:
+        if positive is None:
+            continue
         if not isinstance(positive, dict):
-            problems.append(f"{where}: 'all_positive_iou' must be an object of condition -> class -> IoU")
-        else:
-            for condition, per_class in positive.items():
-                values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
-                for name, v in values:
-                    if v is not None and not (_is_number(v) and 0 <= v <= 1):
-                        problems.append(f"{where}: all_positive_iou '{condition}', class '{name}': {v!r} is not "
-                                        "a fraction in [0, 1] or null")
+            problems.append(f"{where}: '{label}' must be an object of condition -> class -> IoU")
+            continue
+        for condition, per_class in positive.items():
+            values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
+            for name, v in values:
+                if v is not None and not (_is_number(v) and 0 <= v <= 1):
+                    problems.append(f"{where}: {label} '{condition}', class '{name}': {v!r} is not "
+                                    "a fraction in [0, 1] or null")
     skipped = report.get("skipped")
     if skipped is not None and not isinstance(skipped, list):
         problems.append(f"{where}: 'skipped' must be a list")
@@ -462,10 +491,18 @@ def verify_report_csv(path: Path) -> tuple[list, str]:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
+    from laptnet_cli.outputs import CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
+
     lines = list(csv.reader(io.StringIO(text)))
-    header = CSV_HEADER.split(",")
-    if not lines or lines[0] != header:
-        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}')"], ""
+    # the base columns, then the sweep's (--thresholds) and the protocol's (--min-visibility, --drop-cameras)
+    headers = [CSV_HEADER + "".join(extra) for extra in ((), ("," + CSV_SWEEP_COLUMNS,),
+                                                        ("," + CSV_PROTOCOL_COLUMNS,),
+                                                        ("," + CSV_SWEEP_COLUMNS, "," + CSV_PROTOCOL_COLUMNS))]
+    if not lines or ",".join(lines[0]) not in headers:
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', then optionally "
+                f"'{CSV_SWEEP_COLUMNS}' and '{CSV_PROTOCOL_COLUMNS}')"], ""
+    header = lines[0]
+    extra = header[len(CSV_HEADER.split(",")):]
     problems, seen = [], set()
     for n, fields in enumerate(lines[1:], start=2):
         if not fields:
@@ -496,7 +533,7 @@ def verify_report_csv(path: Path) -> tuple[list, str]:
             if not abs(iou - inter / union) <= CSV_TOLERANCE:
                 problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
                                 f"{inter / union:.6f}")
-        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"])
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"], *(rec[c] for c in extra))
         if key in seen:
             problems.append(f"{at}: a second line of checkpoint {key[0]}, condition {key[1]}, band {key[2]}, "
                             f"class {key[3]}")

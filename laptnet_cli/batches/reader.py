@@ -48,10 +48,16 @@ class SampleReader:
     """
 
     def __init__(self, dataset, gt_dir, depth_dir, classes, factors, preprocessing, grid, cameras=None,
-                 reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0):
+                 reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0, visibility: bool = False,
+                 blank_cameras=()):
         """``reads``: what the model takes (images, depth, points); ``lidar``: the point models'
         settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's;
-        ``image_cache``: bytes of decoded images to keep in memory (:class:`ImageCache`; 0: none)."""
+        ``image_cache``: bytes of decoded images to keep in memory (:class:`ImageCache`; 0: none).
+        ``visibility``: each sample also gives ``visibility`` uint8 (n, H, W), the GT's visibility levels
+        (spec §3; 0 for map classes), for eval's ``--min-visibility`` mask. ``blank_cameras``: cameras
+        read as if they had failed (eval's ``--drop-cameras``): their images black (uint8 0, which
+        normalises to -mean/std) and their depth maps 0 (no LiDAR depth: the lift drops every cell of
+        them); camera geometry and LiDAR points are untouched."""
         from laptnet_cli.batches.image_cache import ImageCache
         from laptnet_cli.conventions import CAMERA_CHANNELS, DEFAULT_ZBOUND
 
@@ -69,6 +75,11 @@ class SampleReader:
         self.lidar = dict(lidar) if lidar is not None else None
         self.zbound = tuple(zbound if zbound is not None else DEFAULT_ZBOUND)
         self.images = ImageCache(image_cache) if image_cache > 0 and "images" in self.reads else None
+        self.visibility = bool(visibility)
+        unknown = [c for c in blank_cameras if c not in self.cameras]
+        if unknown:
+            raise ValueError(f"SampleReader: blank_cameras {unknown} are not among {self.cameras}")
+        self.blank = np.array([c in blank_cameras for c in self.cameras], bool)  # (N,)
         self._gt = self._depth = None
 
     def _readers(self):
@@ -125,6 +136,7 @@ class SampleReader:
         }
         for d in self.factors:
             out[f"depth_{d}"] = np.ascontiguousarray(maps[d], dtype=np.float32)  # (N, fH/d, fW/d)
+            out[f"depth_{d}"][self.blank] = 0.0  # a failed camera: no LiDAR depth in its image
         return out, flip_image, aug
 
     def read(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None) -> dict:
@@ -132,8 +144,10 @@ class SampleReader:
         gt, _ = self._readers()
         out, flip_image, aug = self.lift_inputs(token, rng, augment)
         if "images" in self.reads:
-            images = np.stack([self._image(self.dataset.channel_data(token, cam).filename)
-                               for cam in self.cameras])  # (N, fH, fW, 3) uint8
+            fh, fw = self.preprocessing.final_dim
+            images = np.stack([np.zeros((fh, fw, 3), np.uint8) if blank else  # a failed camera: a black frame
+                               self._image(self.dataset.channel_data(token, cam).filename)
+                               for cam, blank in zip(self.cameras, self.blank, strict=True)])  # (N, fH, fW, 3) uint8
             if flip_image:
                 images = images[:, :, ::-1]
             out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
@@ -147,6 +161,12 @@ class SampleReader:
         if aug is not None:
             target = warp_grid(target, aug, self.grid)
         out["target"] = np.ascontiguousarray(target)  # (n, H, W)
+        if self.visibility:
+            if aug is not None:
+                raise ValueError("SampleReader: visibility levels are read for evaluation, without augmentation")
+            levels = gt.visibility(token)
+            zeros = np.zeros((self.grid.H, self.grid.W), np.uint8)
+            out["visibility"] = np.stack([levels.get(name, zeros) for name in self.classes])  # (n, H, W) uint8
         return out
 
     def _image(self, filename: str) -> np.ndarray:
@@ -158,10 +178,11 @@ class SampleReader:
 
     @classmethod
     def for_model(cls, mcfg, dataset, gt_dir, depth_dir, classes, preprocessing, grid,
-                  image_cache: int = 0) -> SampleReader:
+                  image_cache: int = 0, visibility: bool = False, blank_cameras=()) -> SampleReader:
         """The reader of what a model (its ModelConfig) takes: its reads, depth factors, LiDAR settings."""
         return cls(dataset, gt_dir, depth_dir, classes, mcfg.factors, preprocessing, grid, reads=mcfg.reads,
-                   lidar=mcfg.lidar, zbound=mcfg.zbound, image_cache=image_cache)
+                   lidar=mcfg.lidar, zbound=mcfg.zbound, image_cache=image_cache, visibility=visibility,
+                   blank_cameras=blank_cameras)
 
 
 

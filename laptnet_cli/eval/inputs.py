@@ -39,6 +39,8 @@ class EvalOptions:
     threads: int | None = None  # intra-op CPU threads; None: the cores the loader workers leave
     thresholds: str | None = None  # --thresholds (the sweep; parsed into EvalInputs.thresholds)
     probabilities: bool = False  # --save-predictions stores q (u8-probability-row-major), not bits
+    min_visibility: tuple = (0,)  # --min-visibility K per row set: box cells below K left out (eval/protocols.py)
+    drop_cameras: tuple = ()  # --drop-cameras values ("CAM_FRONT,CAM_BACK", "none"); () : none dropped
 
 
 @dataclass
@@ -57,6 +59,8 @@ class EvalInputs:
     member: np.ndarray  # noqa: F821 (numpy is imported where it is used)
     skipped: list
     thresholds: list = ()  # the sweep's thresholds, increasing (eval/thresholds.py)
+    min_visibility: list = (0,)  # the --min-visibility values, one set of rows each (eval/protocols.py)
+    drop_cameras: list = ((),)  # the --drop-cameras sets (tuples of channels, () for none), one pass each
 
 
 def check_conditions(conditions) -> list:
@@ -109,6 +113,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.eval.predictions import check_prediction_folder
+    from laptnet_cli.eval.protocols import parse_drop_cameras, parse_min_visibility
     from laptnet_cli.eval.report import check_report_files
     from laptnet_cli.eval.thresholds import parse_thresholds
     from laptnet_cli.gt.format import GroundTruth
@@ -131,8 +136,15 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     thresholds = parse_thresholds(opts.thresholds)
     if opts.probabilities and opts.save_predictions is None:
         raise LaptnetError("--probabilities: stores the probabilities of --save-predictions; give --save-predictions")
+    min_visibility = parse_min_visibility(opts.min_visibility)
+    drop_cameras = parse_drop_cameras(opts.drop_cameras)
+    if opts.save_predictions is not None and len(drop_cameras) > 1:
+        raise LaptnetError(f"--save-predictions: saves one set of predictions, but --drop-cameras gives "
+                           f"{len(drop_cameras)}; give one --drop-cameras value (or none) with it")
     ckpts = [(Path(p), load_checkpoint(p)) for p in opts.checkpoints]
     gt = GroundTruth.open(opts.gt_dir)
+    if any(min_visibility):
+        gt.require_visibility("--min-visibility")
     depth = DepthMaps.open(opts.depth_dir) if opts.depth_dir is not None else None  # lss / pointpillars need none
     if depth is not None:
         check_same_dataset(gt, depth)
@@ -170,4 +182,4 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     evaluated = member.any(axis=1)
     samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
     return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped,
-                      thresholds)
+                      thresholds, min_visibility, drop_cameras)

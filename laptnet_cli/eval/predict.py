@@ -4,13 +4,15 @@ with viz and validation (batches/forward.py)."""
 from __future__ import annotations
 
 
-def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console):
-    """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`):
-    the :class:`~laptnet_cli.iou.IoUCounts` of every (condition, region) row, regions being the whole
-    grid then the range bands; predictions are written as they come (``--save-predictions``). A sample whose
+def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console, blank=()):
+    """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`)
+    with the cameras ``blank`` failed (``--drop-cameras``, :class:`~laptnet_cli.batches.reader.SampleReader`):
+    per ``--min-visibility`` K (``inp.min_visibility``) the :class:`~laptnet_cli.iou.IoUCounts` of every
+    (condition, region) row, regions being the whole grid then the range bands, counted with K's ignore mask
+    (eval/protocols.py); predictions are written as they come (``--save-predictions``). A sample whose
     images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``. Returns ``(counts,
-    tcounts)``: tcounts the :class:`~laptnet_cli.eval.thresholds.ThresholdCounts` of ``--thresholds`` (None
-    without)."""
+    tcounts)``, lists over K: tcounts the :class:`~laptnet_cli.eval.thresholds.ThresholdCounts` of
+    ``--thresholds`` (None without)."""
     import numpy as np
     import torch
 
@@ -26,6 +28,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
         threads_for_step,
     )
     from laptnet_cli.eval.predictions import PredictionWriter
+    from laptnet_cli.eval.protocols import box_flags, ignore_mask
     from laptnet_cli.eval.thresholds import ThresholdCounts, probability_levels
     from laptnet_cli.iou import IoUCounts
     from laptnet_cli.model import ModelConfig
@@ -40,14 +43,19 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     from laptnet_cli.preprocessing import ImagePreprocessing
 
     preprocessing = ImagePreprocessing.from_dict(ckpt["preprocessing"], str(path))  # the depth folder's, checked
+    levels = list(inp.min_visibility)
+    masked = any(levels)
     reader = SampleReader.for_model(ModelConfig.from_dict(ckpt["model_config"]), inp.dataset, gt.out,
-                                    depth.out if depth is not None else None, classes, preprocessing, gt.grid)
+                                    depth.out if depth is not None else None, classes, preprocessing, gt.grid,
+                                    visibility=masked, blank_cameras=blank)
     masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
     regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
-    counts = IoUCounts(len(inp.conditions), len(regions), len(classes))
-    tcounts = ThresholdCounts(len(inp.conditions), len(regions), len(classes)) if inp.thresholds else None
+    boxes = box_flags(classes)
+    counts = [IoUCounts(len(inp.conditions), len(regions), len(classes)) for _ in levels]
+    tcounts = [ThresholdCounts(len(inp.conditions), len(regions), len(classes)) if inp.thresholds else None
+               for _ in levels]
     preds_writer = PredictionWriter(opts.save_predictions, len(inp.ckpts), k, ckpt, path, gt, inp.conditions,
-                                    inp.samples, inp.dataset, opts.split, opts.probabilities)
+                                    inp.samples, inp.dataset, opts.split, opts.probabilities, blank)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
@@ -71,10 +79,12 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
                 logits = forward(model, batch, factors)
             pred = logits.float() > 0  # (B, n, H, W)
             true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
-            counts.add(pred, true, rows_of, regions)
-            q = probability_levels(logits) if tcounts is not None or opts.probabilities else None  # uint8 (B, n, H, W)
-            if tcounts is not None:
-                tcounts.add(q, true, rows_of, regions)
+            q = probability_levels(logits) if inp.thresholds or opts.probabilities else None  # uint8 (B, n, H, W)
+            for level, c, t in zip(levels, counts, tcounts, strict=True):
+                ignore = ignore_mask(true, batch["visibility"], boxes, level) if level else None  # (B, n, H, W)
+                c.add(pred, true, rows_of, regions, ignore)
+                if t is not None:
+                    t.add(q, true, rows_of, regions, ignore)
             preds_writer.add(idx, (q if opts.probabilities else pred).cpu().numpy())
             bar.update(task, advance=len(idx))
     preds_writer.finish()

@@ -47,7 +47,7 @@ class PredictionWriter:
     SHARD_SIZE = 1000
 
     def __init__(self, out, n_ckpts, k, ckpt, path, gt, conditions, samples, dataset=None, split=None,
-                 probabilities: bool = False):
+                 probabilities: bool = False, dropped_cameras=()):
         self.enabled = out is not None
         if not self.enabled:
             return
@@ -75,6 +75,7 @@ class PredictionWriter:
                 "step": int(ckpt["step"]),
                 "raster_rule": gt.manifest.get("raster_rule", "exact"),
                 **({"probability": PROBABILITY_RULE} if self.probabilities else {}),
+                **({"dropped_cameras": list(dropped_cameras)} if dropped_cameras else {}),  # eval --drop-cameras
             },
             packing=PROBABILITY_PACKING if self.probabilities else PACKING,
         )

@@ -45,9 +45,10 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     return samples, scenes
 
 
-def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None) -> list:
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None, keys=None) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
-    "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
+    "model"), then "condition", ``keys`` (the protocol's row keys of spec §5: "min_visibility",
+    "dropped_cameras"), "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
     "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
     whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`. ``sweep``: the
     threshold sweep's counts (:func:`laptnet_cli.eval.thresholds.sweep`) for every class cell, bands
@@ -55,7 +56,7 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
-        row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
+        row = {**head, "condition": condition, **(keys or {}), "scenes": scenes[r], "samples": samples[r], **tail,
                "classes": classes_json(classes, counts, r, 0, sweep)}
         row["mean_iou"] = mean_iou(row["classes"])
         if sweep is not None:
@@ -66,25 +67,41 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     return rows
 
 
-def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
-    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells."""
-    return {
-        condition: {name: (int(counts.positives[r, 0, j]) / (samples[r] * cells) if samples[r] else None)
-                    for j, name in enumerate(classes)}
-        for r, condition in enumerate(conditions)
-    }
+def all_positive_iou(classes, conditions, counts, samples, cells: int, unmasked: bool = False) -> dict:
+    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells, of the cells
+    an ignore mask (``--min-visibility``) leaves in (its positives over the cells not ignored); ``unmasked``:
+    without the mask (the ignored cells are GT positives, added back)."""
+    def iou(r, j):
+        kept = samples[r] * cells - (0 if unmasked else int(counts.ignored[r, 0, j]))
+        positives = int(counts.positives[r, 0, j]) + (int(counts.ignored[r, 0, j]) if unmasked else 0)
+        return positives / kept if samples[r] and kept else None
+
+    return {condition: {name: iou(r, j) for j, name in enumerate(classes)} for r, condition in enumerate(conditions)}
+
+
+def all_positive_levels(classes, conditions, counts: list, levels, samples, cells: int) -> tuple:
+    """``(all_positive_iou, by_level)``: the unmasked all-positive IoUs (spec §7's key, whatever the levels), and
+    per ``--min-visibility`` K > 0 (``{"K": {condition: {class: iou}}}``, None when none is) those of K's mask;
+    ``counts``: an IoUCounts per level."""
+    plain = all_positive_iou(classes, conditions, counts[0], samples, cells, unmasked=True)
+    masked = {str(k): all_positive_iou(classes, conditions, c, samples, cells) for k, c in zip(levels, counts,
+                                                                                             strict=True) if k}
+    return plain, masked or None
 
 
 def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None,
-                 thresholds=None) -> dict:
+                 thresholds=None, all_positive_masked=None) -> dict:
     """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
     bands, rows and all-positive reference; ``skipped`` only when a sample was; with ``thresholds`` (the
-    sweep) their list and the note that the max was chosen on this split."""
+    sweep) their list and the note that the max was chosen on this split; ``all_positive_masked``
+    (:func:`all_positive_levels`) as ``all_positive_iou_min_visibility`` when a row set has K > 0."""
     from laptnet_cli import __version__
     from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
     result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if all_positive_masked:
+        result["all_positive_iou_min_visibility"] = all_positive_masked
     if thresholds:
         result["thresholds"] = [float(t) for t in thresholds]
         result["threshold_selection"] = SELECTION_NOTE
@@ -137,22 +154,41 @@ def write_csv(path, result: dict) -> None:
     (:func:`csv_lines`)."""
     import io
 
-    from laptnet_cli.outputs import CSV_HEADER, CSV_SWEEP_COLUMNS
+    from laptnet_cli.outputs import CSV_HEADER, CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
     from laptnet_cli.shards import atomic_write_bytes
 
     sweep = bool(result.get("thresholds"))
+    protocol = has_protocol_rows(result)
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")).split(","))
+    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")
+                     + ("," + CSV_PROTOCOL_COLUMNS if protocol else "")).split(","))
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
+        keys = [row.get("min_visibility", 0), ",".join(row.get("dropped_cameras") or [])] if protocol else []
         for band, classes in groups:
             for name, v in classes.items():
                 for decision, threshold, inter, union, iou in csv_lines(v, sweep):
                     line = [row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
                             name, inter, union, "" if iou is None else f"{iou:.6f}"]
-                    writer.writerow(line + ([decision, threshold] if sweep else []))
+                    writer.writerow(line + ([decision, threshold] if sweep else []) + keys)
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
+
+
+def has_protocol_rows(result: dict) -> bool:
+    """Whether a row has ``min_visibility`` > 0 or dropped cameras: then the CSV holds those two columns
+    (:data:`~laptnet_cli.outputs.CSV_PROTOCOL_COLUMNS`), else it keeps its columns as they were."""
+    return any(row.get("min_visibility") or row.get("dropped_cameras") for row in result["rows"])
+
+
+def condition_label(row: dict) -> str:
+    """A row's condition for the tables, with its protocol: ``all``, ``all, vis>=2``, ``all, -CAM_FRONT``."""
+    parts = [row["condition"]]
+    if row.get("min_visibility"):
+        parts.append(f"vis>={row['min_visibility']}")
+    if row.get("dropped_cameras"):
+        parts.append("-" + "-".join(c.removeprefix("CAM_") for c in row["dropped_cameras"]))
+    return ", ".join(parts)
 
 
 def checkpoint_labels(paths) -> dict:
@@ -199,11 +235,15 @@ def print_table(result: dict, console) -> None:
         return [*cells, _pct(mean_iou(values))]
 
     for row in rows:
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], str(row["scenes"]),
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), str(row["scenes"]),
                       str(row["samples"]), *ious(row["classes"]))
-    for condition, reference in (result.get("all_positive_iou") or {}).items():
-        values = [reference.get(c) for c in classes]
-        table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
+    references = [(0, result.get("all_positive_iou") or {})]
+    references += [(int(k), v) for k, v in (result.get("all_positive_iou_min_visibility") or {}).items()]
+    for level, by_condition in references:
+        for condition, reference in by_condition.items():
+            values = [reference.get(c) for c in classes]
+            label = condition_label({"condition": condition, "min_visibility": level})
+            table.add_row("[dim]all-positive[/]", "", label, "", "", *map(_pct, values), _pct(_mean(values)))
     console.print(table)
     if result.get("thresholds"):
         print_sweep_table(result, classes, labels, console)
@@ -217,7 +257,7 @@ def print_table(result: dict, console) -> None:
     for row in rows:
         items = list(row.get("bands", {}).items())
         for k, (band, values) in enumerate(items):
-            bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
+            bands.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
     console.print(bands)
 
@@ -241,7 +281,7 @@ def print_sweep_table(result: dict, classes, labels: dict, console) -> None:
             v = row["classes"].get(c)
             cells.append("" if v is None else "-" if v["iou_max"] is None else
                          f"{_pct(v['iou_max'])} @{v['threshold_max']:g}")
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], *cells,
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), *cells,
                       _pct(row.get("mean_iou_max")))
     console.print(table)
 

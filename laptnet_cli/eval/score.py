@@ -25,14 +25,16 @@ CHUNK = 64
 
 def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditions=("all",),
           distance_bands: str | None = None, report=None, csv_path=None, progress: bool = True, console=None,
-          thresholds=None) -> dict:
+          thresholds=None, min_visibility=(0,)) -> dict:
     """Score ``pred_dir`` against ``gt_dir`` per condition (and band); write the report/CSV asked for.
-    ``thresholds`` (``--thresholds``): the sweep, from a probability folder (``eval --probabilities``)."""
+    ``thresholds`` (``--thresholds``): the sweep, from a probability folder (``eval --probabilities``);
+    ``min_visibility`` (``--min-visibility``): one set of rows per K, box cells below K left out."""
     from rich.console import Console
 
     from laptnet_cli.eval.inputs import check_conditions, condition_members
+    from laptnet_cli.eval.protocols import parse_min_visibility
     from laptnet_cli.eval.report import (
-        all_positive_iou,
+        all_positive_levels,
         build_report,
         check_report_files,
         print_table,
@@ -51,7 +53,10 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     conditions = check_conditions(conditions)
     bands = parse_bands(distance_bands)
     thresholds = parse_thresholds(thresholds)
+    min_visibility = parse_min_visibility(min_visibility)
     gt, pred, classes = open_pair(gt_dir, pred_dir)
+    if any(min_visibility):
+        gt.require_visibility("--min-visibility")
     if thresholds and not pred.probabilities:
         raise LaptnetError(f"--thresholds: --pred {pred_dir} holds binary grids ({pred.packing}); a threshold sweep "
                            "needs probabilities (eval --save-predictions DIR --probabilities)")
@@ -63,7 +68,8 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     with progress_bar("score", console, progress) as bar:
         task = bar.add_task("score", total=len(samples), rate="")
         counts, tcounts = count_pairs(gt, pred, classes, {s.token: m for s, m in zip(samples, member, strict=True)},
-                                      regions, lambda n: bar.update(task, advance=n), bool(thresholds))
+                                      regions, lambda n: bar.update(task, advance=n), bool(thresholds),
+                                      min_visibility)
     sizes = row_sizes([s.scene_name for s in samples], member)
     manifest = pred.manifest
     head = {"checkpoint": str(manifest.get("checkpoint") or pred.out.resolve()),
@@ -79,10 +85,14 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
         "pred_raster_rule": pred.raster_rule,
         "grid": gt.grid.to_dict(),
     }
-    rows = report_rows(head, tail, classes, conditions, counts, sizes, bands, sweep(thresholds, tcounts))
+    dropped_cameras = manifest.get("dropped_cameras") or []  # predictions of eval --drop-cameras
+    rows = []
+    for level, c, t in zip(min_visibility, counts, tcounts, strict=True):
+        keys = {"min_visibility": level, "dropped_cameras": list(dropped_cameras)}
+        rows += report_rows(head, tail, classes, conditions, c, sizes, bands, sweep(thresholds, t), keys)
     cells = gt.grid.H * gt.grid.W
-    result = build_report(split, header, bands, rows, all_positive_iou(classes, conditions, counts, sizes[0], cells),
-                          thresholds=thresholds)
+    all_positive, masked = all_positive_levels(classes, conditions, counts, min_visibility, sizes[0], cells)
+    result = build_report(split, header, bands, rows, all_positive, thresholds=thresholds, all_positive_masked=masked)
     write_report(result, report, csv_path)
     if progress:
         print_table(result, console)
@@ -149,11 +159,14 @@ def _shard_tokens(folder, k: int) -> list:
     return read_shard(path, folder.classes, folder.nbytes, columns=["sample_token"])["meta"]["sample_token"]
 
 
-def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None, levels: bool = False):
-    """``(counts, tcounts)``: IoUCounts (rows, regions, classes) of PRED against GT over the samples of
-    ``rows_of`` (token -> 0/1 row membership), PRED shard by shard, a probability folder's grids being its
-    default decision (q >= 128: logit > 0); with ``levels``, the ThresholdCounts of its q (else None).
-    ``advance(n)`` after each chunk of n samples."""
+def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None, levels: bool = False,
+                min_visibility=(0,)):
+    """``(counts, tcounts)``, lists over ``min_visibility`` (the ``--min-visibility`` values, eval/protocols.py):
+    IoUCounts (rows, regions, classes) of PRED against GT over the samples of ``rows_of`` (token -> 0/1 row
+    membership) with K's ignore mask, PRED shard by shard, a probability folder's grids being its default
+    decision (q >= 128: logit > 0); with ``levels``, the ThresholdCounts of its q (else None). ``advance(n)``
+    after each chunk of n samples."""
+    from laptnet_cli.eval.protocols import box_flags, ignore_mask
     from laptnet_cli.eval.thresholds import ThresholdCounts
     from laptnet_cli.gt.format import read_shard, unpack_grids
     from laptnet_cli.iou import IoUCounts
@@ -162,17 +175,22 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
     for k in range(len(gt.manifest["shards"])):
         where.update((t, (k, r)) for r, t in enumerate(_shard_tokens(gt, k)))
     rows = len(next(iter(rows_of.values()))) if rows_of else 1
-    counts = IoUCounts(rows, len(regions), len(classes))
-    tcounts = ThresholdCounts(rows, len(regions), len(classes)) if levels else None
+    counts = [IoUCounts(rows, len(regions), len(classes)) for _ in min_visibility]
+    tcounts = [ThresholdCounts(rows, len(regions), len(classes)) if levels else None for _ in min_visibility]
     h, w = gt.grid.H, gt.grid.W
-    held = [None, None]  # the GT shard in memory: (number, packed grids)
+    boxes = box_flags(classes)
+    vis_classes = [c for c in classes if c in gt.visibility_classes] if any(min_visibility) else []
+    held = [None, None]  # the GT shard in memory: (number, {"packed", "visibility"})
 
-    def gt_packed(token):
+    def gt_row(token):
         k, r = where[token]
         if held[0] != k:
             held[:] = [None, None]
-            held[:] = [k, read_shard(gt.out / gt.manifest["shards"][k]["file"], classes, gt.nbytes)["packed"]]
-        return [held[1][c][r] for c in classes]
+            held[:] = [k, read_shard(gt.out / gt.manifest["shards"][k]["file"], classes, gt.nbytes,
+                                     visibility=vis_classes, cells=h * w)]
+        zeros = np.zeros(h * w, np.uint8)
+        vis = held[1]["visibility"]
+        return [held[1]["packed"][c][r] for c in classes], [vis[c][r] if c in vis else zeros for c in classes]
 
     for shard in pred.manifest["shards"]:
         data = read_shard(pred.out / shard["file"], classes, pred.nbytes)
@@ -181,14 +199,17 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
             chunk = wanted[lo : lo + CHUNK]
             tokens = [data["meta"]["sample_token"][r] for r in chunk]
             p = np.stack([pred.decode(data["packed"][c][chunk]) for c in classes], axis=1)  # bool (B, C, H, W)
-            rows_gt = [gt_packed(t) for t in tokens]
-            true = np.stack([unpack_grids(np.stack([g[j] for g in rows_gt]), h, w) for j in range(len(classes))],
+            rows_gt = [gt_row(t) for t in tokens]
+            true = np.stack([unpack_grids(np.stack([g[0][j] for g in rows_gt]), h, w) for j in range(len(classes))],
                             axis=1)
+            vis = np.stack([np.stack(g[1]) for g in rows_gt]).reshape(true.shape)  # uint8 (B, C, H, W)
             member = np.array([rows_of[token] for token in tokens], np.int64)
-            counts.add(p, true, member, regions)
-            if tcounts is not None:
-                q = np.stack([pred.decode_levels(data["packed"][c][chunk]) for c in classes], axis=1)  # uint8
-                tcounts.add(q, true, member, regions)
+            q = np.stack([pred.decode_levels(data["packed"][c][chunk]) for c in classes], axis=1) if levels else None
+            for k, c, t in zip(min_visibility, counts, tcounts, strict=True):
+                ignore = ignore_mask(true, vis, boxes, k)
+                c.add(p, true, member, regions, ignore)
+                if t is not None:
+                    t.add(q, true, member, regions, ignore)
             if advance is not None:
                 advance(len(chunk))
     return counts, tcounts

@@ -18,7 +18,7 @@ from laptnet_cli.eval.inputs import EvalInputs, EvalOptions, condition_members, 
 from laptnet_cli.eval.predict import count_checkpoint
 from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
 from laptnet_cli.eval.report import (
-    all_positive_iou,
+    all_positive_levels,
     build_report,
     print_table,
     print_written,
@@ -51,19 +51,24 @@ def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
         dropped = np.zeros(len(inp.samples), bool)  # samples whose images failed to load (--on-error skip)
         cells = inp.gt.grid.H * inp.gt.grid.W
         scene_names = [s.scene_name for s in inp.samples]
-        rows, all_positive = [], None
+        rows, all_positive, masked = [], None, None
         for k, (path, ckpt) in enumerate(inp.ckpts):
-            counts, tcounts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console)
-            classes = tuple(ckpt["classes"])
-            sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
-            head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
-            tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
-                    "downsample": list(ckpt["downsample"])}
-            rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands,
-                                sweep(inp.thresholds, tcounts))
-            if all_positive is None:
-                all_positive = all_positive_iou(classes, inp.conditions, counts, sizes[0], cells)
-        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped, inp.thresholds)
+            for blank in inp.drop_cameras:  # one pass of the model per set of failed cameras
+                counts, tcounts = count_checkpoint(k, path, ckpt, inp, opts, dev, dropped, console, blank)
+                classes = tuple(ckpt["classes"])
+                sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
+                head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
+                tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
+                        "downsample": list(ckpt["downsample"])}
+                for level, c, t in zip(inp.min_visibility, counts, tcounts, strict=True):
+                    keys = {"min_visibility": level, "dropped_cameras": list(blank)}
+                    rows += report_rows(head, tail, classes, inp.conditions, c, sizes, inp.bands,
+                                        sweep(inp.thresholds, t), keys)
+                if all_positive is None:
+                    all_positive, masked = all_positive_levels(classes, inp.conditions, counts, inp.min_visibility,
+                                                               sizes[0], cells)
+        result = build_report(split, _header(opts, inp), inp.bands, rows, all_positive, inp.skipped, inp.thresholds,
+                              masked)
         write_report(result, report, csv_path)
     if progress and summary:
         print_table(result, console)

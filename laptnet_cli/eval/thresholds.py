@@ -110,7 +110,8 @@ class ThresholdCounts:
         self.all = np.zeros(shape, np.int64)
         self.pos = np.zeros(shape, np.int64)
 
-    def add(self, q, true, rows_of=None, regions=None) -> None:
+    def add(self, q, true, rows_of=None, regions=None, ignore=None) -> None:
+        """``ignore`` (optional, bool like ``true``): cells left out of both histograms (``--min-visibility``)."""
         rows, n_regions, classes, _ = self.all.shape
         batch = q.shape[0]
         if tuple(q.shape) != tuple(true.shape) or q.ndim != 4 or q.shape[1] != classes:
@@ -119,7 +120,7 @@ class ThresholdCounts:
         rows_of = np.ones((batch, 1), np.int64) if rows_of is None else np.asarray(rows_of, np.int64)
         if rows_of.shape != (batch, rows):
             raise ValueError(f"ThresholdCounts.add: rows_of must be ({batch}, {rows}), got {rows_of.shape}")
-        per = _histograms(q, true, regions, n_regions)  # (B, regions, C, 2, LEVELS)
+        per = _histograms(q, true, regions, n_regions, ignore)  # (B, regions, C, 2, LEVELS)
         self.all += np.einsum("br,bkcl->rkcl", rows_of, per[:, :, :, 0] + per[:, :, :, 1])
         self.pos += np.einsum("br,bkcl->rkcl", rows_of, per[:, :, :, 1])
 
@@ -137,24 +138,30 @@ class ThresholdCounts:
         return inter, predicted + positives - inter
 
 
-def _histograms(q, true, regions, n_regions: int) -> np.ndarray:
-    """int64 (B, regions, C, 2, LEVELS): cells per (label, q), of the whole grid then each region mask."""
+def _histograms(q, true, regions, n_regions: int, ignore=None) -> np.ndarray:
+    """int64 (B, regions, C, 2, LEVELS): cells per (label, q), of the whole grid then each region mask; the
+    cells of ``ignore`` go to one extra bin, dropped."""
     batch, classes = q.shape[:2]
+    bins = batch * classes * 2 * LEVELS
     if type(q).__module__.startswith("torch"):
         import torch
 
         base = (torch.arange(batch * classes, device=q.device, dtype=torch.int64).view(batch, classes, 1, 1) * 2
                 + torch.as_tensor(true, device=q.device).to(torch.int64)) * LEVELS + q.to(torch.int64)
+        if ignore is not None:
+            base = torch.where(torch.as_tensor(ignore, device=q.device), bins, base)
         masks = [None] + ([] if regions is None else [torch.as_tensor(m, device=q.device) for m in regions[1:]])
-        out = [torch.bincount((base if m is None else base[:, :, m]).reshape(-1), minlength=batch * classes * 2
-                              * LEVELS) for m in masks]
+        out = [torch.bincount((base if m is None else base[:, :, m]).reshape(-1), minlength=bins + 1)[:bins]
+               for m in masks]
         hist = torch.stack(out).cpu().numpy()
     else:
         base = ((np.arange(batch * classes, dtype=np.int64).reshape(batch, classes, 1, 1) * 2
                  + np.asarray(true, bool)) * LEVELS + np.asarray(q, np.int64))
+        if ignore is not None:
+            base = np.where(np.asarray(ignore, bool), bins, base)
         masks = [None] + ([] if regions is None else [np.asarray(m, bool) for m in regions[1:]])
         hist = np.stack([np.bincount((base if m is None else base[:, :, m]).reshape(-1),
-                                     minlength=batch * classes * 2 * LEVELS) for m in masks])
+                                     minlength=bins + 1)[:bins] for m in masks])
     if len(hist) != n_regions:
         raise ValueError(f"ThresholdCounts.add: {n_regions} regions counted, {len(hist)} given")
     return hist.reshape(n_regions, batch, classes, 2, LEVELS).transpose(1, 0, 2, 3, 4).astype(np.int64)
