@@ -26,7 +26,6 @@ torch.save(m.state_dict(), 'resnet18.pth')"
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -35,7 +34,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from laptnet_cli.conventions import TRUNK_STYLES
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.model.lss_trunk import EfficientNetB0LSSTrunk, LSSMBConv
 
 ENCODER_NAMES = ("efficientnet-b0", "resnet18")
 #: Output factors the head can produce (the trunks have a stage at each of them).
@@ -120,7 +121,7 @@ def set_stochastic_generator(module: nn.Module, generator: torch.Generator | Non
     """Make every random draw of ``module``'s layers in training (stochastic depth) come from
     ``generator`` (on the module's device; None: torch's global generator again). Returns the number
     of layers that draw. The model itself holds no seed: its caller decides what a draw depends on."""
-    layers = [m for m in module.modules() if isinstance(m, MBConv)]
+    layers = [m for m in module.modules() if isinstance(m, (MBConv, LSSMBConv))]
     for m in layers:
         m.generator = generator
     return len(layers)
@@ -262,7 +263,9 @@ class CameraEncoder(nn.Module):
     name: ``efficientnet-b0`` or ``resnet18``; factors: a subset of (4, 8, 16); base_width:
     ResNet-18 base width (64 = torchvision; EfficientNet-B0 only has 64, i.e. its own widths);
     head_channels: width of the 1/16 head (LSS: 512; default 512 or 8 * base_width), halved
-    at each finer factor. forward (B*N, 3, fH, fW) -> {d: (B*N, out_channels, fH/d, fW/d)}.
+    at each finer factor; trunk_style (efficientnet-b0): ``torchvision`` (its names and numerics)
+    or ``lss`` (efficientnet-pytorch's, as Lift-Splat-Shoot runs it: :mod:`laptnet_cli.model.lss_trunk`).
+    forward (B*N, 3, fH, fW) -> {d: (B*N, out_channels, fH/d, fW/d)}.
     """
 
     def __init__(
@@ -272,15 +275,24 @@ class CameraEncoder(nn.Module):
         factors: Sequence[int] = (16,),
         base_width: int = 64,
         head_channels: int | None = None,
+        trunk_style: str = "torchvision",
     ):
         super().__init__()
         factors = tuple(sorted({int(f) for f in factors}, reverse=True))
         if not factors or any(f not in ENCODER_FACTORS for f in factors):
             raise ModelError(f"factors: expected a subset of {ENCODER_FACTORS}, got {factors}")
+        if trunk_style not in TRUNK_STYLES:
+            raise ModelError(f"trunk_style: expected one of {', '.join(TRUNK_STYLES)}, got '{trunk_style}'")
+        if trunk_style == "lss" and name != "efficientnet-b0":
+            raise ModelError(f"trunk_style: 'lss' is efficientnet-pytorch's efficientnet-b0, not {name}")
         if name == "efficientnet-b0":
             if base_width != 64:
                 raise ModelError(f"base_width: efficientnet-b0 has its own widths (64 only), got {base_width}")
-            self.trunk: nn.Module = EfficientNetB0Trunk()
+            if trunk_style == "lss":
+                self.trunk: nn.Module = EfficientNetB0LSSTrunk()
+                init_convs(self.trunk)
+            else:
+                self.trunk = EfficientNetB0Trunk()
             head = head_channels or 512
         elif name == "resnet18":
             if base_width < 1:
@@ -289,7 +301,7 @@ class CameraEncoder(nn.Module):
             head = head_channels or 8 * base_width
         else:
             raise ModelError(f"encoder: expected one of {', '.join(ENCODER_NAMES)}, got '{name}'")
-        self.name, self.factors, self.out_channels = name, factors, out_channels
+        self.name, self.factors, self.out_channels, self.trunk_style = name, factors, out_channels, trunk_style
         ch = self.trunk.channels
         # Top-down chain 32 -> 16 -> 8 -> 4, as far down as the finest requested factor.
         self.levels = tuple(d for d in ENCODER_FACTORS[::-1] if d >= factors[-1])  # e.g. (16, 8)
@@ -338,7 +350,7 @@ class PretrainedReport:
     copied when the file has them but are neither loaded weights nor missing ones.
     """
 
-    path: str
+    source: str  # where the state dict came from (its file)
     loaded: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)
     mismatched: list[str] = field(default_factory=list)
@@ -385,7 +397,8 @@ def _is_counter(key: str) -> bool:
 
 
 #: torchvision keys of the classification head that the encoder drops on purpose.
-_HEAD_PREFIXES = {"efficientnet-b0": ("features.8.", "classifier."), "resnet18": ("fc.",)}
+_HEAD_PREFIXES = {"efficientnet-b0": ("features.8.", "classifier."), "resnet18": ("fc.",),
+                  "efficientnet-b0/lss": ("_conv_head.", "_bn1.", "_fc.")}  # efficientnet-pytorch's names
 
 
 def _trunk_key(key: str, trunk_keys: set[str]) -> str:
@@ -401,25 +414,19 @@ def _trunk_key(key: str, trunk_keys: set[str]) -> str:
     return key
 
 
-def load_pretrained(encoder: CameraEncoder, path: str | os.PathLike) -> PretrainedReport:
-    """Load a local torchvision state dict into ``encoder.trunk`` by name; never raises on a
-    partial match (the report says what happened), raises :class:`ModelError` (a ValueError)
-    when the file cannot be read as a state dict."""
-    path = os.fspath(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
-        raise ModelError(f"{path}: cannot read a torch state dict ({reason})") from exc
-    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
-        state = state["state_dict"]
+def load_pretrained(encoder: CameraEncoder, state: dict, source: str = "state dict") -> PretrainedReport:
+    """Load a torchvision state dict (``{name: tensor}``, read from its file by
+    :func:`laptnet_cli.checkpoint.read_state_dict`: model/ reads no file) into ``encoder.trunk`` by name;
+    never raises on a partial match (the report says what happened), raises :class:`ModelError` (a
+    ValueError) when ``state`` is not a mapping of names to tensors. ``source`` names it in the report."""
     if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
-        raise ModelError(f"{path}: not a state dict (expected a mapping of names to tensors)")
+        raise ModelError(f"{source}: not a state dict (expected a mapping of names to tensors)")
 
     own = encoder.trunk.state_dict()
-    report = PretrainedReport(path)
+    report = PretrainedReport(source)
     matched: dict[str, Tensor] = {}
-    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[encoder.name]
+    style = encoder.name if encoder.trunk_style == "torchvision" else f"{encoder.name}/lss"
+    own_keys, head_prefixes = set(own), _HEAD_PREFIXES[style]
     for file_key, tensor in state.items():
         key = _trunk_key(str(file_key), own_keys)
         if key not in own:
