@@ -61,9 +61,13 @@ BOX_CLASSES = {
 }
 
 
-def is_box_class(name: str) -> bool:
-    """Whether a class is made of box categories (spec §3): the one test of it (visibility columns,
-    the ignore mask of ``--min-visibility``, the box/map split of gen-gt)."""
+def is_box_class(name: str, definition: dict | None = None) -> bool:
+    """Whether a class is made of box categories (spec §3): the one test of it (which classes get
+    visibility columns, and so the ignore mask of ``--min-visibility``). ``definition``: what the
+    class is made of, when known (a GT manifest's ``class_definitions`` entry, ``{"kind": "box" |
+    "map", ...}``); else decided by its name."""
+    if isinstance(definition, dict) and "kind" in definition:
+        return definition["kind"] == "box"
     return name in BOX_CLASSES
 
 

@@ -165,16 +165,19 @@ def test_visibility_on_the_synthetic_dataset_with_all_four_levels(synth_root, tm
 
 
 @pytest.mark.parametrize("rule", ["exact", "field"])
-def test_levels_agree_with_deletion_for_both_rules(synth_root, tmp_path, rule):
+@pytest.mark.parametrize("data", ["synthetic", "overlaps"])
+def test_levels_agree_with_deletion_for_both_rules(synth_root, world, tmp_path, rule, data):
     """A cell's highest level is >= K iff a box of level >= K sets it: exactly the grid of gen-gt
-    --min-visibility K (which deletes the others), by each rule's own way of setting cells."""
-    grid = GridConfig((-25.0, 25.0, 0.5), (-25.0, 25.0, 0.5))
+    --min-visibility K (which deletes the others), by each rule's own way of setting cells; on the
+    synthetic dataset and on the hand-made boxes that overlap at different levels."""
+    root, version, grid = ((synth_root, SYNTH, GridConfig((-25.0, 25.0, 0.5), (-25.0, 25.0, 0.5)))
+                           if data == "synthetic" else (world, VERSION, GRID))
     kw = dict(classes=list(BOXES), grid=grid, progress=False, raster_rule=rule)
-    generate_gt(synth_root, SYNTH, tmp_path / "all", **kw)
+    generate_gt(root, version, tmp_path / "all", **kw)
     gt = GroundTruth.open(tmp_path / "all")
     levels = {}
     for k in (1, 2, 3, 4):
-        generate_gt(synth_root, SYNTH, tmp_path / f"k{k}", min_visibility=k, **kw)
+        generate_gt(root, version, tmp_path / f"k{k}", min_visibility=k, **kw)
         levels[k] = GroundTruth.open(tmp_path / f"k{k}")
     assert all(levels[k].visibility_classes == BOXES for k in levels)  # deletion GT has its columns too
     hit = {k: 0 for k in levels}

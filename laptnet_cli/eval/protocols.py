@@ -61,13 +61,12 @@ def parse_drop_cameras(values, option: str = "--drop-cameras") -> list:
     return out
 
 
-def box_flags(classes):
-    """bool (C,): which classes are box classes (the only ones a visibility mask touches)."""
+def box_flags(classes, gt):
+    """bool (C,): which classes the mask touches: those whose visibility levels the GT holds (gen-gt writes
+    them for every box class, and eval checks that it did before any K > 0 is counted)."""
     import numpy as np
 
-    from laptnet_cli.conventions import is_box_class
-
-    return np.array([is_box_class(c) for c in classes], bool)
+    return np.array([c in gt.visibility_classes for c in classes], bool)
 
 
 def ignore_mask(true, visibility, boxes, k: int):

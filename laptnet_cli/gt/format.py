@@ -288,7 +288,8 @@ class GroundTruth(ShardedReader):
         if self.packing == PROBABILITY_PACKING and self.format != PRED_FORMAT:
             raise LaptnetError(f"{where}: key 'packing': {PROBABILITY_PACKING} is for predictions ({PRED_FORMAT}), "
                                f"not a {self.format} folder")
-        self.visibility_classes = _visibility_classes(manifest, self.classes, where)
+        self.box_classes = box_classes(manifest, self.classes)
+        self.visibility_classes = _visibility_classes(manifest, self.classes, self.box_classes, where)
         self.H, self.W = self.grid.H, self.grid.W
         self.nbytes = packed_bytes(self.grid, self.packing)
 
@@ -338,7 +339,7 @@ class GroundTruth(ShardedReader):
     def require_visibility(self, option: str) -> None:
         """LaptnetError unless the folder holds the visibility columns of every box class (spec §3): GT
         written before they existed (or predictions) cannot give ``option`` its ignore mask."""
-        missing = [c for c in self.classes if is_box_class(c) and c not in self.visibility_classes]
+        missing = [c for c in self.box_classes if c not in self.visibility_classes]
         if missing:
             raise LaptnetError(f"{option}: {self.out} has no visibility columns for {', '.join(missing)} (written "
                                "before gen-gt recorded them); rerun laptnet gen-gt to make them")
@@ -382,7 +383,7 @@ class GroundTruth(ShardedReader):
         if problems or self.visibility_classes == () and "visibility" not in self.manifest:
             return problems  # a folder written before the columns existed (predictions, old GT) holds none
         where = self.out / "manifest.json"
-        missing = [c for c in self.classes if is_box_class(c) and c not in self.visibility_classes]
+        missing = [c for c in self.box_classes if c not in self.visibility_classes]
         if missing:
             problems.append(f"{where}: key 'visibility': no visibility column for the box class(es) "
                             f"{', '.join(missing)}")
@@ -400,7 +401,15 @@ class GroundTruth(ShardedReader):
         return problems
 
 
-def _visibility_classes(manifest: dict, classes, where) -> tuple:
+def box_classes(manifest: dict, classes) -> tuple:
+    """The box classes of a folder (spec §3), in class order: by the manifest's ``class_definitions`` where it
+    defines a class, else by name (:func:`laptnet_cli.conventions.is_box_class`)."""
+    definitions = manifest.get("class_definitions")
+    definitions = definitions if isinstance(definitions, dict) else {}
+    return tuple(c for c in classes if is_box_class(c, definitions.get(c)))
+
+
+def _visibility_classes(manifest: dict, classes, boxes, where) -> tuple:
     """The manifest's ``visibility.classes`` (spec §3), checked; () for a folder written without the key."""
     block = manifest.get("visibility")
     if block is None:
@@ -410,7 +419,7 @@ def _visibility_classes(manifest: dict, classes, where) -> tuple:
         raise LaptnetError(f"{where}: key 'visibility' must be {{\"classes\": [...], \"packing\": "
                            f"\"{VISIBILITY_PACKING}\"}}, got {block!r}")
     names = block["classes"]
-    wrong = [c for c in names if c not in classes or not is_box_class(c)]
+    wrong = [c for c in names if c not in classes or c not in boxes]
     if wrong or len(set(names)) != len(names):
         raise LaptnetError(f"{where}: key 'visibility.classes': {names!r} must be distinct box classes of 'classes'")
     return tuple(names)
