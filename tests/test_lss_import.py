@@ -180,23 +180,23 @@ def _lss_modules(seed: int = 0):
     return parts.eval(), D
 
 
-def _lss_geometry(D, xybound=None):
-    """gen_dx_bx and create_frustum as LSS computes them (``xybound``: another x and y bound)."""
+def _lss_geometry(D, xybound=None, dbound=None):
+    """gen_dx_bx and create_frustum as LSS computes them (``xybound``, ``dbound``: other bounds)."""
     rows = (xybound or TINY["xbound"], xybound or TINY["ybound"], TINY["zbound"])
     dx = torch.tensor([r[2] for r in rows])
     bx = torch.tensor([r[0] + r[2] / 2.0 for r in rows])
     nx = torch.LongTensor([int((r[1] - r[0]) / r[2]) for r in rows])
     fH, fW = TINY["final_dim"]
     h, w = fH // 16, fW // 16
-    ds = torch.arange(*TINY["dbound"], dtype=torch.float).view(-1, 1, 1).expand(-1, h, w)
+    ds = torch.arange(*(dbound or TINY["dbound"]), dtype=torch.float).view(-1, 1, 1).expand(-1, h, w)
     xs = torch.linspace(0, fW - 1, w, dtype=torch.float).view(1, 1, w).expand(D, h, w)
     ys = torch.linspace(0, fH - 1, h, dtype=torch.float).view(1, h, 1).expand(D, h, w)
     return dx, bx, nx, torch.stack((xs, ys, ds), -1)
 
 
-def lss_state_dict(parts, D, xybound=None) -> dict:
+def lss_state_dict(parts, D, xybound=None, dbound=None) -> dict:
     """What LSS's train.py saves: model.state_dict() of LiftSplatShoot, by LSS's names."""
-    dx, bx, nx, frustum = _lss_geometry(D, xybound)
+    dx, bx, nx, frustum = _lss_geometry(D, xybound, dbound)
     state = {"dx": dx, "bx": bx, "nx": nx, "frustum": frustum}
     state.update({f"camencode.trunk.{k}": v for k, v in parts["trunk"].state_dict().items()})
     state.update({f"camencode.up1.conv.{k}": v for k, v in parts["up1"].state_dict().items()})
@@ -362,10 +362,14 @@ def test_bad_files_are_one_line_errors(imported, tmp_path, capsys):
 
 def test_the_write_rule_holds_for_the_checkpoint(imported, tmp_path, capsys):
     _, _, folder = imported
-    notes = tmp_path / "notes.txt"
+    notes = tmp_path / "notes.pt"
     notes.write_text("mine")
     err = _run_fails(["import-checkpoint", "lss", str(folder / "model.pt"), "--out", str(notes)], capsys)
     assert "not a laptnet checkpoint" in err and notes.read_text() == "mine"
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "a.txt").write_text("mine")
+    err = _run_fails(["import-checkpoint", "lss", str(folder / "model.pt"), "--out", str(tmp_path / "mine")], capsys)
+    assert "new or empty" in err and os.listdir(tmp_path / "mine") == ["a.txt"]
     err = _run_fails(["import-checkpoint", "lss", str(folder / "model.pt"), "--out", str(folder / "model.pt")],
                      capsys)
     assert "an input of this command" in err
@@ -394,3 +398,35 @@ def test_eval_scores_an_imported_model_by_condition(imported, train_inputs, tmp_
     assert rows["all"]["samples"] == 12 == rows["day"]["samples"] + rows["night"]["samples"]  # day: not night
     assert rows["rain"]["samples"] == 4
     assert rows["all"]["classes"]["vehicle"]["union"] > 0
+
+
+def test_an_imported_run_folder_fine_tunes_with_train_resume(train_inputs, tmp_path):
+    """--out RUN (not .pt): last.pt and best.pt at step 0 with LSS's recipe; train --resume goes on from
+    the imported weights with LSS's trunk style and frames, and verify accepts what it wrote."""
+    from laptnet_cli.checkpoint import load_checkpoint
+    from laptnet_cli.model.decoder import BevDecoder
+
+    torch.manual_seed(0)
+    D, C = 41, 4  # LSS's own depth bins and head: what laptnet train builds
+    parts = nn.ModuleDict({
+        "trunk": EfficientNet.from_name("efficientnet-b0"),
+        "up1": nn.Sequential(nn.Conv2d(432, 512, 3, padding=1, bias=False), nn.BatchNorm2d(512), nn.ReLU(),
+                             nn.Conv2d(512, 512, 3, padding=1, bias=False), nn.BatchNorm2d(512), nn.ReLU()),
+        "depthnet": nn.Conv2d(512, D + C, 1),
+        "bev": BevDecoder(C, 1, 8),
+    })
+    torch.save(lss_state_dict(parts, D, (-32.0, 32.0, 1.0), (4.0, 45.0, 1.0)), tmp_path / "model.pt")
+    run = tmp_path / "run"
+    main(["import-checkpoint", "lss", str(tmp_path / "model.pt"), "--out", str(run), "--raster-rule", "exact",
+          "--image-size", "400x225"])
+    start = load_checkpoint(run / "last.pt")
+    assert start["step"] == 0 and start["train_config"]["trunk_style"] == "lss"
+    main(["train", "--resume", "--out", str(run), "--dataroot", str(train_inputs["root"]), "--version", "v1.0-synth",
+          "--gt", str(train_inputs["gt"]), "--steps", "1", "--workers", "0"])
+    done = load_checkpoint(run / "last.pt")
+    assert done["step"] == 1
+    assert (done["model_config"]["frames"], done["model_config"]["trunk_style"]) == ("lss", "lss")
+    moved = [k for k, v in done["state_dict"].items()
+             if v.is_floating_point() and not torch.equal(v, start["state_dict"][k])]
+    assert "encoder.trunk._blocks.0._depthwise_conv.weight" in moved
+    assert main_exit(["verify", str(run)]) == 0
