@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -18,11 +17,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from laptnet_cli.cli import main
+from oracles import require
 
-if os.environ.get("CI"):
-    from efficientnet_pytorch import EfficientNet  # CI: a missing oracle is a failure, never a skip
-else:
-    EfficientNet = pytest.importorskip("efficientnet_pytorch").EfficientNet
+EfficientNet = require("efficientnet_pytorch").EfficientNet  # CI: a missing oracle is a failure, never a skip
 
 HEAD = ("_conv_head.", "_bn1.", "_fc.")
 

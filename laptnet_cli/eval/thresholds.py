@@ -3,10 +3,10 @@
 A cell's probability level is q = floor(255 p + 0.5), p = sigmoid(logit), an integer 0..255 (what
 ``--save-predictions --probabilities`` stores); at threshold t a cell is positive iff q >= floor(255 t + 0.5).
 q is computed from the logit without rounding p: q >= k iff logit >= log((k - 0.5) / (255.5 - k)), so q is the
-number of those 255 boundaries the logit reaches (one bucketize), exact up to float64's rounding of the
-boundaries, which no float32 or bf16 logit lies that close to. One exception, so that q >= 128 iff logit > 0
-(the default decision, which q alone could not otherwise reproduce): a logit of exactly 0 (p = 0.5, which
-rounds to 128) is stored as 127.
+number of those 255 boundaries the logit reaches (a float64 sigmoid, then the two boundaries beside its level
+compared), exact up to float64's rounding of the boundaries, which no float32 or bf16 logit lies that close
+to. One exception, so that q >= 128 iff logit > 0 (the default decision, which q alone could not otherwise
+reproduce): a logit of exactly 0 (p = 0.5, which rounds to 128) is stored as 127.
 
 :class:`ThresholdCounts` keeps, per (row, region, class), a histogram of q over all cells and over the
 label-positive cells; every threshold's intersection and union follow from cumulative sums of the two, so
@@ -36,6 +36,8 @@ def _boundaries() -> np.ndarray:
 
 
 BOUNDARIES = _boundaries()
+#: L_k for k = 0..256: -inf, the 255 boundaries, +inf (q = k iff L_k <= logit < L_(k+1), logit 0 aside).
+EXTENDED = np.concatenate([[-np.inf], BOUNDARIES, [np.inf]])
 
 
 def parse_thresholds(text, option: str = "--thresholds") -> list:
@@ -86,17 +88,33 @@ def threshold_level(t: float) -> int:
 
 
 def probability_levels(logits):
-    """uint8 q of ``logits`` (torch, any device and float dtype, or numpy): see the module docstring."""
-    if type(logits).__module__.startswith("torch"):
-        import torch
+    """uint8 q of ``logits`` (torch, any device and float dtype, or numpy): see the module docstring.
 
-        x = logits.detach().to(torch.float64).contiguous()
-        bounds = torch.from_numpy(BOUNDARIES).to(x.device)
-        q = torch.bucketize(x, bounds, right=True) - (x == 0).to(torch.int64)  # boundaries <= x; logit 0 -> 127
-        return q.to(torch.uint8)
+    q0 = floor(255 sigmoid(x) + 0.5) in float64 is off by at most one level, and only within float64 rounding
+    of a boundary; comparing x with the boundaries beside q0 (two lookups) makes it exact: L_q <= x < L_(q+1).
+    (A binary search over the 255 boundaries gives the same q at 8x the time.)"""
+    if type(logits).__module__.startswith("torch"):
+        if logits.device.type == "cpu":  # numpy's float64 passes are twice as fast here (measured)
+            import torch
+
+            return torch.from_numpy(probability_levels(logits.detach().float().numpy()))
+        return _levels_torch(logits)
     x = np.asarray(logits, dtype=np.float64)
-    q = np.searchsorted(BOUNDARIES, x, side="right") - (x == 0)
+    with np.errstate(over="ignore"):
+        q0 = np.clip(np.floor(255 / (1 + np.exp(-x)) + 0.5), 0, LEVELS - 1).astype(np.int64)
+    q = q0 + (x >= EXTENDED[q0 + 1]) - (x < EXTENDED[q0]) - (x == 0)
     return q.astype(np.uint8)
+
+
+def _levels_torch(logits):
+    """:func:`probability_levels` on the logits' own device (CUDA: no copy to the host)."""
+    import torch
+
+    x = logits.detach().to(torch.float64)
+    bounds = torch.from_numpy(EXTENDED).to(x.device)
+    q0 = torch.floor(255 * torch.sigmoid(x) + 0.5).to(torch.int64).clamp_(0, LEVELS - 1)
+    q = q0 + (x >= torch.take(bounds, q0 + 1)).to(torch.int64) - (x < torch.take(bounds, q0)).to(torch.int64)
+    return (q - (x == 0).to(torch.int64)).to(torch.uint8)  # logit 0 -> 127 (q >= 128 iff logit > 0)
 
 
 class ThresholdCounts:
@@ -110,7 +128,8 @@ class ThresholdCounts:
         self.all = np.zeros(shape, np.int64)
         self.pos = np.zeros(shape, np.int64)
 
-    def add(self, q, true, rows_of=None, regions=None) -> None:
+    def add(self, q, true, rows_of=None, regions=None, ignore=None) -> None:
+        """``ignore`` (optional, bool like ``true``): cells left out of both histograms (``--min-visibility``)."""
         rows, n_regions, classes, _ = self.all.shape
         batch = q.shape[0]
         if tuple(q.shape) != tuple(true.shape) or q.ndim != 4 or q.shape[1] != classes:
@@ -119,7 +138,7 @@ class ThresholdCounts:
         rows_of = np.ones((batch, 1), np.int64) if rows_of is None else np.asarray(rows_of, np.int64)
         if rows_of.shape != (batch, rows):
             raise ValueError(f"ThresholdCounts.add: rows_of must be ({batch}, {rows}), got {rows_of.shape}")
-        per = _histograms(q, true, regions, n_regions)  # (B, regions, C, 2, LEVELS)
+        per = _histograms(q, true, regions, n_regions, ignore)  # (B, regions, C, 2, LEVELS)
         self.all += np.einsum("br,bkcl->rkcl", rows_of, per[:, :, :, 0] + per[:, :, :, 1])
         self.pos += np.einsum("br,bkcl->rkcl", rows_of, per[:, :, :, 1])
 
@@ -137,24 +156,30 @@ class ThresholdCounts:
         return inter, predicted + positives - inter
 
 
-def _histograms(q, true, regions, n_regions: int) -> np.ndarray:
-    """int64 (B, regions, C, 2, LEVELS): cells per (label, q), of the whole grid then each region mask."""
+def _histograms(q, true, regions, n_regions: int, ignore=None) -> np.ndarray:
+    """int64 (B, regions, C, 2, LEVELS): cells per (label, q), of the whole grid then each region mask; the
+    cells of ``ignore`` go to one extra bin, dropped."""
     batch, classes = q.shape[:2]
+    bins = batch * classes * 2 * LEVELS
     if type(q).__module__.startswith("torch"):
         import torch
 
         base = (torch.arange(batch * classes, device=q.device, dtype=torch.int64).view(batch, classes, 1, 1) * 2
                 + torch.as_tensor(true, device=q.device).to(torch.int64)) * LEVELS + q.to(torch.int64)
+        if ignore is not None:
+            base = torch.where(torch.as_tensor(ignore, device=q.device), bins, base)
         masks = [None] + ([] if regions is None else [torch.as_tensor(m, device=q.device) for m in regions[1:]])
-        out = [torch.bincount((base if m is None else base[:, :, m]).reshape(-1), minlength=batch * classes * 2
-                              * LEVELS) for m in masks]
+        out = [torch.bincount((base if m is None else base[:, :, m]).reshape(-1), minlength=bins + 1)[:bins]
+               for m in masks]
         hist = torch.stack(out).cpu().numpy()
     else:
         base = ((np.arange(batch * classes, dtype=np.int64).reshape(batch, classes, 1, 1) * 2
                  + np.asarray(true, bool)) * LEVELS + np.asarray(q, np.int64))
+        if ignore is not None:
+            base = np.where(np.asarray(ignore, bool), bins, base)
         masks = [None] + ([] if regions is None else [np.asarray(m, bool) for m in regions[1:]])
         hist = np.stack([np.bincount((base if m is None else base[:, :, m]).reshape(-1),
-                                     minlength=batch * classes * 2 * LEVELS) for m in masks])
+                                     minlength=bins + 1)[:bins] for m in masks])
     if len(hist) != n_regions:
         raise ValueError(f"ThresholdCounts.add: {n_regions} regions counted, {len(hist)} given")
     return hist.reshape(n_regions, batch, classes, 2, LEVELS).transpose(1, 0, 2, 3, 4).astype(np.int64)
