@@ -52,9 +52,10 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     return samples, scenes
 
 
-def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None) -> list:
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None, keys=None) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
-    "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
+    "model"), then "condition", ``keys`` (the protocol's row keys of spec §5: "min_visibility",
+    "dropped_cameras"), "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
     "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
     whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`. ``sweep``: the
     threshold sweep's counts (:func:`laptnet_cli.eval.thresholds.sweep`) for every class cell, bands
@@ -62,7 +63,7 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
-        row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
+        row = {**head, "condition": condition, **(keys or {}), "scenes": scenes[r], "samples": samples[r], **tail,
                "classes": classes_json(classes, counts, r, 0, sweep)}
         row["mean_iou"] = mean_iou(row["classes"])
         if sweep is not None:
@@ -73,25 +74,41 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     return rows
 
 
-def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
-    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells."""
-    return {
-        condition: {name: (int(counts.positives[r, 0, j]) / (samples[r] * cells) if samples[r] else None)
-                    for j, name in enumerate(classes)}
-        for r, condition in enumerate(conditions)
-    }
+def all_positive_iou(classes, conditions, counts, samples, cells: int, unmasked: bool = False) -> dict:
+    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells, of the cells
+    an ignore mask (``--min-visibility``) leaves in (its positives over the cells not ignored); ``unmasked``:
+    without the mask (the ignored cells are GT positives, added back)."""
+    def iou(r, j):
+        kept = samples[r] * cells - (0 if unmasked else int(counts.ignored[r, 0, j]))
+        positives = int(counts.positives[r, 0, j]) + (int(counts.ignored[r, 0, j]) if unmasked else 0)
+        return positives / kept if samples[r] and kept else None
+
+    return {condition: {name: iou(r, j) for j, name in enumerate(classes)} for r, condition in enumerate(conditions)}
+
+
+def all_positive_levels(classes, conditions, counts: list, levels, samples, cells: int) -> tuple:
+    """``(all_positive_iou, by_level)``: the unmasked all-positive IoUs (spec §7's key, whatever the levels), and
+    per ``--min-visibility`` K > 0 (``{"K": {condition: {class: iou}}}``, None when none is) those of K's mask;
+    ``counts``: an IoUCounts per level."""
+    plain = all_positive_iou(classes, conditions, counts[0], samples, cells, unmasked=True)
+    masked = {str(k): all_positive_iou(classes, conditions, c, samples, cells) for k, c in zip(levels, counts,
+                                                                                             strict=True) if k}
+    return plain, masked or None
 
 
 def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None,
-                 thresholds=None) -> dict:
+                 thresholds=None, all_positive_masked=None) -> dict:
     """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
     bands, rows and all-positive reference; ``skipped`` only when a sample was; with ``thresholds`` (the
-    sweep) their list and the note that the max was chosen on this split."""
+    sweep) their list and the note that the max was chosen on this split; ``all_positive_masked``
+    (:func:`all_positive_levels`) as ``all_positive_iou_min_visibility`` when a row set has K > 0."""
     from laptnet_cli import __version__
     from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
     result = {"format": FORMAT, "format_version": FORMAT_VERSION, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if all_positive_masked:
+        result["all_positive_iou_min_visibility"] = all_positive_masked
     if thresholds:
         result["thresholds"] = [float(t) for t in thresholds]
         result["threshold_selection"] = SELECTION_NOTE
@@ -144,22 +161,41 @@ def write_csv(path, result: dict) -> None:
     (:func:`csv_lines`)."""
     import io
 
-    from laptnet_cli.outputs import CSV_HEADER, CSV_SWEEP_COLUMNS
+    from laptnet_cli.outputs import CSV_HEADER, CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
     from laptnet_cli.shards import atomic_write_bytes
 
     sweep = bool(result.get("thresholds"))
+    protocol = has_protocol_rows(result)
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")).split(","))
+    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")
+                     + ("," + CSV_PROTOCOL_COLUMNS if protocol else "")).split(","))
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
+        keys = [row.get("min_visibility", 0), ",".join(row.get("dropped_cameras") or [])] if protocol else []
         for band, classes in groups:
             for name, v in classes.items():
                 for decision, threshold, inter, union, iou in csv_lines(v, sweep):
                     line = [row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
                             name, inter, union, "" if iou is None else f"{iou:.6f}"]
-                    writer.writerow(line + ([decision, threshold] if sweep else []))
+                    writer.writerow(line + ([decision, threshold] if sweep else []) + keys)
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
+
+
+def has_protocol_rows(result: dict) -> bool:
+    """Whether a row has ``min_visibility`` > 0 or dropped cameras: then the CSV holds those two columns
+    (:data:`~laptnet_cli.outputs.CSV_PROTOCOL_COLUMNS`), else it keeps its columns as they were."""
+    return any(row.get("min_visibility") or row.get("dropped_cameras") for row in result["rows"])
+
+
+def condition_label(row: dict) -> str:
+    """A row's condition for the tables, with its protocol: ``all``, ``all, vis>=2``, ``all, -CAM_FRONT``."""
+    parts = [row["condition"]]
+    if row.get("min_visibility"):
+        parts.append(f"vis>={row['min_visibility']}")
+    if row.get("dropped_cameras"):
+        parts.append("-" + "-".join(c.removeprefix("CAM_") for c in row["dropped_cameras"]))
+    return ", ".join(parts)
 
 
 def checkpoint_labels(paths) -> dict:
@@ -206,11 +242,15 @@ def print_table(result: dict, console) -> None:
         return [*cells, _pct(mean_iou(values))]
 
     for row in rows:
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], str(row["scenes"]),
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), str(row["scenes"]),
                       str(row["samples"]), *ious(row["classes"]))
-    for condition, reference in (result.get("all_positive_iou") or {}).items():
-        values = [reference.get(c) for c in classes]
-        table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
+    references = [(0, result.get("all_positive_iou") or {})]
+    references += [(int(k), v) for k, v in (result.get("all_positive_iou_min_visibility") or {}).items()]
+    for level, by_condition in references:
+        for condition, reference in by_condition.items():
+            values = [reference.get(c) for c in classes]
+            label = condition_label({"condition": condition, "min_visibility": level})
+            table.add_row("[dim]all-positive[/]", "", label, "", "", *map(_pct, values), _pct(_mean(values)))
     console.print(table)
     if result.get("thresholds"):
         print_sweep_table(result, classes, labels, console)
@@ -224,7 +264,7 @@ def print_table(result: dict, console) -> None:
     for row in rows:
         items = list(row.get("bands", {}).items())
         for k, (band, values) in enumerate(items):
-            bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
+            bands.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
     console.print(bands)
 
@@ -248,7 +288,7 @@ def print_sweep_table(result: dict, classes, labels: dict, console) -> None:
             v = row["classes"].get(c)
             cells.append("" if v is None else "-" if v["iou_max"] is None else
                          f"{_pct(v['iou_max'])} @{v['threshold_max']:g}")
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], *cells,
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), *cells,
                       _pct(row.get("mean_iou_max")))
     console.print(table)
 
@@ -356,6 +396,22 @@ def _row_problems(where: str, row, bands, top: str) -> list:
     return problems
 
 
+def _protocol_problems(at: str, row: dict) -> list:
+    """A row's protocol keys (spec §5), when present: ``min_visibility`` a whole number 0-4, ``dropped_cameras``
+    a list of distinct camera channels."""
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    problems = []
+    k = row.get("min_visibility", 0)
+    if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= 4:
+        problems.append(f"{at}: 'min_visibility' must be a whole number 0-4 (got {k!r})")
+    cams = row.get("dropped_cameras", [])
+    if not isinstance(cams, list) or len(set(map(str, cams))) != len(cams) or any(
+            c not in CAMERA_CHANNELS for c in cams):
+        problems.append(f"{at}: 'dropped_cameras' must be a list of distinct camera channels (got {cams!r})")
+    return problems
+
+
 def report_problems(report, where) -> list:
     """Every problem of an eval report's JSON (spec §7), one line each starting with ``where``."""
     if not isinstance(report, dict):
@@ -383,21 +439,34 @@ def report_problems(report, where) -> list:
             continue
         at += f" ({row.get('checkpoint')}, {row.get('condition')})"
         problems += _row_problems(at, row, bands, "distance_bands")
-        key = (row.get("checkpoint"), row.get("condition"))
+        problems += _protocol_problems(at, row)
+        # spec §5: a row per (checkpoint, condition, min_visibility, dropped cameras)
+        key = (row.get("checkpoint"), row.get("condition"), row.get("min_visibility", 0),
+               tuple(row.get("dropped_cameras") or ()))
         if key in seen:
-            problems.append(f"{at}: a second row of the same checkpoint and condition")
+            problems.append(f"{at}: a second row of the same checkpoint, condition, min_visibility and dropped "
+                            "cameras")
         seen.add(key)
-    positive = report.get("all_positive_iou")
-    if positive is not None:
+    masked = report.get("all_positive_iou_min_visibility")
+    references = [("all_positive_iou", report.get("all_positive_iou"))]
+    if masked is not None and not (isinstance(masked, dict) and all(
+            str(k).isdigit() and 1 <= int(k) <= 4 for k in masked)):
+        problems.append(f"{where}: 'all_positive_iou_min_visibility' must be an object of K (1-4) -> condition -> "
+                        "class -> IoU")
+    elif masked is not None:
+        references += [(f"all_positive_iou_min_visibility '{k}'", v) for k, v in masked.items()]
+    for label, positive in references:
+        if positive is None:
+            continue
         if not isinstance(positive, dict):
-            problems.append(f"{where}: 'all_positive_iou' must be an object of condition -> class -> IoU")
-        else:
-            for condition, per_class in positive.items():
-                values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
-                for name, v in values:
-                    if v is not None and not (_is_number(v) and 0 <= v <= 1):
-                        problems.append(f"{where}: all_positive_iou '{condition}', class '{name}': {v!r} is not "
-                                        "a fraction in [0, 1] or null")
+            problems.append(f"{where}: '{label}' must be an object of condition -> class -> IoU")
+            continue
+        for condition, per_class in positive.items():
+            values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
+            for name, v in values:
+                if v is not None and not (_is_number(v) and 0 <= v <= 1):
+                    problems.append(f"{where}: {label} '{condition}', class '{name}': {v!r} is not "
+                                    "a fraction in [0, 1] or null")
     skipped = report.get("skipped")
     if skipped is not None and not isinstance(skipped, list):
         problems.append(f"{where}: 'skipped' must be a list")
@@ -449,15 +518,18 @@ def verify_csv(path: Path) -> tuple[list, str]:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
-    from laptnet_cli.outputs import CSV_DECISIONS, CSV_SWEEP_COLUMNS
+    from laptnet_cli.outputs import CSV_DECISIONS, CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
 
     lines = list(csv.reader(io.StringIO(text)))
-    header = CSV_HEADER.split(",")
-    if lines and lines[0] == header + CSV_SWEEP_COLUMNS.split(","):
-        header = lines[0]  # a threshold sweep's CSV: a line per decision
-    if not lines or lines[0] != header:
-        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', or that and "
-                f"',{CSV_SWEEP_COLUMNS}')"], ""
+    # the base columns, then the sweep's (--thresholds, a line per decision) and the protocol's
+    # (--min-visibility, --drop-cameras: spec §5's row keys)
+    headers = [CSV_HEADER + "".join(extra) for extra in ((), ("," + CSV_SWEEP_COLUMNS,),
+                                                        ("," + CSV_PROTOCOL_COLUMNS,),
+                                                        ("," + CSV_SWEEP_COLUMNS, "," + CSV_PROTOCOL_COLUMNS))]
+    if not lines or ",".join(lines[0]) not in headers:
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', then optionally "
+                f"',{CSV_SWEEP_COLUMNS}' and ',{CSV_PROTOCOL_COLUMNS}')"], ""
+    header = lines[0]
     problems, seen = [], set()
     for n, fields in enumerate(lines[1:], start=2):
         if not fields:
@@ -489,7 +561,7 @@ def verify_csv(path: Path) -> tuple[list, str]:
                 problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
                                 f"{inter / union:.6f}")
         key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"], rec.get("decision"),
-               rec.get("threshold"))
+               rec.get("threshold"), rec.get("min_visibility"), rec.get("dropped_cameras"))
         if "decision" in rec and (rec["decision"] not in CSV_DECISIONS or (rec["decision"] == CSV_DECISIONS[0])
                                   != (rec["threshold"] == "")):
             problems.append(f"{at}: decision '{rec['decision']}' with threshold '{rec['threshold']}' (expected "
@@ -513,7 +585,9 @@ def csv_against_report(csv_path: Path, report_path: Path) -> list:
     if not isinstance(report, dict) or not isinstance(report.get("rows"), list):
         return []
     expected, sweep = {}, bool(report.get("thresholds"))
+    protocol = has_protocol_rows({"rows": [r for r in report["rows"] if isinstance(r, dict)]})
     for row in report["rows"]:
+        keys = (str(row.get("min_visibility", 0)), ",".join(row.get("dropped_cameras") or [])) if protocol else ()
         groups = [("all", row.get("classes") or {})] + list((row.get("bands") or {}).items())
         for band, classes in groups:
             for name, v in classes.items():
@@ -523,12 +597,13 @@ def csv_against_report(csv_path: Path, report_path: Path) -> list:
                     lines = [("", "", v.get("intersection"), v.get("union"), None)]
                 for decision, threshold, inter, union, _ in lines:
                     key = (str(row.get("checkpoint")), str(row.get("condition")), band, name,
-                           *((decision, threshold) if sweep else ()))
+                           *((decision, threshold) if sweep else ()), *keys)
                     expected[key] = (str(inter), str(union))
     got = {}
     for rec in csv.DictReader(io.StringIO(csv_path.read_text())):
         key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"],
-               *((rec.get("decision", ""), rec.get("threshold", "")) if sweep else ()))
+               *((rec.get("decision", ""), rec.get("threshold", "")) if sweep else ()),
+               *((rec.get("min_visibility", ""), rec.get("dropped_cameras", "")) if protocol else ()))
         got[key] = (rec["intersection"], rec["union"])
     problems = []
     for key in sorted(set(expected) | set(got)):
