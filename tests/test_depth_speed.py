@@ -3,6 +3,8 @@
 (The speed itself is measured by bench/bench_preprocess.py and bench/bench_depth.py, not here.)
 """
 
+import os
+
 import numpy as np
 
 from depth_world import VERSION, make_world
@@ -55,7 +57,7 @@ def test_fast_projection_in_several_cull_blocks_equals_the_reference(monkeypatch
         np.testing.assert_array_equal(a, b)
 
 
-def test_batches_with_read_ahead_equal_sample_by_sample(tmp_path):
+def test_batches_with_read_ahead_equal_sample_by_sample(tmp_path, monkeypatch):
     world = make_world(tmp_path / "world", n_ground=2000, n_wall=2000)
     ds = NuScenesDataset(world, VERSION, use_cache=False)
     samples = ds.samples()
@@ -71,4 +73,12 @@ def test_batches_with_read_ahead_equal_sample_by_sample(tmp_path):
             assert maps_a[d].tobytes() == maps_b[d].tobytes()
     files = lidar_files(ds, samples[-1], 3)
     assert 1 <= len(files) <= 3 and all(p.exists() for p in files)
-    read_ahead(files + [tmp_path / "missing.pcd.bin"])  # a missing file is left to the read that reports it
+    advised = []
+
+    def advise(fd, offset, length, what):  # records which file the kernel was asked to read ahead
+        advised.append((os.readlink(f"/proc/self/fd/{fd}"), offset, length, what))
+
+    if hasattr(os, "posix_fadvise") and os.path.isdir("/proc/self/fd"):
+        monkeypatch.setattr(os, "posix_fadvise", advise)
+        read_ahead(files + [tmp_path / "missing.pcd.bin"])  # a missing file is left to the read that reports it
+        assert advised == [(str(p.resolve()), 0, 0, os.POSIX_FADV_WILLNEED) for p in files]

@@ -76,13 +76,24 @@ def test_empty_and_all_in_one_cell():
 
 
 def test_runs_under_autocast():
+    """Under CPU autocast the bf16 features are summed in float32: the sums of the bf16 values by a loop,
+    and each point's gradient that of its cell."""
     features, index, cells = random_case(3, channels=8)
     x = features.float().requires_grad_(True)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        for method in POOL_METHODS:
+    half = x.detach().to(torch.bfloat16).double()  # the values the pool is given
+    expected = torch.zeros(cells, 8, dtype=torch.float64)
+    for p in range(len(index)):
+        expected[index[p]] += half[p]
+    weights = torch.randn(cells, 8, generator=torch.Generator().manual_seed(4))
+    for method in POOL_METHODS:
+        x.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16):
             out = bev_sum_pool(x.to(torch.bfloat16), index, cells, method)
             assert out.dtype == torch.float32
-            out.sum().backward()
+            (out * weights).sum().backward()
+        torch.testing.assert_close(out.double(), expected, rtol=1e-6, atol=1e-5, msg=lambda m, k=method: f"{k}: {m}")
+        # d/dx of sum(weights * out) is the weights of each point's cell, rounded to bf16 by the cast's backward
+        torch.testing.assert_close(x.grad, weights[index].to(torch.bfloat16).float(), rtol=0, atol=0)
 
 
 def test_bad_arguments():

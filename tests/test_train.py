@@ -238,7 +238,7 @@ def test_an_existing_run_needs_resume_or_overwrite(train_inputs, tmp_path, capsy
     assert "nothing to resume" in capsys.readouterr().err
 
 
-def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path):
+def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path, capsys):
     cfg = tmp_path / "train.toml"
     cfg.write_text(
         'encoder = "resnet18"\nencoder-width = 8\nchannels = 16\ndecoder_width = 8\nsteps = 1\n'
@@ -250,8 +250,12 @@ def test_config_file_keys_are_overridden_by_flags(train_inputs, tmp_path):
     assert saved["lr"] == 0.001 and saved["classes"] == ["vehicle", "human"] and saved["steps"] == 1
     bad = tmp_path / "bad.toml"
     bad.write_text("learning_rate = 1\n")
-    with pytest.raises(SystemExit):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
         main(_train_args(train_inputs, tmp_path / "r2", "--config", str(bad)))
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1 and str(bad) in err and "learning_rate" in err, err
+    assert not (tmp_path / "r2" / "config.json").exists()
 
 
 def test_epoch_order_is_a_function_of_seed_and_epoch_and_splits_ranks():

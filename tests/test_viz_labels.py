@@ -24,9 +24,14 @@ def test_outline_stays_within_a_pixel_of_the_text(text):
     assert abs(int(np.nonzero(black.any(axis=0))[0].max()) - int(np.nonzero(thin.any(axis=0))[0].max())) <= 2
 
 def test_label_at_the_edge_is_clipped():
-    img = np.zeros((10, 10, 3), np.uint8)
+    img = np.full((10, 10, 3), 128, np.uint8)
     _label(img, "a long label", (5, 8))  # mostly outside: drawn where it fits, no error
+    drawn = (img != 128).any(axis=2)
+    assert drawn.sum() > 5 and not drawn[:, :3].any()  # text and outline from column 3 (org - 2) on, clipped right
+    assert (img > 160).all(axis=2).any() and (img < 40).all(axis=2).any()  # white glyphs, black outline
+    before = img.copy()
     _label(img, "x", (50, 50))  # wholly outside: nothing drawn
+    np.testing.assert_array_equal(img, before)
 
 
 @pytest.mark.parametrize(("lo", "hi", "ticks"), [

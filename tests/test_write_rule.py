@@ -207,27 +207,52 @@ def test_report_and_csv_files(zoo, tmp_path, capsys):
     main([*common, "--report", str(report), "--csv", str(csv)])  # its own files: replaced
 
 
+def _files(folder: Path) -> dict:
+    """{relative path: (mtime_ns, sha256)} of every file under ``folder`` (the lock and state files aside)."""
+    return {str(p.relative_to(folder)): (p.stat().st_mtime_ns, hashlib.sha256(p.read_bytes()).hexdigest())
+            for p in sorted(folder.rglob("*")) if p.is_file() and ".laptnet" not in p.parts}
+
+
+def _assert_written_again(before: dict, folder: Path, main_file: str) -> None:
+    """The second run wrote ``main_file`` anew (a later mtime), and the same files with the same bytes
+    (every command here is deterministic), no file left over from the first run."""
+    after = _files(folder)
+    assert after.keys() == before.keys() and main_file in after
+    assert after[main_file][0] > before[main_file][0], f"{main_file} was not written again"
+    assert {k: v[1] for k, v in after.items()} == {k: v[1] for k, v in before.items()}
+
+
 def test_own_kind_and_empty_folders_are_written(zoo, tmp_path, capsys):
-    """The allowed cells: a new folder, an empty folder, and --overwrite of the command's own kind."""
+    """The allowed cells: a new folder, an empty folder, and --overwrite of the command's own kind, each
+    written (again) in full."""
     empty = tmp_path / "empty"
     empty.mkdir()
     main(_command("gen-gt", zoo, empty, False))
-    assert (empty / "manifest.json").exists()
+    assert (empty / "manifest.json").exists() and list(empty.glob("part-*"))
+    before = _files(empty)
     main(_command("gen-gt", zoo, empty, True))  # its own kind, replaced
+    _assert_written_again(before, empty, "manifest.json")
     synth = tmp_path / "synth"
     main(_command("synth", zoo, synth, False))
     assert (synth / ".laptnet" / "kind.json").exists()
     err = _refused(_command("synth", zoo, synth, False), capsys)  # its own kind, but no --overwrite
     assert "--overwrite" in err
+    before = _files(synth)
     main(_command("synth", zoo, synth, True))
+    _assert_written_again(before, synth, "v1.0-synth/scene.json")
     pred = tmp_path / "pred"
     main(_command("eval", zoo, pred, False))
     err = _refused(_command("eval", zoo, pred, False), capsys)  # earlier predictions: only with --overwrite
     assert "--overwrite" in err
+    before = _files(pred)
     main(_command("eval", zoo, pred, True))
+    _assert_written_again(before, pred, "manifest.json")
     pictures = tmp_path / "pictures"
     main(_command("viz", zoo, pictures, False))
+    before = _files(pictures)
+    assert any(name.endswith(".png") for name in before)
     main(_command("viz", zoo, pictures, False))  # its own pictures, drawn again
+    _assert_written_again(before, pictures, next(name for name in before if name.endswith(".png")))
 
 
 def test_refusal_messages(zoo, capsys):
