@@ -428,3 +428,16 @@ def test_an_imported_run_folder_fine_tunes_with_train_resume(train_inputs, tmp_p
              if v.is_floating_point() and not torch.equal(v, start["state_dict"][k])]
     assert "encoder.trunk._blocks.0._depthwise_conv.weight" in moved
     assert main_exit(["verify", str(run)]) == 0
+
+
+def test_pretrained_efficientnet_pytorch_weights_load_into_the_lss_trunk_style():
+    """--pretrained with efficientnet-pytorch's own state dict (its released ImageNet file's names): every
+    trunk weight loads, the classifier head (_conv_head, _bn1, _fc) is the part left out."""
+    from laptnet_cli.model import CameraEncoder, load_pretrained
+
+    ref = _reference_trunk()
+    encoder = CameraEncoder("efficientnet-b0", 8, (16,), trunk_style="lss")
+    report = load_pretrained(encoder, ref.state_dict(), "efficientnet-b0-355c32eb.pth")
+    assert report.fits and not report.unexpected
+    assert sorted({k.split(".")[0] for k in report.ignored}) == ["_bn1", "_conv_head", "_fc"]
+    assert torch.equal(encoder.trunk._blocks[7]._se_expand.weight, ref._blocks[7]._se_expand.weight)
