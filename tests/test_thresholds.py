@@ -126,7 +126,8 @@ THRESHOLDS = "0.35:0.65:0.05"
 def swept(train_inputs, trained_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     main(stage_args("eval", train_inputs, "--checkpoint", str(trained_run / "best.pt"), "--thresholds", THRESHOLDS,
-                    "--condition", "all", "--condition", "night", "--distance-bands", "0,10,100",
+                    "--condition", "all", "--condition", "night", "--distance-bands", "0,10,100", "--split",
+                    "all",
                     "--save-predictions", str(out / "prob"), "--probabilities", "--report", str(out / "r.json"),
                     "--csv", str(out / "r.csv"), "--workers", "0"))
     return {"report": json.loads((out / "r.json").read_text()), "csv": out / "r.csv", "prob": out / "prob"}
@@ -144,6 +145,7 @@ def test_threshold_rows_and_iou_max_equal_a_recount_from_the_saved_probabilities
     gt = pd.concat([pd.read_parquet(train_inputs["gt"] / s["file"]) for s in gt_manifest["shards"]])
     gt = gt.set_index("sample_token").loc[pred["sample_token"]]
     night = (pred["scene_description"].str.lower().str.contains("night")).to_numpy()
+    assert 0 < night.sum() < len(pred) == 12  # --split all: the two rows count different samples
     xs, ys = (np.arange(-32, 32) + 0.5, np.arange(-32, 32) + 0.5)
     near = np.hypot(xs[:, None], ys[None, :]) < 10  # band 0-10m
     rows = {r["condition"]: r for r in result["rows"]}
@@ -187,12 +189,19 @@ def test_the_csv_holds_every_threshold_and_names_the_max_as_chosen_on_the_split(
     cells = [v for row in swept["report"]["rows"] for group in [row["classes"], *row["bands"].values()]
              for v in group.values()]
     assert len(cells) == 2 * 3 * 5 and len(df) == sum(1 + 7 + (v["threshold_max"] is not None) for v in cells)
-    cell = swept["report"]["rows"][0]["classes"]["vehicle"]
-    mine = df[(df.condition == "all") & (df.band == "all") & (df["class"] == "vehicle")]
-    assert list(mine.decision) == ["logit>0"] + ["threshold"] * 7 + ["max-on-evaluated-split"]
-    best = mine[mine.decision == "max-on-evaluated-split"].iloc[0]
-    assert float(best.threshold) == cell["threshold_max"] and float(best.iou) == pytest.approx(cell["iou_max"],
-                                                                                                abs=1e-6)
+    for row in swept["report"]["rows"]:
+        for band, group in [("all", row["classes"]), *row["bands"].items()]:
+            for name, cell in group.items():
+                mine = df[(df.condition == row["condition"]) & (df.band == band) & (df["class"] == name)]
+                assert list(mine.decision) == (["logit>0"] + ["threshold"] * 7
+                                               + ["max-on-evaluated-split"] * (cell["threshold_max"] is not None))
+                assert [float(t) for t in mine.threshold[1:8]] == [e["threshold"] for e in cell["thresholds"]]
+                assert list(mine.intersection[1:8]) == [e["intersection"] for e in cell["thresholds"]]
+                if cell["threshold_max"] is not None:
+                    best = mine.iloc[-1]
+                    entry = next(e for e in cell["thresholds"] if e["threshold"] == cell["threshold_max"])
+                    assert float(best.threshold) == cell["threshold_max"] and best.union == entry["union"]
+                    assert float(best.iou) == pytest.approx(cell["iou_max"], abs=1e-6)
 
 
 def test_refusals_are_one_line(train_inputs, trained_run, swept, tmp_path, capsys):
