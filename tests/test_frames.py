@@ -34,7 +34,6 @@ def test_global_from_grid_is_the_lidar_pose_reduced_to_its_heading(dataset):
     got = global_from_grid(dataset, SAMPLE)
     assert got.dtype == np.float64 and got.shape == (4, 4)
     np.testing.assert_allclose(got, expect, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(dataset.global_from_bev(SAMPLE), got)  # the dataset's name for it
 
 
 def test_grid_from_cam_by_hand_with_ego_motion_and_pitch_roll(dataset):

@@ -86,7 +86,9 @@ def test_annotations_as_columns(root):
 
 def test_bev_frame_is_heading_only_lidar_ego_pose(root):
     ds = NuScenesDataset(root, VERSION)
-    mat = ds.global_from_bev("scene-0002_k0")  # ego at (100, 200), heading +90 deg
+    from laptnet_cli.frames import global_from_grid
+
+    mat = global_from_grid(ds, "scene-0002_k0")  # ego at (100, 200), heading +90 deg
     assert np.allclose(mat @ [1, 0, 0, 1], [100, 201, 0, 1])
     assert np.allclose(mat @ [0, 1, 0, 1], [99, 200, 0, 1])
 

@@ -559,12 +559,6 @@ class NuScenesDataset:
             instance_token=[self._ann_instance[i] for i in idx],
         )
 
-    def global_from_bev(self, sample_token: str) -> np.ndarray:
-        """4x4 grid (BEV) frame -> global: :func:`laptnet_cli.frames.global_from_grid` (kept for callers)."""
-        from laptnet_cli.frames import global_from_grid
-
-        return global_from_grid(self, sample_token)
-
     @property
     def locations(self) -> list[str]:
         """Locations of the scenes, sorted."""

@@ -27,7 +27,6 @@ FRUSTUMS = FRUSTUM_CHOICES
 FUSIONS = FUSION_CHOICES
 ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-DEVICES = ("auto", "cpu", "cuda")
 #: --lr-schedule: ``constant`` (the LSS recipe's) or ``cosine`` (a linear warm-up over the first
 #: WARMUP_FRACTION of the steps, then a half cosine to near 0 at the last step; laptnet_cli/train/schedule.py).
 LR_SCHEDULES = ("constant", "cosine")
