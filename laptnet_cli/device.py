@@ -81,8 +81,8 @@ def init_distributed(device_name: str) -> Dist:
 def cpu_has_fast_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     """Whether this CPU computes bf16 natively (AMX-BF16 or AVX512-BF16, from /proc/cpuinfo).
 
-    Elsewhere torch emulates bf16: a conv step measured 20x slower than fp32 on an AVX2-only AMD
-    EPYC, while on an AMX CPU bf16 was 2-5x faster (docs/train.md). Unknown (no /proc/cpuinfo): no.
+    Elsewhere torch emulates bf16, far slower than fp32 (docs/train.md, "Why the device defaults").
+    Unknown (no /proc/cpuinfo): no.
     """
     try:
         with open(cpuinfo, encoding="utf-8", errors="replace") as f:
@@ -96,9 +96,9 @@ def cpu_has_fast_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
 
 
 def resolve_precision(name: str, device) -> str:
-    """``auto``: on CPU bf16 where the CPU computes it natively (:func:`cpu_has_fast_bf16`;
-    measured ~2-5x faster than fp32 there, see docs/train.md), else fp32; on CUDA bf16 where
-    supported, else fp16 (with a gradient scaler)."""
+    """``auto``: on CPU bf16 where the CPU computes it natively (:func:`cpu_has_fast_bf16`: faster than
+    fp32 there, docs/train.md), else fp32; on CUDA bf16 where supported, else fp16 (with a gradient
+    scaler)."""
     import torch
 
     if name == "auto":
@@ -119,7 +119,7 @@ def autocast(device, precision: str):
     return torch.autocast(device.type, dtype=dtype)
 
 
-# --- per-CPU speed defaults (issue 24; figures in docs/train.md, "Speed on CPUs without bf16") -------
+# --- per-CPU speed defaults (issue 24; the figures behind them: docs/train.md, "Why the device defaults") --
 def available_cores() -> int:
     """Physical cores this process may run on: the CPUs of its affinity (a cluster job's allocation,
     not the whole node) counted once per core (hyperthread siblings share one); at least 1."""
@@ -141,8 +141,7 @@ def set_threads(n: int | None = None) -> int:
     """Intra-op threads of this process's torch ops (and cv2's, in the training process), ``n``
     or :func:`available_cores`; returns the number set. More threads than free cores never pays:
     two OpenMP threads sharing a core with a third busy thread (a loader worker, another job) wait
-    for each other at every op (a quick-demo step measured 5-8x slower than one thread so on a busy
-    2-core machine, docs/train.md)."""
+    for each other at every op (docs/train.md, "Why the device defaults")."""
     import torch
 
     n = available_cores() if n is None else int(n)
@@ -161,10 +160,8 @@ def set_threads(n: int | None = None) -> int:
 
 def channels_last_pays(device, precision: str) -> bool:
     """Whether the model and images go channels_last. Yes on CUDA and wherever bf16 is native on
-    the CPU (oneDNN's bf16 kernels there, measured 1.1-1.7x faster than NCHW: bench_model.py);
-    no in fp32 on a CPU without native bf16, where NCHW was 1.1x faster per step at the paper's
-    size and the BEV decoder 1.2-1.4x at the demo and paper sizes, the quick demo's step within 10 %
-    either way (2-core AVX2 AMD EPYC, docs/train.md)."""
+    the CPU (oneDNN's bf16 kernels want it); no in fp32 on a CPU without native bf16, where NCHW
+    was the faster layout (docs/train.md, "Why the device defaults")."""
     if device.type != "cpu":
         return True
     return precision == "bf16" or cpu_has_fast_bf16()
@@ -184,11 +181,8 @@ def default_loader_workers(device) -> int:
     own, taken from the step's threads (:func:`step_threads`): none up to 4 cores (the batch is
     read between steps), then one per 8 cores, at most 2. A worker that shares a core with the
     step's OpenMP threads makes every op of the step wait for it, the more the larger its share of
-    the step: on 2 cores at load ~2.5 the quick demo trained at 9.2 samples/s with no worker and 2
-    threads, 13.2 with 1 worker and 1 thread (``--workers 1``), 2.8 with 2 workers and 2 threads
-    (the default before); the demo size at 3.8, 3.2 and 4.8 (docs/train.md, "Speed on CPUs
-    without bf16"). Where bf16 is native (AMX, AVX512-BF16) the defaults measured there are kept:
-    up to 2 workers beside torch's default threads."""
+    the step (the figures: docs/train.md, "Speed on CPUs without bf16"). Where bf16 is native (AMX,
+    AVX512-BF16) the defaults measured there are kept: up to 2 workers beside torch's default threads."""
     from laptnet_cli.runtime import default_workers
 
     if device.type == "cuda":

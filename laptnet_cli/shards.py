@@ -696,6 +696,8 @@ class ShardedReader:
         reader.get(token)              # the data of one sample; token in reader; len(reader)
         for token, data in reader:     # row order, shard by shard: one shard in memory at a time
             ...
+        for tokens, payload in reader.shards():   # the same, a whole decoded shard at a time
+            ...
         reader.problems()              # every problem of the folder, one line each (laptnet verify)
 
     A format says which ``FORMATS`` it reads, ``WHAT`` a sample holds (for messages), and how to read
@@ -804,10 +806,15 @@ class ShardedReader:
 
     def __iter__(self):
         """``(token, data)`` of every sample in row order, one shard in memory at a time."""
-        for k in range(len(self.manifest["shards"])):
-            tokens, payload = self._read(k)
+        for tokens, payload in self.shards():
             for r, token in enumerate(tokens):
                 yield token, self._row(payload, r)
+
+    def shards(self):
+        """``(sample tokens, payload)`` of every shard in order, read whole and decoded by the format
+        (:meth:`_load`), one in memory at a time: for a pass that takes many rows of a shard at once."""
+        for k in range(len(self.manifest["shards"])):
+            yield self._read(k)
 
     def problems(self) -> list:
         """Every problem of the folder, one line each naming its file (empty: whole). Every listed

@@ -60,17 +60,14 @@ def positives_and_reached(acc: dict, factors) -> tuple:
 def shard_sums(path, gt, factors, grid, regions) -> tuple:
     """``(counts, samples)``: the :func:`reached_counts` of a finished count shard (one kept from an
     earlier run, or written by another job of an array), and its number of samples."""
-    from laptnet_cli.shards import fixed_binary_values, read_parquet_columns
+    from laptnet_cli.coverage.format import read_count_shard
 
-    table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in factors])
-    cells = grid.H * grid.W
-    counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * cells, path, f"count_{d}").view("<u2")
-              for d in factors}
+    tokens, counts = read_count_shard(path, factors, grid)
     acc = reached_counts(len(gt.classes), len(regions), factors)
-    for r, token in enumerate(table.column("sample_token").to_pylist()):
+    for r, token in enumerate(tokens):
         grids = gt.grids(token)
         add_sample(acc, np.stack([grids[c] for c in gt.classes]), {d: counts[d][r] for d in factors}, regions)
-    return acc, table.num_rows
+    return acc, len(tokens)
 
 
 def reached_manifest(classes, factors, positives, reached) -> dict:

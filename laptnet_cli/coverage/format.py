@@ -49,12 +49,17 @@ class CoverageCounts(ShardedReader):
         return read_parquet_columns(self._path(k), ["sample_token"]).column("sample_token").to_pylist()
 
     def _load(self, k: int) -> tuple:
-        path = self._path(k)
-        table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in self.factors])
-        H, W = self.grid.H, self.grid.W
-        counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * H * W, path, f"count_{d}")
-                  .view("<u2").reshape(-1, H, W) for d in self.factors}
-        return table.column("sample_token").to_pylist(), counts
+        return read_count_shard(self._path(k), self.factors, self.grid)
 
     def _row(self, counts: dict, r: int) -> dict:
         return {d: np.array(counts[d][r], dtype=np.uint16) for d in self.factors}
+
+
+def read_count_shard(path, factors, grid) -> tuple:
+    """``(sample tokens, {d: uint16 (n, H, W)})`` of one count shard file, decoded: the reader's (a finished
+    folder) and the stage's, which re-sums the shards an earlier run or another job wrote before any manifest."""
+    table = read_parquet_columns(path, ["sample_token"] + [f"count_{d}" for d in factors])
+    H, W = grid.H, grid.W
+    counts = {d: fixed_binary_values(table.column(f"count_{d}"), 2 * H * W, path, f"count_{d}")
+              .view("<u2").reshape(-1, H, W) for d in factors}
+    return table.column("sample_token").to_pylist(), counts

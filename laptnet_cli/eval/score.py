@@ -142,48 +142,25 @@ def scored_samples(dataset, gt, pred, split: str) -> list:
     return samples
 
 
-def _shard_tokens(folder, k: int) -> list:
-    from laptnet_cli.gt.format import read_shard
-
-    path = folder.out / folder.manifest["shards"][k]["file"]
-    return read_shard(path, folder.classes, folder.nbytes, columns=["sample_token"])["meta"]["sample_token"]
-
-
 def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None, levels: bool = False):
     """``(counts, tcounts)``: IoUCounts (rows, regions, classes) of PRED against GT over the samples of
     ``rows_of`` (token -> 0/1 row membership), PRED shard by shard, a probability folder's grids being its
     default decision (q >= 128: logit > 0); with ``levels``, the ThresholdCounts of its q (else None).
     ``advance(n)`` after each chunk of n samples."""
     from laptnet_cli.eval.thresholds import ThresholdCounts
-    from laptnet_cli.gt.format import read_shard, unpack_grids
     from laptnet_cli.iou import IoUCounts
 
-    where = {}  # GT token -> (shard, row), from the token columns alone
-    for k in range(len(gt.manifest["shards"])):
-        where.update((t, (k, r)) for r, t in enumerate(_shard_tokens(gt, k)))
     rows = len(next(iter(rows_of.values()))) if rows_of else 1
     counts = IoUCounts(rows, len(regions), len(classes))
     tcounts = ThresholdCounts(rows, len(regions), len(classes)) if levels else None
-    h, w = gt.grid.H, gt.grid.W
-    held = [None, None]  # the GT shard in memory: (number, packed grids)
-
-    def gt_packed(token):
-        k, r = where[token]
-        if held[0] != k:
-            held[:] = [None, None]
-            held[:] = [k, read_shard(gt.out / gt.manifest["shards"][k]["file"], classes, gt.nbytes)["packed"]]
-        return [held[1][c][r] for c in classes]
-
-    for shard in pred.manifest["shards"]:
-        data = read_shard(pred.out / shard["file"], classes, pred.nbytes)
-        wanted = [r for r, t in enumerate(data["meta"]["sample_token"]) if t in rows_of]
+    for shard_tokens, data in pred.shards():  # PRED shard by shard; GT through its reader (one shard kept)
+        wanted = [r for r, t in enumerate(shard_tokens) if t in rows_of]
         for lo in range(0, len(wanted), CHUNK):
             chunk = wanted[lo : lo + CHUNK]
-            tokens = [data["meta"]["sample_token"][r] for r in chunk]
+            tokens = [shard_tokens[r] for r in chunk]
             p = np.stack([pred.decode(data["packed"][c][chunk]) for c in classes], axis=1)  # bool (B, C, H, W)
-            rows_gt = [gt_packed(t) for t in tokens]
-            true = np.stack([unpack_grids(np.stack([g[j] for g in rows_gt]), h, w) for j in range(len(classes))],
-                            axis=1)
+            grids = [gt.grids(t) for t in tokens]
+            true = np.stack([np.stack([g[c] for g in grids]) for c in classes], axis=1)  # bool (B, C, H, W)
             member = np.array([rows_of[token] for token in tokens], np.int64)
             counts.add(p, true, member, regions)
             if tcounts is not None:
