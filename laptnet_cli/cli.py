@@ -262,20 +262,15 @@ TRAIN_DEFAULTS = TrainConfig()
 
 
 def _train_default(name: str) -> str:
-    """``Default 4.`` / ``Default -10 10.``: a TrainConfig field's default, as help text (--help shows it as
-    ``Default: 4.``, the one style: :func:`tidy_options`)."""
+    """``Default 4.`` / ``Default -10 10.`` / ``Default vehicle,human.`` / ``Default on.``: a TrainConfig field's
+    default as help text; :func:`tidy_options` appends it to every train option that TrainConfig resolves
+    (the one way --help states a default resolved later; typer shows the others as ``[default: X]``)."""
     value = getattr(TRAIN_DEFAULTS, name)
+    if isinstance(value, bool):
+        return f"Default {'on' if value else 'off'}."
     values = value if isinstance(value, tuple) else (value,)
-    return "Default " + " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
-
-
-#: ``laptnet train --help``'s "Default ..." sentence of each option, from :data:`TRAIN_DEFAULTS`.
-TRAIN_DEFAULT_TEXT = {name: _train_default(name) for name in (
-    "model", "encoder", "downsample", "batch_size", "lr", "lr_schedule", "weight_decay", "grad_clip", "pos_weight",
-    "channels", "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every", "log_every",
-    "save_every", "image_cache")}
-TRAIN_DEFAULT_TEXT["classes"] = f"Default: {','.join(TRAIN_DEFAULTS.classes)} in one model."
-TRAIN_DEFAULT_TEXT["augment"] = f"Default {'on' if TRAIN_DEFAULTS.augment else 'off'}."
+    glue = "," if all(isinstance(v, str) for v in values) else " "
+    return "Default " + glue.join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
 
 
 #: The help panels of ``laptnet train --help``.
@@ -299,8 +294,7 @@ def train(
     model: str | None = typer.Option(None, "--model", rich_help_panel=MODEL_PANEL,
         metavar="MODEL",
         help="laptnet (LiDAR-aided lift), lss (Lift-Splat-Shoot baseline, camera only), laptnet-pp (LAPTNet plus a "
-        "PointPillars branch of the LiDAR points) or pointpillars (the LiDAR points alone: no image is read). "
-        + TRAIN_DEFAULT_TEXT["model"]),
+        "PointPillars branch of the LiDAR points) or pointpillars (the LiDAR points alone: no image is read)."),
     frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
         help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
         "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
@@ -326,69 +320,64 @@ def train(
         "sweeps' order, key frame first). Default 32, the PointPillars paper's."),
     encoder: str | None = typer.Option(None, "--encoder", rich_help_panel=MODEL_PANEL,
         help="Image trunk: efficientnet-b0 (the paper's) or "
-        "resnet18. " + TRAIN_DEFAULT_TEXT["encoder"]),
+        "resnet18."),
     classes: list[str] | None = typer.Option(
         None, "--classes", rich_help_panel=DATA_PANEL,
-        help="Class to predict (repeatable or comma-separated; one output channel each). "
-        + TRAIN_DEFAULT_TEXT["classes"] + " --classes vehicle alone is the paper's setting."
+        help="Class to predict (repeatable or comma-separated; one output channel each, all in one model); "
+        "--classes vehicle alone is the paper's setting."
     ),
     downsample: list[int] | None = typer.Option(
         None, "--downsample", rich_help_panel=MODEL_PANEL,
         help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
-            "(multi-scale). " + TRAIN_DEFAULT_TEXT["downsample"]
+            "(multi-scale)."
     ),
     batch_size: int | None = typer.Option(None, "--batch-size", rich_help_panel=OPTIMISATION_PANEL,
-        help="Samples (of six images) per step and rank. "
-        + TRAIN_DEFAULT_TEXT["batch_size"]),
+        help="Samples (of six images) per step and rank."),
     lr: float | None = typer.Option(None, "--lr", rich_help_panel=OPTIMISATION_PANEL,
-        help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
+        help="Adam learning rate."),
     lr_schedule: str | None = typer.Option(None, "--lr-schedule", rich_help_panel=OPTIMISATION_PANEL,
         metavar="[constant|cosine]",
         help="constant (--lr at every step, the LSS recipe) or cosine (a linear warm-up over the first 5 % of the "
         "steps, then a half cosine down to near 0 at the last step). The schedule spans --steps/--epochs; resuming "
-        "with more steps stretches it. " + TRAIN_DEFAULT_TEXT["lr_schedule"]),
+        "with more steps stretches it."),
     weight_decay: float | None = typer.Option(None, "--weight-decay", rich_help_panel=OPTIMISATION_PANEL,
-        help="Adam weight decay. "
-        + TRAIN_DEFAULT_TEXT["weight_decay"]),
+        help="Adam weight decay."),
     grad_clip: float | None = typer.Option(None, "--grad-clip", rich_help_panel=OPTIMISATION_PANEL,
-        help="Gradient norm clip. "
-        + TRAIN_DEFAULT_TEXT["grad_clip"]),
+        help="Gradient norm clip."),
     pos_weight: float | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
         help="BCE positive-class weight (the "
-        "default is the paper's). " + TRAIN_DEFAULT_TEXT["pos_weight"]),
+        "default is the paper's)."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
-        help="Image feature channels C lifted to BEV. "
-        + TRAIN_DEFAULT_TEXT["channels"]),
+        help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
         help="Base width of the resnet18 trunk (64 = "
-        "torchvision's). " + TRAIN_DEFAULT_TEXT["encoder_width"]),
+        "torchvision's)."),
     decoder_width: int | None = typer.Option(None, "--decoder-width", rich_help_panel=MODEL_PANEL,
         help="Base width of the ResNet-18 BEV "
-        "decoder. " + TRAIN_DEFAULT_TEXT["decoder_width"]),
+        "decoder."),
     zbound: tuple[float, float] | None = typer.Option(None, "--zbound", rich_help_panel=MODEL_PANEL,
         help="Height range kept in the lift, MIN "
-        "MAX metres. " + TRAIN_DEFAULT_TEXT["zbound"]),
+        "MAX metres."),
     seed: int | None = typer.Option(None, "--seed", rich_help_panel=OPTIMISATION_PANEL,
         help="Seed of the weights, the data order and the "
-        "augmentations. " + TRAIN_DEFAULT_TEXT["seed"]),
+        "augmentations."),
     split: str | None = typer.Option(None, "--split", rich_help_panel=DATA_PANEL,
-        help="Training split. " + TRAIN_DEFAULT_TEXT["split"]),
+        help="Training split."),
     val_split: str | None = typer.Option(None, "--val-split", rich_help_panel=DATA_PANEL,
-        help="Validation split (empty: none). "
-                                     + TRAIN_DEFAULT_TEXT["val_split"]),
+        help="Validation split (empty: none)."),
     steps: int | None = typer.Option(None, "--steps", rich_help_panel=SCHEDULE_PANEL,
         help="Optimiser steps in all (one of --steps/--epochs). Default: 1 epoch."),
     epochs: int | None = typer.Option(None, "--epochs", rich_help_panel=SCHEDULE_PANEL,
         help="Passes over the training split (one of --steps/--epochs)."),
     val_every: int | None = typer.Option(None, "--val-every", rich_help_panel=SCHEDULE_PANEL,
         help="Validate and checkpoint every N steps (and at "
-        "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
+        "the end)."),
     log_every: int | None = typer.Option(None, "--log-every", rich_help_panel=SCHEDULE_PANEL, help="Every N steps "
         "a loss line in RUN/metrics.jsonl and, when the output is not a terminal (a scheduler's log), one plain "
-        "progress line (0: none). " + TRAIN_DEFAULT_TEXT["log_every"]),
+        "progress line (0: none)."),
     save_every: int | None = typer.Option(None, "--save-every", rich_help_panel=SCHEDULE_PANEL, help="Also keep the "
         "checkpoint of every N-th step as RUN/step-000500.pt (a checkpoint step: validated, as --val-every's; 0: "
-        "none). " + TRAIN_DEFAULT_TEXT["save_every"]),
+        "none)."),
     precision: str | None = typer.Option(
         None, "--precision", rich_help_panel=HARDWARE_PANEL,
         help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
@@ -407,11 +396,10 @@ def train(
     image_cache: int | None = typer.Option(None, "--image-cache", rich_help_panel=HARDWARE_PANEL, metavar="MIB",
         help="MiB of decoded, preprocessed camera images kept in memory after their first read, so later epochs "
         "skip JPEG decoding (the training and validation samples that fit; shared out among the loader processes; "
-        "0: off). Results are the same either way. " + TRAIN_DEFAULT_TEXT["image_cache"]),
+        "0: off). Results are the same either way."),
     augment: bool | None = typer.Option(
         None, "--augment/--no-augment", rich_help_panel=DATA_PANEL,
-        help="Image flip and BEV rotation/flip augmentations. "
-        + TRAIN_DEFAULT_TEXT["augment"]
+        help="Image flip and BEV rotation/flip augmentations."
     ),
     pretrained: Path | None = typer.Option(
         None, "--pretrained", rich_help_panel=MODEL_PANEL,
@@ -814,8 +802,7 @@ def tidy_options(application: typer.Typer) -> None:
             decls = [OPTION_ALIASES.get(d, d) for d in decls]
             option.param_decls = tuple(decls)
             if command == "train" and option.default is None and "Default" not in (option.help or ""):
-                later = getattr(TRAIN_DEFAULTS, name, None)  # resolved from TrainConfig when train runs
-                if later is not None and not isinstance(later, bool):
+                if getattr(TRAIN_DEFAULTS, name, None) is not None:  # resolved from TrainConfig when train runs
                     option.help = (option.help or "").rstrip() + " " + _train_default(name)
             if option.help:  # "Default 4." -> "Default: 4.", the one style
                 option.help = re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help)

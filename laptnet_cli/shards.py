@@ -686,6 +686,15 @@ def unlisted_shards(out_dir, manifest: dict) -> list:
     return sorted(p for p in Path(out_dir).glob("part-*") if p.name not in listed)
 
 
+def missing_samples(where, what: str, absent: list, total: int, of: str, advice: str = "", detail: str | None = None):
+    """The one refusal of a folder that lacks samples a command needs: ``WHERE: no WHAT for N of the M OF, e.g.
+    T; ADVICE`` (``detail`` replaces the ``, e.g. T; ADVICE`` part where there is more to say). Returned, to
+    be raised."""
+    if detail is None:
+        detail = f", e.g. {absent[0]}" + (f"; {advice}" if advice else "")
+    return LaptnetError(f"{where}: no {what} for {len(absent)} of the {total} {of}{detail}")
+
+
 class ShardedReader:
     """The reading side of a finished sharded folder, one vocabulary for every format (gen-gt's and
     eval's :class:`~laptnet_cli.gt.format.GroundTruth`, :class:`~laptnet_cli.depth.format.DepthMaps`,
@@ -798,6 +807,13 @@ class ShardedReader:
         if self._index is None:
             self._build_index()
         return token in self._index
+
+    def require(self, tokens, of: str, advice: str = "", what: str | None = None) -> None:
+        """A one-line LaptnetError naming the manifest unless the folder holds every one of ``tokens``
+        (:func:`missing_samples`; ``of`` says what they are, e.g. "samples of split 'val'")."""
+        absent = [t for t in tokens if t not in self]
+        if absent:
+            raise missing_samples(self.out / MANIFEST, what or self.WHAT, absent, len(tokens), of, advice)
 
     def get(self, token: str):
         """The data of one sample; its shard is read whole and kept until another is needed."""

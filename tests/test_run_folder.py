@@ -84,8 +84,13 @@ def test_one_zbound_default_and_train_help_from_train_config():
     assert DEFAULT_ZBOUND == (-10.0, 10.0) and model.DEFAULT_ZBOUND is DEFAULT_ZBOUND
     assert TrainConfig().zbound == DEFAULT_ZBOUND
     assert inspect.signature(coverage).parameters["zbound"].default is DEFAULT_ZBOUND
-    text = cli.TRAIN_DEFAULT_TEXT
-    assert (text["batch_size"], text["zbound"], text["lr"], text["val_every"]) == (
-        "Default 4.", "Default -10 10.", "Default 0.001.", "Default 500.")
+    import typer
+
+    # train --help states TrainConfig's defaults, appended in one way by cli.tidy_options (issue 31)
+    helps = {p.name: p.help for p in typer.main.get_command(cli.app).commands["train"].params}
+    ends = {name: helps[name].rsplit("Default: ", 1)[1] for name in ("batch_size", "zbound", "lr", "val_every",
+                                                                     "model", "seed", "classes", "augment")}
     defaults = TrainConfig()
-    assert text["model"] == f"Default {defaults.model}." and text["seed"] == f"Default {defaults.seed}."
+    assert ends == {"batch_size": "4.", "zbound": "-10 10.", "lr": "0.001.", "val_every": "500.",
+                    "model": f"{defaults.model}.", "seed": f"{defaults.seed}.",
+                    "classes": ",".join(defaults.classes) + ".", "augment": "on."}

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.shards import missing_samples
 
 
 # --- inputs -----------------------------------------------------------------------------------------
@@ -73,20 +74,13 @@ def open_inputs(dataroot, version, gt_dir, depth_dir, cfg, console=None, progres
     preprocessing = depth.preprocessing if depth is not None else _preprocessing_without_depth(dataset, gt, cfg)
     skipped = []
 
-    gt_tokens = set(gt.tokens)
-
     def tokens_of(split: str, role: str, option: str) -> list:
         known = dataset.split_names
         if split not in known:  # named by its own option: --split or --val-split
             raise LaptnetError(f"{option}: unknown split '{split}' for {version} (known: {', '.join(sorted(known))})")
         samples = dataset.samples([split])
         tokens = [s.token for s in samples]
-        absent_gt = [t for t in tokens if t not in gt_tokens]
-        if absent_gt:
-            raise LaptnetError(
-                f"{gt_where}: no ground truth for {len(absent_gt)} of the {len(tokens)} {role} samples (split "
-                f"'{split}'), e.g. {absent_gt[0]}; run gen-gt with that split"
-            )
+        gt.require(tokens, f"{role} samples (split '{split}')", "run gen-gt with that split", what="ground truth")
         if depth is None or "depth" not in reads:  # the model reads no depth map: none is needed
             return tokens
         kept, left_out = samples_with_depth(depth, tokens, cfg.on_error, f"{role} samples (split '{split}')")
@@ -151,13 +145,11 @@ def samples_with_depth(depth, tokens, on_error: str, what: str) -> tuple[list, l
                if isinstance(e, dict)}
     never = [t for t in absent if t not in reasons]
     if never:
-        raise LaptnetError(f"{where}: no depth maps for {len(never)} of the {len(tokens)} {what}, e.g. {never[0]}; "
-                           "run precompute-depth with that split")
+        raise missing_samples(where, "depth maps", never, len(tokens), what, "run precompute-depth with that split")
     if on_error != "skip":
-        raise LaptnetError(
-            f"{where}: no depth maps for {len(absent)} of the {len(tokens)} {what}: precompute-depth skipped them "
-            f"(e.g. {absent[0]}: {reasons[absent[0]]}); pass --on-error skip to go on without them"
-        )
+        raise missing_samples(where, "depth maps", absent, len(tokens), what, detail=f": precompute-depth skipped "
+                              f"them (e.g. {absent[0]}: {reasons[absent[0]]}); pass --on-error skip to go on without "
+                              "them")
     left_out = [{"sample_token": t, "reason": f"no depth maps (skipped by precompute-depth: {reasons[t]})"}
                 for t in absent]
     return [t for t in tokens if t in known], left_out

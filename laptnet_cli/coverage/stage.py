@@ -66,10 +66,7 @@ class CoverageStage(ShardedStage):
         gt, depth = GroundTruth.open(self.gt_dir), DepthMaps.open(self.depth_dir)
         check_same_dataset(gt, depth)
         self.tokens = depth.tokens
-        known = set(gt.tokens)
-        absent = [t for t in self.tokens if t not in known]
-        if absent:
-            raise LaptnetError(f"{gt.out / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}")
+        gt.require(self.tokens, f"samples of {depth.out}", what="ground truth")
         self.factors = tuple(int(d) for d in depth.manifest["downsample"])
         self.classes, self.grid, self.preprocessing = gt.classes, gt.grid, depth.preprocessing
         self.gt_out, self.depth_out = gt.out, depth.out

@@ -153,11 +153,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     samples = dataset.samples(None if split == "all" else [split])
     if not samples:
         raise LaptnetError(f"--split: split '{split}' of {version} holds no samples")
-    gt_tokens = set(gt.tokens)
-    absent = [s.token for s in samples if s.token not in gt_tokens]
-    if absent:
-        raise LaptnetError(f"{gt.out}: no ground truth for {len(absent)} of the {len(samples)} samples of split "
-                           f"'{split}'")
+    gt.require([s.token for s in samples], f"samples of split '{split}'", what="ground truth")
     reads_depth = any("depth" in MODEL_READS[ckpt["model_config"]["model"]] for _, ckpt in ckpts)
     if reads_depth:
         kept, skipped = samples_with_depth(depth, [s.token for s in samples], opts.on_error,

@@ -225,8 +225,10 @@ CASES = [
          argv=lambda ctx, name, argv: option(argv, "--downsample", "7" if name == "precompute-depth" else "32")),
     Case("gt-of-another-split", {"train": r"gt-train-only/manifest\.json: no ground truth for 4 of the 4 validation "
                                           r"samples \(split 'val'\)",
-                                 "eval": r"gt-train-only: no ground truth for 4 of the 4 samples of split 'val'",
-                                 "coverage": r"gt-train-only/manifest\.json: no ground truth for 4 samples of"},
+                                 "eval": r"gt-train-only/manifest\.json: no ground truth for 4 of the 4 samples of "
+                                         r"split 'val', e\.g\. ",
+                                 "coverage": r"gt-train-only/manifest\.json: no ground truth for 4 of the 12 samples "
+                                             r"of \S+depth, e\.g\. "},
          _set("gt", lambda ctx, v: v("gt-train-only"))),
     Case("gt-depth-other-dataset", every(r"gt/manifest\.json was made from the dataset \S+ but \S+manifest\.json "
                                          r"from /elsewhere/dataroot", DEPTH_PAIRS),
