@@ -166,7 +166,7 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
     rows = len(next(iter(rows_of.values()))) if rows_of else 1
     counts = [IoUCounts(rows, len(regions), len(classes)) for _ in min_visibility]
     tcounts = [ThresholdCounts(rows, len(regions), len(classes)) if levels else None for _ in min_visibility]
-    boxes = box_flags(classes)
+    boxes = box_flags(classes, gt)
     zeros = np.zeros((gt.grid.H, gt.grid.W), np.uint8)
     for shard_tokens, data in pred.shards():  # PRED shard by shard; GT through its reader (one shard kept)
         wanted = [r for r, t in enumerate(shard_tokens) if t in rows_of]
