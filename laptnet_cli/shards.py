@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import STATE_DIR
 
 MANIFEST = "manifest.json"
-STATE_DIR = ".laptnet"
 
 
 def sha256_file(path) -> str:
@@ -73,8 +73,10 @@ def pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
+    except PermissionError:  # another user's process: alive
         return True
+    except OSError:
+        return False
     return True
 
 
@@ -684,6 +686,15 @@ def unlisted_shards(out_dir, manifest: dict) -> list:
     return sorted(p for p in Path(out_dir).glob("part-*") if p.name not in listed)
 
 
+def missing_samples(where, what: str, absent: list, total: int, of: str, advice: str = "", detail: str | None = None):
+    """The one refusal of a folder that lacks samples a command needs: ``WHERE: no WHAT for N of the M OF, e.g.
+    T; ADVICE`` (``detail`` replaces the ``, e.g. T; ADVICE`` part where there is more to say). Returned, to
+    be raised."""
+    if detail is None:
+        detail = f", e.g. {absent[0]}" + (f"; {advice}" if advice else "")
+    return LaptnetError(f"{where}: no {what} for {len(absent)} of the {total} {of}{detail}")
+
+
 class ShardedReader:
     """The reading side of a finished sharded folder, one vocabulary for every format (gen-gt's and
     eval's :class:`~laptnet_cli.gt.format.GroundTruth`, :class:`~laptnet_cli.depth.format.DepthMaps`,
@@ -693,6 +704,8 @@ class ShardedReader:
         reader.out, reader.manifest, reader.tokens   # sample tokens in row order
         reader.get(token)              # the data of one sample; token in reader; len(reader)
         for token, data in reader:     # row order, shard by shard: one shard in memory at a time
+            ...
+        for tokens, payload in reader.shards():   # the same, a whole decoded shard at a time
             ...
         reader.problems()              # every problem of the folder, one line each (laptnet verify)
 
@@ -795,6 +808,13 @@ class ShardedReader:
             self._build_index()
         return token in self._index
 
+    def require(self, tokens, of: str, advice: str = "", what: str | None = None) -> None:
+        """A one-line LaptnetError naming the manifest unless the folder holds every one of ``tokens``
+        (:func:`missing_samples`; ``of`` says what they are, e.g. "samples of split 'val'")."""
+        absent = [t for t in tokens if t not in self]
+        if absent:
+            raise missing_samples(self.out / MANIFEST, what or self.WHAT, absent, len(tokens), of, advice)
+
     def get(self, token: str):
         """The data of one sample; its shard is read whole and kept until another is needed."""
         k, r = self._locate(token)
@@ -802,10 +822,15 @@ class ShardedReader:
 
     def __iter__(self):
         """``(token, data)`` of every sample in row order, one shard in memory at a time."""
-        for k in range(len(self.manifest["shards"])):
-            tokens, payload = self._read(k)
+        for tokens, payload in self.shards():
             for r, token in enumerate(tokens):
                 yield token, self._row(payload, r)
+
+    def shards(self):
+        """``(sample tokens, payload)`` of every shard in order, read whole and decoded by the format
+        (:meth:`_load`), one in memory at a time: for a pass that takes many rows of a shard at once."""
+        for k in range(len(self.manifest["shards"])):
+            yield self._read(k)
 
     def problems(self) -> list:
         """Every problem of the folder, one line each naming its file (empty: whole). Every listed
@@ -826,3 +851,104 @@ class ShardedReader:
         if len(set(seen)) != len(seen):
             problems.append(f"{where}: some samples appear in more than one row")
         return problems
+
+
+# --- live writers (laptnet verify) ---------------------------------------------------------------------
+#: What the line of an output in progress says after its path (:func:`being_written`).
+LIVE_MARK = ": being written by pid"
+
+
+def live_writers(folder) -> list:
+    """The pids of the live processes holding a lock of ``folder`` (``.laptnet/lock``, and in a job
+    array ``.laptnet/lock-job-I-of-N``, :class:`OutputLock`), from the pid each exclusive lock file holds.
+    A lock counts as held when the kernel lists it (``/proc/locks``); where that table cannot be read, when
+    the pid it names is alive. A lock file left by a process that ended (it is never deleted) names no
+    writer."""
+    state = Path(folder) / STATE_DIR
+    try:
+        locks = sorted(p for p in state.iterdir() if p.name.startswith("lock") and p.is_file())
+    except OSError:
+        return []
+    if not locks:
+        return []
+    table = _kernel_locks()
+    pids = []
+    for lock in locks:
+        try:
+            inode = lock.stat().st_ino
+            text = lock.read_text(errors="replace").strip()
+        except OSError:
+            continue
+        written = int(text) if text.isdigit() else None
+        if table is not None:
+            holders = table.get(inode, [])
+            if not holders:
+                continue
+            pid = written if written in holders else holders[0]
+        else:
+            if written is None or not pid_alive(written):
+                continue
+            pid = written
+        if pid not in pids:
+            pids.append(pid)
+    return pids
+
+
+def _kernel_locks() -> dict | None:
+    """``{inode: [pid, ...]}`` of the FLOCK locks the kernel lists (Linux ``/proc/locks``); None when
+    that table cannot be read (another system)."""
+    try:
+        text = Path("/proc/locks").read_text()
+    except OSError:
+        return None
+    table = {}
+    for line in text.splitlines():
+        fields = line.split()
+        # "1: FLOCK  ADVISORY  WRITE 27157 fe:00:2146321 0 EOF" ("->" marks a waiter: not a holder)
+        if len(fields) < 6 or fields[1] != "FLOCK" or "->" in fields[:2]:
+            continue
+        try:
+            pid, inode = int(fields[4]), int(fields[5].rsplit(":", 1)[1])
+        except (ValueError, IndexError):
+            continue
+        table.setdefault(inode, []).append(pid)
+    return table
+
+
+def being_written(out, pids: list, progress: str) -> str:
+    """The one line ``laptnet verify`` says of an output that live ``pids`` are writing (not a fault)."""
+    who = ", ".join(str(p) for p in pids)
+    return (f"{out}{LIVE_MARK}{'s' if len(pids) > 1 else ''} {who} ({progress}); not checked: run laptnet "
+            "verify again when it has ended")
+
+
+def is_live(line: str) -> bool:
+    """A line of :func:`being_written` (a part in progress, not a fault)."""
+    return LIVE_MARK in line
+
+
+def shard_progress(out) -> str:
+    """What a sharded run in progress has done so far, from its state folder: its format, shards recorded."""
+    state = Path(out) / STATE_DIR
+    try:
+        header = json.loads((state / "header.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        header = None
+    fmt = header.get("format") if isinstance(header, dict) else None
+    done = len(list(state.glob("part-*.json")))
+    return f"{fmt or 'sharded output'}, {done} shard(s) recorded done so far"
+
+
+def is_unfinished(out) -> bool:
+    """A sharded folder that a run began (its state header) and did not finish (no manifest)."""
+    out = Path(out)
+    return (out / STATE_DIR / "header.json").exists() and not (out / MANIFEST).exists()
+
+
+def unfinished_problems(out) -> list:
+    """The one problem of an unfinished sharded folder: its manifest is missing, and how far it got."""
+    out = Path(out)
+    records = sorted((out / STATE_DIR).glob("part-*.json"))
+    shards = sorted(out.glob("part-*"))
+    return [f"{out / MANIFEST}: missing; the folder is unfinished ({len(records)} shard(s) recorded done, "
+            f"{len(shards)} shard file(s)); run the same command again to finish it"]

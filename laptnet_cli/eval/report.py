@@ -1,16 +1,23 @@
-"""The eval report (spec §7): rows of intersections and unions, as JSON, CSV and a table."""
+"""The eval report (spec §7): rows of intersections and unions, as JSON, CSV and a table; the one reader of
+the JSON report and the checks of both files (laptnet verify)."""
 
 from __future__ import annotations
 
 import csv
+import io
+import math
 from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
+from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import CSV_HEADER, CSV_KIND, REPORT_KIND
 from laptnet_cli.regions import band_name
 
-FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
+FORMAT, FORMAT_VERSION = REPORT_KIND, 1  # spec §7's "format" of the JSON report, and the version this tool writes
+#: How far a stored IoU may be from intersection / union (:func:`verify_report`, :func:`verify_csv`): JSON
+#: keeps a float exactly (a rounding slack only), the CSV six decimals.
+JSON_TOLERANCE, CSV_TOLERANCE = 1e-9, 5.1e-7
 
 
 def classes_json(classes, counts, row: int, region: int, sweep=None) -> dict:
@@ -45,9 +52,10 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     return samples, scenes
 
 
-def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None) -> list:
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None, keys=None) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
-    "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
+    "model"), then "condition", ``keys`` (the protocol's row keys of spec §5: "min_visibility",
+    "dropped_cameras"), "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
     "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
     whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`. ``sweep``: the
     threshold sweep's counts (:func:`laptnet_cli.eval.thresholds.sweep`) for every class cell, bands
@@ -55,7 +63,7 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
-        row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
+        row = {**head, "condition": condition, **(keys or {}), "scenes": scenes[r], "samples": samples[r], **tail,
                "classes": classes_json(classes, counts, r, 0, sweep)}
         row["mean_iou"] = mean_iou(row["classes"])
         if sweep is not None:
@@ -66,25 +74,41 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     return rows
 
 
-def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
-    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells."""
-    return {
-        condition: {name: (int(counts.positives[r, 0, j]) / (samples[r] * cells) if samples[r] else None)
-                    for j, name in enumerate(classes)}
-        for r, condition in enumerate(conditions)
-    }
+def all_positive_iou(classes, conditions, counts, samples, cells: int, unmasked: bool = False) -> dict:
+    """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells, of the cells
+    an ignore mask (``--min-visibility``) leaves in (its positives over the cells not ignored); ``unmasked``:
+    without the mask (the ignored cells are GT positives, added back)."""
+    def iou(r, j):
+        kept = samples[r] * cells - (0 if unmasked else int(counts.ignored[r, 0, j]))
+        positives = int(counts.positives[r, 0, j]) + (int(counts.ignored[r, 0, j]) if unmasked else 0)
+        return positives / kept if samples[r] and kept else None
+
+    return {condition: {name: iou(r, j) for j, name in enumerate(classes)} for r, condition in enumerate(conditions)}
+
+
+def all_positive_levels(classes, conditions, counts: list, levels, samples, cells: int) -> tuple:
+    """``(all_positive_iou, by_level)``: the unmasked all-positive IoUs (spec §7's key, whatever the levels), and
+    per ``--min-visibility`` K > 0 (``{"K": {condition: {class: iou}}}``, None when none is) those of K's mask;
+    ``counts``: an IoUCounts per level."""
+    plain = all_positive_iou(classes, conditions, counts[0], samples, cells, unmasked=True)
+    masked = {str(k): all_positive_iou(classes, conditions, c, samples, cells) for k, c in zip(levels, counts,
+                                                                                             strict=True) if k}
+    return plain, masked or None
 
 
 def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None,
-                 thresholds=None) -> dict:
+                 thresholds=None, all_positive_masked=None) -> dict:
     """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
     bands, rows and all-positive reference; ``skipped`` only when a sample was; with ``thresholds`` (the
-    sweep) their list and the note that the max was chosen on this split."""
+    sweep) their list and the note that the max was chosen on this split; ``all_positive_masked``
+    (:func:`all_positive_levels`) as ``all_positive_iou_min_visibility`` when a row set has K > 0."""
     from laptnet_cli import __version__
     from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
-    result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
+    result = {"format": FORMAT, "format_version": FORMAT_VERSION, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if all_positive_masked:
+        result["all_positive_iou_min_visibility"] = all_positive_masked
     if thresholds:
         result["thresholds"] = [float(t) for t in thresholds]
         result["threshold_selection"] = SELECTION_NOTE
@@ -137,22 +161,41 @@ def write_csv(path, result: dict) -> None:
     (:func:`csv_lines`)."""
     import io
 
-    from laptnet_cli.outputs import CSV_HEADER, CSV_SWEEP_COLUMNS
+    from laptnet_cli.outputs import CSV_HEADER, CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
     from laptnet_cli.shards import atomic_write_bytes
 
     sweep = bool(result.get("thresholds"))
+    protocol = has_protocol_rows(result)
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")).split(","))
+    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")
+                     + ("," + CSV_PROTOCOL_COLUMNS if protocol else "")).split(","))
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
+        keys = [row.get("min_visibility", 0), ",".join(row.get("dropped_cameras") or [])] if protocol else []
         for band, classes in groups:
             for name, v in classes.items():
                 for decision, threshold, inter, union, iou in csv_lines(v, sweep):
                     line = [row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
                             name, inter, union, "" if iou is None else f"{iou:.6f}"]
-                    writer.writerow(line + ([decision, threshold] if sweep else []))
+                    writer.writerow(line + ([decision, threshold] if sweep else []) + keys)
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
+
+
+def has_protocol_rows(result: dict) -> bool:
+    """Whether a row has ``min_visibility`` > 0 or dropped cameras: then the CSV holds those two columns
+    (:data:`~laptnet_cli.outputs.CSV_PROTOCOL_COLUMNS`), else it keeps its columns as they were."""
+    return any(row.get("min_visibility") or row.get("dropped_cameras") for row in result["rows"])
+
+
+def condition_label(row: dict) -> str:
+    """A row's condition for the tables, with its protocol: ``all``, ``all, vis>=2``, ``all, -CAM_FRONT``."""
+    parts = [row["condition"]]
+    if row.get("min_visibility"):
+        parts.append(f"vis>={row['min_visibility']}")
+    if row.get("dropped_cameras"):
+        parts.append("-" + "-".join(c.removeprefix("CAM_") for c in row["dropped_cameras"]))
+    return ", ".join(parts)
 
 
 def checkpoint_labels(paths) -> dict:
@@ -199,11 +242,15 @@ def print_table(result: dict, console) -> None:
         return [*cells, _pct(mean_iou(values))]
 
     for row in rows:
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], str(row["scenes"]),
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), str(row["scenes"]),
                       str(row["samples"]), *ious(row["classes"]))
-    for condition, reference in (result.get("all_positive_iou") or {}).items():
-        values = [reference.get(c) for c in classes]
-        table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
+    references = [(0, result.get("all_positive_iou") or {})]
+    references += [(int(k), v) for k, v in (result.get("all_positive_iou_min_visibility") or {}).items()]
+    for level, by_condition in references:
+        for condition, reference in by_condition.items():
+            values = [reference.get(c) for c in classes]
+            label = condition_label({"condition": condition, "min_visibility": level})
+            table.add_row("[dim]all-positive[/]", "", label, "", "", *map(_pct, values), _pct(_mean(values)))
     console.print(table)
     if result.get("thresholds"):
         print_sweep_table(result, classes, labels, console)
@@ -217,7 +264,7 @@ def print_table(result: dict, console) -> None:
     for row in rows:
         items = list(row.get("bands", {}).items())
         for k, (band, values) in enumerate(items):
-            bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
+            bands.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
     console.print(bands)
 
@@ -241,7 +288,7 @@ def print_sweep_table(result: dict, classes, labels: dict, console) -> None:
             v = row["classes"].get(c)
             cells.append("" if v is None else "-" if v["iou_max"] is None else
                          f"{_pct(v['iou_max'])} @{v['threshold_max']:g}")
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], *cells,
+        table.add_row(row["model"], labels[row["checkpoint"]], condition_label(row), *cells,
                       _pct(row.get("mean_iou_max")))
     console.print(table)
 
@@ -262,18 +309,314 @@ def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
                           "samples and empty IoUs", markup=False, highlight=False, soft_wrap=True)
 
 
-# --- checks of the threshold sweep (laptnet verify) --------------------------------------------------------
-SWEEP_TOLERANCE = 1e-9
-
-
-def _count(v) -> bool:
+# --- reading and checking a report (laptnet verify, the demo) -----------------------------------------
+def _is_count(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
-def _number(v) -> bool:
-    import math
-
+def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _class_problems(where: str, classes, tolerance: float = JSON_TOLERANCE) -> list:
+    """One ``{class: {"intersection", "union", "iou"}}`` block (spec §7): counts, and iou = I / U
+    (null when U is 0)."""
+    if not isinstance(classes, dict) or not classes:
+        return [f"{where}: 'classes' must be a non-empty object of class -> counts"]
+    problems = []
+    for name, v in classes.items():
+        at = f"{where}, class '{name}'"
+        if not isinstance(v, dict):
+            problems.append(f"{at}: not an object of intersection, union, iou")
+            continue
+        inter, union, iou = v.get("intersection"), v.get("union"), v.get("iou", "missing")
+        if not _is_count(inter) or not _is_count(union):
+            problems.append(f"{at}: intersection and union must be integers >= 0 (got {inter!r}, {union!r})")
+            continue
+        if inter > union:
+            problems.append(f"{at}: intersection {inter} exceeds union {union}")
+        if union == 0:
+            if iou is not None:
+                problems.append(f"{at}: iou {iou!r} where union is 0 (must be null)")
+        elif not _is_number(iou):
+            problems.append(f"{at}: iou {iou!r} is not a number (intersection {inter}, union {union})")
+        elif abs(iou - inter / union) > tolerance:
+            problems.append(f"{at}: iou {iou} is not intersection / union = {inter}/{union} = {inter / union:.6f}")
+    return problems
+
+
+def _row_problems(where: str, row, bands, top: str) -> list:
+    problems = []
+    for key in ("checkpoint", "model", "condition"):
+        if not isinstance(row.get(key), str):
+            problems.append(f"{where}: '{key}' must be a string (got {row.get(key)!r})")
+    for key in ("scenes", "samples"):
+        if not _is_count(row.get(key)):
+            problems.append(f"{where}: '{key}' must be an integer >= 0 (got {row.get(key)!r})")
+    classes = row.get("classes")
+    found = _class_problems(where, classes)
+    problems += found
+    if found:
+        return problems
+    if row.get("samples") == 0 and any(v["union"] for v in classes.values()):
+        problems.append(f"{where}: 0 samples but a non-zero union")
+    if "mean_iou" in row:
+        ious = [v["iou"] for v in classes.values() if v["iou"] is not None]
+        expected = sum(ious) / len(ious) if ious else None
+        got = row["mean_iou"]
+        if expected is None and got is not None or expected is not None and (
+                not _is_number(got) or abs(got - expected) > JSON_TOLERANCE):
+            problems.append(f"{where}: mean_iou {got!r} is not the mean of its class IoUs ({expected!r})")
+    row_bands = row.get("bands")
+    if bands and row_bands is None:
+        problems.append(f"{where}: no 'bands' although the report's distance_bands are {bands}")
+    if row_bands is None:
+        return problems
+    if not isinstance(row_bands, dict):
+        return problems + [f"{where}: 'bands' must be an object of band -> classes"]
+    if bands is not None and list(row_bands) != list(bands):
+        problems.append(f"{where}: bands {list(row_bands)} differ from the report's distance_bands {bands} ({top})")
+    sums = {name: [0, 0] for name in classes}
+    for band, band_classes in row_bands.items():
+        at = f"{where}, band '{band}'"
+        found = _class_problems(at, band_classes)
+        problems += found
+        if found:
+            continue
+        if set(band_classes) != set(classes):
+            problems.append(f"{at}: classes {sorted(band_classes)} differ from the row's {sorted(classes)}")
+            continue
+        for name, v in band_classes.items():
+            sums[name][0] += v["intersection"]
+            sums[name][1] += v["union"]
+    for name, (inter, union) in sums.items():  # bands are disjoint parts of the grid
+        if inter > classes[name]["intersection"] or union > classes[name]["union"]:
+            problems.append(f"{where}, class '{name}': its bands sum to more than the whole grid (intersection "
+                            f"{inter} > {classes[name]['intersection']} or union {union} > {classes[name]['union']})")
+    return problems
+
+
+def _protocol_problems(at: str, row: dict) -> list:
+    """A row's protocol keys (spec §5), when present: ``min_visibility`` a whole number 0-4, ``dropped_cameras``
+    a list of distinct camera channels."""
+    from laptnet_cli.conventions import CAMERA_CHANNELS
+
+    problems = []
+    k = row.get("min_visibility", 0)
+    if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= 4:
+        problems.append(f"{at}: 'min_visibility' must be a whole number 0-4 (got {k!r})")
+    cams = row.get("dropped_cameras", [])
+    if not isinstance(cams, list) or len(set(map(str, cams))) != len(cams) or any(
+            c not in CAMERA_CHANNELS for c in cams):
+        problems.append(f"{at}: 'dropped_cameras' must be a list of distinct camera channels (got {cams!r})")
+    return problems
+
+
+def report_problems(report, where) -> list:
+    """Every problem of an eval report's JSON (spec §7), one line each starting with ``where``."""
+    if not isinstance(report, dict):
+        return [f"{where}: not a JSON object (an eval report is one)"]
+    if report.get("format") != FORMAT:
+        return [f"{where}: not a laptnet eval report (format {report.get('format')!r}, expected '{FORMAT}')"]
+    problems = []
+    if report.get("format_version") != FORMAT_VERSION:
+        problems.append(f"{where}: format_version {report.get('format_version')!r}, expected {FORMAT_VERSION}")
+    for key in ("tool_version", "split"):
+        if not isinstance(report.get(key), str):
+            problems.append(f"{where}: '{key}' must be a string (got {report.get(key)!r})")
+    bands = report.get("distance_bands")
+    if bands is not None and not (isinstance(bands, list) and all(isinstance(b, str) for b in bands)):
+        problems.append(f"{where}: 'distance_bands' must be a list of band names (got {bands!r})")
+        bands = None
+    rows = report.get("rows")
+    if not isinstance(rows, list) or not rows:
+        return problems + [f"{where}: 'rows' must be a non-empty list (got {type(rows).__name__})"]
+    seen = set()
+    for k, row in enumerate(rows):
+        at = f"{where}: rows[{k}]"
+        if not isinstance(row, dict):
+            problems.append(f"{at}: not an object")
+            continue
+        at += f" ({row.get('checkpoint')}, {row.get('condition')})"
+        problems += _row_problems(at, row, bands, "distance_bands")
+        problems += _protocol_problems(at, row)
+        # spec §5: a row per (checkpoint, condition, min_visibility, dropped cameras)
+        key = (row.get("checkpoint"), row.get("condition"), row.get("min_visibility", 0),
+               tuple(row.get("dropped_cameras") or ()))
+        if key in seen:
+            problems.append(f"{at}: a second row of the same checkpoint, condition, min_visibility and dropped "
+                            "cameras")
+        seen.add(key)
+    masked = report.get("all_positive_iou_min_visibility")
+    references = [("all_positive_iou", report.get("all_positive_iou"))]
+    if masked is not None and not (isinstance(masked, dict) and all(
+            str(k).isdigit() and 1 <= int(k) <= 4 for k in masked)):
+        problems.append(f"{where}: 'all_positive_iou_min_visibility' must be an object of K (1-4) -> condition -> "
+                        "class -> IoU")
+    elif masked is not None:
+        references += [(f"all_positive_iou_min_visibility '{k}'", v) for k, v in masked.items()]
+    for label, positive in references:
+        if positive is None:
+            continue
+        if not isinstance(positive, dict):
+            problems.append(f"{where}: '{label}' must be an object of condition -> class -> IoU")
+            continue
+        for condition, per_class in positive.items():
+            values = per_class.items() if isinstance(per_class, dict) else [("?", "not an object")]
+            for name, v in values:
+                if v is not None and not (_is_number(v) and 0 <= v <= 1):
+                    problems.append(f"{where}: {label} '{condition}', class '{name}': {v!r} is not "
+                                    "a fraction in [0, 1] or null")
+    skipped = report.get("skipped")
+    if skipped is not None and not isinstance(skipped, list):
+        problems.append(f"{where}: 'skipped' must be a list")
+    return problems + sweep_problems(report, where)
+
+
+def read_report(path) -> dict:
+    """The JSON of an eval report file, read here for every reader (verify, the demo); a one-line LaptnetError
+    naming the file when it cannot be read or is not JSON. What it holds is :func:`report_problems`' to check."""
+    import json
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LaptnetError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+    except ValueError as exc:
+        raise LaptnetError(f"{path}: not valid JSON ({exc}); cut off or not an eval report") from None
+
+
+def verify_report(path: Path) -> tuple[list, str]:
+    """``laptnet verify`` of an eval report (``--report``, spec §7): its keys, and every IoU against its
+    intersection and union; ``(problems, summary)``."""
+    try:
+        report = read_report(path)
+    except LaptnetError as exc:
+        return [str(exc)], ""
+    problems = report_problems(report, path)
+    if problems:
+        return problems, ""
+    rows = report["rows"]
+    ckpts = list(dict.fromkeys(r["checkpoint"] for r in rows))
+    conditions = list(dict.fromkeys(r["condition"] for r in rows))
+    bands = report.get("distance_bands") or []
+    skipped = report.get("skipped") or []
+    summary = (f"{path}: laptnet-eval report of split '{report['split']}', {len(rows)} row(s) ({len(ckpts)} "
+               f"checkpoint(s) x {', '.join(conditions)})" + (f", {len(bands)} range band(s)" if bands else "")
+               + (f", {len(skipped)} skipped sample(s)" if skipped else "")
+               + (f", {len(report['thresholds'])} threshold(s) (iou_max chosen on the split itself)"
+                  if report.get("thresholds") else "")
+               + "; every IoU is its intersection / union")
+    return problems, summary
+
+
+def verify_csv(path: Path) -> tuple[list, str]:
+    """``laptnet verify`` of an eval CSV (``--csv``): its header, and every line's IoU against its intersection
+    and union; ``(problems, summary)``."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        return [f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})"], ""
+    from laptnet_cli.outputs import CSV_DECISIONS, CSV_PROTOCOL_COLUMNS, CSV_SWEEP_COLUMNS
+
+    lines = list(csv.reader(io.StringIO(text)))
+    # the base columns, then the sweep's (--thresholds, a line per decision) and the protocol's
+    # (--min-visibility, --drop-cameras: spec §5's row keys)
+    headers = [CSV_HEADER + "".join(extra) for extra in ((), ("," + CSV_SWEEP_COLUMNS,),
+                                                        ("," + CSV_PROTOCOL_COLUMNS,),
+                                                        ("," + CSV_SWEEP_COLUMNS, "," + CSV_PROTOCOL_COLUMNS))]
+    if not lines or ",".join(lines[0]) not in headers:
+        return [f"{path}: not a laptnet eval CSV (its first line must be '{CSV_HEADER}', then optionally "
+                f"',{CSV_SWEEP_COLUMNS}' and ',{CSV_PROTOCOL_COLUMNS}')"], ""
+    header = lines[0]
+    problems, seen = [], set()
+    for n, fields in enumerate(lines[1:], start=2):
+        if not fields:
+            continue
+        at = f"{path}: line {n}"
+        if len(fields) != len(header):
+            problems.append(f"{at}: {len(fields)} fields, expected {len(header)}")
+            continue
+        rec = dict(zip(header, fields, strict=True))
+        try:
+            counts = {k: int(rec[k]) for k in ("scenes", "samples", "intersection", "union")}
+            if min(counts.values()) < 0:
+                raise ValueError
+        except ValueError:
+            problems.append(f"{at}: scenes, samples, intersection and union must be integers >= 0")
+            continue
+        inter, union = counts["intersection"], counts["union"]
+        if inter > union:
+            problems.append(f"{at}: intersection {inter} exceeds union {union}")
+        if union == 0:
+            if rec["iou"] != "":
+                problems.append(f"{at}: iou '{rec['iou']}' where union is 0 (must be empty)")
+        else:
+            try:
+                iou = float(rec["iou"])
+            except ValueError:
+                iou = math.nan
+            if not abs(iou - inter / union) <= CSV_TOLERANCE:
+                problems.append(f"{at}: iou '{rec['iou']}' is not intersection / union = {inter}/{union} = "
+                                f"{inter / union:.6f}")
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"], rec.get("decision"),
+               rec.get("threshold"), rec.get("min_visibility"), rec.get("dropped_cameras"))
+        if "decision" in rec and (rec["decision"] not in CSV_DECISIONS or (rec["decision"] == CSV_DECISIONS[0])
+                                  != (rec["threshold"] == "")):
+            problems.append(f"{at}: decision '{rec['decision']}' with threshold '{rec['threshold']}' (expected "
+                            f"{CSV_DECISIONS[0]} without a threshold, or {' / '.join(CSV_DECISIONS[1:])} with one)")
+        if key in seen:
+            problems.append(f"{at}: a second line of checkpoint {key[0]}, condition {key[1]}, band {key[2]}, "
+                            f"class {key[3]}" + (f", {key[4]} {key[5]}".rstrip() if key[4] else ""))
+        seen.add(key)
+    if len(seen) == 0 and not problems:
+        problems.append(f"{path}: no line after the header")
+    summary = f"{path}: laptnet eval CSV, {len(seen)} line(s); every IoU is its intersection / union"
+    return problems, summary
+
+
+def csv_against_report(csv_path: Path, report_path: Path) -> list:
+    """The CSV's lines carry the same counts as the report's rows (the demo writes both from one result)."""
+    try:
+        report = read_report(report_path)
+    except LaptnetError:
+        return []
+    if not isinstance(report, dict) or not isinstance(report.get("rows"), list):
+        return []
+    expected, sweep = {}, bool(report.get("thresholds"))
+    protocol = has_protocol_rows({"rows": [r for r in report["rows"] if isinstance(r, dict)]})
+    for row in report["rows"]:
+        keys = (str(row.get("min_visibility", 0)), ",".join(row.get("dropped_cameras") or [])) if protocol else ()
+        groups = [("all", row.get("classes") or {})] + list((row.get("bands") or {}).items())
+        for band, classes in groups:
+            for name, v in classes.items():
+                try:
+                    lines = csv_lines(v, sweep)
+                except (KeyError, TypeError):  # the report's own checks name it
+                    lines = [("", "", v.get("intersection"), v.get("union"), None)]
+                for decision, threshold, inter, union, _ in lines:
+                    key = (str(row.get("checkpoint")), str(row.get("condition")), band, name,
+                           *((decision, threshold) if sweep else ()), *keys)
+                    expected[key] = (str(inter), str(union))
+    got = {}
+    for rec in csv.DictReader(io.StringIO(csv_path.read_text())):
+        key = (rec["checkpoint"], rec["condition"], rec["band"], rec["class"],
+               *((rec.get("decision", ""), rec.get("threshold", "")) if sweep else ()),
+               *((rec.get("min_visibility", ""), rec.get("dropped_cameras", "")) if protocol else ()))
+        got[key] = (rec["intersection"], rec["union"])
+    problems = []
+    for key in sorted(set(expected) | set(got)):
+        if expected.get(key) != got.get(key):
+            problems.append(f"{csv_path}: checkpoint {key[0]}, condition {key[1]}, band {key[2]}, class {key[3]}"
+                            + (f", {key[4]} {key[5]}".rstrip() if len(key) > 4 else "") + ": "
+                            f"{'intersection, union ' + ', '.join(got[key]) if key in got else 'no line'} where "
+                            f"{report_path.name} has {', '.join(expected[key]) if key in expected else 'no row'}")
+    return problems
+
+
+# --- checks of the threshold sweep (laptnet verify) --------------------------------------------------------
+SWEEP_TOLERANCE = JSON_TOLERANCE  # the sweep's IoUs are stored as floats in the JSON too
 
 
 def sweep_problems(report: dict, where) -> list:
@@ -287,7 +630,7 @@ def sweep_problems(report: dict, where) -> list:
     cells = any(isinstance(v, dict) and "thresholds" in v for r in rows for v in (r.get("classes") or {}).values())
     if thresholds is None:
         return [f"{where}: class cells hold 'thresholds' but the report has no top-level 'thresholds'"] if cells else []
-    if (not isinstance(thresholds, list) or not thresholds or not all(_number(t) and 0 <= t <= 1 for t in thresholds)
+    if (not isinstance(thresholds, list) or not thresholds or not all(_is_number(t) and 0 <= t <= 1 for t in thresholds)
             or any(b <= a for a, b in zip(thresholds, thresholds[1:], strict=False))):
         return [f"{where}: 'thresholds' must be an increasing list of numbers in [0, 1] (got {thresholds!r})"]
     problems = []
@@ -327,10 +670,10 @@ def _row_sweep_problems(at: str, row: dict, thresholds: list) -> list:
         problems.append(f"{at}: no 'mean_iou_max' although the report sweeps thresholds")
     else:
         values = [v.get("iou_max") for v in row["classes"].values() if isinstance(v, dict)]
-        values = [v for v in values if _number(v)]
+        values = [v for v in values if _is_number(v)]
         expected, got = (sum(values) / len(values) if values else None), row["mean_iou_max"]
         if (expected is None) != (got is None) or expected is not None and (
-                not _number(got) or abs(got - expected) > SWEEP_TOLERANCE):
+                not _is_number(got) or abs(got - expected) > SWEEP_TOLERANCE):
             problems.append(f"{at}: mean_iou_max {got!r} is not the mean of its classes' iou_max ({expected!r})")
     return problems
 
@@ -350,14 +693,14 @@ def _cell_sweep_problems(at: str, cell, thresholds: list) -> tuple:
         where = f"{at}, threshold {e.get('threshold')!r}"
         if e.get("threshold") != t:
             problems.append(f"{where}: expected threshold {t!r} (the report's thresholds, in order)")
-        if not _count(i) or not _count(u):
+        if not _is_count(i) or not _is_count(u):
             problems.append(f"{where}: intersection and union must be integers >= 0 (got {i!r}, {u!r})")
             return problems, None
         if i > u:
             problems.append(f"{where}: intersection {i} exceeds union {u}")
         if u == 0 and iou is not None:
             problems.append(f"{where}: iou {iou!r} where union is 0 (must be null)")
-        elif u and (not _number(iou) or abs(iou - i / u) > SWEEP_TOLERANCE):
+        elif u and (not _is_number(iou) or abs(iou - i / u) > SWEEP_TOLERANCE):
             problems.append(f"{where}: iou {iou!r} is not intersection / union = {i}/{u} = {i / u:.6f}")
         counts.append((i, u))
     for n in range(1, len(counts)):
@@ -373,7 +716,7 @@ def _cell_sweep_problems(at: str, cell, thresholds: list) -> tuple:
         if got is not None or got_t is not None:
             problems.append(f"{at}: iou_max {got!r} / threshold_max {got_t!r} where every union is 0 (must be null)")
     else:
-        if not _number(got) or abs(got - best) > SWEEP_TOLERANCE:
+        if not _is_number(got) or abs(got - best) > SWEEP_TOLERANCE:
             problems.append(f"{at}: iou_max {got!r} is not the max of its threshold IoUs ({best:.6f})")
         if got_t != first:
             problems.append(f"{at}: threshold_max {got_t!r} is not the (first) threshold of the max IoU ({first!r})")
