@@ -63,6 +63,7 @@ def test_q_equals_the_rounded_sigmoid_and_q_128_is_logit_above_0():
 
 @pytest.mark.parametrize("as_torch", [False, True])
 def test_threshold_counts_equal_a_plain_loop(as_torch):
+    """Rows, a band and an ignore mask, every level from 0 to 256, against six nested loops."""
     rng = np.random.default_rng(1)
     b, c, h, w, rows = 3, 2, 5, 6, 2
     q = rng.integers(0, 256, (b, c, h, w)).astype(np.uint8)
@@ -72,11 +73,13 @@ def test_threshold_counts_equal_a_plain_loop(as_torch):
     band = np.zeros((h, w), bool)
     band[1:3, 2:5] = True
     regions = np.stack([np.ones((h, w), bool), band])
+    ignore = rng.random((b, c, h, w)) < 0.2  # --min-visibility's mask: cells left out of both histograms
     counts = ThresholdCounts(rows, 2, c)
     if as_torch:
-        counts.add(torch.from_numpy(q), torch.from_numpy(true), rows_of, torch.from_numpy(regions))
+        counts.add(torch.from_numpy(q), torch.from_numpy(true), rows_of, torch.from_numpy(regions),
+                   torch.from_numpy(ignore))
     else:
-        counts.add(q, true, rows_of, regions)
+        counts.add(q, true, rows_of, regions, ignore)
     levels = [0, 1, 89, 128, 166, 255, 256]
     inter, union = counts.counts(levels)
     for r in range(rows):
@@ -89,7 +92,7 @@ def test_threshold_counts_equal_a_plain_loop(as_torch):
                             continue
                         for y in range(h):
                             for x in range(w):
-                                if regions[m, y, x]:
+                                if regions[m, y, x] and not ignore[s, j, y, x]:
                                     p, t = q[s, j, y, x] >= k, true[s, j, y, x]
                                     i += int(p and t)
                                     u += int(p or t)
