@@ -172,9 +172,16 @@ def gen_gt(
     split: list[str] | None = SPLIT_OPT,
     classes: list[str] | None = typer.Option(
         None, "--classes",
-        help="Classes, repeatable or comma-separated: vehicle, human, movable_object, or any map polygon layer "
-        "(drivable_area, walkway, ped_crossing, carpark_area, ...). Default: vehicle,human,movable_object,"
-        "drivable_area,walkway.",
+        help="Classes, repeatable or comma-separated: box classes vehicle, human, movable_object; the nuScenes "
+        "detection classes car, truck, bus, trailer, construction_vehicle, pedestrian, motorcycle, bicycle, "
+        "traffic_cone, barrier; any map polygon layer (drivable_area, walkway, ped_crossing, lane, ...); the line "
+        "layers road_divider, lane_divider and divider (both); unions NAME=A+B+... of one kind "
+        "(drivable_area=road_segment+lane); the preset bevfusion (BEVFusion's 6 map classes). Default: vehicle,"
+        "human,movable_object,drivable_area,walkway. See docs/gen-gt.md.",
+    ),
+    line_width: float = typer.Option(
+        1.0, "--line-width", help="Line layers (dividers), exact rule: a cell is set iff its centre is within "
+        "W/2 of a line; W in metres. The field rule draws lines 2 px wide whatever W.",
     ),
     xbound: tuple[float, float, float] = typer.Option(
         (-50.0, 50.0, 0.5), "--xbound", help="Grid x (forward) range and cell size: MIN MAX STEP metres."
@@ -207,6 +214,7 @@ def gen_gt(
         dataroot, version, out, splits=_splits(split), classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
         min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=default_workers(workers),
         shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, raster_rule=raster_rule,
+        line_width=line_width,
     )
 
 

@@ -50,6 +50,28 @@ BOX_CLASSES = {
     "human": "human.",
     "movable_object": "movable_object.",
 }
+#: The nuScenes detection classes (spec §3): category name -> detection class, the devkit's
+#: ``category_to_detection_name`` table (nuscenes/eval/detection/utils.py) written out here so that
+#: no stage imports the devkit. Exact names: a category not listed (e.g.
+#: ``human.pedestrian.stroller``, ``vehicle.emergency.police``) is in no detection class.
+DETECTION_CATEGORIES = {
+    "movable_object.barrier": "barrier",
+    "vehicle.bicycle": "bicycle",
+    "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car",
+    "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer",
+    "vehicle.truck": "truck",
+}
+DETECTION_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle", "bicycle",
+                     "traffic_cone", "barrier")
 #: Map polygon layers of the map expansion (any of them is a valid map class).
 MAP_POLYGON_LAYERS = (
     "drivable_area",
@@ -61,25 +83,122 @@ MAP_POLYGON_LAYERS = (
     "stop_line",
     "carpark_area",
 )
+#: Map line layers (records with a ``line_token``), rasterised as lines of ``--line-width``.
+MAP_LINE_LAYERS = ("road_divider", "lane_divider")
+#: Named unions known without ``NAME=A+B``: ``divider`` is both line layers.
+BUILTIN_UNIONS = {"divider": ("road_divider", "lane_divider")}
+#: ``--classes PRESET``: BEVFusion's six map classes with its mappings (its nuScenes map evaluation).
+CLASS_PRESETS = {
+    "bevfusion": ("drivable_area=road_segment+lane", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider"),
+}
 DEFAULT_CLASSES = ("vehicle", "human", "movable_object", "drivable_area", "walkway")
+DEFAULT_LINE_WIDTH = 1.0  # metres: about the devkit's 2 px lines at 0.5 m cells
 #: Heights kept by the lift, metres in the grid frame (``--zbound`` of train and coverage).
 DEFAULT_ZBOUND = (-10.0, 10.0)
 #: How gen-gt draws the grids (``--raster-rule``): the cell-centre rule of spec §2, or the field's labels.
 RASTER_RULES = ("exact", "field")
 
 
-def validate_classes(classes) -> tuple[str, ...]:
-    """Check class names (box classes or map polygon layers); duplicates are an error."""
-    classes = tuple(classes)
-    if not classes:
+def box_class_categories(name: str) -> list[str]:
+    """What box class ``name`` is made of, as the manifest writes it: ``["vehicle.*"]`` for a prefix
+    class, the category names of a detection class."""
+    if name in BOX_CLASSES:
+        return [BOX_CLASSES[name] + "*"]
+    return [c for c, d in DETECTION_CATEGORIES.items() if d == name]
+
+
+def category_matches(category: str, patterns) -> bool:
+    """Whether a box of ``category`` is in a box class made of ``patterns`` (its definition's
+    ``categories``: exact names, or ``prefix.*``)."""
+    return any(category == p or (p.endswith("*") and category.startswith(p[:-1])) for p in patterns)
+
+
+def _part_kind(part: str) -> str | None:
+    """``box`` or ``map`` for a class name that can be a union's part (None: unknown)."""
+    if part in BOX_CLASSES or part in DETECTION_CLASSES:
+        return "box"
+    if part in MAP_POLYGON_LAYERS or part in MAP_LINE_LAYERS or part in BUILTIN_UNIONS:
+        return "map"
+    return None
+
+
+def _known() -> str:
+    return ", ".join(list(BOX_CLASSES) + list(DETECTION_CLASSES) + list(MAP_POLYGON_LAYERS) + list(MAP_LINE_LAYERS)
+                     + list(BUILTIN_UNIONS))
+
+
+def class_definitions(classes) -> dict:
+    """Parse ``--classes`` items into ``{name: definition}`` (insertion order = class order).
+
+    An item is a class name (box class, detection class, map polygon or line layer, ``divider``), a
+    union ``NAME=A+B+...`` of such classes of one kind, or a preset (``bevfusion``). A definition is
+    ``{"kind": "box", "categories": [...]}`` (``vehicle.*`` for a prefix class) or ``{"kind": "map",
+    "layers": [...]}``: what the manifest's ``class_definitions`` holds (spec §3).
+    """
+    items = []
+    for item in classes:
+        items.extend(CLASS_PRESETS.get(item, (item,)))
+    if not items:
         raise LaptnetError("--classes: at least one class is needed")
-    for name in classes:
-        if name not in BOX_CLASSES and name not in MAP_POLYGON_LAYERS:
-            known = ", ".join(list(BOX_CLASSES) + list(MAP_POLYGON_LAYERS))
-            raise LaptnetError(f"--classes: unknown class or map layer '{name}' (known: {known})")
-    if len(set(classes)) != len(classes):
-        raise LaptnetError(f"--classes: duplicate class in {', '.join(classes)}")
-    return classes
+    out: dict = {}
+    for item in items:
+        name, sep, rhs = item.partition("=")
+        name = name.strip()
+        parts = [p.strip() for p in rhs.split("+")] if sep else [name]
+        if sep and (not name or "+" in name or not rhs.strip()):
+            raise LaptnetError(f"--classes: expected NAME=A+B+..., got '{item}'")
+        if name in CLASS_PRESETS:
+            raise LaptnetError(f"--classes: '{name}' is a preset, not a class name")
+        kinds = set()
+        for part in parts:
+            kind = _part_kind(part)
+            if kind is None:
+                raise LaptnetError(f"--classes: unknown class or map layer '{part}' in '{item}' (known: {_known()}; "
+                                   f"presets: {', '.join(CLASS_PRESETS)})")
+            kinds.add(kind)
+        if len(kinds) > 1:
+            raise LaptnetError(f"--classes: '{item}' mixes box classes and map layers; a union is of one kind")
+        if name in out:
+            raise LaptnetError(f"--classes: duplicate class '{name}'")
+        if kinds == {"box"}:
+            cats = [c for p in parts for c in box_class_categories(p)]
+            out[name] = {"kind": "box", "categories": list(dict.fromkeys(cats))}
+        else:
+            layers = [layer for p in parts for layer in BUILTIN_UNIONS.get(p, (p,))]
+            out[name] = {"kind": "map", "layers": list(dict.fromkeys(layers))}
+    return out
+
+
+def validate_classes(classes) -> tuple[str, ...]:
+    """Check ``--classes`` items (:func:`class_definitions`) and return the class names."""
+    return tuple(class_definitions(classes))
+
+
+def check_class_definitions(definitions, classes, source: str) -> None:
+    """LaptnetError unless ``definitions`` (a manifest's ``class_definitions``) defines exactly
+    ``classes``, each by known layers or categories (what verify checks of a GT manifest)."""
+    if not isinstance(definitions, dict):
+        raise LaptnetError(f"{source}: key 'class_definitions' must be an object, got {type(definitions).__name__}")
+    if list(definitions) != list(classes):
+        raise LaptnetError(f"{source}: 'class_definitions' defines {list(definitions)}, but 'classes' is "
+                           f"{list(classes)}")
+    for name, d in definitions.items():
+        kind = d.get("kind") if isinstance(d, dict) else None
+        key = {"box": "categories", "map": "layers"}.get(kind)
+        members = d.get(key) if key else None
+        if key is None or not isinstance(members, list) or not members or \
+                not all(isinstance(m, str) and m for m in members):
+            raise LaptnetError(f"{source}: class_definitions['{name}'] must be {{'kind': 'box', 'categories': [...]}} "
+                               f"or {{'kind': 'map', 'layers': [...]}}, got {d!r}")
+        if kind == "map":
+            bad = [m for m in members if m not in MAP_POLYGON_LAYERS and m not in MAP_LINE_LAYERS]
+            if bad:
+                raise LaptnetError(f"{source}: class_definitions['{name}'] names unknown map layer(s) {bad}")
+        else:
+            bad = [m for m in members if not (m.endswith(".*") and m[:-1] in BOX_CLASSES.values())
+                   and m not in DETECTION_CATEGORIES]
+            if bad:
+                raise LaptnetError(f"{source}: class_definitions['{name}'] names unknown categories {bad}")
 
 
 @dataclass(frozen=True)

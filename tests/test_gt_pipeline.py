@@ -336,7 +336,10 @@ def _cli(*args):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--classes", "vehicle,car"], "--classes: unknown class or map layer 'car'"),
+        (["--classes", "vehicle,cars"], "--classes: unknown class or map layer 'cars'"),
+        (["--classes", "vehicle,x=car+lane"], "--classes: 'x=car+lane' mixes box classes and map layers"),
+        (["--classes", "vehicle,vehicle"], "--classes: duplicate class 'vehicle'"),
+        (["--line-width", "0"], "--line-width: expected metres > 0"),
         (["--xbound", "50", "-50", "0.5"], "--xbound: need MIN < MAX"),
         (["--xbound", "-50", "50", "0.3"], "--xbound: (MAX - MIN) / STEP must be a whole number"),
         (["--format", "csv"], "--format: expected parquet or npz"),
@@ -380,6 +383,7 @@ def test_predictions_are_written_in_the_gt_format_through_the_same_code(world, t
     assert _shard_bytes(tmp_path / "pred") == _shard_bytes(tmp_path / "gt")
     pred_manifest = json.loads((tmp_path / "pred" / "manifest.json").read_text())
     gt_manifest = json.loads((tmp_path / "gt" / "manifest.json").read_text())
+    gt_manifest.pop("class_definitions")  # gen-gt's own key (spec §3): what each class is made of
     assert pred_manifest == {**gt_manifest, "format": "laptnet-pred", **extra}
     with pytest.raises(LaptnetError, match="expected format 'laptnet-gt', found 'laptnet-pred'"):
         GroundTruth.open(tmp_path / "pred")

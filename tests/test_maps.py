@@ -126,7 +126,7 @@ def test_bad_map_files(tmp_path):
     bad.write_text(json.dumps({"version": "1.3", "polygon": []}))
     with pytest.raises(LaptnetError, match="top-level key 'node'"):
         MapExpansion(bad)
-    bad.write_text(json.dumps({"node": [],
+    bad.write_text(json.dumps({"version": "1.3", "node": [],
                                "polygon": [{"token": "p", "exterior_node_tokens": ["a", "b", "c"], "holes": []}],
                                "walkway": [{"token": "w", "polygon_token": "p"}]}))
     with pytest.raises(LaptnetError, match="polygon p references unknown node a"):
@@ -135,7 +135,8 @@ def test_bad_map_files(tmp_path):
 
 def test_hole_without_node_tokens_and_unreadable_file(tmp_path):
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"node": [{"token": "a", "x": 0, "y": 0}, {"token": "b", "x": 1, "y": 0},
+    bad.write_text(json.dumps({"version": "1.3",
+                               "node": [{"token": "a", "x": 0, "y": 0}, {"token": "b", "x": 1, "y": 0},
                                         {"token": "c", "x": 0, "y": 1}],
                                "polygon": [{"token": "p", "exterior_node_tokens": ["a", "b", "c"], "holes": [{}]}],
                                "walkway": [{"token": "w", "polygon_token": "p"}]}))

@@ -15,6 +15,10 @@ cells of a pedestrian or a cone (docs/gen-gt.md).
   intersections, the arithmetic of ``shapely.affinity`` term for term, numpy rounding, the same
   ``cv2.fillPoly`` calls in the same order), so that it equals the devkit bit for bit; only the
   polygons that cannot touch the patch are skipped (an STRtree, where the devkit scans the layer).
+- Line layers (:func:`line_grid`): the same patch and canvas, ``get_map_mask``'s line steps
+  (:func:`line_mask`): ``cv2.polylines`` of the int32-truncated canvas coordinates, thickness 2;
+  a line clipped into several pieces is drawn piece by piece (the devkit's ``mask_for_lines``
+  iterates the MultiLineString itself, which shapely 2 refuses).
 
 Arrays in, arrays out: the per-sample glue is :func:`laptnet_cli.gt.targets.sample_grids`.
 """
@@ -166,3 +170,56 @@ def map_grid(polygons, ego_xy, yaw: float, grid: GridConfig) -> np.ndarray:
     """
     patch_box, patch_angle = patch_of(ego_xy, yaw, grid)
     return np.flip(map_mask(polygons, patch_box, patch_angle, (grid.H, grid.W)), axis=-1).astype(bool)
+
+
+def _lines_to_local(lines, patch_box, patch_angle: float) -> np.ndarray:
+    """``_get_layer_line``: each line clipped to the rotated patch, rotated by ``-patch_angle`` about
+    its centre and moved to put the centre at 0 (empty results dropped)."""
+    geoms = np.asarray(lines, dtype=object).reshape(-1)
+    if geoms.size == 0:
+        return geoms
+    geoms = geoms[~shapely.is_empty(geoms)]  # lines without nodes are skipped
+    px, py, _, _ = patch_box
+    geoms = shapely.intersection(geoms, patch_polygon(patch_box, patch_angle))
+    geoms = geoms[~shapely.is_empty(geoms)]
+    to_local = _rotation(-patch_angle, px, py)
+    return shapely.transform(geoms, lambda xy: _affine(_affine(xy, to_local), (1.0, 0.0, 0.0, 1.0, -px, -py)))
+
+
+def line_mask(lines, patch_box, patch_angle: float, canvas_size) -> np.ndarray:
+    """uint8 (rows, cols): the devkit's ``get_map_mask(patch_box, patch_angle, [layer], canvas_size)[0]``
+    for one line layer, ``lines`` (global LineStrings) being its records' lines.
+
+    Steps (``_get_layer_line`` then ``_line_geom_to_mask``): clip to the rotated patch, rotate and
+    translate as for polygons, clip to the local patch, shift by half the patch, scale to the
+    canvas, then ``cv2.polylines(mask, [coords.astype(int32)], False, 1, 2)`` per line (int32:
+    truncation toward zero, as ``np.asarray(coords, np.int32)``); a multi-part result part by part.
+    Every line paints 1, so their order does not matter.
+    """
+    rows, cols = int(canvas_size[0]), int(canvas_size[1])
+    mask = np.zeros((rows, cols), dtype=np.uint8)
+    _, _, h, w = patch_box
+    geoms = _lines_to_local(lines, patch_box, patch_angle)
+    if geoms.size == 0:
+        return mask
+    geoms = shapely.intersection(geoms, patch_polygon((0.0, 0.0, h, w), 0.0))
+    geoms = geoms[~shapely.is_empty(geoms)]
+    if geoms.size == 0:
+        return mask
+    shift = (1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
+    scale = (cols / w, 0.0, 0.0, rows / h, 0.0, 0.0)
+    geoms = shapely.transform(geoms, lambda xy: _affine(_affine(xy, shift), scale))
+    parts = shapely.get_parts(geoms)  # a MultiLineString (or a collection) piece by piece
+    parts = parts[~shapely.is_empty(parts)]
+    coords, index = shapely.get_coordinates(parts, return_index=True)
+    pts = np.split(coords.astype(np.int32), np.flatnonzero(np.diff(index)) + 1)
+    for c in pts:
+        cv2.polylines(mask, [c.reshape(-1, 2)], False, 1, 2)
+    return mask
+
+
+def line_grid(lines, ego_xy, yaw: float, grid: GridConfig) -> np.ndarray:
+    """Bool (H, W) of a line layer, the field's way: :func:`line_mask` of the ego's patch, columns
+    flipped (as :func:`map_grid`)."""
+    patch_box, patch_angle = patch_of(ego_xy, yaw, grid)
+    return np.flip(line_mask(lines, patch_box, patch_angle, (grid.H, grid.W)), axis=-1).astype(bool)

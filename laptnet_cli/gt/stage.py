@@ -7,9 +7,20 @@ Per sample :func:`laptnet_cli.gt.targets.sample_grids` (in a worker), per shard
 
 from __future__ import annotations
 
+import math
+import sys
+
 import numpy as np
 
-from laptnet_cli.conventions import DEFAULT_CLASSES, LIDAR_CHANNEL, RASTER_RULES, GridConfig, validate_classes
+from laptnet_cli.conventions import (
+    DEFAULT_CLASSES,
+    DEFAULT_LINE_WIDTH,
+    LIDAR_CHANNEL,
+    MAP_LINE_LAYERS,
+    RASTER_RULES,
+    GridConfig,
+    class_definitions,
+)
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt.field import check_grid
 from laptnet_cli.gt.format import (
@@ -24,7 +35,7 @@ from laptnet_cli.gt.format import (
     shard_positives,
     write_shard,
 )
-from laptnet_cli.gt.targets import batch_grids, prepare_map_layers
+from laptnet_cli.gt.targets import batch_grids, map_layers_of, prepare_map_layers
 from laptnet_cli.runtime import ShardedStage, run_sharded_stage
 
 
@@ -35,8 +46,17 @@ class GroundTruthStage(ShardedStage):
     kind = GT_FORMAT
 
     def __init__(self, classes, grid: GridConfig, min_visibility: int, fmt: str, shard_size: int,
-                 raster_rule: str = "exact"):
-        self.classes = validate_classes(DEFAULT_CLASSES if classes is None else classes)
+                 raster_rule: str = "exact", line_width: float = DEFAULT_LINE_WIDTH):
+        self.definitions = class_definitions(DEFAULT_CLASSES if classes is None else classes)
+        self.classes = tuple(self.definitions)
+        try:
+            line_width = float(line_width)
+        except (TypeError, ValueError):
+            raise LaptnetError(f"--line-width: expected metres > 0, got {line_width!r}") from None
+        if not (math.isfinite(line_width) and line_width > 0):
+            raise LaptnetError(f"--line-width: expected metres > 0, got {line_width!r}")
+        self.line_width = line_width
+        self.has_lines = any(layer in MAP_LINE_LAYERS for layer in map_layers_of(self.definitions))
         if raster_rule not in RASTER_RULES:
             raise LaptnetError(f"--raster-rule: expected exact or field, got '{raster_rule}'")
         if raster_rule == "field":
@@ -54,11 +74,22 @@ class GroundTruthStage(ShardedStage):
 
     def prepare(self, dataset, samples, splits) -> dict:
         dataset.require_key_frames(samples, (LIDAR_CHANNEL,), "the grid frame is its ego pose")
-        self.repaired = prepare_map_layers(dataset, samples, self.classes, self.raster_rule)  # before workers fork
+        # before workers fork
+        self.repaired, records = prepare_map_layers(dataset, samples, self.definitions, self.raster_rule)
+        self.empty_layers = [layer for layer, n in records.items() if n == 0]
+        self.locations = sorted({s.location for s in samples})
+        for layer in self.empty_layers:  # said before any work, whatever --no-progress
+            names = [name for name, d in self.definitions.items() if d["kind"] == "map" and layer in d["layers"]]
+            print(f"warning: map layer '{layer}' has no record in the maps of {', '.join(self.locations)}; class "
+                  f"{', '.join(names)} gets nothing from it (all cells 0 if that is all it is made of), which pulls "
+                  "a mean IoU down", file=sys.stderr)
         dataset.category_names()  # derived once here, inherited by forked workers
         self.positives = np.zeros(len(self.classes), dtype=np.int64)
         # The key only for the field rule: exact outputs stay byte-identical; readers take a missing key as exact.
-        extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else None
+        extra = {"raster_rule": self.raster_rule} if self.raster_rule != "exact" else {}
+        extra["class_definitions"] = self.definitions
+        if self.has_lines and self.raster_rule == "exact":  # the field rule's lines are 2 px, whatever the width
+            extra["line_width"] = self.line_width
         return manifest_header(dataset, splits, self.classes, self.grid, self.min_visibility, self.fmt, extra=extra)
 
     #: Samples rasterised together (see :func:`laptnet_cli.gt.targets.batch_grids`): per sample, in
@@ -73,7 +104,7 @@ class GroundTruthStage(ShardedStage):
         """Per sample: its metadata row, its packed grid per class and its positive cells per class."""
         samples = [dataset.sample(token) for token in tokens]
         packed = batch_grids(dataset, samples, self.classes, self.grid, self.min_visibility, self.raster_rule,
-                             packed=True)  # (B, C, nbytes)
+                             packed=True, definitions=self.definitions, line_width=self.line_width)  # (B, C, nbytes)
         positives = packed_positives(packed)  # (B, C)
         return [(meta_row(sample), dict(zip(self.classes, packed[k], strict=True)), positives[k])
                 for k, sample in enumerate(samples)]
@@ -99,6 +130,9 @@ class GroundTruthStage(ShardedStage):
                                   for k, name in enumerate(self.classes)},
             "repaired_polygons": self.repaired,
             "raster_rule": self.raster_rule,
+            "empty_layers": {layer: [name for name, d in self.definitions.items()
+                                     if d["kind"] == "map" and layer in d["layers"]] for layer in self.empty_layers},
+            "locations": self.locations,
         }
 
     def print_details(self, summary: dict, console) -> None:
@@ -122,15 +156,18 @@ def generate_gt(
     progress: bool = True,
     console=None,
     raster_rule: str = "exact",
+    line_width: float = DEFAULT_LINE_WIDTH,
 ) -> dict:
     """Write the GT shards of every selected sample (spec §3) and, when all are done, the manifest.
 
     ``raster_rule``: ``exact`` (spec §2, :mod:`laptnet_cli.gt.raster`) or ``field`` (the labels of
     Lift-Splat-Shoot and the literature, :mod:`laptnet_cli.gt.field`; recorded in the manifest).
+    ``classes``: ``--classes`` items (names, ``NAME=A+B`` unions, the ``bevfusion`` preset; see
+    :func:`laptnet_cli.conventions.class_definitions`); ``line_width``: metres, for line layers.
     Resumable: shards finished by an earlier run with the same settings (and checksums) are kept.
     Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...).
     """
-    stage = GroundTruthStage(classes, grid, min_visibility, fmt, shard_size, raster_rule)
+    stage = GroundTruthStage(classes, grid, min_visibility, fmt, shard_size, raster_rule, line_width)
     return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
                              shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
                              console=console)

@@ -1,17 +1,28 @@
-"""The ground truth of one sample (spec §3): its boxes and map polygons moved into the grid frame
-in float64, then rasterised by the cell-centre rule of :mod:`laptnet_cli.gt.raster` (``exact``), or
-drawn the field's way by :mod:`laptnet_cli.gt.field` (``field``)."""
+"""The ground truth of one sample (spec §3): its boxes, map polygons and map lines moved into the
+grid frame in float64, then rasterised by the cell-centre rule of :mod:`laptnet_cli.gt.raster` and
+the line rule of :mod:`laptnet_cli.gt.lines` (``exact``), or drawn the field's way by
+:mod:`laptnet_cli.gt.field` (``field``). A class is what its definition
+(:func:`laptnet_cli.conventions.class_definitions`) makes it of: box categories, or map layers
+(their union)."""
 
 from __future__ import annotations
 
 import numpy as np
 import shapely
 
-from laptnet_cli.conventions import BOX_CLASSES, LIDAR_CHANNEL, GridConfig
+from laptnet_cli.conventions import (
+    DEFAULT_LINE_WIDTH,
+    LIDAR_CHANNEL,
+    MAP_LINE_LAYERS,
+    GridConfig,
+    category_matches,
+    class_definitions,
+)
 from laptnet_cli.frames import global_from_grid_many
 from laptnet_cli.geometry import quaternion_to_rotation, yaw_of_quaternion
 from laptnet_cli.gt import field
 from laptnet_cli.gt.format import unpack_grids
+from laptnet_cli.gt.lines import line_cells
 from laptnet_cli.gt.raster import RingParts, flat_ranges, rasterise_layers_packed
 
 #: Signs of the bottom corners of a box in its own frame, along its length (x, its heading) and width.
@@ -53,11 +64,12 @@ def box_footprints(translation, size, rotation, global_from_bev, counts=None) ->
     return out
 
 
-def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
-    """Per grid frame, the grid's rectangle (one cell wider on each side) in global metres, for the
-    map's STRtree query: (B,) shapely Polygons, made in one call."""
+def _grid_patches(grid: GridConfig, frames, margin: float = 0.0) -> np.ndarray:
+    """Per grid frame, the grid's rectangle (one cell and ``margin`` metres wider on each side) in
+    global metres, for the map's STRtree query: (B,) shapely Polygons, made in one call."""
     x0, x1, dx = grid.xbound
     y0, y1, dy = grid.ybound
+    dx, dy = dx + margin, dy + margin
     corners = np.array([[x0 - dx, y0 - dy], [x1 + dx, y0 - dy], [x1 + dx, y1 + dy], [x0 - dx, y1 + dy]])
     frames = np.asarray(frames, dtype=np.float64).reshape(-1, 4, 4)
     # R[:2, :2] @ corner + t for each frame (the grid's plane is z = 0): (B, 4, 2)
@@ -67,92 +79,145 @@ def _grid_patches(grid: GridConfig, frames) -> np.ndarray:
 
 def _kept_boxes(dataset, samples, min_visibility: int) -> tuple:
     """The samples' boxes with ``visibility >= min_visibility``, in sample then annotation order:
-    translation, size, rotation (arrays), the box class code of each (:data:`BOX_CODES`, -1 for
-    none) and the number kept per sample."""
+    translation, size, rotation (arrays), the category code of each (an index into
+    ``dataset.category_names()``) and the number kept per sample."""
     translation, size, rotation, visibility, category, counts = dataset.box_columns_many([s.token for s in samples])
     keep = visibility >= min_visibility
-    class_of = _box_class_codes(dataset.category_names())  # per distinct category name
     kept = np.bincount(np.repeat(np.arange(len(counts)), counts)[keep], minlength=len(counts))
-    return translation[keep], size[keep], rotation[keep], class_of[category[keep]], kept
+    return translation[keep], size[keep], rotation[keep], category[keep], kept
 
 
-#: A code per box class (-1: none), and the code of each category name seen so far.
-BOX_CODES = {name: k for k, name in enumerate(BOX_CLASSES)}
-_CATEGORY_CODES: dict[str, int] = {}
+def _membership(dataset, definitions: dict) -> np.ndarray:
+    """Bool (categories, C): which box class (column; map classes all False) each category name of
+    ``dataset.category_names()`` is in. A category may be in several classes (``vehicle`` and ``car``)."""
+    names = dataset.category_names()
+    out = np.zeros((len(names), len(definitions)), dtype=bool)
+    for c, d in enumerate(definitions.values()):
+        if d["kind"] == "box":
+            out[:, c] = [category_matches(n, d["categories"]) for n in names]
+    return out
 
 
-def _box_class_codes(categories) -> np.ndarray:
-    """(N,) int: the box class of each category name (the first prefix that matches; -1 for none),
-    looked up once per distinct name."""
-    codes = _CATEGORY_CODES
-    for c in set(categories) - codes.keys():
-        codes[c] = next((BOX_CODES[n] for n, prefix in BOX_CLASSES.items() if c.startswith(prefix)), -1)
-    return np.fromiter((codes[c] for c in categories), np.int64, len(categories))
+def _definitions(classes, definitions) -> dict:
+    """``definitions`` for ``classes`` (derived from the names when not given)."""
+    if definitions is None:
+        return class_definitions(classes)
+    if list(definitions) != list(classes):
+        raise ValueError(f"definitions for {list(definitions)}, classes {list(classes)}")
+    return definitions
 
 
 def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
-                 raster_rule: str = "exact") -> dict:
+                 raster_rule: str = "exact", definitions: dict | None = None,
+                 line_width: float = DEFAULT_LINE_WIDTH) -> dict:
     """The bool (H, W) ground-truth grid of every class for one sample (spec §3), by ``raster_rule``."""
-    return dict(zip(classes, batch_grids(dataset, [sample], classes, grid, min_visibility, raster_rule)[0],
-                    strict=True))
+    return dict(zip(classes, batch_grids(dataset, [sample], classes, grid, min_visibility, raster_rule,
+                                         definitions=definitions, line_width=line_width)[0], strict=True))
 
 
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
-                raster_rule: str = "exact", packed: bool = False) -> np.ndarray:
+                raster_rule: str = "exact", packed: bool = False, definitions: dict | None = None,
+                line_width: float = DEFAULT_LINE_WIDTH) -> np.ndarray:
     """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W); ``packed``: uint8
     (B, C, ceil(H*W/8)), each grid as ``numpy.packbits`` of it (spec §3), as gen-gt writes them.
 
-    Exact rule: the polygons of all the samples go through one :func:`rasterise_layers_packed`
-    call (its fixed per-call cost, most of it for a single sample, is paid once per batch; cells do
-    not depend on the batch).
+    ``definitions``: what each class is made of (:func:`laptnet_cli.conventions.class_definitions`;
+    derived from the class names when None). Exact rule: the polygons of all the samples go
+    through one :func:`rasterise_layers_packed` call (its fixed per-call cost, most of it for a
+    single sample, is paid once per batch; cells do not depend on the batch), the lines through
+    one :func:`laptnet_cli.gt.lines.line_cells` call, ORed into their classes.
     """
     B, C = len(samples), len(classes)
+    definitions = _definitions(classes, definitions)
     if raster_rule == "field":
-        grids = np.stack([np.stack([g[name] for name in classes]) for g in
-                          (field_sample_grids(dataset, s, classes, grid, min_visibility) for s in samples)])
+        each = (field_sample_grids(dataset, s, classes, grid, min_visibility, definitions) for s in samples)
+        grids = np.stack([np.stack([g[name] for name in classes]) for g in each])
         return np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
-    quads, rings = _batch_inputs(dataset, samples, classes, grid, min_visibility)
+    frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
+    quads, rings = _batch_inputs(dataset, samples, definitions, grid, min_visibility, frames)
     out = rasterise_layers_packed([()] * (B * C), grid, None, quads, rings)  # (B * C, nbytes)
+    lines = _batch_lines(dataset, samples, definitions, grid, frames, line_width)
+    if lines is not None:
+        layers, cells = lines
+        out[layers] |= np.packbits(cells, axis=1)
     if packed:
         return out.reshape(B, C, -1)
     return unpack_grids(out, grid.H, grid.W).reshape(B, C, grid.H, grid.W)
 
 
-def _batch_inputs(dataset, samples, classes, grid: GridConfig, min_visibility: int) -> tuple:
+def _by_location(samples) -> dict:
+    """Sample positions per location, in first-seen order."""
+    by_location: dict[str, list[int]] = {}
+    for b, sample in enumerate(samples):
+        by_location.setdefault(sample.location, []).append(b)
+    return by_location
+
+
+def _map_parts(definitions: dict, line: bool) -> list:
+    """``(class index, layer)`` of the map classes' polygon layers (``line`` False) or line layers."""
+    return [(c, layer) for c, d in enumerate(definitions.values()) if d["kind"] == "map"
+            for layer in d["layers"] if (layer in MAP_LINE_LAYERS) == line]
+
+
+def _batch_inputs(dataset, samples, definitions: dict, grid: GridConfig, min_visibility: int, frames) -> tuple:
     """The batch's box footprints (corner arrays, and the layer ``sample * C + class`` of each) and
     its map polygons as one :class:`RingParts`, grid frame. Batched where the result
     per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
-    and location."""
-    frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
-    n_classes = len(classes)
+    and location. A box in several classes (``vehicle`` and ``car``) is a quad of each."""
+    n_classes = len(definitions)
     quads = (np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64))
-    if any(c in BOX_CLASSES for c in classes):
-        translation, size, rotation, box_class, counts = _kept_boxes(dataset, samples, min_visibility)
-        # each box's layer: its sample's, at its class's place in `classes` (-1: a class not asked for)
-        column = np.full(len(BOX_CODES), -1)
-        for c, name in enumerate(classes):
-            if name in BOX_CLASSES:
-                column[BOX_CODES[name]] = c
-        place = np.where(box_class >= 0, column[box_class], -1)
-        wanted = place >= 0
-        sample = np.repeat(np.arange(len(samples)), counts)
+    if any(d["kind"] == "box" for d in definitions.values()):
+        translation, size, rotation, category, counts = _kept_boxes(dataset, samples, min_visibility)
+        member = _membership(dataset, definitions)[category]  # (N, C)
+        wanted = member.any(axis=1)
+        sample = np.repeat(np.arange(len(samples)), counts)[wanted]
         # corner arrays for the rasteriser (no shapely for them), only of the boxes wanted
         corners = box_footprints(translation[wanted], size[wanted], rotation[wanted], frames,
-                                 np.bincount(sample[wanted], minlength=len(samples)))
-        quads = (corners, sample[wanted] * n_classes + place[wanted])
-    map_classes = [(c, name) for c, name in enumerate(classes) if name not in BOX_CLASSES]
+                                 np.bincount(sample, minlength=len(samples)))
+        box, place = np.nonzero(member[wanted])  # (box, class) pairs, box-major
+        quads = (corners[box], sample[box] * n_classes + place)
+    parts = _map_parts(definitions, line=False)
     found = []  # (flat layer, class, sample per candidate, polygon index per candidate)
-    if map_classes:
+    if parts:
         patches = _grid_patches(grid, frames)
-        by_location: dict[str, list[int]] = {}
-        for b, sample in enumerate(samples):
-            by_location.setdefault(sample.location, []).append(b)
-        for location, members in by_location.items():
+        for location, members in _by_location(samples).items():
             expansion = dataset.map(location)
-            for c, name in map_classes:
-                which, index = expansion.query_index_many(name, patches[members])
-                found.append((expansion.flat(name), c, np.asarray(members)[which], index))
+            for c, layer in parts:
+                which, index = expansion.query_index_many(layer, patches[members])
+                found.append((expansion.flat(layer), c, np.asarray(members)[which], index))
     return quads, map_ring_parts(found, frames, n_classes)
+
+
+def _batch_lines(dataset, samples, definitions: dict, grid: GridConfig, frames, line_width: float):
+    """``(layers, cells)``: the flat layers ``sample * C + class`` that line layers feed and their
+    bool (n, H * W) cells within ``line_width / 2`` of a line (None without line classes). Each
+    line moved into its sample's grid frame (float64, as the polygons), whole (not clipped)."""
+    parts = _map_parts(definitions, line=True)
+    if not parts:
+        return None
+    n_classes = len(definitions)
+    patches = _grid_patches(grid, frames, margin=0.5 * line_width)
+    vertices, label, layer = [], [], []
+    n_lines = 0
+    for location, members in _by_location(samples).items():
+        expansion = dataset.map(location)
+        for c, name in parts:
+            lines, coords, offsets, tree = expansion.flat_lines(name)
+            which, index = tree.query(patches[members], predicate="intersects")
+            if not len(index):
+                continue
+            sample = np.asarray(members)[which]
+            lo, hi = offsets[index], offsets[index + 1]
+            count = hi - lo
+            vertices.append(_moved_coords(coords[flat_ranges(lo, hi)], frames, np.repeat(sample, count)))
+            label.append(np.repeat(np.arange(n_lines, n_lines + len(index)), count))
+            layer.append(np.repeat(sample * n_classes + c, count))
+            n_lines += len(index)
+    wanted = np.unique(np.concatenate(layer)) if layer else np.zeros(0, dtype=np.int64)
+    if not len(wanted):
+        return wanted, np.zeros((0, grid.H * grid.W), dtype=bool)
+    compact = np.searchsorted(wanted, np.concatenate(layer))
+    return wanted, line_cells(np.concatenate(vertices), np.concatenate(label), compact, len(wanted), grid, line_width)
 
 
 def map_ring_parts(found, frames, n_classes: int) -> RingParts:
@@ -213,44 +278,69 @@ def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
     return out
 
 
-def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0) -> dict:
+def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
+                       definitions: dict | None = None) -> dict:
     """The field rule's grids of one sample (:mod:`laptnet_cli.gt.field`): boxes in the ego frame of the
-    LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading."""
+    LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading; a
+    union of layers is the OR of their masks (as BEVFusion ORs the devkit's)."""
+    definitions = _definitions(classes, definitions)
     lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
     out = {}
-    if any(name in BOX_CLASSES for name in classes):
-        translation, size, rotation, box_class, _ = _kept_boxes(dataset, [sample], min_visibility)
+    if any(d["kind"] == "box" for d in definitions.values()):
+        translation, size, rotation, category, _ = _kept_boxes(dataset, [sample], min_visibility)
+        member = _membership(dataset, definitions)[category]
         corners = box_footprints(translation, size, rotation, lidar.global_from_ego())
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
     ego_xy = lidar.ego_translation[:2]
     patch = field.patch_polygon(*field.patch_of(ego_xy, yaw, grid))
-    for name in classes:
-        if name in BOX_CLASSES:
-            out[name] = field.box_grid(corners[box_class == BOX_CODES[name]], grid)
+    expansion = None
+    for c, (name, d) in enumerate(definitions.items()):
+        if d["kind"] == "box":
+            out[name] = field.box_grid(corners[member[:, c]], grid)
             continue
-        # What the devkit iterates over: the whole layer in record order, the invalid polygons
-        # skipped except in drivable_area; the STRtree only drops those that cannot meet the patch.
-        polygons, valid, tree = dataset.map(sample.location).as_defined(name)
-        index = np.sort(tree.query(patch))
-        if name != "drivable_area":
-            index = index[valid[index]]
-        out[name] = field.map_grid(polygons[index], ego_xy, yaw, grid)
+        expansion = expansion or dataset.map(sample.location)
+        grid_c = np.zeros((grid.H, grid.W), dtype=bool)
+        for layer in d["layers"]:
+            if layer in MAP_LINE_LAYERS:
+                lines, _, _, tree = expansion.flat_lines(layer)
+                grid_c |= field.line_grid(lines[tree.query(patch)], ego_xy, yaw, grid)
+                continue
+            # What the devkit iterates over: the whole layer in record order, the invalid polygons
+            # skipped except in drivable_area; the STRtree only drops those that cannot meet the patch.
+            polygons, valid, tree = expansion.as_defined(layer)
+            index = np.sort(tree.query(patch))
+            if layer != "drivable_area":
+                index = index[valid[index]]
+            grid_c |= field.map_grid(polygons[index], ego_xy, yaw, grid)
+        out[name] = grid_c
     return out
 
 
-def prepare_map_layers(dataset, samples, classes, raster_rule: str = "exact") -> dict:
+def map_layers_of(definitions: dict) -> list:
+    """The map layers that the classes are made of, each once, in class order."""
+    return list(dict.fromkeys(layer for d in definitions.values() if d["kind"] == "map" for layer in d["layers"]))
+
+
+def prepare_map_layers(dataset, samples, definitions: dict, raster_rule: str = "exact") -> tuple:
     """Load every map layer the samples need (and its STRtree) once, before workers fork; map files
-    and layers are checked here, before anything is written. Returns the invalid polygons per layer
-    (the exact rule repairs them; the field rule skips them, but in drivable_area)."""
-    invalid = {}
-    map_classes = [c for c in classes if c not in BOX_CLASSES]
-    for location in sorted({s.location for s in samples}) if map_classes else []:
+    and layers are checked here, before anything is written. Returns the invalid polygons per
+    polygon layer (the exact rule repairs them; the field rule skips them, but in drivable_area)
+    and the records per layer summed over the samples' maps (0: a class made of it is empty)."""
+    if not isinstance(definitions, dict):
+        definitions = class_definitions(definitions)
+    invalid, records = {}, {}
+    layers = map_layers_of(definitions)
+    for location in sorted({s.location for s in samples}) if layers else []:
         expansion = dataset.map(location)
-        for layer in map_classes:
+        for layer in layers:
+            records[layer] = records.get(layer, 0) + expansion.record_count(layer)
+            if layer in MAP_LINE_LAYERS:
+                expansion.flat_lines(layer)
+                continue
             if raster_rule == "field":
                 n = int((~expansion.as_defined(layer)[1]).sum())
             else:
                 expansion.flat(layer)  # the polygons and their flat coordinates
                 n = int(expansion.repaired.get(layer, 0))
             invalid[layer] = invalid.get(layer, 0) + n
-    return invalid
+    return invalid, records

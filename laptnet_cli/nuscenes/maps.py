@@ -1,5 +1,5 @@
 """The nuScenes map expansion (``maps/expansion/<location>.json``): polygon layers as shapely
-geometries with holes, and a spatial index per layer.
+geometries with holes, line layers as LineStrings, and a spatial index per layer.
 
 Why: the devkit intersects every record of a layer with the patch for every query (no spatial
 index); a 100 m patch here touches only the polygons whose bounding boxes meet it (STRtree).
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from laptnet_cli.conventions import MAP_POLYGON_LAYERS
+from laptnet_cli.conventions import MAP_LINE_LAYERS, MAP_POLYGON_LAYERS
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.nuscenes.jsonfile import read_json
 
@@ -26,6 +26,21 @@ def _polygons_of(geometry) -> list:
     return []
 
 
+def _checked_version(path: Path, version) -> str:
+    """The map expansion's ``version`` (a missing key is 1.0, as the devkit reads it); older than 1.3
+    (before the ``lane`` and divider layers of the current schema) is refused in one line."""
+    try:
+        number = tuple(int(p) for p in str(version).split("."))
+    except ValueError:
+        raise LaptnetError(f"{path}: unreadable map expansion version {version!r}; download the nuScenes map "
+                           "expansion v1.3 (nuscenes.org/download)") from None
+    if number < (1, 3):
+        raise LaptnetError(f"{path}: map expansion version {version} is older than 1.3 (another schema, no 'lane' "
+                           "layer); download the nuScenes map expansion v1.3 (nuscenes.org/download) into "
+                           "DATAROOT/maps/expansion/")
+    return str(version)
+
+
 class MapExpansion:
     """Polygon layers of one location, in global metres, each with an STRtree."""
 
@@ -33,10 +48,10 @@ class MapExpansion:
         self.path = Path(path)
         self.location = self.path.stem
         data = read_json(self.path, dict, missing="map expansion file missing")
+        self.version = _checked_version(self.path, data.get("version", "1.0"))
         for key in ("node", "polygon"):
             if not isinstance(data.get(key), list):
                 raise LaptnetError(f"{self.path}: missing or invalid top-level key '{key}'")
-        self.version = data.get("version", "")
         self.canvas_edge = data.get("canvas_edge")
         try:
             node_index = {n["token"]: i for i, n in enumerate(data["node"])}
@@ -56,8 +71,57 @@ class MapExpansion:
         self._node_index, self._node_xy = node_index, node_xy
         self._cache: dict = {}
         self.repaired: dict[str, int] = {}
-        self._layer_records = {name: data[name] for name in MAP_POLYGON_LAYERS if isinstance(data.get(name), list)}
+        self._layer_records = {name: data[name] for name in MAP_POLYGON_LAYERS + MAP_LINE_LAYERS
+                               if isinstance(data.get(name), list)}
         self.layer_names = [name for name, recs in self._layer_records.items() if recs]
+        self._line_records = data.get("line") if isinstance(data.get("line"), list) else None
+
+    def has_layer(self, layer: str) -> bool:
+        """Whether the file has the layer's key (a list; it may be empty)."""
+        return layer in self._layer_records
+
+    def record_count(self, layer: str) -> int:
+        """The number of records of a layer (LaptnetError if the map lacks it)."""
+        self._require(layer)
+        return len(self._layer_records[layer])
+
+    def _require(self, layer: str) -> None:
+        if layer not in self._layer_records:
+            kind = "line" if layer in MAP_LINE_LAYERS else "polygon"
+            raise LaptnetError(f"{self.path}: map has no {kind} layer '{layer}'")
+
+    def lines(self, layer: str) -> tuple:
+        """``(lines, tree)``: a line layer's LineStrings (global metres) in record order, each record's
+        ``line_token`` resolved to its ``line``'s ``node_tokens``; records whose line has no node are
+        skipped (as the devkit skips them); an STRtree over them."""
+        key = ("lines", layer)
+        if key in self._cache:
+            return self._cache[key]
+        self._require(layer)
+        if self._line_records is None:
+            raise LaptnetError(f"{self.path}: missing or invalid top-level key 'line' (needed by layer '{layer}')")
+        if "_line_index" not in self.__dict__:
+            try:
+                self._line_index = {rec["token"]: rec for rec in self._line_records}
+            except (KeyError, TypeError):
+                raise LaptnetError(f"{self.path}: a line record lacks 'token'") from None
+        out = []
+        for rec in self._layer_records[layer]:
+            rec = rec if isinstance(rec, dict) else {}
+            token = rec.get("line_token")
+            line = self._line_index.get(token)
+            if line is None or not isinstance(line.get("node_tokens"), list):
+                raise LaptnetError(f"{self.path}: {layer} record {rec.get('token', '?')} names no line with "
+                                   f"'node_tokens' (line_token {token!r})")
+            nodes = line["node_tokens"]
+            if len(nodes) == 1:
+                raise LaptnetError(f"{self.path}: line {token} has a single node (a line needs 0 or >= 2)")
+            if nodes:
+                out.append(shapely.LineString(self._coords(nodes, token)))
+        lines = np.empty(len(out), dtype=object)
+        lines[:] = out
+        self._cache[key] = (lines, shapely.STRtree(lines))
+        return self._cache[key]
 
     def _coords(self, tokens, polygon_token: str) -> np.ndarray:
         try:
@@ -81,8 +145,7 @@ class MapExpansion:
     def _layer(self, layer: str) -> tuple:
         if layer in self._cache:
             return self._cache[layer]
-        if layer not in self._layer_records:
-            raise LaptnetError(f"{self.path}: map has no polygon layer '{layer}'")
+        self._require(layer)
         polygons, repaired = [], 0
         for rec in self._layer_records[layer]:
             tokens = rec.get("polygon_tokens") if layer == "drivable_area" else [rec.get("polygon_token")]
@@ -112,8 +175,7 @@ class MapExpansion:
         but drivable_area."""
         key = ("as_defined", layer)
         if key not in self._cache:
-            if layer not in self._layer_records:
-                raise LaptnetError(f"{self.path}: map has no polygon layer '{layer}'")
+            self._require(layer)
             tokens = [t for rec in self._layer_records[layer]
                       for t in (rec.get("polygon_tokens") if layer == "drivable_area" else [rec.get("polygon_token")])
                       or [None]]
@@ -121,6 +183,16 @@ class MapExpansion:
                 raise LaptnetError(f"{self.path}: a {layer} record has no polygon token")
             polygons = np.array([self._build_polygon(t) for t in tokens], dtype=object)
             self._cache[key] = (polygons, shapely.is_valid(polygons), shapely.STRtree(polygons))
+        return self._cache[key]
+
+    def flat_lines(self, layer: str) -> tuple:
+        """``(lines, coords (V, 2), offsets (L + 1,), tree)``: :meth:`lines` with their coordinates
+        as one flat array, line k's being ``coords[offsets[k]:offsets[k + 1]]``."""
+        key = ("flat_lines", layer)
+        if key not in self._cache:
+            lines, tree = self.lines(layer)
+            coords, index = shapely.get_coordinates(lines, return_index=True)
+            self._cache[key] = (lines, coords, np.searchsorted(index, np.arange(len(lines) + 1)), tree)
         return self._cache[key]
 
     def query(self, layer: str, geometry) -> list:
