@@ -153,7 +153,8 @@ MAP_KEYS = ("version", "canvas_edge", "node", "line", "polygon", "drivable_area"
 
 def write_map(root: Path, layers: dict, location: str = "singapore-onenorth") -> Path:
     """Write ``maps/expansion/<location>.json`` (loadable by the devkit) from shapely polygons:
-    ``layers[name]`` is a list of polygons, or for drivable_area a list of records (lists of polygons)."""
+    ``layers[name]`` is a list of polygons, or for drivable_area a list of records (lists of polygons),
+    or for the line layers (road_divider, lane_divider) a list of LineStrings."""
     data = {k: [] for k in MAP_KEYS}
     data.update({"version": "1.3", "canvas_edge": [2000.0, 2000.0], "arcline_path_3": {}, "connectivity": {}})
 
@@ -171,7 +172,15 @@ def write_map(root: Path, layers: dict, location: str = "singapore-onenorth") ->
 
     for name, items in layers.items():
         for k, item in enumerate(items):
-            if name == "drivable_area":
+            if name in ("road_divider", "lane_divider"):  # line layers: LineStrings (or (N, 2) arrays)
+                tokens = []
+                for x, y in np.asarray(getattr(item, "coords", item), dtype=float).reshape(-1, 2):
+                    tokens.append(f"n{len(data['node'])}")
+                    data["node"].append({"token": tokens[-1], "x": float(x), "y": float(y)})
+                data["line"].append({"token": f"l{len(data['line'])}", "node_tokens": tokens})
+                extra = {"road_segment_token": ""} if name == "road_divider" else {"lane_divider_segments": []}
+                data[name].append({"token": f"{name}{k}", "line_token": data["line"][-1]["token"], **extra})
+            elif name == "drivable_area":
                 data[name].append({"token": f"{name}{k}", "polygon_tokens": [polygon(p) for p in item]})
             else:
                 data[name].append({"token": f"{name}{k}", "polygon_token": polygon(item)})

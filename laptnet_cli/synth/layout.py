@@ -40,6 +40,8 @@ CANVAS_EDGE = {
 TERRAIN, DRIVABLE, WALKWAY, CROSSING, CARPARK, MARKING, PLAZA = range(7)
 
 LANE_OFFSET = 1.75  # lane centre from the street centre line, metres
+LANE_DIVIDER_OFFSET = 3.5  # the line between the driving lane and the kerb-side parking lane, metres
+DIVIDER_NODE_STEP = 10.0  # metres at most between the nodes of a divider line
 RASTER_RES = 0.1  # metres per raster pixel
 
 
@@ -62,6 +64,9 @@ class Town:
     carpark_slots: np.ndarray  # (C, 3): x, y, yaw
     walk_rings: list  # list of (N, 2) closed global polylines along walkway centres
     crossings: list  # list of ((2,), (2,)) end points of crossing paths (walkway to walkway)
+    #: line layer -> list of (segment index, (N, 2) global polyline): road dividers on the street
+    #: centre lines, lane dividers between each driving lane and its parking lane
+    lines: dict = field(default_factory=dict)
     raster: np.ndarray = field(repr=False, default=None)  # (H, W) uint8 ground labels
     raster_origin: np.ndarray = None  # global (x, y) of raster pixel (0, 0)'s corner
 
@@ -250,6 +255,29 @@ def build_town(location: str, rng: np.random.Generator) -> Town:
             lanes += [box(seg.bounds[0], V[j] - HV[j], seg.bounds[2], V[j]),
                       box(seg.bounds[0], V[j], seg.bounds[2], V[j] + HV[j])]
 
+    # Dividers on every street piece: the road divider on the centre line (between the two
+    # directions), a lane divider on each side between the driving lane and the parking lane.
+    road_dividers, lane_dividers = [], []
+
+    def along(a, b):
+        return np.linspace(a, b, int(np.ceil((b - a) / DIVIDER_NODE_STEP)) + 1)
+
+    k = 0
+    for i in range(nu):
+        for j in range(nv - 1):
+            t = along(V[j] + HV[j], V[j + 1] - HV[j + 1])
+            road_dividers.append((k, np.column_stack([np.full_like(t, U[i]), t])))
+            for side in (-1, 1):
+                lane_dividers.append((k, np.column_stack([np.full_like(t, U[i] + side * LANE_DIVIDER_OFFSET), t])))
+            k += 1
+    for j in range(nv):
+        for i in range(nu - 1):
+            t = along(U[i] + HU[i], U[i + 1] - HU[i + 1])
+            road_dividers.append((k, np.column_stack([t, np.full_like(t, V[j])])))
+            for side in (-1, 1):
+                lane_dividers.append((k, np.column_stack([t, np.full_like(t, V[j] + side * LANE_DIVIDER_OFFSET)])))
+            k += 1
+
     # Kerb-side parking slots along every street piece, both sides, away from intersections.
     slots = []
     street_id = 0
@@ -297,6 +325,8 @@ def build_town(location: str, rng: np.random.Generator) -> Town:
         "road_segment": [orient(g(p)) for p in road_segments + intersections],
         "lane": [orient(g(p)) for p in lanes],
     }
+    town.lines = {"road_divider": [(k, town.to_global(xy)) for k, xy in road_dividers],
+                  "lane_divider": [(k, town.to_global(xy)) for k, xy in lane_dividers]}
     town.intersection_count = len(intersections)
     town.plazas = [g(p) for p in plazas]
     bl = np.asarray(buildings, dtype=np.float64).reshape(-1, 6)
@@ -467,6 +497,20 @@ def map_expansion(town: Town, token) -> dict:
             "token": token("carpark_area", f"{loc}:{k}"), "polygon_token": add_polygon(p, f"{loc}:carpark:{k}"),
             "orientation": round(float(town.angle + np.pi / 2), 6), "road_block_token": "",
         })
+    for layer, lines in town.lines.items():
+        for k, (segment, xy) in enumerate(lines):
+            tag = f"{loc}:{layer}:{k}"
+            closed = np.concatenate([xy, xy[:1]])  # add_ring drops the last point
+            node_tokens = add_ring(closed, tag)
+            line_token = token("line", tag)
+            out["line"].append({"token": line_token, "node_tokens": node_tokens})
+            rec = {"token": token(layer, f"{loc}:{k}"), "line_token": line_token}
+            if layer == "road_divider":
+                rec["road_segment_token"] = seg_toks[segment]
+            else:
+                rec["lane_divider_segments"] = [{"node_token": t, "segment_type": "SINGLE_DASHED_WHITE"}
+                                                for t in node_tokens]
+            out[layer].append(rec)
     out["node"] = nodes
     out["polygon"] = polygons
     return out
