@@ -14,17 +14,47 @@ import numpy as np
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.predict import Predictor
 
-#: BGR colours per class (map layers under boxes); other layers get a grey.
+#: BGR colours per class (map layers under lines under boxes); any other class gets a colour of its own
+#: from its name (:func:`class_colour`), so that GT of many classes stays readable.
 COLOURS = {
     "drivable_area": (110, 110, 110),
+    "road_segment": (95, 95, 95),
+    "lane": (125, 125, 125),
     "walkway": (120, 170, 220),
     "ped_crossing": (200, 200, 255),
+    "stop_line": (60, 60, 200),
     "carpark_area": (90, 140, 90),
+    "road_divider": (0, 230, 255),
+    "lane_divider": (235, 235, 235),
+    "divider": (0, 230, 255),
     "vehicle": (230, 120, 30),
+    "car": (230, 120, 30),
+    "truck": (180, 80, 20),
+    "bus": (200, 60, 120),
+    "trailer": (150, 100, 60),
+    "construction_vehicle": (0, 140, 255),
     "human": (40, 40, 230),
+    "pedestrian": (40, 40, 230),
+    "motorcycle": (200, 0, 200),
+    "bicycle": (255, 0, 150),
     "movable_object": (0, 200, 230),
+    "traffic_cone": (0, 200, 230),
+    "barrier": (40, 200, 160),
 }
-DRAW_ORDER = ("drivable_area", "carpark_area", "walkway", "ped_crossing", "movable_object", "human", "vehicle")
+DRAW_ORDER = ("drivable_area", "road_segment", "lane", "carpark_area", "walkway", "ped_crossing", "stop_line",
+              "lane_divider", "road_divider", "divider", "movable_object", "barrier", "traffic_cone", "human",
+              "pedestrian", "bicycle", "motorcycle", "vehicle", "trailer", "construction_vehicle", "bus", "truck",
+              "car")
+
+
+def class_colour(name: str) -> tuple:
+    """A class's BGR colour: :data:`COLOURS`, else one fixed by its name (a hash; bright enough to see)."""
+    if name in COLOURS:
+        return COLOURS[name]
+    import zlib
+
+    h = zlib.crc32(name.encode())
+    return (80 + h % 176, 80 + (h >> 8) % 176, 80 + (h >> 16) % 176)
 TP, FP, FN = (60, 200, 60), (40, 40, 230), (0, 165, 255)  # BGR: green, red, orange
 CAMERA_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 BG = (30, 30, 30)
@@ -71,7 +101,7 @@ def bev_picture(grids: dict, grid, size: int) -> np.ndarray:
     img = np.full((h, w, 3), 40, np.uint8)
     names = [c for c in DRAW_ORDER if c in grids] + [c for c in grids if c not in DRAW_ORDER]
     for name in names:
-        img[grids[name]] = COLOURS.get(name, (150, 150, 150))
+        img[grids[name]] = class_colour(name)
     img = cv2.resize(forward_up(img), (size * w // max(h, w), size * h // max(h, w)), interpolation=cv2.INTER_NEAREST)
     _draw_ego(img, grid)
     return img
@@ -205,7 +235,7 @@ def _legend(width: int, classes, depth: bool = False, errors: bool = False) -> n
     img = np.full((30, width, 3), BG, np.uint8)
     x = 8
     for name in classes:
-        cv2.rectangle(img, (x, 8), (x + 14, 22), COLOURS.get(name, (150, 150, 150)), -1)
+        cv2.rectangle(img, (x, 8), (x + 14, 22), class_colour(name), -1)
         _label(img, name, (x + 18, 20), 0.45)
         x += 28 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
     if errors:
@@ -494,7 +524,7 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
             cv2.putText(img, str(tick), (x - 4 * len(str(tick)), y1 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         cv2.putText(img, "step", ((x0 + x1) // 2 - 15, y1 + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         for k, (name, ys) in enumerate(series.items()):
-            colour = COLOURS.get(name, (0, 0, 0))
+            colour = class_colour(name)
             xs = x0 + (steps - s_lo) / (s_hi - s_lo) * (x1 - x0)
             yy = y1 - (ys - lo) / (hi - lo) * (y1 - y0)
             pts = np.stack([xs, yy], 1).round().astype(np.int32)

@@ -25,8 +25,11 @@ def raw_tables(root, version):
 
 
 def expected_grids(root, sample_token, grid, min_visibility=0, version=HANDMADE_VERSION,
-                   layers=("drivable_area", "walkway", "carpark_area"), tables=None):
+                   layers=("drivable_area", "walkway", "carpark_area"), tables=None, box_classes=None):
     """Per class the bool grid from the raw JSON: pyquaternion pose, devkit Box corners, covers per centre.
+
+    ``box_classes``: box class -> predicate on a category name (default: vehicle, human and
+    movable_object by the first part of the name); a box goes to every class whose predicate holds.
 
     Also returns ``_shapes`` (class -> grid-frame polygons) and ``_centres`` for assert_grid_equal.
     """
@@ -58,16 +61,19 @@ def expected_grids(root, sample_token, grid, min_visibility=0, version=HANDMADE_
 
     cat_name = {c["token"]: c["name"] for c in t["category"]}
     cat_of_instance = {i["token"]: cat_name[i["category_token"]] for i in t["instance"]}
-    boxes = {"vehicle": [], "human": [], "movable_object": []}
+    if box_classes is None:
+        box_classes = {p: (lambda c, p=p: c.split(".")[0] == p) for p in ("vehicle", "human", "movable_object")}
+    boxes = {name: [] for name in box_classes}
     for a in t["sample_annotation"]:
         if a["sample_token"] != sample_token or int(a["visibility_token"] or 0) < min_visibility:
             continue
         box = data_classes.Box(a["translation"], a["size"], Quaternion(a["rotation"]))
         box.translate(-ego_t)
         box.rotate(ego_q.inverse)
-        prefix = cat_of_instance[a["instance_token"]].split(".")[0]
-        if prefix in boxes:
-            boxes[prefix].append(shapely.Polygon(box.bottom_corners()[:2].T))
+        category = cat_of_instance[a["instance_token"]]
+        for name, belongs in box_classes.items():
+            if belongs(category):
+                boxes[name].append(shapely.Polygon(box.bottom_corners()[:2].T))
     out = {name: cover(polys) for name, polys in boxes.items()}
     shapes = dict(boxes)
 

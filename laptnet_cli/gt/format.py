@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.conventions import RASTER_RULES, GridConfig
+from laptnet_cli.conventions import RASTER_RULES, GridConfig, check_class_definitions
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.shards import (
     ShardedReader,
@@ -235,6 +235,9 @@ class GroundTruth(ShardedReader):
         if not isinstance(classes, list) or not classes or not all(isinstance(c, str) and c for c in classes):
             raise LaptnetError(f"{where}: key 'classes' must be a non-empty list of class names, got {classes!r}")
         self.classes = tuple(classes)
+        if "class_definitions" in manifest:  # gen-gt's (spec §3); older folders and predictions have none
+            check_class_definitions(manifest["class_definitions"], self.classes, str(where))
+        self.class_definitions = manifest.get("class_definitions")
         min_visibility = manifest.get("min_visibility", 0)
         if isinstance(min_visibility, bool) or not isinstance(min_visibility, int) or min_visibility < 0:
             raise LaptnetError(f"{where}: key 'min_visibility' must be a whole number >= 0, got {min_visibility!r}")
@@ -276,6 +279,19 @@ class GroundTruth(ShardedReader):
         k, r = self._locate(token)
         meta = self._shard(k)[1]["meta"]
         return {name: (int(meta[name][r]) if name == "timestamp" else meta[name][r]) for name in META_COLUMNS}
+
+    def classes_without_positives(self, classes, tokens) -> list:
+        """The classes with no positive cell in the rows of ``tokens`` (popcount of the packed bytes,
+        shard by shard, stopping once every class has one: usually after the first shard)."""
+        wanted, left = set(tokens), list(classes)
+        for k in range(len(self.manifest["shards"])):
+            if not left:
+                break
+            shard = read_shard(self._path(k), left, self.nbytes, columns=["sample_token", *left])
+            rows = np.fromiter((t in wanted for t in shard["meta"]["sample_token"]), bool)
+            if rows.any():
+                left = [c for c in left if not packed_positives(shard["packed"][c][rows]).any()]
+        return left
 
     def iter_shards(self):
         """Yield ``(meta, {class: bool (N, H, W)})`` per shard, in row order."""

@@ -61,6 +61,8 @@ def train(
     sources = {"dataroot": dataroot, "version": version, "gt": gt_dir, "depth": depth_dir}
     cfg, folder, ckpt, started_over = _resolve(sources, out, flags, config_file, resume, overwrite)
     run = _open_run(cfg, folder, sources, ckpt, progress, console)
+    if run.dist.main and ckpt is None:
+        _warn_empty_classes(run)
     state = _build_state(run, ckpt)
     if ckpt is not None and state.step == run.total_steps:  # a --resume retry of a finished run: nothing to do
         if run.show:
@@ -73,6 +75,17 @@ def train(
         )
     loaders = _loaders(run, state.step)
     return _run_locked(state, run, loaders, sources, ckpt, overwrite or started_over, started_over)
+
+
+def _warn_empty_classes(run: RunContext) -> None:
+    """A class without a positive cell in the training samples (a map layer that no map of the
+    dataset has, say) cannot be learnt and pulls the mean IoU down: one line each, on stderr."""
+    import sys
+
+    gt = run.inputs.gt
+    for name in gt.classes_without_positives(run.cfg.classes, run.inputs.train_tokens):
+        print(f"warning: --classes: '{name}' has no positive cell in the {len(run.inputs.train_tokens)} training "
+              f"samples (split '{run.cfg.split}') of {gt.out / 'manifest.json'}; it cannot be learnt", file=sys.stderr)
 
 
 def _resolve(sources: dict, out, flags: dict, config_file, resume: bool, overwrite: bool) -> tuple:
