@@ -277,7 +277,8 @@ def test_train_warns_of_a_class_without_positives_and_consumers_take_any_classes
     main(["score", "--gt", str(gt), "--pred", str(pred), "--dataroot", str(synth_root), "--version", SYNTH,
           "--split", "val", "--report", str(elsewhere / "s.json")])
     assert list(json.loads((elsewhere / "s.json").read_text())["rows"][0]["classes"]) == names
-    main(["viz", *base, "--checkpoint", str(run / "best.pt"), "--out", str(elsewhere / "viz"), "--split", "val", "--limit", "1"])
+    main(["viz", *base, "--checkpoint", str(run / "best.pt"), "--out", str(elsewhere / "viz"), "--split", "val",
+          "--limit", "1"])
     assert list((elsewhere / "viz").glob("*.png"))
     main(["coverage", "--dataroot", str(synth_root), "--version", SYNTH, "--depth", str(train_inputs["depth"]),
           "--gt", str(gt), "--out", str(elsewhere / "cov"), "--workers", "1"])
