@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from laptnet_cli.batches.forward import Predictor
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.predict import Predictor
 
 #: BGR colours per class (map layers under lines under boxes); any other class gets a colour of its own
 #: from its name (:func:`class_colour`), so that GT of many classes stays readable.

@@ -6,7 +6,6 @@ coverage, verify) on GT of such classes."""
 from __future__ import annotations
 
 import json
-import os
 
 import pytest
 
@@ -23,6 +22,7 @@ from laptnet_cli.conventions import (
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.gt.format import GroundTruth
 from laptnet_cli.nuscenes.maps import MapExpansion
+from oracles import require
 
 SYNTH = "v1.0-synth"
 GRID = ["--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1"]
@@ -45,19 +45,15 @@ CATEGORIES = (
 
 
 def devkit(module: str):
-    """An oracle module of the devkit: missing, a failure under CI=true, a skip elsewhere."""
-    try:
-        return __import__(module, fromlist=["_"])
-    except ImportError:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(f"{module} (the nuscenes-devkit test oracle) is missing under CI")
-        pytest.skip(f"{module} (the nuscenes-devkit test oracle) is not installed")
+    """An oracle module of the devkit (:func:`oracles.require`: a failure under CI, a skip elsewhere)."""
+    return require(module)
 
 
 @pytest.mark.oracle
 def test_detection_classes_equal_the_devkit_table_for_every_category():
     utils = devkit("nuscenes.eval.detection.utils")
-    writer = devkit("laptnet_cli.synth.writer")
+    from laptnet_cli.synth import writer
+
     names = set(CATEGORIES) | {c[0] for c in writer.CATEGORIES}
     assert len(names) == len(CATEGORIES)  # the synthetic world's table is nuScenes' 23
     for category in sorted(names):

@@ -9,7 +9,6 @@ the devkit tests patch only that iteration, over ``.geoms``, and count how often
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -22,19 +21,15 @@ from laptnet_cli.gt.format import GroundTruth
 from laptnet_cli.gt.lines import line_cells
 from laptnet_cli.gt.targets import sample_grids
 from laptnet_cli.nuscenes import NuScenesDataset
+from oracles import require
 
 SYNTH = "v1.0-synth"
 LINES = ("road_divider", "lane_divider", "divider")
 
 
 def devkit(module: str):
-    """An oracle module of the devkit: missing, a failure under CI=true, a skip elsewhere."""
-    try:
-        return __import__(module, fromlist=["_"])
-    except ImportError:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(f"{module} (the nuscenes-devkit test oracle) is missing under CI")
-        pytest.skip(f"{module} (the nuscenes-devkit test oracle) is not installed")
+    """An oracle module of the devkit (:func:`oracles.require`: a failure under CI, a skip elsewhere)."""
+    return require(module)
 
 
 # -- the rule itself, against a per-cell loop ------------------------------------------------------------

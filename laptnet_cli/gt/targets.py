@@ -17,6 +17,7 @@ from laptnet_cli.conventions import (
     GridConfig,
     category_matches,
     class_definitions,
+    is_box_class,
 )
 from laptnet_cli.frames import global_from_grid_many
 from laptnet_cli.geometry import quaternion_to_rotation, yaw_of_quaternion
@@ -80,11 +81,16 @@ def _grid_patches(grid: GridConfig, frames, margin: float = 0.0) -> np.ndarray:
 def _kept_boxes(dataset, samples, min_visibility: int) -> tuple:
     """The samples' boxes with ``visibility >= min_visibility``, in sample then annotation order:
     translation, size, rotation (arrays), the category code of each (an index into
-    ``dataset.category_names()``) and the number kept per sample."""
+    ``dataset.category_names()``), the number kept per sample and the visibility level of each
+    (0-4, 0: an empty token)."""
     translation, size, rotation, visibility, category, counts = dataset.box_columns_many([s.token for s in samples])
     keep = visibility >= min_visibility
     kept = np.bincount(np.repeat(np.arange(len(counts)), counts)[keep], minlength=len(counts))
-    return translation[keep], size[keep], rotation[keep], category[keep], kept
+    return translation[keep], size[keep], rotation[keep], category[keep], kept, visibility[keep]
+
+
+#: Visibility levels of a box (spec §3): 0 (an empty token), 1-4.
+LEVELS = 5
 
 
 def _membership(dataset, definitions: dict) -> np.ndarray:
@@ -115,34 +121,63 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
                                          definitions=definitions, line_width=line_width)[0], strict=True))
 
 
+def visibility_classes(classes, definitions: dict | None = None) -> list:
+    """The classes that get a visibility column (spec §3): the box classes, in class order."""
+    return [name for name in classes if is_box_class(name, definitions)]
+
+
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
-                raster_rule: str = "exact", packed: bool = False, definitions: dict | None = None,
-                line_width: float = DEFAULT_LINE_WIDTH) -> np.ndarray:
+                raster_rule: str = "exact", packed: bool = False, visibility: bool = False,
+                definitions: dict | None = None, line_width: float = DEFAULT_LINE_WIDTH):
     """Bool (B, C, H, W) grids of B samples: ``[b]`` is sample b's (C, H, W); ``packed``: uint8
     (B, C, ceil(H*W/8)), each grid as ``numpy.packbits`` of it (spec §3), as gen-gt writes them.
+    ``visibility``: ``(grids, vis)`` with vis uint8 (B, V, H, W) for the V classes of
+    :func:`visibility_classes`: per cell the highest visibility level of the boxes that set it, 0
+    where none (spec §3), by the same rule as the grid.
 
     ``definitions``: what each class is made of (:func:`laptnet_cli.conventions.class_definitions`;
     derived from the class names when None). Exact rule: the polygons of all the samples go
     through one :func:`rasterise_layers_packed` call (its fixed per-call cost, most of it for a
     single sample, is paid once per batch; cells do not depend on the batch), the lines through
-    one :func:`laptnet_cli.gt.lines.line_cells` call, ORed into their classes.
+    one :func:`laptnet_cli.gt.lines.line_cells` call, ORed into their classes. Each box is
+    rasterised once per class it is in, into the layer of that class and its visibility level; a
+    box class's grid is the OR of its levels' (the same cells: a cell is set iff some box covers
+    its centre), its visibility the highest level set.
     """
     B, C = len(samples), len(classes)
+    H, W = grid.H, grid.W
     definitions = _definitions(classes, definitions)
+    vis_names = visibility_classes(classes, definitions)
     if raster_rule == "field":
-        each = (field_sample_grids(dataset, s, classes, grid, min_visibility, definitions) for s in samples)
-        grids = np.stack([np.stack([g[name] for name in classes]) for g in each])
-        return np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
+        made = [field_sample_grids(dataset, s, classes, grid, min_visibility, definitions, visibility=True)
+                for s in samples]
+        grids = np.stack([np.stack([g[name] for name in classes]) for g, _ in made]).reshape(B, C, H, W)
+        vis = np.stack([np.stack([v[name] for name in vis_names]) if vis_names else np.zeros((0, H, W), np.uint8)
+                        for _, v in made]).reshape(B, len(vis_names), H, W)
+        out = np.packbits(grids.reshape(B, C, -1), axis=2) if packed else grids
+        return (out, vis) if visibility else out
     frames = global_from_grid_many(dataset, [s.token for s in samples])  # (B, 4, 4)
-    quads, rings = _batch_inputs(dataset, samples, definitions, grid, min_visibility, frames)
-    out = rasterise_layers_packed([()] * (B * C), grid, None, quads, rings)  # (B * C, nbytes)
-    lines = _batch_lines(dataset, samples, definitions, grid, frames, line_width)
+    n_layers = C + LEVELS * len(vis_names)  # layers per sample: the classes, then (box class, level)
+    quads, rings = _batch_inputs(dataset, samples, definitions, grid, min_visibility, frames, n_layers)
+    out = rasterise_layers_packed([()] * (B * n_layers), grid, None, quads, rings)  # (B * n_layers, nbytes)
+    lines = _batch_lines(dataset, samples, definitions, grid, frames, line_width, n_layers)
     if lines is not None:
         layers, cells = lines
         out[layers] |= np.packbits(cells, axis=1)
-    if packed:
-        return out.reshape(B, C, -1)
-    return unpack_grids(out, grid.H, grid.W).reshape(B, C, grid.H, grid.W)
+    out = out.reshape(B, n_layers, -1)
+    levels = out[:, C:].reshape(B, len(vis_names), LEVELS, out.shape[-1])  # (B, V, levels, nbytes)
+    columns = [c for c, name in enumerate(classes) if name in vis_names]
+    out = out[:, :C]
+    out[:, columns] = np.bitwise_or.reduce(levels, axis=2)
+    vis = None
+    if visibility and not vis_names:  # only map classes: no visibility column
+        vis = np.zeros((B, 0, H, W), dtype=np.uint8)
+    elif visibility:
+        bits = unpack_grids(levels.reshape(-1, levels.shape[-1]), H, W).reshape(B, len(vis_names), LEVELS, H, W)
+        vis = (bits * np.arange(LEVELS, dtype=np.uint8)[:, None, None]).max(axis=2).astype(np.uint8)  # (B, V, H, W)
+    if not packed:
+        out = unpack_grids(out.reshape(B * C, -1), H, W).reshape(B, C, H, W)
+    return (out, vis) if visibility else out
 
 
 def _by_location(samples) -> dict:
@@ -159,23 +194,27 @@ def _map_parts(definitions: dict, line: bool) -> list:
             for layer in d["layers"] if (layer in MAP_LINE_LAYERS) == line]
 
 
-def _batch_inputs(dataset, samples, definitions: dict, grid: GridConfig, min_visibility: int, frames) -> tuple:
-    """The batch's box footprints (corner arrays, and the layer ``sample * C + class`` of each) and
-    its map polygons as one :class:`RingParts`, grid frame. Batched where the result
-    per sample cannot change: one footprint computation for all boxes, one STRtree query per layer
-    and location. A box in several classes (``vehicle`` and ``car``) is a quad of each."""
+def _batch_inputs(dataset, samples, definitions: dict, grid: GridConfig, min_visibility: int, frames,
+                  n_layers: int) -> tuple:
+    """The batch's box footprints (corner arrays, and the layer ``sample * n_layers + C + LEVELS *
+    v + level`` of each: box class v of :func:`visibility_classes`, at the box's visibility level)
+    and its map polygons (layer ``sample * n_layers + class``) as one :class:`RingParts`, grid
+    frame. Batched where the result per sample cannot change: one footprint computation for all
+    boxes, one STRtree query per layer and location. A box in several classes (``vehicle`` and
+    ``car``) is a quad of each."""
     n_classes = len(definitions)
     quads = (np.zeros((0, 4, 2)), np.zeros(0, dtype=np.int64))
-    if any(d["kind"] == "box" for d in definitions.values()):
-        translation, size, rotation, category, counts = _kept_boxes(dataset, samples, min_visibility)
-        member = _membership(dataset, definitions)[category]  # (N, C)
+    box_columns = [c for c, d in enumerate(definitions.values()) if d["kind"] == "box"]
+    if box_columns:
+        translation, size, rotation, category, counts, level = _kept_boxes(dataset, samples, min_visibility)
+        member = _membership(dataset, definitions)[category][:, box_columns]  # (N, V)
         wanted = member.any(axis=1)
         sample = np.repeat(np.arange(len(samples)), counts)[wanted]
         # corner arrays for the rasteriser (no shapely for them), only of the boxes wanted
         corners = box_footprints(translation[wanted], size[wanted], rotation[wanted], frames,
                                  np.bincount(sample, minlength=len(samples)))
-        box, place = np.nonzero(member[wanted])  # (box, class) pairs, box-major
-        quads = (corners[box], sample[box] * n_classes + place)
+        box, v = np.nonzero(member[wanted])  # (box, box class) pairs, box-major
+        quads = (corners[box], sample[box] * n_layers + n_classes + LEVELS * v + level[wanted][box])
     parts = _map_parts(definitions, line=False)
     found = []  # (flat layer, class, sample per candidate, polygon index per candidate)
     if parts:
@@ -185,17 +224,16 @@ def _batch_inputs(dataset, samples, definitions: dict, grid: GridConfig, min_vis
             for c, layer in parts:
                 which, index = expansion.query_index_many(layer, patches[members])
                 found.append((expansion.flat(layer), c, np.asarray(members)[which], index))
-    return quads, map_ring_parts(found, frames, n_classes)
+    return quads, map_ring_parts(found, frames, n_layers)
 
 
-def _batch_lines(dataset, samples, definitions: dict, grid: GridConfig, frames, line_width: float):
-    """``(layers, cells)``: the flat layers ``sample * C + class`` that line layers feed and their
+def _batch_lines(dataset, samples, definitions: dict, grid: GridConfig, frames, line_width: float, n_layers: int):
+    """``(layers, cells)``: the flat layers ``sample * n_layers + class`` that line layers feed and their
     bool (n, H * W) cells within ``line_width / 2`` of a line (None without line classes). Each
     line moved into its sample's grid frame (float64, as the polygons), whole (not clipped)."""
     parts = _map_parts(definitions, line=True)
     if not parts:
         return None
-    n_classes = len(definitions)
     patches = _grid_patches(grid, frames, margin=0.5 * line_width)
     vertices, label, layer = [], [], []
     n_lines = 0
@@ -211,7 +249,7 @@ def _batch_lines(dataset, samples, definitions: dict, grid: GridConfig, frames, 
             count = hi - lo
             vertices.append(_moved_coords(coords[flat_ranges(lo, hi)], frames, np.repeat(sample, count)))
             label.append(np.repeat(np.arange(n_lines, n_lines + len(index)), count))
-            layer.append(np.repeat(sample * n_classes + c, count))
+            layer.append(np.repeat(sample * n_layers + c, count))
             n_lines += len(index)
     wanted = np.unique(np.concatenate(layer)) if layer else np.zeros(0, dtype=np.int64)
     if not len(wanted):
@@ -279,15 +317,16 @@ def _moved_coords(xy: np.ndarray, frames, sample: np.ndarray) -> np.ndarray:
 
 
 def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int = 0,
-                       definitions: dict | None = None) -> dict:
+                       definitions: dict | None = None, visibility: bool = False):
     """The field rule's grids of one sample (:mod:`laptnet_cli.gt.field`): boxes in the ego frame of the
     LIDAR_TOP pose with its full rotation, map layers in the patch of its position and heading; a
-    union of layers is the OR of their masks (as BEVFusion ORs the devkit's)."""
+    union of layers is the OR of their masks (as BEVFusion ORs the devkit's).
+    ``visibility``: ``(grids, {box class: uint8 (H, W)})``, the levels by :func:`field.box_visibility`."""
     definitions = _definitions(classes, definitions)
     lidar = dataset.channel_data(sample.token, LIDAR_CHANNEL)
-    out = {}
+    out, vis = {}, {}
     if any(d["kind"] == "box" for d in definitions.values()):
-        translation, size, rotation, category, _ = _kept_boxes(dataset, [sample], min_visibility)
+        translation, size, rotation, category, _, level = _kept_boxes(dataset, [sample], min_visibility)
         member = _membership(dataset, definitions)[category]
         corners = box_footprints(translation, size, rotation, lidar.global_from_ego())
     yaw = float(yaw_of_quaternion(lidar.ego_rotation))
@@ -296,7 +335,10 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
     expansion = None
     for c, (name, d) in enumerate(definitions.items()):
         if d["kind"] == "box":
-            out[name] = field.box_grid(corners[member[:, c]], grid)
+            mine = member[:, c]
+            out[name] = field.box_grid(corners[mine], grid)
+            if visibility:
+                vis[name] = field.box_visibility(corners[mine], level[mine], grid)
             continue
         expansion = expansion or dataset.map(sample.location)
         grid_c = np.zeros((grid.H, grid.W), dtype=bool)
@@ -313,7 +355,7 @@ def field_sample_grids(dataset, sample, classes, grid: GridConfig, min_visibilit
                 index = index[valid[index]]
             grid_c |= field.map_grid(polygons[index], ego_xy, yaw, grid)
         out[name] = grid_c
-    return out
+    return (out, vis) if visibility else out
 
 
 def map_layers_of(definitions: dict) -> list:

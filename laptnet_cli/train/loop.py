@@ -10,9 +10,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from laptnet_cli.batches.collate import to_device
+from laptnet_cli.batches.forward import forward
 from laptnet_cli.device import Dist, autocast
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.predict import forward
 from laptnet_cli.train.schedule import lr_factor
 
 if TYPE_CHECKING:
@@ -26,7 +26,7 @@ def evaluate_iou(model, loader, device, precision: str, factors, classes, dist: 
     import torch
 
     from laptnet_cli.batches.collate import batch_problems
-    from laptnet_cli.eval.metrics import IoUCounts, reduce_sum
+    from laptnet_cli.iou import IoUCounts, reduce_sum
 
     counts, samples = IoUCounts(1, 1, len(classes)), 0
     was_training = model.training
