@@ -50,7 +50,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
                                     visibility=masked, blank_cameras=blank)
     masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
     regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
-    boxes = box_flags(classes)
+    boxes = box_flags(classes, gt.class_definitions)
     counts = [IoUCounts(len(inp.conditions), len(regions), len(classes)) for _ in levels]
     tcounts = [ThresholdCounts(len(inp.conditions), len(regions), len(classes)) if inp.thresholds else None
                for _ in levels]

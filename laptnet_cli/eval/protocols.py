@@ -61,13 +61,14 @@ def parse_drop_cameras(values, option: str = "--drop-cameras") -> list:
     return out
 
 
-def box_flags(classes):
-    """bool (C,): which classes are box classes (the only ones a visibility mask touches)."""
+def box_flags(classes, definitions=None):
+    """bool (C,): which classes are box classes (the only ones a visibility mask touches); ``definitions``:
+    the GT manifest's ``class_definitions`` (for unions such as ``big=car+truck``)."""
     import numpy as np
 
     from laptnet_cli.conventions import is_box_class
 
-    return np.array([is_box_class(c) for c in classes], bool)
+    return np.array([is_box_class(c, definitions) for c in classes], bool)
 
 
 def ignore_mask(true, visibility, boxes, k: int):

@@ -178,7 +178,7 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
     counts = [IoUCounts(rows, len(regions), len(classes)) for _ in min_visibility]
     tcounts = [ThresholdCounts(rows, len(regions), len(classes)) if levels else None for _ in min_visibility]
     h, w = gt.grid.H, gt.grid.W
-    boxes = box_flags(classes)
+    boxes = box_flags(classes, gt.class_definitions)
     vis_classes = [c for c in classes if c in gt.visibility_classes] if any(min_visibility) else []
     held = [None, None]  # the GT shard in memory: (number, {"packed", "visibility"})
 
