@@ -83,13 +83,13 @@ DETECTION_CLASSES = ("car", "truck", "bus", "trailer", "construction_vehicle", "
                      "traffic_cone", "barrier")
 
 
-def is_box_class(name: str, definitions: dict | None = None) -> bool:
-    """Whether a class is made of box categories (spec §3): the one test of it (visibility columns,
-    the ignore mask of ``--min-visibility``, the box/map split of gen-gt). ``definitions`` (a GT
-    manifest's ``class_definitions``) decide for any name, unions included; without them, the
-    built-in box and detection classes are."""
-    if definitions is not None and name in definitions:
-        return definitions[name].get("kind") == "box"
+def is_box_class(name: str, definition: dict | None = None) -> bool:
+    """Whether a class is made of box categories (spec §3): the one test of it (which classes get
+    visibility columns, and so the ignore mask of ``--min-visibility``). ``definition``: what the
+    class is made of, when known (a GT manifest's ``class_definitions`` entry, ``{"kind": "box" |
+    "map", ...}``); else decided by its name."""
+    if isinstance(definition, dict) and "kind" in definition:
+        return definition["kind"] == "box"
     return name in BOX_CLASSES or name in DETECTION_CLASSES
 
 

@@ -123,7 +123,7 @@ def sample_grids(dataset, sample, classes, grid: GridConfig, min_visibility: int
 
 def visibility_classes(classes, definitions: dict | None = None) -> list:
     """The classes that get a visibility column (spec §3): the box classes, in class order."""
-    return [name for name in classes if is_box_class(name, definitions)]
+    return [name for name in classes if is_box_class(name, (definitions or {}).get(name))]
 
 
 def batch_grids(dataset, samples, classes, grid: GridConfig, min_visibility: int = 0,
