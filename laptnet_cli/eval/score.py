@@ -152,13 +152,6 @@ def scored_samples(dataset, gt, pred, split: str) -> list:
     return samples
 
 
-def _shard_tokens(folder, k: int) -> list:
-    from laptnet_cli.gt.format import read_shard
-
-    path = folder.out / folder.manifest["shards"][k]["file"]
-    return read_shard(path, folder.classes, folder.nbytes, columns=["sample_token"])["meta"]["sample_token"]
-
-
 def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=None, levels: bool = False,
                 min_visibility=(0,)):
     """``(counts, tcounts)``, lists over ``min_visibility`` (the ``--min-visibility`` values, eval/protocols.py):
@@ -168,41 +161,23 @@ def count_pairs(gt, pred, classes, rows_of: dict, regions: np.ndarray, advance=N
     after each chunk of n samples."""
     from laptnet_cli.eval.protocols import box_flags, ignore_mask
     from laptnet_cli.eval.thresholds import ThresholdCounts
-    from laptnet_cli.gt.format import read_shard, unpack_grids
     from laptnet_cli.iou import IoUCounts
 
-    where = {}  # GT token -> (shard, row), from the token columns alone
-    for k in range(len(gt.manifest["shards"])):
-        where.update((t, (k, r)) for r, t in enumerate(_shard_tokens(gt, k)))
     rows = len(next(iter(rows_of.values()))) if rows_of else 1
     counts = [IoUCounts(rows, len(regions), len(classes)) for _ in min_visibility]
     tcounts = [ThresholdCounts(rows, len(regions), len(classes)) if levels else None for _ in min_visibility]
-    h, w = gt.grid.H, gt.grid.W
     boxes = box_flags(classes, gt)
-    vis_classes = [c for c in classes if c in gt.visibility_classes] if any(min_visibility) else []
-    held = [None, None]  # the GT shard in memory: (number, {"packed", "visibility"})
-
-    def gt_row(token):
-        k, r = where[token]
-        if held[0] != k:
-            held[:] = [None, None]
-            held[:] = [k, read_shard(gt.out / gt.manifest["shards"][k]["file"], classes, gt.nbytes,
-                                     visibility=vis_classes, cells=h * w)]
-        zeros = np.zeros(h * w, np.uint8)
-        vis = held[1]["visibility"]
-        return [held[1]["packed"][c][r] for c in classes], [vis[c][r] if c in vis else zeros for c in classes]
-
-    for shard in pred.manifest["shards"]:
-        data = read_shard(pred.out / shard["file"], classes, pred.nbytes)
-        wanted = [r for r, t in enumerate(data["meta"]["sample_token"]) if t in rows_of]
+    zeros = np.zeros((gt.grid.H, gt.grid.W), np.uint8)
+    for shard_tokens, data in pred.shards():  # PRED shard by shard; GT through its reader (one shard kept)
+        wanted = [r for r, t in enumerate(shard_tokens) if t in rows_of]
         for lo in range(0, len(wanted), CHUNK):
             chunk = wanted[lo : lo + CHUNK]
-            tokens = [data["meta"]["sample_token"][r] for r in chunk]
+            tokens = [shard_tokens[r] for r in chunk]
             p = np.stack([pred.decode(data["packed"][c][chunk]) for c in classes], axis=1)  # bool (B, C, H, W)
-            rows_gt = [gt_row(t) for t in tokens]
-            true = np.stack([unpack_grids(np.stack([g[0][j] for g in rows_gt]), h, w) for j in range(len(classes))],
-                            axis=1)
-            vis = np.stack([np.stack(g[1]) for g in rows_gt]).reshape(true.shape)  # uint8 (B, C, H, W)
+            grids = [gt.grids(t) for t in tokens]
+            true = np.stack([np.stack([g[c] for g in grids]) for c in classes], axis=1)  # bool (B, C, H, W)
+            levels_of = [gt.visibility(t) if any(min_visibility) else {} for t in tokens]
+            vis = np.stack([np.stack([v.get(c, zeros) for c in classes]) for v in levels_of])  # uint8 (B, C, H, W)
             member = np.array([rows_of[token] for token in tokens], np.int64)
             q = np.stack([pred.decode_levels(data["packed"][c][chunk]) for c in classes], axis=1) if levels else None
             for k, c, t in zip(min_visibility, counts, tcounts, strict=True):
