@@ -352,9 +352,29 @@ def train(
         help="Adam weight decay."),
     grad_clip: float | None = typer.Option(None, "--grad-clip", rich_help_panel=OPTIMISATION_PANEL,
         help="Gradient norm clip."),
-    pos_weight: float | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
-        help="BCE positive-class weight (the "
-        "default is the paper's)."),
+    pos_weight: str | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
+        metavar="W|auto|CLASS=W,...",
+        help="BCE positive-class weight: one number for every class (default 2.13, the paper's), auto (per class "
+        "sqrt((1 - p) / p) of the training split's positive fraction p, clamped to [1, 50], written into "
+        "RUN/config.json), or per class, e.g. vehicle=2.13,drivable_area=1 (unnamed classes keep 2.13)."),
+    loss: str | None = typer.Option(None, "--loss", rich_help_panel=OPTIMISATION_PANEL, metavar="[bce|focal]",
+        help="bce (BCE with logits and --pos-weight) or focal (Lin et al.'s focal loss with --focal-gamma and "
+        "--focal-alpha, as BEVFusion's map head)."),
+    focal_gamma: float | None = typer.Option(None, "--focal-gamma", rich_help_panel=OPTIMISATION_PANEL,
+        help="Focal loss focusing exponent gamma (default 2; 0: alpha-weighted BCE)."),
+    focal_alpha: float | None = typer.Option(None, "--focal-alpha", rich_help_panel=OPTIMISATION_PANEL,
+        help="Focal loss weight alpha of the positive term, 1 - alpha of the negative (default 0.25)."),
+    bias_init: str | None = typer.Option(None, "--bias-init", rich_help_panel=OPTIMISATION_PANEL,
+        metavar="[default|prior]",
+        help="default (the output bias starts at 0) or prior (each class's output bias starts at log(p / (1 - p)) "
+        "of its positive fraction p in the training split, as PON)."),
+    accumulate: int | None = typer.Option(None, "--accumulate", rich_help_panel=OPTIMISATION_PANEL, metavar="N",
+        help="N micro-batches of --batch-size per optimiser step (gradient accumulation: the mean gradient over "
+        "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md). Default 1."),
+    ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
+        help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
+        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
+        "Default: all."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
         help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
@@ -435,13 +455,15 @@ def train(
 ):
     """Train LAPTNet, LSS, LAPT-PP or the LiDAR-only PointPillars model from GT and depth shards, the camera
     images and the LiDAR sweeps (docs/train.md)."""
+    from laptnet_cli.train.loss import parse_pos_weight
     from laptnet_cli.train.stage import train as run
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     flags = dict(
         model=model, encoder=encoder, classes=names, downsample=downsample or None, steps=steps, epochs=epochs,
         batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, grad_clip=grad_clip,
-        pos_weight=pos_weight,
+        pos_weight=parse_pos_weight(pos_weight) if pos_weight is not None else None, loss=loss,
+        focal_gamma=focal_gamma, focal_alpha=focal_alpha, bias_init=bias_init, accumulate=accumulate, ncams=ncams,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,

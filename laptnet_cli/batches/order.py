@@ -74,6 +74,11 @@ def torch_seed(seed: int, step: int, rank: int, stream: int) -> int:
     return int(state[0] >> np.uint64(1))
 
 
+#: The per-camera arrays of a sample (and its ``depth_<d>`` maps), cut by ``--ncams``.
+CAMERA_KEYS = ("images", "inv_intrinsics", "grid_from_cam")
+CAMERA_DRAW_STREAM = 0xCA
+
+
 class TrainBatches:
     """A map-style torch dataset over steps: item k is the batch of step ``start + k`` of this rank.
 
@@ -97,8 +102,10 @@ class TrainBatches:
         augment: Augment,
         rank: int = 0,
         on_error: str = "stop",
+        ncams: int | None = None,
     ):
         self.reader, self.tokens, self.order = reader, list(tokens), order
+        self.ncams = ncams
         self.start_step, self.steps, self.augment, self.rank = int(start_step), int(steps), augment, int(rank)
         self.on_error = on_error
 
@@ -118,6 +125,7 @@ class TrainBatches:
                 else:
                     samples.append(self.reader.read(self.tokens[i], sample_rng(self.order.seed, epoch, base + b),
                                                     self.augment))
+                samples[-1] = self._cameras_of(samples[-1], epoch, base + b)
         except LaptnetError as exc:
             return {"error": str(exc)}
         batch = collate(samples)
@@ -126,6 +134,27 @@ class TrainBatches:
 
             batch["skipped"] = json.dumps(skipped)
         return batch
+
+    def camera_draw(self, epoch: int, position: int, cameras: int) -> np.ndarray | None:
+        """``--ncams K``: the K cameras (sorted indices of ``cameras``) the sample at ``position`` of
+        ``epoch`` sees, from a generator of (seed, epoch, position) of its own (the augmentation
+        draws stay those of a run with all cameras); None with all cameras."""
+        if self.ncams is None or self.ncams >= cameras:
+            return None
+        rng = np.random.default_rng([self.order.seed, int(epoch), int(position), CAMERA_DRAW_STREAM])
+        return np.sort(rng.choice(cameras, self.ncams, replace=False))
+
+    def _cameras_of(self, sample: dict, epoch: int, position: int) -> dict:
+        """The sample with only the cameras of :meth:`camera_draw` (the camera axis of its images,
+        camera geometry and depth maps; LiDAR points and the target are the sample's)."""
+        if self.ncams is None or not any(key in sample for key in CAMERA_KEYS):
+            return sample
+        cameras = len(sample["grid_from_cam"] if "grid_from_cam" in sample else sample["images"])
+        keep = self.camera_draw(epoch, position, cameras)
+        if keep is None:
+            return sample
+        return {k: (np.ascontiguousarray(v[keep]) if k in CAMERA_KEYS or k.startswith("depth_") else v)
+                for k, v in sample.items()}
 
     def _read_or_next(self, epoch: int, position: int, skipped: list) -> dict:
         """The sample at ``position`` of the epoch order or, when it fails to load, the first after

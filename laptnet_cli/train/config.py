@@ -55,7 +55,13 @@ class TrainConfig:
     lr_schedule: str = "constant"
     weight_decay: float = 1e-7
     grad_clip: float = 5.0
-    pos_weight: float = 2.13
+    pos_weight: float | str | dict = 2.13  # a number (every class), "auto" or {class: weight} (train/loss.py)
+    loss: str = "bce"  # bce or focal
+    focal_gamma: float = 2.0
+    focal_alpha: float = 0.25
+    bias_init: str = "default"  # default (zero, torch's init) or prior: log(p / (1 - p)) of the training prior
+    accumulate: int = 1  # micro-batches of --batch-size per optimiser step
+    ncams: int | None = None  # cameras (random, of the sample's) each training sample sees; None: all
     precision: str = "auto"
     device: str = "auto"
     workers: int | None = None
@@ -106,18 +112,21 @@ class TrainConfig:
         if self.on_error not in ("stop", "skip"):
             raise LaptnetError(f"--on-error: '{self.on_error}' is not 'stop' or 'skip'")
         self._check_model_settings()
-        for name in ("channels", "encoder_width", "decoder_width", "batch_size", "val_every"):
+        for name in ("channels", "encoder_width", "decoder_width", "batch_size", "val_every", "accumulate"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
-        for name in ("steps", "epochs", "workers", "log_every", "save_every", "threads", "image_cache"):
+        for name in ("steps", "epochs", "workers", "log_every", "save_every", "threads", "image_cache", "ncams"):
             value = getattr(self, name)
             low = 0 if name in ("workers", "log_every", "save_every", "image_cache") else 1
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < low):
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= {low}, got {value!r}")
+        if self.ncams is not None and self.model == "pointpillars":
+            raise LaptnetError("--ncams: pointpillars reads no camera")
         if self.steps is not None and self.epochs is not None:
             raise LaptnetError("--steps and --epochs: give one of them, not both")
-        for name in ("lr", "weight_decay", "grad_clip", "pos_weight"):
+        self._check_loss()
+        for name in ("lr", "weight_decay", "grad_clip"):
             value = getattr(self, name)
             if (
                 not isinstance(value, (int, float))
@@ -137,6 +146,30 @@ class TrainConfig:
             raise LaptnetError(f"--downsample: need distinct factors, got {list(self.downsample)}")
         if self.model == "lss" and self.downsample != (16,):
             raise LaptnetError(f"--downsample: the lss baseline runs at factor 16 only, got {list(self.downsample)}")
+
+    def _check_loss(self) -> None:
+        """--pos-weight (parsed: a number, "auto" or {class: w} naming known classes), --loss and its
+        focal settings, --bias-init."""
+        from laptnet_cli.train.loss import BIAS_INITS, DEFAULT_POS_WEIGHT, LOSSES, parse_pos_weight
+
+        self.pos_weight = parse_pos_weight(self.pos_weight)
+        if isinstance(self.pos_weight, dict):
+            unknown = [c for c in self.pos_weight if c not in self.classes]
+            if unknown:
+                raise LaptnetError(f"--pos-weight: '{unknown[0]}' is not one of the trained --classes "
+                                   f"({', '.join(self.classes)})")
+        if self.loss not in LOSSES:
+            raise LaptnetError(f"--loss: '{self.loss}' is not one of {', '.join(LOSSES)}")
+        if self.loss == "focal" and self.pos_weight != DEFAULT_POS_WEIGHT:
+            raise LaptnetError("--pos-weight: a setting of --loss bce; the focal loss balances classes with "
+                               "--focal-alpha")
+        for name, high in (("focal_gamma", math.inf), ("focal_alpha", 1.0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= high:
+                bound = ">= 0" if high == math.inf else "in [0, 1]"
+                raise LaptnetError(f"--{name.replace('_', '-')}: must be a number {bound}, got {value!r}")
+        if self.bias_init not in BIAS_INITS:
+            raise LaptnetError(f"--bias-init: '{self.bias_init}' is not one of {', '.join(BIAS_INITS)}")
 
     def _check_model_settings(self) -> None:
         """The per-model options: known values, and given only to a model that has them."""
@@ -173,6 +206,7 @@ class TrainConfig:
             list(self.zbound),
         )
         data["final_dim"] = list(self.final_dim) if self.final_dim is not None else None
+        data["pos_weight"] = dict(self.pos_weight) if isinstance(self.pos_weight, dict) else self.pos_weight
         return data
 
     @classmethod

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -191,21 +191,46 @@ def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _
     cfg = run.cfg
     tally.skips(batch_problems(batch), step=state.step + 1, split=cfg.split)
     batch = to_device(batch, run.device, run.channels_last)
-    draws.manual_seed(torch_seed(cfg.seed, state.step + 1, run.dist.rank, STOCHASTIC_DEPTH_STREAM))
-    with autocast(run.device, run.precision):
-        logits = forward(state.net, batch, cfg.downsample)
-        loss = state.loss_fn(logits.float(), batch["target"])
     state.optimizer.zero_grad(set_to_none=True)
     lr = cfg.lr * lr_factor(cfg.lr_schedule, state.step, run.total_steps)
     for group in state.optimizer.param_groups:
         group["lr"] = lr
-    state.scaler.scale(loss).backward()
+    # --accumulate N: the loader's batch holds N micro-batches of --batch-size; each one's loss is
+    # divided by N, so the summed gradients are the mean over the N (all of the same size).
+    micro = split_batch(batch, cfg.accumulate)
+    loss = 0.0
+    for i, part in enumerate(micro):
+        stream = STOCHASTIC_DEPTH_STREAM + (i << 8)  # micro-batch 0: the stream of a plain step
+        draws.manual_seed(torch_seed(cfg.seed, state.step + 1, run.dist.rank, stream))
+        last = i == len(micro) - 1
+        sync = nullcontext() if last or run.dist.world == 1 else state.net.no_sync()  # DDP: reduce once
+        with sync:
+            with autocast(run.device, run.precision):
+                logits = forward(state.net, part, cfg.downsample)
+                part_loss = state.loss_fn(logits.float(), part["target"]) / len(micro)
+            state.scaler.scale(part_loss).backward()
+        loss = loss + part_loss.detach()
     state.scaler.unscale_(state.optimizer)
     torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)
     state.scaler.step(state.optimizer)
     state.scaler.update()
     state.step += 1
     return float(loss.detach()), batch["target"].shape[0]
+
+
+def split_batch(batch: dict, n: int) -> list:
+    """A collated batch of n * B samples -> n batches of B, in order (``points`` by ``points_batch``)."""
+    if n == 1:
+        return [batch]
+    size = batch["target"].shape[0] // n
+    parts = []
+    for i in range(n):
+        part = {k: v[i * size:(i + 1) * size] for k, v in batch.items() if k not in ("points", "points_batch")}
+        if "points" in batch:
+            keep = (batch["points_batch"] >= i * size) & (batch["points_batch"] < (i + 1) * size)
+            part["points"], part["points_batch"] = batch["points"][keep], batch["points_batch"][keep] - i * size
+        parts.append(part)
+    return parts
 
 
 def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, where: dict, bar) -> None:

@@ -38,6 +38,7 @@ from laptnet_cli.errors import LaptnetError
 from laptnet_cli.run_folder import RUN_KIND, RunFolder
 from laptnet_cli.train.config import RESUMABLE_CHANGES, TrainConfig, model_config
 from laptnet_cli.train.loop import run_steps
+from laptnet_cli.train.loss import class_priors, make_loss, prior_bias, resolve_pos_weight, set_head_bias
 from laptnet_cli.train.state import RunContext, TrainState
 
 __all__ = ["RUN_KIND", "train"]
@@ -134,11 +135,16 @@ def _open_run(cfg: TrainConfig, folder: RunFolder, sources: dict, ckpt, progress
         from laptnet_cli.checkpoint import check_inputs_match
 
         check_inputs_match(ckpt, str(folder.last), inputs.gt, inputs.depth)
-    order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size, dist.world)
+    # --accumulate N: a step reads N micro-batches, so its loader batch is N x --batch-size samples
+    order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size * cfg.accumulate, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
+    priors = None
+    if cfg.pos_weight == "auto" or cfg.bias_init == "prior":  # counted on the GT, the same on a resume
+        priors = class_priors(inputs.gt, cfg.classes, inputs.train_tokens)
     return RunContext(cfg=cfg, mcfg=mcfg, inputs=inputs, order=order, dist=dist, device=device, precision=precision,
                       channels_last=channels_last_pays(device, precision), folder=folder, console=console, show=show,
-                      total_steps=total_steps, workers=workers)
+                      total_steps=total_steps, workers=workers, priors=priors,
+                      pos_weights=resolve_pos_weight(cfg.pos_weight, cfg.classes, priors))
 
 
 def _build_state(run: RunContext, ckpt) -> TrainState:
@@ -151,6 +157,8 @@ def _build_state(run: RunContext, ckpt) -> TrainState:
     cfg = run.cfg
     torch.manual_seed(cfg.seed)
     model = build_model(run.mcfg)
+    if cfg.bias_init == "prior" and ckpt is None:
+        set_head_bias(model, prior_bias(run.priors))
     if cfg.pretrained and ckpt is None:
         _load_pretrained(model, run)
     model = model.to(run.device)
@@ -171,8 +179,7 @@ def _build_state(run: RunContext, ckpt) -> TrainState:
         from torch.nn.parallel import DistributedDataParallel
 
         state.net = DistributedDataParallel(model, device_ids=[run.device.index] if run.device.type == "cuda" else None)
-    pos_weight = torch.full((len(cfg.classes), 1, 1), float(cfg.pos_weight), device=run.device)
-    state.loss_fn = torch.nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+    state.loss_fn = make_loss(cfg, run.pos_weights, run.device)
     return state
 
 
@@ -221,7 +228,7 @@ def _loaders(run: RunContext, start_step: int) -> tuple:
     # Each DataLoader has its own generator (an iterator draws its workers' base seed from it, from
     # torch's global generator without one), seeded from (seed, step): see torch_seed.
     batches = TrainBatches(reader, inputs.train_tokens, run.order, start_step, run.total_steps, augment, dist.rank,
-                           cfg.on_error)
+                           cfg.on_error, ncams=cfg.ncams)
     train_loader = torch.utils.data.DataLoader(
         batches, batch_size=None, shuffle=False,
         generator=torch.Generator().manual_seed(torch_seed(cfg.seed, start_step, dist.rank, TRAIN_LOADER_STREAM)),
@@ -257,7 +264,8 @@ def _run_locked(state: TrainState, run: RunContext, loaders: tuple, sources: dic
             run.console.print(
                 f"training {cfg.model} ({describe_model(run.mcfg)}) on "
                 f"{len(run.inputs.train_tokens)} samples, {run.order.steps_per_epoch} steps/epoch x batch "
-                f"{cfg.batch_size}{f' x {run.dist.world} ranks' if run.dist.world > 1 else ''}; device {run.device}, "
+                f"{cfg.batch_size}{f' x {cfg.accumulate} micro-batches' if cfg.accumulate > 1 else ''}"
+                f"{f' x {run.dist.world} ranks' if run.dist.world > 1 else ''}; device {run.device}, "
                 f"{run.precision}; steps {state.step} -> {run.total_steps}", soft_wrap=True
             )
         return run_steps(state, run, *loaders)
@@ -310,7 +318,24 @@ def _run_info(run: RunContext, sources: dict) -> dict:
         "val_samples": len(run.inputs.val_tokens),
         "steps_per_epoch": run.order.steps_per_epoch,
         "total_steps": run.total_steps,
+        "loss": _loss_info(run),
     }
+
+
+def _loss_info(run: RunContext) -> dict:
+    """config.json's "loss": the loss, each class's positive weight as used (``--pos-weight auto``
+    resolved), the training priors when a knob counted them, and the head's starting bias."""
+    cfg, classes = run.cfg, run.cfg.classes
+    info = {"loss": cfg.loss, "bias_init": cfg.bias_init}
+    if cfg.loss == "focal":
+        info.update(focal_gamma=cfg.focal_gamma, focal_alpha=cfg.focal_alpha)
+    else:
+        info["pos_weight"] = dict(zip(classes, map(float, run.pos_weights), strict=True))
+    if run.priors is not None:
+        info["class_prior"] = dict(zip(classes, map(float, run.priors), strict=True))
+        if cfg.bias_init == "prior":
+            info["head_bias"] = dict(zip(classes, map(float, prior_bias(run.priors)), strict=True))
+    return info
 
 
 def _worker_ignores_sigterm(init, worker_id: int) -> None:

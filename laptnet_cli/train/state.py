@@ -33,6 +33,8 @@ class RunContext:
     show: bool  # progress and messages (rank 0 with progress on)
     total_steps: int
     workers: int  # data-loader processes (per machine: not saved)
+    priors: Any = None  # float64 (n,): each class's positive fraction in the training GT (when a knob needs it)
+    pos_weights: Any = None  # float64 (n,): the BCE positive weight of each class
 
     @property
     def out(self) -> Path:
