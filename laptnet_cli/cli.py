@@ -354,27 +354,26 @@ def train(
         help="Gradient norm clip."),
     pos_weight: str | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
         metavar="W|auto|CLASS=W,...",
-        help="BCE positive-class weight: one number for every class (default 2.13, the paper's), auto (per class "
+        help="BCE positive-class weight: one number for every class (2.13 is the paper's), auto (per class "
         "sqrt((1 - p) / p) of the training split's positive fraction p, clamped to [1, 50], written into "
         "RUN/config.json), or per class, e.g. vehicle=2.13,drivable_area=1 (unnamed classes keep 2.13)."),
     loss: str | None = typer.Option(None, "--loss", rich_help_panel=OPTIMISATION_PANEL, metavar="[bce|focal]",
         help="bce (BCE with logits and --pos-weight) or focal (Lin et al.'s focal loss with --focal-gamma and "
         "--focal-alpha, as BEVFusion's map head)."),
     focal_gamma: float | None = typer.Option(None, "--focal-gamma", rich_help_panel=OPTIMISATION_PANEL,
-        help="Focal loss focusing exponent gamma (default 2; 0: alpha-weighted BCE)."),
+        help="Focal loss focusing exponent gamma (0: alpha-weighted BCE)."),
     focal_alpha: float | None = typer.Option(None, "--focal-alpha", rich_help_panel=OPTIMISATION_PANEL,
-        help="Focal loss weight alpha of the positive term, 1 - alpha of the negative (default 0.25)."),
+        help="Focal loss weight alpha of the positive term, 1 - alpha of the negative."),
     bias_init: str | None = typer.Option(None, "--bias-init", rich_help_panel=OPTIMISATION_PANEL,
         metavar="[default|prior]",
         help="default (the output bias starts at 0) or prior (each class's output bias starts at log(p / (1 - p)) "
         "of its positive fraction p in the training split, as PON)."),
     accumulate: int | None = typer.Option(None, "--accumulate", rich_help_panel=OPTIMISATION_PANEL, metavar="N",
         help="N micro-batches of --batch-size per optimiser step (gradient accumulation: the mean gradient over "
-        "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md). Default 1."),
+        "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md)."),
     ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
         help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
-        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
-        "Default: all."),
+        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. Default: all."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
         help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
