@@ -246,6 +246,17 @@ def test_verify_checks_the_visibility_columns(world, tmp_path):
     _rewrite_column(stray, "visibility_human", lambda v: v.__setitem__((0, 0), 2))  # cell (0, 0) holds no human
     assert any("where the class grid is 0" in p for p in verify_output(stray)[0])
 
+    from laptnet_cli.shards import sha256_file
+
+    dropped = tmp_path / "dropped"  # the manifest names a column the shard lacks
+    shutil.copytree(tmp_path / "gt", dropped)
+    manifest = json.loads((dropped / "manifest.json").read_text())
+    path = dropped / manifest["shards"][0]["file"]
+    pq.write_table(pq.read_table(path).drop_columns(["visibility_human"]), path)
+    manifest["shards"][0]["sha256"] = sha256_file(path)
+    (dropped / "manifest.json").write_text(json.dumps(manifest))
+    assert any("visibility_human" in p and "\n" not in p for p in verify_output(dropped)[0])
+
     missing = tmp_path / "missing"
     shutil.copytree(tmp_path / "gt", missing)
     manifest = json.loads((missing / "manifest.json").read_text())

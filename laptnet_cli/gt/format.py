@@ -305,9 +305,21 @@ class GroundTruth(ShardedReader):
         return read_shard(self._path(k), self.classes, self.nbytes, columns=["sample_token"])["meta"]["sample_token"]
 
     def _load(self, k: int) -> tuple:
-        shard = read_shard(self._path(k), self.classes, self.nbytes, visibility=self.visibility_classes,
-                           cells=self.H * self.W)
+        # the grids only: the visibility columns (H*W bytes per box class and sample, 3 x 40 kB at 200 x 200)
+        # are read when asked for (:meth:`visibility`), so training holds no more than before
+        shard = read_shard(self._path(k), self.classes, self.nbytes)
         return shard["meta"]["sample_token"], shard
+
+    def _visibility_shard(self, k: int) -> dict:
+        """``{box class: uint8 (N, H*W)}`` of shard k, the last one kept (one shard of them in memory)."""
+        held = getattr(self, "_vis_cached", (None, None))
+        if held[0] != k:
+            self._vis_cached = (None, None)
+            vis = read_shard(self._path(k), self.classes, self.nbytes, columns=[VISIBILITY_PREFIX + c for c in
+                             self.visibility_classes], visibility=self.visibility_classes,
+                             cells=self.H * self.W)["visibility"]
+            self._vis_cached = held = (k, vis)
+        return held[1]
 
     def _row(self, shard: dict, r: int) -> dict:
         return {name: self.decode(shard["packed"][name][r : r + 1])[0] for name in self.classes}
@@ -349,7 +361,9 @@ class GroundTruth(ShardedReader):
         token) of the boxes that set each cell, 0 where none (spec §3); only the classes of
         :attr:`visibility_classes` (none for a folder written without them)."""
         k, r = self._locate(token)
-        vis = self._shard(k)[1]["visibility"]
+        if not self.visibility_classes:
+            return {}
+        vis = self._visibility_shard(k)
         return {name: vis[name][r].reshape(self.H, self.W) for name in self.visibility_classes}
 
     def levels(self, token: str) -> dict:
@@ -373,7 +387,8 @@ class GroundTruth(ShardedReader):
             if not visibility:
                 yield shard["meta"], grids
                 continue
-            yield shard["meta"], grids, {name: v.reshape(-1, self.H, self.W) for name, v in shard["visibility"].items()}
+            vis = self._visibility_shard(k) if self.visibility_classes else {}
+            yield shard["meta"], grids, {name: v.reshape(-1, self.H, self.W) for name, v in vis.items()}
 
     def problems(self) -> list:
         """:meth:`ShardedReader.problems`, then the visibility columns (spec §3): one for every box class,
@@ -389,8 +404,13 @@ class GroundTruth(ShardedReader):
                             f"{', '.join(missing)}")
         for k in range(len(self.manifest["shards"])):
             shard = self._read(k)[1]
+            try:
+                levels = self._visibility_shard(k) if self.visibility_classes else {}
+            except LaptnetError as exc:  # a column the manifest names is missing, or not H*W bytes a row
+                problems.append(str(exc))
+                continue
             for name in self.visibility_classes:
-                vis = shard["visibility"][name]
+                vis = levels[name]
                 grid = self.decode(shard["packed"][name]).reshape(len(vis), -1)
                 path = f"{self._path(k)}: column '{VISIBILITY_PREFIX}{name}'"
                 if vis.size and int(vis.max()) > 4:
