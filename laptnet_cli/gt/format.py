@@ -226,6 +226,12 @@ def read_shard(path, classes, nbytes: int, columns=None, visibility=(), cells: i
     sizes += [(name, VISIBILITY_PREFIX + name, cells, vis) for name in wanted_vis]
     try:
         if path.suffix == ".parquet":
+            if wanted_vis:  # a column GT written before them lacks: named in one line (pyarrow lists the schema)
+                import pyarrow.parquet as pq
+
+                absent = sorted(set(VISIBILITY_PREFIX + c for c in wanted_vis) - set(pq.read_schema(path).names))
+                if absent:
+                    raise LaptnetError(f"{path}: missing column '{absent[0]}'")
             table = read_parquet_columns(path, wanted_meta + [column for _, column, _, _ in sizes])
             for name in wanted_meta:
                 col = table.column(name)
