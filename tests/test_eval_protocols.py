@@ -195,7 +195,7 @@ def test_the_reader_blanks_exactly_the_dropped_cameras(train_inputs):
     kw = dict(reads=("images", "depth", "points"), lidar={"nsweeps": 1, "min_distance": 0.0})
     args = (dataset, gt.out, depth.out, list(gt.classes), (16, 8), depth.preprocessing, gt.grid)
     full = SampleReader(*args, **kw)
-    dropped = ("CAM_FRONT", "CAM_BACK")
+    dropped = ("CAM_BACK_LEFT", "CAM_FRONT")  # given out of rig order, and not mirror images in it
     blank = SampleReader(*args, **kw, blank_cameras=dropped)
     token = gt.tokens[3]
     a, b = full.read(token), blank.read(token)
@@ -209,7 +209,8 @@ def test_the_reader_blanks_exactly_the_dropped_cameras(train_inputs):
         np.testing.assert_array_equal(a[key], b[key])  # LiDAR points and camera geometry untouched
     images = to_device(collate([b]), torch.device("cpu"), False)["images"][0]  # the model's normalised input
     black = (-torch.tensor(IMAGENET_MEAN) / torch.tensor(IMAGENET_STD)).view(3, 1, 1)
-    for k in np.flatnonzero(gone):  # CAM_FRONT, CAM_BACK
+    assert np.flatnonzero(gone).tolist() == [1, 3]  # CAM_FRONT, CAM_BACK_LEFT
+    for k in np.flatnonzero(gone):
         assert torch.allclose(images[k], black.expand_as(images[k]))
 
 
