@@ -345,3 +345,22 @@ def test_verify_and_the_reader_catch_a_probability_folder_that_claims_bits(swept
         (copy / "manifest.json").write_text(json.dumps(manifest))
         problems, _ = verify_output(copy)
         assert any(words in p for p in problems), problems
+
+
+def test_a_sweep_beside_min_visibility_rows_verifies(train_inputs, swept, tmp_path):
+    """score's sweep with --min-visibility 0 and 2 (two sets of rows, the CSV with both the sweep's and the
+    protocol's columns): verify finds nothing wrong, and the K = 0 rows equal eval's."""
+    from laptnet_cli.verify import verify_output
+
+    report, table = tmp_path / "s.json", tmp_path / "s.csv"
+    main(["score", "--gt", str(train_inputs["gt"]), "--pred", str(swept["prob"]), "--dataroot",
+          str(train_inputs["root"]), "--version", "v1.0-synth", "--thresholds", THRESHOLDS, "--condition", "all",
+          "--condition", "night", "--distance-bands", "0,10,100", "--min-visibility", "0", "--min-visibility", "2",
+          "--report", str(report), "--csv", str(table)])
+    result = json.loads(report.read_text())
+    plain = [r for r in result["rows"] if r["min_visibility"] == 0]
+    assert [r["classes"] for r in plain] == [r["classes"] for r in swept["report"]["rows"]]
+    assert len(result["rows"]) == 4 and all("thresholds" in v for r in result["rows"] for v in r["classes"].values())
+    for path in (report, table):
+        problems, _ = verify_output(path)
+        assert problems == [], problems
