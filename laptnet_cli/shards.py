@@ -686,6 +686,15 @@ def unlisted_shards(out_dir, manifest: dict) -> list:
     return sorted(p for p in Path(out_dir).glob("part-*") if p.name not in listed)
 
 
+def missing_samples(where, what: str, absent: list, total: int, of: str, advice: str = "", detail: str | None = None):
+    """The one refusal of a folder that lacks samples a command needs: ``WHERE: no WHAT for N of the M OF, e.g.
+    T; ADVICE`` (``detail`` replaces the ``, e.g. T; ADVICE`` part where there is more to say). Returned, to
+    be raised."""
+    if detail is None:
+        detail = f", e.g. {absent[0]}" + (f"; {advice}" if advice else "")
+    return LaptnetError(f"{where}: no {what} for {len(absent)} of the {total} {of}{detail}")
+
+
 class ShardedReader:
     """The reading side of a finished sharded folder, one vocabulary for every format (gen-gt's and
     eval's :class:`~laptnet_cli.gt.format.GroundTruth`, :class:`~laptnet_cli.depth.format.DepthMaps`,
@@ -695,6 +704,8 @@ class ShardedReader:
         reader.out, reader.manifest, reader.tokens   # sample tokens in row order
         reader.get(token)              # the data of one sample; token in reader; len(reader)
         for token, data in reader:     # row order, shard by shard: one shard in memory at a time
+            ...
+        for tokens, payload in reader.shards():   # the same, a whole decoded shard at a time
             ...
         reader.problems()              # every problem of the folder, one line each (laptnet verify)
 
@@ -797,6 +808,13 @@ class ShardedReader:
             self._build_index()
         return token in self._index
 
+    def require(self, tokens, of: str, advice: str = "", what: str | None = None) -> None:
+        """A one-line LaptnetError naming the manifest unless the folder holds every one of ``tokens``
+        (:func:`missing_samples`; ``of`` says what they are, e.g. "samples of split 'val'")."""
+        absent = [t for t in tokens if t not in self]
+        if absent:
+            raise missing_samples(self.out / MANIFEST, what or self.WHAT, absent, len(tokens), of, advice)
+
     def get(self, token: str):
         """The data of one sample; its shard is read whole and kept until another is needed."""
         k, r = self._locate(token)
@@ -804,10 +822,15 @@ class ShardedReader:
 
     def __iter__(self):
         """``(token, data)`` of every sample in row order, one shard in memory at a time."""
-        for k in range(len(self.manifest["shards"])):
-            tokens, payload = self._read(k)
+        for tokens, payload in self.shards():
             for r, token in enumerate(tokens):
                 yield token, self._row(payload, r)
+
+    def shards(self):
+        """``(sample tokens, payload)`` of every shard in order, read whole and decoded by the format
+        (:meth:`_load`), one in memory at a time: for a pass that takes many rows of a shard at once."""
+        for k in range(len(self.manifest["shards"])):
+            yield self._read(k)
 
     def problems(self) -> list:
         """Every problem of the folder, one line each naming its file (empty: whole). Every listed
