@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import DEMO_KIND  # the kind of the demo's folder (spec §8), re-exported
 
 VERSION = "v1.0-synth"
 #: Scene conditions in scene order; odd scenes are val, so both splits mix day, night and rain.
@@ -65,8 +66,6 @@ CLASSES = ("vehicle", "drivable_area")
 DEFAULT_MODELS = ("laptnet", "lss", "pointpillars")
 
 
-#: The kind of the demo's folder (spec §8), recorded in OUT/.laptnet/kind.json.
-DEMO_KIND = "laptnet-demo"
 
 
 def check_models(models) -> tuple:
@@ -108,6 +107,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.outputs import check_output_folder, mark_folder
 
     out = Path(out)
+    layout = DemoFolder(out)  # the folder's parts, named once
     check_output_folder(out, DEMO_KIND, "--out", command="demo")  # a new or empty folder, or an earlier demo's
     out.mkdir(parents=True, exist_ok=True)
     mark_folder(out, DEMO_KIND)
@@ -122,7 +122,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
             )
     else:
         recorded.write_text(json.dumps(settings) + "\n")
-    data, gt_dir, depth_dir = out / "data", out / "gt", out / "depth"
+    data, gt_dir, depth_dir = layout.data, layout.gt, layout.depth
     workers = default_workers()
     gpu = torch.cuda.is_available()
     console.print(
@@ -141,7 +141,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
             ran.add(name)
         timings[name] = time.perf_counter() - t0
 
-    stamp = out / "data" / ".laptnet-demo-complete"
+    stamp = layout.data / DemoFolder.COMPLETE
     stage(
         "synth",
         stamp.exists,
@@ -210,7 +210,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
             )
 
         stage(f"train {model}", finished, fit)
-    report, csv_path = out / "report.json", out / "report.csv"
+    report, csv_path = layout.report, layout.csv
 
     def run_eval():
         evaluate(
@@ -241,14 +241,14 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli import viz
 
     for model in models:
-        viz.draw_metrics(out / "runs" / model)
+        viz.draw_metrics(layout.run(model))
     result = json.loads(report.read_text())
     _draw_examples(out, data, gt_dir, depth_dir, checkpoints, fresh="eval" in ran)
     from laptnet_cli.eval.report import print_table
 
     print_table(result, console)
-    plots = [str(RunFolder(out / "runs" / model).metrics_png) for model in models]
-    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {', '.join(plots)}\npictures: {out / 'viz'}")
+    plots = [str(RunFolder(layout.run(model)).metrics_png) for model in models]
+    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {', '.join(plots)}\npictures: {layout.viz}")
     times = (f"{k} {f'{v:.0f} s' if k in ran else 'kept'}" for k, v in timings.items())
     console.print("stage times: " + ", ".join(times))
     return result
@@ -288,7 +288,7 @@ def _draw_examples(out: Path, data, gt_dir, depth_dir, checkpoints, fresh: bool,
     from laptnet_cli.nuscenes import NuScenesDataset
     from laptnet_cli.viz import draw_samples
 
-    target = out / "viz"
+    target = DemoFolder(out).viz
     if target.exists() and any(target.glob("*.png")) and not fresh:
         return
     dataset = NuScenesDataset(data, VERSION)
@@ -317,42 +317,13 @@ class DemoFolder:
 
     def __init__(self, path):
         self.path = Path(path)
-
-    @property
-    def data(self) -> Path:
-        return self.path / self.DATA
-
-    @property
-    def gt(self) -> Path:
-        return self.path / self.GT
-
-    @property
-    def depth(self) -> Path:
-        return self.path / self.DEPTH
-
-    @property
-    def runs(self) -> Path:
-        return self.path / self.RUNS
+        self.data, self.gt, self.depth, self.runs = (self.path / n for n in (self.DATA, self.GT, self.DEPTH, self.RUNS))
+        self.report, self.csv, self.viz = (self.path / n for n in (self.REPORT, self.CSV, self.VIZ))
+        self.settings = self.path / self.SETTINGS
 
     def run(self, model: str) -> Path:
         """The training run folder of ``model``."""
         return self.runs / model
-
-    @property
-    def report(self) -> Path:
-        return self.path / self.REPORT
-
-    @property
-    def csv(self) -> Path:
-        return self.path / self.CSV
-
-    @property
-    def viz(self) -> Path:
-        return self.path / self.VIZ
-
-    @property
-    def settings(self) -> Path:
-        return self.path / self.SETTINGS
 
     def parts(self, check) -> list:
         """``[(problems, summary)]``: each part the folder holds, checked by ``check(path)`` (verify's check of

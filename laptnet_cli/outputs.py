@@ -25,17 +25,22 @@ from laptnet_cli.errors import LaptnetError
 STATE_DIR = ".laptnet"
 KIND_FILE = "kind.json"
 
+#: Every folder kind, named once here (the writers import theirs): the sharded formats' manifest "format"
+#: (spec §3, §4, §6, §7), then the kinds recorded in ``.laptnet/kind.json`` (spec §8).
+GT_KIND, DEPTH_KIND, COVERAGE_KIND, PRED_KIND = "laptnet-gt", "laptnet-depth", "laptnet-coverage", "laptnet-pred"
+PRED_SET_KIND, RUN_KIND, SYNTH_KIND = "laptnet-pred-set", "laptnet-run", "laptnet-synth"
+DEMO_KIND, VIZ_KIND = "laptnet-demo", "laptnet-viz"
 #: What each kind is, in a user's words (the refusals name it).
 KINDS = {
-    "laptnet-gt": "gen-gt output",
-    "laptnet-depth": "precompute-depth output",
-    "laptnet-coverage": "coverage output",
-    "laptnet-pred": "eval --save-predictions output",
-    "laptnet-pred-set": "eval --save-predictions output of several checkpoints",
-    "laptnet-run": "training run",
-    "laptnet-synth": "synthetic dataset written by laptnet synth",
-    "laptnet-demo": "laptnet demo folder",
-    "laptnet-viz": "laptnet viz pictures",
+    GT_KIND: "gen-gt output",
+    DEPTH_KIND: "precompute-depth output",
+    COVERAGE_KIND: "coverage output",
+    PRED_KIND: "eval --save-predictions output",
+    PRED_SET_KIND: "eval --save-predictions output of several checkpoints",
+    RUN_KIND: "training run",
+    SYNTH_KIND: "synthetic dataset written by laptnet synth",
+    DEMO_KIND: "laptnet demo folder",
+    VIZ_KIND: "laptnet viz pictures",
 }
 
 #: The files of a kind that holds single files: what their first bytes must be.
@@ -76,14 +81,14 @@ def folder_kind(folder) -> str | None:
     # Folders written before the marker existed: a run's config.json, the demo's settings, its data stamp.
     config = _read_json(folder / "config.json")
     if isinstance(config, dict) and "model_config" in config and "config" in config:
-        return "laptnet-run"
+        return RUN_KIND
     if state.is_dir() and ((folder / "last.pt").exists() or (folder / "metrics.jsonl").exists()):
-        return "laptnet-run"
+        return RUN_KIND
     demo = _read_json(folder / "demo.json")
     if isinstance(demo, dict) and set(demo) == {"seed", "size"}:
-        return "laptnet-demo"
+        return DEMO_KIND
     if (folder / ".laptnet-demo-complete").is_file():
-        return "laptnet-synth"
+        return SYNTH_KIND
     return None
 
 

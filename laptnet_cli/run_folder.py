@@ -27,10 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.outputs import KIND_FILE, STATE_DIR
-
-#: The kind of a run folder (spec §8): its marker in RUN/.laptnet/kind.json.
-RUN_KIND = "laptnet-run"
+from laptnet_cli.outputs import KIND_FILE, RUN_KIND, STATE_DIR  # RUN_KIND: the marker in RUN/.laptnet/kind.json
 
 
 class RunFolder:

@@ -13,6 +13,7 @@ import numpy as np
 
 from laptnet_cli.batches.forward import Predictor
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import VIZ_KIND  # the kind of a folder of viz pictures (spec §8)
 
 #: BGR colours per class (map layers under boxes); other layers get a grey.
 COLOURS = {
@@ -327,8 +328,6 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_bytes(Path(path), data.tobytes())
 
 
-#: The kind of a folder of viz pictures (spec §8), recorded in OUT/.laptnet/kind.json.
-VIZ_KIND = "laptnet-viz"
 
 
 def select_samples(dataset, samples=None, scene=None, split=None, condition=None, limit=None) -> list:

@@ -17,9 +17,10 @@ import numpy as np
 
 from laptnet_cli.conventions import GridConfig
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import COVERAGE_KIND
 from laptnet_cli.shards import ShardedReader, fixed_binary_values, read_parquet_columns
 
-FORMAT = "laptnet-coverage"
+FORMAT = COVERAGE_KIND
 DTYPE = "uint16-le"
 
 

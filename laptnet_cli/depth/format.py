@@ -18,6 +18,7 @@ import numpy as np
 
 from laptnet_cli.conventions import CAMERA_CHANNELS
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import DEPTH_KIND
 from laptnet_cli.preprocessing import ImagePreprocessing, check_factors
 from laptnet_cli.shards import (
     ShardedReader,
@@ -31,7 +32,7 @@ from laptnet_cli.shards import (
     verify_shards,
 )
 
-FORMAT = "laptnet-depth"
+FORMAT = DEPTH_KIND
 DTYPE = "float16-le"
 
 

@@ -7,9 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
-
-#: The kind of a --save-predictions folder that holds one sub-folder per checkpoint (spec §8).
-PRED_SET_KIND = "laptnet-pred-set"
+from laptnet_cli.outputs import PRED_SET_KIND  # a folder of one sub-folder per checkpoint (spec §8)
 
 
 def check_prediction_folder(out, n_ckpts: int, inputs, overwrite: bool) -> None:

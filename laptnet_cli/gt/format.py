@@ -28,6 +28,7 @@ import numpy as np
 
 from laptnet_cli.conventions import RASTER_RULES, GridConfig, is_box_class
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.outputs import GT_KIND, PRED_KIND
 from laptnet_cli.shards import (
     ShardedReader,
     fixed_binary_column,
@@ -38,8 +39,7 @@ from laptnet_cli.shards import (
     string_column,
 )
 
-GT_FORMAT = "laptnet-gt"
-PRED_FORMAT = "laptnet-pred"
+GT_FORMAT, PRED_FORMAT = GT_KIND, PRED_KIND  # the manifest's "format" of ground truth and of predictions
 #: The format names of folders in this layout: ground truth, and predictions (spec §7).
 FORMATS = (GT_FORMAT, PRED_FORMAT)
 PACKING = "packbits-msb-row-major"

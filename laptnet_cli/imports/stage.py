@@ -44,11 +44,11 @@ def read_state_dict(path: Path):
 def check_output_checkpoint(out: Path, inputs, overwrite: bool) -> Path:
     """The write rule (spec §8) for a checkpoint file: a new file, or with --overwrite a laptnet
     checkpoint; never an input, never a name inside a training run folder (train's own files)."""
-    from laptnet_cli.outputs import check_not_input, check_output_path, folder_kind
+    from laptnet_cli.outputs import RUN_KIND, check_not_input, check_output_path, folder_kind
 
     target = check_output_path(out, "--out", folder=False)
     check_not_input(target, "--out", inputs)
-    if folder_kind(target.absolute().parent) == "laptnet-run":
+    if folder_kind(target.absolute().parent) == RUN_KIND:
         raise LaptnetError(f"--out {out}: lies inside a training run folder (its checkpoints are train's); choose a "
                            "file outside it (nothing was written)")
     if target.exists():

@@ -23,6 +23,7 @@ import numpy as np
 from laptnet_cli.conventions import CAMERA_CHANNELS, LIDAR_CHANNEL
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.geometry import invert_transform, quaternion_from_yaw
+from laptnet_cli.outputs import SYNTH_KIND  # the kind of the folder synth writes (spec §8)
 from laptnet_cli.runtime import default_workers, pooled_map, task_meter, worker_context
 from laptnet_cli.synth.actors import ATTRIBUTES, attribute_of
 from laptnet_cli.synth.layout import LOCATIONS, map_expansion
@@ -290,8 +291,6 @@ def _tables(cfg: SynthConfig, worlds: list[SceneWorld], results: dict) -> dict[s
     return t
 
 
-#: The kind of the folder synth writes (spec §8), recorded in DATAROOT/.laptnet/kind.json.
-SYNTH_KIND = "laptnet-synth"
 
 
 def _check_out_dir(out: Path, overwrite: bool) -> None:
