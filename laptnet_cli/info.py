@@ -8,7 +8,7 @@ from rich.console import Console
 from rich.table import Table
 
 from laptnet_cli.conditions import matches_condition
-from laptnet_cli.conventions import BOX_CLASSES
+from laptnet_cli.conventions import BOX_CLASSES, MAP_LINE_LAYERS
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.nuscenes import NuScenesDataset
 from laptnet_cli.runtime import describe_load, load_dataset
@@ -45,7 +45,8 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
     for location in ds.locations:
         try:
             m = ds.map(location)
-            maps[location] = {layer: len(m.polygons(layer)) for layer in m.layer_names}
+            maps[location] = {layer: len(m.lines(layer)[0]) if layer in MAP_LINE_LAYERS else len(m.polygons(layer))
+                              for layer in m.layer_names}
         except LaptnetError as exc:
             maps[location] = {"error": str(exc)}
     missing, checked = [], 0
@@ -113,7 +114,7 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
         console.print(f"{len(rows)} scenes (--scenes lists them: name, split, samples, description)")
 
     console.print("boxes: " + (", ".join(f"{k} {v}" for k, v in sorted(summary["boxes"].items())) or "none"))
-    layers = Table(title="map layers (polygons)")
+    layers = Table(title="map layers (polygons; lines for road_divider, lane_divider)")
     layers.add_column("location")
     layers.add_column("layers")
     for loc, entry in summary["maps"].items():

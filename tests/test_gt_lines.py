@@ -259,3 +259,15 @@ def test_field_lines_are_two_pixels_of_truncated_coordinates():
     assert rows.tolist() == [99, 100, 101] and cols.min() == 59 and cols.max() == 141
     grid_mask = field.line_grid([line], (500.0, 200.0), np.pi / 2, grid)
     assert (grid_mask == np.flip(mask, axis=-1).astype(bool)).all()
+
+
+def test_info_counts_the_line_layers_of_the_synthetic_maps(synth_root):
+    """The synthetic world's dividers: a road divider per street piece, a lane divider on each side of
+    it; `laptnet info` counts the records of line layers as it counts polygons."""
+    from laptnet_cli.info import dataset_summary
+
+    summary = dataset_summary(NuScenesDataset(synth_root, SYNTH))
+    for location, layers in summary["maps"].items():
+        assert "error" not in layers, (location, layers)
+        assert layers["road_divider"] > 0 and layers["lane_divider"] == 2 * layers["road_divider"], layers
+        assert layers["road_divider"] + layers.get("stop_line", 0) <= layers["road_segment"]
