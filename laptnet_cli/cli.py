@@ -373,7 +373,8 @@ def train(
         "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md)."),
     ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
         help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
-        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. Default: all."),
+        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
+        "Default: all."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
         help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
@@ -509,6 +510,9 @@ def eval_(
                                        help="Data-loader processes (0: in this process). Default: as train's (see "
                                        "laptnet train --help)."),
     device: str = typer.Option(EvalOptions.device, "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    fold_bn: bool = typer.Option(True, "--fold-bn/--no-fold-bn", help="Fold each BatchNorm into the convolution "
+        "before it for inference (found from one forward pass, checked on the first batch: logits within 1e-4 x "
+        "(1 + max |logit|)); the IoU counts can differ only in cells whose logit is that close to 0 (docs/eval.md)."),
     threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
         "loader workers leave."),
     precision: str = typer.Option(EvalOptions.precision, "--precision", help="auto (as train: bf16 where the CPU "
@@ -542,7 +546,7 @@ def eval_(
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
         min_visibility=tuple(min_visibility or EvalOptions.min_visibility),
-        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras),
+        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), fold_bn=fold_bn,
     ))
 
 

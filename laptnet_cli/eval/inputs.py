@@ -40,6 +40,7 @@ class EvalOptions:
     thresholds: str | None = None  # --thresholds (the sweep; parsed into EvalInputs.thresholds)
     probabilities: bool = False  # --save-predictions stores q (u8-probability-row-major), not bits
     min_visibility: tuple = (0,)  # --min-visibility K per row set: box cells below K left out (eval/protocols.py)
+    fold_bn: bool = True  # --fold-bn: BatchNorm folded into the convs before it (model/fold.py)
     drop_cameras: tuple = ()  # --drop-cameras values ("CAM_FRONT,CAM_BACK", "none"); () : none dropped
 
 

@@ -3,6 +3,32 @@ with viz and validation (batches/forward.py)."""
 
 from __future__ import annotations
 
+#: eval --fold-bn: the folded model's logits on the first batch must be within FOLD_TOLERANCE x (1 + max |logit|)
+#: of the unfolded model's (float rounding of the fold is about 1e-6 of that in fp32), else eval runs unfolded.
+FOLD_TOLERANCE = 1e-4
+
+
+def fold_checked(model, run, logits, console):
+    """A copy of ``model`` with its BatchNorms folded (laptnet_cli/model/fold.py) when its
+    logits of the batch that ``run`` forwards equal ``logits`` to FOLD_TOLERANCE; else the model unfolded."""
+    import copy
+
+    from laptnet_cli.model.fold import batchnorm_pairs, fold_batchnorm
+
+    pairs = batchnorm_pairs(model, run)
+    if not pairs:
+        return model
+    folded = copy.deepcopy(model)
+    fold_batchnorm(folded, pairs)
+    with_fold = run(folded).float()
+    bound = FOLD_TOLERANCE * (1 + float(logits.float().abs().max()))
+    if float((with_fold - logits.float()).abs().max()) <= bound:
+        return folded
+    if console is not None:
+        console.print("eval: BatchNorm folding moved the logits beyond its tolerance; evaluating unfolded",
+                      markup=False, highlight=False)
+    return model
+
 
 def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console, blank=()):
     """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`)
@@ -63,6 +89,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
                                          **loader_options(workers, dev))
     with progress_bar(f"eval {path.name}", console, opts.progress) as bar, torch.no_grad():
         task = bar.add_task("eval", total=len(inp.samples), rate="")
+        folded = not opts.fold_bn
         for batch in loader:
             problems = batch_problems(batch)
             for entry in problems:
@@ -77,6 +104,9 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
             batch = to_device(batch, dev, True)
             with autocast(dev, prec):
                 logits = forward(model, batch, factors)
+                if not folded:  # the first batch: fold BatchNorm, checked against these logits
+                    model = fold_checked(model, lambda m, b=batch: forward(m, b, factors), logits, console)
+                    folded = True
             pred = logits.float() > 0  # (B, n, H, W)
             true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
             q = probability_levels(logits) if inp.thresholds or opts.probabilities else None  # uint8 (B, n, H, W)
