@@ -371,6 +371,9 @@ def train(
     accumulate: int | None = typer.Option(None, "--accumulate", rich_help_panel=OPTIMISATION_PANEL, metavar="N",
         help="N micro-batches of --batch-size per optimiser step (gradient accumulation: the mean gradient over "
         "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md)."),
+    tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard", rich_help_panel=RUN_PANEL,
+        help="Also write TensorBoard event files in RUN/tb/: the loss, learning rate and samples/s of every log and "
+        "checkpoint line, the validation IoU per class and its mean (needs the extra laptnet[tensorboard])."),
     ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
         help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
         "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
@@ -464,6 +467,7 @@ def train(
         batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, grad_clip=grad_clip,
         pos_weight=parse_pos_weight(pos_weight) if pos_weight is not None else None, loss=loss,
         focal_gamma=focal_gamma, focal_alpha=focal_alpha, bias_init=bias_init, accumulate=accumulate, ncams=ncams,
+        tensorboard=tensorboard,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,

@@ -10,6 +10,7 @@ Shape of a run folder::
     RUN/step-000500.pt    only with --save-every: the checkpoint of that step, kept (as last.pt)
     RUN/skipped.jsonl     only with --on-error skip and a sample that failed to load: one line per skip
     RUN/metrics.png       the training curves (``laptnet viz --run RUN``, the demo)
+    RUN/tb/               only with --tensorboard: TensorBoard event files (loss, lr, samples/s, val IoU)
     RUN/distributed.json  only under torchrun: a sha256 of every rank's final weights
     RUN/.laptnet/lock     held (flock) by the run writing the folder
     RUN/.laptnet/kind.json  the folder's kind, ``laptnet-run`` (spec §8)
@@ -53,6 +54,11 @@ class RunFolder:
         return str(self.path)
 
     # --- names ------------------------------------------------------------------------------------
+    @property
+    def tb(self) -> Path:
+        """RUN/tb/: the TensorBoard event files of --tensorboard."""
+        return self.path / "tb"
+
     @property
     def config(self) -> Path:
         return self.path / self.CONFIG
@@ -158,6 +164,10 @@ class RunFolder:
         if restart:
             for path in (self.metrics, self.skipped, self.last, self.best):
                 path.unlink(missing_ok=True)
+            if self.tb.is_dir():
+                import shutil
+
+                shutil.rmtree(self.tb)
         else:
             _truncate_lines(self.metrics, step, restore)
             _truncate_lines(self.skipped, step)

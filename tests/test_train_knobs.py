@@ -262,3 +262,30 @@ def test_a_resumed_run_with_accumulate_and_ncams_ends_with_the_same_weights(trai
     b = torch.load(parts / "last.pt", weights_only=True)["state_dict"]
     for name in a:
         assert torch.equal(a[name], b[name]), name
+
+
+def test_tensorboard_events_read_back_equal_the_metrics_lines(train_inputs, tmp_path):
+    from oracles import require
+
+    ea = require("tensorboard.backend.event_processing.event_accumulator")
+    run = tmp_path / "run"
+    args = ["--batch-size", "2", "--tensorboard", "--val-every", "2", "--val-split", "val", "--log-every", "1"]
+    _train(train_inputs, run, "--steps", "2", *args)
+    main(stage_args("train", train_inputs, "--out", str(run), "--steps", "3", "--resume"))  # the same RUN/tb/
+    acc = ea.EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [line["step"] for line in lines] == [1, 2, 3]
+    for key in ("loss", "samples_per_second"):
+        events = acc.Scalars(f"train/{key}")
+        assert [e.step for e in events] == [1, 2, 3]  # one event a step, a resume adds none twice
+        assert [e.value for e in events] == pytest.approx([line[key] for line in lines], rel=1e-6)
+    assert [e.value for e in acc.Scalars("train/lr")] == pytest.approx([1e-3] * 3)
+    val = [line for line in lines if "iou" in line]
+    assert [line["step"] for line in val] == [2, 3]
+    for name in val[0]["iou"]:
+        expect = [(line["step"], line["iou"][name]) for line in val if line["iou"][name] is not None]
+        got = [(e.step, e.value) for e in acc.Scalars(f"val/iou/{name}")] if expect else []
+        assert [s for s, _ in got] == [s for s, _ in expect] and (not expect or f"val/iou/{name}" in tags)
+        assert [v for _, v in got] == pytest.approx([v for _, v in expect], rel=1e-6)

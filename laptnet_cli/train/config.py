@@ -33,7 +33,7 @@ LR_SCHEDULES = ("constant", "cosine")
 #: Options that a resumed run may change; any other explicit flag must equal the checkpoint's.
 #: (``threads`` too: a different count only rounds the float sums differently.)
 RESUMABLE_CHANGES = {"steps", "epochs", "val_every", "log_every", "save_every", "workers", "device", "precision",
-                     "on_error", "threads", "image_cache"}
+                     "on_error", "threads", "image_cache", "tensorboard"}
 
 
 @dataclass
@@ -61,6 +61,7 @@ class TrainConfig:
     focal_alpha: float = 0.25
     bias_init: str = "default"  # default (zero, torch's init) or prior: log(p / (1 - p)) of the training prior
     accumulate: int = 1  # micro-batches of --batch-size per optimiser step
+    tensorboard: bool = False  # RUN/tb/ event files (the optional extra laptnet[tensorboard])
     ncams: int | None = None  # cameras (random, of the sample's) each training sample sees; None: all
     precision: str = "auto"
     device: str = "auto"
@@ -105,6 +106,8 @@ class TrainConfig:
         from laptnet_cli.device import parse_device_name
 
         parse_device_name(self.device)  # auto, cpu, cuda or cuda:N
+        if not isinstance(self.tensorboard, bool):
+            raise LaptnetError(f"--tensorboard: must be true or false, got {self.tensorboard!r}")
         if not isinstance(self.pretrained_partial, bool):
             raise LaptnetError(f"--pretrained-partial: must be true or false, got {self.pretrained_partial!r}")
         if self.lr_schedule not in LR_SCHEDULES:
