@@ -148,6 +148,24 @@ def test_visibility_columns_match_the_raw_tables(world, tmp_path):
 
 
 @pytest.mark.oracle
+def test_detection_classes_and_unions_get_their_columns(world, tmp_path):
+    """Every box class has its column: a detection class and a union of two (by their class_definitions), each
+    the highest level of the boxes it is made of (the hand-made cars are all vehicle.car, the pedestrians adults,
+    the cones traffic cones)."""
+    generate_gt(world, VERSION, tmp_path / "gt", classes=["car", "small=pedestrian+traffic_cone", "walkway"],
+                grid=GRID, progress=False)
+    gt = GroundTruth.open(tmp_path / "gt")
+    assert gt.visibility_classes == ("car", "small") and gt.box_classes == ("car", "small")
+    tables = raw_tables(world, VERSION)
+    for token in gt.tokens:
+        expect, shapes = expected_visibility(tables, token, GRID)
+        vis = gt.visibility(token)
+        assert_levels_equal(vis["car"], expect["vehicle"], shapes["vehicle"], GRID, f"{token} car")
+        assert_levels_equal(vis["small"], np.maximum(expect["human"], expect["movable_object"]),
+                            shapes["human"] + shapes["movable_object"], GRID, f"{token} small")
+
+
+@pytest.mark.oracle
 def test_visibility_on_the_synthetic_dataset_with_all_four_levels(synth_root, tmp_path):
     tables = raw_tables(synth_root, SYNTH)
     assert {a["visibility_token"] for a in tables["sample_annotation"]} >= {"1", "2", "3", "4"}
