@@ -194,7 +194,8 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
         have = [float(v) for v in getattr(gt.grid, key)]
         want = [float(v) for v in grid[key]]
         if have != want:
-            raise LaptnetError(f"{where}: grid {key} {want} differs from {gt.out / 'manifest.json'}'s {have}")
+            raise LaptnetError(f"{where}: grid {key} {want} differs from {gt.out / 'manifest.json'}'s {have}; "
+                               f"make GT of the checkpoint's grid with: {regenerate_gt_command(ckpt, gt)}")
     missing = [c for c in ckpt["classes"] if c not in gt.classes]
     if missing:
         raise LaptnetError(
@@ -222,6 +223,32 @@ def check_inputs_match(ckpt: dict, where: str, gt, depth) -> None:
         raise LaptnetError(
             f"{where}: trained with lidar settings {lidar} but {depth.out / 'manifest.json'} has {depth_lidar}"
         )
+
+
+def regenerate_gt_command(ckpt: dict, gt) -> str:
+    """The ``laptnet gen-gt`` command that makes GT of the checkpoint's grid, classes and label rule from the
+    dataset the GT folder ``gt`` was made from (its manifest's), into a new folder beside it."""
+    import shlex
+
+    def numbers(values) -> str:
+        return " ".join(f"{float(v):g}" for v in values)
+
+    dataset = gt.manifest.get("dataset") or {}
+    grid = ckpt["grid"]
+    words = ["laptnet gen-gt", "--dataroot", shlex.quote(str(dataset.get("dataroot", "DATAROOT"))),
+             "--version", shlex.quote(str(dataset.get("version", "VERSION"))),
+             "--out", shlex.quote(str(Path(gt.out).parent / f"{Path(gt.out).name}-{_grid_name(grid)}")),
+             "--xbound", numbers(grid["xbound"]), "--ybound", numbers(grid["ybound"]),
+             "--classes", ",".join(ckpt["classes"])]
+    if ckpt.get("raster_rule", "exact") != "exact":
+        words += ["--raster-rule", ckpt["raster_rule"]]
+    return " ".join(words)
+
+
+def _grid_name(grid: dict) -> str:
+    """``64m-1m``: a folder suffix for a grid of that extent and cell (x's)."""
+    lo, hi, step = (float(v) for v in grid["xbound"])
+    return f"{hi - lo:g}m-{step:g}m"
 
 
 def model_from_checkpoint(ckpt: dict, device, channels_last: bool = True):

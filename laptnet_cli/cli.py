@@ -109,7 +109,8 @@ def _root(
         from laptnet_cli.experiment import read_experiment
 
         commands = {name: {p.name for p in cmd.params} for name, cmd in ctx.command.commands.items()}
-        ctx.default_map = read_experiment(config, commands)  # the sub-command's context takes its table
+        # the sub-command's context takes its table; relative paths in it are relative to the file's folder
+        ctx.default_map = read_experiment(config, commands, PATH_OPTIONS)
     ctx.meta["laptnet_print_config"] = print_config
 
 
@@ -284,14 +285,17 @@ SCHEDULE_PANEL, HARDWARE_PANEL, RUN_PANEL = "Schedule", "Hardware", "Run"
 
 @app.command()
 def train(
-    dataroot: Path = typer.Option(..., "--dataroot", help=DATAROOT_OPT.help, rich_help_panel=DATA_PANEL),
-    version: str = typer.Option(VERSION_OPT.default, "--version", help=VERSION_OPT.help, rich_help_panel=DATA_PANEL),
-    gt: Path = typer.Option(..., "--gt", rich_help_panel=DATA_PANEL,
-        help="A gen-gt output folder (its manifest.json; checksums are verified)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", rich_help_panel=DATA_PANEL,
+        help=DATAROOT_OPT.help + " Needed, except with --resume: the run's (RUN/config.json)."),
+    version: str | None = typer.Option(None, "--version", rich_help_panel=DATA_PANEL,
+        help=VERSION_OPT.help + f" Default: {VERSION_OPT.default}; with --resume the run's."),
+    gt: Path | None = typer.Option(None, "--gt", rich_help_panel=DATA_PANEL,
+        help="A gen-gt output folder (its manifest.json; checksums are verified). Needed, except with --resume: "
+        "the run's."),
     depth: Path | None = typer.Option(None, "--depth", rich_help_panel=DATA_PANEL,
         help="A precompute-depth output folder made with the same dataset: the pooled LiDAR depth and the image "
         "preprocessing. Needed by laptnet and laptnet-pp; lss and pointpillars train without it (images "
-        "preprocessed to --final-dim)."),
+        "preprocessed to --final-dim). With --resume: the run's."),
     final_dim: tuple[int, int] | None = typer.Option(None, "--final-dim", rich_help_panel=DATA_PANEL,
         metavar="FH FW", help="Without --depth: the network's image size (the LSS evaluation crop of the dataset's "
         "images). With --depth it is the depth folder's. Default 128 352."),
@@ -612,8 +616,14 @@ def verify(
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, "
         "docs/demo.md)."),
-    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: on 2 CPU cores about 5.5 "
-        "minutes without native bf16 (fp32, measured), about 3 with AMX (bf16, estimated from two models)."),
+    size: str | None = typer.Option(None, "--size", metavar="[quick|full]", help="quick: 8 scenes of 6 samples, "
+        "400 x 225 images, a 64 x 64 grid, 500 steps a model: about 5 minutes on 2 CPU cores without native bf16 "
+        "(4 min 43 s measured from a fresh clone), about 3 with AMX. full: 8 x 10 samples, 800 x 450 images, "
+        "128 x 128 cells, 800 steps: about 22 minutes without bf16 (22 min 11 s measured), about 9 with AMX. "
+        "Default: quick (docs/demo.md)."),
+    full: bool = typer.Option(False, "--full", help="The full size: --size full."),
+    quick: bool = typer.Option(False, "--quick", help="The quick size, which is the default (--size quick); kept "
+        "for commands written when the full size was the default."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic world and of training."),
     steps: int | None = typer.Option(None, "--steps", help="Training steps per model. Default: the size's budget "
         "(docs/demo.md)."),
@@ -622,11 +632,17 @@ def demo(
         "laptnet-pp, pointpillars. Default: laptnet,lss,pointpillars."),
 ):
     """The whole pipeline on the synthetic world: synth, gen-gt, precompute-depth, train LAPTNet, the camera-only
-    LSS and the LiDAR-only PointPillars baselines, eval, viz."""
+    LSS and the LiDAR-only PointPillars baselines, eval, viz. Stopped, the same command run again goes on
+    (training from its last checkpoint, every 50 steps)."""
     from laptnet_cli.demo import DEFAULT_MODELS, run_demo
 
+    said = {name for name, given in (("quick", quick), ("full", full)) if given}
+    if size is not None:
+        said.add(size)
+    if len(said) > 1:
+        raise LaptnetError(f"--size, --full, --quick: two sizes given ({' and '.join(sorted(said))}); give one")
     names = tuple(m.strip() for item in models for m in item.split(",") if m.strip()) if models else DEFAULT_MODELS
-    run_demo(out, quick=quick, seed=seed, steps=steps, models=names)
+    run_demo(out, size=said.pop() if said else "quick", seed=seed, steps=steps, models=names)
 
 
 # --- synth ----------------------------------------------------------------------------------
@@ -724,6 +740,15 @@ def _value_type(annotation):
     return annotation, False
 
 
+def _shown_whole(text: str) -> str:
+    """``text`` with its brackets escaped where rich's markup (typer's help renderer) would take them for a tag
+    and drop them: ``a [train] / [eval] table`` printed as ``a  /  table``."""
+    from rich.markup import escape
+    from rich.text import Text
+
+    return text if Text.from_markup(text).plain == text else escape(text)
+
+
 def tidy_options(application: typer.Typer) -> None:
     """Give every option of every command the one help style: flags without a value placeholder, choice
     options their words (:data:`OPTION_CHOICES`), other values a placeholder (:data:`OPTION_METAVARS`,
@@ -741,6 +766,9 @@ def tidy_options(application: typer.Typer) -> None:
     for info in application.registered_commands:
         if info.cls is None or info.cls is TyperCommand or isinstance(info.cls, DefaultPlaceholder):
             info.cls = LaptnetCommand
+        doc = info.help if isinstance(info.help, str) else inspect.getdoc(info.callback)
+        if doc and _shown_whole(doc) != doc:
+            info.help = _shown_whole(doc)
         callbacks.append((info.name or info.callback.__name__, info.callback))
     for command, callback in callbacks:
         hints = typing.get_type_hints(callback)
@@ -760,7 +788,7 @@ def tidy_options(application: typer.Typer) -> None:
                 if later is not None and not isinstance(later, bool):
                     option.help = (option.help or "").rstrip() + " " + _train_default(name)
             if option.help:  # "Default 4." -> "Default: 4.", the one style
-                option.help = re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help)
+                option.help = _shown_whole(re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help))
             if option.metavar is not None:
                 continue
             flag = next((d.split("/")[0] for d in decls if d.startswith("--")), None)
@@ -781,6 +809,22 @@ def tidy_options(application: typer.Typer) -> None:
 tidy_options(app)
 
 
+def _path_options(application: typer.Typer) -> dict:
+    """``{command: {parameters whose value is a path}}`` (annotated Path or list[Path]): a --config file's
+    relative value of one is relative to the file (experiment.read_experiment)."""
+    import typing
+
+    found = {}
+    for info in application.registered_commands:
+        hints = typing.get_type_hints(info.callback)
+        found[info.name or info.callback.__name__] = {name for name, hint in hints.items()
+                                                      if _value_type(hint)[0] is Path}
+    return found
+
+
+PATH_OPTIONS = _path_options(app)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turning LaptnetError into a one-line message and exit status 2."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -795,7 +839,9 @@ def main(argv: list[str] | None = None) -> None:
     except LaptnetError as exc:
         if "--debug" in args:
             raise
-        typer.echo(f"error: {exc}", err=True)
+        from laptnet_cli.experiment import path_note
+
+        typer.echo(f"error: {exc}{path_note(str(exc))}", err=True)  # a path from a --config file: which one
         sys.exit(2)
     except OSError as exc:  # the system refused a read or write (disk full, read-only, ...) that no check foresaw
         if "--debug" in args:

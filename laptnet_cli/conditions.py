@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-from laptnet_cli.errors import LaptnetError
+from laptnet_cli.errors import LaptnetError, did_you_mean
 
 BUILTIN_CONDITIONS = ("all", "night", "rain", "day", "dry")
 _NEGATED = {"day": "night", "dry": "rain"}
@@ -30,3 +30,10 @@ def matches_condition(description: str, condition: str) -> bool:
     if condition in _NEGATED:
         return not has_word(description, _NEGATED[condition])
     return has_word(description, condition)
+
+
+def misspelt_builtin(condition: str) -> str:
+    """``"; did you mean 'night'?"`` when ``condition`` is not a built-in but close to one (``nigth``), else "".
+    Only a condition that matches no scene is refused for it: a real word of the descriptions stays a match."""
+    condition = condition.strip().lower()
+    return "" if condition in BUILTIN_CONDITIONS else did_you_mean(condition, BUILTIN_CONDITIONS, cutoff=0.7)

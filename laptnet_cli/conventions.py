@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from laptnet_cli.errors import LaptnetError
+from laptnet_cli.errors import LaptnetError, did_you_mean
 
 #: The six cameras of the nuScenes rig, in the order rows and tensors use (spec §4).
 CAMERA_CHANNELS = (
@@ -75,8 +75,9 @@ def validate_classes(classes) -> tuple[str, ...]:
         raise LaptnetError("--classes: at least one class is needed")
     for name in classes:
         if name not in BOX_CLASSES and name not in MAP_POLYGON_LAYERS:
-            known = ", ".join(list(BOX_CLASSES) + list(MAP_POLYGON_LAYERS))
-            raise LaptnetError(f"--classes: unknown class or map layer '{name}' (known: {known})")
+            known = [*BOX_CLASSES, *MAP_POLYGON_LAYERS]
+            raise LaptnetError(f"--classes: unknown class or map layer '{name}'{did_you_mean(name, known)} (known: "
+                               f"{', '.join(known)})")
     if len(set(classes)) != len(classes):
         raise LaptnetError(f"--classes: duplicate class in {', '.join(classes)}")
     return classes

@@ -56,6 +56,12 @@ QUICK = DemoSize(
     scenes=8, samples_per_scene=6, image_size=(400, 225), final_dim=(64, 176), xbound=(-32.0, 32.0, 1.0),
     steps=500, batch_size=4, encoder_width=16, channels=32, decoder_width=16,
 )
+#: ``--size``: the quick size is the default (README's first command: minutes, not half an hour).
+SIZES = {"quick": QUICK, "full": DEFAULT}
+#: What a folder made before the sizes had these names recorded in demo.json.
+OLD_SIZE_NAMES = {"default": "full"}
+#: Training steps between checkpoints (each validates on the val scenes): a stopped demo loses at most these.
+CHECKPOINT_EVERY = 50
 #: The classes the demo trains: the two the paper's comparison is clearest on. Five small-class
 #: heads in one tiny model on 2 CPU cores learnt vehicles far worse in the same budget (measured:
 #: vehicle IoU 3-4 % after 300 quick steps with five classes, 10 % with these two).
@@ -82,11 +88,40 @@ def check_models(models) -> tuple:
     return models
 
 
-def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None = None, console=None,
+def command_line(out, size: str = "quick", seed: int = 0, steps: int | None = None, models=DEFAULT_MODELS) -> str:
+    """The ``laptnet demo ...`` command that makes (and, run again, resumes) this demo: what a stopped demo
+    tells the user to rerun."""
+    import shlex
+
+    words = ["laptnet", "demo", "--out", shlex.quote(str(out))]
+    words += ["--size", size] if size != "quick" else []
+    words += ["--seed", str(seed)] if seed else []
+    words += ["--steps", str(steps)] if steps is not None else []
+    words += ["--models", ",".join(models)] if tuple(models) != DEFAULT_MODELS else []
+    return " ".join(words)
+
+
+def run_demo(out="demo", size: str = "quick", seed: int = 0, steps: int | None = None, console=None,
              models=DEFAULT_MODELS) -> dict:
-    """Run (or resume) every stage; returns the eval report dict. ``models``: those trained and compared."""
-    import torch
+    """Run (or resume) every stage; returns the eval report dict. ``models``: those trained and compared.
+    Stopped anywhere (Ctrl-C, SIGTERM), the same command run again goes on: finished stages are kept and
+    training resumes from its last checkpoint (every :data:`CHECKPOINT_EVERY` steps) exactly."""
     from rich.console import Console
+
+    console = console or Console(stderr=True)
+    if size not in SIZES:
+        raise LaptnetError(f"--size: {size!r}: expected one of {', '.join(SIZES)}")
+    rerun = command_line(out, size, seed, steps, models)
+    try:
+        return _run_demo(out, size, seed, steps, console, models, rerun)
+    except KeyboardInterrupt:
+        console.print(f"interrupted; rerun {rerun} to go on (finished stages and checkpoints are kept)",
+                      markup=False, highlight=False, soft_wrap=True)
+        raise SystemExit(130) from None
+
+
+def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str) -> dict:
+    import torch
 
     from laptnet_cli.conventions import GridConfig
     from laptnet_cli.depth.stage import precompute_depth
@@ -97,9 +132,9 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     from laptnet_cli.synth import generate_dataset
     from laptnet_cli.train.stage import train
 
-    console = console or Console(stderr=True)
     models = check_models(models)
-    size = QUICK if quick else DEFAULT
+    quick = size_name == "quick"
+    size = SIZES[size_name]
     if steps is not None:
         if steps < 1:
             raise LaptnetError(f"--steps: must be >= 1, got {steps}")
@@ -110,10 +145,12 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     check_output_folder(out, DEMO_KIND, "--out", command="demo")  # a new or empty folder, or an earlier demo's
     out.mkdir(parents=True, exist_ok=True)
     mark_folder(out, DEMO_KIND)
-    settings = {"seed": int(seed), "size": "quick" if quick else "default"}
+    settings = {"seed": int(seed), "size": size_name}
     recorded = out / "demo.json"
     if recorded.exists():
         before = json.loads(recorded.read_text())
+        if isinstance(before, dict) and before.get("size") in OLD_SIZE_NAMES:
+            before = {**before, "size": OLD_SIZE_NAMES[before["size"]]}
         if before != settings:
             raise LaptnetError(
                 f"{recorded}: this folder holds a demo made with {before}, not {settings}; "
@@ -125,7 +162,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
     workers = default_workers()
     gpu = torch.cuda.is_available()
     console.print(
-        f"[bold]laptnet demo[/] in {out} ({'quick' if quick else 'default'} size, seed {seed}); "
+        f"[bold]laptnet demo[/] in {out} ({size_name} size, seed {seed}); "
         f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found), ' + _cpu_precision_note(quick)}"
     )
     timings, ran = {}, set()
@@ -182,14 +219,16 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
         decoder_width=size.decoder_width,
         steps=size.steps,
         batch_size=size.batch_size,
-        val_every=max(1, size.steps // 4),
+        val_every=max(1, min(CHECKPOINT_EVERY, size.steps)),  # a checkpoint at each: a rerun goes on from it
         seed=seed,
         lr=2e-3,
     )
     checkpoints = {}
     for model in models:
         run = RunFolder(out / "runs" / model)
-        checkpoints[model] = run.best
+        # One rule for every model: each is evaluated at its last step (last.pt), the same budget each; best.pt
+        # is chosen on the val scenes that eval reports, which would flatter a model by its luckiest checkpoint.
+        checkpoints[model] = run.last
 
         def finished(run=run):
             return _run_step(run.last) >= size.steps
@@ -206,6 +245,7 @@ def run_demo(out="demo", quick: bool = False, seed: int = 0, steps: int | None =
                 resume=resume,
                 overwrite=not resume,
                 console=console,
+                resume_with=f"rerun {rerun}",
             )
 
         stage(f"train {model}", finished, fit)

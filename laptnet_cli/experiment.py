@@ -8,7 +8,10 @@ table is an error naming the file and the key. ``laptnet --config exp.toml --pri
 ...`` prints the options the command would run with, and where each comes from, and runs nothing.
 
 The values become the commands' option defaults (click's ``default_map``), so they are parsed and
-checked exactly like the same flags.
+checked exactly like the same flags. A relative path in the file (an option that takes a path:
+``dataroot``, ``gt``, ``out``, ``checkpoint``, ...) is relative to the file's folder, as mmdet3d and
+Hydra read their configs, not to the folder the command runs in; a message about such a path says
+which file and key it came from (:func:`path_note`).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from laptnet_cli.errors import LaptnetError
 
 #: Spellings a file may use for an option whose parameter has another name.
 KEY_ALIASES = {"class": "classes"}
+#: The paths config files gave, resolved against their folder, by the forms a message may show them in
+#: (as joined, absolute, resolved): ``(file, key, as written)``. For :func:`path_note`.
+FROM_FILE: dict = {}
 
 
 def _name(key: str) -> str:
@@ -42,9 +48,41 @@ def read_toml(path) -> dict:
         raise LaptnetError(f"{path}: malformed TOML ({exc})") from None
 
 
-def read_experiment(path, commands: dict) -> dict:
-    """``{command: {parameter: value}}`` from the file. ``commands``: {command name: {parameter names}}."""
+def file_relative(value, config, key: str):
+    """``value`` (a path, or a list of paths) of ``key`` in the TOML file ``config``, a relative one joined to
+    the file's folder (``~`` expanded); each one recorded for :func:`path_note`."""
+    import os
+
+    if isinstance(value, (list, tuple)):
+        return [file_relative(v, config, key) for v in value]
+    if not isinstance(value, str) or not value:
+        return value
+    path = Path(value).expanduser()
+    if path.is_absolute():
+        return str(path)
+    joined = Path(config).parent / path
+    for form in (joined, Path(os.path.abspath(joined)), joined.resolve()):
+        FROM_FILE[str(form)] = (str(config), key, value)
+    return str(joined)
+
+
+def path_note(message: str) -> str:
+    """What to add to an error ``message`` that names a path a config file gave relatively: where it came
+    from, e.g. `` (exp.toml: dataroot = "data", relative to the file's folder)``; "" when none."""
+    import re
+
+    for form in sorted(FROM_FILE, key=len, reverse=True):  # the path itself or a file under it, whole
+        if re.search(rf"(?<![\w.~/-]){re.escape(form)}(?![\w.~-])", message):
+            config, key, written = FROM_FILE[form]
+            return f" ({config}: {key} = {json.dumps(written)}, relative to the file's folder)"
+    return ""
+
+
+def read_experiment(path, commands: dict, paths: dict | None = None) -> dict:
+    """``{command: {parameter: value}}`` from the file. ``commands``: {command name: {parameter names}};
+    ``paths``: {command name: {parameters that take a path}}, whose relative values are relative to the file."""
     path = Path(path)
+    paths = paths or {}
     data = read_toml(path)
     shared = {k: v for k, v in data.items() if not isinstance(v, dict)}
     tables = {k: v for k, v in data.items() if isinstance(v, dict)}
@@ -61,8 +99,10 @@ def read_experiment(path, commands: dict) -> dict:
                                    f"--{key.replace('_', '-')})")
     out = {}
     for command, names in commands.items():
-        values = {_name(k): v for k, v in shared.items() if _name(k) in names}
-        values.update({_name(k): v for k, v in tables.get(command, {}).items()})
+        values = {_name(k): (k, v) for k, v in shared.items() if _name(k) in names}
+        values.update({_name(k): (f"[{command}] {k}", v) for k, v in tables.get(command, {}).items()})
+        values = {name: file_relative(v, path, key) if name in paths.get(command, ()) else v
+                  for name, (key, v) in values.items()}
         if values:
             out[command] = values
     return out

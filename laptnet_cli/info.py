@@ -11,7 +11,7 @@ from laptnet_cli.conditions import matches_condition
 from laptnet_cli.conventions import BOX_CLASSES
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.nuscenes import NuScenesDataset
-from laptnet_cli.runtime import describe_load, load_dataset
+from laptnet_cli.runtime import describe_load, load_dataset, print_whole
 
 SUMMARY_CONDITIONS = ("night", "rain", "day", "dry")
 
@@ -100,7 +100,7 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
     for name, entry in summary["conditions"].items():
         table.add_row(f"condition {name}", str(entry["scenes"]), str(entry["samples"]),
                       *(str(entry["samples_by_split"][other]) for other in split_names))
-    console.print(table)
+    print_whole(console, table)
     rows = summary["scene_list"]
     if list_scenes or (list_scenes is None and len(rows) <= LIST_SCENES_UP_TO):
         scenes = Table(title="scenes")
@@ -108,7 +108,7 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
             scenes.add_column(column, justify="right" if column == "samples" else "left")
         for row in rows:
             scenes.add_row(row["name"], row["split"], str(row["samples"]), row["description"])
-        console.print(scenes)
+        print_whole(console, scenes)
     elif list_scenes is None:
         console.print(f"{len(rows)} scenes (--scenes lists them: name, split, samples, description)")
 
@@ -119,7 +119,7 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
     for loc, entry in summary["maps"].items():
         text = entry["error"] if "error" in entry else ", ".join(f"{k} {v}" for k, v in entry.items())
         layers.add_row(loc, text)
-    console.print(layers)
+    print_whole(console, layers)
     if check_files:
         missing = summary["missing_files"]
         console.print(f"key-frame files: {summary['files_checked']} checked, {len(missing)} missing")

@@ -141,11 +141,18 @@ def check_output_path(path, option: str, folder: bool = True) -> Path:
     return path
 
 
-def check_not_input(out, option: str, inputs) -> Path:
+def check_not_input(out, option: str, inputs, inside_runs: bool = False) -> Path:
     """Refuse an output that is, holds or lies inside one of ``inputs`` ((option, path) pairs, None
-    paths ignored): writing there would change what the command is reading."""
+    paths ignored): writing there would change what the command is reading.
+
+    The one exception (spec §8): with ``inside_runs`` (eval's report and CSV, viz's pictures) an
+    output may lie inside an input given as a triple (option, path, own_name), a training run
+    folder whose layout ``own_name(first part of the relative path)`` tells (RunFolder.own_name),
+    unless it lands on one of those names."""
     target = _resolved(out)
-    for name, path in inputs:
+    for entry in inputs:
+        name, path = entry[0], entry[1]
+        own_name = entry[2] if len(entry) > 2 else None
         if path is None:
             continue
         source = _resolved(path)
@@ -153,6 +160,14 @@ def check_not_input(out, option: str, inputs) -> Path:
             relation = "is"
         elif source in target.parents:
             relation = "lies inside"
+            first = target.relative_to(source).parts[0]
+            if inside_runs and own_name is not None:
+                if not own_name(first):
+                    continue
+                raise LaptnetError(
+                    f"{option} {out}: {first} is a name of the run folder's own layout ({name} {path}); a report "
+                    f"or pictures may go inside it under another name, e.g. eval.json or viz/ (nothing was written)"
+                )
         elif target in source.parents:
             relation = "holds"
         else:
@@ -165,12 +180,12 @@ def check_not_input(out, option: str, inputs) -> Path:
 
 
 def check_output_folder(out, kind: str, option: str = "--out", inputs=(), overwrite: bool = False,
-                        command: str | None = None) -> Path:
+                        command: str | None = None, inside_runs: bool = False) -> Path:
     """Refuse, before anything is written, an output folder this command may not write (module
     docstring); returns its absolute path. ``overwrite`` only changes the advice of a refusal: it
-    never makes another kind's folder writable."""
+    never makes another kind's folder writable. ``inside_runs``: see :func:`check_not_input`."""
     path = check_output_path(out, option)
-    check_not_input(path, option, inputs)
+    check_not_input(path, option, inputs, inside_runs)
     path = path.absolute()
     if not path.is_dir() or is_empty(path):
         return path
@@ -213,11 +228,12 @@ def file_kind(path) -> str | None:
     return None
 
 
-def check_output_file(path, kind: str, option: str, inputs=()) -> Path:
+def check_output_file(path, kind: str, option: str, inputs=(), inside_runs: bool = False) -> Path:
     """Refuse a file output that lies inside an input or replaces a file laptnet did not write as
-    ``kind``; its missing parent folders are made when it is written."""
+    ``kind``; its missing parent folders are made when it is written. ``inside_runs``: see
+    :func:`check_not_input`."""
     target = check_output_path(path, option, folder=False)
-    check_not_input(target, option, inputs)
+    check_not_input(target, option, inputs, inside_runs)
     if target.exists():
         found = file_kind(target)
         if found != kind:

@@ -103,6 +103,16 @@ class RunFolder:
     def kind_file(self) -> Path:
         return self.path / STATE_DIR / KIND_FILE
 
+    #: The names of the run's own layout (the files above, the step checkpoints, .laptnet/, torn
+    #: temporaries): what an eval report or viz's pictures inside the folder may never be (spec §8).
+    LAYOUT = (CONFIG, METRICS, LAST, BEST, SKIPPED, METRICS_PNG, DISTRIBUTED, STATE_DIR)
+    TEMPORARY = re.compile(r"\..*\.tmp-.*")
+
+    @classmethod
+    def own_name(cls, name: str) -> bool:
+        """Whether ``name`` (one entry of the folder) is a name of the run's own layout."""
+        return name in cls.LAYOUT or bool(cls.STEP_NAME.fullmatch(name) or cls.TEMPORARY.fullmatch(name))
+
     # --- what it holds ----------------------------------------------------------------------------
     def holds_run(self) -> bool:
         """A run has written here (a checkpoint or a metrics line): train refuses it without
@@ -286,6 +296,17 @@ class RunFolder:
             if last is not None and step > int(last["step"]):
                 problems.append(f"{path}: at step {step}, after last.pt's {last['step']}")
         return kept
+
+
+def checkpoint_run_input(checkpoint, option: str = "--checkpoint") -> tuple:
+    """The folder of a checkpoint as an input of the write rule (spec §8): ``(name, folder, own_name)``
+    when it is a training run folder (eval's report and CSV, viz's pictures may go inside it under a name
+    outside its layout), ``(name, folder)`` otherwise (nothing may go inside it)."""
+    from laptnet_cli.outputs import folder_kind
+
+    folder = Path(checkpoint).expanduser().absolute().parent
+    name = f"the run folder of {option}"
+    return (name, folder, RunFolder.own_name) if folder_kind(folder) == RUN_KIND else (name, folder)
 
 
 def load_or_note(path: Path, problems: list):

@@ -48,6 +48,24 @@ def progress_bar(label: str, console, enabled: bool = True) -> Progress:
     )
 
 
+def print_whole(console, renderable) -> None:
+    """Print a table a person reads, whole. In a terminal rich fits it to the terminal's width; elsewhere
+    (a scheduler's log, ``| tee``, CI) rich would cut it to 80 columns (``pointp…``, ``nig…``), so there it
+    is printed at its own natural width, however wide."""
+    if console.is_terminal:
+        console.print(renderable)
+        return
+    from rich.measure import Measurement
+
+    natural = Measurement.get(console, console.options.update_width(1 << 14), renderable).maximum
+    before = console._width  # None: rich's own guess (COLUMNS, else 80); set back below
+    console.width = max(console.width, natural)
+    try:
+        console.print(renderable)
+    finally:
+        console._width = before
+
+
 def default_workers(requested=None) -> int:
     """``requested``, or the cores this process may run on (a cluster job's allocation, not the
     whole node: ``sched_getaffinity``), at most 8."""

@@ -394,8 +394,10 @@ def draw_samples(
     if not samples and not scene and not split:
         raise LaptnetError("--sample, --scene or --split: say which sample(s) to draw")
     inputs = [("--dataroot", dataroot), ("--gt", gt_dir), ("--depth", depth_dir)]
-    inputs += [("the run folder of --checkpoint", c.absolute().parent) for c in checkpoints]
-    check_output_folder(out, VIZ_KIND, "--out", tuple(inputs), command="viz")
+    from laptnet_cli.run_folder import checkpoint_run_input
+
+    inputs += [checkpoint_run_input(c) for c in checkpoints]  # RUN/viz/ allowed, RUN/best.pt never (spec §8)
+    check_output_folder(out, VIZ_KIND, "--out", tuple(inputs), command="viz", inside_runs=True)
     dataset = NuScenesDataset(dataroot, version)
     gt = GroundTruth.open(gt_dir)
     depth = DepthMaps.open(depth_dir) if depth_dir else None

@@ -197,7 +197,7 @@ def test_report_and_csv_files(zoo, tmp_path, capsys):
     before = _snapshot(zoo["base"])
     for option, target in (("--report", zoo["user"] / "notes.txt"), ("--csv", zoo["user"] / "sub" / "data.csv"),
                            ("--report", zoo["gt"] / "manifest.json"), ("--report", zoo["gt"] / "r.json"),
-                           ("--csv", zoo["run"] / "r.csv"), ("--report", zoo["user"])):
+                           ("--csv", zoo["run"] / "metrics.jsonl"), ("--report", zoo["user"])):
         err = _refused([*common, option, str(target)], capsys)
         assert str(target) in err
     assert _snapshot(zoo["base"]) == before

@@ -28,7 +28,7 @@ from laptnet_cli.coverage.counts import (
 )
 from laptnet_cli.coverage.format import FORMAT
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import ShardedStage, print_whole, run_sharded_stage
 
 
 class CoverageStage(ShardedStage):
@@ -228,4 +228,4 @@ def print_table(summary, console) -> None:
         for d, per_class in summary["fractions"].items():
             for c, values in per_class.items():
                 table.add_row(str(d), c, *["-" if v is None else f"{100 * v:.1f} %" for v in values.values()])
-        console.print(table)
+        print_whole(console, table)

@@ -17,7 +17,7 @@ from laptnet_cli.depth.format import FORMAT, manifest_header, shard_table
 from laptnet_cli.depth.sample import LidarSettings, lidar_files, sample_depth
 from laptnet_cli.frames import check_image_size
 from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import ShardedStage, print_whole, run_sharded_stage
 
 
 class DepthStage(ShardedStage):
@@ -166,4 +166,4 @@ def print_summary(summary: dict, factors, console) -> None:
             table.add_row(
                 name, *[f"{100 * summary['coverage'][d][c]:.1f} %" for d in factors], f"{summary['mean_points'][c]:.0f}"
             )
-        console.print(table)
+        print_whole(console, table)

@@ -110,8 +110,10 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     if not opts.checkpoints:
         raise LaptnetError("--checkpoint: at least one checkpoint is needed")
     opts.checkpoints = [checkpoint_file(p, console if opts.progress else None) for p in opts.checkpoints]
+    from laptnet_cli.run_folder import checkpoint_run_input
+
     inputs = (("--dataroot", opts.dataroot), ("--gt", opts.gt_dir), ("--depth", opts.depth_dir),
-              *(("the run folder of --checkpoint", Path(p).expanduser().absolute().parent) for p in opts.checkpoints))
+              *(checkpoint_run_input(p) for p in opts.checkpoints))
     if opts.save_predictions is not None:
         check_prediction_folder(opts.save_predictions, len(opts.checkpoints), inputs, opts.overwrite)
     check_report_files(opts.report, opts.csv_path, (*inputs, ("--save-predictions", opts.save_predictions)))

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.regions import band_name
 from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
+from laptnet_cli.runtime import print_whole
 
 FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
 
@@ -52,6 +54,52 @@ def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, band
     return rows
 
 
+def checkpoint_choice(path, ckpt: dict) -> dict:
+    """How the checkpoint file of a row was chosen, from the file's name in its run folder and what the checkpoint
+    records (its step, the best validation so far, the validation split and interval): ``{"file", "rule",
+    "split", "metric", "value", "best_step", "text"}``. ``rule``: ``best_val`` (best.pt: the best mean IoU on
+    the validation split among the run's checkpoints so far), ``last`` (last.pt: the latest step),
+    ``kept_step`` (step-N.pt, --save-every), ``given`` (any other file)."""
+    from laptnet_cli.run_folder import RunFolder
+
+    name = Path(path).name
+    train_cfg = ckpt.get("train_config") or {}
+    split = train_cfg.get("val_split") or None
+    best = ckpt.get("best") or {}
+    best_step, value = best.get("step"), best.get("mean_iou")
+    step = int(ckpt["step"])
+    every = train_cfg.get("val_every")
+    where = f"split '{split}'" + (f", validated every {every} steps" if every else "")
+    if name == RunFolder.BEST and split:
+        rule, text = "best_val", f"best.pt: the best mean IoU on {where}, at step {step}"
+    elif name == RunFolder.LAST:
+        rule, text = "last", f"last.pt: the run's latest step, {step}; not chosen on validation"
+    elif RunFolder.STEP_NAME.fullmatch(name):
+        rule, text = "kept_step", f"{name}: the checkpoint kept at step {step} (--save-every); not chosen on validation"
+    else:
+        rule, text = "given", f"{name}: a checkpoint file of step {step}"
+    if rule != "best_val" and split and best_step is not None:
+        text += f" (the best on {where} up to it: step {best_step})"
+    return {"file": name, "rule": rule, "split": split if rule == "best_val" else None,
+            "metric": "mean_iou" if rule == "best_val" else None, "value": value if rule == "best_val" else None,
+            "best_step": best_step, "text": text}
+
+
+def chosen_on_evaluated_split(result: dict) -> list:
+    """One note per checkpoint chosen on the very split this report evaluates (best.pt on val, evaluated on
+    val): its IoU is the best of several validations of that split, so it flatters the model."""
+    notes, seen = [], set()
+    for row in result["rows"]:
+        chosen = row.get("chosen") or {}
+        if row["checkpoint"] in seen or chosen.get("rule") != "best_val" or chosen.get("split") != result["split"]:
+            continue
+        seen.add(row["checkpoint"])
+        notes.append(f"note: {row['checkpoint']} ({row['model']}, step {row.get('step')}) was chosen on split "
+                     f"'{chosen['split']}', the split evaluated here: its IoU is the best of the run's validations of "
+                     "it, not a held-out figure (last.pt is chosen on nothing)")
+    return notes
+
+
 def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
     """The IoU an all-positive grid would score per condition: the positive fraction of the GT cells."""
     return {
@@ -75,13 +123,14 @@ def build_report(split: str, header: dict, bands, rows: list, all_positive: dict
 
 def check_report_files(report, csv_path, inputs) -> None:
     """``--report`` and ``--csv`` through the write rule (spec §8), before anything is computed: they replace
-    only a report/CSV laptnet wrote and are none of the ``inputs`` ((option, path) pairs), nor each other."""
+    only a report/CSV laptnet wrote and are none of the ``inputs`` ((option, path) pairs), nor each other;
+    they may lie inside a checkpoint's run folder (RUN/eval.json), never on a name of its layout."""
     from laptnet_cli.outputs import check_output_file
 
     written = tuple(inputs)
     for option, target, kind in (("--report", report, FORMAT), ("--csv", csv_path, CSV_KIND)):
         if target is not None:
-            check_output_file(target, kind, option, written)
+            check_output_file(target, kind, option, written, inside_runs=True)
             written = (*written, (option, target))
 
 
@@ -144,6 +193,15 @@ def checkpoint_labels(paths) -> dict:
     return {p: str(p) for p in parts}
 
 
+#: The table's short words for a row's checkpoint_choice rule.
+CHOSEN_WORDS = {"best_val": "best on {split}", "last": "last step", "kept_step": "kept step", "given": "given"}
+
+
+def _chosen(row: dict) -> str:
+    chosen = row.get("chosen") or {}
+    return CHOSEN_WORDS.get(chosen.get("rule"), "").format(split=chosen.get("split"))
+
+
 def _pct(v):
     return "-" if v is None else f"{100 * v:.1f}"
 
@@ -164,8 +222,8 @@ def print_table(result: dict, console) -> None:
         classes += [c for c in row["classes"] if c not in classes]
     labels = checkpoint_labels(row["checkpoint"] for row in rows)
     table = Table(title=f"IoU % on split '{result['split']}' ({result['raster_rule']} labels)")
-    for name in ("model", "checkpoint", "condition", "scenes", "samples"):
-        table.add_column(name, justify="right" if name in ("scenes", "samples") else "left")
+    for name in ("model", "checkpoint", "step", "chosen", "condition", "scenes", "samples"):
+        table.add_column(name, justify="right" if name in ("step", "scenes", "samples") else "left")
     for name in (*classes, "mean IoU"):
         table.add_column(name, justify="right")
 
@@ -174,12 +232,15 @@ def print_table(result: dict, console) -> None:
         return [*cells, _pct(mean_iou(values))]
 
     for row in rows:
-        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], str(row["scenes"]),
-                      str(row["samples"]), *ious(row["classes"]))
+        table.add_row(row["model"], labels[row["checkpoint"]], str(row.get("step", "")), _chosen(row),
+                      row["condition"], str(row["scenes"]), str(row["samples"]), *ious(row["classes"]))
     for condition, reference in (result.get("all_positive_iou") or {}).items():
         values = [reference.get(c) for c in classes]
-        table.add_row("[dim]all-positive[/]", "", condition, "", "", *map(_pct, values), _pct(_mean(values)))
-    console.print(table)
+        table.add_row("[dim]all-positive[/]", "", "", "", condition, "", "", *map(_pct, values),
+                      _pct(_mean(values)))
+    print_whole(console, table)
+    for note in chosen_on_evaluated_split(result):
+        console.print(note, markup=False, highlight=False, soft_wrap=True)
     if not any(row.get("bands") for row in rows):
         return
     bands = Table(title=f"IoU % by range band (distance from the ego) on split '{result['split']}'")
@@ -192,7 +253,7 @@ def print_table(result: dict, console) -> None:
         for k, (band, values) in enumerate(items):
             bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
-    console.print(bands)
+    print_whole(console, bands)
 
 
 def print_written(console, report=None, csv_path=None, predictions=None) -> None:
@@ -204,7 +265,16 @@ def print_written(console, report=None, csv_path=None, predictions=None) -> None
 
 def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
     """A one-line warning per condition that no sample of ``member`` (bool (samples, conditions)) matches:
-    its rows stay, with 0 samples and empty IoUs. ``where``: the samples, e.g. "split 'val'"."""
+    its rows stay, with 0 samples and empty IoUs. ``where``: the samples, e.g. "split 'val'". Such a condition
+    that is a close misspelling of a built-in one (``nigth``) is an error instead, with the suggestion."""
+    from laptnet_cli.conditions import misspelt_builtin
+
+    unmatched = [c for c, hit in zip(conditions, np.asarray(member, bool).any(axis=0), strict=True) if not hit]
+    for condition in unmatched:
+        hint = misspelt_builtin(condition)
+        if hint:
+            raise LaptnetError(f"--condition {condition}: matches no scene of {where}{hint} (a word of the scene "
+                               "descriptions is matched as it is; built in: all, night, rain, day, dry)")
     for condition, hit in zip(conditions, np.asarray(member, bool).any(axis=0), strict=True):
         if not hit:
             console.print(f"warning: --condition {condition} matches no scene of {where}; its rows have 0 "

@@ -20,6 +20,7 @@ from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
 from laptnet_cli.eval.report import (
     all_positive_iou,
     build_report,
+    checkpoint_choice,
     print_table,
     print_written,
     report_rows,
@@ -83,8 +84,9 @@ def evaluate(
             classes = tuple(ckpt["classes"])
             sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
             head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
-            tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
-                    "downsample": list(ckpt["downsample"])}
+            tail = {"step": int(ckpt["step"]), "checkpoint_file": Path(path).name,
+                    "chosen": checkpoint_choice(path, ckpt),  # which file, and on what it was chosen
+                    "encoder": ckpt["model_config"].get("encoder"), "downsample": list(ckpt["downsample"])}
             rows += report_rows(head, tail, classes, inp.conditions, counts, sizes, inp.bands)
             if all_positive is None:
                 all_positive = all_positive_iou(classes, inp.conditions, counts, sizes[0], cells)

@@ -25,7 +25,7 @@ from laptnet_cli.gt.format import (
     write_shard,
 )
 from laptnet_cli.gt.targets import batch_grids, prepare_map_layers
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import ShardedStage, print_whole, run_sharded_stage
 
 
 class GroundTruthStage(ShardedStage):
@@ -146,7 +146,7 @@ def print_details(summary: dict, console) -> None:
     table.add_column("fraction", justify="right")
     for name, frac in summary["positive_fraction"].items():
         table.add_row(name, f"{100 * frac:.2f} %")
-    console.print(table)
+    print_whole(console, table)
     if summary["repaired_polygons"]:
         repaired = summary["repaired_polygons"]
         parts = ", ".join(f"{layer}: {n}" for layer, n in repaired.items() if n) or "none"

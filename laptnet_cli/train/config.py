@@ -173,9 +173,13 @@ class TrainConfig:
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
+#: TrainConfig's fields that name a file: relative in a --config file, relative to the file's folder.
+PATH_FIELDS = ("pretrained",)
+
+
 def read_config_file(path) -> dict:
     """The keys of a TOML file as TrainConfig field names; LaptnetError naming the file and key."""
-    from laptnet_cli.experiment import read_toml
+    from laptnet_cli.experiment import file_relative, read_toml
 
     path = Path(path)
     data = read_toml(path)
@@ -186,7 +190,7 @@ def read_config_file(path) -> dict:
         name = "classes" if name == "class" else name
         if name not in known:
             raise LaptnetError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(known))})")
-        out[name] = value
+        out[name] = file_relative(value, path, key) if name in PATH_FIELDS else value
     return out
 
 

@@ -67,7 +67,8 @@ def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> d
     set_stochastic_generator(state.model, draws)
     where = {"step": state.step, "saved": state.step or None}  # for the message of a stop (_stop_says)
     tally = _Tally.begin(run, state.step)
-    with _stop_says(where, run.console, run.dist.main), progress_bar("train", run.console, run.show) as bar:
+    stop = _stop_says(where, run.console, run.dist.main, run.resume_with)
+    with stop, progress_bar("train", run.console, run.show) as bar:
         task = bar.add_task("train", total=run.total_steps, completed=state.step, rate="")
         for batch in train_loader:
             if where.get("terminated"):  # SIGTERM came while the batch loaded: stop before the step
@@ -274,11 +275,12 @@ class _Terminated(BaseException):
 
 
 @contextmanager
-def _stop_says(where: dict, console, say: bool):
+def _stop_says(where: dict, console, say: bool, resume_with: str = "--resume"):
     """While training, SIGTERM (what a batch scheduler sends first) and Ctrl-C end the run with one
     line saying where it stands ("terminated at step N; last checkpoint at step M, --resume to go
     on") and exit status 143 or 130 (a SystemExit). ``where``: {"step", "saved"}, kept up to date
-    by the loop. The SIGTERM handler is installed only for the loop (main thread only), then the
+    by the loop; ``resume_with``: how to go on (``--resume``; the demo: rerun its command). The SIGTERM
+    handler is installed only for the loop (main thread only), then the
     one before it is put back; a loader worker forked meanwhile ignores SIGTERM (it dies with its
     parent). The handler only marks ``where``: the loop stops at the next step boundary, never in
     the middle of receiving a batch from a worker (cut there, the worker's fd-passing thread
@@ -302,8 +304,8 @@ def _stop_says(where: dict, console, say: bool):
             raise
         what, status = ("interrupted", 130) if isinstance(exc, KeyboardInterrupt) else ("terminated", 143)
         saved = where["saved"]
-        after = (f"last checkpoint at step {saved}, --resume to go on" if saved is not None
-                 else "no checkpoint yet (--resume starts again at step 0)")
+        after = (f"last checkpoint at step {saved}, {resume_with} to go on" if saved is not None
+                 else f"no checkpoint yet ({resume_with} starts again at step 0)")
         if say:
             console.print(f"{what} at step {where['step']}; {after}", markup=False, highlight=False, soft_wrap=True)
         raise SystemExit(status) from None

@@ -56,11 +56,15 @@ def train(
     overwrite: bool = False,
     progress: bool = True,
     console=None,
+    resume_with: str = "--resume",
 ) -> dict:
-    """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options."""
-    sources = {"dataroot": dataroot, "version": version, "gt": gt_dir, "depth": depth_dir}
+    """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options.
+    ``resume_with``: what a stopped run's message tells the user to do to go on (the demo: rerun it).
+    ``dataroot``, ``version``, ``gt_dir``, ``depth_dir``: None for not given (with ``resume``: the run's)."""
+    sources = data_sources(out, resume, {"dataroot": dataroot, "version": version, "gt": gt_dir, "depth": depth_dir})
     cfg, folder, ckpt, started_over = _resolve(sources, out, flags, config_file, resume, overwrite)
     run = _open_run(cfg, folder, sources, ckpt, progress, console)
+    run.resume_with = resume_with
     state = _build_state(run, ckpt)
     if ckpt is not None and state.step == run.total_steps:  # a --resume retry of a finished run: nothing to do
         if run.show:
@@ -73,6 +77,51 @@ def train(
         )
     loaders = _loaders(run, state.step)
     return _run_locked(state, run, loaders, sources, ckpt, overwrite or started_over, started_over)
+
+
+#: The data options and their flags: read from RUN/config.json on --resume when not given.
+DATA_OPTIONS = {"dataroot": "--dataroot", "version": "--version", "gt": "--gt", "depth": "--depth"}
+DEFAULT_VERSION = "v1.0-trainval"
+
+
+def data_sources(out, resume: bool, given: dict) -> dict:
+    """``{"dataroot", "version", "gt", "depth"}`` of the run: those given; on --resume the others from the run's
+    RUN/config.json (a given one must be the run's: a resumed run reads the data it started with)."""
+    import json
+
+    config = RunFolder(out).config
+    recorded = None
+    if resume and config.is_file():
+        try:
+            info = json.loads(config.read_text())
+            recorded = {"dataroot": info["dataset"]["dataroot"], "version": info["dataset"]["version"],
+                        "gt": info["gt"], "depth": info.get("depth")}
+        except (OSError, ValueError, KeyError, TypeError):
+            recorded = None  # the checkpoint's own checks report a damaged run; the options are then needed
+    sources = dict(given)
+    if recorded is not None:
+        for key, flag in DATA_OPTIONS.items():
+            value, theirs = given.get(key), recorded[key]
+            if value is None:
+                sources[key] = theirs
+            elif not _same_source(key, value, theirs):
+                raise LaptnetError(f"{flag} {value}: differs from the resumed run's {theirs} ({config}); leave "
+                                   f"{flag} out to resume with the run's")
+    sources["version"] = sources.get("version") or DEFAULT_VERSION
+    missing = [DATA_OPTIONS[k] for k in ("dataroot", "gt") if sources.get(k) is None]
+    if missing:
+        why = ("--resume reads them from RUN/config.json, which --out does not hold yet" if resume
+               else "with --resume they are read from the run's config.json")
+        raise LaptnetError(f"{' and '.join(missing)}: needed to train ({why})")
+    return sources
+
+
+def _same_source(key: str, given, recorded) -> bool:
+    if recorded is None:
+        return False
+    if key == "version":
+        return str(given) == str(recorded)
+    return Path(given).expanduser().resolve() == Path(recorded).resolve()
 
 
 def _resolve(sources: dict, out, flags: dict, config_file, resume: bool, overwrite: bool) -> tuple:

@@ -33,6 +33,7 @@ class RunContext:
     show: bool  # progress and messages (rank 0 with progress on)
     total_steps: int
     workers: int  # data-loader processes (per machine: not saved)
+    resume_with: str = "--resume"  # what a stopped run says to do to go on (the demo: rerun its command)
 
     @property
     def out(self) -> Path:

@@ -1,0 +1,102 @@
+"""A newcomer's first day: train --resume reads the data options from the run's config.json (given ones must
+be the run's); close matches for typos (a class, an option, a condition); the grid-mismatch error gives
+the gen-gt command that makes GT of the checkpoint's grid, and that command works."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+
+import pytest
+
+from laptnet_cli.cli import main
+
+VERSION = "v1.0-synth"
+
+
+def _refused(args, capsys) -> str:
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2, err
+    return err
+
+
+def test_resume_reads_the_data_options_from_the_run(train_inputs, trained_run, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    info = json.loads((run / "config.json").read_text())
+    # given ones must be the run's: another GT folder (a copy: the same grids, another folder) is refused
+    other_gt = tmp_path / "gt-copy"
+    shutil.copytree(train_inputs["gt"], other_gt)
+    before = (run / "last.pt").read_bytes()
+    err = _refused(["train", "--out", str(run), "--resume", "--gt", str(other_gt), "--steps", "21"], capsys)
+    assert f"--gt {other_gt}: differs from the resumed run's {info['gt']}" in err
+    err = _refused(["train", "--out", str(run), "--resume", "--version", "v1.0-mini", "--steps", "21"], capsys)
+    assert "--version v1.0-mini: differs from the resumed run's v1.0-synth" in err
+    assert (run / "last.pt").read_bytes() == before
+    # none given: the run's; the same dataroot given (another spelling of it) agrees
+    capsys.readouterr()
+    main(["train", "--out", str(run), "--resume", "--steps", "21", "--workers", "0",
+          "--dataroot", str(train_inputs["root"]) + "/"])
+    from laptnet_cli.checkpoint import load_checkpoint
+
+    assert load_checkpoint(run / "last.pt")["step"] == 21
+    assert json.loads((run / "config.json").read_text())["gt"] == info["gt"]
+
+
+def test_train_without_data_options_says_what_is_needed(tmp_path, capsys):
+    err = _refused(["train", "--out", str(tmp_path / "r")], capsys)
+    assert "--dataroot and --gt: needed to train" in err
+    err = _refused(["train", "--out", str(tmp_path / "r"), "--resume"], capsys)
+    assert "--dataroot and --gt: needed to train (--resume reads them from RUN/config.json" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_close_matches_for_typos(train_inputs, tmp_path, capsys):
+    err = _refused(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--out",
+                    str(tmp_path / "g"), "--classes", "vehical"], capsys)
+    assert "--classes: unknown class or map layer 'vehical'; did you mean 'vehicle'?" in err
+    err = _refused(["train", "--batchsize", "3"], capsys)
+    assert "--batchsize" in err and "--batch-size" in err  # click's own suggestion
+    from laptnet_cli.errors import did_you_mean
+
+    assert did_you_mean("walkwya", ["walkway", "vehicle"]) == "; did you mean 'walkway'?"
+    assert did_you_mean("bevfusion", ["walkway", "vehicle"]) == ""
+
+
+def test_a_misspelt_condition_is_an_error_a_new_word_a_warning(train_inputs, trained_run, tmp_path, capsys):
+    common = ["eval", "--checkpoint", str(trained_run / "best.pt"), "--dataroot", str(train_inputs["root"]),
+              "--version", VERSION, "--gt", str(train_inputs["gt"]), "--depth", str(train_inputs["depth"]),
+              "--workers", "0"]
+    err = _refused([*common, "--condition", "nigth", "--report", str(tmp_path / "r.json")], capsys)
+    assert "--condition nigth: matches no scene of split 'val'; did you mean 'night'?" in err
+    assert not (tmp_path / "r.json").exists()
+    capsys.readouterr()
+    main([*common, "--condition", "fog", "--condition", "night", "--report", str(tmp_path / "r.json")])
+    assert "warning: --condition fog matches no scene" in capsys.readouterr().err
+    rows = {r["condition"]: r for r in json.loads((tmp_path / "r.json").read_text())["rows"]}
+    assert rows["fog"]["samples"] == 0 and rows["night"]["samples"] > 0
+    from laptnet_cli.conditions import misspelt_builtin
+
+    assert misspelt_builtin("nigth") == "; did you mean 'night'?" and misspelt_builtin("rian") != ""
+    assert misspelt_builtin("night") == "" and misspelt_builtin("fog") == "" and misspelt_builtin("snow") == ""
+
+
+def test_grid_mismatch_says_how_to_make_gt_of_the_checkpoints_grid(train_inputs, trained_run, tmp_path, capsys):
+    coarse = tmp_path / "gt2"
+    main(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--out", str(coarse),
+          "--xbound", "-32", "32", "2", "--ybound", "-32", "32", "2", "--workers", "1"])
+    common = ["eval", "--checkpoint", str(trained_run / "best.pt"), "--dataroot", str(train_inputs["root"]),
+              "--version", VERSION, "--depth", str(train_inputs["depth"]), "--workers", "0"]
+    err = _refused([*common, "--gt", str(coarse)], capsys)
+    assert "grid xbound [-32.0, 32.0, 1.0] differs from" in err
+    command = err.split("make GT of the checkpoint's grid with: ", 1)[1].strip()
+    words = shlex.split(command)
+    assert words[:2] == ["laptnet", "gen-gt"] and "--xbound" in words and words[words.index("--xbound") + 1:][:3] == \
+        ["-32", "32", "1"]
+    main(words[1:] + ["--workers", "1"])  # the command as printed makes GT the checkpoint evaluates on
+    fixed = words[words.index("--out") + 1]
+    main([*common, "--gt", fixed])
