@@ -286,16 +286,16 @@ SCHEDULE_PANEL, HARDWARE_PANEL, RUN_PANEL = "Schedule", "Hardware", "Run"
 @app.command()
 def train(
     dataroot: Path | None = typer.Option(None, "--dataroot", rich_help_panel=DATA_PANEL,
-        help=DATAROOT_OPT.help + " Needed, except with --resume: the run's (RUN/config.json)."),
+        help=DATAROOT_OPT.help + " Default: when resuming, the run's (RUN/config.json); else needed."),
     version: str | None = typer.Option(None, "--version", rich_help_panel=DATA_PANEL,
-        help=VERSION_OPT.help + f" Default: {VERSION_OPT.default}; with --resume the run's."),
+        help=VERSION_OPT.help + f" Default: {VERSION_OPT.default}; when resuming, the run's."),
     gt: Path | None = typer.Option(None, "--gt", rich_help_panel=DATA_PANEL,
-        help="A gen-gt output folder (its manifest.json; checksums are verified). Needed, except with --resume: "
-        "the run's."),
+        help="A gen-gt output folder (its manifest.json; checksums are verified). Default: when resuming, the "
+        "run's; else needed."),
     depth: Path | None = typer.Option(None, "--depth", rich_help_panel=DATA_PANEL,
         help="A precompute-depth output folder made with the same dataset: the pooled LiDAR depth and the image "
         "preprocessing. Needed by laptnet and laptnet-pp; lss and pointpillars train without it (images "
-        "preprocessed to --final-dim). With --resume: the run's."),
+        "preprocessed to --final-dim). When resuming: the run's."),
     final_dim: tuple[int, int] | None = typer.Option(None, "--final-dim", rich_help_panel=DATA_PANEL,
         metavar="FH FW", help="Without --depth: the network's image size (the LSS evaluation crop of the dataset's "
         "images). With --depth it is the depth folder's. Default 128 352."),

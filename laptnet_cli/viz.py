@@ -14,22 +14,76 @@ import numpy as np
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.eval.predict import Predictor
 
-#: BGR colours per class (map layers under boxes); other layers get a grey.
-COLOURS = {
-    "drivable_area": (110, 110, 110),
-    "walkway": (120, 170, 220),
-    "ped_crossing": (200, 200, 255),
-    "carpark_area": (90, 140, 90),
-    "vehicle": (230, 120, 30),
-    "human": (40, 40, 230),
-    "movable_object": (0, 200, 230),
+#: A qualitative palette (Tableau 10, plus navy and magenta), RGB: twelve colours that stay apart from each other
+#: (CIE76 Delta E >= 25) and from both backgrounds they are drawn on, the white of metrics.png and the dark grey
+#: of the BEV panels (>= 35): tests/test_viz_palette.py measures it.
+PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207), (0, 0, 128), (200, 0, 140))
+#: The palette entry each known class prefers, so that a class keeps its colour from picture to picture.
+PREFERRED = {
+    "vehicle": 0, "movable_object": 1, "carpark_area": 2, "human": 3, "stop_line": 4, "walkway": 5,
+    "ped_crossing": 6, "drivable_area": 7, "road_segment": 8, "lane": 9, "road_block": 10, "divider": 11,
+    "lane_divider": 11, "road_divider": 10,
+    "car": 0, "truck": 9, "bus": 4, "trailer": 5, "construction_vehicle": 8, "pedestrian": 3, "motorcycle": 6,
+    "bicycle": 11, "traffic_cone": 1, "barrier": 10,
 }
-DRAW_ORDER = ("drivable_area", "carpark_area", "walkway", "ped_crossing", "movable_object", "human", "vehicle")
+#: Drawing order of the BEV panels, later over earlier: the map's regions (largest first), then the boxes
+#: (largest first); classes not named here go after the regions (map layers) or after the boxes.
+DRAW_ORDER = ("drivable_area", "road_segment", "lane", "carpark_area", "walkway", "ped_crossing", "road_block",
+              "stop_line", "divider", "road_divider", "lane_divider",
+              "vehicle", "car", "bus", "truck", "trailer", "construction_vehicle", "movable_object", "barrier",
+              "traffic_cone", "bicycle", "motorcycle", "human", "pedestrian")
+FIRST_BOX = DRAW_ORDER.index("vehicle")
+
+
+def draw_order(classes) -> list:
+    """``classes`` in the order they are drawn (later over earlier): :data:`DRAW_ORDER`'s regions, other map
+    layers, its boxes, other classes."""
+    from laptnet_cli.conventions import MAP_POLYGON_LAYERS
+
+    classes = list(dict.fromkeys(classes))
+    known = sorted((c for c in classes if c in DRAW_ORDER), key=DRAW_ORDER.index)
+    regions = [c for c in known if DRAW_ORDER.index(c) < FIRST_BOX]
+    boxes = [c for c in known if DRAW_ORDER.index(c) >= FIRST_BOX]
+    layers = [c for c in classes if c not in DRAW_ORDER and c in MAP_POLYGON_LAYERS]
+    others = [c for c in classes if c not in DRAW_ORDER and c not in MAP_POLYGON_LAYERS]
+    return regions + layers + boxes + others
+
+
+def class_colours(classes) -> dict:
+    """``{class: BGR}`` for the classes of one picture, each a different colour (up to the palette's twelve;
+    past them, golden-angle hues): a known class its :data:`PREFERRED` colour unless another class of the
+    picture drawn before it took it, any other class the first colour none of them uses. The same classes
+    get the same colours in every picture (the key, the BEV panels and metrics.png)."""
+    import colorsys
+
+    names = draw_order(classes)
+    chosen = {}
+    for name in names:  # known classes first, in drawing order, then the others
+        want = PREFERRED.get(name)
+        if want is not None and want not in chosen.values():
+            chosen[name] = want
+    free = (k for k in range(len(PALETTE)) if k not in chosen.values())
+    out, extra = {}, 0
+    for name in names:
+        k = chosen[name] if name in chosen else next(free, None)
+        if k is None:  # more classes than the palette holds
+            rgb = colorsys.hsv_to_rgb((extra * 0.618034) % 1.0, 0.9, 0.85)
+            r, g, b = (int(round(255 * v)) for v in rgb)
+            extra += 1
+        else:
+            r, g, b = PALETTE[k]
+        out[name] = (b, g, r)
+    return out
+
+
+#: The colours of the default classes (BGR), as one picture of them has them.
+COLOURS = class_colours(("vehicle", "human", "movable_object", "drivable_area", "walkway", "ped_crossing",
+                         "carpark_area"))
 TP, FP, FN = (60, 200, 60), (40, 40, 230), (0, 165, 255)  # BGR: green, red, orange
 CAMERA_LAYOUT = (("CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT"), ("CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT"))
 BG = (30, 30, 30)
 GAP = 4  # px between panels
-MAX_TILE = 600  # px: the widest a prediction row's tile grows
 DEPTH_FAR = 50.0  # m: depth dots at and beyond this are blue
 DOT_RADIUS = 2  # px: the depth dots on the camera images
 
@@ -69,9 +123,9 @@ def bev_picture(grids: dict, grid, size: int) -> np.ndarray:
 
     h, w = grid.H, grid.W
     img = np.full((h, w, 3), 40, np.uint8)
-    names = [c for c in DRAW_ORDER if c in grids] + [c for c in grids if c not in DRAW_ORDER]
-    for name in names:
-        img[grids[name]] = COLOURS.get(name, (150, 150, 150))
+    colours = class_colours(grids)
+    for name in draw_order(grids):  # later over earlier: the map's regions, then the boxes
+        img[grids[name]] = colours[name]
     img = cv2.resize(forward_up(img), (size * w // max(h, w), size * h // max(h, w)), interpolation=cv2.INTER_NEAREST)
     _draw_ego(img, grid)
     return img
@@ -204,8 +258,12 @@ def _legend(width: int, classes, depth: bool = False, errors: bool = False) -> n
 
     img = np.full((30, width, 3), BG, np.uint8)
     x = 8
-    for name in classes:
-        cv2.rectangle(img, (x, 8), (x + 14, 22), COLOURS.get(name, (150, 150, 150)), -1)
+    colours = class_colours(classes)
+    if len(classes) > 1:
+        _label(img, "drawn in this order (later on top):", (x, 20), 0.4)
+        x += 8 + cv2.getTextSize("drawn in this order (later on top):", cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0]
+    for name in draw_order(classes):
+        cv2.rectangle(img, (x, 8), (x + 14, 22), colours[name], -1)
         _label(img, name, (x + 18, 20), 0.45)
         x += 28 + cv2.getTextSize(name, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0]
     if errors:
@@ -292,7 +350,7 @@ def sample_picture(
     parts += [top, _legend(width, list(grids), depth=depth_sample is not None, errors=bool(preds))]
     for label, pred_grids in preds:
         n = 1 + len(pred_grids)
-        tile_w = min((width - GAP * (n - 1)) // n, MAX_TILE)
+        tile_w = (width - GAP * (n - 1)) // n  # the row fills the picture's width: no empty part beside it
         size = tile_w * max(grid.H, grid.W) // grid.W  # bev_picture's ``size`` is the longer side
         pred_img = bev_picture(pred_grids, grid, size)
         _label(pred_img, "prediction", (6, 18))
@@ -495,8 +553,9 @@ def metrics_picture(lines: list, width: int = 900, height: int = 360) -> np.ndar
             cv2.line(img, (x, y1), (x, y1 + 4), (0, 0, 0), 1)
             cv2.putText(img, str(tick), (x - 4 * len(str(tick)), y1 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
         cv2.putText(img, "step", ((x0 + x1) // 2 - 15, y1 + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        colours = class_colours(series) if len(series) > 1 else {name: (0, 0, 0) for name in series}
         for k, (name, ys) in enumerate(series.items()):
-            colour = COLOURS.get(name, (0, 0, 0))
+            colour = colours[name]
             xs = x0 + (steps - s_lo) / (s_hi - s_lo) * (x1 - x0)
             yy = y1 - (ys - lo) / (hi - lo) * (y1 - y0)
             pts = np.stack([xs, yy], 1).round().astype(np.int32)

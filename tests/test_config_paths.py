@@ -41,8 +41,9 @@ def test_relative_paths_are_relative_to_the_file(synth_root, tmp_path, elsewhere
     rel = os.path.relpath(synth_root, folder)
     toml = folder / "exp.toml"
     toml.write_text(f'dataroot = "{rel}"\nversion = "v1.0-synth"\ngt = "out/gt"\n'
-                    f'[eval]\ncheckpoint = ["runs/a/best.pt", "/abs/b.pt"]\nreport = "~/r.json"\ncondition = ["night"]\n'
-                    f'[train]\nout = "runs/a"\n')
+                    '[eval]\ncheckpoint = ["runs/a/best.pt", "/abs/b.pt"]\nreport = "~/r.json"\n'
+                    'condition = ["night"]\n'
+                    '[train]\nout = "runs/a"\n')
     given = os.path.relpath(toml, elsewhere)  # the file named relatively, from another folder
     folder_seen = Path(given).parent
     values = _printed(capsys, "--config", given, "--print-config", "eval")

@@ -161,7 +161,8 @@ def test_an_experiment_file_feeds_every_command_and_flags_override_it(tmp_path, 
     table = tomllib.loads(text)["train"]  # the printout is a TOML table the file takes back
     assert table["dataroot"] == "/data/ds" and table["version"] == "v9" and table["out"] == str(tmp_path / "runs/x")
     assert table["classes"] == ["vehicle"] and table["batch_size"] == 5  # the flag over the file
-    assert 'batch_size = 5  # flag' in text and f'out = "{tmp_path / "runs/x"}"  # file' in text and "lr = 0.001  # default" in text
+    assert 'batch_size = 5  # flag' in text and f'out = "{tmp_path / "runs/x"}"  # file' in text
+    assert "lr = 0.001  # default" in text
     main(["--config", str(exp), "--print-config", "gen-gt"])
     gen = tomllib.loads(capsys.readouterr().out)["gen-gt"]
     assert gen["out"] == str(tmp_path / "gt_out") and gen["dataroot"] == "/data/ds" and "batch_size" not in gen
