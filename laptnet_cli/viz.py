@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from laptnet_cli.batches.forward import Predictor
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.predict import Predictor
 
 #: A qualitative palette (Tableau 10, plus navy and magenta), RGB: twelve colours that stay apart from each other
 #: (CIE76 Delta E >= 25) and from both backgrounds they are drawn on, the white of metrics.png and the dark grey

@@ -6,20 +6,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from laptnet_cli.errors import LaptnetError
 
 
 @dataclass
 class EvalOptions:
-    """The options of :func:`laptnet_cli.eval.stage.evaluate` (see there)."""
+    """What ``laptnet eval`` is asked to do, its defaults written here once (``laptnet eval``'s options take
+    theirs from this class; :func:`laptnet_cli.eval.stage.evaluate` runs it). The module imports no numpy
+    at the top, so that cli.py can read the defaults cheaply.
+
+    ``on_error="skip"``: a sample whose images cannot be read is left out of every row (and of the
+    predictions) and listed in the report's ``skipped``; the default stops with its error."""
 
     checkpoints: list
     dataroot: Path
     version: str
     gt_dir: Path
-    depth_dir: Path
+    depth_dir: Path | None = None  # lss / pointpillars checkpoints need none
     split: str = "val"
     conditions: tuple = ("all",)
     batch_size: int = 4
@@ -34,6 +37,8 @@ class EvalOptions:
     on_error: str = "stop"
     overwrite: bool = False
     threads: int | None = None  # intra-op CPU threads; None: the cores the loader workers leave
+    thresholds: str | None = None  # --thresholds (the sweep; parsed into EvalInputs.thresholds)
+    probabilities: bool = False  # --save-predictions stores q (u8-probability-row-major), not bits
 
 
 @dataclass
@@ -49,8 +54,9 @@ class EvalInputs:
     conditions: list
     bands: list
     samples: list
-    member: np.ndarray
+    member: np.ndarray  # noqa: F821 (numpy is imported where it is used)
     skipped: list
+    thresholds: list = ()  # the sweep's thresholds, increasing (eval/thresholds.py)
 
 
 def check_conditions(conditions) -> list:
@@ -65,8 +71,10 @@ def check_conditions(conditions) -> list:
     return conditions
 
 
-def condition_members(samples, conditions) -> np.ndarray:
+def condition_members(samples, conditions):
     """bool (samples, conditions): whether each sample's scene matches each condition (spec §5)."""
+    import numpy as np
+
     from laptnet_cli.conditions import matches_condition
 
     return np.array([[matches_condition(s.scene_description, c) for c in conditions] for s in samples],
@@ -101,9 +109,10 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.eval.predictions import check_prediction_folder
-    from laptnet_cli.eval.regions import parse_bands
     from laptnet_cli.eval.report import check_report_files
+    from laptnet_cli.eval.thresholds import parse_thresholds
     from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.regions import parse_bands
     from laptnet_cli.runtime import check_on_error, load_dataset
 
     check_on_error(opts.on_error)
@@ -121,6 +130,9 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
         raise LaptnetError(f"--batch-size: must be >= 1, got {opts.batch_size}")
     conditions = check_conditions(opts.conditions)
     bands = parse_bands(opts.distance_bands)
+    thresholds = parse_thresholds(opts.thresholds)
+    if opts.probabilities and opts.save_predictions is None:
+        raise LaptnetError("--probabilities: stores the probabilities of --save-predictions; give --save-predictions")
     ckpts = [(Path(p), load_checkpoint(p)) for p in opts.checkpoints]
     gt = GroundTruth.open(opts.gt_dir)
     depth = DepthMaps.open(opts.depth_dir) if opts.depth_dir is not None else None  # lss / pointpillars need none
@@ -159,4 +171,5 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     member = condition_members(samples, conditions)  # (S, R)
     evaluated = member.any(axis=1)
     samples = [s for s, keep in zip(samples, evaluated, strict=True) if keep]
-    return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped)
+    return EvalInputs(inputs, ckpts, gt, depth, dataset, conditions, bands, samples, member[evaluated], skipped,
+                      thresholds)

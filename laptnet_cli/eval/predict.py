@@ -1,60 +1,21 @@
-"""What a model predicts for a batch or a sample: the one forward pass eval, viz and validation share, and
-eval's pass of one checkpoint over its samples (:func:`count_checkpoint`)."""
+"""eval's pass of one checkpoint over its samples (:func:`count_checkpoint`), through the forward pass shared
+with viz and validation (batches/forward.py)."""
 
 from __future__ import annotations
 
 
-def forward(model, batch: dict, factors) -> torch.Tensor:  # noqa: F821
-    """logits (B, n, H, W) of a device batch, given to the model as its ``reads`` say (images and
-    camera geometry, depth maps, LiDAR points: laptnet_cli.model.MODEL_READS). ``model`` may be a
-    DistributedDataParallel wrapper."""
-    reads = getattr(model, "module", model).reads
-    if reads == ("points",):  # the LiDAR-only model
-        return model(batch["points"], batch["points_batch"], batch["target"].shape[0])
-    depth = {d: batch[f"depth_{d}"] for d in factors} if "depth" in reads else None  # {d: (B, N, fH/d, fW/d)}
-    extra = {"points": batch["points"], "points_batch": batch["points_batch"]} if "points" in reads else {}
-    return model(batch["images"], depth, batch["inv_intrinsics"], batch["grid_from_cam"], **extra)
-
-
-class Predictor:
-    """{class: bool (H, W)} per sample from a checkpoint (logit > 0); the model is built once."""
-
-    def __init__(self, ckpt: dict, dataset, gt, depth, device):
-        from laptnet_cli.batches.reader import SampleReader
-        from laptnet_cli.checkpoint import model_from_checkpoint
-        from laptnet_cli.model import ModelConfig
-        from laptnet_cli.preprocessing import ImagePreprocessing
-
-        self.classes = list(ckpt["classes"])
-        self.factors = tuple(int(d) for d in ckpt["downsample"])
-        self.device = device
-        self.model = model_from_checkpoint(ckpt, device, channels_last=False)
-        preprocessing = ImagePreprocessing.from_dict(ckpt["preprocessing"])  # the depth folder's, when given (checked)
-        self.reader = SampleReader.for_model(ModelConfig.from_dict(ckpt["model_config"]), dataset, gt.out,
-                                             depth.out if depth is not None else None, self.classes, preprocessing,
-                                             gt.grid)
-
-    def __call__(self, token: str) -> dict:
-        import torch
-
-        from laptnet_cli.batches.collate import collate, to_device
-        from laptnet_cli.eval.predict import forward
-
-        batch = to_device(collate([self.reader.read(token)]), self.device, False)
-        with torch.no_grad():
-            logits = forward(self.model, batch, self.factors)[0].float().cpu().numpy()
-        return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
-
-
 def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console):
     """Checkpoint ``k``'s one pass over the evaluated samples (``inp``: :class:`~laptnet_cli.eval.inputs.EvalInputs`):
-    the :class:`~laptnet_cli.eval.metrics.IoUCounts` of every (condition, region) row, regions being the whole
+    the :class:`~laptnet_cli.iou.IoUCounts` of every (condition, region) row, regions being the whole
     grid then the range bands; predictions are written as they come (``--save-predictions``). A sample whose
-    images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``."""
+    images fail to load is marked in ``dropped`` and listed once in ``inp.skipped``. Returns ``(counts,
+    tcounts)``: tcounts the :class:`~laptnet_cli.eval.thresholds.ThresholdCounts` of ``--thresholds`` (None
+    without)."""
     import numpy as np
     import torch
 
     from laptnet_cli.batches.collate import batch_problems, collate_eval, to_device
+    from laptnet_cli.batches.forward import forward
     from laptnet_cli.batches.reader import EvalSamples, SampleReader
     from laptnet_cli.checkpoint import model_from_checkpoint
     from laptnet_cli.device import (
@@ -64,10 +25,11 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
         resolve_precision,
         threads_for_step,
     )
-    from laptnet_cli.eval.metrics import IoUCounts
     from laptnet_cli.eval.predictions import PredictionWriter
-    from laptnet_cli.eval.regions import band_masks
+    from laptnet_cli.eval.thresholds import ThresholdCounts, probability_levels
+    from laptnet_cli.iou import IoUCounts
     from laptnet_cli.model import ModelConfig
+    from laptnet_cli.regions import band_masks
     from laptnet_cli.runtime import progress_bar
 
     gt, depth = inp.gt, inp.depth
@@ -83,8 +45,9 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
     masks = np.concatenate([np.ones((1, gt.grid.H, gt.grid.W), bool), band_masks(gt.grid, inp.bands)])
     regions = torch.from_numpy(masks).to(dev)  # (1 + n_bands, H, W)
     counts = IoUCounts(len(inp.conditions), len(regions), len(classes))
+    tcounts = ThresholdCounts(len(inp.conditions), len(regions), len(classes)) if inp.thresholds else None
     preds_writer = PredictionWriter(opts.save_predictions, len(inp.ckpts), k, ckpt, path, gt, inp.conditions,
-                                    inp.samples, inp.dataset, opts.split)
+                                    inp.samples, inp.dataset, opts.split, opts.probabilities)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
@@ -107,8 +70,12 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
             with autocast(dev, prec):
                 logits = forward(model, batch, factors)
             pred = logits.float() > 0  # (B, n, H, W)
-            counts.add(pred, batch["target"] > 0.5, inp.member[idx].astype(np.int64), regions)
-            preds_writer.add(idx, pred.cpu().numpy())
+            true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
+            counts.add(pred, true, rows_of, regions)
+            q = probability_levels(logits) if tcounts is not None or opts.probabilities else None  # uint8 (B, n, H, W)
+            if tcounts is not None:
+                tcounts.add(q, true, rows_of, regions)
+            preds_writer.add(idx, (q if opts.probabilities else pred).cpu().numpy())
             bar.update(task, advance=len(idx))
     preds_writer.finish()
-    return counts
+    return counts, tcounts

@@ -8,25 +8,35 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.regions import band_name
 from laptnet_cli.outputs import CSV_KIND, REPORT_KIND
+from laptnet_cli.regions import band_name
 from laptnet_cli.runtime import print_whole
 
 FORMAT = REPORT_KIND  # spec §7's "format" of the JSON report
 
 
-def classes_json(classes, counts, row: int, region: int) -> dict:
-    """``{class: {"intersection", "union", "iou"}}`` of one (row, region) of an IoUCounts (spec §7)."""
+def classes_json(classes, counts, row: int, region: int, sweep=None) -> dict:
+    """``{class: {"intersection", "union", "iou"}}`` of one (row, region) of an IoUCounts (spec §7); with
+    ``sweep`` (:func:`laptnet_cli.eval.thresholds.sweep`), each cell also holds ``thresholds``, ``iou_max``
+    and ``threshold_max``."""
     inter, union = counts.inter[row, region].tolist(), counts.union[row, region].tolist()
-    return {
+    out = {
         name: {"intersection": int(i), "union": int(u), "iou": (int(i) / int(u) if u else None)}
         for name, i, u in zip(classes, inter, union, strict=True)
     }
+    if sweep is not None:
+        from laptnet_cli.eval.thresholds import threshold_cells
+
+        thresholds, t_inter, t_union = sweep
+        for j, name in enumerate(classes):
+            out[name].update(threshold_cells(thresholds, t_inter[row, region, j], t_union[row, region, j]))
+    return out
 
 
-def mean_iou(classes: dict):
-    """The mean of a row's class IoUs over the classes with a defined IoU (a non-empty union); None if none is."""
-    ious = [v["iou"] for v in classes.values() if v["iou"] is not None]
+def mean_iou(classes: dict, key: str = "iou"):
+    """The mean of a row's class IoUs (``key``: or their iou_max) over the classes where it is defined (a
+    non-empty union); None if none is."""
+    ious = [v[key] for v in classes.values() if v[key] is not None]
     return sum(ious) / len(ious) if ious else None
 
 
@@ -37,19 +47,23 @@ def row_sizes(scene_names, in_rows: np.ndarray) -> tuple[list, list]:
     return samples, scenes
 
 
-def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands) -> list:
+def report_rows(head: dict, tail: dict, classes, conditions, counts, sizes, bands, sweep=None) -> list:
     """The report's rows of one checkpoint (or prediction folder), one per condition: ``head`` ("checkpoint",
     "model"), then "condition", "scenes", "samples", ``tail`` (eval: "step", "encoder", "downsample"), then
     "classes", "mean_iou" (:func:`mean_iou`) and "bands" from ``counts`` (rows: the conditions; regions: the
-    whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`."""
+    whole grid, then the bands). ``sizes``: the (samples, scenes) of :func:`row_sizes`. ``sweep``: the
+    threshold sweep's counts (:func:`laptnet_cli.eval.thresholds.sweep`) for every class cell, bands
+    included, and the row's ``mean_iou_max``."""
     samples, scenes = sizes
     rows = []
     for r, condition in enumerate(conditions):
         row = {**head, "condition": condition, "scenes": scenes[r], "samples": samples[r], **tail,
-               "classes": classes_json(classes, counts, r, 0)}
+               "classes": classes_json(classes, counts, r, 0, sweep)}
         row["mean_iou"] = mean_iou(row["classes"])
+        if sweep is not None:
+            row["mean_iou_max"] = mean_iou(row["classes"], "iou_max")
         if bands:
-            row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1) for k, b in enumerate(bands)}
+            row["bands"] = {band_name(b): classes_json(classes, counts, r, k + 1, sweep) for k, b in enumerate(bands)}
         rows.append(row)
     return rows
 
@@ -109,13 +123,19 @@ def all_positive_iou(classes, conditions, counts, samples, cells: int) -> dict:
     }
 
 
-def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None) -> dict:
+def build_report(split: str, header: dict, bands, rows: list, all_positive: dict, skipped=None,
+                 thresholds=None) -> dict:
     """The JSON report (spec §7): format keys, ``split``, ``header`` (where the inputs came from), the
-    bands, rows and all-positive reference; ``skipped`` only when a sample was."""
+    bands, rows and all-positive reference; ``skipped`` only when a sample was; with ``thresholds`` (the
+    sweep) their list and the note that the max was chosen on this split."""
     from laptnet_cli import __version__
+    from laptnet_cli.eval.thresholds import SELECTION_NOTE
 
     result = {"format": FORMAT, "format_version": 1, "tool_version": __version__, "split": split, **header,
               "distance_bands": [band_name(b) for b in bands], "rows": rows, "all_positive_iou": all_positive}
+    if thresholds:
+        result["thresholds"] = [float(t) for t in thresholds]
+        result["threshold_selection"] = SELECTION_NOTE
     if skipped:  # only then: a report without errors keeps its keys
         result["skipped"] = skipped
     return result
@@ -146,36 +166,41 @@ def write_report(result: dict, report=None, csv_path=None) -> None:
         write_csv(csv_path, result)
 
 
+def csv_lines(v: dict, sweep: bool) -> list:
+    """``(decision, threshold, intersection, union, iou)`` of one class cell's CSV lines: the cell itself
+    (decision logit>0); with the sweep, each threshold's, then the max's (decision max-on-evaluated-split, the
+    counts of threshold_max; none when every union is 0)."""
+    from laptnet_cli.outputs import CSV_DECISIONS
+
+    lines = [(CSV_DECISIONS[0], "", v["intersection"], v["union"], v["iou"])]
+    if sweep:
+        best = [e for e in v["thresholds"] if v["threshold_max"] is not None and e["threshold"] == v["threshold_max"]]
+        for decision, entries in ((CSV_DECISIONS[1], v["thresholds"]), (CSV_DECISIONS[2], best[:1])):
+            lines += [(decision, repr(float(e["threshold"])), e["intersection"], e["union"], e["iou"]) for e in entries]
+    return lines
+
+
 def write_csv(path, result: dict) -> None:
-    """One line per (row, band, class): checkpoint, model, condition, band, scenes, samples, class, I, U, IoU."""
+    """One line per (row, band, class): checkpoint, model, condition, band, scenes, samples, class, I, U, IoU;
+    with a threshold sweep, the columns decision and threshold too, and a line per threshold and one of the max
+    (:func:`csv_lines`)."""
     import io
 
+    from laptnet_cli.outputs import CSV_HEADER, CSV_SWEEP_COLUMNS
     from laptnet_cli.shards import atomic_write_bytes
 
+    sweep = bool(result.get("thresholds"))
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(
-        ["checkpoint", "model", "condition", "band", "scenes", "samples", "class", "intersection", "union", "iou"]
-    )
+    writer.writerow((CSV_HEADER + ("," + CSV_SWEEP_COLUMNS if sweep else "")).split(","))
     for row in result["rows"]:
         groups = [("all", row["classes"])] + list(row.get("bands", {}).items())
         for band, classes in groups:
             for name, v in classes.items():
-                iou = "" if v["iou"] is None else f"{v['iou']:.6f}"
-                writer.writerow(
-                    [
-                        row["checkpoint"],
-                        row["model"],
-                        row["condition"],
-                        band,
-                        row["scenes"],
-                        row["samples"],
-                        name,
-                        v["intersection"],
-                        v["union"],
-                        iou,
-                    ]
-                )
+                for decision, threshold, inter, union, iou in csv_lines(v, sweep):
+                    line = [row["checkpoint"], row["model"], row["condition"], band, row["scenes"], row["samples"],
+                            name, inter, union, "" if iou is None else f"{iou:.6f}"]
+                    writer.writerow(line + ([decision, threshold] if sweep else []))
     atomic_write_bytes(Path(path), buffer.getvalue().encode())
 
 
@@ -241,6 +266,8 @@ def print_table(result: dict, console) -> None:
     print_whole(console, table)
     for note in chosen_on_evaluated_split(result):
         console.print(note, markup=False, highlight=False, soft_wrap=True)
+    if result.get("thresholds"):
+        print_sweep_table(result, classes, labels, console)
     if not any(row.get("bands") for row in rows):
         return
     bands = Table(title=f"IoU % by range band (distance from the ego) on split '{result['split']}'")
@@ -254,6 +281,30 @@ def print_table(result: dict, console) -> None:
             bands.add_row(row["model"], labels[row["checkpoint"]], row["condition"], band, str(row["samples"]),
                           *ious(values), end_section=k == len(items) - 1)
     print_whole(console, bands)
+
+
+def print_sweep_table(result: dict, classes, labels: dict, console) -> None:
+    """The threshold sweep's table: per (checkpoint, condition) and class, iou_max % and its threshold, captioned
+    as chosen on the evaluated split itself."""
+    from rich.table import Table
+
+    thresholds = result["thresholds"]
+    span = f"{thresholds[0]:g}..{thresholds[-1]:g}" if len(thresholds) > 1 else f"{thresholds[0]:g}"
+    table = Table(title=f"iou_max % (at threshold) over {len(thresholds)} threshold(s) {span}, CHOSEN ON split "
+                        f"'{result['split']}' ITSELF (BEVFusion's iou@max: in-sample, not a held-out number)")
+    for name in ("model", "checkpoint", "condition"):
+        table.add_column(name)
+    for name in (*classes, "mean iou_max"):
+        table.add_column(name, justify="right")
+    for row in result["rows"]:
+        cells = []
+        for c in classes:
+            v = row["classes"].get(c)
+            cells.append("" if v is None else "-" if v["iou_max"] is None else
+                         f"{_pct(v['iou_max'])} @{v['threshold_max']:g}")
+        table.add_row(row["model"], labels[row["checkpoint"]], row["condition"], *cells,
+                      _pct(row.get("mean_iou_max")))
+    print_whole(console, table)
 
 
 def print_written(console, report=None, csv_path=None, predictions=None) -> None:
@@ -279,3 +330,121 @@ def warn_unmatched_conditions(conditions, member, where: str, console) -> None:
         if not hit:
             console.print(f"warning: --condition {condition} matches no scene of {where}; its rows have 0 "
                           "samples and empty IoUs", markup=False, highlight=False, soft_wrap=True)
+
+
+# --- checks of the threshold sweep (laptnet verify) --------------------------------------------------------
+SWEEP_TOLERANCE = 1e-9
+
+
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _number(v) -> bool:
+    import math
+
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def sweep_problems(report: dict, where) -> list:
+    """Every problem of an eval report's threshold sweep (spec §7, ``--thresholds``), one line each: the
+    top-level ``thresholds`` and ``threshold_selection``; in every class cell (bands included) each threshold's
+    counts and iou = I / U, intersections not growing with the threshold, ``iou_max`` the max of the IoUs and
+    ``threshold_max`` the smallest threshold reaching it; the bands' counts at each threshold within the whole
+    grid's; each row's ``mean_iou_max``. A report without a sweep has none of these keys."""
+    thresholds = report.get("thresholds")
+    rows = [r for r in report.get("rows") or [] if isinstance(r, dict)]
+    cells = any(isinstance(v, dict) and "thresholds" in v for r in rows for v in (r.get("classes") or {}).values())
+    if thresholds is None:
+        return [f"{where}: class cells hold 'thresholds' but the report has no top-level 'thresholds'"] if cells else []
+    if (not isinstance(thresholds, list) or not thresholds or not all(_number(t) and 0 <= t <= 1 for t in thresholds)
+            or any(b <= a for a, b in zip(thresholds, thresholds[1:], strict=False))):
+        return [f"{where}: 'thresholds' must be an increasing list of numbers in [0, 1] (got {thresholds!r})"]
+    problems = []
+    note = report.get("threshold_selection")
+    if not isinstance(note, str) or "evaluated split itself" not in note:
+        problems.append(f"{where}: 'threshold_selection' must say that iou_max was chosen on the evaluated split "
+                        f"itself (got {note!r})")
+    for k, row in enumerate(report.get("rows") or []):
+        if not isinstance(row, dict) or not isinstance(row.get("classes"), dict):
+            continue  # the row's own checks say so
+        at = f"{where}: rows[{k}] ({row.get('checkpoint')}, {row.get('condition')})"
+        problems += _row_sweep_problems(at, row, thresholds)
+    return problems
+
+
+def _row_sweep_problems(at: str, row: dict, thresholds: list) -> list:
+    problems, whole, bands = [], {}, {}
+    for name, cell in row["classes"].items():
+        found, whole[name] = _cell_sweep_problems(f"{at}, class '{name}'", cell, thresholds)
+        problems += found
+    for band, classes in (row.get("bands") or {}).items():
+        for name, cell in (classes.items() if isinstance(classes, dict) else ()):
+            found, counts = _cell_sweep_problems(f"{at}, band '{band}', class '{name}'", cell, thresholds)
+            problems += found
+            if counts is not None:
+                bands.setdefault(name, []).append(counts)
+    for name, parts in bands.items():  # bands are disjoint parts of the grid
+        if whole.get(name) is None:
+            continue
+        for n, (t, (i, u)) in enumerate(zip(thresholds, whole[name], strict=True)):
+            bi, bu = sum(p[n][0] for p in parts), sum(p[n][1] for p in parts)
+            if bi > i or bu > u:
+                problems.append(f"{at}, class '{name}', threshold {t:g}: its bands sum to more than the whole grid "
+                                f"(intersection {bi} > {i} or union {bu} > {u})")
+                break
+    if "mean_iou_max" not in row:
+        problems.append(f"{at}: no 'mean_iou_max' although the report sweeps thresholds")
+    else:
+        values = [v.get("iou_max") for v in row["classes"].values() if isinstance(v, dict)]
+        values = [v for v in values if _number(v)]
+        expected, got = (sum(values) / len(values) if values else None), row["mean_iou_max"]
+        if (expected is None) != (got is None) or expected is not None and (
+                not _number(got) or abs(got - expected) > SWEEP_TOLERANCE):
+            problems.append(f"{at}: mean_iou_max {got!r} is not the mean of its classes' iou_max ({expected!r})")
+    return problems
+
+
+def _cell_sweep_problems(at: str, cell, thresholds: list) -> tuple:
+    """(problems, [(I, U) per threshold] or None) of one class cell's sweep keys."""
+    if not isinstance(cell, dict):
+        return [], None  # the cell's own checks say so
+    entries = cell.get("thresholds")
+    if not isinstance(entries, list) or len(entries) != len(thresholds) or not all(isinstance(e, dict)
+                                                                                   for e in entries):
+        return [f"{at}: 'thresholds' must list one {{threshold, intersection, union, iou}} per threshold of the "
+                f"report ({len(thresholds)})"], None
+    problems, counts = [], []
+    for t, e in zip(thresholds, entries, strict=True):
+        i, u, iou = e.get("intersection"), e.get("union"), e.get("iou", "missing")
+        where = f"{at}, threshold {e.get('threshold')!r}"
+        if e.get("threshold") != t:
+            problems.append(f"{where}: expected threshold {t!r} (the report's thresholds, in order)")
+        if not _count(i) or not _count(u):
+            problems.append(f"{where}: intersection and union must be integers >= 0 (got {i!r}, {u!r})")
+            return problems, None
+        if i > u:
+            problems.append(f"{where}: intersection {i} exceeds union {u}")
+        if u == 0 and iou is not None:
+            problems.append(f"{where}: iou {iou!r} where union is 0 (must be null)")
+        elif u and (not _number(iou) or abs(iou - i / u) > SWEEP_TOLERANCE):
+            problems.append(f"{where}: iou {iou!r} is not intersection / union = {i}/{u} = {i / u:.6f}")
+        counts.append((i, u))
+    for n in range(1, len(counts)):
+        if counts[n][0] > counts[n - 1][0]:
+            problems.append(f"{at}: intersection grows from {counts[n - 1][0]} at threshold {thresholds[n - 1]:g} to "
+                            f"{counts[n][0]} at {thresholds[n]:g} (a higher threshold keeps a subset of the positive "
+                            "cells)")
+    ious = [(i / u, t) for t, (i, u) in zip(thresholds, counts, strict=True) if u]
+    best = max(ious, key=lambda p: p[0])[0] if ious else None
+    first = next(t for v, t in ious if v == best) if ious else None
+    got, got_t = cell.get("iou_max", "missing"), cell.get("threshold_max", "missing")
+    if best is None:
+        if got is not None or got_t is not None:
+            problems.append(f"{at}: iou_max {got!r} / threshold_max {got_t!r} where every union is 0 (must be null)")
+    else:
+        if not _number(got) or abs(got - best) > SWEEP_TOLERANCE:
+            problems.append(f"{at}: iou_max {got!r} is not the max of its threshold IoUs ({best:.6f})")
+        if got_t != first:
+            problems.append(f"{at}: threshold_max {got_t!r} is not the (first) threshold of the max IoU ({first!r})")
+    return problems, counts
