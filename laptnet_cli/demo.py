@@ -71,6 +71,10 @@ CLASSES = ("vehicle", "drivable_area")
 DEFAULT_MODELS = ("laptnet", "lss", "pointpillars")
 
 
+#: The checkpoint of each run that the demo evaluates, one rule for every model: the last step (the same budget
+#: each). best.pt is chosen on the val scenes that eval reports, which would flatter a model by its luckiest step.
+EVALUATED = "last.pt"
+
 #: The kind of the demo's folder (spec §8), recorded in OUT/.laptnet/kind.json.
 DEMO_KIND = "laptnet-demo"
 
@@ -227,9 +231,7 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
     checkpoints = {}
     for model in models:
         run = RunFolder(out / "runs" / model)
-        # One rule for every model: each is evaluated at its last step (last.pt), the same budget each; best.pt
-        # is chosen on the val scenes that eval reports, which would flatter a model by its luckiest checkpoint.
-        checkpoints[model] = run.last
+        checkpoints[model] = run.path / EVALUATED  # one rule for every model (EVALUATED)
 
         def finished(run=run):
             return _run_step(run.last) >= size.steps

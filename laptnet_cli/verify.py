@@ -25,7 +25,7 @@ from pathlib import Path
 
 from laptnet_cli.coverage.format import FORMAT as COVERAGE_FORMAT
 from laptnet_cli.coverage.format import CoverageCounts
-from laptnet_cli.demo import DEMO_KIND
+from laptnet_cli.demo import DEMO_KIND, EVALUATED
 from laptnet_cli.depth.format import FORMAT as DEPTH_FORMAT
 from laptnet_cli.depth.format import DepthMaps
 from laptnet_cli.errors import LaptnetError
@@ -664,29 +664,30 @@ def _verify_demo_data(data: Path, again: str) -> tuple[list, str]:
 
 
 def _report_against_runs(report: Path, runs: list) -> tuple[list, str]:
-    """Each row's checkpoint is a run's best.pt there, of the step the row says (a report made from
-    the current checkpoints, as the demo keeps it)."""
+    """Each row's checkpoint is the file of a run there that the demo evaluates (:data:`EVALUATED`: last.pt), of the
+    step the row says (a report made from the current checkpoints, as the demo keeps it)."""
     from laptnet_cli.checkpoint import load_checkpoint
 
     data = _read_json(report)
     steps = {}
     for run in runs:
         try:
-            steps[run / "best.pt"] = int(load_checkpoint(run / "best.pt", check_weights=False)["step"])
+            steps[run / EVALUATED] = int(load_checkpoint(run / EVALUATED, check_weights=False)["step"])
         except (LaptnetError, TypeError, ValueError, KeyError):
             continue
     problems = []
     for k, row in enumerate(data["rows"]):
         path = Path(row["checkpoint"])
-        # by path, else by runs/<model>/best.pt: a demo folder copied elsewhere keeps its reports
+        # by path, else by runs/<model>/last.pt: a demo folder copied elsewhere keeps its reports
         match = next((p for p in steps if p.resolve() == path.resolve()), None) or next(
             (p for p in steps if p.parts[-3:] == path.parts[-3:]), None)
         if match is None:
-            problems.append(f"{report}: rows[{k}] is of {path}, not a best.pt of {runs[0].parent if runs else 'runs'}")
+            where = runs[0].parent if runs else "runs"
+            problems.append(f"{report}: rows[{k}] is of {path}, not a {EVALUATED} of {where}")
         elif isinstance(row.get("step"), int) and row["step"] != steps[match]:
             problems.append(f"{report}: rows[{k}] is of step {row['step']} of {match}, which is now at step "
                             f"{steps[match]} (stale: run laptnet demo again to re-evaluate)")
-    return problems, f"{report}: its rows are of the runs' current best.pt"
+    return problems, f"{report}: its rows are of the runs' current {EVALUATED}"
 
 
 def _verify_pictures(viz: Path, again: str) -> tuple[list, str]:

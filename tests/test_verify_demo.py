@@ -31,8 +31,8 @@ def demo(tmp_path, train_inputs, trained_run):
     shutil.copytree(train_inputs["gt"], out / "gt")
     shutil.copytree(train_inputs["depth"], out / "depth")
     shutil.copytree(trained_run, out / "runs" / "laptnet")
-    step = int(load_checkpoint(out / "runs" / "laptnet" / "best.pt", check_weights=False)["step"])
-    row = {"checkpoint": str(out / "runs" / "laptnet" / "best.pt"), "model": "laptnet", "condition": "all",
+    step = int(load_checkpoint(out / "runs" / "laptnet" / "last.pt", check_weights=False)["step"])
+    row = {"checkpoint": str(out / "runs" / "laptnet" / "last.pt"), "model": "laptnet", "condition": "all",
            "scenes": 2, "samples": 8, "step": step,
            "classes": {"vehicle": {"intersection": 1, "union": 4, "iou": 0.25}}, "mean_iou": 0.25}
     report = {"format": "laptnet-eval", "format_version": 1, "tool_version": "0.1.0", "split": "val",
@@ -75,7 +75,7 @@ def test_a_damaged_part_is_named(demo):
     shard = next((demo / "depth").glob("part-*"))
     shard.write_bytes(shard.read_bytes()[:-10])
     report = json.loads((demo / "report.json").read_text())
-    report["rows"][0]["step"] -= 1  # made from an earlier checkpoint than the run's best.pt now
+    report["rows"][0]["step"] -= 1  # made from an earlier checkpoint than the run's last.pt now
     (demo / "report.json").write_text(json.dumps(report))
     problems, _ = verify_output(demo)
     assert any(line.startswith(f"{shard}: ") for line in problems)
