@@ -39,14 +39,15 @@ FIRST_BOX = DRAW_ORDER.index("vehicle")
 def draw_order(classes) -> list:
     """``classes`` in the order they are drawn (later over earlier): :data:`DRAW_ORDER`'s regions, other map
     layers, its boxes, other classes."""
-    from laptnet_cli.conventions import MAP_POLYGON_LAYERS
+    from laptnet_cli.conventions import MAP_LINE_LAYERS, MAP_POLYGON_LAYERS
 
+    maps = set(MAP_POLYGON_LAYERS) | set(MAP_LINE_LAYERS)
     classes = list(dict.fromkeys(classes))
     known = sorted((c for c in classes if c in DRAW_ORDER), key=DRAW_ORDER.index)
     regions = [c for c in known if DRAW_ORDER.index(c) < FIRST_BOX]
     boxes = [c for c in known if DRAW_ORDER.index(c) >= FIRST_BOX]
-    layers = [c for c in classes if c not in DRAW_ORDER and c in MAP_POLYGON_LAYERS]
-    others = [c for c in classes if c not in DRAW_ORDER and c not in MAP_POLYGON_LAYERS]
+    layers = [c for c in classes if c not in DRAW_ORDER and c in maps]
+    others = [c for c in classes if c not in DRAW_ORDER and c not in maps]
     return regions + layers + boxes + others
 
 
