@@ -32,14 +32,15 @@ VERSION = "v1.0-synth"
 RECORDED_WITH = {"numpy": "2.4.6", "pyarrow": "26.0.1", "shapely": "2.2.0"}
 
 #: (stage, settings) -> {"files": {name: sha256}, "content": {name: sha256}}; see the module docstring. gen-gt's
-#: ``files`` re-recorded for issue 29 (the visibility columns); its ``content`` digests are those of 6f19994.
+#: ``files`` re-recorded for issue 29 (the visibility columns; then the manifest's class_definitions); its
+#: ``content`` digests are those of 6f19994.
 RECORDED: dict = {
     "gen-gt parquet": {
         "files": {
             "part-00000.parquet": "4ccced5a2bacb5e3b8d4452b5c47e40889ac26147a416158461be2cdd96efdf3",
             "part-00001.parquet": "1d97240f86842353b04b59e1a1182c94c41bd65c8115ff2ef85766077a143270",
             "part-00002.parquet": "bba1bc7fb1e630e778b309f4e24b96558f0377aed2fb992222d6f8c5a2743e86",
-            "manifest.json": "700b697760b82f144f827be0760b190cde59f42a39a0dec632bf6c86af33460d",
+            "manifest.json": "00e3ec983d27bb92c53d7d7ae3806e3fedbaf81d5067846ae88c735e797d468b",
         },
         "content": {
             "part-00000.parquet": "da650ab60451f4874dbb8427f6bc22c95fba21839cf53c104a3d3d05853de0b9",
@@ -59,7 +60,7 @@ RECORDED: dict = {
             "part-00000.npz": "fdae91595905a32d40c83517fe24d8dc31057ed50d8308a582e8dafe7a43cd8f",
             "part-00001.npz": "b563e0e3b1077350a7164594056c0bff2c62bcbe7b08199209b45abfed2b3a19",
             "part-00002.npz": "99bdc3a599682c7dc1d3b6d844cbe86b48017eda10b0e2d7513cdd1d58bb5840",
-            "manifest.json": "dced6b6791b27cd41c1c75b049b2d16cf83f3ed518b3f1e318450b8a7ac7caaa",
+            "manifest.json": "fb3d4bc79e2628dc8baf25cd845444989e7e3e2cb2212cde4551091fa7b9153a",
         },
         "content": {
             "part-00000.npz": "89c8976daa9270dc64e819f4b06744fa23e43f03801e65bf25443a6a79729f2d",
@@ -123,6 +124,7 @@ def _manifest_without_volatile_keys(path: Path, drop_checksums: bool, visibility
             shard.pop("sha256")
     if not visibility:
         manifest.pop("visibility", None)
+        manifest.pop("class_definitions", None)  # issue 29, after 6f19994: pinned by DEFINITIONS below
         manifest["columns"] = [c for c in manifest.get("columns", []) if not c.startswith(VIS)]
     return json.dumps(manifest, sort_keys=True).encode()
 
@@ -197,7 +199,19 @@ def outputs(synth_root, tmp_path_factory):
         command, options = args[0], args[1:]
         main([command, "--dataroot", str(synth_root), "--version", VERSION, "--out", str(out), *options])
         found[name] = digests(out)
+        if command == "gen-gt":
+            found[name]["definitions"] = json.loads((out / "manifest.json").read_text())["class_definitions"]
     return found
+
+
+#: The GT manifest's ``class_definitions`` of the default classes (issue 29, spec §3), written out by hand.
+DEFINITIONS = {
+    "vehicle": {"kind": "box", "categories": ["vehicle.*"]},
+    "human": {"kind": "box", "categories": ["human.*"]},
+    "movable_object": {"kind": "box", "categories": ["movable_object.*"]},
+    "drivable_area": {"kind": "map", "layers": ["drivable_area"]},
+    "walkway": {"kind": "map", "layers": ["walkway"]},
+}
 
 
 @pytest.mark.parametrize("run", list(RUNS))
@@ -205,6 +219,8 @@ def test_shard_content_and_manifest_are_unchanged(outputs, run):
     got = outputs[run]["content"]
     assert run in RECORDED, f"no recorded digests for {run!r}; got {json.dumps(outputs[run], indent=1)}"
     assert got == RECORDED[run]["content"], f"{run}: output content changed; now {json.dumps(got, indent=1)}"
+    if "definitions" in outputs[run]:
+        assert outputs[run]["definitions"] == DEFINITIONS
     if "visibility" in outputs[run]:
         got = outputs[run]["visibility"]
         assert got == RECORDED[run].get("visibility"), f"{run}: visibility columns changed; now {json.dumps(got)}"
