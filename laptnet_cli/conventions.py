@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from laptnet_cli.errors import LaptnetError
+from laptnet_cli.errors import LaptnetError, did_you_mean
 
 #: The six cameras of the nuScenes rig, in the order rows and tensors use (spec §4).
 CAMERA_CHANNELS = (
@@ -144,8 +144,17 @@ def _part_kind(part: str) -> str | None:
 
 
 def _known() -> str:
-    return ", ".join(list(BOX_CLASSES) + list(DETECTION_CLASSES) + list(MAP_POLYGON_LAYERS) + list(MAP_LINE_LAYERS)
-                     + list(BUILTIN_UNIONS))
+    return ", ".join(_known_names())
+
+
+def _known_names() -> list:
+    return (list(BOX_CLASSES) + list(DETECTION_CLASSES) + list(MAP_POLYGON_LAYERS) + list(MAP_LINE_LAYERS)
+            + list(BUILTIN_UNIONS))
+
+
+def _close_class(name: str) -> str:
+    """``"; did you mean 'vehicle'?"`` for a mistyped class (``vehical``), else ""."""
+    return did_you_mean(name, [*_known_names(), *CLASS_PRESETS])
 
 
 def class_definitions(classes) -> dict:
@@ -174,8 +183,8 @@ def class_definitions(classes) -> dict:
         for part in parts:
             kind = _part_kind(part)
             if kind is None:
-                raise LaptnetError(f"--classes: unknown class or map layer '{part}' in '{item}' (known: {_known()}; "
-                                   f"presets: {', '.join(CLASS_PRESETS)})")
+                raise LaptnetError(f"--classes: unknown class or map layer '{part}'{_close_class(part)} in '{item}' "
+                                   f"(known: {_known()}; presets: {', '.join(CLASS_PRESETS)})")
             kinds.add(kind)
         if len(kinds) > 1:
             raise LaptnetError(f"--classes: '{item}' mixes box classes and map layers; a union is of one kind")

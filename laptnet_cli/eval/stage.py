@@ -20,6 +20,7 @@ from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
 from laptnet_cli.eval.report import (
     all_positive_levels,
     build_report,
+    checkpoint_choice,
     print_table,
     print_written,
     report_rows,
@@ -58,8 +59,9 @@ def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
                 classes = tuple(ckpt["classes"])
                 sizes = row_sizes(scene_names, inp.member & ~dropped[:, None])
                 head = {"checkpoint": str(path), "model": ckpt.get("model", ckpt["model_config"].get("model"))}
-                tail = {"step": int(ckpt["step"]), "encoder": ckpt["model_config"].get("encoder"),
-                        "downsample": list(ckpt["downsample"])}
+                tail = {"step": int(ckpt["step"]), "checkpoint_file": Path(path).name,
+                        "chosen": checkpoint_choice(path, ckpt),  # which file, and on what it was chosen
+                        "encoder": ckpt["model_config"].get("encoder"), "downsample": list(ckpt["downsample"])}
                 for level, c, t in zip(inp.min_visibility, counts, tcounts, strict=True):
                     keys = {"min_visibility": level, "dropped_cameras": list(blank)}
                     rows += report_rows(head, tail, classes, inp.conditions, c, sizes, inp.bands,

@@ -35,6 +35,7 @@ class RunContext:
     workers: int  # data-loader processes (per machine: not saved)
     priors: Any = None  # float64 (n,): each class's positive fraction in the training GT (when a knob needs it)
     pos_weights: Any = None  # float64 (n,): the BCE positive weight of each class
+    resume_with: str = "--resume"  # what a stopped run says to do to go on (the demo: rerun its command)
 
     @property
     def out(self) -> Path:
