@@ -187,12 +187,11 @@ def _open_run(cfg: TrainConfig, folder: RunFolder, sources: dict, ckpt, progress
     # --accumulate N: a step reads N micro-batches, so its loader batch is N x --batch-size samples
     order = EpochOrder(inputs.shard_of, cfg.seed, cfg.batch_size * cfg.accumulate, dist.world)
     total_steps = cfg.steps if cfg.steps is not None else (cfg.epochs or 1) * order.steps_per_epoch
-    if cfg.tensorboard and dist.main:  # before anything is written
-        try:
-            import tensorboard  # noqa: F401
-        except ImportError:
-            raise LaptnetError("--tensorboard: needs the tensorboard package (pip install 'laptnet[tensorboard]')"
-                               ) from None
+    if cfg.tensorboard and dist.main:  # before anything is written (an optional extra: found, not imported)
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise LaptnetError("--tensorboard: needs the tensorboard package (pip install 'laptnet[tensorboard]')")
     priors = None
     if cfg.pos_weight == "auto" or cfg.bias_init == "prior":  # counted on the GT, the same on a resume
         priors = class_priors(inputs.gt, cfg.classes, inputs.train_tokens)
