@@ -26,6 +26,7 @@ import threading
 import time
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -387,9 +388,33 @@ def _flatten(batches):
         yield from batch
 
 
-def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, splits=None, workers: int = 1,
-                      shard_size: int = 1000, shard_index: int = 0, num_shards: int = 1, overwrite: bool = False,
-                      progress: bool = True, console=None, on_error: str = "stop") -> dict:
+@dataclass(frozen=True)
+class RunOptions:
+    """The run options every sharded stage takes (gen-gt, precompute-depth, coverage), one meaning and one
+    default each, written here once: processes, samples per shard, this job's index in an array of
+    ``num_shards`` jobs, ``--overwrite``, progress output and where it goes, ``--on-error``. A stage's function
+    takes them as keywords (``**run``) and gives them on whole to :func:`run_sharded_stage`."""
+
+    workers: int = 1
+    shard_size: int = 1000
+    shard_index: int = 0
+    num_shards: int = 1
+    overwrite: bool = False
+    progress: bool = True
+    console: object = None
+    on_error: str = "stop"
+
+    def check(self) -> RunOptions:
+        """Refuse bad values (one-line LaptnetError naming the option) before anything is read or written."""
+        from laptnet_cli.shards import check_run_options
+
+        check_run_options(self.workers, self.shard_size, self.shard_index, self.num_shards, self.overwrite)
+        check_on_error(self.on_error)
+        return self
+
+
+def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, splits=None,
+                      run: RunOptions = RunOptions()) -> dict:
     """Run a sharded stage over the selected samples of a dataset into ``out`` (spec §3, §4).
 
     Shards of this job (``i % num_shards == shard_index``) that an earlier run finished are kept;
@@ -398,13 +423,14 @@ def run_sharded_stage(stage: ShardedStage, dataroot, version: str, out, *, split
     manifest is written when every shard of the plan exists. The folder is locked while this
     runs (:func:`laptnet_cli.shards.lock_output_folder`). ``on_error="skip"``: a sample whose
     ``compute`` raises LaptnetError is left out and recorded (manifest ``skipped``, summary).
-    Returns the summary dict.
+    Returns the summary dict. ``run``: :class:`RunOptions`.
     """
     from laptnet_cli.outputs import check_output_folder
-    from laptnet_cli.shards import check_run_options, lock_output_folder
+    from laptnet_cli.shards import lock_output_folder
 
-    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
-    check_on_error(on_error)
+    run.check()
+    workers, shard_size, shard_index, num_shards = run.workers, run.shard_size, run.shard_index, run.num_shards
+    overwrite, progress, console, on_error = run.overwrite, run.progress, run.console, run.on_error
     inputs = (("--dataroot", dataroot),) + tuple(stage.inputs)
     check_output_folder(out, stage.kind, "--out", inputs, overwrite)  # before the tables are read
     start = time.perf_counter()

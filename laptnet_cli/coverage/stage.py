@@ -28,7 +28,7 @@ from laptnet_cli.coverage.counts import (
 )
 from laptnet_cli.coverage.format import FORMAT
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import RunOptions, ShardedStage, run_sharded_stage
 
 
 class CoverageStage(ShardedStage):
@@ -183,33 +183,22 @@ def coverage(
     out,
     zbound=DEFAULT_ZBOUND,
     bands="0,20,35,50",
-    shard_size: int = 1000,
-    workers: int = 1,
-    shard_index: int = 0,
-    num_shards: int = 1,
-    overwrite: bool = False,
-    progress: bool = True,
-    console=None,
-    on_error: str = "stop",
+    **run,
 ) -> dict:
     """Write the count shards and, when all are done, the manifest; print and return the covered fractions.
 
     Resumable, and splits across a job array like gen-gt. ``on_error="skip"`` leaves out a sample
     whose depth maps, GT or camera geometry cannot be read (its row is absent; the manifest's
-    ``skipped`` names it). Returns a summary dict (samples, computed, kept, counted, fractions, ...).
+    ``skipped`` names it). Returns a summary dict (samples, computed, kept, counted, fractions, ...). ``run``:
+    the options of every sharded stage (:class:`~laptnet_cli.runtime.RunOptions`).
     """
     from laptnet_cli.outputs import check_output_folder
-    from laptnet_cli.runtime import check_on_error
-    from laptnet_cli.shards import check_run_options
 
     stage = CoverageStage(depth_dir, gt_dir, zbound, bands)
-    check_run_options(workers, shard_size, shard_index, num_shards, overwrite)
-    check_on_error(on_error)
-    check_output_folder(out, FORMAT, "--out", (("--dataroot", dataroot),) + stage.inputs, overwrite)
+    run = RunOptions(**run).check()
+    check_output_folder(out, FORMAT, "--out", (("--dataroot", dataroot),) + stage.inputs, run.overwrite)
     stage.open_inputs()  # after the write rule, before the tables load
-    return run_sharded_stage(stage, dataroot, version, out, workers=workers, shard_size=shard_size,
-                             shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
-                             console=console, on_error=on_error)
+    return run_sharded_stage(stage, dataroot, version, out, run=run)
 
 
 def print_table(summary, console) -> None:

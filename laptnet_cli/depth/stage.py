@@ -17,7 +17,7 @@ from laptnet_cli.depth.format import FORMAT, manifest_header, shard_table
 from laptnet_cli.depth.sample import LidarSettings, lidar_files, sample_depth
 from laptnet_cli.frames import check_image_size
 from laptnet_cli.preprocessing import DEFAULT_FINAL_DIM, ImagePreprocessing, check_factors
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import RunOptions, ShardedStage, run_sharded_stage
 
 
 class DepthStage(ShardedStage):
@@ -129,27 +129,19 @@ def precompute_depth(
     final_dim=None,
     resize=None,
     crop=None,
-    workers: int = 1,
-    shard_size: int = 1000,
-    shard_index: int = 0,
-    num_shards: int = 1,
-    overwrite: bool = False,
-    progress: bool = True,
-    console=None,
-    on_error: str = "stop",
+    **run,
 ) -> dict:
     """Write the depth shards of every selected sample (spec §4) and, when all are done, the manifest.
 
     Resumable: shards finished by an earlier run with the same settings are kept. ``on_error="skip"``
     leaves out a sample whose LiDAR data is missing or corrupt (its rows are absent; the manifest's
     ``skipped`` names it and the reason). Returns a summary dict (samples, computed, seconds,
-    coverage per factor and camera, skipped, manifest path or None).
+    coverage per factor and camera, skipped, manifest path or None). ``run``: the options of every sharded
+    stage (:class:`~laptnet_cli.runtime.RunOptions`).
     """
     stage = DepthStage(factors, lidar, final_dim, resize, crop)
     with single_blas_thread():  # the projection's products (laptnet_cli.depth.blas); forked workers inherit it
-        return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers,
-                                 shard_size=shard_size, shard_index=shard_index, num_shards=num_shards,
-                                 overwrite=overwrite, progress=progress, console=console, on_error=on_error)
+        return run_sharded_stage(stage, dataroot, version, out, splits=splits, run=RunOptions(**run))
 
 
 def print_summary(summary: dict, factors, console) -> None:

@@ -36,7 +36,7 @@ from laptnet_cli.gt.format import (
     write_shard,
 )
 from laptnet_cli.gt.targets import batch_grids, map_layers_of, prepare_map_layers, visibility_classes
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import RunOptions, ShardedStage, run_sharded_stage
 
 
 class GroundTruthStage(ShardedStage):
@@ -156,15 +156,9 @@ def generate_gt(
     grid: GridConfig = GridConfig(),
     min_visibility: int = 0,
     fmt: str = "parquet",
-    shard_size: int = 1000,
-    workers: int = 1,
-    shard_index: int = 0,
-    num_shards: int = 1,
-    overwrite: bool = False,
-    progress: bool = True,
-    console=None,
     raster_rule: str = "exact",
     line_width: float = DEFAULT_LINE_WIDTH,
+    **run,
 ) -> dict:
     """Write the GT shards of every selected sample (spec §3) and, when all are done, the manifest.
 
@@ -173,12 +167,12 @@ def generate_gt(
     ``classes``: ``--classes`` items (names, ``NAME=A+B`` unions, the ``bevfusion`` preset; see
     :func:`laptnet_cli.conventions.class_definitions`); ``line_width``: metres, for line layers.
     Resumable: shards finished by an earlier run with the same settings (and checksums) are kept.
-    Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...).
+    Returns a summary dict (samples, computed, kept, seconds, positive fraction per class, ...). ``run``: the
+    options of every sharded stage (:class:`~laptnet_cli.runtime.RunOptions`: workers, shard_size, ...).
     """
-    stage = GroundTruthStage(classes, grid, min_visibility, fmt, shard_size, raster_rule, line_width)
-    return run_sharded_stage(stage, dataroot, version, out, splits=splits, workers=workers, shard_size=shard_size,
-                             shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, progress=progress,
-                             console=console)
+    run = RunOptions(**run)
+    stage = GroundTruthStage(classes, grid, min_visibility, fmt, run.shard_size, raster_rule, line_width)
+    return run_sharded_stage(stage, dataroot, version, out, splits=splits, run=run)
 
 
 def print_details(summary: dict, console) -> None:
