@@ -8,10 +8,10 @@ from rich.console import Console
 from rich.table import Table
 
 from laptnet_cli.conditions import matches_condition
-from laptnet_cli.conventions import BOX_CLASSES
+from laptnet_cli.conventions import BOX_CLASSES, MAP_LINE_LAYERS
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.nuscenes import NuScenesDataset
-from laptnet_cli.runtime import describe_load, load_dataset
+from laptnet_cli.runtime import describe_load, load_dataset, print_whole
 
 SUMMARY_CONDITIONS = ("night", "rain", "day", "dry")
 
@@ -45,7 +45,8 @@ def dataset_summary(ds: NuScenesDataset, check_files: bool = True) -> dict:
     for location in ds.locations:
         try:
             m = ds.map(location)
-            maps[location] = {layer: len(m.polygons(layer)) for layer in m.layer_names}
+            maps[location] = {layer: len(m.lines(layer)[0]) if layer in MAP_LINE_LAYERS else len(m.polygons(layer))
+                              for layer in m.layer_names}
         except LaptnetError as exc:
             maps[location] = {"error": str(exc)}
     missing, checked = [], 0
@@ -100,7 +101,7 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
     for name, entry in summary["conditions"].items():
         table.add_row(f"condition {name}", str(entry["scenes"]), str(entry["samples"]),
                       *(str(entry["samples_by_split"][other]) for other in split_names))
-    console.print(table)
+    print_whole(console, table)
     rows = summary["scene_list"]
     if list_scenes or (list_scenes is None and len(rows) <= LIST_SCENES_UP_TO):
         scenes = Table(title="scenes")
@@ -108,18 +109,18 @@ def print_dataset_info(dataroot, version: str, check_files: bool = True, console
             scenes.add_column(column, justify="right" if column == "samples" else "left")
         for row in rows:
             scenes.add_row(row["name"], row["split"], str(row["samples"]), row["description"])
-        console.print(scenes)
+        print_whole(console, scenes)
     elif list_scenes is None:
         console.print(f"{len(rows)} scenes (--scenes lists them: name, split, samples, description)")
 
     console.print("boxes: " + (", ".join(f"{k} {v}" for k, v in sorted(summary["boxes"].items())) or "none"))
-    layers = Table(title="map layers (polygons)")
+    layers = Table(title="map layers (polygons; lines for road_divider, lane_divider)")
     layers.add_column("location")
     layers.add_column("layers")
     for loc, entry in summary["maps"].items():
         text = entry["error"] if "error" in entry else ", ".join(f"{k} {v}" for k, v in entry.items())
         layers.add_row(loc, text)
-    console.print(layers)
+    print_whole(console, layers)
     if check_files:
         missing = summary["missing_files"]
         console.print(f"key-frame files: {summary['files_checked']} checked, {len(missing)} missing")
