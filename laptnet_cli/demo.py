@@ -123,34 +123,63 @@ def run_demo(out="demo", size: str = "quick", seed: int = 0, steps: int | None =
 
 
 def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str) -> dict:
+    """Every stage in order, each by its real code: the data (:func:`_make_data`), one training run per model
+    (:func:`_train_models`), eval (:func:`_evaluate`), the pictures and the table (:func:`_show`)."""
     import torch
 
-    from laptnet_cli.conventions import GridConfig
-    from laptnet_cli.depth.stage import precompute_depth
-    from laptnet_cli.eval.inputs import EvalOptions
-    from laptnet_cli.eval.stage import evaluate
-    from laptnet_cli.gt.stage import generate_gt
-    from laptnet_cli.run_folder import RunFolder
     from laptnet_cli.runtime import default_workers
-    from laptnet_cli.synth import generate_dataset
-    from laptnet_cli.train.stage import train
 
     models = check_models(models)
-    quick = size_name == "quick"
     size = SIZES[size_name]
     if steps is not None:
         if steps < 1:
             raise LaptnetError(f"--steps: must be >= 1, got {steps}")
         size = replace(size, steps=steps)
+    layout = _claim_folder(out, {"seed": int(seed), "size": size_name})
+    gpu, quick = torch.cuda.is_available(), size_name == "quick"
+    console.print(
+        f"[bold]laptnet demo[/] in {layout.path} ({size_name} size, seed {seed}); "
+        f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found), ' + _cpu_precision_note(quick)}"
+    )
+    stages, workers = _Stages(console), default_workers()
+    _make_data(stages, layout, size, seed, workers, console)
+    checkpoints = _train_models(stages, layout, size, seed, models, console, rerun)
+    _evaluate(stages, layout, checkpoints, console)
+    return _show(stages, layout, models, checkpoints, console)
+
+
+class _Stages:
+    """Runs the demo's stages in order: one finished earlier is kept (said in a dim line), the others run;
+    the time of each is kept for the closing line."""
+
+    def __init__(self, console):
+        self.console, self.timings, self.ran = console, {}, set()
+
+    def __call__(self, name: str, done, fn) -> None:
+        t0 = time.perf_counter()
+        if done():
+            self.console.print(f"[dim]{name}: finished earlier, kept[/]")
+        else:
+            self.console.rule(name)
+            fn()
+            self.ran.add(name)
+        self.timings[name] = time.perf_counter() - t0
+
+    def summary(self) -> str:
+        return "stage times: " + ", ".join(f"{k} {f'{v:.0f} s' if k in self.ran else 'kept'}"
+                                          for k, v in self.timings.items())
+
+
+def _claim_folder(out, settings: dict) -> DemoFolder:
+    """The write rule for ``--out`` (a new or empty folder, or an earlier demo's), marked as the demo's, and its
+    settings (seed, size) recorded, or checked against an earlier run's."""
     from laptnet_cli.outputs import check_output_folder, mark_folder
 
-    out = Path(out)
     layout = DemoFolder(out)  # the folder's parts, named once
-    check_output_folder(out, DEMO_KIND, "--out", command="demo")  # a new or empty folder, or an earlier demo's
-    out.mkdir(parents=True, exist_ok=True)
-    mark_folder(out, DEMO_KIND)
-    settings = {"seed": int(seed), "size": size_name}
-    recorded = out / "demo.json"
+    check_output_folder(layout.path, DEMO_KIND, "--out", command="demo")
+    layout.path.mkdir(parents=True, exist_ok=True)
+    mark_folder(layout.path, DEMO_KIND)
+    recorded = layout.settings
     if recorded.exists():
         before = json.loads(recorded.read_text())
         if isinstance(before, dict) and before.get("size") in OLD_SIZE_NAMES:
@@ -162,27 +191,19 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
             )
     else:
         recorded.write_text(json.dumps(settings) + "\n")
+    return layout
+
+
+def _make_data(stages: _Stages, layout: DemoFolder, size: DemoSize, seed: int, workers: int, console) -> None:
+    """synth (the world; a stamp when whole), gen-gt and precompute-depth."""
+    from laptnet_cli.conventions import GridConfig
+    from laptnet_cli.depth.stage import precompute_depth
+    from laptnet_cli.gt.stage import generate_gt
+    from laptnet_cli.synth import generate_dataset
+
     data, gt_dir, depth_dir = layout.data, layout.gt, layout.depth
-    workers = default_workers()
-    gpu = torch.cuda.is_available()
-    console.print(
-        f"[bold]laptnet demo[/] in {out} ({size_name} size, seed {seed}); "
-        f"{'training on the GPU' if gpu else 'training on the CPU (no GPU found), ' + _cpu_precision_note(quick)}"
-    )
-    timings, ran = {}, set()
-
-    def stage(name, done, fn):
-        t0 = time.perf_counter()
-        if done():
-            console.print(f"[dim]{name}: finished earlier, kept[/]")
-        else:
-            console.rule(name)
-            fn()
-            ran.add(name)
-        timings[name] = time.perf_counter() - t0
-
     stamp = layout.data / DemoFolder.COMPLETE
-    stage(
+    stages(
         "synth",
         stamp.exists,
         lambda: (
@@ -202,18 +223,26 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
         ),
     )
     grid = GridConfig(size.xbound, size.xbound)
-    stage(
+    stages(
         "gen-gt",
         lambda: (gt_dir / "manifest.json").exists(),
         lambda: generate_gt(data, VERSION, gt_dir, grid=grid, workers=workers, console=console),
     )
-    stage(
+    stages(
         "precompute-depth",
         lambda: (depth_dir / "manifest.json").exists(),
         lambda: precompute_depth(
             data, VERSION, depth_dir, factors=(16,), final_dim=size.final_dim, workers=workers, console=console
         ),
     )
+
+
+def _train_models(stages: _Stages, layout: DemoFolder, size: DemoSize, seed: int, models, console,
+                  rerun: str) -> dict:
+    """One training run per model, the same budget each, resumed from its last checkpoint when stopped;
+    ``{model: the checkpoint eval reads}``."""
+    from laptnet_cli.run_folder import RunFolder
+    from laptnet_cli.train.stage import train
 
     common = dict(
         classes=CLASSES,
@@ -229,7 +258,7 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
     )
     checkpoints = {}
     for model in models:
-        run = RunFolder(out / "runs" / model)
+        run = RunFolder(layout.run(model))
         checkpoints[model] = run.path / EVALUATED  # one rule for every model (EVALUATED)
 
         def finished(run=run):
@@ -238,10 +267,10 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
         def fit(run=run, model=model):
             resume = run.last.exists()
             train(
-                data,
+                layout.data,
                 VERSION,
-                gt_dir,
-                depth_dir,
+                layout.gt,
+                layout.depth,
                 run.path,
                 dict(common, model=model),
                 resume=resume,
@@ -250,48 +279,60 @@ def _run_demo(out, size_name: str, seed: int, steps, console, models, rerun: str
                 resume_with=f"rerun {rerun}",
             )
 
-        stage(f"train {model}", finished, fit)
-    report, csv_path = layout.report, layout.csv
+        stages(f"train {model}", finished, fit)
+    return checkpoints
+
+
+def _evaluate(stages: _Stages, layout: DemoFolder, checkpoints: dict, console) -> None:
+    """eval of every model's checkpoint on the val scenes (all, night, rain; range bands), unless the report
+    there was made from the current checkpoints."""
+    from laptnet_cli.eval.inputs import EvalOptions
+    from laptnet_cli.eval.report import read_report
+    from laptnet_cli.eval.stage import evaluate
 
     def run_eval():
         evaluate(
             EvalOptions(
                 list(checkpoints.values()),
-                data,
+                layout.data,
                 VERSION,
-                gt_dir,
-                depth_dir,
+                layout.gt,
+                layout.depth,
                 split="val",
                 conditions=("all", "night", "rain"),
-                report=report,
-                csv_path=csv_path,
+                report=layout.report,
+                csv_path=layout.csv,
                 distance_bands="0,10,20,32",
             ),
             console=console,
-            summary=False,  # the table is printed once, below, whether eval ran now or earlier
+            summary=False,  # the table is printed once, by _show, whether eval ran now or earlier
         )
 
     def evaluated() -> bool:  # the report exists and was made from the current checkpoints
-        if not report.exists():
+        if not layout.report.exists():
             return False
-        rows = [r for r in json.loads(report.read_text())["rows"] if r.get("checkpoint")]
+        rows = [r for r in read_report(layout.report)["rows"] if r.get("checkpoint")]
         steps = {r["model"]: r["step"] for r in rows}
         return set(steps) == set(checkpoints) and all(steps[m] == _run_step(p) for m, p in checkpoints.items())
 
-    stage("eval", evaluated, run_eval)
+    stages("eval", evaluated, run_eval)
+
+
+def _show(stages: _Stages, layout: DemoFolder, models, checkpoints: dict, console) -> dict:
+    """The training curves, the example pictures, the report's table and where everything is; the report."""
     from laptnet_cli import viz
+    from laptnet_cli.eval.report import print_table, read_report
+    from laptnet_cli.run_folder import RunFolder
 
     for model in models:
         viz.draw_metrics(layout.run(model))
-    result = json.loads(report.read_text())
-    _draw_examples(out, data, gt_dir, depth_dir, checkpoints, fresh="eval" in ran)
-    from laptnet_cli.eval.report import print_table
-
+    result = read_report(layout.report)
+    _draw_examples(layout.path, layout.data, layout.gt, layout.depth, checkpoints, fresh="eval" in stages.ran)
     print_table(result, console)
     plots = [str(RunFolder(layout.run(model)).metrics_png) for model in models]
-    console.print(f"report: {report}\ncsv: {csv_path}\nmetrics plots: {', '.join(plots)}\npictures: {layout.viz}")
-    times = (f"{k} {f'{v:.0f} s' if k in ran else 'kept'}" for k, v in timings.items())
-    console.print("stage times: " + ", ".join(times))
+    console.print(f"report: {layout.report}\ncsv: {layout.csv}\nmetrics plots: {', '.join(plots)}\n"
+                  f"pictures: {layout.viz}")
+    console.print(stages.summary())
     return result
 
 
