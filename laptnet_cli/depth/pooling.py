@@ -6,9 +6,8 @@ cell. For a downsample factor d that is ``delta[r, c] = min z`` over the points 
 the paper's closest-point depth image followed by a min-pool with kernel d. Since
 ``floor(floor(v)/d) == floor(v/d)``, both steps collapse into one segment-min over pooled cells,
 computed for every camera of a sample at once (flat key ``(cam*Hd + r)*Wd + c``) with
-``np.minimum.at``: no full-resolution image is built. (With numpy 2, ``np.minimum.at`` measured
-15-80x faster than a lexsort segment-min for this step; see bench/bench_depth.py and
-docs/precompute-depth.md.)
+``np.minimum.at``: no full-resolution image is built (with numpy 2 far faster than a lexsort
+segment-min for this step: the figures in docs/precompute-depth.md, bench/bench_depth.py).
 
 Arrays in, arrays out: no dataset, no files (the per-sample glue is :mod:`laptnet_cli.depth.sample`).
 """

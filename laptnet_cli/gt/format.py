@@ -63,8 +63,8 @@ POPCOUNT = np.array([bin(v).count("1") for v in range(256)], dtype=np.int64)
 
 def packed_positives(packed: np.ndarray) -> np.ndarray:
     """int64 (N,): positive cells of each packed grid row (N, nbytes), counted on the bytes (padding
-    bits are 0): numpy's popcount where it has one (numpy >= 2; 7x faster here than counting the
-    unpacked cells), else the byte table."""
+    bits are 0): numpy's popcount where it has one (numpy >= 2; faster than counting the unpacked
+    cells), else the byte table."""
     packed = np.asarray(packed, dtype=np.uint8)
     if hasattr(np, "bitwise_count"):
         return np.bitwise_count(packed).sum(axis=-1, dtype=np.int64)

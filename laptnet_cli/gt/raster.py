@@ -304,8 +304,8 @@ def _set_bit_ranges(buf: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
 def _or_bytes(buf: np.ndarray, index: np.ndarray, mask: np.ndarray) -> None:
     """``buf[index] |= mask`` with repeated indices OR-ed together (``np.bitwise_or.at``'s result):
     one gather-or-scatter, where a repeated byte keeps only one writer's bits; then the few
-    entries whose bits are missing, by ``np.bitwise_or.at`` (2.5x faster than it alone on 23k
-    entries, a batch's partial bytes)."""
+    entries whose bits are missing, by ``np.bitwise_or.at`` (faster than it alone on a batch's partial
+    bytes: docs/gen-gt.md)."""
     buf[index] = buf[index] | mask
     lost = (buf[index] & mask) != mask
     if lost.any():

@@ -46,7 +46,7 @@ class BevDecoder(nn.Module):
         if self.follow_weights_layout and self.conv1.weight.is_contiguous() and not bev.is_contiguous():
             # An NCHW model (fp32 on a CPU without native bf16: laptnet_cli.device.channels_last_pays)
             # takes an NCHW map: the channels_last view that pooling gives would run the whole
-            # decoder channels_last (measured 1.2-1.4x slower there at the demo and paper sizes).
+            # decoder channels_last, slower there (docs/train.md, "Why the device defaults").
             bev = bev.contiguous()
         x = F.relu(self.bn1(self.conv1(bev)), inplace=True)  # (B, w, H/2, W/2)
         x1 = self.layer1(x)  # (B, w, H/2, W/2)
