@@ -231,7 +231,7 @@ def test_ncams_draws_k_cameras_per_sample_the_same_after_a_resume(train_inputs, 
     full = start.ranks[0]
     cut = TrainBatches(full.reader, full.tokens, full.order, 0, 4, full.augment, ncams=4)
     resumed = TrainBatches(full.reader, full.tokens, full.order, 2, 4, full.augment, ncams=4)  # from step 2
-    draws = set()
+    draws, slots = set(), []
     for step in range(4):
         whole, part = full[step], cut[step]
         assert part["images"].shape[1] == 4 and part["grid_from_cam"].shape[1] == 4
@@ -241,6 +241,7 @@ def test_ncams_draws_k_cameras_per_sample_the_same_after_a_resume(train_inputs, 
                     for g in part["grid_from_cam"][b]]
             assert keep == sorted(set(keep)), keep
             draws.add(tuple(keep))
+            slots.append((step, b, tuple(keep)))
             assert torch.equal(part["images"][b], whole["images"][b, keep])
             for key in part:
                 if key.startswith("depth_"):
@@ -249,7 +250,8 @@ def test_ncams_draws_k_cameras_per_sample_the_same_after_a_resume(train_inputs, 
         if step >= 2:
             again = resumed[step - 2]
             assert all(torch.equal(again[k], part[k]) for k in part), f"step {step + 1} after a resume"
-    assert len(draws) > 1, "every sample drew the same cameras"
+    assert len(draws) >= 4, f"8 samples drew only {len(draws)} distinct camera sets: {draws}"
+    assert len({keep for step, b, keep in slots if b == 0}) > 1, "a batch slot drew the same cameras every step"
 
 
 def test_a_resumed_run_with_accumulate_and_ncams_ends_with_the_same_weights(train_inputs, tmp_path):
@@ -269,21 +271,24 @@ def test_tensorboard_events_read_back_equal_the_metrics_lines(train_inputs, tmp_
 
     ea = require("tensorboard.backend.event_processing.event_accumulator")
     run = tmp_path / "run"
-    args = ["--batch-size", "2", "--tensorboard", "--val-every", "2", "--val-split", "val", "--log-every", "1"]
-    _train(train_inputs, run, "--steps", "2", *args)
-    main(stage_args("train", train_inputs, "--out", str(run), "--steps", "3", "--resume"))  # the same RUN/tb/
+    args = ["--batch-size", "2", "--tensorboard", "--val-every", "2", "--val-split", "val", "--log-every", "1",
+            "--save-every", "2"]
+    _train(train_inputs, run, "--steps", "4", *args)
+    # as if killed after step 3's events, before step 4's checkpoint: last.pt back at step 2
+    (run / "last.pt").write_bytes((run / "step-000002.pt").read_bytes())
+    main(stage_args("train", train_inputs, "--out", str(run), "--steps", "4", "--resume"))  # the same RUN/tb/
     acc = ea.EventAccumulator(str(run / "tb"))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
     lines = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [line["step"] for line in lines] == [1, 2, 3]
+    assert [line["step"] for line in lines] == [1, 2, 3, 4]
     for key in ("loss", "samples_per_second"):
         events = acc.Scalars(f"train/{key}")
-        assert [e.step for e in events] == [1, 2, 3]  # one event a step, a resume adds none twice
+        assert [e.step for e in events] == [1, 2, 3, 4]  # one event a step: the cut-off run's 3 and 4 purged
         assert [e.value for e in events] == pytest.approx([line[key] for line in lines], rel=1e-6)
-    assert [e.value for e in acc.Scalars("train/lr")] == pytest.approx([1e-3] * 3)
+    assert [e.value for e in acc.Scalars("train/lr")] == pytest.approx([1e-3] * 4)
     val = [line for line in lines if "iou" in line]
-    assert [line["step"] for line in val] == [2, 3]
+    assert [line["step"] for line in val] == [2, 4]
     for name in val[0]["iou"]:
         expect = [(line["step"], line["iou"][name]) for line in val if line["iou"][name] is not None]
         got = [(e.step, e.value) for e in acc.Scalars(f"val/iou/{name}")] if expect else []
