@@ -419,7 +419,10 @@ def select_samples(dataset, samples=None, scene=None, split=None, condition=None
         if not picks:
             what = " and ".join(t for t in (f"scene '{scene}'" if scene else "", f"split '{split}'" if split else "",
                                              f"condition '{condition}'" if condition else "") if t)
-            raise LaptnetError(f"no sample of {dataset.version} matches {what}")
+            from laptnet_cli.conditions import misspelt_builtin
+
+            hint = misspelt_builtin(condition) if condition else ""
+            raise LaptnetError(f"no sample of {dataset.version} matches {what}{hint}")
         tokens += [s.token for s in picks[:limit]]
     return tokens
 

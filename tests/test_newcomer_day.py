@@ -79,6 +79,10 @@ def test_a_misspelt_condition_is_an_error_a_new_word_a_warning(train_inputs, tra
     assert "warning: --condition fog matches no scene" in capsys.readouterr().err
     rows = {r["condition"]: r for r in json.loads((tmp_path / "r.json").read_text())["rows"]}
     assert rows["fog"]["samples"] == 0 and rows["night"]["samples"] > 0
+    err = _refused(["viz", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt",
+                    str(train_inputs["gt"]), "--split", "val", "--condition", "nigth", "--out",
+                    str(tmp_path / "pictures")], capsys)
+    assert "matches split 'val' and condition 'nigth'; did you mean 'night'?" in err
     from laptnet_cli.conditions import misspelt_builtin
 
     assert misspelt_builtin("nigth") == "; did you mean 'night'?" and misspelt_builtin("rian") != ""
