@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -67,6 +67,7 @@ def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> d
     set_stochastic_generator(state.model, draws)
     where = {"step": state.step, "saved": state.step or None}  # for the message of a stop (_stop_says)
     tally = _Tally.begin(run, state.step)
+    tally.board = open_board(run, state.step)
     stop = _stop_says(where, run.console, run.dist.main, run.resume_with)
     with stop, progress_bar("train", run.console, run.show) as bar:
         task = bar.add_task("train", total=run.total_steps, completed=state.step, rate="")
@@ -87,6 +88,8 @@ def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> d
                 tally.new_log_window()
             if where.get("terminated") and state.step < run.total_steps:
                 raise _Terminated
+    if tally.board is not None:
+        tally.board.close()
     if run.dist.world > 1:
         _record_rank_weights(state.model, run)
     _say_skipped(run, tally.skipped)
@@ -113,6 +116,7 @@ def _log_line(state: TrainState, run: RunContext, tally: _Tally) -> None:
     if not run.dist.main:
         return
     run.folder.append_metrics(line)
+    board_line(tally.board, line, state.optimizer.param_groups[0]["lr"])
     if run.show and not run.console.is_terminal:
         steps_per_second = len(tally.log_losses) / max(time.perf_counter() - tally.log_start, 1e-9)
         eta = _duration((run.total_steps - step) / max(steps_per_second, 1e-9))
@@ -146,12 +150,41 @@ def _say_where_it_ends(state: TrainState, run: RunContext, validated: bool) -> N
     run.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
+def open_board(run: RunContext, start_step: int):
+    """--tensorboard: a SummaryWriter on RUN/tb/ (rank 0); on a resume the events after its checkpoint's
+    step, written by the run that was cut off, are purged (TensorBoard's ``purge_step``)."""
+    if not (run.cfg.tensorboard and run.dist.main):
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(log_dir=str(run.folder.tb), purge_step=start_step + 1 if start_step else None)
+
+
+def board_line(board, line: dict, lr: float, flush: bool = False) -> None:
+    """One metrics line as TensorBoard scalars at its step: train/loss, train/samples_per_second,
+    train/lr and, on a validation line, val/iou/<class> and val/mean_iou."""
+    if board is None:
+        return
+    step = int(line["step"])
+    board.add_scalar("train/loss", line["loss"], step)
+    board.add_scalar("train/samples_per_second", line["samples_per_second"], step)
+    board.add_scalar("train/lr", lr, step)
+    for name, value in (line.get("iou") or {}).items():
+        if value is not None:
+            board.add_scalar(f"val/iou/{name}", value, step)
+    if line.get("mean_iou") is not None:
+        board.add_scalar("val/mean_iou", line["mean_iou"], step)
+    if flush:
+        board.flush()
+
+
 class _Tally:
     """The loop's running records: skipped samples (all of this run, and those not yet written to
     RUN/skipped.jsonl) and the losses and samples/s of the window since the last checkpoint."""
 
     def __init__(self, skipped: list, pending: list):
         self.skipped, self.pending = skipped, pending
+        self.board = None  # --tensorboard's SummaryWriter (rank 0)
         self.new_window()
 
     @classmethod
@@ -192,21 +225,46 @@ def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _
     cfg = run.cfg
     tally.skips(batch_problems(batch), step=state.step + 1, split=cfg.split)
     batch = to_device(batch, run.device, run.channels_last)
-    draws.manual_seed(torch_seed(cfg.seed, state.step + 1, run.dist.rank, STOCHASTIC_DEPTH_STREAM))
-    with autocast(run.device, run.precision):
-        logits = forward(state.net, batch, cfg.downsample)
-        loss = state.loss_fn(logits.float(), batch["target"])
     state.optimizer.zero_grad(set_to_none=True)
     lr = cfg.lr * lr_factor(cfg.lr_schedule, state.step, run.total_steps)
     for group in state.optimizer.param_groups:
         group["lr"] = lr
-    state.scaler.scale(loss).backward()
+    # --accumulate N: the loader's batch holds N micro-batches of --batch-size; each one's loss is
+    # divided by N, so the summed gradients are the mean over the N (all of the same size).
+    micro = split_batch(batch, cfg.accumulate)
+    loss = 0.0
+    for i, part in enumerate(micro):
+        stream = STOCHASTIC_DEPTH_STREAM + (i << 8)  # micro-batch 0: the stream of a plain step
+        draws.manual_seed(torch_seed(cfg.seed, state.step + 1, run.dist.rank, stream))
+        last = i == len(micro) - 1
+        sync = nullcontext() if last or run.dist.world == 1 else state.net.no_sync()  # DDP: reduce once
+        with sync:
+            with autocast(run.device, run.precision):
+                logits = forward(state.net, part, cfg.downsample)
+                part_loss = state.loss_fn(logits.float(), part["target"]) / len(micro)
+            state.scaler.scale(part_loss).backward()
+        loss = loss + part_loss.detach()
     state.scaler.unscale_(state.optimizer)
     torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)
     state.scaler.step(state.optimizer)
     state.scaler.update()
     state.step += 1
     return float(loss.detach()), batch["target"].shape[0]
+
+
+def split_batch(batch: dict, n: int) -> list:
+    """A collated batch of n * B samples -> n batches of B, in order (``points`` by ``points_batch``)."""
+    if n == 1:
+        return [batch]
+    size = batch["target"].shape[0] // n
+    parts = []
+    for i in range(n):
+        part = {k: v[i * size:(i + 1) * size] for k, v in batch.items() if k not in ("points", "points_batch")}
+        if "points" in batch:
+            keep = (batch["points_batch"] >= i * size) & (batch["points_batch"] < (i + 1) * size)
+            part["points"], part["points_batch"] = batch["points"][keep], batch["points_batch"][keep] - i * size
+        parts.append(part)
+    return parts
 
 
 def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, where: dict, bar) -> None:
@@ -238,6 +296,7 @@ def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, w
         folder.save_checkpoint(folder.last, payload)
         where["saved"] = step
         folder.append_metrics(line)
+        board_line(tally.board, line, state.optimizer.param_groups[0]["lr"], flush=True)
         if run.show:
             bar.console.print(_line_text(line), soft_wrap=True)  # one line of a log file, not cut at 80 columns
     tally.pending = []
