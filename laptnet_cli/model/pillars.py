@@ -37,20 +37,23 @@ def pillar_index(points: Tensor, batch: Tensor, xbound, ybound, zbound) -> tuple
     i = torch.floor((p[:, 0] - xmin) / dx)
     j = torch.floor((p[:, 1] - ymin) / dy)
     keep = (i >= 0) & (i < h) & (j >= 0) & (j < w) & (p[:, 2] >= float(zbound[0])) & (p[:, 2] < float(zbound[1]))
-    keep &= batch >= 0
+    keep = keep & (batch >= 0)
     return keep, i.long(), j.long()
 
 
 def capped_order(cell: Tensor, max_points: int) -> Tensor:
     """Indices of the points kept when each cell keeps its first ``max_points`` points (in the given
     order): cell (P,) int64 -> kept indices (P',) int64 in ascending order."""
-    order = torch.sort(cell, stable=True).indices  # (P,) points grouped by cell, each group in input order
+    position = torch.arange(cell.shape[0], device=cell.device)  # (P,)
+    # (P,) points grouped by cell, each group in input order: a stable sort, as a sort of unique keys
+    # (cell, position), which ONNX's TopK can do (laptnet export)
+    order = torch.sort(cell * cell.shape[0] + position).indices
     sorted_cell = cell[order]
     first = torch.ones_like(sorted_cell, dtype=torch.bool)
     first[1:] = sorted_cell[1:] != sorted_cell[:-1]
     starts = torch.nonzero(first).squeeze(1)  # (U,) start of each group in the sorted list
     group = torch.cumsum(first.long(), 0) - 1  # (P,) group of each sorted point
-    rank = torch.arange(len(cell), device=cell.device) - starts[group]  # (P,) position within its cell
+    rank = position - starts[group]  # (P,) position within its cell
     return torch.sort(order[rank < max_points]).values
 
 
@@ -81,8 +84,8 @@ class PillarEncoder(nn.Module):
         kept = kept[capped_order(pillar[kept], self.max_points)]  # (P',) the first max_points of each pillar
         pts, pillar, i, j = points[kept].to(self.linear.weight.dtype), pillar[kept], i[kept], j[kept]
         cells, inverse = torch.unique(pillar, return_inverse=True)  # (U,), (P',)
-        count = pts.new_zeros(len(cells)).index_add_(0, inverse, torch.ones_like(pts[:, 0]))
-        total = pts.new_zeros((len(cells), 3)).index_add_(0, inverse, pts[:, :3])  # (U, 3)
+        count = pts.new_zeros(cells.shape[0]).index_add_(0, inverse, torch.ones_like(pts[:, 0]))
+        total = pts.new_zeros((cells.shape[0], 3)).index_add_(0, inverse, pts[:, :3])  # (U, 3)
         mean = total / count[:, None]  # (U, 3) the pillar's point mean
         centre_x = self.xbound[0] + (i.to(pts.dtype) + 0.5) * self.xbound[2]  # (P',) the pillar centre
         centre_y = self.ybound[0] + (j.to(pts.dtype) + 0.5) * self.ybound[2]
@@ -99,6 +102,10 @@ class PillarEncoder(nn.Module):
         if self.training and len(y) < 2:  # batch statistics need two values: normalise with the running ones
             n = self.norm
             y = nn.functional.batch_norm(y, n.running_mean, n.running_var, n.weight, n.bias, False, 0.0, n.eps)
+        elif torch.compiler.is_exporting():  # the same normalisation; torch.export cannot guard nn.BatchNorm1d's
+            n = self.norm  # check for an empty input when the point count is data-dependent (laptnet export)
+            y = torch.ops.aten._native_batch_norm_legit_no_training(y, n.weight, n.bias, n.running_mean,
+                                                                      n.running_var, 0.0, n.eps)[0]
         else:
             y = self.norm(y)
         x = torch.relu(y)  # (P', C)
