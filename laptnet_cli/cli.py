@@ -485,6 +485,9 @@ def eval_(
                                  "corrupt or missing image; a skipped sample counts in no row."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of an earlier eval in "
                                    "--save-predictions (never a folder of another kind)."),
+    runtime: str = typer.Option("torch", "--runtime", metavar="[torch|onnxruntime]", help="What runs the forward: "
+                                "torch, or onnxruntime on the CPU (fp32; the model exported in memory as laptnet "
+                                "export does, about a minute per checkpoint, then faster on CPUs: docs/export.md)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
@@ -493,7 +496,7 @@ def eval_(
         checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
-        overwrite=overwrite,
+        overwrite=overwrite, runtime=runtime,
     )
 
 
@@ -587,6 +590,25 @@ def coverage(
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
         workers=default_workers(workers), shard_index=shard_index, num_shards=num_shards, overwrite=overwrite,
         on_error=on_error)
+
+
+# --- export ---------------------------------------------------------------------------------
+@app.command("export")
+def export_(
+    checkpoint: Path = typer.Option(..., "--checkpoint", metavar="FILE", help="A checkpoint (RUN/best.pt) of any "
+                                    "model: laptnet, laptnet-pp, lss, pointpillars."),
+    fmt: str = typer.Option(..., "--format", metavar="[onnx|torchscript]", help="onnx (torch.onnx's exporter) or "
+                            "torchscript (torch.jit.trace)."),
+    out: Path = typer.Option(..., "--out", metavar="FILE", help="The model file to write (e.g. model.onnx); its JSON "
+                             "sidecar goes beside it as FILE.json. A new file, or one laptnet export wrote."),
+    opset: int = typer.Option(18, "--opset", help="ONNX operator set (18 is torch's own; lower ones are converted "
+                              "by onnx where every operator allows it)."),
+):
+    """The checkpoint's model as one ONNX or TorchScript file with named inputs, the lift inside (docs/export.md)."""
+    from laptnet_cli.export.stage import export as run
+
+    model_path, sidecar_path = run(checkpoint, fmt, out, opset)
+    typer.echo(f"wrote {model_path} ({model_path.stat().st_size / 1e6:.1f} MB) and {sidecar_path}", err=True)
 
 
 # --- verify ---------------------------------------------------------------------------------

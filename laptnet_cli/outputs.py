@@ -226,3 +226,49 @@ def check_output_file(path, kind: str, option: str, inputs=()) -> Path:
                 f"choose another {option} (nothing was written)"
             )
     return target.absolute()
+
+
+# --- laptnet export: a model file and its JSON sidecar ---------------------------------------------
+#: The format of the sidecar ``FILE.json`` that ``laptnet export`` writes beside its model file.
+EXPORT_KIND = "laptnet-export"
+
+
+def export_sidecar(path) -> Path:
+    """The sidecar of an exported model file: ``FILE.json`` beside it (``model.onnx`` -> ``model.onnx.json``)."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def _file_sha256(path: Path) -> str | None:
+    import hashlib
+
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+    except OSError:
+        return None
+    return digest.hexdigest()
+
+
+def check_export_files(path, option: str, inputs=()) -> tuple[Path, Path]:
+    """(model file, sidecar) that ``laptnet export`` may write: each new, or the export's own. A sidecar is
+    laptnet's when it is JSON of format ``laptnet-export``; a model file when the sidecar beside it names
+    it with its sha256 (laptnet replaces only its own files; nothing is written before this check)."""
+    target = check_output_path(path, option, folder=False)
+    sidecar = export_sidecar(target)
+    check_not_input(target, option, inputs)
+    check_not_input(sidecar, option, inputs)
+    if sidecar.is_dir():
+        raise LaptnetError(f"{option} {path}: its sidecar {sidecar} is a folder (nothing was written)")
+    record = _read_json(sidecar) if sidecar.exists() else None
+    ours = isinstance(record, dict) and record.get("format") == EXPORT_KIND
+    if sidecar.exists() and not ours:
+        raise LaptnetError(f"{option} {path}: {sidecar} exists and is not a laptnet export sidecar (laptnet replaces "
+                           f"only its own); choose another {option} (nothing was written)")
+    if target.exists() and not (ours and record.get("file") == target.name
+                                and record.get("sha256") == _file_sha256(target)):
+        raise LaptnetError(f"{option} {path}: exists and is not a file laptnet export wrote (no sidecar "
+                           f"{sidecar.name} naming it); choose another {option} (nothing was written)")
+    return target.absolute(), sidecar.absolute()

@@ -13,7 +13,7 @@ import sys
 import pytest
 
 COMMANDS = ["info", "gen-gt", "precompute-depth", "train", "eval", "score", "viz", "coverage", "verify", "demo",
-            "synth"]
+            "export", "synth"]
 
 
 def _laptnet(args, columns=100):

@@ -34,6 +34,7 @@ class EvalOptions:
     on_error: str = "stop"
     overwrite: bool = False
     threads: int | None = None  # intra-op CPU threads; None: the cores the loader workers leave
+    runtime: str = "torch"  # or "onnxruntime" (laptnet_cli.export.runtime)
 
 
 @dataclass

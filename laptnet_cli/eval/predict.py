@@ -87,6 +87,11 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
                                     inp.samples, inp.dataset, opts.split)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
+    onnx = None
+    if opts.runtime == "onnxruntime":  # the same forward, exported as laptnet export does, run by onnxruntime
+        from laptnet_cli.export.runtime import OnnxForward
+
+        onnx = OnnxForward(ckpt, str(path), torch.get_num_threads())
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
                                          batch_size=opts.batch_size, shuffle=False, collate_fn=collate_eval,
                                          **loader_options(workers, dev))
@@ -105,7 +110,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console)
             idx = batch["index"].numpy()
             batch = to_device(batch, dev, True)
             with autocast(dev, prec):
-                logits = forward(model, batch, factors)
+                logits = forward(model, batch, factors) if onnx is None else onnx(batch)
             pred = logits.float() > 0  # (B, n, H, W)
             counts.add(pred, batch["target"] > 0.5, inp.member[idx].astype(np.int64), regions)
             preds_writer.add(idx, pred.cpu().numpy())

@@ -51,6 +51,7 @@ def evaluate(
     overwrite: bool = False,
     summary: bool = True,
     threads: int | None = None,
+    runtime: str = "torch",
 ) -> dict:
     """Evaluate checkpoints on ``split`` under each condition; write the report/CSV/predictions asked for.
 
@@ -61,12 +62,13 @@ def evaluate(
     from rich.console import Console
 
     from laptnet_cli.device import Dist, resolve_device
+    from laptnet_cli.export.runtime import check_runtime
     from laptnet_cli.runtime import print_skipped
 
     console = console or Console(stderr=True)
     opts = EvalOptions(checkpoints, dataroot, version, gt_dir, depth_dir, split, conditions, batch_size, workers,
                        device, precision, report, csv_path, save_predictions, distance_bands, progress, on_error,
-                       overwrite, threads)
+                       overwrite, threads, runtime)
     with ExitStack() as locks:
         inp = open_inputs(opts, console)
         in_split = inp.dataset.samples(None if split == "all" else [split])
@@ -74,6 +76,7 @@ def evaluate(
                                   console)
         _lock_predictions(opts, inp, locks)
         dev = resolve_device(device, Dist())
+        check_runtime(runtime, dev, precision)
         dropped = np.zeros(len(inp.samples), bool)  # samples whose images failed to load (--on-error skip)
         cells = inp.gt.grid.H * inp.gt.grid.W
         scene_names = [s.scene_name for s in inp.samples]
