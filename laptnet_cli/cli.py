@@ -17,6 +17,7 @@ from typer.core import TyperCommand, TyperGroup
 from laptnet_cli import __version__
 from laptnet_cli.conventions import DEFAULT_ZBOUND, RASTER_RULES
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.eval.inputs import EvalOptions
 from laptnet_cli.runtime import ON_ERROR, default_workers
 from laptnet_cli.train.config import ENCODERS, MODELS, PRECISIONS, TrainConfig
 
@@ -303,6 +304,15 @@ def train(
     frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
         help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
         "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
+    frames: str | None = typer.Option(None, "--frames", rich_help_panel=MODEL_PANEL, metavar="[laptnet|lss]",
+        help="lss only: how cameras are placed in the grid: laptnet (spec §6: the camera-time ego pose, the grid's "
+        "heading-only frame) or lss (the calibrated sensor alone, Lift-Splat-Shoot's; an imported LSS model "
+        "has it, docs/import.md). Default laptnet."),
+    trunk_style: str | None = typer.Option(None, "--trunk-style", rich_help_panel=MODEL_PANEL,
+        metavar="[torchvision|lss]",
+        help="efficientnet-b0 only: the trunk's numerics and weight names: torchvision (its EfficientNet-B0) or lss "
+        "(efficientnet-pytorch's, as Lift-Splat-Shoot runs it: static TF padding, BN eps 1e-3). "
+        "Default torchvision."),
     fusion: str | None = typer.Option(None, "--fusion", rich_help_panel=MODEL_PANEL, metavar="[add|concat]",
         help="laptnet-pp only: how the camera and pillar BEV maps join: add (the authors') or concat (doubles the "
         "decoder's input channels). Default add."),
@@ -440,7 +450,8 @@ def train(
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
-        pretrained_partial=pretrained_partial or None, frustum=frustum, fusion=fusion, nsweeps=nsweeps,
+        pretrained_partial=pretrained_partial or None, frustum=frustum, frames=frames, trunk_style=trunk_style,
+        fusion=fusion, nsweeps=nsweeps,
         min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
         image_cache=image_cache,
     )
@@ -448,6 +459,15 @@ def train(
 
 
 # --- eval -----------------------------------------------------------------------------------
+THRESHOLDS_HELP = ("Also IoU at these probability thresholds, a list 0.35,0.4,0.45 or a range 0.35:0.65:0.05 (end "
+                   "included), positive iff q >= floor(255 t + 0.5), and iou_max over them (BEVFusion's iou@max: "
+                   "chosen on the evaluated split itself, not a held-out number; docs/eval.md).")
+MIN_VISIBILITY_HELP = ("Leave out of IoU, for prediction and label alike, the cells of box classes that only boxes of "
+                       "visibility below K (1-4) set: the ignore mask of CVT (K = 2) and simple_bev; repeatable, one "
+                       "set of rows per K (0: no mask). Needs GT with visibility columns (gen-gt since issue 29). "
+                       "Default: 0. gen-gt --min-visibility instead deletes such boxes (docs/eval.md).")
+
+
 @app.command("eval")
 def eval_(
     checkpoint: list[Path] = typer.Option(..., "--checkpoint", help="A checkpoint (RUN/best.pt); repeatable: one "
@@ -458,7 +478,8 @@ def eval_(
     depth: Path | None = typer.Option(None, "--depth", help="A precompute-depth output folder with the "
         "checkpoint's preprocessing: needed for laptnet and laptnet-pp checkpoints (their depth maps); lss and "
         "pointpillars checkpoints evaluate without it."),
-    split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, mini_val, ... or all)."),
+    split: str = typer.Option(EvalOptions.split, "--split", help="Split to evaluate (train, val, mini_val, ... or "
+        "all)."),
     condition: list[str] | None = typer.Option(
         None, "--condition", help="Scene condition (repeatable): all, night, rain, day, dry, or any word of the "
         "scene descriptions (whole word, any case). Default: all."
@@ -466,25 +487,34 @@ def eval_(
     distance_bands: str | None = typer.Option(
         None, "--distance-bands", help="Also IoU per range band from the ego, e.g. 0,20,35,50 (metres)."
     ),
-    batch_size: int = typer.Option(4, "--batch-size", help="Samples per forward pass."),
+    batch_size: int = typer.Option(EvalOptions.batch_size, "--batch-size", help="Samples per forward pass."),
     workers: int | None = typer.Option(None, "--workers",
                                        help="Data-loader processes (0: in this process). Default: as train's (see "
                                        "laptnet train --help)."),
-    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    device: str = typer.Option(EvalOptions.device, "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
         "loader workers leave."),
-    precision: str = typer.Option("auto", "--precision", help="auto (as train: bf16 where the CPU or GPU "
-        "computes it natively), fp32, bf16, fp16."),
+    precision: str = typer.Option(EvalOptions.precision, "--precision", help="auto (as train: bf16 where the CPU "
+        "or GPU computes it natively), fp32, bf16, fp16."),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
     save_predictions: Path | None = typer.Option(
         None, "--save-predictions", help="Write the predicted grids in the GT format here (several checkpoints: "
             "one sub-folder each)."
     ),
-    on_error: str = typer.Option("stop", "--on-error", help=ON_ERROR_HELP + " in the report's 'skipped'): a "
-                                 "corrupt or missing image; a skipped sample counts in no row."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the predictions of an earlier eval in "
-                                   "--save-predictions (never a folder of another kind)."),
+    on_error: str = typer.Option(EvalOptions.on_error, "--on-error", help=ON_ERROR_HELP + " in the report's "
+                                 "'skipped'): a corrupt or missing image; a skipped sample counts in no row."),
+    overwrite: bool = typer.Option(EvalOptions.overwrite, "--overwrite", help="Replace the predictions of an "
+                                   "earlier eval in --save-predictions (never a folder of another kind)."),
+    thresholds: str | None = typer.Option(EvalOptions.thresholds, "--thresholds", help=THRESHOLDS_HELP),
+    probabilities: bool = typer.Option(EvalOptions.probabilities, "--probabilities", help="--save-predictions "
+        "stores per class the probability level q = floor(255 sigmoid(logit) + 0.5) as H*W uint8 bytes (127 at "
+        "logit 0 exactly, so q >= 128 iff logit > 0), which score can threshold again, instead of the logit > 0 "
+        "bits."),
+    min_visibility: list[str] | None = typer.Option(None, "--min-visibility", help=MIN_VISIBILITY_HELP),
+    drop_cameras: list[str] | None = typer.Option(None, "--drop-cameras", help="Evaluate as if these cameras had "
+        "failed, e.g. CAM_FRONT,CAM_BACK: their images black and their depth maps empty (LiDAR points untouched); "
+        "repeatable, one pass and set of rows per value ('none': no camera dropped). Default: none."),
     runtime: str = typer.Option("torch", "--runtime", metavar="[torch|onnxruntime]", help="What runs the forward: "
                                 "torch, or onnxruntime on the CPU (fp32; the model exported in memory as laptnet "
                                 "export does, about a minute per checkpoint, then faster on CPUs: docs/export.md)."),
@@ -492,12 +522,14 @@ def eval_(
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
 
-    evaluate(
-        checkpoint, dataroot, version, gt, depth, split=split, conditions=condition or ["all"],
+    evaluate(EvalOptions(
+        checkpoint, dataroot, version, gt, depth, split=split, conditions=tuple(condition or EvalOptions.conditions),
         batch_size=batch_size, workers=workers, device=device, precision=precision, report=report, threads=threads,
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
-        overwrite=overwrite, runtime=runtime,
-    )
+        overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
+        min_visibility=tuple(min_visibility or EvalOptions.min_visibility),
+        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), runtime=runtime,
+    ))
 
 
 # --- score ----------------------------------------------------------------------------------
@@ -516,12 +548,15 @@ def score(
     ),
     report: Path | None = typer.Option(None, "--report", help="Write the JSON report (spec section 7) here."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one CSV line per row and class here."),
+    thresholds: str | None = typer.Option(None, "--thresholds", help=THRESHOLDS_HELP + " Needs a probability "
+        "folder (eval --save-predictions DIR --probabilities)."),
+    min_visibility: list[str] | None = typer.Option(None, "--min-visibility", help=MIN_VISIBILITY_HELP),
 ):
     """IoU per class of grids in the GT format against a GT folder, by scene condition (no model; docs/eval.md)."""
     from laptnet_cli.eval.score import score as run
 
     run(gt, pred, dataroot, version, split=split, conditions=condition or ["all"], distance_bands=distance_bands,
-        report=report, csv_path=csv_path)
+        report=report, csv_path=csv_path, thresholds=thresholds, min_visibility=tuple(min_visibility or (0,)))
 
 
 # --- viz ------------------------------------------------------------------------------------
@@ -627,6 +662,40 @@ def verify(
 
     if not print_verification(out, Console(stderr=False, highlight=False)):
         raise typer.Exit(1)
+
+
+# --- import-checkpoint ----------------------------------------------------------------------
+@app.command("import-checkpoint")
+def import_checkpoint(
+    source: str = typer.Argument(..., metavar="SOURCE", help="Whose file it is: lss (a state dict saved by "
+                                 "Lift-Splat-Shoot's train.py)."),
+    file: Path = typer.Argument(..., metavar="FILE", help="The state dict (torch.save(model.state_dict())), read "
+                                "with weights_only=True: no code in it runs."),
+    out: Path = typer.Option(..., "--out", metavar="CKPT", help="The checkpoint file to write (spec section 7): "
+                             "eval, viz and verify read it."),
+    classes: list[str] | None = typer.Option(None, "--classes", help="The classes the model predicts, in its "
+        "output order (repeatable or comma-separated). Default: vehicle (LSS's released model)."),
+    image_size: str = typer.Option("1600x900", "--image-size", help="The camera image size the model was trained "
+        "on, WIDTHxHEIGHT: its preprocessing is the LSS evaluation crop of it to the file's final_dim."),
+    raster_rule: str = typer.Option("field", "--raster-rule", help="The labels the model was trained on: field "
+        "(LSS's get_binimg, gen-gt --raster-rule field) or exact (spec section 2); eval scores it against GT of "
+        "that rule."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out when it is a laptnet checkpoint "
+                                   "(never another file)."),
+):
+    """Turn a Lift-Splat-Shoot state dict into a laptnet lss checkpoint, with LSS's trunk numerics and
+    frames (docs/import.md)."""
+    from rich.console import Console
+
+    from laptnet_cli.imports.stage import import_checkpoint as run
+
+    names = ["vehicle"] if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
+    done = run(source, file, out, names, _parse_image_size(image_size), raster_rule, overwrite)
+    m = done["model_config"]
+    Console(stderr=True, highlight=False).print(
+        f"{done['out']}: lss, trunk style lss, frames lss; grid x {m['xbound']} y {m['ybound']} z {m['zbound']}, "
+        f"depth bins {m['depth_bins']}, final_dim {list(done['preprocessing'].final_dim)}, C={m['channels']}; "
+        f"{done['weights']} tensors, {len(done['unused'])} unused (LSS's classifier head)", soft_wrap=True)
 
 
 # --- demo -----------------------------------------------------------------------------------

@@ -114,23 +114,33 @@ class RunFolder:
         return any(p.exists() for p in (self.config, self.last, self.metrics))
 
     def metrics_lines(self, tolerate_torn_last: bool = True, warn: Callable[[str], None] | None = None) -> list:
-        """The lines of RUN/metrics.jsonl; LaptnetError when it is missing or a line is not JSON,
-        except (``tolerate_torn_last``) a torn last line, which a run killed mid-write leaves
-        (--resume drops it too): it is left out, and said to ``warn``."""
+        """The lines of RUN/metrics.jsonl (:func:`step_lines`); LaptnetError when it is missing or a line is
+        not a JSON line of a step, except (``tolerate_torn_last``) a torn last line, which a run killed
+        mid-write leaves (--resume drops it too): it is left out, and said to ``warn``."""
         path = self.metrics
         if not path.exists():
             raise LaptnetError(f"{path}: missing; is {self.path} a training run folder?")
-        texts = [(n, text) for n, text in enumerate(path.read_text().splitlines(), 1) if text.strip()]
-        lines = []
-        for k, (n, text) in enumerate(texts):
-            try:
-                lines.append(json.loads(text))
-            except json.JSONDecodeError as exc:
-                if k < len(texts) - 1 or not tolerate_torn_last:
-                    raise LaptnetError(f"{path}: malformed line {n} ({exc.msg})") from None
-                if warn is not None:
-                    warn(f"{path}: skipped its torn last line {n} (a run killed mid-write?)")
+        lines, bad = step_lines(path)
+        for n, reason, last in bad:
+            if not (last and tolerate_torn_last and reason == NOT_JSON):
+                raise LaptnetError(f"{path}: malformed line {n} ({reason})")
+            if warn is not None:
+                warn(f"{path}: skipped its torn last line {n} (a run killed mid-write?)")
         return lines
+
+    def progress(self) -> str:
+        """``training run, step 120 of 500 in metrics.jsonl so far``: what a run being written has logged (its
+        lines read leniently: a torn line is the writer's, not a fault)."""
+        steps = [line["step"] for line in step_lines(self.metrics)[0]] if self.metrics.exists() else []
+        try:
+            info = json.loads(self.config.read_text())
+        except (OSError, ValueError, UnicodeDecodeError):
+            info = None
+        total = info.get("total_steps") if isinstance(info, dict) else None
+        if not steps:
+            return "training run, no metrics line yet"
+        return f"training run, step {max(steps)}" + (f" of {total}" if isinstance(total, int) else "") + \
+            " in metrics.jsonl so far"
 
     # --- writing (train, under the lock) ----------------------------------------------------------
     def acquire_lock(self):
@@ -199,18 +209,20 @@ class RunFolder:
         """Every problem of the run folder, one line each naming its file (``laptnet verify RUN``)."""
         return self.report()[0]
 
-    def report(self) -> tuple[list, str]:
+    def report(self, check: Callable[[Path, dict], list] | None = None) -> tuple[list, str]:
         """``(problems, summary)``: config.json readable, metrics lines JSON with increasing steps,
         checkpoints that load and agree with config.json and with each other, metrics in step with
-        last.pt, the run finished; ``summary`` the one line of what was checked."""
+        last.pt, the run finished; ``summary`` the one line of what was checked. ``check(path, ckpt)``: more
+        problems of each checkpoint that loads (verify's check of its train_config, which this basic module
+        cannot make: it imports no command)."""
         problems = []
         info = self._config_info(problems)
         metrics = read_step_lines(self.metrics, problems) if self.metrics.exists() else []
         steps = [m["step"] for m in metrics]
         if steps != sorted(set(steps)):
             problems.append(f"{self.metrics}: steps are not increasing ({steps})")
-        last, best = self._checkpoints(info, problems)
-        kept = self._step_checkpoints(info, last, problems)
+        last, best = self._checkpoints(info, problems, check)
+        kept = self._step_checkpoints(info, last, problems, check)
         total = info.get("total_steps") if info else None
         if last is not None:
             step = int(last["step"])
@@ -248,7 +260,7 @@ class RunFolder:
             return None
         return info
 
-    def _checkpoints(self, info: dict | None, problems: list) -> tuple:
+    def _checkpoints(self, info: dict | None, problems: list, check=None) -> tuple:
         """``(last, best)`` checkpoint dicts (None where missing or unreadable), each checked
         against config.json and best.pt against last.pt."""
         ckpts = {}
@@ -256,7 +268,7 @@ class RunFolder:
             if not path.exists():
                 problems.append(f"{path}: missing (no checkpoint written yet: the run stopped before its first)")
             else:
-                ckpts[path] = load_or_note(path, problems)
+                ckpts[path] = load_or_note(path, problems, check)
         for path, ckpt in ckpts.items():
             if ckpt is not None and info is not None:
                 problems += against_config(path, ckpt, info)
@@ -270,12 +282,12 @@ class RunFolder:
                 problems.append(f"{self.best}: at step {best['step']}, after last.pt's {last['step']}")
         return last, best
 
-    def _step_checkpoints(self, info: dict | None, last: dict | None, problems: list) -> list:
+    def _step_checkpoints(self, info: dict | None, last: dict | None, problems: list, check=None) -> list:
         """The kept step checkpoints (--save-every): each loads, agrees with config.json, holds the
         step of its name, and is not after last.pt."""
         kept = []
         for step, path in self.step_checkpoints():
-            ckpt = load_or_note(path, problems)
+            ckpt = load_or_note(path, problems, check)
             if ckpt is None:
                 continue
             kept.append(path)
@@ -288,15 +300,19 @@ class RunFolder:
         return kept
 
 
-def load_or_note(path: Path, problems: list):
-    """The checkpoint at ``path``, or None with the reason appended to ``problems``."""
+def load_or_note(path: Path, problems: list, check: Callable[[Path, dict], list] | None = None):
+    """The checkpoint at ``path``, or None with the reason appended to ``problems``; ``check(path, ckpt)``'s
+    problems of a checkpoint that loads are appended too."""
     from laptnet_cli.checkpoint import load_checkpoint
 
     try:
-        return load_checkpoint(path)
+        ckpt = load_checkpoint(path)
     except LaptnetError as exc:
         problems.append(str(exc))
         return None
+    if check is not None:
+        problems += check(path, ckpt)
+    return ckpt
 
 
 def against_config(path: Path, ckpt: dict, info: dict) -> list:
@@ -314,22 +330,37 @@ def against_config(path: Path, ckpt: dict, info: dict) -> list:
     return problems
 
 
-def read_step_lines(path: Path, problems: list) -> list:
-    """The JSON lines of metrics.jsonl or skipped.jsonl that carry an integer ``step``; a line
-    that is not JSON or has none is a problem (one each)."""
-    lines = []
-    for n, text in enumerate(path.read_text(errors="replace").splitlines(), start=1):
-        if not text.strip():
-            continue
+#: The reason :func:`step_lines` gives for a line that is not JSON (one a kill cut off, if it is the last).
+NOT_JSON = "not JSON"
+
+
+def step_lines(path: Path) -> tuple[list, list]:
+    """The one reader of a run's JSON-lines files (metrics.jsonl, skipped.jsonl): ``(lines, bad)``, the lines
+    that are JSON objects with an integer ``step`` in file order, and ``(line number, reason, is the last
+    line)`` of every other non-blank line (reason :data:`NOT_JSON` or ``no integer 'step'``). Each caller
+    decides what a bad line means: a fault (verify), an error (viz), a line to drop (resume)."""
+    texts = [(n, text) for n, text in enumerate(Path(path).read_text(errors="replace").splitlines(), start=1)
+             if text.strip()]
+    lines, bad = [], []
+    for k, (n, text) in enumerate(texts):
         try:
             line = json.loads(text)
         except ValueError:
-            problems.append(f"{path}: line {n} is not JSON (cut off by a kill? --resume drops it)")
+            bad.append((n, NOT_JSON, k == len(texts) - 1))
             continue
         if not isinstance(line, dict) or not isinstance(line.get("step"), int):
-            problems.append(f"{path}: line {n} has no integer 'step'")
+            bad.append((n, "no integer 'step'", k == len(texts) - 1))
             continue
         lines.append(line)
+    return lines, bad
+
+
+def read_step_lines(path: Path, problems: list) -> list:
+    """:func:`step_lines`' lines; each bad line is a problem appended to ``problems`` (laptnet verify)."""
+    lines, bad = step_lines(path)
+    for n, reason, _ in bad:
+        problems.append(f"{path}: line {n} is not JSON (cut off by a kill? --resume drops it)" if reason == NOT_JSON
+                        else f"{path}: line {n} has no integer 'step'")
     return lines
 
 
@@ -338,14 +369,7 @@ def _truncate_lines(path: Path, step: int, restore: dict | None = None) -> None:
     torn last line; ``restore``: the checkpoint's own line, put back when the kill came before it."""
     if not path.exists() and restore is None:
         return
-    kept = []
-    for text in path.read_text().splitlines() if path.exists() else []:
-        try:
-            line = json.loads(text)
-        except ValueError:
-            continue  # cut off mid-write
-        if isinstance(line, dict) and isinstance(line.get("step"), int) and line["step"] <= step:
-            kept.append(line)
+    kept = [line for line in step_lines(path)[0] if line["step"] <= step] if path.exists() else []  # torn: dropped
     if restore is not None and not any(line["step"] == step for line in kept):
         kept.append(restore)
     from laptnet_cli.shards import atomic_write_bytes

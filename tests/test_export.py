@@ -6,15 +6,14 @@ the sidecar says what the graph takes; an operator an opset lacks is a one-line 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import json
-import os
 
 import numpy as np
 import pytest
 import torch
 
 from laptnet_cli.cli import main
+from oracles import require
 from stage_args import stage_args
 
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
@@ -24,16 +23,6 @@ MODELS = {  # model -> its extra train options (the multi-scale LAPTNet models u
     "lss": [],
     "pointpillars": [],
 }
-
-
-def oracle(name: str):
-    """onnxruntime (or onnx): the test fails without it under CI (CI=true), and skips elsewhere."""
-    try:
-        return importlib.import_module(name)
-    except ImportError:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            raise
-        pytest.skip(f"{name} is not installed (pip install -e '.[test]')")
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +103,7 @@ def exports(checkpoints, tmp_path_factory):
 @pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
 @pytest.mark.parametrize("model", list(MODELS))
 def test_onnxruntime_and_torchscript_give_the_checkpoints_own_logits(model, checkpoints, exports, train_inputs):
-    ort = oracle("onnxruntime")
+    ort = require("onnxruntime")
     onnx_file, ts_file = exports(model)
     onnx_side = json.loads(onnx_file.with_name("model.onnx.json").read_text())
     ts_side = json.loads(ts_file.with_name("model.pt.json").read_text())
@@ -159,7 +148,7 @@ def test_the_sidecar_says_what_the_graph_takes(checkpoints, exports):
         {"name": "points_batch", "dtype": "int64", "shape": ["P"]},
     ]
     assert side["outputs"] == [{"name": "logits", "dtype": "float32", "shape": ["B", len(ckpt["classes"]), 64, 64]}]
-    onnx = oracle("onnx")
+    onnx = require("onnx")
     graph = onnx.load(str(out)).graph
     dims = {i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in graph.input}
     assert dims["images"][2:] == [3, 64, 176] and dims["points"][1] == 4
@@ -201,7 +190,7 @@ def test_eval_on_onnxruntime_gives_the_report_of_eval_on_torch(checkpoints, trai
     """The documented tolerance (docs/export.md): a cell may flip only where the logit is within float rounding
     of 0, so each intersection and union may differ by at most 0.1% of the union (IoU by 1e-3). The LiDAR-only
     model: the quickest to export (the forward of every model is compared above)."""
-    oracle("onnxruntime")
+    require("onnxruntime")
     reports = {}
     for runtime in ("torch", "onnxruntime"):
         report = tmp_path / f"{runtime}.json"

@@ -57,6 +57,7 @@ class OnnxForward:
         import torch
 
         size = batch["target"].shape[0]
-        feed = {s["name"]: (np.arange(size) if s["name"] == "samples" else batch[s["name"]].cpu().numpy())
-                .astype(s["dtype"], copy=False) for s in self.specs}
+        feed = {s["name"]: np.ascontiguousarray(np.arange(size) if s["name"] == "samples"  # (channels_last images)
+                                                else batch[s["name"]].cpu().numpy(), dtype=s["dtype"])
+                for s in self.specs}
         return torch.from_numpy(self.session.run(["logits"], feed)[0])
