@@ -40,12 +40,12 @@ def checkpoints(train_inputs, tmp_path_factory):
 
 def _batches(train_inputs, ckpt_path):
     """Two real eval batches (2 samples, then 1 other sample) through eval's reader, collate and to_device,
-    and the checkpoint's own logits of each (laptnet_cli.eval.predict.forward, the pass eval makes)."""
+    and the checkpoint's own logits of each (laptnet_cli.batches.forward.forward, the pass eval makes)."""
     from laptnet_cli.batches.collate import collate_eval, to_device
+    from laptnet_cli.batches.forward import forward
     from laptnet_cli.batches.reader import EvalSamples, SampleReader
     from laptnet_cli.checkpoint import load_checkpoint, model_from_checkpoint
     from laptnet_cli.depth.format import DepthMaps
-    from laptnet_cli.eval.predict import forward
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.model import ModelConfig
     from laptnet_cli.preprocessing import ImagePreprocessing

@@ -1,4 +1,4 @@
-"""The exported module: eval's forward (laptnet_cli.eval.predict.forward) of a checkpoint's model, taking
+"""The exported module: eval's forward (laptnet_cli.batches.forward.forward) of a checkpoint's model, taking
 named tensors instead of a batch dict, so that the lift's index computation (spec §6) is inside the graph.
 
 Inputs, in this order (``B`` samples, ``N`` cameras, ``P`` LiDAR points; all dynamic):
@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from laptnet_cli.batches.forward import forward as batch_forward
 from laptnet_cli.model.pillars import POINT_FEATURES
 
 OUTPUT = "logits"
@@ -47,22 +48,20 @@ def input_specs(mcfg, final_dim) -> list[dict]:
 
 
 class NamedInputs(nn.Module):
-    """forward(*tensors in :func:`input_specs` order) -> logits (B, n_classes, H, W): the checkpoint's own model
-    called as eval calls it (laptnet_cli.eval.predict.forward; tests/test_export.py compares the two)."""
+    """forward(*tensors in :func:`input_specs` order) -> logits (B, n_classes, H, W), through the very
+    function eval and training call (``laptnet_cli.batches.forward.forward``) on the checkpoint's own model."""
 
     def __init__(self, model: nn.Module, mcfg, final_dim):
         super().__init__()
         self.model = model
         self.names = tuple(spec["name"] for spec in input_specs(mcfg, final_dim))
-        self.factors, self.reads = tuple(mcfg.factors), tuple(mcfg.reads)
+        self.factors = tuple(mcfg.factors)
 
     def forward(self, *inputs: Tensor) -> Tensor:
-        x = dict(zip(self.names, inputs, strict=True))
-        if self.reads == ("points",):  # eval gives the LiDAR-only model B as its targets' batch size
-            return self.model(x["points"], x["points_batch"], x["samples"].shape[0])
-        depth = {d: x[f"depth_{d}"] for d in self.factors} if "depth" in self.reads else None
-        extra = {"points": x["points"], "points_batch": x["points_batch"]} if "points" in self.reads else {}
-        return self.model(x["images"], depth, x["inv_intrinsics"], x["grid_from_cam"], **extra)
+        batch = dict(zip(self.names, inputs, strict=True))
+        if "samples" in batch:  # eval gives the LiDAR-only model B as its targets' batch size
+            batch["target"] = batch.pop("samples")
+        return batch_forward(self.model, batch, self.factors)
 
 
 def example_inputs(mcfg, final_dim, batch: int = 2, cameras: int = 6, points: int = 256,

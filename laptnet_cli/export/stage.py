@@ -90,18 +90,16 @@ def _dynamic_shapes(specs):
 
 @contextlib.contextmanager
 def _quiet():
-    """The exporter's progress lines (stdout), warnings and log records off the user's terminal."""
-    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch.export", "onnxscript", "torch._dynamo")]
-    levels = [logger.level for logger in loggers]
+    """The exporter's progress lines (stdout), warnings and log records (torch.onnx, onnxscript, onnx_ir) off
+    the user's terminal: the command's own one line is what a person reads."""
+    before = logging.root.manager.disable
     try:
-        for logger in loggers:
-            logger.setLevel(logging.CRITICAL)
+        logging.disable(logging.CRITICAL)
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             yield
     finally:
-        for logger, level in zip(loggers, levels, strict=True):
-            logger.setLevel(level)
+        logging.disable(before)
 
 
 def onnx_bytes(module, example, specs, opset: int, what: str) -> bytes:
