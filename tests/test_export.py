@@ -175,9 +175,10 @@ def test_export_writes_only_its_own_files(checkpoints, tmp_path, capsys):
     assert "is not a file laptnet export wrote" in capsys.readouterr().err and out.read_bytes() == b"someone's file"
     out.unlink()
     main(args)
-    first = out.read_bytes()
-    main(args)  # its own file (named with its sha256 by the sidecar beside it): replaced
-    assert out.read_bytes() == first
+    out.with_name("model.pt.json").write_text(out.with_name("model.pt.json").read_text().replace('"step"', '"old"'))
+    main(args)  # its own file (named with its sha256 by the sidecar beside it): replaced, sidecar and all
+    side = json.loads(out.with_name("model.pt.json").read_text())
+    assert "step" in side and side["sha256"] == hashlib.sha256(out.read_bytes()).hexdigest()
     with pytest.raises(SystemExit):  # never onto the checkpoint it reads
         main(["export", "--checkpoint", str(checkpoints["lss"]), "--format", "onnx", "--out", str(checkpoints["lss"])])
     assert "an input of this command" in capsys.readouterr().err
