@@ -110,7 +110,8 @@ def _root(
         from laptnet_cli.experiment import read_experiment
 
         commands = {name: {p.name for p in cmd.params} for name, cmd in ctx.command.commands.items()}
-        ctx.default_map = read_experiment(config, commands)  # the sub-command's context takes its table
+        # the sub-command's context takes its table; relative paths in it are relative to the file's folder
+        ctx.default_map = read_experiment(config, commands, PATH_OPTIONS)
     ctx.meta["laptnet_print_config"] = print_config
 
 
@@ -173,9 +174,16 @@ def gen_gt(
     split: list[str] | None = SPLIT_OPT,
     classes: list[str] | None = typer.Option(
         None, "--classes",
-        help="Classes, repeatable or comma-separated: vehicle, human, movable_object, or any map polygon layer "
-        "(drivable_area, walkway, ped_crossing, carpark_area, ...). Default: vehicle,human,movable_object,"
-        "drivable_area,walkway.",
+        help="Classes, repeatable or comma-separated: box classes vehicle, human, movable_object; the nuScenes "
+        "detection classes car, truck, bus, trailer, construction_vehicle, pedestrian, motorcycle, bicycle, "
+        "traffic_cone, barrier; any map polygon layer (drivable_area, walkway, ped_crossing, lane, ...); the line "
+        "layers road_divider, lane_divider and divider (both); unions NAME=A+B+... of one kind "
+        "(drivable_area=road_segment+lane); the preset bevfusion (BEVFusion's 6 map classes). Default: vehicle,"
+        "human,movable_object,drivable_area,walkway. See docs/gen-gt.md.",
+    ),
+    line_width: float = typer.Option(
+        1.0, "--line-width", help="Line layers (dividers), exact rule: a cell is set iff its centre is within "
+        "W/2 of a line; W in metres. The field rule draws lines 2 px wide whatever W.",
     ),
     xbound: tuple[float, float, float] = typer.Option(
         (-50.0, 50.0, 0.5), "--xbound", help="Grid x (forward) range and cell size: MIN MAX STEP metres."
@@ -208,6 +216,7 @@ def gen_gt(
         dataroot, version, out, splits=_splits(split), classes=names, grid=GridConfig(tuple(xbound), tuple(ybound)),
         min_visibility=min_visibility, fmt=fmt, shard_size=shard_size, workers=default_workers(workers),
         shard_index=shard_index, num_shards=num_shards, overwrite=overwrite, raster_rule=raster_rule,
+        line_width=line_width,
     )
 
 
@@ -262,20 +271,15 @@ TRAIN_DEFAULTS = TrainConfig()
 
 
 def _train_default(name: str) -> str:
-    """``Default 4.`` / ``Default -10 10.``: a TrainConfig field's default, as help text (--help shows it as
-    ``Default: 4.``, the one style: :func:`tidy_options`)."""
+    """``Default 4.`` / ``Default -10 10.`` / ``Default vehicle,human.`` / ``Default on.``: a TrainConfig field's
+    default as help text; :func:`tidy_options` appends it to every train option that TrainConfig resolves
+    (the one way --help states a default resolved later; typer shows the others as ``[default: X]``)."""
     value = getattr(TRAIN_DEFAULTS, name)
+    if isinstance(value, bool):
+        return f"Default {'on' if value else 'off'}."
     values = value if isinstance(value, tuple) else (value,)
-    return "Default " + " ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
-
-
-#: ``laptnet train --help``'s "Default ..." sentence of each option, from :data:`TRAIN_DEFAULTS`.
-TRAIN_DEFAULT_TEXT = {name: _train_default(name) for name in (
-    "model", "encoder", "downsample", "batch_size", "lr", "lr_schedule", "weight_decay", "grad_clip", "pos_weight",
-    "channels", "encoder_width", "decoder_width", "zbound", "seed", "split", "val_split", "val_every", "log_every",
-    "save_every", "image_cache")}
-TRAIN_DEFAULT_TEXT["classes"] = f"Default: {','.join(TRAIN_DEFAULTS.classes)} in one model."
-TRAIN_DEFAULT_TEXT["augment"] = f"Default {'on' if TRAIN_DEFAULTS.augment else 'off'}."
+    glue = "," if all(isinstance(v, str) for v in values) else " "
+    return "Default " + glue.join(f"{v:g}" if isinstance(v, float) else str(v) for v in values) + "."
 
 
 #: The help panels of ``laptnet train --help``.
@@ -285,22 +289,24 @@ SCHEDULE_PANEL, HARDWARE_PANEL, RUN_PANEL = "Schedule", "Hardware", "Run"
 
 @app.command()
 def train(
-    dataroot: Path = typer.Option(..., "--dataroot", help=DATAROOT_OPT.help, rich_help_panel=DATA_PANEL),
-    version: str = typer.Option(VERSION_OPT.default, "--version", help=VERSION_OPT.help, rich_help_panel=DATA_PANEL),
-    gt: Path = typer.Option(..., "--gt", rich_help_panel=DATA_PANEL,
-        help="A gen-gt output folder (its manifest.json; checksums are verified)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", rich_help_panel=DATA_PANEL,
+        help=DATAROOT_OPT.help + " Default: when resuming, the run's (RUN/config.json); else needed."),
+    version: str | None = typer.Option(None, "--version", rich_help_panel=DATA_PANEL,
+        help=VERSION_OPT.help + f" Default: {VERSION_OPT.default}; when resuming, the run's."),
+    gt: Path | None = typer.Option(None, "--gt", rich_help_panel=DATA_PANEL,
+        help="A gen-gt output folder (its manifest.json; checksums are verified). Default: when resuming, the "
+        "run's; else needed."),
     depth: Path | None = typer.Option(None, "--depth", rich_help_panel=DATA_PANEL,
         help="A precompute-depth output folder made with the same dataset: the pooled LiDAR depth and the image "
         "preprocessing. Needed by laptnet and laptnet-pp; lss and pointpillars train without it (images "
-        "preprocessed to --final-dim)."),
+        "preprocessed to --final-dim). When resuming: the run's."),
     final_dim: tuple[int, int] | None = typer.Option(None, "--final-dim", rich_help_panel=DATA_PANEL,
         metavar="FH FW", help="Without --depth: the network's image size (the LSS evaluation crop of the dataset's "
         "images). With --depth it is the depth folder's. Default 128 352."),
     model: str | None = typer.Option(None, "--model", rich_help_panel=MODEL_PANEL,
         metavar="MODEL",
         help="laptnet (LiDAR-aided lift), lss (Lift-Splat-Shoot baseline, camera only), laptnet-pp (LAPTNet plus a "
-        "PointPillars branch of the LiDAR points) or pointpillars (the LiDAR points alone: no image is read). "
-        + TRAIN_DEFAULT_TEXT["model"]),
+        "PointPillars branch of the LiDAR points) or pointpillars (the LiDAR points alone: no image is read)."),
     frustum: str | None = typer.Option(None, "--frustum", rich_help_panel=MODEL_PANEL, metavar="[lss|centres]",
         help="lss only: where the frustum's rays cross the image: lss (LSS's own linspace(0, W'-1, w) pixels, as "
         "published) or centres (the feature-cell centres, LAPTNet's rays). Default lss."),
@@ -326,69 +332,64 @@ def train(
         "sweeps' order, key frame first). Default 32, the PointPillars paper's."),
     encoder: str | None = typer.Option(None, "--encoder", rich_help_panel=MODEL_PANEL,
         help="Image trunk: efficientnet-b0 (the paper's) or "
-        "resnet18. " + TRAIN_DEFAULT_TEXT["encoder"]),
+        "resnet18."),
     classes: list[str] | None = typer.Option(
         None, "--classes", rich_help_panel=DATA_PANEL,
-        help="Class to predict (repeatable or comma-separated; one output channel each). "
-        + TRAIN_DEFAULT_TEXT["classes"] + " --classes vehicle alone is the paper's setting."
+        help="Class to predict (repeatable or comma-separated; one output channel each, all in one model); "
+        "--classes vehicle alone is the paper's setting."
     ),
     downsample: list[int] | None = typer.Option(
         None, "--downsample", rich_help_panel=MODEL_PANEL,
         help="Feature factor(s) d with depth maps in --depth; 16 and 8 sum two BEV maps "
-            "(multi-scale). " + TRAIN_DEFAULT_TEXT["downsample"]
+            "(multi-scale)."
     ),
     batch_size: int | None = typer.Option(None, "--batch-size", rich_help_panel=OPTIMISATION_PANEL,
-        help="Samples (of six images) per step and rank. "
-        + TRAIN_DEFAULT_TEXT["batch_size"]),
+        help="Samples (of six images) per step and rank."),
     lr: float | None = typer.Option(None, "--lr", rich_help_panel=OPTIMISATION_PANEL,
-        help="Adam learning rate. " + TRAIN_DEFAULT_TEXT["lr"]),
+        help="Adam learning rate."),
     lr_schedule: str | None = typer.Option(None, "--lr-schedule", rich_help_panel=OPTIMISATION_PANEL,
         metavar="[constant|cosine]",
         help="constant (--lr at every step, the LSS recipe) or cosine (a linear warm-up over the first 5 % of the "
         "steps, then a half cosine down to near 0 at the last step). The schedule spans --steps/--epochs; resuming "
-        "with more steps stretches it. " + TRAIN_DEFAULT_TEXT["lr_schedule"]),
+        "with more steps stretches it."),
     weight_decay: float | None = typer.Option(None, "--weight-decay", rich_help_panel=OPTIMISATION_PANEL,
-        help="Adam weight decay. "
-        + TRAIN_DEFAULT_TEXT["weight_decay"]),
+        help="Adam weight decay."),
     grad_clip: float | None = typer.Option(None, "--grad-clip", rich_help_panel=OPTIMISATION_PANEL,
-        help="Gradient norm clip. "
-        + TRAIN_DEFAULT_TEXT["grad_clip"]),
+        help="Gradient norm clip."),
     pos_weight: float | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
         help="BCE positive-class weight (the "
-        "default is the paper's). " + TRAIN_DEFAULT_TEXT["pos_weight"]),
+        "default is the paper's)."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
-        help="Image feature channels C lifted to BEV. "
-        + TRAIN_DEFAULT_TEXT["channels"]),
+        help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
         help="Base width of the resnet18 trunk (64 = "
-        "torchvision's). " + TRAIN_DEFAULT_TEXT["encoder_width"]),
+        "torchvision's)."),
     decoder_width: int | None = typer.Option(None, "--decoder-width", rich_help_panel=MODEL_PANEL,
         help="Base width of the ResNet-18 BEV "
-        "decoder. " + TRAIN_DEFAULT_TEXT["decoder_width"]),
+        "decoder."),
     zbound: tuple[float, float] | None = typer.Option(None, "--zbound", rich_help_panel=MODEL_PANEL,
         help="Height range kept in the lift, MIN "
-        "MAX metres. " + TRAIN_DEFAULT_TEXT["zbound"]),
+        "MAX metres."),
     seed: int | None = typer.Option(None, "--seed", rich_help_panel=OPTIMISATION_PANEL,
         help="Seed of the weights, the data order and the "
-        "augmentations. " + TRAIN_DEFAULT_TEXT["seed"]),
+        "augmentations."),
     split: str | None = typer.Option(None, "--split", rich_help_panel=DATA_PANEL,
-        help="Training split. " + TRAIN_DEFAULT_TEXT["split"]),
+        help="Training split."),
     val_split: str | None = typer.Option(None, "--val-split", rich_help_panel=DATA_PANEL,
-        help="Validation split (empty: none). "
-                                     + TRAIN_DEFAULT_TEXT["val_split"]),
+        help="Validation split (empty: none)."),
     steps: int | None = typer.Option(None, "--steps", rich_help_panel=SCHEDULE_PANEL,
         help="Optimiser steps in all (one of --steps/--epochs). Default: 1 epoch."),
     epochs: int | None = typer.Option(None, "--epochs", rich_help_panel=SCHEDULE_PANEL,
         help="Passes over the training split (one of --steps/--epochs)."),
     val_every: int | None = typer.Option(None, "--val-every", rich_help_panel=SCHEDULE_PANEL,
         help="Validate and checkpoint every N steps (and at "
-        "the end). " + TRAIN_DEFAULT_TEXT["val_every"]),
+        "the end)."),
     log_every: int | None = typer.Option(None, "--log-every", rich_help_panel=SCHEDULE_PANEL, help="Every N steps "
         "a loss line in RUN/metrics.jsonl and, when the output is not a terminal (a scheduler's log), one plain "
-        "progress line (0: none). " + TRAIN_DEFAULT_TEXT["log_every"]),
+        "progress line (0: none)."),
     save_every: int | None = typer.Option(None, "--save-every", rich_help_panel=SCHEDULE_PANEL, help="Also keep the "
         "checkpoint of every N-th step as RUN/step-000500.pt (a checkpoint step: validated, as --val-every's; 0: "
-        "none). " + TRAIN_DEFAULT_TEXT["save_every"]),
+        "none)."),
     precision: str | None = typer.Option(
         None, "--precision", rich_help_panel=HARDWARE_PANEL,
         help="auto (CPU: bf16 where it has AMX/AVX512-BF16, else fp32; CUDA: bf16 where "
@@ -407,11 +408,10 @@ def train(
     image_cache: int | None = typer.Option(None, "--image-cache", rich_help_panel=HARDWARE_PANEL, metavar="MIB",
         help="MiB of decoded, preprocessed camera images kept in memory after their first read, so later epochs "
         "skip JPEG decoding (the training and validation samples that fit; shared out among the loader processes; "
-        "0: off). Results are the same either way. " + TRAIN_DEFAULT_TEXT["image_cache"]),
+        "0: off). Results are the same either way."),
     augment: bool | None = typer.Option(
         None, "--augment/--no-augment", rich_help_panel=DATA_PANEL,
-        help="Image flip and BEV rotation/flip augmentations. "
-        + TRAIN_DEFAULT_TEXT["augment"]
+        help="Image flip and BEV rotation/flip augmentations."
     ),
     pretrained: Path | None = typer.Option(
         None, "--pretrained", rich_help_panel=MODEL_PANEL,
@@ -703,8 +703,14 @@ def import_checkpoint(
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, "
         "docs/demo.md)."),
-    quick: bool = typer.Option(False, "--quick", help="Smaller world, images and budget: on 2 CPU cores about 5.5 "
-        "minutes without native bf16 (fp32, measured), about 3 with AMX (bf16, estimated from two models)."),
+    size: str | None = typer.Option(None, "--size", metavar="[quick|full]", help="quick: 8 scenes of 6 samples, "
+        "400 x 225 images, a 64 x 64 grid, 500 steps a model: about 5 minutes on 2 CPU cores without native bf16 "
+        "(4 min 43 s measured from a fresh clone), about 3 with AMX. full: 8 x 10 samples, 800 x 450 images, "
+        "128 x 128 cells, 800 steps: about 22 minutes without bf16 (22 min 11 s measured), about 9 with AMX. "
+        "Default: quick (docs/demo.md)."),
+    full: bool = typer.Option(False, "--full", help="The full size: --size full."),
+    quick: bool = typer.Option(False, "--quick", help="The quick size, which is the default (--size quick); kept "
+        "for commands written when the full size was the default."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic world and of training."),
     steps: int | None = typer.Option(None, "--steps", help="Training steps per model. Default: the size's budget "
         "(docs/demo.md)."),
@@ -713,11 +719,17 @@ def demo(
         "laptnet-pp, pointpillars. Default: laptnet,lss,pointpillars."),
 ):
     """The whole pipeline on the synthetic world: synth, gen-gt, precompute-depth, train LAPTNet, the camera-only
-    LSS and the LiDAR-only PointPillars baselines, eval, viz."""
+    LSS and the LiDAR-only PointPillars baselines, eval, viz. Stopped, the same command run again goes on
+    (training from its last checkpoint, every 50 steps)."""
     from laptnet_cli.demo import DEFAULT_MODELS, run_demo
 
+    said = {name for name, given in (("quick", quick), ("full", full)) if given}
+    if size is not None:
+        said.add(size)
+    if len(said) > 1:
+        raise LaptnetError(f"--size, --full, --quick: two sizes given ({' and '.join(sorted(said))}); give one")
     names = tuple(m.strip() for item in models for m in item.split(",") if m.strip()) if models else DEFAULT_MODELS
-    run_demo(out, quick=quick, seed=seed, steps=steps, models=names)
+    run_demo(out, size=said.pop() if said else "quick", seed=seed, steps=steps, models=names)
 
 
 # --- synth ----------------------------------------------------------------------------------
@@ -815,6 +827,15 @@ def _value_type(annotation):
     return annotation, False
 
 
+def _shown_whole(text: str) -> str:
+    """``text`` with its brackets escaped where rich's markup (typer's help renderer) would take them for a tag
+    and drop them: ``a [train] / [eval] table`` printed as ``a  /  table``."""
+    from rich.markup import escape
+    from rich.text import Text
+
+    return text if Text.from_markup(text).plain == text else escape(text)
+
+
 def tidy_options(application: typer.Typer) -> None:
     """Give every option of every command the one help style: flags without a value placeholder, choice
     options their words (:data:`OPTION_CHOICES`), other values a placeholder (:data:`OPTION_METAVARS`,
@@ -832,6 +853,9 @@ def tidy_options(application: typer.Typer) -> None:
     for info in application.registered_commands:
         if info.cls is None or info.cls is TyperCommand or isinstance(info.cls, DefaultPlaceholder):
             info.cls = LaptnetCommand
+        doc = info.help if isinstance(info.help, str) else inspect.getdoc(info.callback)
+        if doc and _shown_whole(doc) != doc:
+            info.help = _shown_whole(doc)
         callbacks.append((info.name or info.callback.__name__, info.callback))
     for command, callback in callbacks:
         hints = typing.get_type_hints(callback)
@@ -847,11 +871,10 @@ def tidy_options(application: typer.Typer) -> None:
             decls = [OPTION_ALIASES.get(d, d) for d in decls]
             option.param_decls = tuple(decls)
             if command == "train" and option.default is None and "Default" not in (option.help or ""):
-                later = getattr(TRAIN_DEFAULTS, name, None)  # resolved from TrainConfig when train runs
-                if later is not None and not isinstance(later, bool):
+                if getattr(TRAIN_DEFAULTS, name, None) is not None:  # resolved from TrainConfig when train runs
                     option.help = (option.help or "").rstrip() + " " + _train_default(name)
             if option.help:  # "Default 4." -> "Default: 4.", the one style
-                option.help = re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help)
+                option.help = _shown_whole(re.sub(r"(^|[.;] )Default (?!:)", r"\1Default: ", option.help))
             if option.metavar is not None:
                 continue
             flag = next((d.split("/")[0] for d in decls if d.startswith("--")), None)
@@ -872,6 +895,22 @@ def tidy_options(application: typer.Typer) -> None:
 tidy_options(app)
 
 
+def _path_options(application: typer.Typer) -> dict:
+    """``{command: {parameters whose value is a path}}`` (annotated Path or list[Path]): a --config file's
+    relative value of one is relative to the file (experiment.read_experiment)."""
+    import typing
+
+    found = {}
+    for info in application.registered_commands:
+        hints = typing.get_type_hints(info.callback)
+        found[info.name or info.callback.__name__] = {name for name, hint in hints.items()
+                                                      if _value_type(hint)[0] is Path}
+    return found
+
+
+PATH_OPTIONS = _path_options(app)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turning LaptnetError into a one-line message and exit status 2."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -886,7 +925,9 @@ def main(argv: list[str] | None = None) -> None:
     except LaptnetError as exc:
         if "--debug" in args:
             raise
-        typer.echo(f"error: {exc}", err=True)
+        from laptnet_cli.experiment import path_note
+
+        typer.echo(f"error: {exc}{path_note(str(exc))}", err=True)  # a path from a --config file: which one
         sys.exit(2)
     except OSError as exc:  # the system refused a read or write (disk full, read-only, ...) that no check foresaw
         if "--debug" in args:

@@ -25,17 +25,22 @@ from laptnet_cli.errors import LaptnetError
 STATE_DIR = ".laptnet"
 KIND_FILE = "kind.json"
 
+#: Every folder kind, named once here (the writers import theirs): the sharded formats' manifest "format"
+#: (spec §3, §4, §6, §7), then the kinds recorded in ``.laptnet/kind.json`` (spec §8).
+GT_KIND, DEPTH_KIND, COVERAGE_KIND, PRED_KIND = "laptnet-gt", "laptnet-depth", "laptnet-coverage", "laptnet-pred"
+PRED_SET_KIND, RUN_KIND, SYNTH_KIND = "laptnet-pred-set", "laptnet-run", "laptnet-synth"
+DEMO_KIND, VIZ_KIND = "laptnet-demo", "laptnet-viz"
 #: What each kind is, in a user's words (the refusals name it).
 KINDS = {
-    "laptnet-gt": "gen-gt output",
-    "laptnet-depth": "precompute-depth output",
-    "laptnet-coverage": "coverage output",
-    "laptnet-pred": "eval --save-predictions output",
-    "laptnet-pred-set": "eval --save-predictions output of several checkpoints",
-    "laptnet-run": "training run",
-    "laptnet-synth": "synthetic dataset written by laptnet synth",
-    "laptnet-demo": "laptnet demo folder",
-    "laptnet-viz": "laptnet viz pictures",
+    GT_KIND: "gen-gt output",
+    DEPTH_KIND: "precompute-depth output",
+    COVERAGE_KIND: "coverage output",
+    PRED_KIND: "eval --save-predictions output",
+    PRED_SET_KIND: "eval --save-predictions output of several checkpoints",
+    RUN_KIND: "training run",
+    SYNTH_KIND: "synthetic dataset written by laptnet synth",
+    DEMO_KIND: "laptnet demo folder",
+    VIZ_KIND: "laptnet viz pictures",
 }
 
 #: The files of a kind that holds single files: what their first bytes must be.
@@ -76,14 +81,14 @@ def folder_kind(folder) -> str | None:
     # Folders written before the marker existed: a run's config.json, the demo's settings, its data stamp.
     config = _read_json(folder / "config.json")
     if isinstance(config, dict) and "model_config" in config and "config" in config:
-        return "laptnet-run"
+        return RUN_KIND
     if state.is_dir() and ((folder / "last.pt").exists() or (folder / "metrics.jsonl").exists()):
-        return "laptnet-run"
+        return RUN_KIND
     demo = _read_json(folder / "demo.json")
     if isinstance(demo, dict) and set(demo) == {"seed", "size"}:
-        return "laptnet-demo"
+        return DEMO_KIND
     if (folder / ".laptnet-demo-complete").is_file():
-        return "laptnet-synth"
+        return SYNTH_KIND
     return None
 
 
@@ -150,11 +155,18 @@ def check_output_path(path, option: str, folder: bool = True) -> Path:
     return path
 
 
-def check_not_input(out, option: str, inputs) -> Path:
+def check_not_input(out, option: str, inputs, inside_runs: bool = False) -> Path:
     """Refuse an output that is, holds or lies inside one of ``inputs`` ((option, path) pairs, None
-    paths ignored): writing there would change what the command is reading."""
+    paths ignored): writing there would change what the command is reading.
+
+    The one exception (spec §8): with ``inside_runs`` (eval's report and CSV, viz's pictures) an
+    output may lie inside an input given as a triple (option, path, own_name), a training run
+    folder whose layout ``own_name(first part of the relative path)`` tells (RunFolder.own_name),
+    unless it lands on one of those names."""
     target = _resolved(out)
-    for name, path in inputs:
+    for entry in inputs:
+        name, path = entry[0], entry[1]
+        own_name = entry[2] if len(entry) > 2 else None
         if path is None:
             continue
         source = _resolved(path)
@@ -162,6 +174,14 @@ def check_not_input(out, option: str, inputs) -> Path:
             relation = "is"
         elif source in target.parents:
             relation = "lies inside"
+            first = target.relative_to(source).parts[0]
+            if inside_runs and own_name is not None:
+                if not own_name(first):
+                    continue
+                raise LaptnetError(
+                    f"{option} {out}: {first} is a name of the run folder's own layout ({name} {path}); a report "
+                    f"or pictures may go inside it under another name, e.g. eval.json or viz/ (nothing was written)"
+                )
         elif target in source.parents:
             relation = "holds"
         else:
@@ -174,12 +194,12 @@ def check_not_input(out, option: str, inputs) -> Path:
 
 
 def check_output_folder(out, kind: str, option: str = "--out", inputs=(), overwrite: bool = False,
-                        command: str | None = None) -> Path:
+                        command: str | None = None, inside_runs: bool = False) -> Path:
     """Refuse, before anything is written, an output folder this command may not write (module
     docstring); returns its absolute path. ``overwrite`` only changes the advice of a refusal: it
-    never makes another kind's folder writable."""
+    never makes another kind's folder writable. ``inside_runs``: see :func:`check_not_input`."""
     path = check_output_path(out, option)
-    check_not_input(path, option, inputs)
+    check_not_input(path, option, inputs, inside_runs)
     path = path.absolute()
     if not path.is_dir() or is_empty(path):
         return path
@@ -222,11 +242,12 @@ def file_kind(path) -> str | None:
     return None
 
 
-def check_output_file(path, kind: str, option: str, inputs=()) -> Path:
+def check_output_file(path, kind: str, option: str, inputs=(), inside_runs: bool = False) -> Path:
     """Refuse a file output that lies inside an input or replaces a file laptnet did not write as
-    ``kind``; its missing parent folders are made when it is written."""
+    ``kind``; its missing parent folders are made when it is written. ``inside_runs``: see
+    :func:`check_not_input`."""
     target = check_output_path(path, option, folder=False)
-    check_not_input(target, option, inputs)
+    check_not_input(target, option, inputs, inside_runs)
     if target.exists():
         found = file_kind(target)
         if found != kind:

@@ -63,6 +63,7 @@ def test_q_equals_the_rounded_sigmoid_and_q_128_is_logit_above_0():
 
 @pytest.mark.parametrize("as_torch", [False, True])
 def test_threshold_counts_equal_a_plain_loop(as_torch):
+    """Rows, a band and an ignore mask, every level from 0 to 256, against six nested loops."""
     rng = np.random.default_rng(1)
     b, c, h, w, rows = 3, 2, 5, 6, 2
     q = rng.integers(0, 256, (b, c, h, w)).astype(np.uint8)
@@ -72,11 +73,13 @@ def test_threshold_counts_equal_a_plain_loop(as_torch):
     band = np.zeros((h, w), bool)
     band[1:3, 2:5] = True
     regions = np.stack([np.ones((h, w), bool), band])
+    ignore = rng.random((b, c, h, w)) < 0.2  # --min-visibility's mask: cells left out of both histograms
     counts = ThresholdCounts(rows, 2, c)
     if as_torch:
-        counts.add(torch.from_numpy(q), torch.from_numpy(true), rows_of, torch.from_numpy(regions))
+        counts.add(torch.from_numpy(q), torch.from_numpy(true), rows_of, torch.from_numpy(regions),
+                   torch.from_numpy(ignore))
     else:
-        counts.add(q, true, rows_of, regions)
+        counts.add(q, true, rows_of, regions, ignore)
     levels = [0, 1, 89, 128, 166, 255, 256]
     inter, union = counts.counts(levels)
     for r in range(rows):
@@ -89,7 +92,7 @@ def test_threshold_counts_equal_a_plain_loop(as_torch):
                             continue
                         for y in range(h):
                             for x in range(w):
-                                if regions[m, y, x]:
+                                if regions[m, y, x] and not ignore[s, j, y, x]:
                                     p, t = q[s, j, y, x] >= k, true[s, j, y, x]
                                     i += int(p and t)
                                     u += int(p or t)
@@ -126,7 +129,8 @@ THRESHOLDS = "0.35:0.65:0.05"
 def swept(train_inputs, trained_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
     main(stage_args("eval", train_inputs, "--checkpoint", str(trained_run / "best.pt"), "--thresholds", THRESHOLDS,
-                    "--condition", "all", "--condition", "night", "--distance-bands", "0,10,100",
+                    "--condition", "all", "--condition", "night", "--distance-bands", "0,10,100", "--split",
+                    "all",
                     "--save-predictions", str(out / "prob"), "--probabilities", "--report", str(out / "r.json"),
                     "--csv", str(out / "r.csv"), "--workers", "0"))
     return {"report": json.loads((out / "r.json").read_text()), "csv": out / "r.csv", "prob": out / "prob"}
@@ -144,6 +148,7 @@ def test_threshold_rows_and_iou_max_equal_a_recount_from_the_saved_probabilities
     gt = pd.concat([pd.read_parquet(train_inputs["gt"] / s["file"]) for s in gt_manifest["shards"]])
     gt = gt.set_index("sample_token").loc[pred["sample_token"]]
     night = (pred["scene_description"].str.lower().str.contains("night")).to_numpy()
+    assert 0 < night.sum() < len(pred) == 12  # --split all: the two rows count different samples
     xs, ys = (np.arange(-32, 32) + 0.5, np.arange(-32, 32) + 0.5)
     near = np.hypot(xs[:, None], ys[None, :]) < 10  # band 0-10m
     rows = {r["condition"]: r for r in result["rows"]}
@@ -187,12 +192,19 @@ def test_the_csv_holds_every_threshold_and_names_the_max_as_chosen_on_the_split(
     cells = [v for row in swept["report"]["rows"] for group in [row["classes"], *row["bands"].values()]
              for v in group.values()]
     assert len(cells) == 2 * 3 * 5 and len(df) == sum(1 + 7 + (v["threshold_max"] is not None) for v in cells)
-    cell = swept["report"]["rows"][0]["classes"]["vehicle"]
-    mine = df[(df.condition == "all") & (df.band == "all") & (df["class"] == "vehicle")]
-    assert list(mine.decision) == ["logit>0"] + ["threshold"] * 7 + ["max-on-evaluated-split"]
-    best = mine[mine.decision == "max-on-evaluated-split"].iloc[0]
-    assert float(best.threshold) == cell["threshold_max"] and float(best.iou) == pytest.approx(cell["iou_max"],
-                                                                                                abs=1e-6)
+    for row in swept["report"]["rows"]:
+        for band, group in [("all", row["classes"]), *row["bands"].items()]:
+            for name, cell in group.items():
+                mine = df[(df.condition == row["condition"]) & (df.band == band) & (df["class"] == name)]
+                assert list(mine.decision) == (["logit>0"] + ["threshold"] * 7
+                                               + ["max-on-evaluated-split"] * (cell["threshold_max"] is not None))
+                assert [float(t) for t in mine.threshold[1:8]] == [e["threshold"] for e in cell["thresholds"]]
+                assert list(mine.intersection[1:8]) == [e["intersection"] for e in cell["thresholds"]]
+                if cell["threshold_max"] is not None:
+                    best = mine.iloc[-1]
+                    entry = next(e for e in cell["thresholds"] if e["threshold"] == cell["threshold_max"])
+                    assert float(best.threshold) == cell["threshold_max"] and best.union == entry["union"]
+                    assert float(best.iou) == pytest.approx(cell["iou_max"], abs=1e-6)
 
 
 def test_refusals_are_one_line(train_inputs, trained_run, swept, tmp_path, capsys):
@@ -333,3 +345,22 @@ def test_verify_and_the_reader_catch_a_probability_folder_that_claims_bits(swept
         (copy / "manifest.json").write_text(json.dumps(manifest))
         problems, _ = verify_output(copy)
         assert any(words in p for p in problems), problems
+
+
+def test_a_sweep_beside_min_visibility_rows_verifies(train_inputs, swept, tmp_path):
+    """score's sweep with --min-visibility 0 and 2 (two sets of rows, the CSV with both the sweep's and the
+    protocol's columns): verify finds nothing wrong, and the K = 0 rows equal eval's."""
+    from laptnet_cli.verify import verify_output
+
+    report, table = tmp_path / "s.json", tmp_path / "s.csv"
+    main(["score", "--gt", str(train_inputs["gt"]), "--pred", str(swept["prob"]), "--dataroot",
+          str(train_inputs["root"]), "--version", "v1.0-synth", "--thresholds", THRESHOLDS, "--condition", "all",
+          "--condition", "night", "--distance-bands", "0,10,100", "--min-visibility", "0", "--min-visibility", "2",
+          "--report", str(report), "--csv", str(table)])
+    result = json.loads(report.read_text())
+    plain = [r for r in result["rows"] if r["min_visibility"] == 0]
+    assert [r["classes"] for r in plain] == [r["classes"] for r in swept["report"]["rows"]]
+    assert len(result["rows"]) == 4 and all("thresholds" in v for r in result["rows"] for v in r["classes"].values())
+    for path in (report, table):
+        problems, _ = verify_output(path)
+        assert problems == [], problems

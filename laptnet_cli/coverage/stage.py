@@ -28,7 +28,7 @@ from laptnet_cli.coverage.counts import (
 )
 from laptnet_cli.coverage.format import FORMAT
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.runtime import ShardedStage, run_sharded_stage
+from laptnet_cli.runtime import ShardedStage, print_whole, run_sharded_stage
 
 
 class CoverageStage(ShardedStage):
@@ -66,10 +66,7 @@ class CoverageStage(ShardedStage):
         gt, depth = GroundTruth.open(self.gt_dir), DepthMaps.open(self.depth_dir)
         check_same_dataset(gt, depth)
         self.tokens = depth.tokens
-        known = set(gt.tokens)
-        absent = [t for t in self.tokens if t not in known]
-        if absent:
-            raise LaptnetError(f"{gt.out / 'manifest.json'}: no ground truth for {len(absent)} samples of {depth.out}")
+        gt.require(self.tokens, f"samples of {depth.out}", what="ground truth")
         self.factors = tuple(int(d) for d in depth.manifest["downsample"])
         self.classes, self.grid, self.preprocessing = gt.classes, gt.grid, depth.preprocessing
         self.gt_out, self.depth_out = gt.out, depth.out
@@ -228,4 +225,4 @@ def print_table(summary, console) -> None:
         for d, per_class in summary["fractions"].items():
             for c, values in per_class.items():
                 table.add_row(str(d), c, *["-" if v is None else f"{100 * v:.1f} %" for v in values.values()])
-        console.print(table)
+        print_whole(console, table)

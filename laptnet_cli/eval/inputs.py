@@ -125,8 +125,10 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     if not opts.checkpoints:
         raise LaptnetError("--checkpoint: at least one checkpoint is needed")
     opts.checkpoints = [checkpoint_file(p, console if opts.progress else None) for p in opts.checkpoints]
+    from laptnet_cli.run_folder import checkpoint_run_input
+
     inputs = (("--dataroot", opts.dataroot), ("--gt", opts.gt_dir), ("--depth", opts.depth_dir),
-              *(("the run folder of --checkpoint", Path(p).expanduser().absolute().parent) for p in opts.checkpoints))
+              *(checkpoint_run_input(p) for p in opts.checkpoints))
     if opts.save_predictions is not None:
         check_prediction_folder(opts.save_predictions, len(opts.checkpoints), inputs, opts.overwrite)
     check_report_files(opts.report, opts.csv_path, (*inputs, ("--save-predictions", opts.save_predictions)))
@@ -166,11 +168,7 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     samples = dataset.samples(None if split == "all" else [split])
     if not samples:
         raise LaptnetError(f"--split: split '{split}' of {version} holds no samples")
-    gt_tokens = set(gt.tokens)
-    absent = [s.token for s in samples if s.token not in gt_tokens]
-    if absent:
-        raise LaptnetError(f"{gt.out}: no ground truth for {len(absent)} of the {len(samples)} samples of split "
-                           f"'{split}'")
+    gt.require([s.token for s in samples], f"samples of split '{split}'", what="ground truth")
     reads_depth = any("depth" in MODEL_READS[ckpt["model_config"]["model"]] for _, ckpt in ckpts)
     if reads_depth:
         kept, skipped = samples_with_depth(depth, [s.token for s in samples], opts.on_error,

@@ -27,7 +27,6 @@ FRUSTUMS = FRUSTUM_CHOICES
 FUSIONS = FUSION_CHOICES
 ENCODERS = ("efficientnet-b0", "resnet18")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
-DEVICES = ("auto", "cpu", "cuda")
 #: --lr-schedule: ``constant`` (the LSS recipe's) or ``cosine`` (a linear warm-up over the first
 #: WARMUP_FRACTION of the steps, then a half cosine to near 0 at the last step; laptnet_cli/train/schedule.py).
 LR_SCHEDULES = ("constant", "cosine")
@@ -183,9 +182,13 @@ class TrainConfig:
         return cls(**{k: v for k, v in data.items() if k in known})
 
 
+#: TrainConfig's fields that name a file: relative in a --config file, relative to the file's folder.
+PATH_FIELDS = ("pretrained",)
+
+
 def read_config_file(path) -> dict:
     """The keys of a TOML file as TrainConfig field names; LaptnetError naming the file and key."""
-    from laptnet_cli.experiment import read_toml
+    from laptnet_cli.experiment import file_relative, read_toml
 
     path = Path(path)
     data = read_toml(path)
@@ -196,7 +199,7 @@ def read_config_file(path) -> dict:
         name = "classes" if name == "class" else name
         if name not in known:
             raise LaptnetError(f"{path}: unknown key '{key}' (known: {', '.join(sorted(known))})")
-        out[name] = value
+        out[name] = file_relative(value, path, key) if name in PATH_FIELDS else value
     return out
 
 

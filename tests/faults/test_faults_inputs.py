@@ -225,8 +225,10 @@ CASES = [
          argv=lambda ctx, name, argv: option(argv, "--downsample", "7" if name == "precompute-depth" else "32")),
     Case("gt-of-another-split", {"train": r"gt-train-only/manifest\.json: no ground truth for 4 of the 4 validation "
                                           r"samples \(split 'val'\)",
-                                 "eval": r"gt-train-only: no ground truth for 4 of the 4 samples of split 'val'",
-                                 "coverage": r"gt-train-only/manifest\.json: no ground truth for 4 samples of"},
+                                 "eval": r"gt-train-only/manifest\.json: no ground truth for 4 of the 4 samples of "
+                                         r"split 'val', e\.g\. ",
+                                 "coverage": r"gt-train-only/manifest\.json: no ground truth for 4 of the 12 samples "
+                                             r"of \S+depth, e\.g\. "},
          _set("gt", lambda ctx, v: v("gt-train-only"))),
     Case("gt-depth-other-dataset", every(r"gt/manifest\.json was made from the dataset \S+ but \S+manifest\.json "
                                          r"from /elsewhere/dataroot", DEPTH_PAIRS),
@@ -236,7 +238,10 @@ CASES = [
          _damaged_copy("depth", _manifest_dataset("version", "v1.0-other"))),
     Case("checkpoint-other-grid", {**every(r"best\.pt: grid xbound \[-32\.0, 32\.0, 1\.0\] differs from \S+gt-grid16/"
                                            r"manifest\.json's \[-16\.0, 16\.0, 1\.0\]", CHECKPOINT_READERS),
-                                   "train": r"last\.pt: grid xbound \[-32\.0, 32\.0, 1\.0\] differs"},
+                                   # a resumed run reads the data it started with (RUN/config.json): other data
+                                   # options (here a copy of the dataset and another --gt) are refused first
+                                   "train": r"--(dataroot|gt) \S+: differs from the resumed run's \S+ "
+                                            r"\(\S+config\.json\)"},
          _set("gt", lambda ctx, v: v("gt-grid16")), argv=_resume),
     Case("checkpoint-other-classes", every(r"best\.pt: classes vehicle, human, movable_object, drivable_area, walkway "
                                            r"but \S+gt-vehicle/manifest\.json has vehicle \(missing human",
