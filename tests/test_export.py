@@ -183,7 +183,7 @@ def test_export_writes_only_its_own_files(checkpoints, tmp_path, capsys):
         main(["export", "--checkpoint", str(checkpoints["lss"]), "--format", "onnx", "--out", str(checkpoints["lss"])])
     assert "an input of this command" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        main([*args[:4], "--format", "tflite", "--out", str(tmp_path / "x")])
+        main([*args[:3], "--format", "tflite", "--out", str(tmp_path / "x")])
     assert "--format: expected one of onnx, torchscript, got 'tflite'" in capsys.readouterr().err
 
 
