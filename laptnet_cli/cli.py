@@ -356,9 +356,32 @@ def train(
         help="Adam weight decay."),
     grad_clip: float | None = typer.Option(None, "--grad-clip", rich_help_panel=OPTIMISATION_PANEL,
         help="Gradient norm clip."),
-    pos_weight: float | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
-        help="BCE positive-class weight (the "
-        "default is the paper's)."),
+    pos_weight: str | None = typer.Option(None, "--pos-weight", rich_help_panel=OPTIMISATION_PANEL,
+        metavar="W|auto|CLASS=W,...",
+        help="BCE positive-class weight: one number for every class (2.13 is the paper's), auto (per class "
+        "sqrt((1 - p) / p) of the training split's positive fraction p, clamped to [1, 50], written into "
+        "RUN/config.json), or per class, e.g. vehicle=2.13,drivable_area=1 (unnamed classes keep 2.13)."),
+    loss: str | None = typer.Option(None, "--loss", rich_help_panel=OPTIMISATION_PANEL, metavar="[bce|focal]",
+        help="bce (BCE with logits and --pos-weight) or focal (Lin et al.'s focal loss with --focal-gamma and "
+        "--focal-alpha, as BEVFusion's map head)."),
+    focal_gamma: float | None = typer.Option(None, "--focal-gamma", rich_help_panel=OPTIMISATION_PANEL,
+        help="Focal loss focusing exponent gamma (0: alpha-weighted BCE)."),
+    focal_alpha: float | None = typer.Option(None, "--focal-alpha", rich_help_panel=OPTIMISATION_PANEL,
+        help="Focal loss weight alpha of the positive term, 1 - alpha of the negative."),
+    bias_init: str | None = typer.Option(None, "--bias-init", rich_help_panel=OPTIMISATION_PANEL,
+        metavar="[default|prior]",
+        help="default (the output bias starts at 0) or prior (each class's output bias starts at log(p / (1 - p)) "
+        "of its positive fraction p in the training split, as PON)."),
+    accumulate: int | None = typer.Option(None, "--accumulate", rich_help_panel=OPTIMISATION_PANEL, metavar="N",
+        help="N micro-batches of --batch-size per optimiser step (gradient accumulation: the mean gradient over "
+        "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md)."),
+    tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard", rich_help_panel=RUN_PANEL,
+        help="Also write TensorBoard event files in RUN/tb/: the loss, learning rate and samples/s of every log and "
+        "checkpoint line, the validation IoU per class and its mean (needs the extra laptnet[tensorboard])."),
+    ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
+        help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
+        "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
+        "Default: all."),
     channels: int | None = typer.Option(None, "--channels", rich_help_panel=MODEL_PANEL,
         help="Image feature channels C lifted to BEV."),
     encoder_width: int | None = typer.Option(None, "--encoder-width", rich_help_panel=MODEL_PANEL,
@@ -439,13 +462,16 @@ def train(
 ):
     """Train LAPTNet, LSS, LAPT-PP or the LiDAR-only PointPillars model from GT and depth shards, the camera
     images and the LiDAR sweeps (docs/train.md)."""
+    from laptnet_cli.train.loss import parse_pos_weight
     from laptnet_cli.train.stage import train as run
 
     names = None if not classes else [c.strip() for item in classes for c in item.split(",") if c.strip()]
     flags = dict(
         model=model, encoder=encoder, classes=names, downsample=downsample or None, steps=steps, epochs=epochs,
         batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, weight_decay=weight_decay, grad_clip=grad_clip,
-        pos_weight=pos_weight,
+        pos_weight=parse_pos_weight(pos_weight) if pos_weight is not None else None, loss=loss,
+        focal_gamma=focal_gamma, focal_alpha=focal_alpha, bias_init=bias_init, accumulate=accumulate, ncams=ncams,
+        tensorboard=tensorboard,
         channels=channels, encoder_width=encoder_width, decoder_width=decoder_width, zbound=zbound,
         precision=precision, device=device, workers=workers, seed=seed, split=split, val_split=val_split,
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
@@ -492,6 +518,9 @@ def eval_(
                                        help="Data-loader processes (0: in this process). Default: as train's (see "
                                        "laptnet train --help)."),
     device: str = typer.Option(EvalOptions.device, "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
+    fold_bn: bool = typer.Option(True, "--fold-bn/--no-fold-bn", help="Fold each BatchNorm into the convolution "
+        "before it for inference (found from one forward pass, checked on the first batch: logits within 1e-4 x "
+        "(1 + max |logit|)); the IoU counts can differ only in cells whose logit is that close to 0 (docs/eval.md)."),
     threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
         "loader workers leave."),
     precision: str = typer.Option(EvalOptions.precision, "--precision", help="auto (as train: bf16 where the CPU "
@@ -528,7 +557,7 @@ def eval_(
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
         min_visibility=tuple(min_visibility or EvalOptions.min_visibility),
-        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), runtime=runtime,
+        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), fold_bn=fold_bn, runtime=runtime,
     ))
 
 
