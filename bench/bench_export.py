@@ -4,9 +4,11 @@ Measures only, asserts nothing. One model per size, exported exactly as ``laptne
 (:func:`laptnet_cli.export.stage.onnx_bytes` of :class:`~laptnet_cli.export.graph.NamedInputs`), run on the
 same inputs: random images, a nuScenes-like six-camera rig (bench_bev_pool.py) with 60% of the feature cells
 holding a LiDAR depth. torch runs eval's forward as eval does on a CPU without native bf16 (fp32, no_grad,
-NCHW); onnxruntime a CPUExecutionProvider session with all graph optimisations. Both on the same number of
-intra-op threads; the two runtimes' calls are interleaved and the median (and min) reported, so that a load
-change on a shared machine hits both alike. The logits are compared too (max |difference| / max |logit|).
+NCHW, BatchNorm folded into the convs: eval's --fold-bn default, laptnet_cli/model/fold.py), and unfolded
+(``torch-unfolded``, --no-fold-bn); onnxruntime a CPUExecutionProvider session with all graph optimisations.
+All on the same number of intra-op threads; the runtimes' calls are interleaved and the median (and min)
+reported, so that a load change on a shared machine hits all alike. The logits are compared too (max
+|difference| / max |logit|).
 
 Sizes (eval's batch of 4, 6 cameras):
 ``demo``: the default demo's LAPTNet (ResNet-18 widths 16, C 32, decoder 16), 128 x 352 images, 128 x 128 grid of 0.5 m;
@@ -26,6 +28,7 @@ import numpy as np
 import torch
 from bench_bev_pool import nuscenes_like_rig
 
+from laptnet_cli.eval.predict import fold_checked
 from laptnet_cli.export.graph import NamedInputs, input_specs
 from laptnet_cli.export.stage import onnx_bytes
 from laptnet_cli.model import ModelConfig, build_model
@@ -88,7 +91,14 @@ def main():
         session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
         feed = {s["name"]: v.numpy() for s, v in zip(specs, x, strict=True)}
 
-        def run_torch(module=module, x=x):
+        with torch.no_grad():
+            folded = fold_checked(module, lambda m, x=x: m(*x), module(*x), None)  # as eval folds (checked)
+
+        def run_torch(module=folded, x=x):
+            with torch.no_grad():
+                return module(*x).numpy()
+
+        def run_unfolded(module=module, x=x):
             with torch.no_grad():
                 return module(*x).numpy()
 
@@ -96,17 +106,19 @@ def main():
             return session.run(["logits"], feed)[0]
 
         want, got = run_torch(), run_ort()  # warm-up (and the comparison)
+        run_unfolded()
         err = float(np.abs(got - want).max() / np.abs(want).max())
-        times = {"torch": [], "onnxruntime": []}
+        times = {"torch": [], "torch-unfolded": [], "onnxruntime": []}
         for _ in range(args.reps):
-            for runtime, fn in (("torch", run_torch), ("onnxruntime", run_ort)):
+            for runtime, fn in (("torch", run_torch), ("torch-unfolded", run_unfolded), ("onnxruntime", run_ort)):
                 t = time.perf_counter()
                 fn()
                 times[runtime].append(time.perf_counter() - t)
         med = {k: statistics.median(v) for k, v in times.items()}
         print(f"{name} {args.model} (B {B}, {FINAL_DIM[0]}x{FINAL_DIM[1]}, grid {config.xbound}): "
               f"ONNX {len(data) / 1e6:.1f} MB, exported in {export_s:.0f} s; forward torch {med['torch']:.3f} s "
-              f"(min {min(times['torch']):.3f}), onnxruntime {med['onnxruntime']:.3f} s "
+              f"(min {min(times['torch']):.3f}; unfolded {med['torch-unfolded']:.3f}), "
+              f"onnxruntime {med['onnxruntime']:.3f} s "
               f"(min {min(times['onnxruntime']):.3f}); onnxruntime / torch = {med['onnxruntime'] / med['torch']:.2f}; "
               f"max |diff| / max |logit| = {err:.1e}")
 
