@@ -42,6 +42,7 @@ class EvalOptions:
     min_visibility: tuple = (0,)  # --min-visibility K per row set: box cells below K left out (eval/protocols.py)
     fold_bn: bool = True  # --fold-bn: BatchNorm folded into the convs before it (model/fold.py)
     drop_cameras: tuple = ()  # --drop-cameras values ("CAM_FRONT,CAM_BACK", "none"); () : none dropped
+    runtime: str = "torch"  # or "onnxruntime" (laptnet_cli.export.runtime)
 
 
 @dataclass
