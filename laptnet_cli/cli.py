@@ -544,6 +544,9 @@ def eval_(
     drop_cameras: list[str] | None = typer.Option(None, "--drop-cameras", help="Evaluate as if these cameras had "
         "failed, e.g. CAM_FRONT,CAM_BACK: their images black and their depth maps empty (LiDAR points untouched); "
         "repeatable, one pass and set of rows per value ('none': no camera dropped). Default: none."),
+    runtime: str = typer.Option("torch", "--runtime", metavar="[torch|onnxruntime]", help="What runs the forward: "
+                                "torch, or onnxruntime on the CPU (fp32; the model exported in memory as laptnet "
+                                "export does, about a minute per checkpoint, then faster on CPUs: docs/export.md)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate
@@ -554,7 +557,7 @@ def eval_(
         csv_path=csv_path, save_predictions=save_predictions, distance_bands=distance_bands, on_error=on_error,
         overwrite=overwrite, thresholds=thresholds, probabilities=probabilities,
         min_visibility=tuple(min_visibility or EvalOptions.min_visibility),
-        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), fold_bn=fold_bn,
+        drop_cameras=tuple(drop_cameras or EvalOptions.drop_cameras), fold_bn=fold_bn, runtime=runtime,
     ))
 
 
@@ -651,6 +654,25 @@ def coverage(
     run(dataroot, version, depth, gt, out, zbound=zbound, bands=distance_bands, shard_size=shard_size,
         workers=default_workers(workers), shard_index=shard_index, num_shards=num_shards, overwrite=overwrite,
         on_error=on_error)
+
+
+# --- export ---------------------------------------------------------------------------------
+@app.command("export")
+def export_(
+    checkpoint: Path = typer.Option(..., "--checkpoint", metavar="FILE", help="A checkpoint (RUN/best.pt) of any "
+                                    "model: laptnet, laptnet-pp, lss, pointpillars."),
+    fmt: str = typer.Option(..., "--format", metavar="[onnx|torchscript]", help="onnx (torch.onnx's exporter) or "
+                            "torchscript (torch.jit.trace)."),
+    out: Path = typer.Option(..., "--out", metavar="FILE", help="The model file to write (e.g. model.onnx); its JSON "
+                             "sidecar goes beside it as FILE.json. A new file, or one laptnet export wrote."),
+    opset: int = typer.Option(18, "--opset", help="ONNX operator set (18 is torch's own; lower ones are converted "
+                              "by onnx where every operator allows it)."),
+):
+    """The checkpoint's model as one ONNX or TorchScript file with named inputs, the lift inside (docs/export.md)."""
+    from laptnet_cli.export.stage import export as run
+
+    model_path, sidecar_path = run(checkpoint, fmt, out, opset)
+    typer.echo(f"wrote {model_path} ({model_path.stat().st_size / 1e6:.1f} MB) and {sidecar_path}", err=True)
 
 
 # --- verify ---------------------------------------------------------------------------------

@@ -84,6 +84,11 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
                                     inp.samples, inp.dataset, opts.split, opts.probabilities, blank)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
+    onnx = None
+    if opts.runtime == "onnxruntime":  # the same forward, exported as laptnet export does, run by onnxruntime
+        from laptnet_cli.export.runtime import OnnxForward
+
+        onnx = OnnxForward(ckpt, str(path), torch.get_num_threads())
     loader = torch.utils.data.DataLoader(EvalSamples(reader, [s.token for s in inp.samples], opts.on_error),
                                          batch_size=opts.batch_size, shuffle=False, collate_fn=collate_eval,
                                          **loader_options(workers, dev))
@@ -103,10 +108,13 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
             idx = batch["index"].numpy()
             batch = to_device(batch, dev, True)
             with autocast(dev, prec):
-                logits = forward(model, batch, factors)
-                if not folded:  # the first batch: fold BatchNorm, checked against these logits
-                    model = fold_checked(model, lambda m, b=batch: forward(m, b, factors), logits, console)
-                    folded = True
+                if onnx is not None:  # the forward in onnxruntime (the model exported as laptnet export does)
+                    logits = onnx(batch)
+                else:
+                    logits = forward(model, batch, factors)
+                    if not folded:  # the first batch: fold BatchNorm, checked against these logits
+                        model = fold_checked(model, lambda m, b=batch: forward(m, b, factors), logits, console)
+                        folded = True
             pred = logits.float() > 0  # (B, n, H, W)
             true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
             q = probability_levels(logits) if inp.thresholds or opts.probabilities else None  # uint8 (B, n, H, W)

@@ -38,6 +38,7 @@ def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
     from rich.console import Console
 
     from laptnet_cli.device import Dist, resolve_device
+    from laptnet_cli.export.runtime import check_runtime
     from laptnet_cli.runtime import print_skipped
 
     console = console or Console(stderr=True)
@@ -49,6 +50,7 @@ def evaluate(opts: EvalOptions, console=None, summary: bool = True) -> dict:
                                   console)
         _lock_predictions(opts, inp, locks)
         dev = resolve_device(opts.device, Dist())
+        check_runtime(opts.runtime, dev, opts.precision)
         dropped = np.zeros(len(inp.samples), bool)  # samples whose images failed to load (--on-error skip)
         cells = inp.gt.grid.H * inp.gt.grid.W
         scene_names = [s.scene_name for s in inp.samples]
