@@ -63,7 +63,7 @@ def main() -> None:
                 return forward(m, b, (16,)).float()
 
         with torch.no_grad():
-            folded = fold_checked(model, run, run(model), None)
+            folded = fold_checked(model, run, run(model), None, precision)
             assert folded is not model, "the fold failed its check"
             best = {"unfolded": float("inf"), "folded": float("inf")}
             for _ in range(args.repeats):

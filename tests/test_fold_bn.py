@@ -117,3 +117,28 @@ def test_eval_with_the_fold_equals_validation_and_the_unfolded_eval(train_inputs
         if plain[c]["iou"] is not None:
             assert plain[c]["iou"] == pytest.approx(val["iou"][c], abs=1e-12), c  # eval unfolded = validation
             assert abs(folded[c]["iou"] - val["iou"][c]) <= near[c] / max(plain[c]["union"] - near[c], 1), c
+
+
+def test_the_fold_applies_under_bf16_and_stays_within_its_tolerance(train_inputs):
+    """eval's precision on a bf16 machine: the check must pass (a tolerance of fp32's would refuse every
+    fold there), and the fp32 logits of the folded copy equal the unfolded ones to fp32's tolerance."""
+    from laptnet_cli.eval.predict import FOLD_TOLERANCE, fold_checked
+
+    start = run_start(train_inputs, dict(BASE, model="laptnet", encoder="resnet18"))
+    model, batch = start.model, start.ranks[0][0]
+    _randomise_batchnorm(model, 2)
+    model.eval()
+
+    def run(m):
+        return logits_of(m, batch, start.cfg.downsample)
+
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            plain = run(model).float()
+            folded = fold_checked(model, run, plain, None, "bf16")
+        assert folded is not model, "the bf16 check refused a right fold"
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = run(folded).float()
+        assert float((low - plain).abs().max()) <= FOLD_TOLERANCE["bf16"] * (1 + float(plain.abs().max()))
+        exact, folded32 = run(model), run(folded)
+    assert float((folded32 - exact).abs().max()) <= TOL * (1 + float(exact.abs().max()))

@@ -3,14 +3,17 @@ with viz and validation (batches/forward.py)."""
 
 from __future__ import annotations
 
-#: eval --fold-bn: the folded model's logits on the first batch must be within FOLD_TOLERANCE x (1 + max |logit|)
-#: of the unfolded model's (float rounding of the fold is about 1e-6 of that in fp32), else eval runs unfolded.
-FOLD_TOLERANCE = 1e-4
+#: eval --fold-bn: the folded model's logits on the first batch must be within FOLD_TOLERANCE[precision] x
+#: (1 + max |logit|) of the unfolded model's, else eval runs unfolded. fp32: the fold only rounds differently
+#: (about 1e-6 of that); bf16/fp16: each model rounds its own activations (about 2e-2 of that measured, as
+#: far as bf16 is from fp32), while a wrong fold is off by the order of the logits themselves.
+FOLD_TOLERANCE = {"fp32": 1e-4, "bf16": 5e-2, "fp16": 5e-2}
 
 
-def fold_checked(model, run, logits, console):
-    """A copy of ``model`` with its BatchNorms folded (laptnet_cli/model/fold.py) when its
-    logits of the batch that ``run`` forwards equal ``logits`` to FOLD_TOLERANCE; else the model unfolded."""
+def fold_checked(model, run, logits, console, precision: str = "fp32"):
+    """A copy of ``model`` with its BatchNorms folded (laptnet_cli/model/fold.py) when its logits of the
+    batch that ``run`` forwards (under the caller's autocast) equal ``logits`` to FOLD_TOLERANCE; else the
+    model unfolded. (A copy: its new weights are never in autocast's cache of the old ones' casts.)"""
     import copy
 
     from laptnet_cli.model.fold import batchnorm_pairs, fold_batchnorm
@@ -21,7 +24,7 @@ def fold_checked(model, run, logits, console):
     folded = copy.deepcopy(model)
     fold_batchnorm(folded, pairs)
     with_fold = run(folded).float()
-    bound = FOLD_TOLERANCE * (1 + float(logits.float().abs().max()))
+    bound = FOLD_TOLERANCE[precision] * (1 + float(logits.float().abs().max()))
     if float((with_fold - logits.float()).abs().max()) <= bound:
         return folded
     if console is not None:
@@ -113,7 +116,8 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
                 else:
                     logits = forward(model, batch, factors)
                     if not folded:  # the first batch: fold BatchNorm, checked against these logits
-                        model = fold_checked(model, lambda m, b=batch: forward(m, b, factors), logits, console)
+                        model = fold_checked(model, lambda m, b=batch: forward(m, b, factors), logits, console,
+                                             prec)
                         folded = True
             pred = logits.float() > 0  # (B, n, H, W)
             true, rows_of = batch["target"] > 0.5, inp.member[idx].astype(np.int64)
