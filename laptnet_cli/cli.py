@@ -520,7 +520,8 @@ def eval_(
     device: str = typer.Option(EvalOptions.device, "--device", help="auto (CUDA when present), cpu, cuda or cuda:N."),
     fold_bn: bool = typer.Option(True, "--fold-bn/--no-fold-bn", help="Fold each BatchNorm into the convolution "
         "before it for inference (found from one forward pass, checked on the first batch: logits within 1e-4 x "
-        "(1 + max |logit|) in fp32, 5e-2 in bf16/fp16); the IoU counts can differ only in cells whose logit is that close to 0 (docs/eval.md)."),
+        "(1 + max |logit|) in fp32, 5e-2 in bf16/fp16); the IoU counts can differ only in cells whose logit is "
+        "that close to 0 (docs/eval.md)."),
     threads: int | None = typer.Option(None, "--threads", help="Intra-op CPU threads. Default: the cores the "
         "loader workers leave."),
     precision: str = typer.Option(EvalOptions.precision, "--precision", help="auto (as train: bf16 where the CPU "
