@@ -546,7 +546,8 @@ def eval_(
         "repeatable, one pass and set of rows per value ('none': no camera dropped). Default: none."),
     runtime: str = typer.Option("torch", "--runtime", metavar="[torch|onnxruntime]", help="What runs the forward: "
                                 "torch, or onnxruntime on the CPU (fp32; the model exported in memory as laptnet "
-                                "export does, about a minute per checkpoint, then faster on CPUs: docs/export.md)."),
+                                "export does, 20 s or more per checkpoint, then about twice as fast on CPUs: "
+                                "docs/export.md)."),
 ):
     """IoU per class of one or more checkpoints, by scene condition (and range band) (docs/eval.md)."""
     from laptnet_cli.eval.stage import evaluate

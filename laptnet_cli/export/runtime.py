@@ -2,8 +2,8 @@
 
 The checkpoint's model is exported in memory exactly as ``laptnet export --format onnx`` writes it
 (:func:`~laptnet_cli.export.stage.onnx_bytes` of :class:`~laptnet_cli.export.graph.NamedInputs`), once per
-checkpoint, then every batch runs in onnxruntime instead of torch: on a CPU it ran the demo's LAPTNet
-several times faster than torch's fp32 forward (docs/export.md, bench/bench_export.py).
+checkpoint, then every batch runs in onnxruntime instead of torch: on a 2-core CPU it ran the demo's and the
+paper's LAPTNet in about half the time of torch's fp32 forward (docs/export.md, bench/bench_export.py).
 """
 
 from __future__ import annotations
