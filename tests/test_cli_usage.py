@@ -53,16 +53,34 @@ def test_every_imported_distribution_is_declared():
 
     root = Path(__file__).resolve().parents[1]
     declared = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
-    names = {d.split(";")[0].split("[")[0].split("<")[0].split(">")[0].split("=")[0].strip().lower() for d in declared}
-    module_of = {"opencv-python-headless": "cv2"}
-    modules = {module_of.get(n, n.replace("-", "_")) for n in names}
-    imported = set()
+    extras = tomllib.loads((root / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    optional = [d for name, deps in extras.items() if name != "test" for d in deps]  # export, tensorboard
+
+    def modules_of(requirements) -> set:
+        names = {d.split(";")[0].split("[")[0].split("<")[0].split(">")[0].split("=")[0].strip().lower()
+                 for d in requirements}
+        module_of = {"opencv-python-headless": "cv2"}
+        return {module_of.get(n, n.replace("-", "_")) for n in names}
+
+    modules, optional_modules = modules_of(declared), modules_of(optional)
+    imported, at_module_level = set(), set()
     for path in (root / "laptnet_cli").rglob("*.py"):
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        top = {id(node) for node in tree.body}
+        for node in ast.walk(tree):
             if isinstance(node, ast.Import):
-                imported |= {a.name.split(".")[0] for a in node.names}
+                found = {a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                imported.add(node.module.split(".")[0])
+                found = {node.module.split(".")[0]}
+            else:
+                continue
+            imported |= found
+            if id(node) in top:
+                at_module_level |= found
     third_party = {m for m in imported if m not in sys.stdlib_module_names and m != "laptnet_cli"}
-    # click only as typer's own fallback for typer versions that depend on it (cli._click_exceptions)
-    assert third_party - {"click"} <= modules, f"undeclared: {sorted(third_party - modules - {'click'})}"
+    # click only as typer's own fallback for typer versions that depend on it (cli._click_exceptions);
+    # an optional extra's package only where a command needs it (imported inside a function, never at import).
+    undeclared = third_party - modules - optional_modules - {"click"}
+    assert not undeclared, f"undeclared: {sorted(undeclared)}"
+    eager = (at_module_level & optional_modules) - modules
+    assert not eager, f"optional packages imported at module level (every command would need them): {sorted(eager)}"
