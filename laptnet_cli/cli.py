@@ -375,9 +375,6 @@ def train(
     accumulate: int | None = typer.Option(None, "--accumulate", rich_help_panel=OPTIMISATION_PANEL, metavar="N",
         help="N micro-batches of --batch-size per optimiser step (gradient accumulation: the mean gradient over "
         "N x batch-size samples; BatchNorm still sees batch-size samples at a time, docs/train.md)."),
-    tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard", rich_help_panel=RUN_PANEL,
-        help="Also write TensorBoard event files in RUN/tb/: the loss, learning rate and samples/s of every log and "
-        "checkpoint line, the validation IoU per class and its mean (needs the extra laptnet[tensorboard])."),
     ncams: int | None = typer.Option(None, "--ncams", rich_help_panel=DATA_PANEL, metavar="K",
         help="Each training sample sees K of its cameras, drawn at random (seeded by --seed and the sample's "
         "place in the epoch order: the same after a resume), as LSS's Ncams=5. Validation and eval use all. "
@@ -459,6 +456,9 @@ def train(
     overwrite: bool = typer.Option(False, "--overwrite", rich_help_panel=RUN_PANEL,
         help="Replace a run already in --out (only a training "
                                    "run: never a folder of other files)."),
+    tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard", rich_help_panel=RUN_PANEL,
+        help="Also write TensorBoard event files in RUN/tb/: the loss, learning rate and samples/s of every log and "
+        "checkpoint line, the validation IoU per class and its mean (needs the extra laptnet[tensorboard])."),
 ):
     """Train LAPTNet, LSS, LAPT-PP or the LiDAR-only PointPillars model from GT and depth shards, the camera
     images and the LiDAR sweeps (docs/train.md)."""

@@ -28,16 +28,7 @@ def test_resume_reads_the_data_options_from_the_run(train_inputs, trained_run, t
     run = tmp_path / "run"
     shutil.copytree(trained_run, run)
     info = json.loads((run / "config.json").read_text())
-    # given ones must be the run's: another GT folder (a copy: the same grids, another folder) is refused
-    other_gt = tmp_path / "gt-copy"
-    shutil.copytree(train_inputs["gt"], other_gt)
-    before = (run / "last.pt").read_bytes()
-    err = _refused(["train", "--out", str(run), "--resume", "--gt", str(other_gt), "--steps", "21"], capsys)
-    assert f"--gt {other_gt}: differs from the resumed run's {info['gt']}" in err
-    err = _refused(["train", "--out", str(run), "--resume", "--version", "v1.0-mini", "--steps", "21"], capsys)
-    assert "--version v1.0-mini: differs from the resumed run's v1.0-synth" in err
-    assert (run / "last.pt").read_bytes() == before
-    # none given: the run's; the same dataroot given (another spelling of it) agrees
+    # none given: the run's (a respelled dataroot given is the same folder)
     capsys.readouterr()
     main(["train", "--out", str(run), "--resume", "--steps", "21", "--workers", "0",
           "--dataroot", str(train_inputs["root"]) + "/"])
@@ -45,6 +36,11 @@ def test_resume_reads_the_data_options_from_the_run(train_inputs, trained_run, t
 
     assert load_checkpoint(run / "last.pt")["step"] == 21
     assert json.loads((run / "config.json").read_text())["gt"] == info["gt"]
+    # a given one wins (the GT moved to another folder: here a copy), checked against the checkpoint as ever
+    moved_gt = tmp_path / "gt-moved"
+    shutil.copytree(train_inputs["gt"], moved_gt)
+    main(["train", "--out", str(run), "--resume", "--gt", str(moved_gt), "--steps", "22", "--workers", "0"])
+    assert load_checkpoint(run / "last.pt")["step"] == 22
 
 
 def test_train_without_data_options_says_what_is_needed(tmp_path, capsys):

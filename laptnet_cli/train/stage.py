@@ -89,7 +89,8 @@ DEFAULT_VERSION = "v1.0-trainval"
 
 def data_sources(out, resume: bool, given: dict) -> dict:
     """``{"dataroot", "version", "gt", "depth"}`` of the run: those given; on --resume the others from the run's
-    RUN/config.json (a given one must be the run's: a resumed run reads the data it started with)."""
+    RUN/config.json. A given one wins (a dataset moved to another disk resumes): the checks of the GT and depth
+    folders against the checkpoint (grid, classes, preprocessing, dataset version) still apply to it."""
     import json
 
     config = RunFolder(out).config
@@ -103,13 +104,9 @@ def data_sources(out, resume: bool, given: dict) -> dict:
             recorded = None  # the checkpoint's own checks report a damaged run; the options are then needed
     sources = dict(given)
     if recorded is not None:
-        for key, flag in DATA_OPTIONS.items():
-            value, theirs = given.get(key), recorded[key]
-            if value is None:
-                sources[key] = theirs
-            elif not _same_source(key, value, theirs):
-                raise LaptnetError(f"{flag} {value}: differs from the resumed run's {theirs} ({config}); leave "
-                                   f"{flag} out to resume with the run's")
+        for key in DATA_OPTIONS:
+            if given.get(key) is None:
+                sources[key] = recorded[key]
     sources["version"] = sources.get("version") or DEFAULT_VERSION
     missing = [DATA_OPTIONS[k] for k in ("dataroot", "gt") if sources.get(k) is None]
     if missing:
@@ -117,14 +114,6 @@ def data_sources(out, resume: bool, given: dict) -> dict:
                else "with --resume they are read from the run's config.json")
         raise LaptnetError(f"{' and '.join(missing)}: needed to train ({why})")
     return sources
-
-
-def _same_source(key: str, given, recorded) -> bool:
-    if recorded is None:
-        return False
-    if key == "version":
-        return str(given) == str(recorded)
-    return Path(given).expanduser().resolve() == Path(recorded).resolve()
 
 
 def _warn_empty_classes(run: RunContext) -> None:

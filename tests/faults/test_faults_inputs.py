@@ -238,10 +238,7 @@ CASES = [
          _damaged_copy("depth", _manifest_dataset("version", "v1.0-other"))),
     Case("checkpoint-other-grid", {**every(r"best\.pt: grid xbound \[-32\.0, 32\.0, 1\.0\] differs from \S+gt-grid16/"
                                            r"manifest\.json's \[-16\.0, 16\.0, 1\.0\]", CHECKPOINT_READERS),
-                                   # a resumed run reads the data it started with (RUN/config.json): other data
-                                   # options (here a copy of the dataset and another --gt) are refused first
-                                   "train": r"--(dataroot|gt) \S+: differs from the resumed run's \S+ "
-                                            r"\(\S+config\.json\)"},
+                                   "train": r"last\.pt: grid xbound \[-32\.0, 32\.0, 1\.0\] differs"},
          _set("gt", lambda ctx, v: v("gt-grid16")), argv=_resume),
     Case("checkpoint-other-classes", every(r"best\.pt: classes vehicle, human, movable_object, drivable_area, walkway "
                                            r"but \S+gt-vehicle/manifest\.json has vehicle \(missing human",
