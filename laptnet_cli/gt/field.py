@@ -150,9 +150,7 @@ def map_mask(polygons, patch_box, patch_angle: float, canvas_size) -> np.ndarray
     geoms = geoms[~shapely.is_empty(geoms)]
     if geoms.size == 0:
         return mask
-    shift = (1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
-    scale = (cols / w, 0.0, 0.0, rows / h, 0.0, 0.0)
-    geoms = shapely.transform(geoms, lambda xy: _affine(_affine(xy, shift), scale))
+    geoms = _to_canvas(geoms, h, w, rows, cols)
 
     # Rings of every polygon part, rounded once; then the fills, geometry by geometry.
     parts, part_geom = shapely.get_parts(geoms, return_index=True)
@@ -182,6 +180,14 @@ def map_grid(polygons, ego_xy, yaw: float, grid: GridConfig) -> np.ndarray:
     """
     patch_box, patch_angle = patch_of(ego_xy, yaw, grid)
     return np.flip(map_mask(polygons, patch_box, patch_angle, (grid.H, grid.W)), axis=-1).astype(bool)
+
+
+def _to_canvas(geoms: np.ndarray, h: float, w: float, rows: int, cols: int) -> np.ndarray:
+    """The devkit's last two affine steps of a mask (``_polygon_geom_to_mask`` / ``_line_geom_to_mask``):
+    patch-local metres, centre at 0, moved by (w/2, h/2) and scaled to the (rows, cols) canvas."""
+    shift = (1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
+    scale = (cols / w, 0.0, 0.0, rows / h, 0.0, 0.0)
+    return shapely.transform(geoms, lambda xy: _affine(_affine(xy, shift), scale))
 
 
 def _lines_to_local(lines, patch_box, patch_angle: float) -> np.ndarray:
@@ -218,9 +224,7 @@ def line_mask(lines, patch_box, patch_angle: float, canvas_size) -> np.ndarray:
     geoms = geoms[~shapely.is_empty(geoms)]
     if geoms.size == 0:
         return mask
-    shift = (1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
-    scale = (cols / w, 0.0, 0.0, rows / h, 0.0, 0.0)
-    geoms = shapely.transform(geoms, lambda xy: _affine(_affine(xy, shift), scale))
+    geoms = _to_canvas(geoms, h, w, rows, cols)
     parts = shapely.get_parts(geoms)  # a MultiLineString (or a collection) piece by piece
     parts = parts[~shapely.is_empty(parts)]
     coords, index = shapely.get_coordinates(parts, return_index=True)
