@@ -20,22 +20,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from laptnet_cli.cli import main
-from stage_args import stage_args
+from stage_args import refused, stage_args
 
 VERSION = "v1.0-synth"
 BOXES = ("vehicle", "human", "movable_object")
 LEVELS = ["--min-visibility", "0", "--min-visibility", "2", "--min-visibility", "3"]
 CONDITIONS = ["--condition", "all", "--condition", "night"]
 BANDS = ["--distance-bands", "0,10,20,100"]
-
-
-def _refused(argv, capsys) -> str:
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    err = capsys.readouterr().err.strip()
-    assert exc.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
-    return err
 
 
 def _table(folder: Path) -> dict:
@@ -147,11 +138,11 @@ def test_errors_are_one_line(train_inputs, trained_run, masked, tmp_path, capsys
     from laptnet_cli.shards import sha256_file
 
     ckpt = ["--checkpoint", str(trained_run / "best.pt"), "--workers", "0"]
-    err = _refused(stage_args("eval", train_inputs, *ckpt, "--min-visibility", "5"), capsys)
+    err = refused(stage_args("eval", train_inputs, *ckpt, "--min-visibility", "5"), capsys)
     assert "--min-visibility: expected a whole number 0-4" in err
-    err = _refused(stage_args("eval", train_inputs, *ckpt, "--drop-cameras", "CAM_FRONT,CAM_TOP"), capsys)
+    err = refused(stage_args("eval", train_inputs, *ckpt, "--drop-cameras", "CAM_FRONT,CAM_TOP"), capsys)
     assert "--drop-cameras: unknown camera 'CAM_TOP'" in err and "CAM_BACK_RIGHT" in err and "CAM_FRONT_LEFT" in err
-    err = _refused(stage_args("eval", train_inputs, *ckpt, "--drop-cameras", "none", "--drop-cameras", "CAM_BACK",
+    err = refused(stage_args("eval", train_inputs, *ckpt, "--drop-cameras", "none", "--drop-cameras", "CAM_BACK",
                               "--save-predictions", str(tmp_path / "p")), capsys)
     assert "--save-predictions" in err and not (tmp_path / "p").exists()
     # GT written before the visibility columns: loads, but the mask needs them
@@ -168,12 +159,12 @@ def test_errors_are_one_line(train_inputs, trained_run, masked, tmp_path, capsys
     (old / "manifest.json").write_text(json.dumps(manifest))
     args = ["eval", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt", str(old), "--depth",
             str(train_inputs["depth"]), *ckpt]
-    err = _refused([*args, "--min-visibility", "2"], capsys)
+    err = refused([*args, "--min-visibility", "2"], capsys)
     assert str(old) in err and "rerun laptnet gen-gt" in err
     main([*args, "--report", str(tmp_path / "old.json")])  # without the mask: as before
     assert json.loads((tmp_path / "old.json").read_text())["rows"][0]["classes"] == masked["report"]["rows"][0][
         "classes"]
-    err = _refused(["score", "--gt", str(old), "--pred", str(masked["pred"]), "--dataroot", str(train_inputs["root"]),
+    err = refused(["score", "--gt", str(old), "--pred", str(masked["pred"]), "--dataroot", str(train_inputs["root"]),
                     "--version", VERSION, "--min-visibility", "1"], capsys)
     assert str(old) in err and "rerun laptnet gen-gt" in err
 

@@ -11,17 +11,9 @@ import shutil
 import pytest
 
 from laptnet_cli.cli import main
+from stage_args import refused
 
 VERSION = "v1.0-synth"
-
-
-def _refused(args, capsys) -> str:
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    err = capsys.readouterr().err
-    assert exc.value.code == 2, err
-    return err
 
 
 def test_resume_reads_the_data_options_from_the_run(train_inputs, trained_run, tmp_path, capsys):
@@ -44,18 +36,22 @@ def test_resume_reads_the_data_options_from_the_run(train_inputs, trained_run, t
 
 
 def test_train_without_data_options_says_what_is_needed(tmp_path, capsys):
-    err = _refused(["train", "--out", str(tmp_path / "r")], capsys)
+    err = refused(["train", "--out", str(tmp_path / "r")], capsys)
     assert "--dataroot and --gt: needed to train" in err
-    err = _refused(["train", "--out", str(tmp_path / "r"), "--resume"], capsys)
+    err = refused(["train", "--out", str(tmp_path / "r"), "--resume"], capsys)
     assert "--dataroot and --gt: needed to train (--resume reads them from RUN/config.json" in err
     assert not (tmp_path / "r").exists()
 
 
 def test_close_matches_for_typos(train_inputs, tmp_path, capsys):
-    err = _refused(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--out",
+    err = refused(["gen-gt", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--out",
                     str(tmp_path / "g"), "--classes", "vehical"], capsys)
     assert "--classes: unknown class or map layer 'vehical'; did you mean 'vehicle'?" in err
-    err = _refused(["train", "--batchsize", "3"], capsys)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # a bad option: click's usage message, not one error line
+        main(["train", "--batchsize", "3"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2, err
     assert "--batchsize" in err and "--batch-size" in err  # click's own suggestion
     from laptnet_cli.errors import did_you_mean
 
@@ -67,7 +63,7 @@ def test_a_misspelt_condition_is_an_error_a_new_word_a_warning(train_inputs, tra
     common = ["eval", "--checkpoint", str(trained_run / "best.pt"), "--dataroot", str(train_inputs["root"]),
               "--version", VERSION, "--gt", str(train_inputs["gt"]), "--depth", str(train_inputs["depth"]),
               "--workers", "0"]
-    err = _refused([*common, "--condition", "nigth", "--report", str(tmp_path / "r.json")], capsys)
+    err = refused([*common, "--condition", "nigth", "--report", str(tmp_path / "r.json")], capsys)
     assert "--condition nigth: matches no scene of split 'val'; did you mean 'night'?" in err
     assert not (tmp_path / "r.json").exists()
     capsys.readouterr()
@@ -75,7 +71,7 @@ def test_a_misspelt_condition_is_an_error_a_new_word_a_warning(train_inputs, tra
     assert "warning: --condition fog matches no scene" in capsys.readouterr().err
     rows = {r["condition"]: r for r in json.loads((tmp_path / "r.json").read_text())["rows"]}
     assert rows["fog"]["samples"] == 0 and rows["night"]["samples"] > 0
-    err = _refused(["viz", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt",
+    err = refused(["viz", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt",
                     str(train_inputs["gt"]), "--split", "val", "--condition", "nigth", "--out",
                     str(tmp_path / "pictures")], capsys)
     assert "matches split 'val' and condition 'nigth'; did you mean 'night'?" in err
@@ -91,7 +87,7 @@ def test_grid_mismatch_says_how_to_make_gt_of_the_checkpoints_grid(train_inputs,
           "--xbound", "-32", "32", "2", "--ybound", "-32", "32", "2", "--workers", "1"])
     common = ["eval", "--checkpoint", str(trained_run / "best.pt"), "--dataroot", str(train_inputs["root"]),
               "--version", VERSION, "--depth", str(train_inputs["depth"]), "--workers", "0"]
-    err = _refused([*common, "--gt", str(coarse)], capsys)
+    err = refused([*common, "--gt", str(coarse)], capsys)
     assert "grid xbound [-32.0, 32.0, 1.0] differs from" in err
     command = err.split("make GT of the checkpoint's grid with: ", 1)[1].strip()
     words = shlex.split(command)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from laptnet_cli.cli import main
-from stage_args import stage_args
+from stage_args import refused, stage_args
 
 VERSION = "v1.0-synth"
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "eval.md"
@@ -25,15 +25,6 @@ BANDS = ["--distance-bands", "0,10,20,100"]
 def _score_args(inputs, pred, *extra):
     return ["score", "--gt", str(inputs["gt"]), "--pred", str(pred), "--dataroot", str(inputs["root"]),
             "--version", VERSION, *extra]
-
-
-def _refused(argv, capsys) -> str:
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    err = capsys.readouterr().err.strip()
-    assert exc.value.code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), err
-    return err
 
 
 @pytest.fixture(scope="module")
@@ -102,29 +93,29 @@ def test_bad_inputs_are_one_line_errors(train_inputs, evaluated, tmp_path, capsy
     main([*gen, "--out", str(tmp_path / "small"), "--xbound", "-16", "16", "1", "--ybound", "-16", "16", "1"])
     main([*gen, "--out", str(tmp_path / "vehicle"), "--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1",
           "--classes", "vehicle", "--split", "val"])
-    err = _refused(_score_args(train_inputs, tmp_path / "small"), capsys)
+    err = refused(_score_args(train_inputs, tmp_path / "small"), capsys)
     assert "grid" in err and "-16.0" in err and "-32.0" in err
     vehicle_gt = {**train_inputs, "gt": tmp_path / "vehicle"}
-    err = _refused(_score_args(vehicle_gt, train_inputs["gt"]), capsys)  # PRED's human etc.: not in GT
+    err = refused(_score_args(vehicle_gt, train_inputs["gt"]), capsys)  # PRED's human etc.: not in GT
     assert "human" in err and "not in --gt" in err
     # a GT of the val samples only, every class: the train samples of PRED have no ground truth
     main([*gen, "--out", str(tmp_path / "val"), "--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1",
           "--split", "val"])
-    err = _refused(_score_args({**train_inputs, "gt": tmp_path / "val"}, train_inputs["gt"]), capsys)
+    err = refused(_score_args({**train_inputs, "gt": tmp_path / "val"}, train_inputs["gt"]), capsys)
     assert "8 of its 12 samples have no ground truth" in err
-    err = _refused(_score_args(train_inputs, train_inputs["depth"]), capsys)
+    err = refused(_score_args(train_inputs, train_inputs["depth"]), capsys)
     assert "laptnet-depth" in err and "--pred" in err
-    err = _refused(_score_args(train_inputs, tmp_path / "nothing"), capsys)
+    err = refused(_score_args(train_inputs, tmp_path / "nothing"), capsys)
     assert "nothing" in err
-    err = _refused(_score_args(train_inputs, evaluated["pred"], "--split", "train"), capsys)
+    err = refused(_score_args(train_inputs, evaluated["pred"], "--split", "train"), capsys)
     assert "--split" in err and "train" in err
-    err = _refused(_score_args(train_inputs, evaluated["pred"], "--condition", "all", "--condition", "ALL"), capsys)
+    err = refused(_score_args(train_inputs, evaluated["pred"], "--condition", "all", "--condition", "ALL"), capsys)
     assert "--condition" in err
     notes = tmp_path / "notes.txt"
     notes.write_text("mine")
-    err = _refused(_score_args(train_inputs, evaluated["pred"], "--report", str(notes)), capsys)
+    err = refused(_score_args(train_inputs, evaluated["pred"], "--report", str(notes)), capsys)
     assert "--report" in err and notes.read_text() == "mine"
-    err = _refused(_score_args(train_inputs, evaluated["pred"], "--csv", str(train_inputs["gt"] / "r.csv")), capsys)
+    err = refused(_score_args(train_inputs, evaluated["pred"], "--csv", str(train_inputs["gt"] / "r.csv")), capsys)
     assert "--csv" in err and not (train_inputs["gt"] / "r.csv").exists()
 
 

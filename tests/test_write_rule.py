@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from laptnet_cli.cli import main
+from stage_args import refused
 
 GRID = ["--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1"]
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8", "--steps", "1",
@@ -132,23 +133,12 @@ CASES = [(cmd, target, ow) for cmd in ["gen-gt", "precompute-depth", "coverage",
          for ow in ([False, True] if cmd in HAS_OVERWRITE else [False])]
 
 
-def _refused(args, capsys) -> str:
-    capsys.readouterr()  # what earlier commands of the test printed
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    err = capsys.readouterr().err
-    assert exc.value.code == 2, err
-    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
-    assert "Traceback" not in err
-    return err
-
-
 @pytest.mark.parametrize("cmd, target, overwrite", CASES,
                          ids=[f"{c}-{t}{'-overwrite' if o else ''}" for c, t, o in CASES])
 def test_refused_and_nothing_touched(zoo, cmd, target, overwrite, capsys):
     out = zoo[target]
     before, stamp = _snapshot(zoo["base"]), _dataroot_stamp(zoo["root"])
-    err = _refused(_command(cmd, zoo, out, overwrite), capsys)
+    err = refused(_command(cmd, zoo, out, overwrite), capsys)
     assert str(out) in err
     assert _snapshot(zoo["base"]) == before
     assert _dataroot_stamp(zoo["root"]) == stamp
@@ -165,26 +155,26 @@ INPUT_CASES = [
 
 
 @pytest.mark.parametrize("cmd, source, relation", INPUT_CASES, ids=[f"{c}-{s}-{r}" for c, s, r in INPUT_CASES])
-def test_output_in_its_own_inputs_is_refused(zoo, cmd, source, relation, capsys):
+def test_output_in_its_own_inputs_isrefused(zoo, cmd, source, relation, capsys):
     folder = zoo[source]
     out = folder if relation == "is" else folder / "new-output"
     full = source == "root"  # hash the 74 MB dataset only where it is the target
     before = _snapshot(zoo["base"], *([folder] if full else []))
     stamp = _dataroot_stamp(zoo["root"])
     for overwrite in ([False, True] if cmd in HAS_OVERWRITE else [False]):
-        err = _refused(_command(cmd, zoo, out, overwrite), capsys)
+        err = refused(_command(cmd, zoo, out, overwrite), capsys)
         assert "an input of this command" in err, err
     assert not (folder / "new-output").exists()
     assert _snapshot(zoo["base"], *([folder] if full else [])) == before
     assert _dataroot_stamp(zoo["root"]) == stamp
 
 
-def test_output_holding_an_input_is_refused(zoo, capsys):
+def test_output_holding_an_input_isrefused(zoo, capsys):
     """--out a folder that holds the GT it reads (the base folder holds user files too: the input
     check comes first, so the message names the input)."""
     before = _snapshot(zoo["base"])
     for cmd in ("train", "coverage", "eval"):
-        err = _refused(_command(cmd, zoo, zoo["base"], True), capsys)
+        err = refused(_command(cmd, zoo, zoo["base"], True), capsys)
         assert "holds --gt" in err or "holds --depth" in err or "holds the run folder" in err, err
     assert _snapshot(zoo["base"]) == before
 
@@ -198,7 +188,7 @@ def test_report_and_csv_files(zoo, tmp_path, capsys):
     for option, target in (("--report", zoo["user"] / "notes.txt"), ("--csv", zoo["user"] / "sub" / "data.csv"),
                            ("--report", zoo["gt"] / "manifest.json"), ("--report", zoo["gt"] / "r.json"),
                            ("--csv", zoo["run"] / "metrics.jsonl"), ("--report", zoo["user"])):
-        err = _refused([*common, option, str(target)], capsys)
+        err = refused([*common, option, str(target)], capsys)
         assert str(target) in err
     assert _snapshot(zoo["base"]) == before
     report, csv = tmp_path / "new" / "sub" / "r.json", tmp_path / "r.csv"
@@ -235,14 +225,14 @@ def test_own_kind_and_empty_folders_are_written(zoo, tmp_path, capsys):
     synth = tmp_path / "synth"
     main(_command("synth", zoo, synth, False))
     assert (synth / ".laptnet" / "kind.json").exists()
-    err = _refused(_command("synth", zoo, synth, False), capsys)  # its own kind, but no --overwrite
+    err = refused(_command("synth", zoo, synth, False), capsys)  # its own kind, but no --overwrite
     assert "--overwrite" in err
     before = _files(synth)
     main(_command("synth", zoo, synth, True))
     _assert_written_again(before, synth, "v1.0-synth/scene.json")
     pred = tmp_path / "pred"
     main(_command("eval", zoo, pred, False))
-    err = _refused(_command("eval", zoo, pred, False), capsys)  # earlier predictions: only with --overwrite
+    err = refused(_command("eval", zoo, pred, False), capsys)  # earlier predictions: only with --overwrite
     assert "--overwrite" in err
     before = _files(pred)
     main(_command("eval", zoo, pred, True))
@@ -257,13 +247,13 @@ def test_own_kind_and_empty_folders_are_written(zoo, tmp_path, capsys):
 
 def test_refusal_messages(zoo, capsys):
     """The lines a user reads (quoted in the issue note)."""
-    err = _refused(_command("eval", zoo, zoo["gt"], False), capsys)
+    err = refused(_command("eval", zoo, zoo["gt"], False), capsys)
     assert "is --gt" in err and "an input of this command" in err
-    err = _refused(_command("synth", zoo, zoo["user"], True), capsys)
+    err = refused(_command("synth", zoo, zoo["user"], True), capsys)
     assert "3 files that no laptnet command wrote (last.pt, notes.txt, sub/)" in err
-    err = _refused(_command("train", zoo, zoo["user"], False), capsys)
+    err = refused(_command("train", zoo, zoo["user"], False), capsys)
     assert "3 files that no laptnet command wrote" in err and "train writes only" in err
-    err = _refused(_command("gen-gt", zoo, zoo["depth"], True), capsys)
+    err = refused(_command("gen-gt", zoo, zoo["depth"], True), capsys)
     assert "a laptnet-depth folder (precompute-depth output)" in err and "laptnet-gt" in err
-    err = _refused(_command("synth", zoo, zoo["dataset"], True), capsys)
+    err = refused(_command("synth", zoo, zoo["dataset"], True), capsys)
     assert "a nuScenes-format dataset (v1.0-synth)" in err

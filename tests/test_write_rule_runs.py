@@ -14,6 +14,7 @@ import shutil
 import pytest
 
 from laptnet_cli.cli import main
+from stage_args import refused
 
 VERSION = "v1.0-synth"
 
@@ -38,15 +39,6 @@ def run(trained_run, tmp_path):
 def _eval(train_inputs, checkpoint, *extra):
     return ["eval", "--checkpoint", str(checkpoint), "--dataroot", str(train_inputs["root"]), "--version", VERSION,
             "--gt", str(train_inputs["gt"]), "--depth", str(train_inputs["depth"]), "--workers", "0", *extra]
-
-
-def _refused(args, capsys) -> str:
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as exc:
-        main(args)
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
-    return err
 
 
 def test_own_names_of_a_run_folder():
@@ -79,34 +71,34 @@ def test_viz_pictures_inside_the_checkpoints_run(train_inputs, run):
     assert len(list((run / "viz").glob("*.png"))) == 1
 
 
-def test_names_of_the_runs_layout_and_other_inputs_stay_refused(train_inputs, run, tmp_path, capsys):
+def test_names_of_the_runs_layout_and_other_inputs_stayrefused(train_inputs, run, tmp_path, capsys):
     before = _snapshot(tmp_path)
     for option, target in (("--report", run / "best.pt"), ("--report", run / "metrics.jsonl"),
                            ("--csv", run / "config.json"), ("--csv", run / "metrics.png"),
                            ("--report", run / "step-000040.pt"), ("--report", run / ".laptnet" / "r.json")):
-        err = _refused(_eval(train_inputs, run / "best.pt", option, str(target)), capsys)
+        err = refused(_eval(train_inputs, run / "best.pt", option, str(target)), capsys)
         assert str(target) in err and "own layout" in err and "nothing was written" in err
-    assert str(run) in _refused(_eval(train_inputs, run / "best.pt", "--report", str(run)), capsys)
-    err = _refused(_eval(train_inputs, run / "best.pt", "--report", str(run / "config.json")), capsys)
+    assert str(run) in refused(_eval(train_inputs, run / "best.pt", "--report", str(run)), capsys)
+    err = refused(_eval(train_inputs, run / "best.pt", "--report", str(run / "config.json")), capsys)
     assert "config.json is a name of the run folder's own layout" in err
     # predictions are no report: inside the run they stay refused
-    err = _refused(_eval(train_inputs, run / "best.pt", "--save-predictions", str(run / "pred")), capsys)
+    err = refused(_eval(train_inputs, run / "best.pt", "--save-predictions", str(run / "pred")), capsys)
     assert "lies inside the run folder of --checkpoint" in err
     # a loose checkpoint's folder is no run folder: nothing goes inside it
     loose = tmp_path / "models"
     loose.mkdir()
     shutil.copy(run / "best.pt", loose / "best.pt")
     before = _snapshot(tmp_path)
-    err = _refused(_eval(train_inputs, loose / "best.pt", "--report", str(loose / "eval.json")), capsys)
+    err = refused(_eval(train_inputs, loose / "best.pt", "--report", str(loose / "eval.json")), capsys)
     assert "lies inside the run folder of --checkpoint" in err
     gt_before = _snapshot(train_inputs["gt"])
-    err = _refused(_eval(train_inputs, run / "best.pt", "--report", str(train_inputs["gt"] / "eval.json")), capsys)
+    err = refused(_eval(train_inputs, run / "best.pt", "--report", str(train_inputs["gt"] / "eval.json")), capsys)
     assert "lies inside --gt" in err
     viz = ["viz", "--dataroot", str(train_inputs["root"]), "--version", VERSION, "--gt", str(train_inputs["gt"]),
            "--checkpoint", str(run / "best.pt"), "--split", "val", "--limit", "1"]
     for target in (run / ".laptnet", run / "metrics.png", run):
-        err = _refused([*viz, "--out", str(target)], capsys)
+        err = refused([*viz, "--out", str(target)], capsys)
         assert str(target) in err
-    err = _refused(["viz", "--run", str(run), "--out", str(run / "curves")], capsys)  # no checkpoint read
+    err = refused(["viz", "--run", str(run), "--out", str(run / "curves")], capsys)  # no checkpoint read
     assert "lies inside --run" in err
     assert _snapshot(tmp_path) == before and _snapshot(train_inputs["gt"]) == gt_before
