@@ -111,3 +111,23 @@ def test_warp_grid_keeps_each_class_and_dtype_and_the_identity_is_exact():
     np.testing.assert_array_equal(out[0], np.rot90(SOURCE[0]))  # +90 about z: out[i, j] = src[j, 3 - i]
     np.testing.assert_array_equal(out[1], np.rot90(SOURCE[0][::-1]))
     np.testing.assert_array_equal(warp_grid(two, np.eye(4), SMALL), two)
+
+
+def test_warp_grid_equals_a_cell_by_cell_loop_under_random_augmentations():
+    """Every cell of the result against a plain loop: rotate its centre back by inv(A), take the
+    source cell holding it, 0 off the grid (a 16 x 12 grid of 0.5 m cells, off-centre, 3 classes)."""
+    grid = GridConfig(xbound=(-3.0, 5.0, 0.5), ybound=(-2.0, 4.0, 0.5))
+    rng = np.random.default_rng(3)
+    src = rng.integers(1, 100, (3, 16, 12)).astype(np.float32)
+    for _ in range(5):
+        aug = bev_augmentation(rng.uniform(-180.0, 180.0), bool(rng.random() < 0.5))
+        inv = np.linalg.inv(aug)
+        want = np.zeros_like(src)
+        for i in range(16):
+            for j in range(12):
+                x, y = -3.0 + (i + 0.5) * 0.5, -2.0 + (j + 0.5) * 0.5
+                sx, sy = inv[0, 0] * x + inv[0, 1] * y + inv[0, 3], inv[1, 0] * x + inv[1, 1] * y + inv[1, 3]
+                si, sj = int(np.floor((sx + 3.0) / 0.5)), int(np.floor((sy + 2.0) / 0.5))
+                if 0 <= si < 16 and 0 <= sj < 12:
+                    want[:, i, j] = src[:, si, sj]
+        np.testing.assert_array_equal(warp_grid(src, aug, grid), want)

@@ -83,3 +83,33 @@ def test_image_cache_unit():
     cache.get("b", lambda: load(50))  # 110 > 100: not kept
     cache.get("b", lambda: load(50))
     assert calls == [60, 50, 50] and len(cache) == 1 and cache.used == 60
+
+
+def test_the_kept_camera_geometry_is_a_fresh_composition_and_no_read_changes_it(train_inputs):
+    """SampleReader.geometry keeps K' and grid_from_cam per sample: every later read (flipped, BEV-augmented)
+    gets the matrices that frames.camera_geometry and frames.grid_from_cam compose afresh, read-only."""
+    from laptnet_cli.batches.augment import bev_augmentation, image_flip_matrix
+    from laptnet_cli.frames import camera_geometry, grid_from_cam
+
+    reader, tokens = _reader(train_inputs, 0)
+    token = tokens[0]
+    sample = reader.dataset.sample(token)
+    k_fresh = camera_geometry(reader.dataset, sample, reader.preprocessing, reader.cameras)[1]
+    to_grid_fresh = grid_from_cam(reader.dataset, sample, reader.cameras)
+    augment = Augment(image_flip=0.5, bev_rotation=22.5, bev_flip=0.5)
+    for k in range(6):  # the first read composes and keeps, the later ones take what was kept
+        rng, copy = np.random.default_rng([7, k]), np.random.default_rng([7, k])
+        inputs, flip, aug = reader.lift_inputs(token, rng, augment)
+        # the same draws by hand (reader.lift_inputs' order: flip, angle, y-flip)
+        assert flip == bool(copy.random() < 0.5)
+        angle, flip_y = copy.uniform(-22.5, 22.5), bool(copy.random() < 0.5)
+        k_expected = image_flip_matrix(reader.preprocessing.final_dim) @ k_fresh if flip else k_fresh
+        np.testing.assert_array_equal(inputs["inv_intrinsics"], np.linalg.inv(k_expected).astype(np.float32))
+        np.testing.assert_array_equal(inputs["grid_from_cam"],
+                                      (bev_augmentation(angle, flip_y) @ to_grid_fresh).astype(np.float32))
+    intrinsics, to_grid, _ = reader.geometry(token)
+    assert not intrinsics.flags.writeable and not to_grid.flags.writeable
+    np.testing.assert_array_equal(intrinsics, k_fresh)
+    np.testing.assert_array_equal(to_grid, to_grid_fresh)
+    assert len(reader._frames) == 1
+    assert pickle.loads(pickle.dumps(reader))._frames == {}  # a loader process composes its own

@@ -49,15 +49,18 @@ def warp_grid(grids: np.ndarray, aug: np.ndarray, grid) -> np.ndarray:
     rotation it is the nearest-cell resampling of the cell-centre rule.
     """
     (xmin, _, dx), (ymin, _, dy) = grid.xbound, grid.ybound
-    h, w = grids.shape[-2:]
+    n, h, w = grids.shape
     x, y = grid.cell_centres()  # (h,), (w,): the grids are of this grid
-    xx, yy = np.meshgrid(x, y, indexing="ij")  # (H, W) centres
+    xx, yy = x[:, None], y[None, :]  # broadcast to the (H, W) centres
     inv = np.linalg.inv(aug)
     sx = inv[0, 0] * xx + inv[0, 1] * yy + inv[0, 3]
     sy = inv[1, 0] * xx + inv[1, 1] * yy + inv[1, 3]
     si = np.floor((sx - xmin) / dx).astype(np.int64)
     sj = np.floor((sy - ymin) / dy).astype(np.int64)
     inside = (si >= 0) & (si < h) & (sj >= 0) & (sj < w)
-    out = np.zeros_like(grids)
-    out[:, inside] = grids[:, si[inside], sj[inside]]
-    return out
+    # one gather of flat source cells from the grids with a zero cell appended (index h * w: outside);
+    # 2-4x faster than a boolean-masked gather into a zeroed grid at 64 x 64 to 200 x 200 (issue 32)
+    source = np.where(inside, si * w + sj, h * w).ravel()  # (H * W,)
+    padded = np.zeros((n, h * w + 1), grids.dtype)
+    padded[:, :-1] = grids.reshape(n, h * w)
+    return np.take(padded, source, axis=1).reshape(n, h, w)

@@ -21,7 +21,8 @@ def normalise_images(images):
 
     mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1)
-    return (images.float() / 255.0 - mean) / std
+    out = images.to(torch.float32, copy=True)  # always a new tensor: the steps below run in place on it
+    return out.div_(255.0).sub_(mean).div_(std)
 
 
 def collate(samples: list) -> dict:

@@ -2,7 +2,7 @@
 
 Training reads every image once an epoch; at the demo sizes decoding and resizing the JPEGs is
 about a fifth of a CPU step (docs/train.md). The cache keeps the preprocessed uint8 images
-(fH, fW, 3) of the first samples read, until its byte budget is spent, then keeps what it has:
+(3, fH, fW), channels first, of the first samples read, until its byte budget is spent, then keeps what it has:
 training visits every sample once an epoch, so an evicting cache smaller than the dataset would
 hit nothing, while a full one still serves its share of every epoch. The images are exactly those
 a fresh read gives (decoding is deterministic), so results do not depend on the cache.

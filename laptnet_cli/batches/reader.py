@@ -83,6 +83,7 @@ class SampleReader:
             raise ValueError(f"SampleReader: blank_cameras {unknown} are not among {self.cameras}")
         self.blank = np.array([c in blank_cameras for c in self.cameras], bool)  # (N,)
         self._gt = self._depth = None
+        self._frames = {}  # token -> (K', grid_from_cam), read-only float64: see geometry()
 
     def _readers(self):
         if self._gt is None:  # opened per process; the parent verified the checksums already
@@ -99,18 +100,32 @@ class SampleReader:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["_gt"] = state["_depth"] = None  # readers hold open shards: each process opens its own
+        state["_frames"] = {}  # and fills its own
         return state
 
     def geometry(self, token: str) -> tuple:
-        """K' (N, 3, 3) and grid_from_cam (N, 4, 4), both float64, and the depth maps
-        {d: float32 (N, fH/d, fW/d)} of a sample."""
-        from laptnet_cli.frames import camera_geometry, grid_from_cam
+        """K' (N, 3, 3) and grid_from_cam (N, 4, 4), both float64 and read-only, and the depth maps
+        {d: float32 (N, fH/d, fW/d)} of a sample.
 
+        The two matrices are functions of the sample alone (its calibrations and poses), so each is
+        composed once per process and kept (about 1.2 KB a sample; 34 MB for nuScenes' 28k training
+        samples): composing them took half of the reading of a sample from the image cache (two
+        dozen 4 x 4 products and quaternion rotations in Python, every epoch). The kept arrays are
+        the ones a fresh composition gives (the same code), so nothing depends on the cache. A
+        sample whose geometry fails (LaptnetError) is not kept."""
         _, depth = self._readers()
-        sample = self.dataset.sample(token)
-        _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
+        frames = self._frames.get(token)
+        if frames is None:
+            from laptnet_cli.frames import camera_geometry, grid_from_cam
+
+            sample = self.dataset.sample(token)
+            _, intrinsics = camera_geometry(self.dataset, sample, self.preprocessing, self.cameras)
+            frames = (intrinsics, grid_from_cam(self.dataset, sample, self.cameras, self.frames))
+            for m in frames:
+                m.flags.writeable = False
+            self._frames[token] = frames
         maps = depth.get(token).maps if depth is not None else {}
-        return intrinsics, grid_from_cam(self.dataset, sample, self.cameras, self.frames), maps
+        return (*frames, maps)
 
     def lift_inputs(self, token: str, rng: np.random.Generator | None = None, augment: Augment | None = None):
         """What the lift takes, exactly as the model gets it (float32, after any augmentation):
@@ -147,12 +162,12 @@ class SampleReader:
         out, flip_image, aug = self.lift_inputs(token, rng, augment)
         if "images" in self.reads:
             fh, fw = self.preprocessing.final_dim
-            images = np.stack([np.zeros((fh, fw, 3), np.uint8) if blank else  # a failed camera: a black frame
-                               self._image(self.dataset.channel_data(token, cam).filename)
-                               for cam, blank in zip(self.cameras, self.blank, strict=True)])  # (N, fH, fW, 3) uint8
-            if flip_image:
-                images = images[:, :, ::-1]
-            out["images"] = np.ascontiguousarray(images.transpose(0, 3, 1, 2))  # (N, 3, fH, fW) uint8
+            black = np.zeros((3, fh, fw), np.uint8)  # a failed camera: a black frame
+            step = -1 if flip_image else 1
+            # one copy: the (flipped) views of the (3, fH, fW) images stacked
+            out["images"] = np.stack([black if blank else self._image(self.dataset.channel_data(token, cam).filename)
+                                      [:, :, ::step] for cam, blank in zip(self.cameras, self.blank, strict=True)])
+            # (N, 3, fH, fW) uint8
         if "points" in self.reads:
             from laptnet_cli.batches.points import grid_points
 
@@ -172,9 +187,11 @@ class SampleReader:
         return out
 
     def _image(self, filename: str) -> np.ndarray:
-        """One camera image, preprocessed (fH, fW, 3) uint8: decoded, or from the image cache."""
+        """One camera image, preprocessed, channels first (3, fH, fW) uint8: decoded, or from the image
+        cache (kept channels first, so a cached read copies it once, into the sample's stack)."""
         def load():
-            return load_image(self.dataset.dataroot / filename, self.preprocessing)
+            return np.ascontiguousarray(load_image(self.dataset.dataroot / filename, self.preprocessing)
+                                        .transpose(2, 0, 1))
 
         return self.images.get(filename, load) if self.images is not None else load()
 
