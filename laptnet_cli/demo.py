@@ -286,8 +286,8 @@ def _train_models(stages: _Stages, layout: DemoFolder, size: DemoSize, seed: int
 def _evaluate(stages: _Stages, layout: DemoFolder, checkpoints: dict, console) -> None:
     """eval of every model's checkpoint on the val scenes (all, night, rain; range bands), unless the report
     there was made from the current checkpoints."""
+    from laptnet_cli.eval.format import read_report
     from laptnet_cli.eval.inputs import EvalOptions
-    from laptnet_cli.eval.report import read_report
     from laptnet_cli.eval.stage import evaluate
 
     def run_eval():
@@ -321,7 +321,8 @@ def _evaluate(stages: _Stages, layout: DemoFolder, checkpoints: dict, console) -
 def _show(stages: _Stages, layout: DemoFolder, models, checkpoints: dict, console) -> dict:
     """The training curves, the example pictures, the report's table and where everything is; the report."""
     from laptnet_cli import viz
-    from laptnet_cli.eval.report import print_table, read_report
+    from laptnet_cli.eval.format import read_report
+    from laptnet_cli.eval.table import print_table
     from laptnet_cli.run_folder import RunFolder
 
     for model in models:
@@ -412,7 +413,7 @@ class DemoFolder:
         that output: a folder or a report), then the folder's own closing entry. A part not there is one
         problem (the demo stopped before that stage: run it again to finish), unless an earlier part is being
         written now (the demo is running: later parts come after it)."""
-        from laptnet_cli.eval.report import csv_against_report
+        from laptnet_cli.eval.format import csv_against_report
         from laptnet_cli.shards import is_live
 
         again = f"run laptnet demo --out {self.path} again to finish it"
@@ -484,7 +485,7 @@ class DemoFolder:
         """Each row's checkpoint is the file of a run there that the demo evaluates (:data:`EVALUATED`, last.pt), of
         the step the row says (a report made from the current checkpoints, as the demo keeps it)."""
         from laptnet_cli.checkpoint import load_checkpoint
-        from laptnet_cli.eval.report import read_report
+        from laptnet_cli.eval.format import read_report
         from laptnet_cli.run_folder import RunFolder
 
         report = self.report

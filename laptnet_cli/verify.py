@@ -1,7 +1,7 @@
 """``laptnet verify OUT``: is an output whole? Every problem found, not just the first.
 
 This module only dispatches from what OUT is to the code that owns that output's checks: the reader of a
-sharded format (``problems()``), :class:`~laptnet_cli.run_folder.RunFolder`, eval/report.py (the JSON report
+sharded format (``problems()``), :class:`~laptnet_cli.run_folder.RunFolder`, eval/format.py (the JSON report
 and its CSV), :class:`~laptnet_cli.demo.DemoFolder`; shards.py says who is writing a folder now.
 
 Readers check checksums when they open a folder, but only to refuse it; a person copying results
@@ -29,7 +29,7 @@ from laptnet_cli.demo import DEMO_KIND, DemoFolder
 from laptnet_cli.depth.format import FORMAT as DEPTH_FORMAT
 from laptnet_cli.depth.format import DepthMaps
 from laptnet_cli.errors import LaptnetError
-from laptnet_cli.eval.report import verify_csv, verify_report
+from laptnet_cli.eval.format import verify_csv, verify_report
 from laptnet_cli.gt.format import GT_FORMAT, PACKING, PRED_FORMAT, GroundTruth
 from laptnet_cli.outputs import CSV_KIND, REPORT_KIND, file_kind, folder_kind
 from laptnet_cli.shards import (

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 from laptnet_cli.cli import main
-from laptnet_cli.eval.report import checkpoint_choice
+from laptnet_cli.eval.format import checkpoint_choice
 
 
 def _ckpt(step=300, best_step=200, val_split="val", val_every=100):

@@ -9,7 +9,8 @@ import json
 from rich.console import Console
 
 from laptnet_cli.cli import main
-from laptnet_cli.eval.report import checkpoint_labels, mean_iou, print_table
+from laptnet_cli.eval.format import mean_iou
+from laptnet_cli.eval.table import checkpoint_labels, print_table
 from stage_args import stage_args
 
 

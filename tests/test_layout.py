@@ -116,8 +116,12 @@ def test_the_top_level_reads_as_the_pipeline():
     entries = {p.name for p in PACKAGE.iterdir() if not p.name.startswith(("_", "."))}
     for stage in ("nuscenes", "synth", "gt", "depth"):
         assert (PACKAGE / stage / "__init__.py").exists(), stage
-    for inner in ("format.py", "stage.py"):
-        assert (PACKAGE / "gt" / inner).exists() and (PACKAGE / "depth" / inner).exists()
+    # each command folder: its core, stage.py (the command) and, where it writes a format of its own, format.py
+    # (train/ and imports/ write runs and checkpoints, whose formats are the basics run_folder.py and checkpoint.py)
+    for stage in ("gt", "depth", "coverage", "eval", "export", "train", "imports"):
+        assert (PACKAGE / stage / "stage.py").exists(), stage
+    for stage in ("gt", "depth", "coverage", "eval", "export"):
+        assert (PACKAGE / stage / "format.py").exists(), stage
     assert not {"gt.py", "gt_reader.py", "depth.py"} & entries
     assert {"cli.py", "errors.py", "conventions.py", "geometry.py", "frames.py", "preprocessing.py", "shards.py",
             "runtime.py"} <= entries

@@ -102,7 +102,8 @@ def test_bad_inputs_are_one_line_errors(train_inputs, evaluated, tmp_path, capsy
     main([*gen, "--out", str(tmp_path / "val"), "--xbound", "-32", "32", "1", "--ybound", "-32", "32", "1",
           "--split", "val"])
     err = refused(_score_args({**train_inputs, "gt": tmp_path / "val"}, train_inputs["gt"]), capsys)
-    assert "8 of its 12 samples have no ground truth" in err
+    assert err.startswith(f"error: {tmp_path / 'val' / 'manifest.json'}: no grids for 8 of the 12 samples of --pred "
+                          f"{train_inputs['gt']}, e.g. ")
     err = refused(_score_args(train_inputs, train_inputs["depth"]), capsys)
     assert "laptnet-depth" in err and "--pred" in err
     err = refused(_score_args(train_inputs, tmp_path / "nothing"), capsys)

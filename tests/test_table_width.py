@@ -29,7 +29,7 @@ def _log_console(width=None):
 
 
 def test_eval_table_is_whole_in_a_log():
-    from laptnet_cli.eval.report import print_table
+    from laptnet_cli.eval.table import print_table
 
     console, buffer = _log_console()
     assert console.width == 80 or console.width > 0  # rich's guess: what it would cut the table to
@@ -45,7 +45,7 @@ def test_eval_table_is_whole_in_a_log():
 
 
 def test_a_terminal_keeps_its_width():
-    from laptnet_cli.eval.report import print_table
+    from laptnet_cli.eval.table import print_table
 
     buffer = io.StringIO()
     console = Console(file=buffer, width=70, force_terminal=True, color_system=None)

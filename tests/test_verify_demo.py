@@ -20,7 +20,7 @@ def demo(tmp_path, train_inputs, trained_run):
     import cv2
 
     from laptnet_cli.checkpoint import load_checkpoint
-    from laptnet_cli.eval.report import write_csv
+    from laptnet_cli.eval.format import write_csv
 
     out = tmp_path / "demo"
     (out / ".laptnet").mkdir(parents=True)

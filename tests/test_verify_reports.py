@@ -119,7 +119,7 @@ def test_json_that_is_no_eval_report_is_not_read_as_a_checkpoint(tmp_path):
 
 
 def test_the_csv_that_eval_writes_re_sums(tmp_path):
-    from laptnet_cli.eval.report import write_csv
+    from laptnet_cli.eval.format import write_csv
 
     path = tmp_path / "report.csv"
     write_csv(path, _report())

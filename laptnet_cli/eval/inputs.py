@@ -114,9 +114,9 @@ def open_inputs(opts: EvalOptions, console) -> EvalInputs:
     from laptnet_cli.checkpoint import check_inputs_match, load_checkpoint
     from laptnet_cli.conventions import MODEL_READS
     from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.eval.format import check_report_files
     from laptnet_cli.eval.predictions import check_prediction_folder
     from laptnet_cli.eval.protocols import parse_drop_cameras, parse_min_visibility
-    from laptnet_cli.eval.report import check_report_files
     from laptnet_cli.eval.thresholds import parse_thresholds
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.regions import parse_bands

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.shards import missing_samples
 
 #: Samples unpacked and counted at a time.
 CHUNK = 64
@@ -31,19 +32,17 @@ def score(gt_dir, pred_dir, dataroot, version: str, split: str = "all", conditio
     ``min_visibility`` (``--min-visibility``): one set of rows per K, box cells below K left out."""
     from rich.console import Console
 
-    from laptnet_cli.eval.inputs import check_conditions, condition_members
-    from laptnet_cli.eval.protocols import parse_min_visibility
-    from laptnet_cli.eval.report import (
+    from laptnet_cli.eval.format import (
         all_positive_levels,
         build_report,
         check_report_files,
-        print_table,
-        print_written,
         report_rows,
         row_sizes,
-        warn_unmatched_conditions,
         write_report,
     )
+    from laptnet_cli.eval.inputs import check_conditions, condition_members
+    from laptnet_cli.eval.protocols import parse_min_visibility
+    from laptnet_cli.eval.table import print_table, print_written, warn_unmatched_conditions
     from laptnet_cli.eval.thresholds import parse_thresholds, sweep
     from laptnet_cli.regions import band_masks, parse_bands
     from laptnet_cli.runtime import load_dataset, progress_bar
@@ -139,12 +138,13 @@ def scored_samples(dataset, gt, pred, split: str) -> list:
     if len(set(tokens)) != len(tokens):
         raise LaptnetError(f"--pred {pred.out}: {len(tokens) - len(set(tokens))} sample(s) appear in more than "
                            "one row")
-    for other, what in ((set(gt.tokens), f"ground truth in --gt {gt.out}"),
-                        ({s.token for s in dataset.samples()}, f"sample in the dataset {dataset.version}")):
-        absent = [t for t in tokens if t not in other]
-        if absent:
-            raise LaptnetError(f"--pred {pred.out}: {len(absent)} of its {len(tokens)} samples have no {what} "
-                               f"(first: {absent[0]})")
+    of = f"samples of --pred {pred.out}"
+    gt.require(tokens, of, advice="run gen-gt on the dataset and split the predictions came from")
+    known = {s.token for s in dataset.samples()}
+    absent = [t for t in tokens if t not in known]
+    if absent:
+        raise missing_samples(dataset.version_dir / "sample.json", "sample record", absent, len(tokens), of,
+                              advice="--dataroot/--version must be the dataset the predictions came from")
     held = set(tokens)
     samples = [s for s in dataset.samples(None if split == "all" else [split]) if s.token in held]
     if not samples:

@@ -4,7 +4,8 @@ checkpoints in one run (spec §5, §7).
 Each checkpoint's model runs once per sample (eval/predict.py, :func:`count_checkpoint`); every
 (condition, band) row is counted from that one pass in one IoUCounts: per batch the per-sample counts
 are added to the rows the sample's scene belongs to, so a sample in "Night, after rain" counts in the
-night, rain and all rows alike. inputs.py checks what the command is given, report.py writes the result.
+night, rain and all rows alike. inputs.py checks what the command is given, format.py writes the result,
+table.py prints it.
 """
 
 from __future__ import annotations
@@ -14,20 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from laptnet_cli.eval.inputs import EvalInputs, EvalOptions, condition_members, open_inputs
-from laptnet_cli.eval.predict import count_checkpoint
-from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
-from laptnet_cli.eval.report import (
+from laptnet_cli.eval.format import (
     all_positive_levels,
     build_report,
     checkpoint_choice,
-    print_table,
-    print_written,
     report_rows,
     row_sizes,
-    warn_unmatched_conditions,
     write_report,
 )
+from laptnet_cli.eval.inputs import EvalInputs, EvalOptions, condition_members, open_inputs
+from laptnet_cli.eval.predict import count_checkpoint
+from laptnet_cli.eval.predictions import PRED_SET_KIND, prediction_folder
+from laptnet_cli.eval.table import print_table, print_written, warn_unmatched_conditions
 from laptnet_cli.eval.thresholds import sweep
 
 
