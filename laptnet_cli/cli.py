@@ -458,7 +458,8 @@ def train(
                                    "run: never a folder of other files)."),
     tensorboard: bool | None = typer.Option(None, "--tensorboard/--no-tensorboard", rich_help_panel=RUN_PANEL,
         help="Also write TensorBoard event files in RUN/tb/: the loss, learning rate and samples/s of every log and "
-        "checkpoint line, the validation IoU per class and its mean (needs the extra laptnet[tensorboard])."),
+        "checkpoint line, the validation IoU per class and its mean, and at each checkpoint viz's picture of two "
+        "validation samples with that step's prediction (needs the extra laptnet[tensorboard])."),
 ):
     """Train LAPTNet, LSS, LAPT-PP or the LiDAR-only PointPillars model from GT and depth shards, the camera
     images and the LiDAR sweeps (docs/train.md)."""

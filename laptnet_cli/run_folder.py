@@ -10,7 +10,7 @@ Shape of a run folder::
     RUN/step-000500.pt    only with --save-every: the checkpoint of that step, kept (as last.pt)
     RUN/skipped.jsonl     only with --on-error skip and a sample that failed to load: one line per skip
     RUN/metrics.png       the training curves (``laptnet viz --run RUN``, the demo)
-    RUN/tb/               only with --tensorboard: TensorBoard event files (loss, lr, samples/s, val IoU)
+    RUN/tb/               only with --tensorboard: TensorBoard event files (loss, lr, samples/s, val IoU, pictures)
     RUN/distributed.json  only under torchrun: a sha256 of every rank's final weights
     RUN/.laptnet/lock     held (flock) by the run writing the folder
     RUN/.laptnet/kind.json  the folder's kind, ``laptnet-run`` (spec §8)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -294,3 +295,51 @@ def test_tensorboard_events_read_back_equal_the_metrics_lines(train_inputs, tmp_
         got = [(e.step, e.value) for e in acc.Scalars(f"val/iou/{name}")] if expect else []
         assert [s for s, _ in got] == [s for s, _ in expect] and (not expect or f"val/iou/{name}" in tags)
         assert [v for _, v in got] == pytest.approx([v for _, v in expect], rel=1e-6)
+
+
+def test_tensorboard_pictures_are_viz_pictures_of_each_checkpoint_and_change_no_weight(train_inputs, tmp_path):
+    """At each checkpoint, the first and the middle validation sample (chosen here from the dataset's val
+    split by hand) drawn as viz draws them with the prediction of the checkpoint written at that step (a model
+    built afresh from step-N.pt by viz's Predictor): the decoded PNG equals it pixel for pixel. A cut-off
+    run's pictures after its checkpoint are purged on resume; --tensorboard changes no weight."""
+    from oracles import require
+
+    ea = require("tensorboard.backend.event_processing.event_accumulator")
+    from laptnet_cli.batches.forward import Predictor
+    from laptnet_cli.checkpoint import load_checkpoint
+    from laptnet_cli.depth.format import DepthMaps
+    from laptnet_cli.gt.format import GroundTruth
+    from laptnet_cli.nuscenes import NuScenesDataset
+    from laptnet_cli.viz import sample_picture
+
+    run, plain = tmp_path / "run", tmp_path / "plain"
+    args = ["--batch-size", "2", "--val-every", "2", "--val-split", "val", "--save-every", "2", "--steps", "4"]
+    _train(train_inputs, run, "--tensorboard", *args)
+    _train(train_inputs, plain, *args)
+    a, b = torch.load(run / "last.pt", weights_only=False), torch.load(plain / "last.pt", weights_only=False)
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
+    (run / "last.pt").write_bytes((run / "step-000002.pt").read_bytes())  # cut off after step 4's pictures
+    main(stage_args("train", train_inputs, "--out", str(run), "--steps", "4", "--resume"))
+
+    dataset = NuScenesDataset(train_inputs["root"], "v1.0-synth")
+    gt, depth = GroundTruth.open(train_inputs["gt"]), DepthMaps.open(train_inputs["depth"])
+    val = [s.token for s in dataset.samples(["val"])]
+    picked = [val[0], val[len(val) // 2]]
+    acc = ea.EventAccumulator(str(run / "tb"), size_guidance={ea.IMAGES: 0})
+    acc.Reload()
+    tags = sorted(acc.Tags()["images"])
+    assert tags == [f"samples/val_{k}_{token[:8]}" for k, token in enumerate(picked)]
+    for k, token in enumerate(picked):
+        events = acc.Images(tags[k])
+        assert [e.step for e in events] == [2, 4]  # step 4's first pictures purged, drawn again once
+        for event in events:
+            ckpt = load_checkpoint(run / f"step-{event.step:06d}.pt")
+            grids = Predictor(ckpt, dataset, gt, depth, torch.device("cpu"))(token)
+            sample = dataset.sample(token)
+            expect = sample_picture(
+                dataset, token, gt, depth.get(token), depth.preprocessing,
+                predictions=[(f"laptnet at step {event.step}", grids)],
+                title=f"{sample.scene_name} ({sample.scene_description}) | sample {token[:8]} | step {event.step}",
+            )
+            got = cv2.imdecode(np.frombuffer(event.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)  # BGR
+            assert got.shape == expect.shape and np.array_equal(got, expect), (token, event.step)

@@ -101,6 +101,15 @@ class SampleReader:
         state["_gt"] = state["_depth"] = None  # readers hold open shards: each process opens its own
         return state
 
+    def detached(self) -> SampleReader:
+        """A copy with its own GT/depth readers and no image cache, for a few reads on the side (the
+        --tensorboard pictures) that leave this reader's shard and cache as they were."""
+        import copy
+
+        other = copy.copy(self)
+        other._gt = other._depth = other.images = None
+        return other
+
     def geometry(self, token: str) -> tuple:
         """K' (N, 3, 3) and grid_from_cam (N, 4, 4), both float64, and the depth maps
         {d: float32 (N, fH/d, fW/d)} of a sample."""

@@ -13,6 +13,7 @@ from laptnet_cli.batches.collate import to_device
 from laptnet_cli.batches.forward import forward
 from laptnet_cli.device import Dist, autocast
 from laptnet_cli.errors import LaptnetError
+from laptnet_cli.train.board import board_line, board_pictures, open_board
 from laptnet_cli.train.schedule import lr_factor
 
 if TYPE_CHECKING:
@@ -68,6 +69,7 @@ def run_steps(state: TrainState, run: RunContext, train_loader, val_loader) -> d
     where = {"step": state.step, "saved": state.step or None}  # for the message of a stop (_stop_says)
     tally = _Tally.begin(run, state.step)
     tally.board = open_board(run, state.step)
+    tally.reader = train_loader.dataset.reader  # the run's SampleReader: the pictures' samples (train/board.py)
     stop = _stop_says(where, run.console, run.dist.main, run.resume_with)
     with stop, progress_bar("train", run.console, run.show) as bar:
         task = bar.add_task("train", total=run.total_steps, completed=state.step, rate="")
@@ -150,34 +152,6 @@ def _say_where_it_ends(state: TrainState, run: RunContext, validated: bool) -> N
     run.console.print(text, markup=False, highlight=False, soft_wrap=True)
 
 
-def open_board(run: RunContext, start_step: int):
-    """--tensorboard: a SummaryWriter on RUN/tb/ (rank 0); on a resume the events after its checkpoint's
-    step, written by the run that was cut off, are purged (TensorBoard's ``purge_step``)."""
-    if not (run.cfg.tensorboard and run.dist.main):
-        return None
-    from torch.utils.tensorboard import SummaryWriter
-
-    return SummaryWriter(log_dir=str(run.folder.tb), purge_step=start_step + 1 if start_step else None)
-
-
-def board_line(board, line: dict, lr: float, flush: bool = False) -> None:
-    """One metrics line as TensorBoard scalars at its step: train/loss, train/samples_per_second,
-    train/lr and, on a validation line, val/iou/<class> and val/mean_iou."""
-    if board is None:
-        return
-    step = int(line["step"])
-    board.add_scalar("train/loss", line["loss"], step)
-    board.add_scalar("train/samples_per_second", line["samples_per_second"], step)
-    board.add_scalar("train/lr", lr, step)
-    for name, value in (line.get("iou") or {}).items():
-        if value is not None:
-            board.add_scalar(f"val/iou/{name}", value, step)
-    if line.get("mean_iou") is not None:
-        board.add_scalar("val/mean_iou", line["mean_iou"], step)
-    if flush:
-        board.flush()
-
-
 class _Tally:
     """The loop's running records: skipped samples (all of this run, and those not yet written to
     RUN/skipped.jsonl) and the losses and samples/s of the window since the last checkpoint."""
@@ -185,6 +159,7 @@ class _Tally:
     def __init__(self, skipped: list, pending: list):
         self.skipped, self.pending = skipped, pending
         self.board = None  # --tensorboard's SummaryWriter (rank 0)
+        self.reader = None  # the run's SampleReader, for the board's pictures
         self.new_window()
 
     @classmethod
@@ -297,6 +272,7 @@ def _checkpoint(state: TrainState, run: RunContext, val_loader, tally: _Tally, w
         where["saved"] = step
         folder.append_metrics(line)
         board_line(tally.board, line, state.optimizer.param_groups[0]["lr"], flush=True)
+        board_pictures(tally.board, state, run, tally.reader)
         if run.show:
             bar.console.print(_line_text(line), soft_wrap=True)  # one line of a log file, not cut at 80 columns
     tally.pending = []
