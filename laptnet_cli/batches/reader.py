@@ -110,6 +110,7 @@ class SampleReader:
 
         other = copy.copy(self)
         other._gt = other._depth = other.images = None
+        other._frames = {}
         return other
 
     def geometry(self, token: str) -> tuple:
