@@ -107,3 +107,26 @@ def test_the_fused_adam_train_uses_equals_torch_reference_adam():
     for fused, reference, hand in zip(params["fused"], params["reference"], by_hand, strict=True):
         torch.testing.assert_close(fused.detach(), reference.detach(), rtol=0, atol=1e-6)
         torch.testing.assert_close(fused.detach().double(), hand, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("max_norm", [1e3, 0.5, 1e-3])  # within it (no multiplication), and clipped
+def test_clip_gradients_equals_torch_clip_grad_norm_to_the_bit(max_norm):
+    """The loop's clipping (laptnet_cli.train.loop.clip_gradients, which skips torch's multiplication by
+    exactly 1.0 on a CPU) leaves the gradients torch.nn.utils.clip_grad_norm_ leaves, bit for bit; a
+    non-finite norm is torch's business too (the multiplication by NaN is kept)."""
+    from laptnet_cli.train.loop import clip_gradients
+
+    gen = torch.Generator().manual_seed(1)
+    shapes = [(16, 3, 3, 3), (16,), (7, 5), (1,)]
+    for poison in (False, True):
+        grads = [torch.randn(s, generator=gen) for s in shapes]
+        if poison:
+            grads[1][3] = float("nan")
+        ours, theirs = [torch.zeros(s, requires_grad=True) for s in shapes], [torch.zeros(s, requires_grad=True)
+                                                                              for s in shapes]
+        for a, b, g in zip(ours, theirs, grads, strict=True):
+            a.grad, b.grad = g.clone(), g.clone()
+        clip_gradients(ours + [torch.zeros(2, requires_grad=True)], max_norm)  # a parameter without gradient
+        torch.nn.utils.clip_grad_norm_(theirs, max_norm)
+        for a, b in zip(ours, theirs, strict=True):
+            assert torch.equal(a.grad, b.grad) or (poison and torch.equal(a.grad.isnan(), b.grad.isnan()))

@@ -192,8 +192,6 @@ class _Tally:
 
 def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _Tally) -> tuple[float, int]:
     """One optimiser step on ``batch``; returns (its loss, its samples)."""
-    import torch
-
     from laptnet_cli.batches.collate import batch_problems
     from laptnet_cli.batches.order import STOCHASTIC_DEPTH_STREAM, torch_seed
 
@@ -220,11 +218,28 @@ def _train_step(state: TrainState, run: RunContext, batch: dict, draws, tally: _
             state.scaler.scale(part_loss).backward()
         loss = loss + part_loss.detach()
     state.scaler.unscale_(state.optimizer)
-    torch.nn.utils.clip_grad_norm_(state.model.parameters(), cfg.grad_clip)
+    clip_gradients(list(state.model.parameters()), cfg.grad_clip)
     state.scaler.step(state.optimizer)
     state.scaler.update()
     state.step += 1
     return float(loss.detach()), batch["target"].shape[0]
+
+
+def clip_gradients(parameters: list, max_norm: float) -> None:
+    """``torch.nn.utils.clip_grad_norm_(parameters, max_norm)``, the same gradients to the bit, without
+    its multiplication of every gradient by 1.0 when the total norm is within ``max_norm`` and the
+    gradients are on a CPU. torch multiplies by the factor clamped to 1 so as never to wait for a
+    device to say whether to; on a CPU the answer costs nothing, and the multiplication (one op per
+    tensor, ~120 for the demo models) was 0.5-1 % of a quick-demo step (docs/train.md)."""
+    import torch
+
+    grads = [p.grad for p in parameters if p.grad is not None]
+    if not grads:
+        return
+    norm = torch.nn.utils.get_total_norm(grads)
+    if all(g.device.type == "cpu" for g in grads) and bool(max_norm / (norm + 1e-6) >= 1.0):
+        return  # torch's factor, torch.clamp(max_norm / (norm + 1e-6), max=1.0), is exactly 1 (never for NaN)
+    torch.nn.utils.clip_grads_with_norm_(parameters, max_norm, norm)
 
 
 def split_batch(batch: dict, n: int) -> list:
