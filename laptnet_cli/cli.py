@@ -330,6 +330,12 @@ def train(
     max_points: int | None = typer.Option(None, "--max-points", rich_help_panel=MODEL_PANEL,
         help="laptnet-pp and pointpillars: points kept per pillar (one pillar per grid cell; the first N in the "
         "sweeps' order, key frame first). Default 32, the PointPillars paper's."),
+    point_features: str | None = typer.Option(None, "--point-features", rich_help_panel=MODEL_PANEL,
+        metavar="[xyzit|xyzi]",
+        help="laptnet-pp and pointpillars: what each LiDAR point carries into the pillar encoder: xyzit (x, y, z, "
+        "intensity and its sweep's time lag in seconds, the nuScenes devkit's: 0 for the key frame, more for older "
+        "sweeps; mmdet3d's and BEVFusion's) or xyzi (no time lag; what a run trained before this option has). "
+        "Default xyzit. When resuming: the run's."),
     encoder: str | None = typer.Option(None, "--encoder", rich_help_panel=MODEL_PANEL,
         help="Image trunk: efficientnet-b0 (the paper's) or "
         "resnet18."),
@@ -477,7 +483,7 @@ def train(
         val_every=val_every, log_every=log_every, save_every=save_every, augment=augment,
         pretrained=str(pretrained) if pretrained else None, on_error=on_error,
         pretrained_partial=pretrained_partial or None, frustum=frustum, frames=frames, trunk_style=trunk_style,
-        fusion=fusion, nsweeps=nsweeps,
+        fusion=fusion, nsweeps=nsweeps, point_features=point_features,
         min_distance=min_distance, max_points=max_points, final_dim=final_dim, threads=threads,
         image_cache=image_cache,
     )

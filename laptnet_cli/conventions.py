@@ -42,8 +42,14 @@ TRUNK_STYLES = ("torchvision", "lss")
 #: calibrated sensor alone, i.e. the ego frame at LiDAR time (what LSS's released models were trained with).
 FRAMES_CHOICES = ("laptnet", "lss")
 FUSION_CHOICES = ("add", "concat")
+#: The point models' per-point features (``point_features``), the columns of a sample's points in order:
+#: x, y, z in the grid frame (metres), the intensity as in the file, and with ``xyzit`` each sweep's time
+#: lag (seconds, the devkit's ``from_file_multisweep``: 0 for the key frame, positive for older sweeps;
+#: mmdet3d's and BEVFusion's fifth point feature). A model config written before the setting has ``xyzi``.
+POINT_FEATURE_COLUMNS = {"xyzi": ("x", "y", "z", "intensity"), "xyzit": ("x", "y", "z", "intensity", "time_lag")}
+POINT_FEATURE_CHOICES = tuple(POINT_FEATURE_COLUMNS)
 #: Each model's own settings, the models that have it and its default (None elsewhere):
-#: LSS's frustum pixels, LAPT-PP's fusion, the point models' LiDAR sweeps and pillar cap.
+#: LSS's frustum pixels, LAPT-PP's fusion, the point models' LiDAR sweeps, pillar cap and point features.
 MODEL_SETTINGS = {
     "frustum": (("lss",), "lss"),
     "frames": (("lss",), "laptnet"),
@@ -51,6 +57,7 @@ MODEL_SETTINGS = {
     "nsweeps": (("laptnet-pp", "pointpillars"), 1),
     "min_distance": (("laptnet-pp", "pointpillars"), 0.0),
     "max_points": (("laptnet-pp", "pointpillars"), 32),
+    "point_features": (("laptnet-pp", "pointpillars"), "xyzit"),
 }
 
 #: Box classes: name -> nuScenes category prefix (spec §3).

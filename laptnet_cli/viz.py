@@ -506,7 +506,8 @@ def draw_samples(
 def _sample_points(dataset, token, grid, lidar: dict, zbound):
     from laptnet_cli.batches.points import grid_points
 
-    return grid_points(dataset, token, lidar["nsweeps"], lidar["min_distance"], grid, zbound)
+    return grid_points(dataset, token, lidar["nsweeps"], lidar["min_distance"], grid, zbound,
+                       point_features=lidar.get("point_features", "xyzi"))  # (P, F): the model's own points
 
 
 # --- training curves ------------------------------------------------------------------------------

@@ -213,7 +213,7 @@ def test_model_settings_belong_to_their_model():
     from laptnet_cli.model import ModelError
 
     assert _cfg("lss").frustum == "lss" and _cfg("laptnet-pp").fusion == "add"
-    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32}
+    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32, "point_features": "xyzit"}
     assert _cfg("laptnet").lidar is None and _cfg("laptnet").frustum is None
     for model, key in (("laptnet", "fusion"), ("laptnet", "frustum"), ("lss", "nsweeps"), ("pointpillars", "fusion")):
         with pytest.raises(ModelError, match=key):

@@ -147,16 +147,20 @@ def test_lss_forward_equals_its_loop_over_cells_and_depth_bins(frustum, frames):
         _assert_logits(got, model.decoder(bev.float()).double())
 
 
-def _points(seed: int):
+def _points(seed: int, point_features: str = "xyzit"):
     gen = torch.Generator().manual_seed(seed)
     xyz = torch.rand(300, 3, generator=gen) * torch.tensor([18.0, 18.0, 6.0]) - torch.tensor([9.0, 9.0, 2.5])
     points = torch.cat([xyz, torch.rand(300, 1, generator=gen)], 1)  # (P, 4), some outside the grid and zbound
-    return points, torch.randint(0, B, (300,), generator=gen)
+    batch = torch.randint(0, B, (300,), generator=gen)
+    if point_features == "xyzit":  # (P, 5): time lags of three sweeps 50 ms apart
+        points = torch.cat([points, 0.05 * torch.randint(0, 3, (300, 1), generator=gen).float()], 1)
+    return points, batch
 
 
 def _pillars_by_hand(enc, points, batch):
     """The pillar pseudo-image (B, C, H, W), float64: each pillar's first max_points points, decorated (x, y, z,
-    intensity, offsets from their mean and from the pillar centre), Linear, BatchNorm (eval), ReLU, max."""
+    intensity, the time lag where given, offsets from their mean and from the pillar centre), Linear, BatchNorm
+    (eval), ReLU, max."""
     groups = {}
     for p in range(len(points)):
         x, y, z = (float(v) for v in points[p, :3])
@@ -172,7 +176,7 @@ def _pillars_by_hand(enc, points, batch):
         mean = pts[:, :3].mean(0)
         centre = torch.tensor([XB[0] + (i + 0.5) * XB[2], YB[0] + (j + 0.5) * YB[2]], dtype=torch.float64)
         for q in pts:
-            row = torch.cat([q[:4], q[:3] - mean, q[:2] - centre])  # (9,)
+            row = torch.cat([q, q[:3] - mean, q[:2] - centre])  # (F + 5,): 9 (xyzi) or 10 (xyzit)
             y = enc.linear.weight.double() @ row
             y = (y - bn.running_mean.double()) / torch.sqrt(bn.running_var.double() + bn.eps) * bn.weight.double() + \
                 bn.bias.double()
@@ -180,11 +184,12 @@ def _pillars_by_hand(enc, points, batch):
     return out, len(groups)
 
 
-def test_pointpillars_forward_equals_its_loop_over_points():
+@pytest.mark.parametrize("point_features", ["xyzit", "xyzi"])
+def test_pointpillars_forward_equals_its_loop_over_points(point_features):
     cfg = ModelConfig(model="pointpillars", channels=4, decoder_width=8, n_classes=2, xbound=XB, ybound=YB,
-                      zbound=ZB, max_points=3)
+                      zbound=ZB, max_points=3, point_features=point_features)
     model = _randomise(build_model(cfg), 2)
-    points, batch = _points(2)
+    points, batch = _points(2, point_features)
     with torch.no_grad():
         got = model(points, batch, B)
         bev, pillars = _pillars_by_hand(model.pillars, points, batch)

@@ -13,12 +13,15 @@ from laptnet_cli.model.pillars import PillarEncoder, capped_order, pillar_index
 XB, YB, ZB = (-4.0, 4.0, 1.0), (-3.0, 3.0, 0.5), (-2.0, 2.0)  # H = 8, W = 12
 
 
-def _points(n: int, batch_size: int, seed: int = 0) -> tuple:
+def _points(n: int, batch_size: int, seed: int = 0, point_features: str = "xyzi") -> tuple:
     g = torch.Generator().manual_seed(seed)
     xyz = torch.rand(n, 3, generator=g) * torch.tensor([10.0, 8.0, 5.0]) - torch.tensor([5.0, 4.0, 2.5])
     intensity = torch.rand(n, 1, generator=g)
     batch = torch.randint(0, batch_size, (n,), generator=g)
-    return torch.cat([xyz, intensity], 1), batch
+    columns = [xyz, intensity]
+    if point_features == "xyzit":  # time lags of four sweeps ~50 ms apart
+        columns.append(0.05 * torch.randint(0, 4, (n, 1), generator=g) + 0.001 * torch.rand(n, 1, generator=g))
+    return torch.cat(columns, 1), batch
 
 
 def _brute_force(enc: PillarEncoder, points, batch, batch_size) -> torch.Tensor:
@@ -46,7 +49,7 @@ def _brute_force(enc: PillarEncoder, points, batch, batch_size) -> torch.Tensor:
         mean = pts[:, :3].mean(0)
         for k in range(len(members)):
             cx, cy = xmin + (i + 0.5) * dx, ymin + (j + 0.5) * dy
-            rows.append(torch.cat([pts[k, :4], pts[k, :3] - mean, torch.stack([pts[k, 0] - cx, pts[k, 1] - cy])]))
+            rows.append(torch.cat([pts[k], pts[k, :3] - mean, torch.stack([pts[k, 0] - cx, pts[k, 1] - cy])]))
             owner.append((b, i, j))
     out = torch.zeros(batch_size, enc.channels, enc.H, enc.W, dtype=points.dtype)
     if not rows:
@@ -59,11 +62,11 @@ def _brute_force(enc: PillarEncoder, points, batch, batch_size) -> torch.Tensor:
     return out
 
 
-@pytest.mark.parametrize("max_points", [32, 2])
-def test_values_and_gradients_equal_a_loop_over_pillars(max_points):
+@pytest.mark.parametrize("max_points,point_features", [(32, "xyzi"), (2, "xyzi"), (32, "xyzit")])
+def test_values_and_gradients_equal_a_loop_over_pillars(max_points, point_features):
     torch.manual_seed(0)
-    enc = PillarEncoder(6, XB, YB, ZB, max_points=max_points).double()
-    points, batch = _points(300, 3)
+    enc = PillarEncoder(6, XB, YB, ZB, max_points=max_points, point_features=point_features).double()
+    points, batch = _points(300, 3, point_features=point_features)
     points = points.double().requires_grad_(True)
     got = enc(points, batch, 3)
     assert got.shape == (3, 6, 8, 12)

@@ -26,13 +26,13 @@ def normalise_images(images):
 
 def collate(samples: list) -> dict:
     """Stack a list of :meth:`SampleReader.read` dicts into torch tensors with a batch axis B. The
-    LiDAR points, of a different count per sample, are concatenated instead: ``points`` (P, 4) and
+    LiDAR points, of a different count per sample, are concatenated instead: ``points`` (P, F) and
     ``points_batch`` (P,) int64, the sample of each point."""
     import torch
 
     out = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in samples[0] if key != "points"}
     if "points" in samples[0]:
-        out["points"] = torch.from_numpy(np.concatenate([s["points"] for s in samples]))  # (P, 4)
+        out["points"] = torch.from_numpy(np.concatenate([s["points"] for s in samples]))  # (P, F)
         out["points_batch"] = torch.from_numpy(
             np.repeat(np.arange(len(samples), dtype=np.int64), [len(s["points"]) for s in samples])
         )  # (P,)

@@ -6,6 +6,11 @@ by the chain of ``p_grid``: its LiDAR -> ego (its own time) -> global -> grid fr
 in float64 with the translations subtracted before the rotation (global coordinates are
 thousands of metres), then the whole-scene augmentation, then rounded to float32.
 
+With ``point_features="xyzit"`` each point also carries its sweep's time lag, as the nuScenes devkit's
+``LidarPointCloud.from_file_multisweep`` defines it: ``1e-6 * key_frame_timestamp - 1e-6 *
+sweep_timestamp`` seconds (float64, then float32), 0 for the key frame, positive for older sweeps,
+one value for every point of a sweep (mmdet3d's and BEVFusion's fifth point feature).
+
 Only points the pillar encoder keeps are returned (:func:`laptnet_cli.model.pillars.pillar_index`
 itself: spec §6's cell rule and zbound on the float32 coordinates): the rest would be dropped in
 the model anyway, and a sweep is mostly outside a 100 m grid
@@ -17,10 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from laptnet_cli.conventions import LIDAR_CHANNEL
+from laptnet_cli.conventions import LIDAR_CHANNEL, POINT_FEATURE_COLUMNS
 
-#: Columns of a sample's points: x, y, z in the grid frame (metres), intensity as in the file.
-POINT_COLUMNS = ("x", "y", "z", "intensity")
+#: Columns of a sample's points per ``point_features``: x, y, z in the grid frame (metres), intensity as in
+#: the file, and (xyzit) the sweep's time lag in seconds.
+POINT_COLUMNS = POINT_FEATURE_COLUMNS
 
 
 def grid_from_global_pose(global_from_grid: np.ndarray, global_from_lidar: np.ndarray) -> np.ndarray:
@@ -33,19 +39,21 @@ def grid_from_global_pose(global_from_grid: np.ndarray, global_from_lidar: np.nd
 
 
 def grid_points(dataset, sample_token: str, nsweeps: int, min_distance: float, grid, zbound,
-                bev_aug: np.ndarray | None = None) -> np.ndarray:
+                bev_aug: np.ndarray | None = None, point_features: str = "xyzi") -> np.ndarray:
     """(P, 4) float32 x, y, z (grid frame, after ``bev_aug``), intensity: the sample's points in the
-    grid and zbound. LaptnetError (naming the file) for a missing or corrupt LiDAR file."""
+    grid and zbound; with ``point_features="xyzit"`` (P, 5), the sweep's time lag (s) as a fifth
+    column. LaptnetError (naming the file) for a missing or corrupt LiDAR file."""
     import torch
 
     from laptnet_cli.frames import global_from_grid
     from laptnet_cli.model.pillars import pillar_index
     from laptnet_cli.nuscenes.lidar import lidar_sweeps
 
+    width = len(POINT_COLUMNS[point_features])  # KeyError: a caller's bug (ModelConfig validates the setting)
     lidar_sd = dataset.channel_data(sample_token, LIDAR_CHANNEL)
     to_global = global_from_grid(dataset, sample_token)
     parts = []
-    for points, global_from_lidar, _ in lidar_sweeps(dataset, lidar_sd.token, nsweeps, min_distance):
+    for points, global_from_lidar, sd in lidar_sweeps(dataset, lidar_sd.token, nsweeps, min_distance):
         m = grid_from_global_pose(to_global, global_from_lidar)  # (4, 4) this sweep's LiDAR -> grid
         if bev_aug is not None:
             m = bev_aug @ m
@@ -53,5 +61,11 @@ def grid_points(dataset, sample_token: str, nsweeps: int, min_distance: float, g
         keep, _, _ = pillar_index(torch.from_numpy(xyz), torch.zeros(len(xyz), dtype=torch.int64), grid.xbound,
                                   grid.ybound, zbound)
         keep = keep.numpy()
-        parts.append(np.concatenate([xyz[keep], points[keep, 3:4]], axis=1))  # (N', 4)
-    return np.ascontiguousarray(np.concatenate(parts), dtype=np.float32) if parts else np.zeros((0, 4), np.float32)
+        columns = [xyz[keep], points[keep, 3:4]]  # (N', 3), (N', 1)
+        if width == 5:  # the devkit's time lag: float64 seconds, then float32 (N', 1)
+            lag = 1e-6 * lidar_sd.timestamp - 1e-6 * sd.timestamp
+            columns.append(np.full((int(keep.sum()), 1), lag, dtype=np.float64).astype(np.float32))
+        parts.append(np.concatenate(columns, axis=1))  # (N', F)
+    if not parts:
+        return np.zeros((0, width), np.float32)
+    return np.ascontiguousarray(np.concatenate(parts), dtype=np.float32)

@@ -7,7 +7,8 @@ One sample gives (N = 6 cameras, d a downsample factor, n the classes):
     depth_<d>      float32 (N, fH/d, fW/d)  pooled closest-point depth, 0 where no point (spec §4)
     inv_intrinsics float32 (N, 3, 3)        inv(K') of the preprocessed image
     grid_from_cam  float32 (N, 4, 4)        camera -> grid frame (spec §6), composed in float64
-    points         float32 (P, 4)           LiDAR x, y, z (grid frame), intensity (spec §7; point models)
+    points         float32 (P, F)           LiDAR x, y, z (grid frame), intensity (spec §7; point models);
+                                            F = 4 (xyzi) or 5 (xyzit: and the sweep's time lag, s)
     target         float32 (n, H, W)        ground truth in the grid frame (spec §3)
 
 A reader reads only what its model takes (``reads``, laptnet_cli.model.MODEL_READS): the LiDAR-only
@@ -51,7 +52,8 @@ class SampleReader:
                  reads=("images", "depth"), lidar=None, zbound=None, image_cache: int = 0, frames: str = "laptnet",
                  visibility: bool = False, blank_cameras=()):
         """``reads``: what the model takes (images, depth, points); ``lidar``: the point models'
-        settings ({"nsweeps", "min_distance", ...}, ModelConfig.lidar) with ``zbound`` the model's;
+        settings ({"nsweeps", "min_distance", "point_features", ...}, ModelConfig.lidar; no point_features:
+        xyzi) with ``zbound`` the model's;
         ``frames``: how cameras are placed in the grid (frames.grid_from_cam; an LSS model's ModelConfig.frames);
         ``image_cache``: bytes of decoded images to keep in memory (:class:`ImageCache`; 0: none).
         ``visibility``: each sample also gives ``visibility`` uint8 (n, H, W), the GT's visibility levels
@@ -157,7 +159,8 @@ class SampleReader:
             from laptnet_cli.batches.points import grid_points
 
             out["points"] = grid_points(self.dataset, token, self.lidar["nsweeps"], self.lidar["min_distance"],
-                                        self.grid, self.zbound, aug)  # (P, 4) float32
+                                        self.grid, self.zbound, aug,
+                                        self.lidar.get("point_features", "xyzi"))  # (P, F) float32
         grids = gt.grids(token)
         target = np.stack([grids[name] for name in self.classes]).astype(np.float32)  # (n, H, W)
         if aug is not None:

@@ -7,7 +7,9 @@ Inputs, in this order (``B`` samples, ``N`` cameras, ``P`` LiDAR points; all dyn
     inv_intrinsics  float32 (B, N, 3, 3)        inv(K') of the preprocessed image
     grid_from_cam   float32 (B, N, 4, 4)        camera -> grid frame (spec §6)
     depth_<d>       float32 (B, N, fH/d, fW/d)  pooled LiDAR depth, 0 = none (laptnet, laptnet-pp)
-    points          float32 (P, F)              x, y, z (grid frame), intensity (laptnet-pp, pointpillars)
+    points          float32 (P, F)              x, y, z (grid frame), intensity (laptnet-pp, pointpillars);
+                                                F = 4 (point_features xyzi) or 5 (xyzit: and the sweep's
+                                                time lag in seconds, the devkit's; 0 for the key frame)
     points_batch    int64   (P,)                the sample of each point, in [0, B)
     samples         int64   (B,)                pointpillars only: 0..B-1; only its length B is read (a
                                                 model that reads no image has no other input that says B)
@@ -40,7 +42,7 @@ def input_specs(mcfg, final_dim) -> list[dict]:
         specs += [{"name": f"depth_{d}", "dtype": "float32", "shape": ["B", "N", f_h // d, f_w // d]}
                   for d in mcfg.factors]
     if "points" in reads:
-        specs += [{"name": "points", "dtype": "float32", "shape": ["P", POINT_FEATURES]},
+        specs += [{"name": "points", "dtype": "float32", "shape": ["P", POINT_FEATURES[mcfg.point_features]]},
                   {"name": "points_batch", "dtype": "int64", "shape": ["P"]}]
     if "images" not in reads:
         specs.append({"name": "samples", "dtype": "int64", "shape": ["B"]})
@@ -87,7 +89,8 @@ def example_inputs(mcfg, final_dim, batch: int = 2, cameras: int = 6, points: in
     for d in mcfg.factors:
         depth = torch.rand((batch, cameras, f_h // d, f_w // d), generator=gen) * max(x_hi, 1.0)
         out[f"depth_{d}"] = torch.where(depth > 0.2 * x_hi, depth, torch.zeros(()))
-    lo = torch.tensor([x_lo, y_lo, z_lo, 0.0])
-    span = torch.tensor([x_hi - x_lo, y_hi - y_lo, z_hi - z_lo, 1.0])
-    out["points"] = torch.rand((points, POINT_FEATURES), generator=gen) * span + lo
+    if "points" in mcfg.reads:  # x, y, z over the grid, intensity in [0, 1), time lags in [0, 0.5) s (xyzit)
+        lo = torch.tensor([x_lo, y_lo, z_lo, 0.0, 0.0])[:POINT_FEATURES[mcfg.point_features]]
+        span = torch.tensor([x_hi - x_lo, y_hi - y_lo, z_hi - z_lo, 1.0, 0.5])[:len(lo)]
+        out["points"] = torch.rand((points, len(lo)), generator=gen) * span + lo
     return tuple(out[spec["name"]] for spec in input_specs(mcfg, final_dim))

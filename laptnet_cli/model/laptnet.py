@@ -21,6 +21,7 @@ from laptnet_cli.conventions import (
     MODEL_NAMES,
     MODEL_READS,
     MODEL_SETTINGS,
+    POINT_FEATURE_CHOICES,
     TRUNK_STYLES,
     GridConfig,
 )
@@ -38,8 +39,12 @@ from laptnet_cli.model.lift import (
 from laptnet_cli.model.lss import FACTOR as LSS_FACTOR
 from laptnet_cli.model.lss import LSS
 
-#: LiDAR-point settings of the point models and their defaults (spec §4's sweep rule; PointPillars' N = 32).
-POINT_DEFAULTS = {name: MODEL_SETTINGS[name][1] for name in ("nsweeps", "min_distance", "max_points")}
+#: LiDAR-point settings of the point models and their defaults (spec §4's sweep rule; PointPillars' N = 32;
+#: the per-point features of a new config, xyzit).
+POINT_DEFAULTS = {name: MODEL_SETTINGS[name][1] for name in ("nsweeps", "min_distance", "max_points",
+                                                             "point_features")}
+#: What a point model's config written before ``point_features`` existed read: x, y, z, intensity.
+LEGACY_POINT_FEATURES = "xyzi"
 
 
 class LAPTNet(nn.Module):
@@ -120,7 +125,9 @@ class ModelConfig:
     sensor alone: LSS's ego frame at LiDAR time; a model imported from LSS's train.py has it);
     fusion (laptnet-pp): ``add`` (the default) or ``concat``; nsweeps, min_distance, max_points
     (laptnet-pp, pointpillars): the LiDAR sweeps the points come from (spec §4's rule) and the
-    points kept per pillar (POINT_DEFAULTS).
+    points kept per pillar; point_features (laptnet-pp, pointpillars): ``xyzit`` (x, y, z, intensity and
+    the sweep's time lag, the default of a new config) or ``xyzi`` (what a config written before the
+    setting has); POINT_DEFAULTS.
     """
 
     model: str = "laptnet"
@@ -143,6 +150,7 @@ class ModelConfig:
     nsweeps: int | None = None
     min_distance: float | None = None
     max_points: int | None = None
+    point_features: str | None = None
 
     def __post_init__(self):
         self._resolve_model_settings()
@@ -203,6 +211,9 @@ class ModelConfig:
             if self.nsweeps < 1 or self.max_points < 1 or not self.min_distance >= 0:
                 raise ModelError(f"lidar: need nsweeps >= 1, max_points >= 1 and min_distance >= 0, got "
                                  f"{self.nsweeps}, {self.max_points}, {self.min_distance}")
+        if self.point_features is not None and self.point_features not in POINT_FEATURE_CHOICES:
+            raise ModelError(f"point_features: expected one of {', '.join(POINT_FEATURE_CHOICES)}, got "
+                             f"'{self.point_features}'")
 
     @property
     def reads(self) -> tuple:
@@ -211,7 +222,8 @@ class ModelConfig:
 
     @property
     def lidar(self) -> dict | None:
-        """The point models' LiDAR settings (nsweeps, min_distance, max_points); None for the others."""
+        """The point models' LiDAR settings (nsweeps, min_distance, max_points, point_features); None for the
+        others. What the reader is given: the points it builds."""
         return {name: getattr(self, name) for name in POINT_DEFAULTS} if self.nsweeps is not None else None
 
     def to_dict(self) -> dict:
@@ -226,6 +238,8 @@ class ModelConfig:
         data = dict(data)
         if data.get("model") == "lss" and "frustum" not in data:
             data["frustum"] = "centres"  # written before --frustum existed: LSS then sampled the cell centres
+        if data.get("model") in MODEL_SETTINGS["point_features"][0] and "point_features" not in data:
+            data["point_features"] = LEGACY_POINT_FEATURES  # written before --point-features: x, y, z, intensity
         return cls(**data)
 
 
@@ -248,9 +262,9 @@ def build_model(config: ModelConfig) -> nn.Module:
         return LSS(depth_bins=config.depth_bins, frustum=config.frustum, frames=config.frames, **common)
     if config.model == "pointpillars":
         return PointPillarsNet(config.n_classes, config.xbound, config.ybound, config.zbound, config.channels,
-                               config.decoder_width, config.max_points)
+                               config.decoder_width, config.max_points, config.point_features)
     camera = LAPTNet(factors=config.factors, **common)
     if config.model == "laptnet-pp":
         return LAPTNetPP(camera, config.n_classes, config.channels, config.decoder_width, config.max_points,
-                         config.fusion)
+                         config.fusion, config.point_features)
     return camera

@@ -32,16 +32,17 @@ FUSIONS = FUSION_CHOICES
 
 
 class PointPillarsNet(nn.Module):
-    """forward(points (P, 4) x, y, z, intensity in the grid frame, points_batch (P,) int64 sample of
-    each point, batch_size B) -> logits (B, n_classes, H, W), float32."""
+    """forward(points (P, F) x, y, z, intensity in the grid frame (F = 4, ``xyzi``) and the sweep's time lag
+    (F = 5, ``xyzit``), points_batch (P,) int64 sample of each point, batch_size B) -> logits (B, n_classes,
+    H, W), float32."""
 
     reads = ("points",)  # what the model takes of a batch (laptnet_cli.batches.forward.forward)
 
     def __init__(self, n_classes: int, xbound: Sequence[float], ybound: Sequence[float],
                  zbound: Sequence[float] = DEFAULT_ZBOUND, channels: int = 64, decoder_width: int = 64,
-                 max_points: int = 32):
+                 max_points: int = 32, point_features: str = "xyzi"):
         super().__init__()
-        self.pillars = PillarEncoder(channels, xbound, ybound, zbound, max_points)
+        self.pillars = PillarEncoder(channels, xbound, ybound, zbound, max_points, point_features)
         self.decoder = BevDecoder(channels, n_classes, decoder_width)
 
     def forward(self, points: Tensor, points_batch: Tensor, batch_size: int) -> Tensor:
@@ -63,19 +64,20 @@ def check_fusion(fusion: str) -> None:
 
 class LAPTNetPP(nn.Module):
     """forward(images (B, N, 3, fH, fW), depth {d: (B, N, fH/d, fW/d)}, inv_intrinsics (B, N, 3, 3),
-    grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None, points (P, 4), points_batch (P,))
+    grid_from_cam (B, N, 4, 4), bev_aug (B, 4, 4) or None, points (P, F) as PointPillarsNet's, points_batch (P,))
     -> logits (B, n_classes, H, W), float32. The camera half is :class:`LAPTNet`'s, unchanged."""
 
     reads = ("images", "depth", "points")
 
     def __init__(self, camera: nn.Module, n_classes: int, channels: int, decoder_width: int, max_points: int,
-                 fusion: str = "add"):
+                 fusion: str = "add", point_features: str = "xyzi"):
         super().__init__()
         check_fusion(fusion)
         self.fusion = fusion
         self.camera = camera  # a LAPTNet whose own decoder is not used
         del self.camera.decoder
-        self.pillars = PillarEncoder(channels, camera.xbound, camera.ybound, camera.zbound, max_points)
+        self.pillars = PillarEncoder(channels, camera.xbound, camera.ybound, camera.zbound, max_points,
+                                     point_features)
         self.decoder = BevDecoder(channels * (2 if fusion == "concat" else 1), n_classes, decoder_width)
 
     @property

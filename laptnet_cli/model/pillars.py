@@ -3,8 +3,9 @@
 One pillar per grid cell (spec §6's cell rule: ``i = floor((x - xmin) / dx)``, ``j = floor((y - ymin)
 / dy)``, kept when ``0 <= i < H``, ``0 <= j < W`` and ``zmin <= z < zmax``), so the pseudo-image lies on
 the grid the camera features are pooled into and the decoder predicts. Each point (x, y, z,
-intensity, grid frame) is decorated with its offsets from the mean of its pillar's points (3) and
-from the pillar centre (2): 9 features. A PFN layer (Linear without bias, BatchNorm1d over the
+intensity, grid frame; with ``point_features="xyzit"`` also its sweep's time lag, mmdet3d's and
+BEVFusion's fifth feature) is decorated with its offsets from the mean of its pillar's points (3)
+and from the pillar centre (2): 9 features (xyzi) or 10 (xyzit). A PFN layer (Linear without bias, BatchNorm1d over the
 points, ReLU) maps them to C channels; a pillar's feature is the max over its points; empty pillars
 are 0. Everything is vectorised over the points of a whole batch: the per-pillar mean is a
 ``scatter_add``, the per-pillar max a ``scatter_reduce``, no padding of pillars to a fixed point
@@ -20,10 +21,18 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-#: Point features the encoder reads: x, y, z (grid frame, metres) and intensity.
-POINT_FEATURES = 4
-#: Decorated features per point: x, y, z, intensity, offsets from the pillar mean (3), from its centre (2).
-DECORATED_FEATURES = POINT_FEATURES + 5
+from laptnet_cli.conventions import POINT_FEATURE_COLUMNS
+
+#: Point features the encoder reads, per ``point_features``: x, y, z (grid frame, metres), intensity
+#: (xyzi: 4) and the sweep's time lag in seconds (xyzit: 5).
+POINT_FEATURES = {name: len(columns) for name, columns in POINT_FEATURE_COLUMNS.items()}
+#: Offsets each point is decorated with: from the pillar's point mean (3) and from its centre (2).
+DECORATION = 5
+
+
+def decorated_features(point_features: str) -> int:
+    """Features per decorated point: the point's own (4 or 5) and the 5 offsets: 9 (xyzi) or 10 (xyzit)."""
+    return POINT_FEATURES[point_features] + DECORATION
 
 
 def pillar_index(points: Tensor, batch: Tensor, xbound, ybound, zbound) -> tuple[Tensor, Tensor, Tensor]:
@@ -60,24 +69,31 @@ def capped_order(cell: Tensor, max_points: int) -> Tensor:
 class PillarEncoder(nn.Module):
     """LiDAR points of a batch -> the (B, C, H, W) pillar pseudo-image on the grid.
 
-    forward(points (P, 4) float: x, y, z, intensity in the grid frame; batch (P,) int64 in [0, B);
-    batch_size B) -> (B, C, H, W). Points outside the grid or zbound are ignored.
+    forward(points (P, F) float: x, y, z, intensity in the grid frame, with ``point_features="xyzit"``
+    (F = 5) also the time lag; batch (P,) int64 in [0, B); batch_size B) -> (B, C, H, W). Points outside
+    the grid or zbound are ignored.
     """
 
-    def __init__(self, channels: int, xbound, ybound, zbound, max_points: int = 32):
+    def __init__(self, channels: int, xbound, ybound, zbound, max_points: int = 32, point_features: str = "xyzi"):
         super().__init__()
         if channels < 1 or max_points < 1:
             raise ValueError(f"channels and max_points must be >= 1, got {channels}, {max_points}")
+        if point_features not in POINT_FEATURES:
+            raise ValueError(f"point_features: expected one of {', '.join(POINT_FEATURES)}, got '{point_features}'")
+        self.point_features, self.width = point_features, POINT_FEATURES[point_features]  # F: 4 or 5
         self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
         self.H = round((self.xbound[1] - self.xbound[0]) / self.xbound[2])
         self.W = round((self.ybound[1] - self.ybound[0]) / self.ybound[2])
         self.channels, self.max_points = int(channels), int(max_points)
-        self.linear = nn.Linear(DECORATED_FEATURES, channels, bias=False)
+        self.linear = nn.Linear(decorated_features(point_features), channels, bias=False)  # (F + 5) -> C
         self.norm = nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)  # the PointPillars PFN's BatchNorm
 
     def decorate(self, points: Tensor, batch: Tensor) -> tuple[Tensor, Tensor]:
-        """The kept points' 9 features and their pillar: -> (features (P', 9), pillar (P',) int64 in
+        """The kept points' F + 5 features and their pillar: -> (features (P', F + 5), pillar (P',) int64 in
         [0, B * H * W), row-major (b, i, j))."""
+        if points.shape[1] != self.width:
+            columns = ", ".join(POINT_FEATURE_COLUMNS[self.point_features])
+            raise ValueError(f"points: expected (P, {self.width}) ({columns}), got {tuple(points.shape)}")
         keep, i, j = pillar_index(points, batch, self.xbound, self.ybound, self.zbound)
         pillar = (batch * self.H + i) * self.W + j  # (P,) int64; meaningless where not kept
         kept = torch.nonzero(keep).squeeze(1)
@@ -90,14 +106,14 @@ class PillarEncoder(nn.Module):
         centre_x = self.xbound[0] + (i.to(pts.dtype) + 0.5) * self.xbound[2]  # (P',) the pillar centre
         centre_y = self.ybound[0] + (j.to(pts.dtype) + 0.5) * self.ybound[2]
         features = torch.cat([
-            pts[:, :4],  # x, y, z, intensity
+            pts,  # (P', F) x, y, z, intensity (and the time lag)
             pts[:, :3] - mean[inverse],  # offsets from the pillar's mean
             (pts[:, 0] - centre_x)[:, None], (pts[:, 1] - centre_y)[:, None],  # offsets from its centre
-        ], dim=1)  # (P', 9)
+        ], dim=1)  # (P', F + 5)
         return features, pillar
 
     def forward(self, points: Tensor, batch: Tensor, batch_size: int) -> Tensor:
-        features, pillar = self.decorate(points, batch)  # (P', 9), (P',)
+        features, pillar = self.decorate(points, batch)  # (P', F + 5), (P',)
         y = self.linear(features)  # (P', C)
         if self.training and len(y) < 2:  # batch statistics need two values: normalise with the running ones
             n = self.norm

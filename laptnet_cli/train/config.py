@@ -18,6 +18,7 @@ from laptnet_cli.conventions import (
     FUSION_CHOICES,
     MODEL_NAMES,
     MODEL_SETTINGS,
+    POINT_FEATURE_CHOICES,
     TRUNK_STYLES,
 )
 from laptnet_cli.errors import LaptnetError
@@ -86,6 +87,7 @@ class TrainConfig:
     nsweeps: int | None = None  # laptnet-pp, pointpillars: LiDAR sweeps per sample (spec §4's rule)
     min_distance: float | None = None  # laptnet-pp, pointpillars: points nearer the LiDAR dropped (m)
     max_points: int | None = None  # laptnet-pp, pointpillars: points kept per pillar
+    point_features: str | None = None  # laptnet-pp, pointpillars: xyzit (the default) or xyzi; None: the default
     final_dim: tuple | None = None  # without --depth (lss, pointpillars): the network image size; default 128 x 352
 
     def __post_init__(self):
@@ -195,6 +197,9 @@ class TrainConfig:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise LaptnetError(f"--{name.replace('_', '-')}: must be a whole number >= 1, got {value!r}")
+        if self.point_features is not None and self.point_features not in POINT_FEATURE_CHOICES:
+            raise LaptnetError(f"--point-features: '{self.point_features}' is not one of "
+                               f"{', '.join(POINT_FEATURE_CHOICES)}")
         if self.min_distance is not None and (isinstance(self.min_distance, bool) or not isinstance(
                 self.min_distance, (int, float)) or not math.isfinite(self.min_distance) or self.min_distance < 0):
             raise LaptnetError(f"--min-distance: must be a finite number >= 0, got {self.min_distance!r}")
@@ -270,6 +275,7 @@ def model_config(cfg: TrainConfig, grid, n_classes: int):
             nsweeps=cfg.nsweeps,
             min_distance=cfg.min_distance,
             max_points=cfg.max_points,
+            point_features=cfg.point_features,
         )
     except ModelError as exc:
         raise LaptnetError(f"model: {exc}") from None

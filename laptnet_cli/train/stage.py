@@ -319,7 +319,7 @@ def _run_locked(state: TrainState, run: RunContext, loaders: tuple, sources: dic
 
 def describe_model(mcfg) -> str:
     """The header's words for a model: ``resnet18, C=16, factors [16]``, with its own settings
-    (``frustum lss``, ``fusion add``, ``1 sweep, <= 32 points/pillar``); no trunk for pointpillars."""
+    (``frustum lss``, ``fusion add``, ``1 sweep, <= 32 points/pillar, xyzit``); no trunk for pointpillars."""
     parts = [] if "images" not in mcfg.reads else [mcfg.encoder]
     parts.append(f"C={mcfg.channels}")
     if "depth" in mcfg.reads:
@@ -334,7 +334,8 @@ def describe_model(mcfg) -> str:
         parts.append(f"fusion {mcfg.fusion}")
     if mcfg.lidar:
         sweeps = mcfg.nsweeps
-        parts.append(f"{sweeps} sweep{'s' if sweeps > 1 else ''}, <= {mcfg.max_points} points/pillar")
+        parts.append(f"{sweeps} sweep{'s' if sweeps > 1 else ''}, <= {mcfg.max_points} points/pillar, "
+                     f"{mcfg.point_features}")
     return ", ".join(parts)
 
 
@@ -392,6 +393,17 @@ def _worker_ignores_sigterm(init, worker_id: int) -> None:
     init(worker_id)
 
 
+def _checkpoint_point_features(ckpt: dict, where) -> str | None:
+    """The point features of a checkpoint's model (ModelConfig.from_dict: xyzi for a point model written
+    before the setting existed, None for a camera model)."""
+    from laptnet_cli.model import ModelConfig, ModelError
+
+    try:
+        return ModelConfig.from_dict(ckpt["model_config"]).point_features
+    except (ModelError, KeyError, TypeError, ValueError) as exc:
+        raise LaptnetError(f"{where}: model_config: {exc}") from None
+
+
 def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     """The checkpoint's config; explicit options may change only what a resume can change."""
     from laptnet_cli.train.config import read_config_file
@@ -405,6 +417,8 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     given = dict(read_config_file(config_file)) if config_file else {}
     given.update({k: v for k, v in flags.items() if v is not None})
     data = saved.to_dict()
+    if data.get("point_features") is None:  # the run's points are its checkpoint's (xyzi: written before the setting)
+        data["point_features"] = _checkpoint_point_features(ckpt, where)
     for key, value in given.items():
         normal = list(value) if isinstance(value, tuple) else value
         if key in RESUMABLE_CHANGES:
