@@ -17,12 +17,14 @@ from oracles import require
 from stage_args import stage_args
 
 TINY = ["--encoder", "resnet18", "--encoder-width", "8", "--channels", "16", "--decoder-width", "8"]
-MODELS = {  # model -> its extra train options (the multi-scale LAPTNet models use both depth factors)
+MODELS = {  # model -> its extra train options (the multi-scale LAPTNet models use both depth factors; the point
+    # models one of each point-feature setting: pointpillars the default xyzit, (P, 5) points, of 3 sweeps)
     "laptnet": ["--downsample", "16", "--downsample", "8"],
-    "laptnet-pp": ["--downsample", "16", "--downsample", "8"],
+    "laptnet-pp": ["--downsample", "16", "--downsample", "8", "--point-features", "xyzi"],
     "lss": [],
-    "pointpillars": [],
+    "pointpillars": ["--nsweeps", "3"],
 }
+POINT_WIDTH = {"laptnet-pp": 4, "pointpillars": 5}
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +119,9 @@ def test_onnxruntime_and_torchscript_give_the_checkpoints_own_logits(model, chec
         named = _inputs(batch, onnx_side)
         if "points" in named:
             point_counts.add(len(named["points"]))
+            assert named["points"].shape[1] == POINT_WIDTH[model]
+            if model == "pointpillars":  # the time lags of 3 real sweeps reach the graph (key frame 0)
+                assert named["points"][:, 4].min() == 0 and 0.09 < named["points"][:, 4].max() < 0.11
         _close(session.run(["logits"], named)[0], want)
         with torch.no_grad():
             _close(scripted(*[torch.from_numpy(v) for v in named.values()]).numpy(), want)
@@ -137,7 +142,8 @@ def test_the_sidecar_says_what_the_graph_takes(checkpoints, exports):
     assert side["grid"] == {"xbound": [-32.0, 32.0, 1.0], "ybound": [-32.0, 32.0, 1.0], "zbound": [-10.0, 10.0]}
     assert side["preprocessing"] == ckpt["preprocessing"] and side["preprocessing"]["final_dim"] == [64, 176]
     assert side["normalisation"]["mean"] == [0.485, 0.456, 0.406] and side["lidar"] == ckpt["lidar"]
-    assert side["points"] == {"nsweeps": 1, "min_distance": ckpt["model_config"]["min_distance"], "max_points": 32}
+    assert side["points"] == {"nsweeps": 1, "min_distance": ckpt["model_config"]["min_distance"], "max_points": 32,
+                              "point_features": "xyzi"}
     assert side["inputs"] == [
         {"name": "images", "dtype": "float32", "shape": ["B", "N", 3, 64, 176]},
         {"name": "inv_intrinsics", "dtype": "float32", "shape": ["B", "N", 3, 3]},

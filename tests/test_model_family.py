@@ -170,7 +170,9 @@ def _inputs(batch=2, seed=0):
     g2c[..., :3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # camera looking along x
     g2c[..., 3, 3] = 1
     points = torch.cat([torch.rand(300, 3, generator=g) * 16 - 8, torch.rand(300, 1, generator=g)], 1)
-    return images, depth, inv, g2c, points, torch.randint(0, batch, (300,), generator=g)
+    batch_of = torch.randint(0, batch, (300,), generator=g)
+    lag = 0.05 * torch.randint(0, 3, (300, 1), generator=g)  # (P, 5): xyzit, a new config's default
+    return images, depth, inv, g2c, torch.cat([points, lag], 1), batch_of
 
 
 @pytest.mark.parametrize("fusion", ["add", "concat"])
@@ -213,7 +215,8 @@ def test_model_settings_belong_to_their_model():
     from laptnet_cli.model import ModelError
 
     assert _cfg("lss").frustum == "lss" and _cfg("laptnet-pp").fusion == "add"
-    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32, "point_features": "xyzit"}
+    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32,
+                                          "point_features": "xyzit"}
     assert _cfg("laptnet").lidar is None and _cfg("laptnet").frustum is None
     for model, key in (("laptnet", "fusion"), ("laptnet", "frustum"), ("lss", "nsweeps"), ("pointpillars", "fusion")):
         with pytest.raises(ModelError, match=key):
