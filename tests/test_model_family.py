@@ -372,3 +372,21 @@ def test_camera_only_and_lidar_only_models_need_no_depth_folder(train_inputs, tm
         main(stage_args("train", train_inputs, "--out", str(tmp_path / "l2"), "--model", "lss", "--final-dim", "128",
                         "352"))
     assert "--final-dim: [128, 352] but" in capsys.readouterr().err
+
+
+def test_model_defaults_live_in_model_config_alone():
+    """The constructors take ModelConfig's fields by name and default none of them: a default written twice
+    (once in a constructor, once in the config) could drift, and a model built by hand would then differ from
+    the one a checkpoint's config builds."""
+    import dataclasses
+    import inspect
+
+    from laptnet_cli.model import LSS, LAPTNet, ModelConfig
+    from laptnet_cli.model.laptnet_pp import LAPTNetPP, PointPillarsNet
+
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    for cls in (LAPTNet, LSS, LAPTNetPP, PointPillarsNet):
+        params = [p for p in inspect.signature(cls.__init__).parameters.values() if p.name != "self"]
+        taken = [p for p in params if p.name in names]
+        assert taken and all(p.default is inspect.Parameter.empty for p in taken), cls.__name__
+        assert all(p.name in names or p.name == "camera" for p in params), cls.__name__  # nothing the config lacks

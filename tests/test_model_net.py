@@ -10,7 +10,6 @@ from laptnet_cli.model import (
     LSS,
     BevDecoder,
     CameraEncoder,
-    LAPTNet,
     ModelConfig,
     ModelError,
     build_model,
@@ -55,19 +54,19 @@ def backward_reaches_encoder(model, inputs):
 
 
 def test_laptnet_resnet18_shapes_and_gradients():
-    model = LAPTNet(**TINY, **TINY_RESNET)
+    model = build_model(ModelConfig(model="laptnet", **TINY, **TINY_RESNET))
     out = backward_reaches_encoder(model, rig())
     assert out.shape == (2, 3, 32, 32) and out.dtype == torch.float32
 
 
 def test_laptnet_efficientnet_shapes_and_gradients():
-    model = LAPTNet(**TINY, encoder="efficientnet-b0", head_channels=32)
+    model = build_model(ModelConfig(model="laptnet", **TINY, encoder="efficientnet-b0", head_channels=32))
     out = backward_reaches_encoder(model, rig(B=1))
     assert out.shape == (1, 3, 32, 32)
 
 
 def test_laptnet_multiscale_uses_both_factors():
-    model = LAPTNet(**TINY, **TINY_RESNET, factors=(16, 8))
+    model = build_model(ModelConfig(model="laptnet", **TINY, **TINY_RESNET, factors=(16, 8)))
     backward_reaches_encoder(model, rig(factors=(16, 8)))
     for d in ("16", "8"):
         assert model.encoder.out[d].weight.grad.abs().sum() > 0
@@ -88,7 +87,7 @@ def test_encoder_outputs_each_factor():
 
 
 def test_lss_shapes_gradients_and_no_lidar():
-    model = LSS(**TINY, **TINY_RESNET, depth_bins=(4.0, 45.0, 1.0))
+    model = build_model(ModelConfig(model="lss", **TINY, **TINY_RESNET, depth_bins=(4.0, 45.0, 1.0)))
     assert model.D == 41 and model.encoder.out["16"].out_channels == 41 + 16
     images, depth, inv_k, poses = rig()
     out = backward_reaches_encoder(model, (images, None, inv_k, poses))
@@ -222,7 +221,7 @@ def test_config_round_trip_and_errors():
 
 def test_tiny_laptnet_overfits_a_fixed_batch():
     torch.manual_seed(0)
-    model = LAPTNet(**TINY, **TINY_RESNET)
+    model = build_model(ModelConfig(model="laptnet", **TINY, **TINY_RESNET))
     images, depth, inv_k, poses = rig(B=2, N=2)
     target = torch.zeros(2, 3, 32, 32)
     target[:, 0, 16:, 10:22] = 1  # "road" ahead

@@ -92,7 +92,7 @@ def test_points_on_cell_edges_fall_in_the_cell_above():
 
 
 def test_one_point_pillars_empty_pillars_and_the_decoration():
-    enc = PillarEncoder(4, XB, YB, ZB).eval()
+    enc = PillarEncoder(4, XB, YB, ZB, max_points=32, point_features="xyzi").eval()
     pts = torch.tensor([[-3.7, -2.9, 0.5, 0.2]])  # alone in cell (0, 0), whose centre is (-3.5, -2.75)
     features, pillar = enc.decorate(pts, torch.zeros(1, dtype=torch.long))
     want = torch.tensor([[-3.7, -2.9, 0.5, 0.2, 0.0, 0.0, 0.0, -0.2, -0.15]])

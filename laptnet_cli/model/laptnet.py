@@ -9,6 +9,7 @@ Also the model config that goes into checkpoints (:class:`ModelConfig`) and :fun
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 
@@ -56,19 +57,22 @@ class LAPTNet(nn.Module):
 
     def __init__(
         self,
+        *,
         n_classes: int,
         xbound: Sequence[float],
         ybound: Sequence[float],
-        zbound: Sequence[float] = DEFAULT_ZBOUND,
-        encoder: str = "efficientnet-b0",
-        channels: int = 64,
-        factors: Sequence[int] = (16,),
-        decoder_width: int = 64,
-        encoder_base_width: int = 64,
-        head_channels: int | None = None,
-        pool: str = "index_add",
-        trunk_style: str = "torchvision",
+        zbound: Sequence[float],
+        encoder: str,
+        channels: int,
+        factors: Sequence[int],
+        decoder_width: int,
+        encoder_base_width: int,
+        head_channels: int | None,
+        pool: str,
+        trunk_style: str,
     ):
+        """The fields of :class:`ModelConfig` of the same names (the defaults live there alone; build with
+        :func:`build_model`)."""
         super().__init__()
         self.xbound, self.ybound, self.zbound = tuple(xbound), tuple(ybound), tuple(zbound)
         self.factors, self.C, self.pool = tuple(factors), channels, pool
@@ -244,27 +248,19 @@ class ModelConfig:
 
 
 def build_model(config: ModelConfig) -> nn.Module:
-    """The model a config describes (fresh weights)."""
-    common = {
-        "n_classes": config.n_classes,
-        "xbound": config.xbound,
-        "ybound": config.ybound,
-        "zbound": config.zbound,
-        "encoder": config.encoder,
-        "channels": config.channels,
-        "decoder_width": config.decoder_width,
-        "encoder_base_width": config.encoder_base_width,
-        "head_channels": config.head_channels,
-        "pool": config.pool,
-        "trunk_style": config.trunk_style,
-    }
+    """The model a config describes (fresh weights). Each constructor takes the config's fields of its
+    own parameters' names: the one list of what a model is built from is its signature."""
     if config.model == "lss":
-        return LSS(depth_bins=config.depth_bins, frustum=config.frustum, frames=config.frames, **common)
+        return LSS(**_fields_for(LSS, config))
     if config.model == "pointpillars":
-        return PointPillarsNet(config.n_classes, config.xbound, config.ybound, config.zbound, config.channels,
-                               config.decoder_width, config.max_points, config.point_features)
-    camera = LAPTNet(factors=config.factors, **common)
+        return PointPillarsNet(**_fields_for(PointPillarsNet, config))
+    camera = LAPTNet(**_fields_for(LAPTNet, config))
     if config.model == "laptnet-pp":
-        return LAPTNetPP(camera, config.n_classes, config.channels, config.decoder_width, config.max_points,
-                         config.fusion, config.point_features)
+        return LAPTNetPP(camera=camera, **_fields_for(LAPTNetPP, config))
     return camera
+
+
+def _fields_for(cls: type, config: ModelConfig) -> dict:
+    """``{name: config.name}`` for each parameter of ``cls``'s constructor that is a field of ModelConfig."""
+    names = {f.name for f in fields(config)}
+    return {name: getattr(config, name) for name in inspect.signature(cls.__init__).parameters if name in names}

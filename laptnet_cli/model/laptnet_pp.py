@@ -24,7 +24,6 @@ from torch import Tensor, nn
 from laptnet_cli.conventions import FUSION_CHOICES
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import ModelError
-from laptnet_cli.model.lift import DEFAULT_ZBOUND
 from laptnet_cli.model.pillars import PillarEncoder
 
 #: How LAPT-PP joins the camera and pillar BEV maps before the decoder.
@@ -38,11 +37,12 @@ class PointPillarsNet(nn.Module):
 
     reads = ("points",)  # what the model takes of a batch (laptnet_cli.batches.forward.forward)
 
-    def __init__(self, n_classes: int, xbound: Sequence[float], ybound: Sequence[float],
-                 zbound: Sequence[float] = DEFAULT_ZBOUND, channels: int = 64, decoder_width: int = 64,
-                 max_points: int = 32, point_features: str = "xyzi"):
+    def __init__(self, *, n_classes: int, xbound: Sequence[float], ybound: Sequence[float], zbound: Sequence[float],
+                 channels: int, decoder_width: int, max_points: int, point_features: str):
+        """The fields of ModelConfig of the same names (its defaults; build with ``build_model``)."""
         super().__init__()
-        self.pillars = PillarEncoder(channels, xbound, ybound, zbound, max_points, point_features)
+        self.pillars = PillarEncoder(channels, xbound, ybound, zbound, max_points=max_points,
+                                     point_features=point_features)
         self.decoder = BevDecoder(channels, n_classes, decoder_width)
 
     def forward(self, points: Tensor, points_batch: Tensor, batch_size: int) -> Tensor:
@@ -69,15 +69,16 @@ class LAPTNetPP(nn.Module):
 
     reads = ("images", "depth", "points")
 
-    def __init__(self, camera: nn.Module, n_classes: int, channels: int, decoder_width: int, max_points: int,
-                 fusion: str = "add", point_features: str = "xyzi"):
+    def __init__(self, *, camera: nn.Module, n_classes: int, channels: int, decoder_width: int, max_points: int,
+                 fusion: str, point_features: str):
+        """``camera``: a LAPTNet; the rest: the fields of ModelConfig of the same names."""
         super().__init__()
         check_fusion(fusion)
         self.fusion = fusion
         self.camera = camera  # a LAPTNet whose own decoder is not used
         del self.camera.decoder
-        self.pillars = PillarEncoder(channels, camera.xbound, camera.ybound, camera.zbound, max_points,
-                                     point_features)
+        self.pillars = PillarEncoder(channels, camera.xbound, camera.ybound, camera.zbound, max_points=max_points,
+                                     point_features=point_features)
         self.decoder = BevDecoder(channels * (2 if fusion == "concat" else 1), n_classes, decoder_width)
 
     @property

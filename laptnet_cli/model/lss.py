@@ -23,8 +23,6 @@ from laptnet_cli.model.bev_pool import splat
 from laptnet_cli.model.decoder import BevDecoder
 from laptnet_cli.model.encoder import CameraEncoder, ModelError
 from laptnet_cli.model.lift import (
-    DEFAULT_DEPTH_BINS,
-    DEFAULT_ZBOUND,
     FRUSTUM_PIXELS,
     frustum_lift_indices,
     num_depth_bins,
@@ -41,21 +39,23 @@ class LSS(nn.Module):
 
     def __init__(
         self,
+        *,
         n_classes: int,
         xbound: Sequence[float],
         ybound: Sequence[float],
-        zbound: Sequence[float] = DEFAULT_ZBOUND,
-        encoder: str = "efficientnet-b0",
-        channels: int = 64,
-        depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
-        decoder_width: int = 64,
-        encoder_base_width: int = 64,
-        head_channels: int | None = None,
-        pool: str = "index_add",
-        frustum: str = "lss",
-        trunk_style: str = "torchvision",
-        frames: str = "laptnet",
+        zbound: Sequence[float],
+        encoder: str,
+        channels: int,
+        depth_bins: Sequence[float],
+        decoder_width: int,
+        encoder_base_width: int,
+        head_channels: int | None,
+        pool: str,
+        frustum: str,
+        trunk_style: str,
+        frames: str,
     ):
+        """The fields of ModelConfig of the same names (its defaults; build with ``build_model``)."""
         super().__init__()
         if frustum not in FRUSTUM_PIXELS:
             raise ModelError(f"frustum: expected one of {', '.join(FRUSTUM_PIXELS)}, got '{frustum}'")

@@ -74,7 +74,7 @@ class PillarEncoder(nn.Module):
     the grid or zbound are ignored.
     """
 
-    def __init__(self, channels: int, xbound, ybound, zbound, max_points: int = 32, point_features: str = "xyzi"):
+    def __init__(self, channels: int, xbound, ybound, zbound, *, max_points: int, point_features: str):
         super().__init__()
         if channels < 1 or max_points < 1:
             raise ValueError(f"channels and max_points must be >= 1, got {channels}, {max_points}")
