@@ -170,7 +170,9 @@ def _inputs(batch=2, seed=0):
     g2c[..., :3, :3] = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # camera looking along x
     g2c[..., 3, 3] = 1
     points = torch.cat([torch.rand(300, 3, generator=g) * 16 - 8, torch.rand(300, 1, generator=g)], 1)
-    return images, depth, inv, g2c, points, torch.randint(0, batch, (300,), generator=g)
+    batch_of = torch.randint(0, batch, (300,), generator=g)
+    lag = 0.05 * torch.randint(0, 3, (300, 1), generator=g)  # (P, 5): xyzit, a new config's default
+    return images, depth, inv, g2c, torch.cat([points, lag], 1), batch_of
 
 
 @pytest.mark.parametrize("fusion", ["add", "concat"])
@@ -213,7 +215,8 @@ def test_model_settings_belong_to_their_model():
     from laptnet_cli.model import ModelError
 
     assert _cfg("lss").frustum == "lss" and _cfg("laptnet-pp").fusion == "add"
-    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32}
+    assert _cfg("pointpillars").lidar == {"nsweeps": 1, "min_distance": 0.0, "max_points": 32,
+                                          "point_features": "xyzit"}
     assert _cfg("laptnet").lidar is None and _cfg("laptnet").frustum is None
     for model, key in (("laptnet", "fusion"), ("laptnet", "frustum"), ("lss", "nsweeps"), ("pointpillars", "fusion")):
         with pytest.raises(ModelError, match=key):
@@ -369,3 +372,21 @@ def test_camera_only_and_lidar_only_models_need_no_depth_folder(train_inputs, tm
         main(stage_args("train", train_inputs, "--out", str(tmp_path / "l2"), "--model", "lss", "--final-dim", "128",
                         "352"))
     assert "--final-dim: [128, 352] but" in capsys.readouterr().err
+
+
+def test_model_defaults_live_in_model_config_alone():
+    """The constructors take ModelConfig's fields by name and default none of them: a default written twice
+    (once in a constructor, once in the config) could drift, and a model built by hand would then differ from
+    the one a checkpoint's config builds."""
+    import dataclasses
+    import inspect
+
+    from laptnet_cli.model import LSS, LAPTNet, ModelConfig
+    from laptnet_cli.model.laptnet_pp import LAPTNetPP, PointPillarsNet
+
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    for cls in (LAPTNet, LSS, LAPTNetPP, PointPillarsNet):
+        params = [p for p in inspect.signature(cls.__init__).parameters.values() if p.name != "self"]
+        taken = [p for p in params if p.name in names]
+        assert taken and all(p.default is inspect.Parameter.empty for p in taken), cls.__name__
+        assert all(p.name in names or p.name == "camera" for p in params), cls.__name__  # nothing the config lacks
