@@ -166,3 +166,45 @@ def test_an_nchw_decoder_reads_the_pooled_view_as_nchw(monkeypatch):
         cl = decoder(view)
         assert not seen[-1].is_contiguous()
     torch.testing.assert_close(nchw, cl, rtol=1e-4, atol=1e-5)
+
+
+FAULTS_CHILD = """
+import gc, resource, sys, torch
+from laptnet_cli.device import keep_freed_memory
+kept = keep_freed_memory(torch.device("cpu")) if sys.argv[1] == "keep" else None
+gc.disable()  # no collection moving objects onto the heap between rounds
+counts = []
+for _ in range(6):  # a step's pattern: tensors from the heap, all freed at its end
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    blocks = [torch.empty(25_000).fill_(1.0) for _ in range(400)]  # 400 x 100 KB
+    del blocks
+    counts.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(kept, *counts)
+"""
+
+
+def _page_faults(mode: str) -> tuple:
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", FAULTS_CHILD, mode], capture_output=True, text=True, check=True,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"}).stdout.split()
+    return out[0], [int(n) for n in out[1:]]
+
+
+def test_keep_freed_memory_stops_a_cpu_step_faulting_its_memory_in_again():
+    """keep_freed_memory (laptnet train on a CPU): the memory a round of 40 MB of tensors frees is reused
+    by the next round (page faults only while the heap first grows); under glibc's default the same rounds
+    fault their 40 MB (~9,600 pages) in again after it is handed back. CUDA runs are left alone."""
+    import ctypes.util
+
+    assert device.keep_freed_memory(torch.device("cuda")) is False
+    if not ctypes.util.find_library("c"):
+        pytest.skip("no C library to load (not glibc): keep_freed_memory does nothing there")
+    kept, counts = _page_faults("keep")
+    if kept == "False":
+        pytest.skip("the C library has no mallopt (not glibc)")
+    assert max(counts[2:]) < 500, counts  # 40 MB faulted in would be ~9,600
+    _, default = _page_faults("default")
+    assert min(default[2:]) > 5_000, default  # what it stops: the same rounds under glibc's default
