@@ -136,6 +136,17 @@ def test_xyz_and_intensity_are_those_of_xyzi(dataset, synth_root):
     assert grid_points(dataset, token, 3, 0.5, _grid(), ZBOUND).shape[1] == 4  # no setting given: xyzi
 
 
+def test_viz_draws_the_models_own_points(dataset, synth_root):
+    from laptnet_cli.viz import _sample_points, pillar_picture
+
+    token = _sample_tokens(synth_root)[2]
+    lidar = {"nsweeps": 3, "min_distance": 0.0, "max_points": 32}
+    five = _sample_points(dataset, token, _grid(), {**lidar, "point_features": "xyzit"}, ZBOUND)
+    four = _sample_points(dataset, token, _grid(), lidar, ZBOUND)  # a reader's lidar of before: xyzi
+    assert five.shape == (len(four), 5) and four.shape[1] == 4
+    assert np.array_equal(pillar_picture(five, _grid(), 128), pillar_picture(four, _grid(), 128))
+
+
 # --- the setting: defaults, back-compat, refusals ---------------------------------------------------------
 def _cfg(model: str, **kw) -> ModelConfig:
     return ModelConfig(model=model, encoder="resnet18", channels=4, factors=(16,), decoder_width=8,
@@ -169,6 +180,21 @@ def test_train_refuses_a_wrong_point_features_option(train_inputs, tmp_path, cap
     err = refused(stage_args("train", train_inputs, "--out", str(tmp_path / "run"), *extra, "--steps", "1"), capsys)
     assert needle in err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_toml_key_reaches_the_model_config_as_the_flag_does(tmp_path):
+    from laptnet_cli.errors import LaptnetError
+    from laptnet_cli.train.config import build_config, model_config
+
+    grid = _grid()
+    toml = tmp_path / "pp.toml"
+    toml.write_text('model = "pointpillars"\npoint-features = "xyzi"\nnsweeps = 3\n')
+    assert model_config(build_config({}, toml), grid, 1).point_features == "xyzi"
+    assert model_config(build_config({"point_features": "xyzit"}, toml), grid, 1).point_features == "xyzit"  # flag wins
+    assert model_config(build_config({"model": "laptnet-pp"}), grid, 1).point_features == "xyzit"  # the default
+    toml.write_text('model = "pointpillars"\npoint_features = "xyz"\n')
+    with pytest.raises(LaptnetError, match="--point-features: 'xyz' is not one of xyzi, xyzit"):
+        build_config({}, toml)
 
 
 # --- the pillar encoder -----------------------------------------------------------------------------------
