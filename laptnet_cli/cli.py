@@ -622,16 +622,16 @@ def viz(
     """PNG pictures: cameras with depth, the BEV ground truth and prediction (forward up), or training curves."""
     from rich.console import Console
 
-    from laptnet_cli import viz as pictures
+    from laptnet_cli import viz
 
     console = Console(stderr=True)
     if run is not None:
-        console.print(f"wrote {pictures.draw_metrics(run, out)}")
+        console.print(f"wrote {viz.draw_metrics(run, out)}")
         return
     if dataroot is None or gt is None or out is None:
         raise LaptnetError("--dataroot, --gt and --out: needed to draw samples (or give --run RUN for training "
                            "curves)")
-    for path in pictures.draw_samples(dataroot, version, gt, out, depth, checkpoint or None, sample, scene, device,
+    for path in viz.draw_samples(dataroot, version, gt, out, depth, checkpoint or None, sample, scene, device,
                                       split=split, condition=condition, limit=limit):
         console.print(f"wrote {path}")
 

@@ -190,10 +190,10 @@ def test_the_import_rules_see_a_bad_import(tmp_path):
 #: ``__init__``), never a command folder, not even inside a function: a basic that reached up into a
 #: command made eval, viz and verify refuse what only that command cares about (checkpoint.py once
 #: checked every checkpoint's train_config with train/config.py). iou and regions are what eval, train
-#: and coverage share.
+#: and coverage share; pictures what viz and train's --tensorboard draw.
 BASICS = {"laptnet_cli", "checkpoint", "run_folder", "shards", "outputs", "runtime", "device", "conventions",
           "geometry", "frames", "preprocessing", "conditions", "experiment", "errors", "nuscenes", "model", "iou",
-          "regions"}
+          "regions", "pictures"}
 
 
 def basics_importing_commands(graph: dict) -> list:

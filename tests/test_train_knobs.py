@@ -310,7 +310,7 @@ def test_tensorboard_pictures_are_viz_pictures_of_each_checkpoint_and_change_no_
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.viz import sample_picture
+    from laptnet_cli.pictures import sample_picture
 
     run, plain = tmp_path / "run", tmp_path / "plain"
     args = ["--batch-size", "2", "--val-every", "2", "--val-split", "val", "--save-every", "2", "--steps", "4"]

@@ -114,7 +114,7 @@ def test_eval_takes_a_run_folder_for_its_best_pt(logged_run, train_inputs, tmp_p
 
 
 def test_metrics_picture_draws_log_lines_and_the_iou_of_validation_lines_only(logged_run):
-    from laptnet_cli.viz import metrics_picture
+    from laptnet_cli.pictures import metrics_picture
 
     run, _ = logged_run
     lines = RunFolder(run).metrics_lines()

@@ -9,7 +9,7 @@ import numpy as np
 
 from laptnet_cli.cli import main
 from laptnet_cli.conventions import GridConfig
-from laptnet_cli.viz import COLOURS, bev_picture, forward_up, metrics_picture
+from laptnet_cli.pictures import COLOURS, bev_picture, forward_up, metrics_picture
 
 VERSION = "v1.0-synth"
 
@@ -94,7 +94,7 @@ def test_split_condition_limit_pick_the_first_matching_samples(synth_root):
 
 def test_two_checkpoints_in_one_slide_ready_picture(train_inputs, trained_run, tmp_path):
     """One figure per sample: cameras and GT once, then one labelled row per checkpoint; little empty canvas."""
-    from laptnet_cli.viz import BG
+    from laptnet_cli.pictures import BG
 
     one, two = tmp_path / "one", tmp_path / "two"
     main(_viz_args(train_inputs, one, "--checkpoint", str(trained_run / "best.pt"), "--split", "val",
@@ -116,7 +116,7 @@ def test_depth_dots_leave_the_images_visible(train_inputs):
     from laptnet_cli.depth.format import DepthMaps
     from laptnet_cli.gt.format import GroundTruth
     from laptnet_cli.nuscenes import NuScenesDataset
-    from laptnet_cli.viz import camera_panel
+    from laptnet_cli.pictures import camera_panel
 
     dataset = NuScenesDataset(train_inputs["root"], VERSION)
     depth = DepthMaps.open(train_inputs["depth"])
@@ -128,7 +128,7 @@ def test_depth_dots_leave_the_images_visible(train_inputs):
 
 
 def test_scale_bar_is_ten_metres_on_a_64_m_grid():
-    from laptnet_cli.viz import _scale_bar
+    from laptnet_cli.pictures import _scale_bar
 
     grid = GridConfig((-32.0, 32.0, 1.0), (-32.0, 32.0, 1.0))
     img = np.full((320, 320, 3), 40, np.uint8)  # 5 px per metre

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from laptnet_cli.viz import _label
+from laptnet_cli.pictures import _label
 
 
 @pytest.mark.parametrize("text", ["ground truth (forward up)", "CAM_FRONT_RIGHT", "drivable_area 36.4 %"])
@@ -42,6 +42,6 @@ def test_label_at_the_edge_is_clipped():
     (500, 10000, [2000, 4000, 6000, 8000, 10000]),
 ])
 def test_step_ticks_are_whole_round_and_distinct(lo, hi, ticks):
-    from laptnet_cli.viz import step_ticks
+    from laptnet_cli.pictures import step_ticks
 
     assert step_ticks(lo, hi) == ticks

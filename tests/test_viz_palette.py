@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from laptnet_cli.conventions import GridConfig
-from laptnet_cli.viz import BG, class_colours, draw_order
+from laptnet_cli.pictures import BG, class_colours, draw_order
 
 WHITE, BEV_BACKGROUND = (255, 255, 255), (40, 40, 40)
 DEFAULT = ("vehicle", "human", "movable_object", "drivable_area", "walkway")
@@ -56,7 +56,7 @@ def test_a_class_keeps_its_colour_from_picture_to_picture():
 
 
 def test_drawing_order_regions_then_boxes_as_drawn():
-    from laptnet_cli.viz import bev_picture
+    from laptnet_cli.pictures import bev_picture
 
     assert draw_order(["vehicle", "human", "drivable_area", "stop_line", "mystery"]) == \
         ["drivable_area", "stop_line", "vehicle", "human", "mystery"]
@@ -71,7 +71,7 @@ def test_drawing_order_regions_then_boxes_as_drawn():
 
 
 def test_the_key_and_metrics_png_use_the_same_colours():
-    from laptnet_cli.viz import _legend, metrics_picture
+    from laptnet_cli.pictures import _legend, metrics_picture
 
     classes = ["vehicle", "drivable_area", "ped_crossing"]
     colours = class_colours(classes)
@@ -87,10 +87,10 @@ def test_the_key_and_metrics_png_use_the_same_colours():
 def test_prediction_rows_fill_the_figure(monkeypatch):
     """The demo's figure: cameras, GT and LiDAR pillars on top, one row per model (prediction and two class
     panels) below; no row leaves part of the width empty."""
-    from laptnet_cli import viz
+    from laptnet_cli import pictures
 
     grid = GridConfig((-32.0, 32.0, 1.0), (-32.0, 32.0, 1.0))
-    monkeypatch.setattr(viz, "camera_panel", lambda *a, **k: np.full((450, 1200, 3), 90, np.uint8))
+    monkeypatch.setattr(pictures, "camera_panel", lambda *a, **k: np.full((450, 1200, 3), 90, np.uint8))
     rng = np.random.default_rng(0)
     grids = {"vehicle": rng.random((64, 64)) < 0.1, "drivable_area": rng.random((64, 64)) < 0.5}
 
@@ -103,7 +103,7 @@ def test_prediction_rows_fill_the_figure(monkeypatch):
 
     points = np.c_[rng.uniform(-30, 30, (500, 2)), np.zeros((500, 2))]
     preds = [(f"model {k}", {c: rng.random((64, 64)) < 0.3 for c in grids}) for k in range(3)]
-    img = viz.sample_picture(None, "token", GT(), predictions=preds, points=points)
+    img = pictures.sample_picture(None, "token", GT(), predictions=preds, points=points)
     bottom = img[-200:]  # inside the last model's row
     right = bottom[:, -img.shape[1] // 10:]
     assert not (right == BG).all(axis=2).all(), "the right tenth of a prediction row is empty"

@@ -58,7 +58,7 @@ def sample_label(k: int, split: str, token: str) -> str:
 
 def board_pictures(board, state: TrainState, run: RunContext, reader) -> None:
     """At a checkpoint: each pictured sample read unaugmented by ``reader`` (the run's SampleReader), the
-    model's prediction (eval mode, logit > 0) drawn by viz's :func:`~laptnet_cli.viz.sample_picture`, one
+    model's prediction (eval mode, logit > 0) drawn by :func:`~laptnet_cli.pictures.sample_picture` (viz's drawing), one
     RGB image per sample at the step. The model's train mode and every random stream are left as they were
     (nothing is drawn), so a run with --tensorboard trains exactly as one without."""
     if board is None:
@@ -68,7 +68,7 @@ def board_pictures(board, state: TrainState, run: RunContext, reader) -> None:
     from laptnet_cli.batches.collate import collate, to_device
     from laptnet_cli.batches.forward import forward
     from laptnet_cli.device import autocast
-    from laptnet_cli.viz import sample_picture
+    from laptnet_cli.pictures import sample_picture
 
     inputs, model, step = run.inputs, state.model, state.step
     reader = reader.detached()  # its own GT/depth readers: the loader's stay as they were
