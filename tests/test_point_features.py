@@ -137,7 +137,8 @@ def test_xyz_and_intensity_are_those_of_xyzi(dataset, synth_root):
 
 
 def test_viz_draws_the_models_own_points(dataset, synth_root):
-    from laptnet_cli.viz import _sample_points, pillar_picture
+    from laptnet_cli.pictures import pillar_picture
+    from laptnet_cli.viz import _sample_points
 
     token = _sample_tokens(synth_root)[2]
     lidar = {"nsweeps": 3, "min_distance": 0.0, "max_points": 32}
