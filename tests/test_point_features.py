@@ -259,8 +259,7 @@ def test_an_old_checkpoint_loads_evaluates_and_resumes_as_xyzi(train_inputs, tmp
     main(stage_args("eval", train_inputs, "--checkpoint", str(run / "last.pt"), "--split", "val", "--report",
                     str(report), "--workers", "0"))
     assert json.loads(report.read_text())["rows"][0]["model"] == "pointpillars"
-    err = refused(["train", "--out", str(run), "--resume", "--steps", "4", "--model", "pointpillars",
-                   "--point-features", "xyzit"], capsys)
+    err = refused(["train", "--out", str(run), "--resume", "--steps", "4", "--point-features", "xyzit"], capsys)
     assert "--point-features: 'xyzit' differs from the resumed run's 'xyzi'" in err
     main(["train", "--out", str(run), "--resume", "--steps", "4"])
     ckpt = _ckpt(run / "last.pt")
@@ -274,11 +273,12 @@ def test_resume_keeps_the_runs_point_features(train_inputs, tmp_path, capsys):
     ckpt = _ckpt(run / "last.pt")
     assert ckpt["model_config"]["point_features"] == "xyzit" and ckpt["model_config"]["nsweeps"] == 1
     assert ckpt["state_dict"]["pillars.linear.weight"].shape[1] == 10
-    err = refused(["train", "--out", str(run), "--resume", "--steps", "4", "--model", "pointpillars",
-                   "--point-features", "xyzi"], capsys)
+    # the given options are checked against the run's model, not the default laptnet's (no --model needed)
+    err = refused(["train", "--out", str(run), "--resume", "--steps", "4", "--point-features", "xyzi"], capsys)
     assert "--point-features: 'xyzi' differs from the resumed run's 'xyzit'" in err
-    main(["train", "--out", str(run), "--resume", "--steps", "3", "--model", "pointpillars",
-          "--point-features", "xyzit"])  # the same: fine
+    err = refused(["train", "--out", str(run), "--resume", "--steps", "4", "--nsweeps", "2"], capsys)
+    assert "--nsweeps: 2 differs from the resumed run's 1" in err
+    main(["train", "--out", str(run), "--resume", "--steps", "3", "--point-features", "xyzit"])  # the same: fine
     main(["train", "--out", str(run), "--resume", "--steps", "4"])
     ckpt = _ckpt(run / "last.pt")
     assert ckpt["step"] == 4 and ckpt["model_config"]["point_features"] == "xyzit"

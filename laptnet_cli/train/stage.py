@@ -116,6 +116,18 @@ def data_sources(out, resume: bool, given: dict) -> dict:
     return sources
 
 
+def _recorded_model(out) -> str | None:
+    """The model of the run in ``out`` as RUN/config.json records it; None when it cannot be read (the
+    checkpoint's checks then report a damaged run)."""
+    import json
+
+    try:
+        model = json.loads(RunFolder(out).config.read_text())["config"]["model"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return model if isinstance(model, str) else None
+
+
 def _warn_empty_classes(run: RunContext) -> None:
     """A class without a positive cell in the training samples (a map layer that no map of the
     dataset has, say) cannot be learnt and pulls the mean IoU down: one line each, on stderr."""
@@ -132,8 +144,12 @@ def _resolve(sources: dict, out, flags: dict, config_file, resume: bool, overwri
     checked output folder, the checkpoint resumed (or None), and whether a --resume starts again
     (killed before its first checkpoint: nothing to keep)."""
     from laptnet_cli.outputs import check_output_folder
-    from laptnet_cli.train.config import build_config
+    from laptnet_cli.train.config import build_config, read_config_file
 
+    if resume and flags.get("model") is None and "model" not in (read_config_file(config_file) if config_file else {}):
+        # the given options are checked against the run's model (--nsweeps is a pointpillars option), not the default's
+        model = _recorded_model(out)
+        flags = {**flags, "model": model} if model else flags
     cfg = build_config(flags, config_file)
     inputs = (("--dataroot", sources["dataroot"]), ("--gt", sources["gt"]), ("--depth", sources["depth"]),
               ("--pretrained", cfg.pretrained))
@@ -393,15 +409,17 @@ def _worker_ignores_sigterm(init, worker_id: int) -> None:
     init(worker_id)
 
 
-def _checkpoint_point_features(ckpt: dict, where) -> str | None:
-    """The point features of a checkpoint's model (ModelConfig.from_dict: xyzi for a point model written
-    before the setting existed, None for a camera model)."""
+def _checkpoint_model_settings(ckpt: dict, where) -> dict:
+    """The per-model settings of a checkpoint's model as it was built (ModelConfig.from_dict: its defaults
+    filled in, xyzi for a point model written before point_features existed), those its model has."""
+    from laptnet_cli.conventions import MODEL_SETTINGS
     from laptnet_cli.model import ModelConfig, ModelError
 
     try:
-        return ModelConfig.from_dict(ckpt["model_config"]).point_features
+        mcfg = ModelConfig.from_dict(ckpt["model_config"])
     except (ModelError, KeyError, TypeError, ValueError) as exc:
         raise LaptnetError(f"{where}: model_config: {exc}") from None
+    return {name: getattr(mcfg, name) for name in MODEL_SETTINGS if getattr(mcfg, name) is not None}
 
 
 def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
@@ -417,8 +435,9 @@ def _resumed_config(ckpt: dict, flags: dict, config_file, where) -> TrainConfig:
     given = dict(read_config_file(config_file)) if config_file else {}
     given.update({k: v for k, v in flags.items() if v is not None})
     data = saved.to_dict()
-    if data.get("point_features") is None:  # the run's points are its checkpoint's (xyzi: written before the setting)
-        data["point_features"] = _checkpoint_point_features(ckpt, where)
+    for name, value in _checkpoint_model_settings(ckpt, where).items():  # a default as the model was built
+        if data.get(name) is None:
+            data[name] = value
     for key, value in given.items():
         normal = list(value) if isinstance(value, tuple) else value
         if key in RESUMABLE_CHANGES:
