@@ -214,41 +214,29 @@ def threads_for_step(device, workers: int, threads: int | None = None) -> int:
     return set_threads(limit) if torch.get_num_threads() > limit else torch.get_num_threads()
 
 
-#: glibc's mallopt parameters (malloc.h) that :func:`keep_freed_memory` sets.
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-#: Freed memory kept for reuse at the top of the heap: up to 1 GiB (glibc's default is 128 KiB, rising
-#: to 64 MiB as large blocks are freed), so the next step's tensors reuse it instead of faulting it in.
-KEEP_TOP_BYTES = 1 << 30
-#: Blocks below this size come from the heap rather than from an mmap of their own: 32 MiB, glibc's
-#: ceiling (its default starts at 128 KiB and rises with the blocks freed).
-HEAP_BLOCK_BYTES = 32 << 20
+#: Freed heap memory a CPU training or evaluation process keeps for its next step: up to 1 GiB (the
+#: sharded stages keep 128 MiB, laptnet_cli.runtime.TRIM_THRESHOLD; glibc's default is 128 KiB, rising
+#: to 64 MiB as large blocks are freed).
+STEP_KEEP_BYTES = 1 << 30
 
 
-def keep_freed_memory(device) -> bool:
-    """On a CPU run under glibc, keep the memory a step frees for the next step's tensors: freed
-    heap memory is not handed back to the system (up to :data:`KEEP_TOP_BYTES`), and blocks up to
-    :data:`HEAP_BLOCK_BYTES` come from the heap, not from an mmap of their own that is unmapped
-    when freed. Returns whether it was set (False on CUDA, where a step's tensors are not in host
-    memory, and where the C library is not glibc).
+def keep_step_memory(device) -> bool:
+    """On a CPU run, keep the memory a step frees for the next step's tensors
+    (:func:`laptnet_cli.runtime.keep_freed_memory` with :data:`STEP_KEEP_BYTES`: blocks up to 32 MiB
+    from the heap, freed heap not handed back to the system). Returns whether it was set (False on
+    CUDA, where a step's tensors are not in host memory, and where the C library has no mallopt).
 
     Why: torch's CPU allocator asks malloc for every tensor; under glibc's adaptive defaults a
     training step handed tens of MB back to the system when its activations were freed and faulted
-    them in again (zeroed pages) in the next: 30,800 page faults a step at the demo size, 5 % of
-    its time (docs/train.md, "Speed on CPUs without bf16"). The process keeps its peak heap
+    them in again (zero-filled pages) in the next: 30,800 page faults a step at the demo size, 5 %
+    of its time (docs/train.md, "Speed on CPUs without bf16"). The process keeps its peak heap
     instead, which the next step needs again anyway. Values are unchanged: this is where memory
     comes from, not what is computed. Process-wide, until the process ends."""
     if device.type != "cpu":
         return False
-    import ctypes
-    import ctypes.util
+    from laptnet_cli.runtime import keep_freed_memory
 
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # no C library to load, or one without mallopt (musl, macOS)
-        return False
-    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    return bool(mallopt(M_TRIM_THRESHOLD, KEEP_TOP_BYTES)) and bool(mallopt(M_MMAP_THRESHOLD, HEAP_BLOCK_BYTES))
+    return keep_freed_memory(STEP_KEEP_BYTES)
 
 
 def loader_options(workers: int | None, device) -> dict:

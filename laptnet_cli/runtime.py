@@ -237,14 +237,15 @@ MMAP_THRESHOLD = 32 << 20  # glibc's largest: blocks below it come from the heap
 TRIM_THRESHOLD = 128 << 20  # freed heap kept up to this much instead of going back to the kernel
 
 
-def keep_freed_memory() -> bool:
+def keep_freed_memory(trim_threshold: int = TRIM_THRESHOLD) -> bool:
     """Let glibc's malloc reuse freed memory for the large numpy temporaries of a per-sample loop.
 
     By default glibc serves blocks of 128 KiB and more (a sweep's coordinates, a batch of grids)
     with a fresh ``mmap`` and unmaps them when freed, or trims them off the heap; each sample then
     page-faults its temporaries in again, zero-filled by the kernel: 0.8 of 2.3 ms per sample of
     precompute-depth here (bench/bench_preprocess.py). With these thresholds they come from the heap
-    and stay mapped: the process keeps up to ``TRIM_THRESHOLD`` of freed memory. Process-wide;
+    and stay mapped: the process keeps up to ``trim_threshold`` of freed memory (training keeps more:
+    laptnet_cli.device.keep_step_memory). Process-wide;
     returns False (and changes nothing) where the C library has no ``mallopt`` (macOS, ...).
     """
     import ctypes
@@ -254,7 +255,7 @@ def keep_freed_memory() -> bool:
     except (OSError, AttributeError, TypeError):  # TypeError: no CDLL(None) on Windows
         return False
     m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    return bool(mallopt(m_mmap_threshold, MMAP_THRESHOLD)) and bool(mallopt(m_trim_threshold, TRIM_THRESHOLD))
+    return bool(mallopt(m_mmap_threshold, MMAP_THRESHOLD)) and bool(mallopt(m_trim_threshold, int(trim_threshold)))
 
 
 def chunk_size(tasks: int, workers: int) -> int:

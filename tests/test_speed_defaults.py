@@ -170,8 +170,8 @@ def test_an_nchw_decoder_reads_the_pooled_view_as_nchw(monkeypatch):
 
 FAULTS_CHILD = """
 import gc, resource, sys, torch
-from laptnet_cli.device import keep_freed_memory
-kept = keep_freed_memory(torch.device("cpu")) if sys.argv[1] == "keep" else None
+from laptnet_cli.device import keep_step_memory
+kept = keep_step_memory(torch.device("cpu")) if sys.argv[1] == "keep" else None
 gc.disable()  # no collection moving objects onto the heap between rounds
 counts = []
 for _ in range(6):  # a step's pattern: tensors from the heap, all freed at its end
@@ -193,15 +193,11 @@ def _page_faults(mode: str) -> tuple:
     return out[0], [int(n) for n in out[1:]]
 
 
-def test_keep_freed_memory_stops_a_cpu_step_faulting_its_memory_in_again():
-    """keep_freed_memory (laptnet train on a CPU): the memory a round of 40 MB of tensors frees is reused
+def test_keep_step_memory_stops_a_cpu_step_faulting_its_memory_in_again():
+    """keep_step_memory (laptnet train on a CPU): the memory a round of 40 MB of tensors frees is reused
     by the next round (page faults only while the heap first grows); under glibc's default the same rounds
     fault their 40 MB (~9,600 pages) in again after it is handed back. CUDA runs are left alone."""
-    import ctypes.util
-
-    assert device.keep_freed_memory(torch.device("cuda")) is False
-    if not ctypes.util.find_library("c"):
-        pytest.skip("no C library to load (not glibc): keep_freed_memory does nothing there")
+    assert device.keep_step_memory(torch.device("cuda")) is False
     kept, counts = _page_faults("keep")
     if kept == "False":
         pytest.skip("the C library has no mallopt (not glibc)")

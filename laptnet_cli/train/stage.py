@@ -267,13 +267,13 @@ def _loaders(run: RunContext, start_step: int) -> tuple:
     from laptnet_cli.batches.collate import collate_eval
     from laptnet_cli.batches.order import TRAIN_LOADER_STREAM, TrainBatches, torch_seed
     from laptnet_cli.batches.reader import EvalSamples, SampleReader
-    from laptnet_cli.device import keep_freed_memory, threads_for_step
+    from laptnet_cli.device import keep_step_memory, threads_for_step
 
     cfg, inputs, dist = run.cfg, run.inputs, run.dist
     # The step's intra-op threads: no more than the cores its loader workers leave, so that neither
     # waits for the other (docs/train.md, "Speed on CPUs without bf16").
     threads_for_step(run.device, run.workers, cfg.threads)
-    keep_freed_memory(run.device)  # on a CPU: each step reuses the memory the one before freed
+    keep_step_memory(run.device)  # on a CPU: each step reuses the memory the one before freed
     # --image-cache MiB shared out among the processes that read (each loader worker fills its own)
     reader = SampleReader.for_model(run.mcfg, inputs.dataset, inputs.gt.out,
                                     inputs.depth.out if inputs.depth is not None else None, cfg.classes,
