@@ -52,6 +52,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
     from laptnet_cli.device import (
         autocast,
         default_loader_workers,
+        keep_step_memory,
         loader_options,
         resolve_precision,
         threads_for_step,
@@ -87,6 +88,7 @@ def count_checkpoint(k: int, path, ckpt: dict, inp, opts, dev, dropped, console,
                                     inp.samples, inp.dataset, opts.split, opts.probabilities, blank)
     workers = opts.workers if opts.workers is not None else default_loader_workers(dev)
     threads_for_step(dev, workers, opts.threads)  # the forward's threads: the cores the loader workers leave
+    keep_step_memory(dev)  # on a CPU: each batch's forward reuses the memory the one before freed (as train)
     onnx = None
     if opts.runtime == "onnxruntime":  # the same forward, exported as laptnet export does, run by onnxruntime
         from laptnet_cli.export.runtime import OnnxForward
