@@ -742,8 +742,8 @@ def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder of every stage's output (fixed layout, "
         "docs/demo.md)."),
     size: str | None = typer.Option(None, "--size", metavar="[quick|full]", help="quick: 8 scenes of 6 samples, "
-        "400 x 225 images, a 64 x 64 grid, 500 steps a model: about 5 minutes on 2 CPU cores without native bf16 "
-        "(4 min 43 s measured from a fresh clone), about 3 with AMX. full: 8 x 10 samples, 800 x 450 images, "
+        "400 x 225 images, a 64 x 64 grid, 500 steps a model: about 4 minutes on 2 CPU cores without native bf16 "
+        "(4 min 5 s measured from a fresh clone), about 3 with AMX. full: 8 x 10 samples, 800 x 450 images, "
         "128 x 128 cells, 800 steps: about 22 minutes without bf16 (22 min 11 s measured), about 9 with AMX. "
         "Default: quick (docs/demo.md)."),
     full: bool = typer.Option(False, "--full", help="The full size: --size full."),

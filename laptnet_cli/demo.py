@@ -342,7 +342,7 @@ def _show(stages: _Stages, layout: DemoFolder, models, checkpoints: dict, consol
 #: fp32: both measured from a fresh clone with the default three models (2026-12-22, 2-core AVX2 AMD EPYC:
 #: 4 min 43 s and 22 min 11 s).
 MEASURED_MINUTES = {"bf16": ("about 3 minutes", "about 9 minutes"),
-                    "fp32": ("about 5 minutes", "about 22 minutes")}
+                    "fp32": ("about 4 minutes", "about 22 minutes")}
 
 
 def _cpu_precision_note(quick: bool) -> str:
