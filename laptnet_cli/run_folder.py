@@ -141,15 +141,20 @@ class RunFolder:
                 warn(f"{path}: skipped its torn last line {n} (a run killed mid-write?)")
         return lines
 
+    def recorded_info(self) -> dict | None:
+        """RUN/config.json as written, or None where it is missing or unreadable: for readers that fall back
+        (what a run being written has logged, the options a --resume reads); verify's check reports it."""
+        try:
+            info = json.loads(self.config.read_text())
+        except (OSError, ValueError):  # UnicodeDecodeError is a ValueError
+            return None
+        return info if isinstance(info, dict) else None
+
     def progress(self) -> str:
         """``training run, step 120 of 500 in metrics.jsonl so far``: what a run being written has logged (its
         lines read leniently: a torn line is the writer's, not a fault)."""
         steps = [line["step"] for line in step_lines(self.metrics)[0]] if self.metrics.exists() else []
-        try:
-            info = json.loads(self.config.read_text())
-        except (OSError, ValueError, UnicodeDecodeError):
-            info = None
-        total = info.get("total_steps") if isinstance(info, dict) else None
+        total = (self.recorded_info() or {}).get("total_steps")
         if not steps:
             return "training run, no metrics line yet"
         return f"training run, step {max(steps)}" + (f" of {total}" if isinstance(total, int) else "") + \

@@ -62,8 +62,10 @@ def train(
     """Run (or resume) training; returns a summary dict. ``flags`` are the explicitly given options.
     ``resume_with``: what a stopped run's message tells the user to do to go on (the demo: rerun it).
     ``dataroot``, ``version``, ``gt_dir``, ``depth_dir``: None for not given (with ``resume``: the run's)."""
-    sources = data_sources(out, resume, {"dataroot": dataroot, "version": version, "gt": gt_dir, "depth": depth_dir})
-    cfg, folder, ckpt, started_over = _resolve(sources, out, flags, config_file, resume, overwrite)
+    recorded = RunFolder(out).recorded_info() if resume else None  # what a --resume reads of RUN/config.json
+    sources = data_sources(recorded, {"dataroot": dataroot, "version": version, "gt": gt_dir, "depth": depth_dir},
+                           resume)
+    cfg, folder, ckpt, started_over = _resolve(sources, out, flags, config_file, resume, overwrite, recorded)
     run = _open_run(cfg, folder, sources, ckpt, progress, console)
     run.resume_with = resume_with
     if run.dist.main and ckpt is None:
@@ -87,21 +89,16 @@ DATA_OPTIONS = {"dataroot": "--dataroot", "version": "--version", "gt": "--gt", 
 DEFAULT_VERSION = "v1.0-trainval"
 
 
-def data_sources(out, resume: bool, given: dict) -> dict:
+def data_sources(recorded: dict | None, given: dict, resume: bool) -> dict:
     """``{"dataroot", "version", "gt", "depth"}`` of the run: those given; on --resume the others from the run's
-    RUN/config.json. A given one wins (a dataset moved to another disk resumes): the checks of the GT and depth
-    folders against the checkpoint (grid, classes, preprocessing, dataset version) still apply to it."""
-    import json
-
-    config = RunFolder(out).config
-    recorded = None
-    if resume and config.is_file():
-        try:
-            info = json.loads(config.read_text())
-            recorded = {"dataroot": info["dataset"]["dataroot"], "version": info["dataset"]["version"],
-                        "gt": info["gt"], "depth": info.get("depth")}
-        except (OSError, ValueError, KeyError, TypeError):
-            recorded = None  # the checkpoint's own checks report a damaged run; the options are then needed
+    RUN/config.json (``recorded``, RunFolder.recorded_info). A given one wins (a dataset moved to another disk
+    resumes): the checks of the GT and depth folders against the checkpoint (grid, classes, preprocessing,
+    dataset version) still apply to it."""
+    try:
+        recorded = {"dataroot": recorded["dataset"]["dataroot"], "version": recorded["dataset"]["version"],
+                    "gt": recorded["gt"], "depth": recorded.get("depth")} if recorded is not None else None
+    except (KeyError, TypeError, AttributeError):
+        recorded = None  # the checkpoint's own checks report a damaged run; the options are then needed
     sources = dict(given)
     if recorded is not None:
         for key in DATA_OPTIONS:
@@ -116,18 +113,6 @@ def data_sources(out, resume: bool, given: dict) -> dict:
     return sources
 
 
-def _recorded_model(out) -> str | None:
-    """The model of the run in ``out`` as RUN/config.json records it; None when it cannot be read (the
-    checkpoint's checks then report a damaged run)."""
-    import json
-
-    try:
-        model = json.loads(RunFolder(out).config.read_text())["config"]["model"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return model if isinstance(model, str) else None
-
-
 def _warn_empty_classes(run: RunContext) -> None:
     """A class without a positive cell in the training samples (a map layer that no map of the
     dataset has, say) cannot be learnt and pulls the mean IoU down: one line each, on stderr."""
@@ -139,17 +124,21 @@ def _warn_empty_classes(run: RunContext) -> None:
               f"samples (split '{run.cfg.split}') of {gt.out / 'manifest.json'}; it cannot be learnt", file=sys.stderr)
 
 
-def _resolve(sources: dict, out, flags: dict, config_file, resume: bool, overwrite: bool) -> tuple:
+def _resolve(sources: dict, out, flags: dict, config_file, resume: bool, overwrite: bool,
+             recorded: dict | None = None) -> tuple:
     """``(cfg, folder, ckpt, started_over)``: the configuration (the checkpoint's on --resume), the
     checked output folder, the checkpoint resumed (or None), and whether a --resume starts again
-    (killed before its first checkpoint: nothing to keep)."""
+    (killed before its first checkpoint: nothing to keep). ``recorded``: RUN/config.json on a --resume
+    (None when it has none)."""
     from laptnet_cli.outputs import check_output_folder
     from laptnet_cli.train.config import build_config, read_config_file
 
-    if resume and flags.get("model") is None and "model" not in (read_config_file(config_file) if config_file else {}):
+    config = recorded.get("config") if recorded is not None else None
+    model = config.get("model") if isinstance(config, dict) else None
+    if isinstance(model, str) and flags.get("model") is None and \
+            "model" not in (read_config_file(config_file) if config_file else {}):
         # the given options are checked against the run's model (--nsweeps is a pointpillars option), not the default's
-        model = _recorded_model(out)
-        flags = {**flags, "model": model} if model else flags
+        flags = {**flags, "model": model}
     cfg = build_config(flags, config_file)
     inputs = (("--dataroot", sources["dataroot"]), ("--gt", sources["gt"]), ("--depth", sources["depth"]),
               ("--pretrained", cfg.pretrained))
