@@ -309,6 +309,11 @@ def _iou_text(pred: np.ndarray, true: np.ndarray) -> str:
     return f"IoU {100 * int((pred & true).sum()) / union:.1f} %" if union else "IoU - (empty)"
 
 
+def sample_title(sample) -> str:
+    """A picture's title line for a dataset sample: ``scene-0003 (Night, rain) | sample 1a2b3c4d``."""
+    return f"{sample.scene_name} ({sample.scene_description}) | sample {sample.token[:8]}"
+
+
 def sample_picture(
     dataset, token, gt, depth_sample=None, preprocessing=None, prediction=None, bev_size=None, predictions=None,
     title=None, points=None,

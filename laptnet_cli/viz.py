@@ -11,7 +11,7 @@ import numpy as np
 from laptnet_cli.batches.forward import Predictor
 from laptnet_cli.errors import LaptnetError
 from laptnet_cli.outputs import VIZ_KIND  # the kind of a folder of viz pictures (spec §8)
-from laptnet_cli.pictures import metrics_picture, sample_picture
+from laptnet_cli.pictures import metrics_picture, sample_picture, sample_title
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -125,7 +125,7 @@ def draw_samples(
     pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
         sample = dataset.sample(token)
-        title = f"{sample.scene_name} ({sample.scene_description}) | sample {token[:8]}"
+        title = sample_title(sample)
         image = sample_picture(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None,
             predictions=[(label, predict(token)) for label, predict in predictors],

@@ -1,5 +1,6 @@
 """What a model predicts for a batch or a sample: the one forward pass that eval, viz, validation and the
-benchmarks share (:func:`forward`), and a checkpoint's prediction of one sample (:class:`Predictor`, viz)."""
+benchmarks share (:func:`forward`), and the prediction of one sample (:func:`predict_grids`; from a
+checkpoint, :class:`Predictor`, viz)."""
 
 from __future__ import annotations
 
@@ -35,11 +36,19 @@ class Predictor:
                                              gt.grid)
 
     def __call__(self, token: str) -> dict:
-        import torch
+        return predict_grids(self.model, self.reader.read(token), self.factors, self.classes, self.device)
 
-        from laptnet_cli.batches.collate import collate, to_device
 
-        batch = to_device(collate([self.reader.read(token)]), self.device, False)
-        with torch.no_grad():
-            logits = forward(self.model, batch, self.factors)[0].float().cpu().numpy()
-        return {name: logits[j] > 0 for j, name in enumerate(self.classes)}
+def predict_grids(model, sample: dict, factors, classes, device, channels_last: bool = False,
+                  precision: str = "fp32") -> dict:
+    """{class: bool (H, W)} (logit > 0) of one :meth:`SampleReader.read` sample, without gradients; the
+    model's mode is the caller's (eval for a prediction)."""
+    import torch
+
+    from laptnet_cli.batches.collate import collate, to_device
+    from laptnet_cli.device import autocast
+
+    batch = to_device(collate([sample]), device, channels_last)
+    with torch.no_grad(), autocast(device, precision):
+        logits = forward(model, batch, factors)[0].float().cpu().numpy()  # (n, H, W)
+    return {name: logits[j] > 0 for j, name in enumerate(classes)}

@@ -63,12 +63,8 @@ def board_pictures(board, state: TrainState, run: RunContext, reader) -> None:
     (nothing is drawn), so a run with --tensorboard trains exactly as one without."""
     if board is None:
         return
-    import torch
-
-    from laptnet_cli.batches.collate import collate, to_device
-    from laptnet_cli.batches.forward import forward
-    from laptnet_cli.device import autocast
-    from laptnet_cli.pictures import sample_picture
+    from laptnet_cli.batches.forward import predict_grids
+    from laptnet_cli.pictures import sample_picture, sample_title
 
     inputs, model, step = run.inputs, state.model, state.step
     reader = reader.detached()  # its own GT/depth readers: the loader's stay as they were
@@ -78,16 +74,12 @@ def board_pictures(board, state: TrainState, run: RunContext, reader) -> None:
     try:
         for k, token in enumerate(tokens):
             sample = reader.read(token)
-            batch = to_device(collate([sample]), run.device, run.channels_last)
-            with torch.no_grad(), autocast(run.device, run.precision):
-                logits = forward(model, batch, run.cfg.downsample)[0].float().cpu().numpy()  # (n, H, W)
-            grids = {name: logits[j] > 0 for j, name in enumerate(run.cfg.classes)}
-            scene = inputs.dataset.sample(token)
+            grids = predict_grids(model, sample, run.cfg.downsample, run.cfg.classes, run.device, run.channels_last,
+                                  run.precision)
             image = sample_picture(
                 inputs.dataset, token, inputs.gt, inputs.depth.get(token) if inputs.depth is not None else None,
                 inputs.preprocessing, predictions=[(f"{run.mcfg.model} at step {step}", grids)],
-                title=f"{scene.scene_name} ({scene.scene_description}) | sample {token[:8]} | step {step}",
-                points=sample.get("points"),
+                title=f"{sample_title(inputs.dataset.sample(token))} | step {step}", points=sample.get("points"),
             )  # (h, w, 3) uint8 BGR
             board.add_image(sample_label(k, split, token), image[:, :, ::-1].copy(), step, dataformats="HWC")
     finally:
