@@ -120,7 +120,7 @@ def draw_samples(
         dev = resolve_device(device, Dist())
         predictors = [(_checkpoint_label(path, ckpt), Predictor(ckpt, dataset, gt, depth, dev)) for path, ckpt in ckpts]
     models = ", ".join(label for label, _ in predictors)
-    lidar = next(((p.reader.lidar, p.reader.zbound) for _, p in predictors if "points" in p.reader.reads), None)
+    points_of = next((p.reader.points for _, p in predictors if "points" in p.reader.reads), None)
     out = Path(out)
     pictures = []  # every picture is drawn before any is written: a bad image leaves no partial set
     for token in tokens:
@@ -130,7 +130,7 @@ def draw_samples(
             dataset, token, gt, depth.get(token) if depth else None, depth.preprocessing if depth else None,
             predictions=[(label, predict(token)) for label, predict in predictors],
             title=f"{title} | {models}" if models else title,
-            points=None if lidar is None else _sample_points(dataset, token, gt.grid, *lidar),
+            points=None if points_of is None else points_of(token),  # (P, F): the first point model's own points
         )
         pictures.append((out / f"{prefix}{sample.scene_name}_{sample.timestamp}_{token[:8]}.png", image))
     from laptnet_cli.outputs import mark_folder
@@ -139,13 +139,6 @@ def draw_samples(
     for path, image in pictures:
         write_png(path, image)
     return [path for path, _ in pictures]
-
-
-def _sample_points(dataset, token, grid, lidar: dict, zbound):
-    from laptnet_cli.batches.points import grid_points
-
-    return grid_points(dataset, token, lidar["nsweeps"], lidar["min_distance"], grid, zbound,
-                       point_features=lidar.get("point_features", "xyzi"))  # (P, F): the model's own points
 
 
 def draw_metrics(run, out=None) -> Path:

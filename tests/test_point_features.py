@@ -137,13 +137,18 @@ def test_xyz_and_intensity_are_those_of_xyzi(dataset, synth_root):
 
 
 def test_viz_draws_the_models_own_points(dataset, synth_root):
+    """viz draws the points its point model's reader reads (SampleReader.points)."""
+    from laptnet_cli.batches.reader import SampleReader
     from laptnet_cli.pictures import pillar_picture
-    from laptnet_cli.viz import _sample_points
+
+    def points(lidar):
+        return SampleReader(dataset, ".", None, (), (), None, _grid(), reads=("points",), lidar=lidar,
+                            zbound=ZBOUND).points(token)
 
     token = _sample_tokens(synth_root)[2]
     lidar = {"nsweeps": 3, "min_distance": 0.0, "max_points": 32}
-    five = _sample_points(dataset, token, _grid(), {**lidar, "point_features": "xyzit"}, ZBOUND)
-    four = _sample_points(dataset, token, _grid(), lidar, ZBOUND)  # a reader's lidar of before: xyzi
+    five = points({**lidar, "point_features": "xyzit"})
+    four = points(lidar)  # a reader's lidar of before: xyzi
     assert five.shape == (len(four), 5) and four.shape[1] == 4
     assert np.array_equal(pillar_picture(five, _grid(), 128), pillar_picture(four, _grid(), 128))
 

@@ -105,6 +105,14 @@ class SampleReader:
         state["_frames"] = {}  # and fills its own
         return state
 
+    def points(self, token: str, bev_aug: np.ndarray | None = None) -> np.ndarray:
+        """(P, F) float32: the sample's LiDAR points as the model sees them (:func:`~laptnet_cli.batches.points.
+        grid_points` with this reader's lidar settings and zbound; ``bev_aug`` the whole-scene augmentation)."""
+        from laptnet_cli.batches.points import grid_points
+
+        return grid_points(self.dataset, token, self.lidar["nsweeps"], self.lidar["min_distance"], self.grid,
+                           self.zbound, bev_aug, self.lidar.get("point_features", "xyzi"))
+
     def detached(self) -> SampleReader:
         """A copy with its own GT/depth readers and no image cache, for a few reads on the side (the
         --tensorboard pictures) that leave this reader's shard and cache as they were."""
@@ -181,11 +189,7 @@ class SampleReader:
                                       [:, :, ::step] for cam, blank in zip(self.cameras, self.blank, strict=True)])
             # (N, 3, fH, fW) uint8
         if "points" in self.reads:
-            from laptnet_cli.batches.points import grid_points
-
-            out["points"] = grid_points(self.dataset, token, self.lidar["nsweeps"], self.lidar["min_distance"],
-                                        self.grid, self.zbound, aug,
-                                        self.lidar.get("point_features", "xyzi"))  # (P, F) float32
+            out["points"] = self.points(token, aug)  # (P, F) float32
         grids = gt.grids(token)
         target = np.stack([grids[name] for name in self.classes]).astype(np.float32)  # (n, H, W)
         if aug is not None:
